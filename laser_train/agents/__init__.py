@@ -1,0 +1,15 @@
+"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``."""
+from __future__ import annotations
+
+from ..config import Config
+from .base import Agent
+
+
+def make_agent(cfg: Config, obs_dim: int, action_dim: int, **kw) -> Agent:
+    if cfg.agent == "bc":
+        from .bc import BCAgent
+        return BCAgent(cfg, obs_dim, action_dim, **kw)
+    if cfg.agent == "laser":
+        from .laser import LaserAgent
+        return LaserAgent(cfg, obs_dim, action_dim, **kw)
+    raise ValueError(f"unknown agent {cfg.agent!r}")

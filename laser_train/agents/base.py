@@ -1,0 +1,69 @@
+"""What every agent shares: the deployable ``ChunkPolicy``, one Adam optimiser, gradient clipping.
+
+An agent is an ``nn.Module`` whose ``policy`` (a ``ChunkPolicy``) is the only part a deployment
+needs; everything else (critics, target critics, base flow) is training state. ``update(batch)``
+performs one gradient step on all components at once and returns scalar metrics.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..config import Config
+from ..flows import ball_radius, base_sigma0
+from ..policy import ChunkPolicy, PolicySpec
+
+
+class Agent(nn.Module):
+    name = "agent"
+
+    def __init__(self, cfg: Config, obs_dim: int, action_dim: int, *, latent_policy: bool,
+                 latent_map: str = "project", control_dt: float = 0.05):
+        super().__init__()
+        self.cfg = cfg
+        h = cfg.horizon
+        d = h * action_dim
+        radius = cfg.ball_radius if cfg.ball_radius > 0 else ball_radius(d)
+        self.spec = PolicySpec(agent=self.name, obs_dim=obs_dim, action_dim=action_dim, horizon=h,
+                               latent_dim=d, ball_radius=radius, sigma0=base_sigma0(d, radius, cfg.sigma0_p),
+                               flow_steps=cfg.flow_steps, hidden_dims=tuple(cfg.hidden_dims),
+                               latent_policy=latent_policy, latent_map=latent_map, env=cfg.env,
+                               control_dt=control_dt)
+        self.policy = ChunkPolicy(self.spec)
+
+    # -- optimisation -----------------------------------------------------------------------------
+    def networks(self) -> dict[str, nn.Module]:
+        """Trainable networks by name (one optimiser group each, for per-network clipping and logs)."""
+        raise NotImplementedError
+
+    def make_optimizer(self) -> None:
+        groups = [{"params": list(m.parameters()), "name": n} for n, m in self.networks().items()]
+        self.optimizer = torch.optim.Adam(groups, lr=self.cfg.lr)
+
+    def optimize(self, losses: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One Adam step on the sum of ``losses`` with gradient-norm clipping (Table 1: 10).
+
+        ``global`` clips one norm over all networks, as the JAX reference codebases do with one
+        optimiser over all parameters; ``per_network`` clips each network's norm separately.
+        """
+        self.optimizer.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()
+        metrics: dict[str, float] = {}
+        if self.cfg.grad_clip == "global":
+            params = [p for g in self.optimizer.param_groups for p in g["params"]]
+            metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm))
+        else:
+            for g in self.optimizer.param_groups:
+                metrics[f"grad_norm/{g['name']}"] = float(torch.nn.utils.clip_grad_norm_(g["params"], self.cfg.max_grad_norm))
+        self.optimizer.step()
+        metrics.update({f"loss/{k}": float(v.detach()) for k, v in losses.items()})
+        return metrics
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        raise NotImplementedError
+
+    # -- bookkeeping --------------------------------------------------------------------------------
+    def policy_metadata(self) -> dict[str, Any]:
+        return {"agent": self.name, "variant": getattr(self, "variant", ""), "config": self.cfg.to_json()}

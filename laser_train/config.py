@@ -1,0 +1,161 @@
+"""Typed training configuration, presets and the paper's per-task table.
+
+* ``paper`` preset = Table 1 (fixed common hyperparameters) + LASER's fixed ``1/alpha = 10``,
+  ``p(sigma0) = 0.999`` + 1M gradient steps.
+* ``cpu`` preset = the same algorithm sized for a 2-core CPU (smaller MLPs, fewer steps).
+* ``horizon`` (action chunk length ``h``) and ``rho`` (pessimism) come from Table 2 by task
+  unless set explicitly.
+
+Every field can be overridden from the command line (``laser-train train --set key=value``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, get_type_hints
+
+# Table 2: dataset prefix -> (action chunk length h, pessimistic backup weight rho)
+TABLE2: dict[str, tuple[int, float]] = {
+    "antmaze-large-navigate": (1, 0.5),
+    "antmaze-large-explore": (1, 0.5),
+    "cube-single-play": (5, 0.5),
+    "cube-single-noisy": (1, 0.0),
+    "cube-double-play": (5, 0.5),
+    "cube-double-noisy": (1, 0.0),
+    "scene-play": (5, 0.5),
+    "scene-noisy": (5, 0.5),
+}
+
+AGENTS = ("bc", "laser")
+VARIANTS = ("adjoint", "bptt", "no-entropy")
+
+
+def table2(env_name: str) -> tuple[int, float]:
+    """``(h, rho)`` for an OGBench singletask name such as ``cube-single-play-singletask-task2-v0``."""
+    for prefix, value in TABLE2.items():
+        if env_name.startswith(prefix):
+            return value
+    raise ValueError(f"no Table 2 entry for env {env_name!r}; set horizon and rho explicitly")
+
+
+def dataset_name(env_name: str) -> str:
+    """``cube-single-play-singletask-task2-v0`` -> ``cube-single-play-v0`` (the dataset file's stem)."""
+    base = env_name.split("-singletask")[0]
+    return base if base.endswith("-v0") else base + "-v0"
+
+
+@dataclass
+class Config:
+    # what to train
+    agent: str = "laser"                 # 'bc' | 'laser'
+    variant: str = "adjoint"             # LASER policy extraction: 'adjoint' | 'bptt' | 'no-entropy'
+    env: str = "cube-single-play-singletask-task2-v0"
+    dataset: str = ""                    # path to the .npz; '' -> ~/.ogbench/data/<dataset>.npz
+    preset: str = "cpu"
+    seed: int = 0
+    steps: int = 20_000
+    device: str = "cpu"
+    # Table 1
+    lr: float = 3e-4
+    batch_size: int = 256
+    gamma: float = 0.995
+    tau: float = 0.005                   # Polyak coefficient of the target critic
+    max_grad_norm: float = 10.0
+    grad_clip: str = "global"            # 'global' (one norm over all four losses) | 'per_network'
+    hidden_dims: tuple[int, ...] = (512, 512, 512, 512)
+    num_critics: int = 8
+    flow_steps: int = 10
+    # Table 2 (0 / negative -> looked up by task)
+    horizon: int = 0
+    rho: float = -1.0
+    # LASER's two fixed hyperparameters (Sec. F.3)
+    inv_alpha: float = 10.0              # 1/alpha
+    sigma0_p: float = 0.999              # P(|w| <= l) under q_B
+    ball_radius: float = 0.0             # l; 0 -> sqrt(d)
+    # choices ALGORITHM.md marks configurable
+    std_mode: str = "population"         # ensemble std in eq. 48: 'population' (1/K) | 'sum' (as printed)
+    reward_clip: str = "norm"            # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
+    reward_clip_quantile: float = 0.9
+    base_ema: float = 0.0                # EMA rate of the base flow used in adjoint matching; 0 -> current net
+    # bookkeeping
+    log_every: int = 100
+    eval_every: int = 0                  # 0 -> only at the end
+    eval_episodes: int = 10
+    save_every: int = 0                  # 0 -> steps // 10
+    out: str = "runs/default"
+
+    def resolved(self) -> "Config":
+        """Fill in the task-dependent fields (Table 2) and validate."""
+        c = dataclasses.replace(self)
+        if c.horizon <= 0 or c.rho < 0:
+            h, rho = table2(c.env)
+            if c.horizon <= 0:
+                c.horizon = h
+            if c.rho < 0:
+                c.rho = rho
+        if c.agent not in AGENTS:
+            raise ValueError(f"unknown agent {c.agent!r}; choose from {', '.join(AGENTS)}")
+        if c.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {c.variant!r}; choose from {', '.join(VARIANTS)}")
+        for name, allowed in (("grad_clip", ("global", "per_network")), ("std_mode", ("population", "sum")),
+                              ("reward_clip", ("norm", "element", "off"))):
+            if getattr(c, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
+        if c.save_every <= 0:
+            c.save_every = max(1, c.steps // 10)
+        return c
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden_dims"] = list(self.hidden_dims)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Config":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown config field(s): {', '.join(sorted(unknown))}")
+        d = dict(d)
+        if "hidden_dims" in d:
+            d["hidden_dims"] = tuple(int(x) for x in d["hidden_dims"])
+        return cls(**d)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Table 1 exactly, 1M steps as in the paper.
+    "paper": dict(hidden_dims=(512, 512, 512, 512), batch_size=256, steps=1_000_000,
+                  eval_every=100_000, eval_episodes=50, log_every=1000),
+    # Same algorithm and hyperparameters, networks and run length sized for a 2-core CPU.
+    "cpu": dict(hidden_dims=(256, 256, 256), batch_size=256, steps=20_000,
+                eval_every=0, eval_episodes=10, log_every=100),
+}
+
+
+def make_config(preset: str = "cpu", **overrides: Any) -> Config:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], **overrides, "preset": preset}
+    return Config(**values)
+
+
+def parse_override(cfg_cls: type, text: str) -> tuple[str, Any]:
+    """``'key=value'`` -> ``(key, typed value)`` using the dataclass field's type."""
+    if "=" not in text:
+        raise ValueError(f"override {text!r} is not key=value")
+    key, raw = text.split("=", 1)
+    hints = get_type_hints(cfg_cls)
+    if key not in hints:
+        raise ValueError(f"unknown config field {key!r}")
+    typ = hints[key]
+    try:
+        if typ is bool:
+            val: Any = raw.lower() in ("1", "true", "yes", "on")
+        elif typ in (int, float, str):
+            val = typ(raw)
+        else:  # tuple[int, ...]
+            val = tuple(int(x) for x in json.loads(raw if raw.startswith("[") else f"[{raw}]"))
+    except (ValueError, json.JSONDecodeError):
+        raise ValueError(f"config field {key!r} expects {getattr(typ, '__name__', typ)}, got {raw!r}") from None
+    return key, val

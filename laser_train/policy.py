@@ -1,0 +1,197 @@
+"""The deployable policy: what a robot needs to act, and nothing it needs only to train.
+
+``pi_A = (mu_dec)_# (mu_pol)_# q_B`` (Fig. 4): a base sample ``w ~ q_B`` (or ``w = 0`` in the
+deterministic mode) goes through the latent policy's ODE (10 Euler steps, eq. 47), is kept in the
+ball (``proj``, or tanh-radial squashing for the ``no-entropy`` ablation), is decoded by the flow
+decoder ``mu_dec(z; s)`` (10 Euler steps) and clipped to ``[-1, 1]``; the result is a chunk of
+``h`` actions. The BC agent has no latent policy: its latent is ``z ~ q_L`` (or ``z = 0``).
+
+On disk a policy is two files in one directory, pickle-free:
+``policy.safetensors`` (weights) and ``policy.json`` (``PolicySpec`` plus provenance metadata).
+The ROS policy node loads exactly this, through ``load_policy``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from safetensors.torch import load_file, save_file
+
+from .flows import euler_integrate, project_to_ball, sample_uniform_ball, tanh_radial_squash
+from .networks import VelocityField
+
+POLICY_FORMAT = "laser-policy/1"
+POLICY_WEIGHTS = "policy.safetensors"
+POLICY_SPEC = "policy.json"
+
+
+class CheckpointError(ValueError):
+    """A missing, truncated, corrupt or mismatched checkpoint (message is one line)."""
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """Everything needed to rebuild the acting networks (sizes, ``sigma0``, ``l``, ``h``, flow steps)."""
+
+    agent: str                 # 'bc' | 'laser' (any variant)
+    obs_dim: int
+    action_dim: int
+    horizon: int               # h, actions per chunk
+    latent_dim: int            # d = h * action_dim
+    ball_radius: float         # l
+    sigma0: float              # std of q_B (unused by BC)
+    flow_steps: int            # Euler steps of every ODE (10)
+    hidden_dims: tuple[int, ...]
+    latent_policy: bool        # False for BC (latent ~ q_L)
+    latent_map: str = "project"  # 'project' (LASER, bptt) | 'tanh_squash' (no-entropy)
+    env: str = ""
+    control_dt: float = 0.05   # seconds per environment step (for trajectory time stamps)
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden_dims"] = list(self.hidden_dims)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "PolicySpec":
+        names = {f.name for f in dataclasses.fields(cls)}
+        missing = [f.name for f in dataclasses.fields(cls)
+                   if f.default is dataclasses.MISSING and f.name not in d]
+        if missing:
+            raise CheckpointError(f"policy spec is missing field(s): {', '.join(missing)}")
+        kw = {k: v for k, v in d.items() if k in names}
+        kw["hidden_dims"] = tuple(int(x) for x in kw["hidden_dims"])
+        return cls(**kw)
+
+
+class ChunkPolicy(nn.Module):
+    """Latent flow policy + flow decoder; ``act(obs) -> (B, h, action_dim)`` in ``[-1, 1]``."""
+
+    def __init__(self, spec: PolicySpec):
+        super().__init__()
+        self.spec = spec
+        d = spec.latent_dim
+        self.decoder = VelocityField(d, spec.obs_dim, spec.hidden_dims)          # v_dec(x, t; s)
+        self.latent_policy = VelocityField(d, spec.obs_dim, spec.hidden_dims) if spec.latent_policy else None  # v_pol(w, t; s)
+
+    # -- the pieces, also used by the agents' losses ---------------------------------------------
+    def decode(self, z: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """``mu_dec(z; s)``: 10 Euler steps from latent to flattened chunk, unclipped (eq. 47)."""
+        return euler_integrate(lambda x, t: self.decoder(x, t, s), z, self.spec.flow_steps)
+
+    def latent_ode(self, w: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """``mu_pol(w; s)``: the latent policy's flow map at ``t = 1`` (eq. 10)."""
+        return euler_integrate(lambda x, t: self.latent_policy(x, t, s), w, self.spec.flow_steps)
+
+    def to_ball(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.spec.latent_map == "tanh_squash":
+            return tanh_radial_squash(z, self.spec.ball_radius), torch.zeros(z.shape[0], dtype=torch.bool, device=z.device)
+        return project_to_ball(z, self.spec.ball_radius)
+
+    def sample_latent(self, s: torch.Tensor, deterministic: bool = False,
+                      generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Latent ``z`` in the ball for each state, and which samples needed projection."""
+        n, d = s.shape[0], self.spec.latent_dim
+        if self.latent_policy is None:  # BC: z ~ q_L, or the ball's centre
+            z = torch.zeros(n, d, device=s.device) if deterministic else \
+                sample_uniform_ball(n, d, self.spec.ball_radius, generator=generator, device=s.device)
+            return z, torch.zeros(n, dtype=torch.bool, device=s.device)
+        w = torch.zeros(n, d, device=s.device) if deterministic else \
+            self.spec.sigma0 * torch.randn(n, d, generator=generator, device=s.device)
+        return self.to_ball(self.latent_ode(w, s))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = False,
+            generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """Action chunks ``(B, h, A)`` clipped to [-1, 1], and ``{'projected_fraction': ...}``."""
+        z, outside = self.sample_latent(obs, deterministic, generator)
+        a = self.decode(z, obs).clamp(-1.0, 1.0)
+        return a.view(obs.shape[0], self.spec.horizon, self.spec.action_dim), \
+            {"projected_fraction": outside.float().mean().item()}
+
+
+# -- files ---------------------------------------------------------------------------------------
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_policy_files(directory: str | Path, policy: ChunkPolicy, metadata: dict[str, Any]) -> None:
+    """Write ``policy.safetensors`` + ``policy.json`` into ``directory`` (each file atomically)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".policy.", suffix=".safetensors")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp)
+        with open(tmp, "rb") as f:
+            digest = hashlib.sha256(f.read()).hexdigest()
+        os.replace(tmp, directory / POLICY_WEIGHTS)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    doc = {"format": POLICY_FORMAT, "spec": policy.spec.to_json(), "weights_sha256": digest, "metadata": metadata}
+    _atomic_write_bytes(directory / POLICY_SPEC, json.dumps(doc, indent=2, sort_keys=True).encode())
+
+
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dict[str, Any]]:
+    """Load a policy directory (or its ``policy.json``). Raises ``CheckpointError`` (one line)."""
+    path = Path(path)
+    directory = path.parent if path.is_file() else path
+    spec_path, weights_path = directory / POLICY_SPEC, directory / POLICY_WEIGHTS
+    if not directory.exists():
+        raise CheckpointError(f"checkpoint not found: {directory}")
+    if not spec_path.is_file() or not weights_path.is_file():
+        raise CheckpointError(f"{directory} is not a policy checkpoint (needs {POLICY_SPEC} and {POLICY_WEIGHTS})")
+    try:
+        doc = json.loads(spec_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{spec_path}: corrupt JSON ({e.msg if hasattr(e, 'msg') else e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != POLICY_FORMAT:
+        raise CheckpointError(f"{spec_path}: unknown format {doc.get('format') if isinstance(doc, dict) else None!r}, expected {POLICY_FORMAT!r}")
+    try:
+        spec = PolicySpec.from_json(doc["spec"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{spec_path}: bad policy spec ({e})") from None
+    raw = weights_path.read_bytes()
+    if doc.get("weights_sha256") and hashlib.sha256(raw).hexdigest() != doc["weights_sha256"]:
+        raise CheckpointError(f"{weights_path}: sha256 mismatch (truncated or modified file)")
+    try:
+        tensors = load_file(str(weights_path), device=device)
+    except Exception as e:  # safetensors raises its own error types for bad headers
+        raise CheckpointError(f"{weights_path}: unreadable safetensors ({str(e).splitlines()[0]})") from None
+    policy = ChunkPolicy(spec)
+    try:
+        policy.load_state_dict(tensors, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{weights_path}: weights do not match the spec ({str(e).splitlines()[0]}; "
+                              f"{len(tensors)} tensors)") from None
+    for name, t in tensors.items():
+        if not torch.isfinite(t).all():
+            raise CheckpointError(f"{weights_path}: non-finite values in {name}")
+    policy.to(device).eval()
+    return policy, doc.get("metadata", {})
+
+
+def weights_digest(directory: str | Path) -> str:
+    doc = json.loads((Path(directory) / POLICY_SPEC).read_text())
+    return doc.get("weights_sha256", "")
