@@ -1,0 +1,103 @@
+"""``laser-train``: train, resume, evaluate and plot offline RL agents on OGBench tasks.
+
+    laser-train train --agent laser --preset cpu --env cube-single-play-singletask-task2-v0 \\
+        --dataset data/cube-single-play-v0.npz --steps 20000 --eval-episodes 50 --out runs/laser
+    laser-train train --out runs/laser --resume          # continue a stopped run exactly
+    laser-train eval --checkpoint runs/laser/checkpoints/step_00020000 --episodes 50
+    laser-train plot runs/laser
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .config import AGENTS, PRESETS, VARIANTS, Config, make_config, parse_override
+
+
+def _train(args: argparse.Namespace) -> int:
+    from .checkpoint import latest_checkpoint, read_train_spec
+    from .trainer import train
+
+    overrides = dict(parse_override(Config, s) for s in args.set)
+    named = {"agent": args.agent, "variant": args.variant, "env": args.env, "dataset": args.dataset,
+             "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_every": args.eval_every,
+             "seed": args.seed, "out": args.out}
+    named = {k: v for k, v in named.items() if v is not None}
+    ckpt = latest_checkpoint(args.out) if (args.resume and args.out) else None
+    if ckpt is not None:  # resume: the saved config is the base, the command line may extend it
+        cfg = Config.from_json({**read_train_spec(ckpt)["config"], **named, **overrides})
+    else:
+        cfg = make_config(args.preset, **named, **overrides)
+    result = train(cfg, resume=args.resume)
+    print(json.dumps({k: result[k] for k in ("steps", "episodes", "success_rate", "return_mean", "length_mean",
+                                              "train_wall_s", "checkpoint") if k in result}, indent=2))
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate
+    from .policy import load_policy
+
+    policy, meta = load_policy(args.checkpoint)
+    env = args.env or policy.spec.env
+    res = evaluate(env, policy, args.episodes, seed=args.seed, deterministic=args.deterministic)
+    out = {"env": env, "checkpoint": str(args.checkpoint), "agent": meta.get("agent"), "step": meta.get("step"),
+           **{k: res[k] for k in ("episodes", "success_rate", "return_mean", "length_mean")}}
+    if args.per_episode:
+        out["per_episode"] = res["per_episode"]
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from .plots import plot_run
+    print(plot_run(args.run_dir))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="laser-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    t = sub.add_parser("train", help="train (or --resume) an agent")
+    t.add_argument("--agent", choices=AGENTS)
+    t.add_argument("--variant", choices=VARIANTS, help="LASER policy extraction (ablations: bptt, no-entropy)")
+    t.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    t.add_argument("--env", help="OGBench singletask env, e.g. cube-single-play-singletask-task2-v0")
+    t.add_argument("--dataset", help="dataset .npz (default: ~/.ogbench/data/<dataset>.npz)")
+    t.add_argument("--steps", type=int)
+    t.add_argument("--eval-episodes", type=int)
+    t.add_argument("--eval-every", type=int)
+    t.add_argument("--seed", type=int)
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config field")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    t.set_defaults(func=_train)
+    e = sub.add_parser("eval", help="evaluate a policy checkpoint in its OGBench env")
+    e.add_argument("--checkpoint", required=True)
+    e.add_argument("--env")
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--deterministic", action="store_true", help="w = 0 instead of w ~ q_B")
+    e.add_argument("--per-episode", action="store_true")
+    e.set_defaults(func=_eval)
+    pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png")
+    pl.add_argument("run_dir")
+    pl.set_defaults(func=_plot)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .data.load import DatasetError
+    from .policy import CheckpointError
+    try:
+        return args.func(args)
+    except (CheckpointError, DatasetError, FileExistsError, ValueError, FloatingPointError) as e:
+        print(f"laser-train: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,153 @@
+"""The offline training loop: data -> agent updates -> logs, evaluations, checkpoints.
+
+Determinism: one seed drives the torch RNG (network init, loss noise) and the batch sampler's own
+numpy RNG; evaluation draws from a separate generator. A checkpoint stores both RNG states, the
+optimiser moments and the step, so ``--resume`` continues bit-for-bit where the run stopped.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .agents import make_agent
+from .batches import ChunkSampler
+from .checkpoint import latest_checkpoint, load_checkpoint, read_train_spec, save_checkpoint
+from .config import Config
+from .data.load import load_task
+from .evaluate import control_dt, evaluate
+from .policy import CheckpointError
+
+# Fields that may differ between the run that wrote a checkpoint and the one resuming it.
+RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "dataset"}
+
+
+class CsvLog:
+    """Append-only CSV of metric rows; on resume, rows past the resumed step are dropped."""
+
+    def __init__(self, path: Path, keep_until_step: int | None = None):
+        self.path = path
+        self.fields: list[str] | None = None
+        if path.exists() and keep_until_step is not None:
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= keep_until_step]
+            if rows:
+                self.fields = list(rows[0].keys())
+            with open(path, "w", newline="") as f:
+                if self.fields:
+                    w = csv.DictWriter(f, self.fields)
+                    w.writeheader()
+                    w.writerows(rows)
+        elif path.exists():
+            path.unlink()
+
+    def write(self, row: dict[str, Any]) -> None:
+        if self.fields is None:
+            self.fields = list(row.keys())
+            with open(self.path, "w", newline="") as f:
+                csv.DictWriter(f, self.fields).writeheader()
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, self.fields, extrasaction="ignore", restval="").writerow(row)
+
+
+def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None:
+    diffs = [k for k, v in cfg.to_json().items() if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+    if diffs:
+        k = diffs[0]
+        raise CheckpointError(f"{ckpt}: cannot resume with a different {k} (checkpoint {saved.get(k)!r}, now {cfg.to_json()[k]!r})")
+
+
+def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) -> dict[str, Any]:
+    """Train ``cfg.agent`` on ``cfg.env``'s dataset; returns the final evaluation summary."""
+    cfg = cfg.resolved()
+    run_dir = Path(cfg.out)
+    if latest_checkpoint(run_dir) is not None and not resume:
+        raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
+    obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
+    sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed)
+    agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env))
+
+    start = 0
+    ckpt = latest_checkpoint(run_dir) if resume else None
+    if ckpt is not None:
+        _check_resume_config(read_train_spec(ckpt)["config"], cfg, ckpt)
+        doc = load_checkpoint(ckpt, agent)
+        sampler.set_state(doc["sampler_state"])
+        start = int(doc["step"])
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
+
+    train_log = CsvLog(run_dir / "train_metrics.csv", keep_until_step=start if ckpt else None)
+    eval_log = CsvLog(run_dir / "eval_metrics.csv", keep_until_step=start if ckpt else None)
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+        tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1 if ckpt else None)
+    except ImportError:  # tensorboard is a declared dependency; stay usable without it
+        tb = None
+
+    def log_eval(step: int) -> dict[str, Any]:
+        res = evaluate(cfg.env, agent.policy, cfg.eval_episodes, seed=10_000 + cfg.seed * 1000, env=env)
+        row = {"step": step, "success_rate": res["success_rate"], "return_mean": res["return_mean"],
+               "length_mean": res["length_mean"], "episodes": res["episodes"]}
+        eval_log.write(row)
+        if tb:
+            for k in ("success_rate", "return_mean", "length_mean"):
+                tb.add_scalar(f"eval/{k}", row[k], step)
+        return res
+
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = tqdm(total=cfg.steps, initial=start, disable=not show, dynamic_ncols=True, unit="it",
+               desc=f"{cfg.agent}{'/' + cfg.variant if cfg.agent == 'laser' else ''}")
+    t0, last_print = time.time(), time.time()
+    metrics: dict[str, float] = {}
+    for step in range(start + 1, cfg.steps + 1):
+        batch = sampler.sample(cfg.batch_size)
+        metrics = agent.update(batch)
+        if not all(math.isfinite(v) for v in metrics.values()):
+            bad = next(k for k, v in metrics.items() if not math.isfinite(v))
+            raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact")
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = (step - start) / max(time.time() - t0, 1e-9)
+            train_log.write({"step": step, "it_per_s": rate, "wall_s": time.time() - t0, **metrics})
+            if tb:
+                for k, v in metrics.items():
+                    tb.add_scalar(f"train/{k}", v, step)
+            losses = {k.split("/", 1)[1]: f"{v:.3g}" for k, v in metrics.items() if k.startswith("loss/")}
+            bar.set_postfix(losses, refresh=False)
+            if not show and time.time() - last_print > 30:
+                print(f"[{cfg.agent}] step {step}/{cfg.steps} {rate:.1f} it/s " +
+                      " ".join(f"{k}={v}" for k, v in losses.items()), flush=True)
+                last_print = time.time()
+        if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
+            res = log_eval(step)
+            bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
+        if step % cfg.save_every == 0 or step == cfg.steps:
+            save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
+                            extra={"train_seconds": time.time() - t0})
+    bar.close()
+
+    result = log_eval(cfg.steps) if cfg.eval_episodes > 0 else {"episodes": 0}
+    result.update(steps=cfg.steps, train_wall_s=time.time() - t0, final_metrics=metrics,
+                  checkpoint=str(latest_checkpoint(run_dir)))
+    (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
+    if tb:
+        tb.close()
+    try:
+        from .plots import plot_run
+        plot_run(run_dir)
+    except Exception as e:  # a plot must never cost a finished run
+        print(f"warning: training-curve plot failed: {e}", file=sys.stderr)
+    return result
