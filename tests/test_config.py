@@ -1,0 +1,43 @@
+"""Presets, the paper's Table 2 lookup and command-line overrides."""
+import pytest
+
+from laser_train.config import Config, make_config, parse_override, table2
+
+
+def test_table2_values():
+    assert table2("cube-single-play-singletask-task2-v0") == (5, 0.5)
+    assert table2("cube-single-noisy-singletask-task1-v0") == (1, 0.0)
+    assert table2("scene-noisy-singletask-task5-v0") == (5, 0.5)
+    assert table2("antmaze-large-explore-singletask-task3-v0") == (1, 0.5)
+    with pytest.raises(ValueError):
+        table2("humanoidmaze-medium-navigate-singletask-v0")
+
+
+def test_paper_preset_is_table1():
+    c = make_config("paper").resolved()
+    assert (c.lr, c.batch_size, c.gamma, c.tau, c.max_grad_norm) == (3e-4, 256, 0.995, 0.005, 10.0)
+    assert c.hidden_dims == (512, 512, 512, 512) and c.num_critics == 8 and c.flow_steps == 10
+    assert (c.inv_alpha, c.sigma0_p) == (10.0, 0.999)
+    assert c.steps == 1_000_000
+
+
+def test_resolved_fills_table2_but_keeps_explicit():
+    c = make_config("cpu", env="cube-double-noisy-singletask-task1-v0").resolved()
+    assert (c.horizon, c.rho) == (1, 0.0)
+    c = make_config("cpu", env="cube-double-noisy-singletask-task1-v0", horizon=3, rho=0.25).resolved()
+    assert (c.horizon, c.rho) == (3, 0.25)
+
+
+def test_overrides_are_typed():
+    assert parse_override(Config, "steps=12") == ("steps", 12)
+    assert parse_override(Config, "tau=0.01") == ("tau", 0.01)
+    assert parse_override(Config, "hidden_dims=[8,8]") == ("hidden_dims", (8, 8))
+    with pytest.raises(ValueError, match="expects int"):
+        parse_override(Config, "steps=ten")
+    with pytest.raises(ValueError, match="unknown config field"):
+        parse_override(Config, "nope=1")
+
+
+def test_bad_choice_is_rejected():
+    with pytest.raises(ValueError, match="reward_clip"):
+        make_config("cpu", reward_clip="sometimes").resolved()
