@@ -1,0 +1,902 @@
+"""Crash-safe rosbag2 (MCAP storage) writer, recovery and a small ``laser-bag`` CLI.
+
+The recorder node hands :class:`BagWriter` the raw CDR bytes it receives from DDS; the
+writer produces a rosbag2 directory that ``ros2 bag info/play``, ``rosbags`` and the MCAP
+tools read::
+
+    <bag_dir>/metadata.yaml          rosbag2 version 9, storage_identifier mcap
+    <bag_dir>/<name>_0.mcap          profile ros2, chunked, indexed, summary + footer
+
+MCAP conventions (see shared/notes/ROS_WIRE.md, "MCAP and rosbag2"): profile ``ros2``;
+schema encoding ``ros2msg``, name ``pkg/msg/Type``, data = ``generate_msgdef(type,
+ros_version=2)`` of the ROS2_JAZZY typestore; channel message encoding ``cdr`` with channel
+metadata ``offered_qos_profiles`` (YAML) and ``topic_type_hash`` (RIHS01).
+
+Crash safety -- what a SIGKILL (or any crash of the writing process) can lose
+------------------------------------------------------------------------------
+The file is written through an *unbuffered* descriptor: a record that the writer emits is
+in the kernel's page cache as soon as the ``write(2)`` returns, and a killed process does
+not take it along.  The only data held in process memory is the **open chunk**.  The open
+chunk is closed and written out (``flush()``) as soon as ANY of these holds:
+
+* it holds ``chunk_size`` bytes of records or more  (checked on every ``write()``);
+* it holds ``flush_every_n`` messages               (checked on every ``write()``);
+* its oldest message was written ``flush_every_s`` seconds ago (checked on every ``write()``
+  and by a background flusher thread that wakes every ``flush_every_s / 10``, so a quiet
+  topic does not leave old messages in memory).
+
+Hence **a SIGKILL loses at most the messages of the open chunk, i.e. at most**
+``flush_every_n`` **messages and at most** ``chunk_size`` **bytes of records (plus the one
+message whose write() was in progress), and only messages whose write() returned less than**
+``flush_every_s * 1.1`` **seconds (plus the time of one chunk write) before the kill.**
+Everything older is a sequence of complete chunks that a streaming reader recovers
+(:func:`recover`).  Losing power is a different matter: the page cache is then lost too;
+``fsync=True`` fsyncs the file after every periodic flush, and ``close()`` always fsyncs the
+MCAP file, ``metadata.yaml`` and the directory.  ``tests/test_bag_crash.py`` measures the
+bound with a real writer process killed by ``os.kill(pid, SIGKILL)``.
+
+A killed bag directory is still recognisable: ``metadata.yaml`` is written when the bag is
+opened (zero counts) and rewritten whenever a topic is added and at close.  A killed bag
+has no MCAP footer/summary; seeking readers (rosbags, ``mcap`` ``SeekingReader``) refuse
+it, streaming readers read it up to the last complete chunk, and ``laser-bag recover``
+rewrites it into a valid indexed bag.
+
+SIGTERM: :meth:`BagWriter.close_on_signals` installs handlers that close the bag (footer,
+summary, metadata.yaml, fsync) and exit; a signal arriving in the middle of a ``write()`` in
+the main thread is deferred until that ``write()`` has finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import signal
+import struct
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import yaml
+from mcap.records import Channel, Footer, Header, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+__all__ = [
+    "BagWriter",
+    "RecoveryReport",
+    "recover",
+    "bag_info",
+    "qos_profile_yaml",
+    "default_qos_yaml",
+    "resolve_bag_files",
+    "main",
+]
+
+ROS_DISTRO = "jazzy"
+ROSBAG2_VERSION = 9
+MCAP_PROFILE = "ros2"
+_MAGIC = b"\x89MCAP0\r\n"
+
+# ROS 2 "infinite" duration as rosbag2 (Jazzy) serialises it.
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}
+
+
+def qos_profile_yaml(
+    *,
+    reliability: str = "reliable",
+    durability: str = "volatile",
+    history: str = "keep_last",
+    depth: int = 10,
+) -> str:
+    """One offered QoS profile as the YAML list rosbag2 (Jazzy, metadata v9) stores."""
+    prof = [
+        {
+            "history": history,
+            "depth": int(depth),
+            "reliability": reliability,
+            "durability": durability,
+            "deadline": dict(_INFINITE),
+            "lifespan": dict(_INFINITE),
+            "liveliness": "automatic",
+            "liveliness_lease_duration": dict(_INFINITE),
+            "avoid_ros_namespace_conventions": False,
+        }
+    ]
+    return yaml.safe_dump(prof, sort_keys=False, default_flow_style=False).strip()
+
+
+# QoS per topic from docs/TOPICS.md (default: reliable, volatile, keep-last 10).
+_TOPIC_QOS: dict[str, dict[str, Any]] = {
+    "/laser/observation": {},
+    "/laser/action_chunk": {},
+    "/sim/step": {"depth": 100},
+    "/sim/effector": {"depth": 100},
+    "/sim/episode": {"durability": "transient_local", "depth": 100},
+    "/clock": {"reliability": "best_effort", "depth": 1},
+    "/diagnostics": {},
+}
+
+
+def default_qos_yaml(topic: str) -> str:
+    """The offered QoS of ``topic`` according to docs/TOPICS.md (reliable keep-last 10 else)."""
+    return qos_profile_yaml(**_TOPIC_QOS.get(topic, {}))
+
+
+_TYPESTORE = None
+
+
+def _typestore():
+    global _TYPESTORE
+    if _TYPESTORE is None:
+        from rosbags.typesys import Stores, get_typestore
+
+        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+    return _TYPESTORE
+
+
+def _type_hash(type_name: str) -> str:
+    try:
+        return _typestore().hash_rihs01(type_name)
+    except Exception:  # unknown type or a rosbags without hashing: leave it empty
+        return ""
+
+
+class _UnbufferedFile:
+    """Write-only file whose every ``write`` goes straight to the kernel.
+
+    Deliberately not an ``io.RawIOBase``: mcap's Writer would wrap that in a BufferedWriter,
+    which is exactly the process-side buffer a SIGKILL loses.
+    """
+
+    def __init__(self, path: Path):
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        self._pos = 0
+
+    def write(self, data) -> int:
+        mv = memoryview(data).cast("B")
+        total = len(mv)
+        while mv:
+            n = os.write(self._fd, mv)
+            mv = mv[n:]
+        self._pos += total
+        return total
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:  # nothing is buffered here
+        return None
+
+    def fsync(self) -> None:
+        os.fsync(self._fd)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _atomic_write_text(path: Path, text: str, *, fsync: bool = True) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        if fsync:
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+    if fsync:
+        _fsync_dir(path.parent)
+
+
+@dataclass
+class _Topic:
+    topic: str
+    type_name: str
+    channel_id: int
+    qos_yaml: str
+    type_hash: str
+    count: int = 0
+
+
+_COMPRESSION = {
+    None: CompressionType.NONE,
+    "": CompressionType.NONE,
+    "none": CompressionType.NONE,
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+}
+
+
+class BagWriter:
+    """Crash-safe rosbag2 MCAP writer (thread-safe; see the module doc for the loss bound).
+
+    ``BagWriter(bag_dir)`` creates ``bag_dir`` (it must not hold a bag already unless
+    ``overwrite=True``), writes ``metadata.yaml`` with zero counts and starts
+    ``<bag_dir.name>_0.mcap``.  Use as a context manager or call :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        bag_dir: str | os.PathLike,
+        *,
+        chunk_size: int = 64 * 1024,
+        flush_every_s: float = 0.5,
+        flush_every_n: int = 1000,
+        compression: str | None = None,
+        fsync: bool = False,
+        overwrite: bool = False,
+        custom_data: dict[str, str] | None = None,
+        background_flush: bool = True,
+    ):
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be None, 'zstd' or 'lz4', not {compression!r}")
+        if chunk_size <= 0 or flush_every_n <= 0 or flush_every_s <= 0:
+            raise ValueError("chunk_size, flush_every_n and flush_every_s must be positive")
+        self.path = Path(bag_dir)
+        self.chunk_size = int(chunk_size)
+        self.flush_every_s = float(flush_every_s)
+        self.flush_every_n = int(flush_every_n)
+        self.compression = None if compression in (None, "", "none") else compression
+        self.fsync_on_flush = bool(fsync)
+        self.custom_data = dict(custom_data or {})
+
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.mcap_name = f"{self.path.name}_0.mcap"
+        self.mcap_path = self.path / self.mcap_name
+        self.metadata_path = self.path / "metadata.yaml"
+        existing = [p for p in self.path.iterdir()
+                    if p.suffix == ".mcap" or p.name == "metadata.yaml"]
+        if existing:
+            if not overwrite:
+                raise FileExistsError(f"{self.path} already holds a bag ({existing[0].name})")
+            for p in existing:
+                p.unlink()
+
+        self._lock = threading.RLock()
+        self._file = _UnbufferedFile(self.mcap_path)
+        # chunk_size is enforced here (exactly), not by mcap's Writer: it never closes a chunk
+        # on its own, so this class always knows what is still in memory.
+        self._mw = Writer(
+            self._file,  # type: ignore[arg-type]
+            chunk_size=1 << 62,
+            compression=_COMPRESSION[compression],
+        )
+        self._mw.start(profile=MCAP_PROFILE, library="laser-ros sim_bridge.bag")
+        self._topics: dict[str, _Topic] = {}
+        self._by_channel: dict[int, _Topic] = {}
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._seq: dict[int, int] = {}
+        self.message_count = 0
+        self._t_min: int | None = None
+        self._t_max: int | None = None
+        # the open chunk (what a SIGKILL would lose)
+        self._open_msgs = 0
+        self._open_bytes = 0
+        self._open_since = 0.0  # monotonic time of the open chunk's first message
+        self.flush_count = 0
+        self.closed = False
+        self._tls = threading.local()  # .busy: this thread is inside write/flush/add_topic
+        self._pending_signal: int | None = None
+        self._pending_close = False
+        self._write_metadata(fsync=True)
+
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
+        if background_flush:
+            self._flusher = threading.Thread(
+                target=self._flush_loop, name=f"BagWriter-flush({self.path.name})", daemon=True
+            )
+            self._flusher.start()
+
+    # ------------------------------------------------------------------ topics
+    def add_topic(self, topic: str, type_name: str, qos_profiles_yaml: str | None = None) -> int:
+        """Register ``topic`` of ROS type ``type_name`` (``pkg/msg/Type``); returns the channel id.
+
+        The schema is the ROS2_JAZZY typestore's ``generate_msgdef(type_name, ros_version=2)``.
+        ``qos_profiles_yaml`` is the publisher's offered QoS as rosbag2 YAML (a list of
+        profiles); ``None`` uses the docs/TOPICS.md QoS of the topic.  Adding a topic again
+        with the same type returns the existing id.
+        """
+        type_name = _normalise_type(type_name)
+        with self._lock:
+            self._check_open()
+            old = self._topics.get(topic)
+            if old is not None:
+                if old.type_name != type_name:
+                    raise ValueError(
+                        f"{topic} was added as {old.type_name}, cannot add it as {type_name}"
+                    )
+                return old.channel_id
+            msgdef, _ = _typestore().generate_msgdef(type_name, ros_version=2)
+            qos = qos_profiles_yaml if qos_profiles_yaml is not None else default_qos_yaml(topic)
+            thash = _type_hash(type_name)
+            meta = {"offered_qos_profiles": qos}
+            if thash:
+                meta["topic_type_hash"] = thash
+            self._tls.busy = True
+            try:
+                cid = self._add_channel_raw(topic, type_name, "ros2msg", msgdef.encode(), meta)
+                self._register(topic, type_name, cid, qos, thash)
+                self._write_metadata(fsync=False)
+            finally:
+                self._tls.busy = False
+        self._after_deferred()
+        return cid
+
+    def _add_channel_raw(
+        self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+        metadata: dict[str, str], message_encoding: str = "cdr",
+    ) -> int:
+        key = (schema_name, schema_encoding, bytes(schema_data))
+        sid = self._schemas.get(key)
+        if sid is None:
+            sid = self._mw.register_schema(schema_name, schema_encoding, bytes(schema_data))
+            self._schemas[key] = sid
+        return self._mw.register_channel(topic, message_encoding, sid, dict(metadata))
+
+    def _register(self, topic: str, type_name: str, cid: int, qos: str, thash: str) -> None:
+        t = _Topic(topic, type_name, cid, qos, thash)
+        self._topics.setdefault(topic, t)
+        self._by_channel[cid] = t
+        self._seq[cid] = 0
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """topic -> type name of the registered topics."""
+        return {t: v.type_name for t, v in self._topics.items()}
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """topic -> number of messages written so far."""
+        out: dict[str, int] = {}
+        for t in self._by_channel.values():
+            out[t.topic] = out.get(t.topic, 0) + t.count
+        return out
+
+    # ------------------------------------------------------------------ writing
+    def write(
+        self,
+        topic: str | int,
+        cdr_bytes: bytes | bytearray | memoryview,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        *,
+        sequence: int | None = None,
+    ) -> None:
+        """Append one serialized (CDR) message.  ``topic`` may also be the channel id.
+
+        ``log_time_ns`` is the recorder's receive time, ``publish_time_ns`` the sender's
+        time (defaults to ``log_time_ns``); ``sequence`` defaults to a per-channel counter.
+        """
+        tls = self._tls
+        tls.busy = True
+        try:
+            with self._lock:
+                self._check_open()
+                if isinstance(topic, int):
+                    t = self._by_channel[topic]
+                else:
+                    try:
+                        t = self._topics[topic]
+                    except KeyError:
+                        raise KeyError(
+                            f"topic {topic!r} was not added (call add_topic first)") from None
+                cid = t.channel_id
+                log_time_ns = int(log_time_ns)
+                if sequence is None:
+                    sequence = self._seq[cid]
+                    self._seq[cid] = sequence + 1
+                data = bytes(cdr_bytes)
+                self._mw.add_message(
+                    cid, log_time_ns, data,
+                    log_time_ns if publish_time_ns is None else int(publish_time_ns),
+                    sequence & 0xFFFFFFFF,
+                )
+                t.count += 1
+                self.message_count += 1
+                if self._t_min is None or log_time_ns < self._t_min:
+                    self._t_min = log_time_ns
+                if self._t_max is None or log_time_ns > self._t_max:
+                    self._t_max = log_time_ns
+                now = time.monotonic()
+                if self._open_msgs == 0:
+                    self._open_since = now
+                self._open_msgs += 1
+                self._open_bytes += 31 + len(data)  # message record size in the chunk
+                if (
+                    self._open_bytes >= self.chunk_size
+                    or self._open_msgs >= self.flush_every_n
+                    or now - self._open_since >= self.flush_every_s
+                ):
+                    self._flush_locked()
+        finally:
+            tls.busy = False
+        if self._pending_close or self._pending_signal is not None:
+            self._after_deferred()
+
+    def _after_deferred(self) -> None:
+        if threading.get_ident() != threading.main_thread().ident:
+            return
+        if self._pending_signal is not None:
+            self._exit_on_signal(self._pending_signal)
+        elif self._pending_close:
+            self._pending_close = False
+            self.close()
+
+    def flush(self, fsync: bool | None = None) -> None:
+        """Close the open chunk and write it out (to the kernel; ``fsync=True`` also to disk)."""
+        with self._lock:
+            if self.closed:
+                return
+            self._tls.busy = True
+            try:
+                self._flush_locked(fsync=fsync)
+            finally:
+                self._tls.busy = False
+        self._after_deferred()
+
+    def _flush_locked(self, fsync: bool | None = None) -> None:
+        if self._open_msgs:
+            self._mw.flush()
+            self.flush_count += 1
+        self._open_msgs = 0
+        self._open_bytes = 0
+        if self.fsync_on_flush if fsync is None else fsync:
+            self._file.fsync()
+
+    @property
+    def unflushed_messages(self) -> int:
+        """Messages in the open chunk: what a SIGKILL right now would lose."""
+        return self._open_msgs
+
+    def _flush_loop(self) -> None:
+        tick = max(0.005, self.flush_every_s / 10.0)
+        while not self._stop.wait(tick):
+            with self._lock:
+                if self.closed:
+                    return
+                if self._open_msgs and time.monotonic() - self._open_since >= self.flush_every_s:
+                    try:
+                        self._flush_locked()
+                    except Exception:  # disk full etc.: the next write() raises it
+                        return
+
+    # ------------------------------------------------------------------ metadata
+    def _metadata_dict(self) -> dict[str, Any]:
+        start = self._t_min or 0
+        duration = (self._t_max - self._t_min) if self._t_min is not None else 0
+        topics = []
+        for t in self._by_channel.values():
+            try:
+                qos = yaml.safe_load(t.qos_yaml) if t.qos_yaml else []
+            except yaml.YAMLError:
+                qos = t.qos_yaml
+            topics.append(
+                {
+                    "topic_metadata": {
+                        "name": t.topic,
+                        "type": t.type_name,
+                        "serialization_format": "cdr",
+                        "offered_qos_profiles": qos if qos is not None else [],
+                        "type_description_hash": t.type_hash,
+                    },
+                    "message_count": t.count,
+                }
+            )
+        return {
+            "rosbag2_bagfile_information": {
+                "version": ROSBAG2_VERSION,
+                "storage_identifier": "mcap",
+                "relative_file_paths": [self.mcap_name],
+                "duration": {"nanoseconds": int(duration)},
+                "starting_time": {"nanoseconds_since_epoch": int(start)},
+                "message_count": int(self.message_count),
+                "topics_with_message_count": topics,
+                "compression_format": "",
+                "compression_mode": "",
+                "files": [
+                    {
+                        "path": self.mcap_name,
+                        "starting_time": {"nanoseconds_since_epoch": int(start)},
+                        "duration": {"nanoseconds": int(duration)},
+                        "message_count": int(self.message_count),
+                    }
+                ],
+                "custom_data": dict(self.custom_data) or None,
+                "ros_distro": ROS_DISTRO,
+            }
+        }
+
+    def _write_metadata(self, *, fsync: bool) -> None:
+        text = yaml.safe_dump(self._metadata_dict(), sort_keys=False, default_flow_style=False)
+        _atomic_write_text(self.metadata_path, text, fsync=fsync)
+
+    # ------------------------------------------------------------------ closing
+    def _check_open(self) -> None:
+        if self.closed:
+            raise ValueError(f"bag {self.path} is closed")
+
+    def close(self) -> None:
+        """Finish the MCAP (last chunk, indexes, summary, footer), write metadata.yaml, fsync."""
+        if getattr(self._tls, "busy", False):
+            # re-entered (a signal handler) in the middle of write(): close when it returns
+            self._pending_close = True
+            return
+        self._stop.set()
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._flush_locked(fsync=False)
+                # rosbag2 also embeds its metadata in the MCAP (Metadata record "rosbag2")
+                inner = self._metadata_dict()["rosbag2_bagfile_information"]
+                self._mw.add_metadata(
+                    "rosbag2",
+                    {"serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip()},
+                )
+                self._mw.finish()  # summary (schemas, channels, statistics, indexes), footer
+                self._file.fsync()
+            finally:
+                self._file.close()
+            self._write_metadata(fsync=True)
+            _fsync_dir(self.path)
+        if self._flusher is not None and self._flusher is not threading.current_thread():
+            self._flusher.join(timeout=1.0)
+
+    def abort(self) -> None:
+        """Stop without finalising (as a crash would, but releasing the file)."""
+        self._stop.set()
+        with self._lock:
+            if not self.closed:
+                self.closed = True
+                self._file.close()
+
+    def __enter__(self) -> "BagWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ signals
+    def close_on_signals(
+        self,
+        signals: Iterable[int] = (signal.SIGTERM, signal.SIGINT),
+        *,
+        exit: bool = True,
+        on_close: Callable[[int], None] | None = None,
+    ) -> None:
+        """Install handlers that close the bag on ``signals`` (then ``sys.exit(128+sig)``).
+
+        Must be called from the main thread.  A signal that lands while the main thread is
+        inside ``write()`` is handled as soon as that ``write()`` returns.
+        """
+        self._signal_exit = exit
+        self._on_close = on_close
+
+        def handler(signum, frame):
+            if getattr(self._tls, "busy", False):
+                self._pending_signal = signum
+                return
+            self._exit_on_signal(signum)
+
+        for s in signals:
+            signal.signal(s, handler)
+
+    def _exit_on_signal(self, signum: int) -> None:
+        self._pending_signal = None
+        self._pending_close = False
+        self.close()
+        cb = getattr(self, "_on_close", None)
+        if cb is not None:
+            cb(signum)
+        if getattr(self, "_signal_exit", True):
+            raise SystemExit(128 + int(signum))
+
+
+def _normalise_type(type_name: str) -> str:
+    parts = type_name.split("/")
+    if len(parts) == 2:  # pkg/Type -> pkg/msg/Type
+        return f"{parts[0]}/msg/{parts[1]}"
+    return type_name
+
+
+# ====================================================================== reading helpers
+def resolve_bag_files(bag: str | os.PathLike) -> tuple[Path | None, list[Path], dict | None]:
+    """Resolve a bag argument: a rosbag2 directory (with or without metadata.yaml) or a
+    ``.mcap`` file.  Returns ``(bag_dir or None, mcap files in order, metadata or None)``."""
+    p = Path(bag)
+    if p.is_dir():
+        meta = None
+        mp = p / "metadata.yaml"
+        if mp.exists():
+            try:
+                meta = (yaml.safe_load(mp.read_text()) or {}).get("rosbag2_bagfile_information")
+            except (yaml.YAMLError, OSError, AttributeError):
+                meta = None
+        files: list[Path] = []
+        if meta and meta.get("relative_file_paths"):
+            files = [p / f for f in meta["relative_file_paths"] if (p / f).exists()]
+        if not files:
+            files = sorted(p.glob("*.mcap"), key=_split_index)
+        if not files:
+            raise FileNotFoundError(f"{p}: no .mcap file in the bag directory")
+        return p, files, meta
+    if p.is_file():
+        return None, [p], None
+    raise FileNotFoundError(f"{p}: no such bag directory or .mcap file")
+
+
+def _split_index(p: Path):
+    stem = p.stem
+    tail = stem.rsplit("_", 1)[-1]
+    return (stem.rsplit("_", 1)[0], int(tail) if tail.isdigit() else -1, stem)
+
+
+@dataclass
+class StreamScan:
+    """What a streaming pass over one MCAP file found."""
+
+    path: Path
+    complete: bool = False  # footer + end magic read
+    error: str = ""
+    bytes_total: int = 0
+    bytes_ok: int = 0  # offset just after the last complete record
+    profile: str = ""
+
+
+def iter_stream_records(path: Path, scan: StreamScan) -> Iterator[Any]:
+    """Yield the mcap records of ``path`` with mcap's ``StreamReader`` (CRCs checked), stopping
+    quietly at the first incomplete or corrupt record; ``scan`` says how it ended."""
+    scan.bytes_total = path.stat().st_size
+    with open(path, "rb") as f:
+        reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 34)
+        it = reader.records
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                break
+            except Exception as exc:  # EndOfFile, CRC, struct, decompression errors, ...
+                scan.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                break
+            scan.bytes_ok = f.tell()
+            if isinstance(rec, Header):
+                scan.profile = rec.profile
+            if isinstance(rec, Footer):
+                scan.complete = True
+            yield rec
+    if scan.complete:
+        scan.bytes_ok = scan.bytes_total
+        scan.error = ""
+
+
+# ====================================================================== recovery
+@dataclass
+class RecoveryReport:
+    source: str
+    out_dir: str
+    files: list[str] = field(default_factory=list)
+    complete: bool = True  # every input file had its footer
+    messages: dict[str, int] = field(default_factory=dict)  # recovered per topic
+    expected: dict[str, int] | None = None  # per topic from the source metadata.yaml (if any)
+    bytes_total: int = 0
+    bytes_recovered: int = 0
+    errors: list[str] = field(default_factory=list)
+
+    @property
+    def total(self) -> int:
+        return sum(self.messages.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "source": self.source, "out_dir": self.out_dir, "files": self.files,
+            "complete": self.complete, "messages": self.messages, "total": self.total,
+            "expected": self.expected, "bytes_total": self.bytes_total,
+            "bytes_recovered": self.bytes_recovered, "errors": self.errors,
+        }
+
+    def __str__(self) -> str:
+        lines = [
+            f"recovered {self.total} messages from {self.source} into {self.out_dir}"
+            + ("" if self.complete else " (source was truncated)"),
+            f"  bytes: {self.bytes_recovered} of {self.bytes_total} read as complete records",
+        ]
+        for t, n in sorted(self.messages.items()):
+            lines.append(f"  {t}: {n}")
+        for e in self.errors:
+            lines.append(f"  stopped at: {e}")
+        return "\n".join(lines)
+
+
+def recover(
+    bag_dir_or_mcap: str | os.PathLike,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    overwrite: bool = False,
+    compression: str | None = None,
+) -> RecoveryReport:
+    """Rewrite every complete message of a (possibly footer-less) bag into a new valid bag.
+
+    Reads each MCAP file with mcap's streaming reader (CRC-checked) up to its last complete
+    record, re-registers the same schemas and channels (topic, schema name/encoding/data,
+    channel metadata) and copies every message (log/publish time, sequence, bytes) into a
+    new bag at ``out_dir`` (default: ``<bag>_recovered`` beside the input), indexed and with
+    a footer and ``metadata.yaml``.  Returns a :class:`RecoveryReport`.
+    """
+    src = Path(bag_dir_or_mcap)
+    bag_dir, files, meta = resolve_bag_files(src)
+    if out_dir is None:
+        base = bag_dir if bag_dir is not None else src.with_suffix("")
+        out_dir = base.with_name(base.name + "_recovered")
+    out = Path(out_dir)
+    report = RecoveryReport(source=str(src), out_dir=str(out), files=[str(f) for f in files])
+    if meta:
+        report.expected = {
+            t["topic_metadata"]["name"]: int(t.get("message_count", 0))
+            for t in meta.get("topics_with_message_count", []) or []
+        }
+    custom = dict((meta or {}).get("custom_data") or {})
+    custom.setdefault("recovered_from", str(src))
+    w = BagWriter(out, overwrite=overwrite, compression=compression, custom_data=custom,
+                  background_flush=False, flush_every_s=3600.0, flush_every_n=1 << 30)
+    try:
+        chan_key_to_id: dict[tuple, int] = {}
+        for path in files:
+            schemas: dict[int, Schema] = {}
+            chan_map: dict[int, int] = {}
+            scan = StreamScan(path)
+            for rec in iter_stream_records(path, scan):
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    sch = schemas.get(rec.schema_id)
+                    sname = sch.name if sch else ""
+                    key = (rec.topic, sname, sch.encoding if sch else "",
+                           bytes(sch.data) if sch else b"", rec.message_encoding,
+                           tuple(sorted(rec.metadata.items())))
+                    if key not in chan_key_to_id:
+                        with w._lock:
+                            cid = w._add_channel_raw(
+                                rec.topic, sname, sch.encoding if sch else "",
+                                bytes(sch.data) if sch else b"", rec.metadata,
+                                rec.message_encoding,
+                            )
+                            qos = rec.metadata.get("offered_qos_profiles", "")
+                            thash = rec.metadata.get("topic_type_hash") or (
+                                _type_hash(sname) if sname else "")
+                            w._register(rec.topic, sname, cid, qos, thash)
+                        chan_key_to_id[key] = cid
+                    chan_map[rec.id] = chan_key_to_id[key]
+                elif isinstance(rec, Message):
+                    cid = chan_map.get(rec.channel_id)
+                    if cid is None:
+                        report.errors.append(f"{path.name}: message on unknown channel {rec.channel_id}")
+                        continue
+                    w.write(cid, rec.data, rec.log_time, rec.publish_time, sequence=rec.sequence)
+            report.bytes_total += scan.bytes_total
+            report.bytes_recovered += scan.bytes_ok
+            if not scan.complete:
+                report.complete = False
+                report.errors.append(f"{path.name} @ byte {scan.bytes_ok}: {scan.error or 'no footer'}")
+        report.messages = {t: n for t, n in w.counts.items()}
+    except BaseException:
+        w.close()
+        raise
+    w.close()
+    return report
+
+
+# ====================================================================== info
+def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
+    """Summary of a bag; works on a truncated one too (streaming count)."""
+    bag_dir, files, meta = resolve_bag_files(bag)
+    out: dict[str, Any] = {
+        "bag": str(bag), "files": [str(f) for f in files], "has_metadata_yaml": meta is not None,
+        "complete": True, "topics": {}, "message_count": 0, "start_ns": None, "end_ns": None,
+        "errors": [],
+    }
+    topics: dict[str, dict[str, Any]] = out["topics"]
+    tmin = tmax = None
+    for path in files:
+        schemas: dict[int, Schema] = {}
+        chans: dict[int, Channel] = {}
+        scan = StreamScan(path)
+        for rec in iter_stream_records(path, scan):
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                chans[rec.id] = rec
+                s = schemas.get(rec.schema_id)
+                topics.setdefault(rec.topic, {"type": s.name if s else "", "count": 0,
+                                              "qos": rec.metadata.get("offered_qos_profiles", "")})
+            elif isinstance(rec, Message):
+                ch = chans.get(rec.channel_id)
+                if ch is None:
+                    continue
+                topics[ch.topic]["count"] += 1
+                out["message_count"] += 1
+                tmin = rec.log_time if tmin is None else min(tmin, rec.log_time)
+                tmax = rec.log_time if tmax is None else max(tmax, rec.log_time)
+        if not scan.complete:
+            out["complete"] = False
+            out["errors"].append(
+                f"{path.name}: truncated at byte {scan.bytes_ok} of {scan.bytes_total} "
+                f"({scan.error or 'no footer'})")
+    out["start_ns"], out["end_ns"] = tmin, tmax
+    out["duration_s"] = (tmax - tmin) / 1e9 if tmin is not None else 0.0
+    if meta:
+        out["metadata_message_count"] = meta.get("message_count")
+        out["ros_distro"] = meta.get("ros_distro")
+    return out
+
+
+def _print_info(info: dict[str, Any]) -> None:
+    print(f"bag:        {info['bag']}")
+    for f in info["files"]:
+        print(f"file:       {f}")
+    state = "complete" if info["complete"] else "TRUNCATED (no footer; run `laser-bag recover`)"
+    print(f"state:      {state}")
+    print(f"metadata:   {'metadata.yaml present' if info['has_metadata_yaml'] else 'no metadata.yaml'}")
+    print(f"duration:   {info['duration_s']:.3f} s")
+    print(f"messages:   {info['message_count']}")
+    w = max([len(t) for t in info["topics"]] + [5])
+    for t, d in sorted(info["topics"].items()):
+        print(f"  {t:<{w}}  {d['count']:>9}  {d['type']}")
+    for e in info["errors"]:
+        print(f"warning: {e}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="laser-bag", description="rosbag2 MCAP bag tools")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p_info = sub.add_parser("info", help="topics, counts, duration; works on truncated bags")
+    p_info.add_argument("bag")
+    p_info.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    p_rec = sub.add_parser("recover", help="rewrite a truncated bag into a valid indexed bag")
+    p_rec.add_argument("bag")
+    p_rec.add_argument("--out", default=None, help="output bag directory (default BAG_recovered)")
+    p_rec.add_argument("--overwrite", action="store_true")
+    p_rec.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "info":
+            info = bag_info(args.bag)
+            if args.json:
+                json.dump(info, sys.stdout, indent=2)
+                print()
+            else:
+                _print_info(info)
+            return 0
+        rep = recover(args.bag, args.out, overwrite=args.overwrite)
+        if args.json:
+            json.dump(rep.to_dict(), sys.stdout, indent=2)
+            print()
+        else:
+            print(rep)
+        return 0
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        print(f"laser-bag: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
