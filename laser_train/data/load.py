@@ -1,0 +1,288 @@
+"""Load an OGBench single-task environment and its datasets, official or regenerated.
+
+Whatever the file's origin, loading goes through ``ogbench.make_env_and_datasets(name,
+dataset_path=..., compact_dataset=False)``, so rewards and masks are OGBench's own single-task
+relabelling (``rewards = #subgoals met - #subgoals``, ``masks = 1 - all met``) and the
+transition layout is OGBench's (``next_observations``; ``terminals`` = 1 at each episode's last
+transition). The raw ``.npz`` is validated first, so that a bad file fails with one line naming
+the file and the problem (:class:`DatasetError`) instead of a traceback deep inside OGBench or,
+worse, a silently wrong dataset.
+
+File resolution for ``<dataset>`` (e.g. ``cube-single-play`` for
+``cube-single-play-singletask-task2-v0``):
+
+1. ``dataset_path`` if given (its validation file is OGBench's rule,
+   ``dataset_path.replace('.npz', '-val.npz')``);
+2. else ``<dataset_dir or ~/.ogbench/data>/<dataset>-v0.npz`` (where users keep the official
+   files);
+3. else a :class:`DatasetError` giving the ``laser-data generate`` command that makes it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import shutil
+import tempfile
+import warnings
+import zipfile
+import zlib
+
+import numpy as np
+
+DEFAULT_DATASET_DIR = '~/.ogbench/data'
+
+_FLOAT_KEYS = ('observations', 'actions', 'qpos', 'qvel')
+
+
+class DatasetError(ValueError):
+    """A dataset file that is missing, unreadable or not in OGBench's layout (one-line message)."""
+
+
+def split_task_name(env_name: str) -> tuple[str, str]:
+    """``cube-single-play-singletask-task2-v0`` -> (``cube-single-play-v0``, ``cube-single-play``).
+
+    Same rule as ``ogbench.make_env_and_datasets``: drop ``singletask`` and ``task<k>``.
+    """
+    splits = env_name.split('-')
+    if 'singletask' not in splits:
+        raise ValueError(
+            f'{env_name}: expected an OGBench single-task name such as cube-single-play-singletask-task2-v0'
+        )
+    pos = splits.index('singletask')
+    if pos < 2 or not re.fullmatch(r'v\d+', splits[-1]):
+        raise ValueError(f'{env_name}: not an OGBench single-task name (<env>-<type>-singletask[-taskN]-v0)')
+    dataset_file = '-'.join(splits[:pos] + splits[-1:])
+    return dataset_file, '-'.join(splits[:pos])
+
+
+def generate_command(dataset: str, out_dir: str, episodes: int = 1000) -> str:
+    return f'laser-data generate {dataset} --episodes {episodes} --seed 0 --out {out_dir}'
+
+
+def resolve_dataset_path(env_name: str, dataset_path: str | None = None, dataset_dir: str | None = None) -> str:
+    """The training ``.npz`` for a single-task env name (see module docstring)."""
+    dataset_file, dataset = split_task_name(env_name)
+    if dataset_path is not None:
+        path = os.path.expanduser(dataset_path)
+        if not os.path.isfile(path):
+            raise DatasetError(f'{path}: dataset file not found')
+        return path
+    directory = os.path.expanduser(dataset_dir if dataset_dir is not None else DEFAULT_DATASET_DIR)
+    path = os.path.join(directory, f'{dataset_file}.npz')
+    if os.path.isfile(path):
+        return path
+    if 'antmaze' in dataset:
+        raise DatasetError(
+            f'{path}: not found; antmaze datasets cannot be regenerated here (they need OGBench\'s ant expert): '
+            f'put the official {dataset_file}.npz and {dataset_file}-val.npz in {directory}'
+        )
+    raise DatasetError(
+        f'{path}: not found; put the official file there or generate it: {generate_command(dataset, directory)}'
+    )
+
+
+def val_path_for(train_path: str) -> str:
+    """OGBench's rule for the validation file beside ``train_path``."""
+    return train_path.replace('.npz', '-val.npz')
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation of the raw file
+# ---------------------------------------------------------------------------------------------
+
+
+def _expected_dims(env) -> dict[str, int]:
+    dims = {
+        'observations': int(np.prod(env.observation_space.shape)),
+        'actions': int(np.prod(env.action_space.shape)),
+    }
+    data = getattr(env.unwrapped, '_data', None)
+    if data is not None:
+        dims['qpos'] = int(data.qpos.size)
+        dims['qvel'] = int(data.qvel.size)
+    n_buttons = getattr(env.unwrapped, '_num_buttons', None)
+    if n_buttons:
+        dims['button_states'] = int(n_buttons)
+    return dims
+
+
+def required_keys(env_name: str) -> tuple[str, ...]:
+    keys = ['observations', 'actions', 'terminals']
+    if any(w in env_name for w in ('cube', 'scene', 'puzzle')):
+        keys += ['qpos', 'qvel']  # qpos: OGBench's single-task relabelling reads it
+    elif 'maze' in env_name or 'soccer' in env_name:
+        keys += ['qpos']
+    if 'scene' in env_name or 'puzzle' in env_name:
+        keys.append('button_states')
+    return tuple(keys)
+
+
+def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
+    """Check a raw OGBench ``.npz``; raise :class:`DatasetError` (one line) on any problem.
+
+    Returns ``{key: shape}`` of the checked arrays.
+    """
+
+    def fail(problem: str):
+        raise DatasetError(f'{path}: {problem}')
+
+    if not os.path.isfile(path):
+        fail('dataset file not found')
+    if os.path.getsize(path) == 0:
+        fail('empty file')
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        fail(f'not a readable .npz archive ({type(e).__name__}: {_one_line(e)})')
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        npz_close = getattr(npz, 'close', None)
+        if npz_close:
+            npz_close()
+        fail('not an .npz archive (a single .npy array)')
+    with contextlib.closing(npz):
+        keys = set(npz.files)
+        missing = [k for k in required_keys(env_name) if k not in keys]
+        if missing:
+            fail(f'missing key(s) {", ".join(missing)} (has {", ".join(sorted(keys)) or "nothing"})')
+        expected = _expected_dims(env) if env is not None else {}
+        shapes: dict[str, tuple] = {}
+        n = None
+        for key in [k for k in ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'button_states') if k in keys]:
+            try:
+                arr = npz[key]
+            except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error, KeyError) as e:
+                fail(f'cannot read {key!r}: truncated or corrupt ({type(e).__name__}: {_one_line(e)})')
+            shapes[key] = arr.shape
+            if arr.ndim == 0:
+                fail(f'{key!r} is a scalar')
+            if n is None:
+                n = arr.shape[0]
+            elif arr.shape[0] != n:
+                fail(f'{key!r} has {arr.shape[0]} rows but observations has {n}')
+            if key in ('observations', 'actions', 'qpos', 'qvel', 'button_states') and arr.ndim != 2:
+                fail(f'{key!r} must be 2-D, got shape {arr.shape}')
+            if key == 'terminals' and arr.ndim != 1:
+                fail(f"'terminals' must be 1-D, got shape {arr.shape}")
+            if key in _FLOAT_KEYS:
+                if key == 'observations' and arr.dtype == np.uint8:
+                    pass  # visual datasets
+                elif not np.issubdtype(arr.dtype, np.floating):
+                    fail(f'{key!r} has dtype {arr.dtype}, expected float32')
+                elif not np.isfinite(arr).all():
+                    bad = int((~np.isfinite(arr)).any(axis=tuple(range(1, arr.ndim))).sum())
+                    fail(f'{key!r} has non-finite values (NaN/inf) in {bad} row(s)')
+            if key == 'terminals':
+                if arr.dtype != np.bool_:
+                    if not (np.issubdtype(arr.dtype, np.number) and np.isin(arr, (0, 1)).all()):
+                        fail(f"'terminals' has dtype {arr.dtype} with values other than 0/1, expected bool")
+                if n == 0:
+                    fail('no steps in the file')
+                if not bool(arr[-1]):
+                    fail("'terminals' is not True at the last step (truncated episode)")
+                ends = np.flatnonzero(arr.astype(bool))
+                lengths = np.diff(np.concatenate([[-1], ends]))
+                if (lengths < 2).any():
+                    fail(f'an episode has fewer than 2 steps (episode ending at step {int(ends[lengths < 2][0])})')
+            if key == 'button_states' and not np.issubdtype(arr.dtype, np.integer):
+                fail(f"'button_states' has dtype {arr.dtype}, expected int64")
+            if key == 'actions' and np.issubdtype(arr.dtype, np.floating):
+                if arr.size and (arr.min() < -1.0 or arr.max() > 1.0):
+                    fail(f"'actions' outside [-1, 1] (min {arr.min():.4g}, max {arr.max():.4g})")
+            if key in expected and arr.ndim == 2 and arr.shape[1] != expected[key]:
+                what = 'observation' if key == 'observations' else key
+                fail(f'{what} dim {arr.shape[1]} does not match the environment{" " + env_name if env_name else ""} '
+                     f'({expected[key]})')
+            del arr
+    return shapes
+
+
+def _one_line(e: BaseException) -> str:
+    return ' '.join(str(e).split()) or type(e).__name__
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------------
+
+
+def load_task(env_name: str, dataset_path: str | None = None, dataset_dir: str | None = None):
+    """Make the single-task env ``env_name`` and load its datasets through OGBench.
+
+    Returns ``(env, train_dataset, val_dataset)``; ``val_dataset`` is None when no ``-val`` file
+    sits beside the training file (a warning says so). Datasets are OGBench's non-compact dicts
+    (``observations``, ``actions``, ``next_observations``, ``terminals``, ``rewards``, ``masks``).
+    """
+    import ogbench
+
+    train_path = resolve_dataset_path(env_name, dataset_path, dataset_dir)
+    val_path = val_path_for(train_path)
+    env = ogbench.make_env_and_datasets(env_name, env_only=True)
+    validate_file(train_path, env, env_name)
+    has_val = os.path.basename(val_path) != os.path.basename(train_path) and os.path.isfile(val_path)
+    if has_val:
+        validate_file(val_path, env, env_name)
+
+    def load(path: str):
+        return ogbench.make_env_and_datasets(
+            env_name, dataset_path=path, compact_dataset=False, dataset_only=True, cur_env=env
+        )
+
+    if has_val and train_path.count('.npz') == 1:
+        train, val = load(train_path)
+    else:
+        # OGBench always loads a validation file at dataset_path.replace('.npz', '-val.npz'). When
+        # there is none (or the path has '.npz' elsewhere), point it at links in a scratch dir.
+        if not has_val:
+            warnings.warn(f'{val_path}: no validation file; loading the training set only', stacklevel=2)
+        tmp = tempfile.mkdtemp(prefix='laser-data-')
+        try:
+            link_train = os.path.join(tmp, 'dataset.npz')
+            _link(os.path.abspath(train_path), link_train)
+            _link(os.path.abspath(val_path if has_val else train_path), os.path.join(tmp, 'dataset-val.npz'))
+            train, val = load(link_train)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if not has_val:
+            val = None
+    for name, ds in (('train', train), ('val', val)):
+        if ds is not None and len(ds['observations']) == 0:
+            raise DatasetError(f'{train_path if name == "train" else val_path}: no transitions after loading')
+    return env, train, val
+
+
+def _link(src: str, dst: str) -> None:
+    try:
+        os.symlink(src, dst)
+    except OSError:  # pragma: no cover - filesystems without symlinks
+        shutil.copyfile(src, dst)
+
+
+def describe(dataset: dict) -> dict:
+    """Counts for logging: transitions, episodes, success fraction (and a few more)."""
+    n = int(len(dataset['observations']))
+    terminals = np.asarray(dataset.get('terminals', np.zeros(n)))
+    out = {
+        'transitions': n,
+        'episodes': int((terminals > 0.5).sum()),
+        'obs_dim': int(np.prod(dataset['observations'].shape[1:])) if n else 0,
+        'action_dim': int(np.prod(dataset['actions'].shape[1:])) if n else 0,
+    }
+    if 'masks' in dataset:
+        success = np.asarray(dataset['masks']) == 0
+        out['success_fraction'] = float(success.mean()) if n else 0.0
+        # fraction of episodes that reach the task's goal at least once
+        ends = np.flatnonzero(terminals > 0.5)
+        if len(ends) and n:
+            ep_id = np.searchsorted(ends, np.arange(n))
+            ep_id = np.minimum(ep_id, len(ends) - 1)
+            hit = np.zeros(len(ends), dtype=bool)
+            np.logical_or.at(hit, ep_id, success)
+            out['episodes_with_success'] = float(hit.mean())
+    if 'rewards' in dataset and n:
+        r = np.asarray(dataset['rewards'])
+        out['reward_min'] = float(r.min())
+        out['reward_mean'] = float(r.mean())
+    return out
+
