@@ -1,0 +1,139 @@
+"""The bridge's simulation logic, free of any ROS API: an OGBench single-task env in MuJoCo.
+
+Episode ``i`` (0-based) resets with ``seed + i``, as ``laser_train.evaluate`` does, so a rollout
+over DDS and an in-process evaluation of the same checkpoint and seeds see the same episodes.
+Sim time is a tick counter that advances at every reset and every step (``t = tick * dt``): it is
+monotonic over the whole run, so an observation's stamp identifies it uniquely.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from laser_train.evaluate import control_dt, make_eval_env
+
+
+class ActionRejected(ValueError):
+    """An action the bridge refuses to apply (one-line reason)."""
+
+
+@dataclass
+class StepRecord:
+    episode: int
+    step: int
+    reward: float
+    success: bool
+    terminated: bool
+    truncated: bool
+    obs_stamp_ns: int        # the observation whose chunk produced this action
+    chunk_index: int
+    action_source: str       # 'policy' | 'timeout_hold'
+    stamp_ns: int            # sim time after the step
+    effector: np.ndarray     # world-frame effector position after the step
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+@dataclass
+class EpisodeSummary:
+    episode: int
+    env: str
+    task: str
+    seed: int
+    length: int = 0
+    episode_return: float = 0.0
+    success: bool = False
+    time_to_success: float = math.nan
+    start_stamp_ns: int = 0
+    end_stamp_ns: int = 0
+    rejected_actions: int = 0
+    timeouts: int = 0
+
+    def as_strings(self) -> dict[str, str]:
+        return {"episode": str(self.episode), "env": self.env, "task": self.task, "seed": str(self.seed),
+                "length": str(self.length), "return": repr(float(self.episode_return)),
+                "success": str(int(self.success)), "time_to_success": repr(float(self.time_to_success)),
+                "start_stamp_ns": str(self.start_stamp_ns), "end_stamp_ns": str(self.end_stamp_ns),
+                "rejected_actions": str(self.rejected_actions), "timeouts": str(self.timeouts)}
+
+
+class Simulation:
+    def __init__(self, env_name: str, *, seed: int = 0, episodes: int = 0):
+        self.env_name = env_name
+        self.env = make_eval_env(env_name)
+        self.dt = control_dt(self.env)
+        self.action_dim = int(self.env.action_space.shape[0])
+        self.obs_dim = int(self.env.observation_space.shape[0])
+        self.seed = seed
+        self.max_episodes = episodes          # 0 -> run until stopped
+        self.tick = 0
+        self.episode = -1
+        self.obs: np.ndarray | None = None
+        self.summary: EpisodeSummary | None = None
+        self.summaries: list[EpisodeSummary] = []
+        self.needs_reset = True
+
+    # -- time -----------------------------------------------------------------------------------
+    @property
+    def stamp_ns(self) -> int:
+        return int(round(self.tick * self.dt * 1e9))
+
+    @property
+    def finished(self) -> bool:
+        return self.max_episodes > 0 and len(self.summaries) >= self.max_episodes
+
+    @property
+    def frame_id(self) -> str:
+        return f"{self.episode}:{self.summary.length if self.summary else 0}"
+
+    # -- episode --------------------------------------------------------------------------------
+    def reset(self) -> np.ndarray:
+        self.episode += 1
+        self.tick += 1
+        seed = self.seed + self.episode
+        self.obs, _ = self.env.reset(seed=seed)
+        self.summary = EpisodeSummary(self.episode, self.env_name, self.env_name.split("-singletask-")[-1].replace("-v0", ""),
+                                      seed, start_stamp_ns=self.stamp_ns, end_stamp_ns=self.stamp_ns)
+        self.needs_reset = False
+        return self.obs
+
+    def validate_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape[0] != self.action_dim:
+            raise ActionRejected(f"action has {a.shape[0]} values, {self.env_name} expects {self.action_dim}")
+        if not np.isfinite(a).all():
+            raise ActionRejected(f"action value {int(np.flatnonzero(~np.isfinite(a))[0])} is not finite")
+        if np.abs(a).max() > 1.0 + 1e-9:
+            raise ActionRejected(f"action value {float(np.abs(a).max()):.4g} is outside [-1, 1]")
+        return a
+
+    def reject(self) -> None:
+        if self.summary is not None:
+            self.summary.rejected_actions += 1
+
+    def step(self, action: np.ndarray, *, obs_stamp_ns: int, chunk_index: int, source: str = "policy") -> StepRecord:
+        """Apply one validated action; closes the episode summary when the episode ends."""
+        assert self.summary is not None and not self.needs_reset
+        self.obs, reward, terminated, truncated, info = self.env.step(action.astype(np.float32))
+        self.tick += 1
+        s = self.summary
+        s.length += 1
+        s.episode_return += float(reward)
+        success = bool(info.get("success", False))
+        if success and math.isnan(s.time_to_success):
+            s.time_to_success = float(s.length)
+        if source != "policy":
+            s.timeouts += 1
+        rec = StepRecord(self.episode, s.length, float(reward), success, bool(terminated), bool(truncated),
+                         obs_stamp_ns, chunk_index, source, self.stamp_ns,
+                         np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64))
+        if rec.done:
+            s.success = success
+            s.end_stamp_ns = self.stamp_ns
+            self.summaries.append(s)
+            self.needs_reset = True
+        return rec
