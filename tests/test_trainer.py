@@ -1,0 +1,78 @@
+"""End-to-end training on a tiny regenerated dataset: logs, checkpoints, exact resume after SIGKILL."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from laser_train.cli import main as train_cli
+from laser_train.data.generate import generate_dataset
+
+ENV = "cube-single-play-singletask-task2-v0"
+TINY = ["--set", "hidden_dims=16,16", "--set", "batch_size=32", "--set", "num_critics=2", "--set", "log_every=10"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    generate_dataset("cube-single-play", episodes=2, seed=0, out_dir=str(out), workers=1, max_steps=80, progress=False)
+    return str(out / "cube-single-play-v0.npz")
+
+
+def _args(dataset, out, steps, agent="bc", extra=()):
+    return ["train", "--agent", agent, "--env", ENV, "--dataset", dataset, "--steps", str(steps),
+            "--eval-episodes", "0", "--out", str(out), *TINY, *extra]
+
+
+def _weights(ckpt: Path) -> dict:
+    return {**{f"p.{k}": v for k, v in load_file(str(ckpt / "policy.safetensors")).items()},
+            **load_file(str(ckpt / "train_state.safetensors"))}
+
+
+def test_train_writes_logs_checkpoints_and_plot(dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 40, extra=["--set", "save_every=20"])) == 0
+    assert sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir()) == ["step_00000020", "step_00000040"]
+    assert (out / "checkpoints" / "latest").read_text() == "step_00000040"
+    meta = json.loads((out / "checkpoints" / "step_00000040" / "policy.json").read_text())["metadata"]
+    assert meta["env"] == ENV and meta["step"] == 40 and meta["dataset"] == dataset and meta["git_commit"]
+    rows = (out / "train_metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("step,it_per_s") and len(rows) == 1 + 4
+    assert (out / "training_curves.png").stat().st_size > 1000
+    # a second run into the same directory without --resume refuses instead of overwriting
+    assert train_cli(_args(dataset, out, 40)) == 2
+
+
+def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
+    steps = 600
+    ref = tmp_path / "ref"
+    assert train_cli(_args(dataset, ref, steps, extra=["--set", "save_every=100"])) == 0
+
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "laser_train.cli", *_args(dataset, killed, steps, extra=["--set", "save_every=100"])]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    latest = killed / "checkpoints" / "latest"
+    deadline = time.time() + 120
+    while not latest.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    stopped_at = latest.read_text()
+    assert stopped_at != f"step_{steps:08d}", "the run finished before it could be killed; the test proved nothing"
+
+    assert train_cli(["train", "--out", str(killed), "--resume"]) == 0
+    a, b = _weights(ref / "checkpoints" / f"step_{steps:08d}"), _weights(killed / "checkpoints" / f"step_{steps:08d}")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert (a[k] == b[k]).all(), f"{k} differs after resume from {stopped_at}"
+
+
+def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 20)) == 0
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30", "--set", "lr=0.1"]) == 2
