@@ -132,6 +132,8 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
         fail('dataset file not found')
     if os.path.getsize(path) == 0:
         fail('empty file')
+    if not zipfile.is_zipfile(path):
+        fail('not a readable .npz archive (no zip directory: truncated, or not an .npz file)')
     try:
         npz = np.load(path, allow_pickle=False)
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
