@@ -1,0 +1,378 @@
+"""LASER: Latent Space Adjoint Matching (paper Sec. 3, Alg. 1, App. D; ALGORITHM.md is the contract).
+
+Four networks, trained together every step on the same batch with one Adam step
+(``Agent.optimize``, global gradient-norm clipping):
+
+1. decoder ``v_dec(x, t; s)``: flow matching ``q_L = U(B_l^d) -> a`` (eq. 8), the BC loss;
+2. base flow ``v_base(w, t)``: state-independent flow matching ``q_B -> q_L`` (Alg. 1 l.13-18);
+3. critic ``Q_k(s, a)``, ``k = 1..K``: chunked TD with the pessimistic target (eq. 2 / eq. 48),
+   Polyak target network;
+4. latent policy ``v_pol(w, t; s)``: adjoint matching (eq. 16-20, 49-50) towards
+   ``pi_L* ∝ q_L exp(Q/alpha)`` (eq. 13), or, for the paper's comparisons, ``bptt`` (eq. 11 with
+   the entropy of eq. 12) or ``no-entropy`` (gradient ascent on Q, tanh-radial squashing).
+
+The decoder and the latent policy live in ``self.policy`` (a ``ChunkPolicy``): that is all a robot
+loads. Acting: ``w ~ q_B`` -> ``mu_pol(w; s)`` (10 Euler steps) -> ``proj`` onto the ball -> ``mu_dec``
+(10 Euler steps) -> clip to [-1, 1] (``ChunkPolicy.act``); the critic's next chunk ``a'`` is drawn
+exactly this way.
+
+Shared work in one adjoint-matching update (``LaserAgent.update``):
+
+* the critic target's latent ODE at ``s'`` and the adjoint-matching SDE at ``s`` run the same
+  ``v_pol`` at the same ``t_i``: they are one rollout over ``2B`` rows, one network call per step
+  (``policy_paths``);
+* the adjoint-matching regression evaluates ``v_pol`` and ``v_base`` at all ``N`` times in one
+  call each over ``N*B`` rows; only the lean adjoint (eq. 50) is sequential, being a recursion.
+
+Module-level functions are the pieces with equation numbers; they take networks/callables so the
+tests can drive each in isolation (analytic fields and Q's).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from typing import Callable
+
+import torch
+from torch import nn
+
+from ..flows import euler_integrate, sample_uniform_ball
+from ..networks import Critic, VelocityField
+from .base import Agent
+from .bc import decoder_flow_matching_loss
+
+Velocity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x, t) -> v; t a float or a (n, 1) tensor
+
+
+# ---------------------------------------------------------------------------------------------------
+# 2. base flow q_B -> q_L
+# ---------------------------------------------------------------------------------------------------
+
+def base_flow_matching_loss(v_base: nn.Module, n: int, d: int, radius: float, sigma0: float,
+                            device=None) -> torch.Tensor:
+    """Alg. 1 l.13-18: ``E |v_base(x_t, t) - (x1 - x0)|^2`` with ``x0 ~ q_B = N(0, sigma0^2 I)``,
+    ``x1 ~ q_L^unif = U(B_l^d)``, ``x_t = (1-t) x0 + t x1``, ``t ~ U[0, 1]``. State-independent."""
+    x0 = sigma0 * torch.randn(n, d, device=device)
+    x1 = sample_uniform_ball(n, d, radius, device=device)
+    t = torch.rand(n, 1, device=device)
+    return (v_base((1 - t) * x0 + t * x1, t) - (x1 - x0)).pow(2).mean()
+
+
+# ---------------------------------------------------------------------------------------------------
+# 3. critic
+# ---------------------------------------------------------------------------------------------------
+
+def ensemble_std(q: torch.Tensor, mode: str = "population") -> torch.Tensor:
+    """Std over the ensemble axis 0 of ``q`` (K, B): ``population`` = sqrt(mean_k (Q_k - mean)^2);
+    ``sum`` = eq. 48 as printed, sqrt(sum_k (Q_k - mean)^2) (no 1/K)."""
+    dev2 = (q - q.mean(0)).pow(2)
+    return (dev2.mean(0) if mode == "population" else dev2.sum(0)).sqrt()
+
+
+def pessimistic_td_target(next_q: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,
+                          rho: float, std_mode: str = "population") -> torch.Tensor:
+    """Eq. 2 / eq. 48 with chunking: ``y = R^(n) + discounts * (mean_k Q'_k - rho * std_k Q'_k)``.
+
+    ``next_q`` is the target ensemble at ``(s', a')``, shape (K, B); ``rewards`` the discounted chunk
+    return ``sum_{j<n} gamma^j r_{t+j}``; ``discounts = gamma^n * mask`` (the whole bootstrap factor).
+    """
+    return rewards + discounts * (next_q.mean(0) - rho * ensemble_std(next_q, std_mode))
+
+
+# ---------------------------------------------------------------------------------------------------
+# 4. latent policy: adjoint matching
+# ---------------------------------------------------------------------------------------------------
+
+def am_schedule(steps: int, sigma0: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Times ``t_i = i/N`` and the memoryless noise ``sigma_i = sigma0 sqrt(2 (1 - t_i + dt) / (t_i + dt))``.
+
+    Eq. 49 has ``sigma_t = sigma0 sqrt(2 (1-t)/t)``; ALGORITHM.md fixes the discretisation: the
+    ``1/t`` is taken at ``t_i + dt`` (no singularity at ``t_0 = 0``) and ``1 - t`` at ``1 - t_i + dt``
+    (so ``sigma_{N-1} > 0`` and the loss weight ``2/sigma_i`` stays finite), as in the QAM code.
+    """
+    dt = 1.0 / steps
+    t = torch.arange(steps, dtype=torch.float32, device=device) * dt
+    return t, sigma0 * torch.sqrt(2 * (1 - t + dt) / (t + dt))
+
+
+def memoryless_sde_step(w: torch.Tensor, v: torch.Tensor, t: float, sigma: float, dt: float,
+                        noise: torch.Tensor) -> torch.Tensor:
+    """One Euler-Maruyama step of eq. 16 as discretised by eq. 49 (ALGORITHM.md):
+    ``w + dt (2 v - w/(t + dt)) + sqrt(dt) sigma n``."""
+    return w + dt * (2 * v - w / (t + dt)) + math.sqrt(dt) * sigma * noise
+
+
+def clip_terminal_adjoint(g: torch.Tensor, mode: str = "norm", quantile: float = 0.9) -> torch.Tensor:
+    """Reward clipping (App. D, after [16]). ``norm``: samples whose L2 norm exceeds the batch's
+    ``quantile`` are rescaled to that norm, direction kept; ``element``: every entry is clipped to
+    the ``quantile`` of the absolute entries; ``off``: unchanged."""
+    if mode == "off":
+        return g
+    if mode == "element":
+        thr = torch.quantile(g.detach().abs().flatten(), quantile)
+        return g.clamp(-thr, thr)
+    norm = g.norm(dim=-1, keepdim=True)
+    thr = torch.quantile(norm.detach().flatten(), quantile)
+    return g * torch.clamp(thr / norm.clamp_min(1e-12), max=1.0)
+
+
+def lean_adjoint(v_base: Velocity, ws: torch.Tensor, g_final: torch.Tensor, ts: torch.Tensor,
+                 dt: float) -> torch.Tensor:
+    """Eq. 19 integrated backwards by eq. 50: ``g_i = g_{i+1} + dt * VJP(b_i, g_{i+1})`` at ``w_i``,
+    ``b_i(w) = 2 v_base(w, t_i + dt) - w / (t_i + dt)`` (1/t and the network's time at the right end
+    of the step, ALGORITHM.md). ``ws`` is ``(N, B, d)`` = ``w_0..w_{N-1}``; returns ``g_0..g_{N-1}``.
+
+    First derivatives only, no parameter gradients. The ``-w/(t+dt)`` part has the analytic VJP
+    ``-g/(t+dt)``; only ``v_base`` goes through autograd. A recursion: one VJP per step is the least
+    work (a batched all-steps Jacobian would cost ``d`` VJPs per row).
+    """
+    n = ws.shape[0]
+    g = g_final
+    out = [g_final] * n
+    for i in reversed(range(n)):
+        t = float(ts[i]) + dt
+        with torch.enable_grad():
+            w = ws[i].detach().requires_grad_(True)
+            vjp, = torch.autograd.grad(v_base(w, t), w, grad_outputs=g)
+        g = g + dt * (2 * vjp - g / t)
+        out[i] = g
+    return torch.stack(out)
+
+
+def adjoint_matching_loss(v_pol_all: torch.Tensor, v_base_all: torch.Tensor, gs: torch.Tensor,
+                          sigmas: torch.Tensor) -> torch.Tensor:
+    """Eq. 20 with eq. 18, Alg. 1 l.25: ``mean_batch (1/(2N)) sum_i |(2/sigma_i)(v_pol - v*_i)|^2``,
+    ``v*_i = v_base(w_i, t_i) - sigma_i^2 g_i / 2``, computed as ``(2/sigma_i)(v_pol - v_base) + sigma_i g_i``.
+
+    All arguments are ``(N, B, d)`` (``sigmas`` is ``(N,)``); only ``v_pol_all`` carries gradients.
+    """
+    n = gs.shape[0]
+    sig = sigmas.view(n, 1, 1)
+    resid = (2 / sig) * (v_pol_all - v_base_all.detach()) + sig * gs.detach()
+    return resid.pow(2).sum(-1).sum(0).mean() / (2 * n)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the `bptt` variant: entropy by the continuity equation (eq. 12)
+# ---------------------------------------------------------------------------------------------------
+
+def divergence(v: torch.Tensor, x: torch.Tensor, exact: bool = True) -> torch.Tensor:
+    """``div_x v = tr(dv/dx)`` per row, differentiable (``create_graph``). Exact: the Jacobian's
+    diagonal from ``d`` VJPs batched in one backward call (``is_grads_batched``). Otherwise
+    Hutchinson's estimator with one Rademacher probe."""
+    b, d = x.shape
+    if exact:
+        eye = torch.eye(d, dtype=x.dtype, device=x.device).unsqueeze(1).expand(d, b, d)
+        jac, = torch.autograd.grad(v, x, grad_outputs=eye, is_grads_batched=True, create_graph=True)
+        return jac.diagonal(dim1=0, dim2=2).sum(-1)  # jac[j, b, k] = dv_j/dx_k
+    eps = torch.randint(0, 2, x.shape, device=x.device).to(x.dtype) * 2 - 1
+    vjp, = torch.autograd.grad(v, x, grad_outputs=eps, create_graph=True)
+    return (vjp * eps).sum(-1)
+
+
+def gaussian_neg_log_prob(w: torch.Tensor, sigma0: float) -> torch.Tensor:
+    """``-log q_B(w)`` for ``q_B = N(0, sigma0^2 I_d)``."""
+    d = w.shape[-1]
+    return 0.5 * d * math.log(2 * math.pi * sigma0 ** 2) + w.pow(2).sum(-1) / (2 * sigma0 ** 2)
+
+
+def flow_with_entropy(velocity: Callable, w: torch.Tensor, steps: int, sigma0: float,
+                      exact: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """``mu_pol(w)`` by eq. 47 and the per-sample entropy term of eq. 12,
+    ``-log q_B(w) + sum_k dt * div v(x_k, t_k)`` (the continuity equation, Euler in time)."""
+    dt = 1.0 / steps
+    x = w if w.requires_grad else w.requires_grad_(True)
+    ent = gaussian_neg_log_prob(w.detach(), sigma0)
+    for k in range(steps):
+        v = velocity(x, k * dt)
+        ent = ent + dt * divergence(v, x, exact)
+        x = x + dt * v
+    return x, ent
+
+
+def _frozen(module: nn.Module) -> Callable:
+    """``module`` as a function of its inputs only: parameters detached, so a policy loss sends no
+    gradient into the critic or the decoder (the JAX agents' ``params=`` omitted)."""
+    params = {k: p.detach() for k, p in module.named_parameters()}
+    return lambda *args: torch.func.functional_call(module, params, args)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the agent
+# ---------------------------------------------------------------------------------------------------
+
+class LaserAgent(Agent):
+    name = "laser"
+
+    def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
+        self.divergence_exact = kw.pop("divergence_exact", True)  # bptt only; Hutchinson if False
+        super().__init__(cfg, obs_dim, action_dim, latent_policy=True,
+                         latent_map="tanh_squash" if cfg.variant == "no-entropy" else "project", **kw)
+        self.variant = cfg.variant
+        d = self.spec.latent_dim
+        self.alpha = 1.0 / cfg.inv_alpha
+        self.base = VelocityField(d, 0, cfg.hidden_dims)                       # v_base(w, t)
+        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)     # Q_k(s, a) -> (K, B)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)  # Polyak, not optimised
+        # base used inside adjoint matching: the current network (default) or an EMA copy
+        self.base_ema = copy.deepcopy(self.base).requires_grad_(False) if cfg.base_ema > 0 else None
+        ts, sigmas = am_schedule(cfg.flow_steps, self.spec.sigma0)
+        self.register_buffer("am_t", ts, persistent=False)
+        self.register_buffer("am_sigma", sigmas, persistent=False)
+        self._am_t = ts.tolist()          # python floats for the per-step loops (no tensor syncs)
+        self._am_sigma = sigmas.tolist()
+        self.make_optimizer()
+
+    def networks(self):
+        return {"decoder": self.policy.decoder, "base": self.base, "critic": self.critic,
+                "latent_policy": self.policy.latent_policy}
+
+    @property
+    def am_base(self) -> VelocityField:
+        return self.base_ema if self.base_ema is not None else self.base
+
+    def sample_base(self, n: int, device=None) -> torch.Tensor:
+        """``w ~ q_B = N(0, sigma0^2 I_d)``."""
+        return self.spec.sigma0 * torch.randn(n, self.spec.latent_dim, device=device)
+
+    # -- 1. decoder (eq. 8) and 2. base flow -------------------------------------------------------
+    def decoder_loss(self, batch) -> torch.Tensor:
+        return decoder_flow_matching_loss(self.policy, batch["observations"], batch["actions"], batch["valid"])
+
+    def base_loss(self, n: int, device=None) -> torch.Tensor:
+        return base_flow_matching_loss(self.base, n, self.spec.latent_dim, self.spec.ball_radius,
+                                       self.spec.sigma0, device)
+
+    @torch.no_grad()
+    def base_ode(self, w: torch.Tensor) -> torch.Tensor:
+        """``mu_base(w)``: the base flow's map (10 Euler steps), e.g. to check ``q_L = (mu_base)_# q_B``."""
+        return euler_integrate(lambda x, t: self.base(x, t), w, self.spec.flow_steps)
+
+    # -- the rollouts -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def policy_paths(self, s: torch.Tensor, w0: torch.Tensor, s_next: torch.Tensor, w0_next: torch.Tensor,
+                     noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The two latent rollouts of an adjoint-matching update, one ``v_pol`` call per step on 2B rows.
+
+        * rows ``[:B]``: the memoryless SDE (eq. 16, discretised by eq. 49) at ``s`` from ``w0 ~ q_B``,
+          last step noise-free with the base: ``w_N = w_{N-1} + dt v_base(w_{N-1}, t_{N-1})``;
+        * rows ``[B:]``: the latent policy's ODE ``mu_pol(w0_next; s')`` (eq. 10, 47), as in acting.
+
+        Returns ``ws`` (N, B, d) = ``w_0..w_{N-1}``, ``w_N`` (B, d), and ``mu_pol(w0_next; s')`` (B', d).
+        ``noise`` (N-1, B, d) defaults to fresh standard normals.
+        """
+        n, dt = self.spec.flow_steps, 1.0 / self.spec.flow_steps
+        b = s.shape[0]
+        if noise is None:
+            noise = torch.randn(n - 1, *w0.shape, device=w0.device)
+        v_pol = self.policy.latent_policy
+        s_both = torch.cat([s, s_next])
+        w, z = w0, w0_next
+        ws = [w]
+        for i in range(n - 1):
+            t = self._am_t[i]
+            v = v_pol(torch.cat([w, z]), t, s_both)
+            w = memoryless_sde_step(w, v[:b], t, self._am_sigma[i], dt, noise[i])
+            z = z + dt * v[b:]
+            ws.append(w)
+        t = self._am_t[n - 1]
+        w_final = w + dt * self.am_base(w, t)
+        z = z + dt * v_pol(z, t, s_next)
+        return torch.stack(ws), w_final, z
+
+    def terminal_adjoint(self, w_final: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """Alg. 1 l.22: ``g_N = -(1/alpha) grad_w Qbar(s, clip(mu_dec(proj(w_N); s)))`` w.r.t. ``w_N``
+        only (through the decoder's 10 steps, no parameter gradients), then reward clipping."""
+        with torch.enable_grad():
+            w = w_final.detach().requires_grad_(True)
+            z, outside = self.policy.to_ball(w)
+            q = self.critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0)
+            grad, = torch.autograd.grad(q.sum(), w)
+        g = -grad / self.alpha
+        g_clipped = clip_terminal_adjoint(g, self.cfg.reward_clip, self.cfg.reward_clip_quantile)
+        info = {"adjoint_norm": g.norm(dim=-1).mean(), "adjoint_norm_clipped": g_clipped.norm(dim=-1).mean(),
+                "policy_q": q.detach().mean(), "projected_fraction_am": outside.float().mean()}
+        return g_clipped, info
+
+    # -- 4. latent policy losses -------------------------------------------------------------------
+    def adjoint_matching_step(self, s: torch.Tensor, ws: torch.Tensor, w_final: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """Alg. 1 l.19-25 given the forward rollout: terminal adjoint, lean adjoint, regression (eq. 18-20)."""
+        n, b, d = ws.shape
+        dt = 1.0 / n
+        g_final, info = self.terminal_adjoint(w_final, s)
+        gs = lean_adjoint(self.am_base, ws, g_final, self._am_t, dt)
+        # all N time steps in one call per network, over N*B rows
+        x = ws.reshape(n * b, d)
+        t = self.am_t.repeat_interleave(b).unsqueeze(-1)
+        v_pol = self.policy.latent_policy(x, t, s.repeat(n, 1)).view(n, b, d)
+        with torch.no_grad():
+            v_base = self.am_base(x, t).view(n, b, d)
+        return adjoint_matching_loss(v_pol, v_base, gs, self.am_sigma), info
+
+    def reparameterised_policy_loss(self, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """``bptt``: eq. 11, ``-E[Qbar(s, clip(mu_dec(proj(mu_pol(w; s)))))] - alpha H`` with H by eq. 12;
+        ``no-entropy``: ``-E[Qbar(s, clip(mu_dec(squash(mu_pol(w; s)))))]`` (Fig. 1c).
+        Backpropagation through the latent ODE (and the frozen decoder and critic)."""
+        w = self.sample_base(s.shape[0], s.device)
+        v_pol = self.policy.latent_policy
+        velocity = lambda x, t: v_pol(x, t, s)
+        info = {}
+        if self.variant == "bptt":
+            z, ent = flow_with_entropy(velocity, w, self.spec.flow_steps, self.spec.sigma0, self.divergence_exact)
+        else:
+            z = euler_integrate(velocity, w, self.spec.flow_steps)
+        zb, outside = self.policy.to_ball(z)
+        dec, critic = _frozen(self.policy.decoder), _frozen(self.critic)
+        a = euler_integrate(lambda x, t: dec(x, t, s), zb, self.spec.flow_steps).clamp(-1.0, 1.0)
+        q = critic(s, a).mean(0)
+        info.update(policy_q=q.detach().mean(), projected_fraction_policy=outside.float().mean())
+        if self.variant == "bptt":
+            info["entropy"] = ent.detach().mean()
+            return -(q + self.alpha * ent).mean(), info
+        return -q.mean(), info
+
+    # -- one update ----------------------------------------------------------------------------------
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        s, s_next = batch["observations"], batch["next_observations"]
+        b = s.shape[0]
+        a_data = batch["actions"].reshape(b, -1)
+
+        # latent rollouts (no grad): critic's next latent at s', and the AM paths at s
+        if self.variant == "adjoint":
+            ws, w_final, z_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
+                                                    self.sample_base(b, s.device))
+        else:
+            with torch.no_grad():
+                z_next = self.policy.latent_ode(self.sample_base(b, s.device), s_next)
+
+        # 3. critic: TD with the pessimistic chunked target (eq. 2 / 48)
+        with torch.no_grad():
+            z_next, outside = self.policy.to_ball(z_next)
+            a_next = self.policy.decode(z_next, s_next).clamp(-1.0, 1.0)
+            next_q = self.target_critic(s_next, a_next)
+            target = pessimistic_td_target(next_q, batch["rewards"], batch["discounts"], self.cfg.rho, self.cfg.std_mode)
+        q = self.critic(s, a_data)
+        critic_loss = (q - target).pow(2).mean()
+
+        # 4. latent policy
+        if self.variant == "adjoint":
+            policy_loss, info = self.adjoint_matching_step(s, ws, w_final)
+        else:
+            policy_loss, info = self.reparameterised_policy_loss(s)
+
+        metrics = self.optimize({"decoder": self.decoder_loss(batch), "base": self.base_loss(b, s.device),
+                                 "critic": critic_loss, "latent_policy": policy_loss})
+        self.update_targets()
+        metrics.update({k: float(v) for k, v in info.items()})
+        metrics.update(q_mean=float(q.detach().mean()), q_std=float(ensemble_std(q.detach()).mean()),
+                       target_q_mean=float(target.mean()), next_q_mean=float(next_q.mean()),
+                       next_q_std=float(ensemble_std(next_q, self.cfg.std_mode).mean()),
+                       projected_fraction=float(outside.float().mean()))
+        return metrics
+
+    @torch.no_grad()
+    def update_targets(self) -> None:
+        """Polyak ``phi' <- phi' + tau (phi - phi')``; the base EMA likewise with rate ``base_ema``."""
+        torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), self.cfg.tau)
+        if self.base_ema is not None:
+            torch._foreach_lerp_(list(self.base_ema.parameters()), list(self.base.parameters()), self.cfg.base_ema)
