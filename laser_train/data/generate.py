@@ -346,8 +346,9 @@ def _iter_episodes(spec, seed, counts: dict[str, int], workers: int, max_steps: 
         finally:
             _WORKER.clear()
         return
-    method = 'forkserver' if 'forkserver' in mp.get_all_start_methods() else 'spawn'
-    ctx = mp.get_context(method)
+    # spawn: fresh interpreters that start with the single-thread environment variables (a
+    # forkserver started earlier by other code would keep its own environment).
+    ctx = mp.get_context('spawn')
     with _env_vars(_SINGLE_THREAD_ENV):
         pool = ctx.Pool(processes=workers, initializer=_worker_init, initargs=(spec, seed, max_steps))
     try:
@@ -421,9 +422,9 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
         raise GenerationError(f'--val-episodes must be >= 1 (got {val_episodes}); OGBench\'s loader needs the -val file')
     if max_steps < 2:
         raise GenerationError(f'max_steps must be >= 2 (got {max_steps})')
-    workers = max(1, int(workers))
     counts = {'train': int(episodes), 'val': int(val_episodes)}
     total = counts['train'] + counts['val']
+    workers = max(1, min(int(workers), total))
     if block_size is None:
         # Small blocks keep both workers busy to the end and the progress bar moving; an episode
         # is seconds of work, so per-block overhead (pickling ~1 MB of arrays) is negligible.
