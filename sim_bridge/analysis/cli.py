@@ -1,0 +1,101 @@
+"""``laser-analyze BAG [BAG ...] [--json] [--csv FILE_OR_DIR] [--plots DIR]``
+
+Per-episode table, success rate with a 95% Wilson interval, policy latency, action
+statistics, chunk usage and rejected/dropped counters for each bag; with several bags also
+a comparison table (and ``compare.png``).  Warnings (truncated bag, missing topics, episode
+summaries that disagree with the per-step data, ...) go to stderr, and into the JSON.
+
+BAG: a rosbag2 directory (ours or ``ros2 bag record -s mcap``; metadata.yaml optional) or a
+``.mcap`` file.  Exit status: 0, or 2 when a bag cannot be read at all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .core import BagAnalyzer
+from .report import comparison_text, text_report, to_json, write_csv
+
+
+def _labels(bags: list[str]) -> list[str]:
+    out: list[str] = []
+    for b in bags:
+        p = Path(b.rstrip("/"))
+        lab = p.stem if p.suffix == ".mcap" else p.name
+        base, i = lab, 2
+        while lab in out:
+            lab = f"{base}-{i}"
+            i += 1
+        out.append(lab)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="laser-analyze",
+        description="Analyse LASER rollout bags (MCAP replay): episodes, success rate, "
+                    "latency, actions, chunk usage, rejections.")
+    ap.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 directory or .mcap file")
+    ap.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    ap.add_argument("--csv", metavar="FILE_OR_DIR",
+                    help="FILE.csv: episode table; DIR: episodes/summary/actions/latency.csv")
+    ap.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
+    ap.add_argument("--episode", type=int, default=None,
+                    help="episode for the action/effector traces (default: the first)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no warnings on stderr")
+    args = ap.parse_args(argv)
+
+    labels = _labels(args.bags)
+    reports, analyzers = [], []
+    for bag, lab in zip(args.bags, labels):
+        an = BagAnalyzer(bag, episode=args.episode, label=lab)
+        try:
+            rep = an.run()
+        except (FileNotFoundError, ValueError, OSError) as exc:
+            print(f"laser-analyze: error: {bag}: {exc}", file=sys.stderr)
+            return 2
+        if not args.quiet:
+            for w in rep["warnings"]:
+                print(f"warning: {lab}: {w}", file=sys.stderr)
+        reports.append(rep)
+        analyzers.append(an)
+
+    if args.plots:
+        from .plots import plot_comparison, write_plots
+
+        root = Path(args.plots)
+        root.mkdir(parents=True, exist_ok=True)
+        for rep, an in zip(reports, analyzers):
+            d = root if len(reports) == 1 else root / rep["label"]
+            rep["plots"] = [str(p) for p in write_plots(rep, an, d)]
+        if len(reports) > 1:
+            p = plot_comparison(reports, analyzers, root / "compare.png")
+            for rep in reports:
+                rep.setdefault("plots", []).append(str(p))
+
+    if args.csv:
+        samples = {rep["label"]: [(s, d / 1e6) for s, d in zip(an.lat_stamp, an.lat_ns)]
+                   for rep, an in zip(reports, analyzers)}
+        files = write_csv(args.csv, reports, samples)
+        for rep in reports:
+            rep["csv"] = [str(f) for f in files]
+
+    if args.json:
+        sys.stdout.write(to_json(reports) + "\n")
+    else:
+        out = [text_report(r) for r in reports]
+        if len(reports) > 1:
+            out.append(comparison_text(reports))
+        if args.plots:
+            out.append("plots: " + ", ".join(sorted({p for r in reports
+                                                      for p in r.get("plots", [])})))
+        if args.csv:
+            out.append("csv: " + ", ".join(reports[0].get("csv", [])))
+        sys.stdout.write("\n\n".join(out) + "\n")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
