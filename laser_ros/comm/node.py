@@ -1,0 +1,400 @@
+"""The backend-neutral node: everything both backends share (names, parameters, signals,
+callback isolation, shutdown). Backends subclass `Node` and implement the `_b_*` hooks."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+import weakref
+from typing import Any, Callable, NamedTuple
+
+from . import params as P
+from .args import ParamOverride, RosArgs, collect_overrides, parse_ros_args
+from .names import (
+    expand_topic_name,
+    fully_qualified_node_name,
+    normalize_namespace,
+    remap_topic,
+    validate_node_name,
+)
+from .params import ParameterError
+from .qos import QoSProfile, as_qos
+
+
+class MessageInfo(NamedTuple):
+    """What a raw subscription callback gets besides the bytes."""
+
+    recv_ns: int  # receive time, ns since the Unix epoch (wall clock)
+    source_ns: int  # the publisher's source timestamp (ns since the epoch; 0 if unknown)
+
+
+class _Declared(NamedTuple):
+    type: str
+    value: Any
+    description: str
+
+
+# ---------------------------------------------------------------------------------------
+# signals: one process-wide handler that ends every node's spin
+
+
+_LIVE_NODES: 'weakref.WeakSet[Node]' = weakref.WeakSet()
+_SIGNAL_STATE: dict[str, Any] = {'installed': False, 'previous': {}, 'received': None}
+
+
+def _on_signal(signum: int, frame: Any) -> None:
+    if _SIGNAL_STATE['received'] is not None:
+        # a second signal while cleanup runs: give up on it, like rclpy does
+        raise KeyboardInterrupt
+    _SIGNAL_STATE['received'] = signum
+    for node in list(_LIVE_NODES):
+        node._signal_shutdown(signum)
+
+
+def install_signal_handlers() -> bool:
+    """SIGINT/SIGTERM end `spin()` of every node (which then returns normally, so the code
+    after it -- e.g. a recorder finalising its file -- runs). A second signal raises
+    KeyboardInterrupt. Only possible from the main thread; returns whether installed."""
+    if _SIGNAL_STATE['installed']:
+        return True
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        _SIGNAL_STATE['previous'][sig] = signal.getsignal(sig)
+        signal.signal(sig, _on_signal)
+    _SIGNAL_STATE['installed'] = True
+    _SIGNAL_STATE['received'] = None
+    return True
+
+
+def _restore_signal_handlers() -> None:
+    if not _SIGNAL_STATE['installed'] or threading.current_thread() is not threading.main_thread():
+        return
+    for sig, prev in _SIGNAL_STATE['previous'].items():
+        try:
+            signal.signal(sig, prev if prev is not None else signal.SIG_DFL)
+        except (TypeError, ValueError):
+            pass
+    _SIGNAL_STATE['installed'] = False
+    _SIGNAL_STATE['previous'] = {}
+
+
+def signal_received() -> int | None:
+    """The signal number that asked the nodes to stop, if any."""
+    return _SIGNAL_STATE['received']
+
+
+# ---------------------------------------------------------------------------------------
+
+
+def _where(exc: BaseException) -> str:
+    tb = traceback.extract_tb(exc.__traceback__)
+    if not tb:
+        return ''
+    fr = tb[-1]
+    return f' at {os.path.basename(fr.filename)}:{fr.lineno}'
+
+
+class CallbackGuard:
+    """Runs user callbacks; an exception is logged as one line (at most once a second per
+    guard, with a count of the lines skipped) and the node keeps running."""
+
+    def __init__(self, node: 'Node', what: str) -> None:
+        self.node = node
+        self.what = what
+        self.errors = 0
+        self._last = 0.0
+        self._skipped = 0
+
+    def report(self, text: str, level: str = 'error') -> None:  # 'error' or 'warning'
+        now = time.monotonic()
+        if now - self._last < 1.0:
+            self._skipped += 1
+            return
+        extra = f' ({self._skipped} similar lines skipped)' if self._skipped else ''
+        self._skipped = 0
+        self._last = now
+        getattr(self.node.get_logger(), level)(f'{self.what}: {text}{extra}')
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> None:
+        try:
+            fn(*args)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as e:  # noqa: BLE001
+            self.errors += 1
+            self.report(f'callback raised {type(e).__name__}: {e}{_where(e)}; continuing')
+
+
+class Node:
+    """A ROS 2 node on either backend. Create it with `laser_ros.comm.create_node`."""
+
+    backend: str = '?'
+
+    def __init__(self, default_name: str, argv: list[str] | None = None,
+                 namespace: str | None = None, handle_signals: bool = True) -> None:
+        self._args: RosArgs = parse_ros_args(list(sys.argv if argv is None else argv))
+        original = default_name
+        self._name = validate_node_name(self._args.node_name_remap(original) or original)
+        self._namespace = normalize_namespace(self._args.namespace_remap(original) or namespace)
+        self._fqn = fully_qualified_node_name(self._namespace, self._name)
+        self._overrides: dict[str, ParamOverride] = collect_overrides(
+            self._args, self._name, self._fqn)
+        self._declared: dict[str, _Declared] = {}
+        self._params_checked = False
+        self._stop = threading.Event()
+        self._closed = False
+        self._hooks: list[Callable[[], Any]] = []
+        self._signals = install_signal_handlers() if handle_signals else False
+        _LIVE_NODES.add(self)
+
+    # ---- identity
+
+    @property
+    def name(self) -> str:
+        return self._name
+
+    @property
+    def namespace(self) -> str:
+        return self._namespace
+
+    @property
+    def fully_qualified_name(self) -> str:
+        return self._fqn
+
+    @property
+    def non_ros_args(self) -> list[str]:
+        """argv without the ROS arguments (program name first)."""
+        return list(self._args.non_ros_args)
+
+    def _logger_name(self) -> str:
+        return self._fqn.lstrip('/').replace('/', '.')
+
+    def _initial_log_level(self) -> str:
+        lv = self._args.log_levels
+        return lv.get(self._logger_name(), lv.get(self._name, lv.get(None, 'info')))
+
+    def resolve_topic_name(self, topic: str) -> str:
+        """The absolute topic name after namespace expansion and `-r` remapping."""
+        return remap_topic(topic, self._name, self._namespace, self._args.remaps)
+
+    def expand_topic_name(self, topic: str) -> str:
+        return expand_topic_name(topic, self._name, self._namespace)
+
+    # ---- parameters
+
+    def declare_parameter(self, name: str, default: Any = None, type: Any = None,
+                          description: str = '') -> Any:
+        """Declare a parameter and return its value: the last override from
+        `--params-file`/`-p` for this node, else `default`. `type` is bool, int, float, str,
+        list[float]... or 'bool'/'int'/'double'/'string'/'double[]'...; inferred from
+        `default` when omitted. An override of the wrong type raises ParameterError (one
+        line, naming the parameter and the expected type). ints are accepted for doubles."""
+        if name in self._declared:
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' declared twice", name)
+        try:
+            ptype = P.normalize_type(type) if type is not None else P.type_of_value(default)
+        except ValueError as e:
+            raise TypeError(f'declare_parameter({name!r}): {e}') from None
+        if ptype is None:
+            raise TypeError(f'declare_parameter({name!r}): pass type= when the default is '
+                            f'{default!r}')
+        if default is not None:
+            try:
+                default = P.coerce(default, ptype)
+            except TypeError:
+                raise TypeError(f'declare_parameter({name!r}): default {default!r} is not a '
+                                f'{ptype}') from None
+        value = default
+        ov = self._overrides.get(name)
+        if ov is not None:
+            v = ov.value
+            if ptype == P.STRING and ov.raw is not None and not isinstance(v, str):
+                v = ov.raw  # -p tag:=1.0 for a string parameter means the text '1.0'
+            try:
+                value = P.coerce(v, ptype)
+            except TypeError:
+                raise ParameterError(
+                    f"parameter '{name}' of node '{self._fqn}' expects {ptype}, got "
+                    f'{P.describe_value(v)} from {ov.source}', name) from None
+        self._declared[name] = _Declared(ptype, value, description)
+        self._b_declare_parameter(name, ptype, value, description)
+        return value
+
+    def get_parameter(self, name: str) -> Any:
+        """The value of a declared parameter."""
+        d = self._declared.get(name)
+        if d is None:
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' is not declared", name)
+        return d.value
+
+    def has_parameter(self, name: str) -> bool:
+        return name in self._declared
+
+    def set_parameter(self, name: str, value: Any) -> None:
+        d = self._declared.get(name)
+        if d is None:
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' is not declared", name)
+        try:
+            v = P.coerce(value, d.type)
+        except TypeError:
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' expects {d.type}, "
+                                 f'got {P.describe_value(value)}', name) from None
+        self._declared[name] = d._replace(value=v)
+        self._b_set_parameter(name, d.type, v)
+
+    @property
+    def parameters(self) -> dict[str, Any]:
+        """{name: value} of every declared parameter."""
+        return {k: d.value for k, d in self._declared.items()}
+
+    def parameter_types(self) -> dict[str, str]:
+        return {k: d.type for k, d in self._declared.items()}
+
+    def check_parameters(self) -> None:
+        """Raise ParameterError for an override (`-p`, or a params-file entry naming this
+        node) of a parameter the node never declared. Called by the first spin/spin_once."""
+        self._params_checked = True
+        for name, ov in self._overrides.items():
+            if name in self._declared or ov.from_wildcard_file:
+                continue
+            known = ', '.join(f'{k} ({d.type})' for k, d in self._declared.items()) or 'none'
+            raise ParameterError(f"unknown parameter '{name}' for node '{self._fqn}' (from "
+                                 f'{ov.source}); declared: {known}', name)
+
+    # ---- entities
+
+    def create_publisher(self, msg_type: Any, topic: str, qos: QoSProfile | int | None = None) -> Any:
+        """A publisher with `.publish(msg)` (msg, or bytes = serialized CDR with header)."""
+        return self._b_create_publisher(msg_type, topic, self.resolve_topic_name(topic),
+                                        as_qos(qos))
+
+    def create_subscription(self, msg_type: Any, topic: str, callback: Callable[..., Any],
+                            qos: QoSProfile | int | None = None, *, raw: bool = False) -> Any:
+        """`callback(msg)`; with raw=True `callback(data: bytes, info: MessageInfo)` where
+        `data` is the CDR sample with its 4-byte header, as rosbag2 stores it."""
+        return self._b_create_subscription(msg_type, topic, self.resolve_topic_name(topic),
+                                           callback, as_qos(qos), raw)
+
+    def create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
+        """Call `callback()` every `period_s` seconds (wall clock) while spinning."""
+        if period_s <= 0:
+            raise ValueError('timer period must be > 0')
+        return self._b_create_timer(float(period_s), callback)
+
+    # ---- time, logging
+
+    def now_ns(self) -> int:
+        """Wall-clock time, ns since the Unix epoch (as a ROS Time would carry it)."""
+        return time.time_ns()
+
+    def now_msg(self) -> Any:
+        """now_ns() as a builtin_interfaces/msg/Time of this backend."""
+        from . import msg_type  # noqa: PLC0415
+
+        t = self.now_ns()
+        return msg_type('builtin_interfaces/msg/Time')(sec=t // 1_000_000_000,
+                                                       nanosec=t % 1_000_000_000)
+
+    def get_logger(self) -> Any:
+        raise NotImplementedError
+
+    # ---- running
+
+    def ok(self) -> bool:
+        """False once shutdown was requested (signal, request_shutdown) or done."""
+        return not self._stop.is_set() and not self._closed
+
+    def spin_once(self, timeout_s: float = 0.1) -> int:
+        """Wait up to timeout_s for work, run what is ready (callbacks, due timers); return
+        the number of callbacks run."""
+        if not self._params_checked:
+            self.check_parameters()
+        if self._closed:
+            return 0
+        return self._b_spin_once(max(0.0, float(timeout_s)))
+
+    def spin(self, timeout_s: float | None = None) -> None:
+        """Run callbacks until shutdown is requested (SIGINT/SIGTERM, request_shutdown()) or
+        timeout_s passes. Returns normally; call shutdown() (or use `with node:`) after."""
+        if not self._params_checked:
+            self.check_parameters()
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        while self.ok():
+            left = 0.1 if end is None else min(0.1, end - time.monotonic())
+            if left <= 0:
+                break
+            self._b_spin_once(left)
+
+    def request_shutdown(self) -> None:
+        """Make spin() return (thread- and signal-safe)."""
+        self._stop.set()
+        self._b_wake()
+
+    def _signal_shutdown(self, signum: int) -> None:
+        try:
+            self.get_logger().info(f'{signal.Signals(signum).name} received, shutting down')
+        except Exception:  # noqa: BLE001
+            pass
+        self.request_shutdown()
+
+    def on_shutdown(self, fn: Callable[[], Any]) -> None:
+        """Run `fn()` in shutdown(), before the entities are destroyed (last added first)."""
+        self._hooks.append(fn)
+
+    def shutdown(self) -> None:
+        """Run the on_shutdown hooks, destroy every entity. Idempotent."""
+        if self._closed:
+            return
+        self._stop.set()
+        for fn in reversed(self._hooks):
+            try:
+                fn()
+            except Exception as e:  # noqa: BLE001
+                self.get_logger().error(f'on_shutdown hook raised {type(e).__name__}: {e}')
+        self._closed = True
+        try:
+            self._b_destroy()
+        finally:
+            _LIVE_NODES.discard(self)
+            if not any(not n._closed for n in _LIVE_NODES):
+                _restore_signal_handlers()
+
+    def __enter__(self) -> 'Node':
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.shutdown()
+
+    # ---- backend hooks
+
+    def _b_declare_parameter(self, name: str, ptype: str, value: Any, description: str) -> None:
+        pass
+
+    def _b_set_parameter(self, name: str, ptype: str, value: Any) -> None:
+        pass
+
+    # `topic` is the name as the node gave it, `resolved` after expansion and remapping
+    def _b_create_publisher(self, msg_type: Any, topic: str, resolved: str,
+                            qos: QoSProfile) -> Any:
+        raise NotImplementedError
+
+    def _b_create_subscription(self, msg_type: Any, topic: str, resolved: str,
+                               callback: Callable[..., Any], qos: QoSProfile, raw: bool) -> Any:
+        raise NotImplementedError
+
+    def _b_create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
+        raise NotImplementedError
+
+    def _b_spin_once(self, timeout_s: float) -> int:
+        raise NotImplementedError
+
+    def _b_wake(self) -> None:
+        pass
+
+    def _b_destroy(self) -> None:
+        pass

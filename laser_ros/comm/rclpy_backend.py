@@ -1,0 +1,349 @@
+"""rclpy backend: a thin adapter over real rclpy (ROS 2 Jazzy), mirroring the DDS backend.
+
+* rclpy is initialised once, without its signal handlers (ours end spin() cleanly, as on the
+  DDS backend) and without global arguments; each node gets its own `--ros-args` tokens as
+  `cli_args`, so rcl itself applies remaps, `__ns`, `__node` (authoritative on a ROS host).
+* Parameter values are resolved and type-checked by the shared code in `node.py` (same
+  errors as on the DDS backend), then declared in rclpy with that value
+  (`ignore_override=True`), so `ros2 param get` shows them.
+* Callbacks run through the same guard: an exception is logged as one line and spinning
+  goes on; an error from the executor (e.g. a sample rmw could not deserialise) likewise.
+* Message classes are rclpy's (`std_msgs.msg.String`...), from `laser_ros.comm.msg_type`.
+
+This module is imported only when rclpy is selected; nothing else imports rclpy.
+"""
+
+from __future__ import annotations
+
+import atexit
+import importlib
+import time
+from typing import Any, Callable
+
+from laser_ros.msgs import normalize_type_name
+
+from . import params as P
+from .node import CallbackGuard, MessageInfo, Node
+from .qos import BEST_EFFORT, KEEP_ALL, RELIABLE, TRANSIENT_LOCAL, VOLATILE, QoSProfile
+
+_STATE: dict[str, Any] = {'probed': None}
+
+
+def probe() -> tuple[bool, str]:
+    """(True, '') if rclpy imports *and* initialises here; else (False, reason)."""
+    if _STATE['probed'] is not None:
+        return _STATE['probed']
+    try:
+        import rclpy  # noqa: PLC0415
+    except Exception as e:  # noqa: BLE001  (ImportError, or a broken install)
+        _STATE['probed'] = (False, f'import rclpy failed ({type(e).__name__}: {e})')
+        return _STATE['probed']
+    try:
+        if not rclpy.ok():
+            try:
+                from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415
+
+                rclpy.init(args=['laser_ros'], signal_handler_options=SignalHandlerOptions.NO)
+            except ImportError:
+                rclpy.init(args=['laser_ros'])
+            atexit.register(_atexit_shutdown)
+    except Exception as e:  # noqa: BLE001  (e.g. rclpy-intellisense: no C extension)
+        _STATE['probed'] = (False, f'rclpy.init() failed ({type(e).__name__}: {e})')
+        return _STATE['probed']
+    _STATE['probed'] = (True, '')
+    return _STATE['probed']
+
+
+def _atexit_shutdown() -> None:
+    try:
+        import rclpy  # noqa: PLC0415
+
+        rclpy.try_shutdown()
+    except Exception:  # noqa: BLE001
+        pass
+
+
+def msg_class(type_name: Any) -> type:
+    """rclpy's generated class for 'pkg/msg/Type'."""
+    if isinstance(type_name, type):
+        return type_name
+    pkg, sub, base = normalize_type_name(type_name).split('/')
+    try:
+        module = importlib.import_module(f'{pkg}.{sub}')
+        return getattr(module, base)
+    except (ImportError, AttributeError):
+        raise ImportError(f'{pkg}/{sub}/{base} not found: install ros-jazzy-{pkg.replace("_", "-")}'
+                          ) from None
+
+
+def to_rclpy_qos(qos: QoSProfile) -> Any:
+    from rclpy.qos import (  # noqa: PLC0415
+        DurabilityPolicy,
+        HistoryPolicy,
+        QoSProfile as RQoS,
+        ReliabilityPolicy,
+    )
+
+    return RQoS(
+        history=HistoryPolicy.KEEP_ALL if qos.history == KEEP_ALL else HistoryPolicy.KEEP_LAST,
+        depth=int(qos.depth) if qos.history != KEEP_ALL else 0,
+        reliability=ReliabilityPolicy.RELIABLE if qos.reliability == RELIABLE
+        else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if qos.durability == TRANSIENT_LOCAL
+        else DurabilityPolicy.VOLATILE,
+    )
+
+
+def from_rclpy_qos(q: Any) -> QoSProfile:
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy  # noqa: PLC0415
+
+    reliability = BEST_EFFORT if q.reliability == ReliabilityPolicy.BEST_EFFORT else RELIABLE
+    durability = TRANSIENT_LOCAL if q.durability == DurabilityPolicy.TRANSIENT_LOCAL else VOLATILE
+    if q.history == HistoryPolicy.KEEP_ALL:
+        return QoSProfile(depth=0, reliability=reliability, durability=durability,
+                          history=KEEP_ALL)
+    return QoSProfile(depth=max(1, int(q.depth)), reliability=reliability, durability=durability)
+
+
+def _rcl_param_type(ptype: str) -> Any:
+    from rclpy.parameter import Parameter  # noqa: PLC0415
+
+    return {
+        P.BOOL: Parameter.Type.BOOL, P.INT: Parameter.Type.INTEGER,
+        P.DOUBLE: Parameter.Type.DOUBLE, P.STRING: Parameter.Type.STRING,
+        P.BOOL_ARRAY: Parameter.Type.BOOL_ARRAY, P.INT_ARRAY: Parameter.Type.INTEGER_ARRAY,
+        P.DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY, P.STRING_ARRAY: Parameter.Type.STRING_ARRAY,
+    }[ptype]
+
+
+class RclpyPublisher:
+    def __init__(self, node: 'RclpyNode', cls: type, type_name: str, pub: Any,
+                 qos: QoSProfile) -> None:
+        self.node = node
+        self.msg_class = cls
+        self.type_name = type_name
+        self.qos = qos
+        self._pub = pub
+
+    @property
+    def topic_name(self) -> str:
+        return self._pub.topic_name
+
+    def publish(self, msg: Any) -> None:
+        """A message of this publisher's (rclpy) class, or bytes (serialized CDR)."""
+        if isinstance(msg, (bytearray, memoryview)):
+            msg = bytes(msg)
+        self._pub.publish(msg)
+
+    def publish_raw(self, data: bytes | bytearray | memoryview) -> None:
+        self._pub.publish(bytes(data))
+
+    def get_subscription_count(self) -> int:
+        return int(self._pub.get_subscription_count())
+
+    def wait_for_subscribers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
+        end = time.monotonic() + timeout_s
+        while self.get_subscription_count() < count:
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def wait_for_acks(self, timeout_s: float = 5.0) -> bool:
+        from rclpy.duration import Duration  # noqa: PLC0415
+
+        return bool(self._pub.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9))))
+
+    def destroy(self) -> None:
+        self.node._rnode.destroy_publisher(self._pub)
+
+
+class RclpySubscription:
+    def __init__(self, node: 'RclpyNode', type_name: str, qos: QoSProfile, raw: bool,
+                 guard: CallbackGuard) -> None:
+        self.node = node
+        self.type_name = type_name
+        self.qos = qos
+        self.raw = raw
+        self.guard = guard
+        self.received = 0
+        self.malformed = 0  # rmw drops those before us; see RclpyNode._b_spin_once
+        self._sub: Any = None
+
+    @property
+    def topic_name(self) -> str:
+        return self._sub.topic_name
+
+    @property
+    def callback_errors(self) -> int:
+        return self.guard.errors
+
+    def get_publisher_count(self) -> int:
+        return int(self.node._rnode.count_publishers(self.topic_name))
+
+    def wait_for_publishers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
+        end = time.monotonic() + timeout_s
+        while self.get_publisher_count() < count:
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def offered_qos_profiles(self) -> list[QoSProfile]:
+        infos = self.node._rnode.get_publishers_info_by_topic(self.topic_name)
+        return [from_rclpy_qos(i.qos_profile) for i in infos]
+
+    def destroy(self) -> None:
+        self.node._rnode.destroy_subscription(self._sub)
+
+
+class RclpyNode(Node):
+    backend = 'rclpy'
+
+    def __init__(self, default_name: str, argv: list[str] | None = None,
+                 namespace: str | None = None, handle_signals: bool = True) -> None:
+        super().__init__(default_name, argv, namespace, handle_signals)
+        ok, reason = probe()
+        if not ok:
+            raise RuntimeError(f'rclpy backend unavailable: {reason}')
+        from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+        from rclpy.node import Node as RNode  # noqa: PLC0415
+
+        self._rnode = RNode(
+            default_name,
+            namespace=namespace or '',
+            cli_args=list(self._args.ros_args) or None,
+            use_global_arguments=False,
+            allow_undeclared_parameters=False,
+            automatically_declare_parameters_from_overrides=False,
+        )
+        # rcl applied __node/__ns itself; they must agree with ours
+        self._name = self._rnode.get_name()
+        self._namespace = self._rnode.get_namespace()
+        self._executor = SingleThreadedExecutor(context=self._rnode.context)
+        self._executor.add_node(self._rnode)
+        self._wake_gc = self._rnode.create_guard_condition(lambda: None)
+        self._exec_guard = CallbackGuard(self, 'executor')
+        self._ran = 0
+        level = self._initial_log_level()
+        if level != 'info':
+            try:
+                from rclpy.logging import LoggingSeverity  # noqa: PLC0415
+
+                self._rnode.get_logger().set_level(
+                    getattr(LoggingSeverity, level.upper().replace('WARNING', 'WARN')))
+            except Exception:  # noqa: BLE001
+                pass
+
+    def get_logger(self) -> Any:
+        return self._rnode.get_logger()
+
+    def resolve_topic_name(self, topic: str) -> str:
+        try:
+            return self._rnode.resolve_topic_name(topic)
+        except Exception:  # noqa: BLE001
+            return super().resolve_topic_name(topic)
+
+    # ---- parameters: value decided by node.py, mirrored into rclpy
+
+    def _b_declare_parameter(self, name: str, ptype: str, value: Any, description: str) -> None:
+        from rcl_interfaces.msg import ParameterDescriptor  # noqa: PLC0415
+        from rclpy.parameter import Parameter  # noqa: PLC0415
+
+        rtype = _rcl_param_type(ptype)
+        desc = ParameterDescriptor(name=name, type=rtype.value, description=description)
+        # declared typed-but-unset, then set: also works for empty arrays
+        self._rnode.declare_parameter(name, rtype, desc, ignore_override=True)
+        if value is not None:
+            self._b_set_parameter(name, ptype, value)
+
+    def _b_set_parameter(self, name: str, ptype: str, value: Any) -> None:
+        from rclpy.parameter import Parameter  # noqa: PLC0415
+
+        results = self._rnode.set_parameters([Parameter(name, _rcl_param_type(ptype), value)])
+        for r in results:
+            if not r.successful:
+                raise P.ParameterError(f"parameter '{name}' of node '{self._fqn}': rclpy "
+                                       f'refused {value!r}: {r.reason}', name)
+
+    # ---- entities
+
+    def _b_create_publisher(self, msg_type: Any, topic: str, resolved: str,
+                            qos: QoSProfile) -> RclpyPublisher:
+        cls = msg_class(msg_type)
+        type_name = normalize_type_name(cls)
+        pub = self._rnode.create_publisher(cls, topic, to_rclpy_qos(qos))
+        return RclpyPublisher(self, cls, type_name, pub, qos)
+
+    def _b_create_subscription(self, msg_type: Any, topic: str, resolved: str,
+                               callback: Callable[..., Any], qos: QoSProfile,
+                               raw: bool) -> RclpySubscription:
+        cls = msg_class(msg_type)
+        type_name = normalize_type_name(cls)
+        guard = CallbackGuard(self, f'subscription {resolved} [{type_name}]')
+        wrapper = RclpySubscription(self, type_name, qos, raw, guard)
+
+        if raw:
+            def on_msg(data: Any) -> None:
+                wrapper.received += 1
+                self._ran += 1
+                guard.call(callback, bytes(data), MessageInfo(time.time_ns(), 0))
+        else:
+            def on_msg(msg: Any) -> None:
+                wrapper.received += 1
+                self._ran += 1
+                guard.call(callback, msg)
+
+        wrapper._sub = self._rnode.create_subscription(cls, topic, on_msg, to_rclpy_qos(qos),
+                                                       raw=raw)
+        return wrapper
+
+    def _b_create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
+        guard = CallbackGuard(self, f'timer ({period_s:g} s)')
+
+        def on_timer() -> None:
+            self._ran += 1
+            guard.call(callback)
+
+        timer = self._rnode.create_timer(period_s, on_timer)
+        try:
+            timer.period_s = period_s
+        except AttributeError:
+            pass
+        return timer
+
+    # ---- executor
+
+    def _b_wake(self) -> None:
+        try:
+            self._wake_gc.trigger()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def _b_spin_once(self, timeout_s: float) -> int:
+        from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
+
+        before = self._ran
+        try:
+            self._executor.spin_once(timeout_sec=min(timeout_s, 0.1))
+        except ExternalShutdownException:
+            self._stop.set()
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as e:  # noqa: BLE001  (e.g. a sample rmw failed to deserialise)
+            if not self._rnode.context.ok():
+                self._stop.set()
+            else:
+                self._exec_guard.report(f'{type(e).__name__}: {e}; continuing', 'warning')
+        return self._ran - before
+
+    def _b_destroy(self) -> None:
+        try:
+            self._executor.remove_node(self._rnode)
+            self._executor.shutdown(timeout_sec=0.5)
+        except Exception:  # noqa: BLE001
+            pass
+        try:
+            self._rnode.destroy_node()
+        except Exception:  # noqa: BLE001
+            pass

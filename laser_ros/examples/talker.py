@@ -1,0 +1,39 @@
+"""laser-talker: publish std_msgs/String on `chatter` (remap it with `-r chatter:=...`).
+
+    laser-talker --ros-args -r __ns:=/demo -r chatter:=greetings -p rate_hz:=5.0
+"""
+
+from __future__ import annotations
+
+import sys
+
+from laser_ros.comm import QOS_DEFAULT, create_node, msg_type
+
+
+def main(argv: list[str] | None = None) -> int:
+    String = msg_type('std_msgs/msg/String')
+    node = create_node('talker', argv=sys.argv if argv is None else argv)
+    rate_hz = node.declare_parameter('rate_hz', 2.0, float, 'messages per second')
+    text = node.declare_parameter('text', 'hello', str, 'message prefix')
+    count = node.declare_parameter('count', 0, int, 'stop after this many (0: never)')
+    pub = node.create_publisher(String, 'chatter', QOS_DEFAULT)
+    sent = 0
+
+    def tick() -> None:
+        nonlocal sent
+        pub.publish(String(data=f'{text} {sent}'))
+        node.get_logger().info(f'published "{text} {sent}" on {pub.topic_name}')
+        sent += 1
+        if count and sent >= count:
+            node.request_shutdown()
+
+    node.create_timer(1.0 / rate_hz, tick)
+    try:
+        node.spin()
+    finally:
+        node.shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
