@@ -136,7 +136,8 @@ def plot_comparison(reports: list[dict[str, Any]], analyzers: list[BagAnalyzer],
     hi = np.array([r["success"]["ci95"][1] if r["success"]["ci95"][1] is not None else np.nan
                    for r in reports], float)
     a.bar(x, rate, color="tab:green", alpha=0.7)
-    a.errorbar(x, rate, yerr=[rate - lo, hi - rate], fmt="none", ecolor="black", capsize=5)
+    a.errorbar(x, rate, yerr=[np.clip(rate - lo, 0, None), np.clip(hi - rate, 0, None)],
+               fmt="none", ecolor="black", capsize=5)
     a.set_xticks(x, labels, rotation=15)
     a.set_ylim(0, 1.05)
     a.set_title("success rate (95% Wilson CI)")
