@@ -116,6 +116,13 @@ def _entity_qos(qos: QoSProfile, type_name: str | None) -> Qos:
         else Policy.History.KeepAll,
         Policy.DataRepresentation(use_cdrv0_representation=True),
     ]
+    if qos.durability == TRANSIENT_LOCAL:
+        # Cyclone serves late joiners from the durability-service history (default depth 1);
+        # rmw_cyclonedds sets it to the topic's history, and so do we
+        policies.append(Policy.DurabilityService(
+            cleanup_delay=0,
+            history=policies[2],
+            max_samples=-1, max_instances=-1, max_samples_per_instance=-1))
     if type_name:
         policies.append(Policy.Userdata(f'typehash={rihs01(type_name)};'.encode()))
     return Qos(*policies)
@@ -240,7 +247,7 @@ class DdsSubscription:
                 except DeserializationError as e:
                     self.malformed += 1
                     self.guard.report(f'dropped a malformed sample ({len(data)} bytes): {e}',
-                                      'warning')
+                                      'warning', 'malformed')
                     continue
                 self.guard.call(self.callback, msg)
             if len(samples) < _TAKE_BATCH or not self.node.ok():

@@ -100,24 +100,24 @@ def _where(exc: BaseException) -> str:
 
 
 class CallbackGuard:
-    """Runs user callbacks; an exception is logged as one line (at most once a second per
-    guard, with a count of the lines skipped) and the node keeps running."""
+    """Runs user callbacks; an exception is logged as one line (each kind of problem at most
+    once a second per guard, with a count of the lines skipped) and the node keeps running."""
 
     def __init__(self, node: 'Node', what: str) -> None:
         self.node = node
         self.what = what
         self.errors = 0
-        self._last = 0.0
-        self._skipped = 0
+        self._throttle: dict[str, list[float]] = {}  # kind -> [last time, skipped]
 
-    def report(self, text: str, level: str = 'error') -> None:  # 'error' or 'warning'
+    def report(self, text: str, level: str = 'error', kind: str | None = None) -> None:
+        """Log `what: text` at 'error' or 'warning'."""
+        state = self._throttle.setdefault(kind or level, [-1e9, 0])
         now = time.monotonic()
-        if now - self._last < 1.0:
-            self._skipped += 1
+        if now - state[0] < 1.0:
+            state[1] += 1
             return
-        extra = f' ({self._skipped} similar lines skipped)' if self._skipped else ''
-        self._skipped = 0
-        self._last = now
+        extra = f' ({int(state[1])} similar lines skipped)' if state[1] else ''
+        state[0], state[1] = now, 0
         getattr(self.node.get_logger(), level)(f'{self.what}: {text}{extra}')
 
     def call(self, fn: Callable[..., Any], *args: Any) -> None:
@@ -127,7 +127,8 @@ class CallbackGuard:
             raise
         except Exception as e:  # noqa: BLE001
             self.errors += 1
-            self.report(f'callback raised {type(e).__name__}: {e}{_where(e)}; continuing')
+            self.report(f'callback raised {type(e).__name__}: {e}{_where(e)}; continuing',
+                        'error', 'callback')
 
 
 class Node:

@@ -1,0 +1,202 @@
+"""Publisher and subscriber as separate processes over loopback DDS (and over rclpy where a
+ROS 2 Jazzy rclpy initialises: the `backend` fixture runs each test on both)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import textwrap
+
+from conftest import unique
+
+
+def test_entry_points_exchange_messages_with_remaps(spawn, backend):
+    ns = '/' + unique('demo')
+    listener = spawn(['-m', 'laser_ros.examples.listener', '--ros-args', '-r', f'__ns:={ns}',
+                      '-r', 'chatter:=greetings', '-p', 'count:=3'], backend)
+    talker = spawn(['-m', 'laser_ros.examples.talker', '--ros-args', '-r', f'__ns:={ns}',
+                    '-r', '__node:=speaker', '-r', 'speaker:chatter:=greetings',
+                    '-p', 'rate_hz:=20.0', '-p', 'text:=hi'], backend)
+    assert listener.wait(20) == 0, listener.stderr
+    assert len(listener.out) == 3 and all(ln.startswith('hi ') for ln in listener.out)
+    assert f'on {ns}/greetings' in listener.stderr
+    assert talker.stop(signal.SIGINT) == 0, talker.stderr
+    assert f'published "hi' in talker.stderr and f'on {ns}/greetings' in talker.stderr
+    assert f'[{ns[1:]}.speaker]' in talker.stderr  # node renamed by -r __node:=
+    assert f'backend: {backend}' in talker.stderr
+
+
+def test_unremapped_subscriber_hears_nothing(peer, backend):
+    topic = unique('plain')
+    sub = peer('sub', '--topic', 'other', '--timeout', '1.5', '--ros-args',
+               '-r', f'other:={topic}_elsewhere', backend=backend)
+    sub.expect('READY')
+    pub = peer('pub', '--topic', topic, '--count', '5', backend=backend)
+    assert pub.wait(15) == 0, pub.stderr
+    stats = json.loads(sub.expect('STATS'))
+    assert stats['received'] == 0
+    assert sub.lines('TOPIC') == [f'/{topic}_elsewhere']
+    assert sub.wait() == 0
+
+
+def test_reliable_burst_delivers_everything_in_order(peer, backend):
+    topic = unique('burst')
+    n = 1000
+    sub = peer('sub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
+               '--keep-all', '--count', str(n), '--timeout', '30', backend=backend)
+    sub.expect('READY')
+    pub = peer('pub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
+               '--keep-all', '--count', str(n), '--wait-subs', '1', backend=backend)
+    assert pub.wait(30) == 0, pub.stderr
+    sub.expect('STATS', 30)
+    assert sub.wait() == 0, sub.stderr
+    assert [int(v) for v in sub.lines('MSG')] == list(range(n))
+
+
+def test_keep_last_drops_as_configured(peer, backend):
+    topic = unique('keeplast')
+    sub = peer('sub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
+               '--depth', '5', '--hold-until-stdin', '--timeout', '1.5', backend=backend)
+    sub.expect('READY')
+    pub = peer('pub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
+               '--depth', '50', '--count', '50', '--wait-subs', '1', backend=backend)
+    assert pub.wait(20) == 0, pub.stderr
+    sub.send('go')  # only now does the subscriber take: its keep-last 5 history kept 45..49
+    sub.expect('STATS')
+    assert [int(v) for v in sub.lines('MSG')] == [45, 46, 47, 48, 49]
+    assert sub.wait() == 0
+
+
+def test_transient_local_late_joiner_gets_last_samples(peer, backend):
+    topic = unique('latched')
+    pub = peer('pub', '--topic', topic, '--transient-local', '--depth', '3', '--count', '5',
+               '--hold', backend=backend)
+    pub.expect('PUBLISHED')
+    sub = peer('sub', '--topic', topic, '--transient-local', '--depth', '3', '--count', '3',
+               '--timeout', '10', backend=backend)
+    stats = json.loads(sub.expect('STATS', 15))
+    assert sub.lines('MSG') == ['"2"', '"3"', '"4"']
+    assert stats['publishers_qos'] == ['reliable, transient-local, keep-last 3']
+    assert sub.wait() == 0
+    assert pub.stop() == 0
+    assert 'CLEANUP' in pub.out and 'AFTER_SPIN' in pub.out
+
+
+def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
+    topic = unique('be')
+    sub = peer('sub', '--topic', topic, '--best-effort', '--count', '3', '--timeout', '10',
+               backend=backend)
+    sub.expect('READY')
+    pub = peer('pub', '--topic', topic, '--count', '3', '--wait-subs', '1', backend=backend)
+    assert pub.wait(15) == 0
+    sub.expect('STATS', 15)
+    assert sub.lines('MSG') == ['"0"', '"1"', '"2"']
+
+
+def test_malformed_samples_and_raising_callback_are_logged_and_skipped(peer, backend):
+    topic = unique('junk')
+    sub = peer('sub', '--topic', topic, '--raise-on', 'boom', '--count', '3',
+               '--timeout', '15', backend=backend)
+    sub.expect('READY')
+    junk = peer('junk', '--topic', topic, backend=backend)
+    assert junk.wait(20) == 0, junk.stderr
+    stats = json.loads(sub.expect('STATS', 15))
+    assert sub.wait() == 0, sub.stderr
+    assert sub.lines('MSG') == ['"ok1"', '"boom"', '"ok2"']
+    assert stats['callback_errors'] == 1
+    err = sub.stderr.splitlines()
+    raised = [ln for ln in err if 'callback raised RuntimeError' in ln]
+    assert len(raised) == 1 and '[ERROR]' in raised[0] and topic in raised[0]
+    if backend == 'dds':
+        # the truncated sample never leaves the writer: Cyclone validates it
+        assert junk.lines('REJECTED')
+        assert stats['malformed'] == 1
+        bad = [ln for ln in err if 'malformed sample' in ln]
+        assert len(bad) == 1 and '[WARN]' in bad[0] and 'std_msgs/msg/String' in bad[0]
+    else:
+        assert any('continuing' in ln for ln in err)
+    assert 'Traceback' not in sub.stderr
+
+
+def test_raw_subscription_gets_cdr_bytes_with_header(peer, backend):
+    topic = unique('raw')
+    sub = peer('sub', '--topic', topic, '--raw', '--count', '2', '--timeout', '10',
+               backend=backend)
+    sub.expect('READY')
+    pub = peer('pub', '--topic', topic, '--count', '2', '--wait-subs', '1', backend=backend)
+    assert pub.wait(15) == 0
+    sub.expect('STATS', 15)
+    raws = [json.loads(x) for x in sub.lines('RAW')]
+    assert len(raws) == 2
+    from laser_ros.msgs import deserialize
+    assert [deserialize(bytes.fromhex(r['hex']), 'std_msgs/msg/String').data
+            for r in raws] == ['0', '1']
+    assert all(bytes.fromhex(r['hex'])[:4] == b'\x00\x01\x00\x00' for r in raws)
+    assert all(r['recv_ns'] > 1e18 for r in raws)
+
+
+def test_sigterm_and_sigint_end_spin_and_run_cleanup(peer, backend):
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        p = peer('hold', '--topic', unique('hold'), backend=backend)
+        p.expect('READY')
+        assert p.stop(sig) == 0, p.stderr
+        assert 'CLEANUP' in p.out and any(ln.startswith('AFTER_SPIN') for ln in p.out)
+        assert 'Traceback' not in p.stderr
+
+
+def test_parameters_from_file_and_command_line(peer, backend, tmp_path):
+    f1 = tmp_path / 'a.yaml'
+    f1.write_text(textwrap.dedent("""\
+        /**:
+          ros__parameters:
+            label: from_wildcard
+            steps: 7
+            unrelated_for_other_nodes: 1
+        /robot/peer_params:
+          ros__parameters:
+            rate_hz: 25
+            gains: [0.5, 1.5]
+            nested:
+              value: 4
+        """))
+    f2 = tmp_path / 'b.yaml'
+    f2.write_text(textwrap.dedent("""\
+        robot:
+          peer_params:
+            ros__parameters:
+              enabled: true
+              steps: 8
+        """))
+    p = peer('params', 'extra1', '--ros-args', '-r', '__ns:=/robot', '--params-file', str(f1),
+             '--', 'extra2', '--ros-args', '--params-file', str(f2), '-p', 'steps:=9',
+             '-p', 'peer_params:label:=cli', '-p', 'names:=[a, b]', '--log-level', 'warn',
+             backend=backend)
+    out = json.loads(p.expect('PARAMS'))
+    assert p.wait() == 0, p.stderr
+    assert out['name'] == '/robot/peer_params'
+    assert out['non_ros_args'] == ['params', 'extra1', 'extra2']
+    assert out['values'] == {'rate_hz': 25.0, 'label': 'cli', 'steps': 9, 'enabled': True,
+                             'gains': [0.5, 1.5], 'names': ['a', 'b'], 'nested.value': 4}
+    assert isinstance(out['values']['rate_hz'], float)
+
+
+def test_bad_parameters_give_one_line_errors(peer, backend, tmp_path):
+    bad_file = tmp_path / 'bad.yaml'
+    bad_file.write_text('peer_params:\n  ros__parameters:\n    steps: many\n')
+    cases = [
+        (['-p', 'rate_hz:=fast'], ["'rate_hz'", 'double', "'fast'"]),
+        (['-p', 'gains:=[1, x]'], ["'gains'", 'double[]']),
+        (['-p', 'no_such_param:=1'], ["'no_such_param'", 'unknown', 'rate_hz (double)']),
+        (['--params-file', str(bad_file)], ["'steps'", 'int', 'bad.yaml']),
+        (['-r', 'broken'], ['-r', ':=']),
+        (['--no-such-flag'], ['--no-such-flag']),
+    ]
+    procs = [(peer('params', '--ros-args', *args, backend=backend), words)
+             for args, words in cases]
+    for p, words in procs:
+        assert p.wait() == 1
+        lines = [ln for ln in p.stderr.splitlines() if not ln.startswith('[INFO]')]
+        assert len(lines) == 1, p.stderr
+        assert lines[0].startswith('error: ')
+        for w in words:
+            assert w in lines[0], (w, lines[0])
