@@ -155,7 +155,10 @@ def decode_diagnostic_array(buf, start: int = 0, end: int | None = None):
     f, _ = _fmt(buf, start)
     u32 = f["I"]
     base = start + 4
-    stamp, _frame, o = _header(buf, base, base, f)
+    sec, nsec = f["iI"](buf, base)
+    # header.frame_id (skipped), then the status sequence; strings are inlined for speed
+    (n,) = u32(buf, base + 8)
+    o = base + 12 + n
     o += (-(o - base)) & 3
     (n,) = u32(buf, o)
     o += 4
@@ -163,19 +166,30 @@ def decode_diagnostic_array(buf, start: int = 0, end: int | None = None):
     for _ in range(n):
         level = buf[o]
         o += 1
-        name, o = _string(buf, o, base, u32)
-        message, o = _string(buf, o, base, u32)
-        hwid, o = _string(buf, o, base, u32)
+        strs = []
+        for _ in range(3):  # name, message, hardware_id
+            o += (-(o - base)) & 3
+            (ln,) = u32(buf, o)
+            o += 4
+            strs.append(buf[o:o + ln - 1].decode("utf-8", "replace") if ln else "")
+            o += ln
         o += (-(o - base)) & 3
         (nv,) = u32(buf, o)
         o += 4
         values = {}
         for _ in range(nv):
-            k, o = _string(buf, o, base, u32)
-            v, o = _string(buf, o, base, u32)
-            values[k] = v
-        out.append((level, name, message, hwid, values))
-    return stamp, out
+            o += (-(o - base)) & 3
+            (ln,) = u32(buf, o)
+            o += 4
+            k = buf[o:o + ln - 1].decode("utf-8", "replace") if ln else ""
+            o += ln
+            o += (-(o - base)) & 3
+            (ln,) = u32(buf, o)
+            o += 4
+            values[k] = buf[o:o + ln - 1].decode("utf-8", "replace") if ln else ""
+            o += ln
+        out.append((level, strs[0], strs[1], strs[2], values))
+    return sec * 1_000_000_000 + nsec, out
 
 
 def decode_point_stamped(buf, start: int = 0, end: int | None = None):

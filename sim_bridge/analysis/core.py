@@ -181,17 +181,7 @@ class BagAnalyzer:
             "/diagnostics": self._h_diag,
             "/clock": None,
         }[topic]
-        if fn is None:
-            return None
-
-        def safe(buf, s, e, log, _fn=fn, _topic=topic):
-            try:
-                _fn(buf, s, e, log)
-            except (IndexError, ValueError, KeyError, TypeError, UnicodeError, OverflowError,
-                    __import__("struct").error):
-                self.decode_errors[_topic] += 1
-
-        return safe
+        return fn
 
     def _select(self, ep: int | None) -> None:
         if self.sel_episode is None and ep is not None:
@@ -445,6 +435,7 @@ class BagAnalyzer:
                                  f"{', '.join(f.name for f in files)}")
         for path in files:
             st = McapStream(path, self._on_channel)
+            st.on_decode_error = lambda ch, exc: self.decode_errors.update([ch.topic])
             res = st.scan()
             self.scans.append(res)
             for cid, n in st.counts.items():

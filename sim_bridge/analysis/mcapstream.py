@@ -78,6 +78,11 @@ class _Truncated(Exception):
     pass
 
 
+# what a malformed message can raise in a decoder: counted per channel, the pass goes on
+_DECODE_ERRORS = (IndexError, ValueError, KeyError, TypeError, UnicodeError, OverflowError,
+                  struct.error)
+
+
 def _str(buf, off: int) -> tuple[str, int]:
     (n,) = _U32.unpack_from(buf, off)
     off += 4
@@ -139,6 +144,13 @@ class McapStream:
         self.channels: dict[int, ChannelInfo] = {}
         self.handlers: dict[int, Handler | None] = {}
         self.counts: dict[int, int] = {}
+        self.decode_errors: dict[int, int] = {}
+        self.on_decode_error: Callable[[ChannelInfo, Exception], None] | None = None
+
+    def _decode_error(self, cid: int, exc: Exception) -> None:
+        self.decode_errors[cid] = self.decode_errors.get(cid, 0) + 1
+        if self.on_decode_error is not None:
+            self.on_decode_error(self.channels[cid], exc)
 
     # -- records inside a chunk or at top level
     def _schema(self, buf, off: int, end: int) -> None:
@@ -179,7 +191,10 @@ class McapStream:
                 n += 1
                 h = handlers.get(cid)
                 if h is not None:
-                    h(buf, body + 22, nxt, log_time)
+                    try:
+                        h(buf, body + 22, nxt, log_time)
+                    except _DECODE_ERRORS as exc:
+                        self._decode_error(cid, exc)
             elif op == OP_CHANNEL:
                 self._channel(buf, body, nxt)
             elif op == OP_SCHEMA:

@@ -251,7 +251,7 @@ def write_rollout_bag(
                 step_in_ep += 1
                 used += 1
                 policy_steps += 1
-                effector = effector + 0.01 * actions[j]
+                effector = effector + 0.01 * actions[j][:3] if action_dim >= 3 else effector
                 r = float(np.round(rng.uniform(-1, 0), 6))
                 rewards.append(r)
                 succ = 1 if (succ_at and step_in_ep == n_steps) else 0
