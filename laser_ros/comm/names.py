@@ -62,8 +62,6 @@ def expand_topic_name(topic: str, node_name: str, namespace: str) -> str:
     t = t.replace('{node}', node_name).replace('{ns}', namespace).replace('{namespace}', namespace)
     if not t.startswith('/'):
         t = (namespace.rstrip('/') + '/' + t) if namespace != '/' else '/' + t
-    if '//' in t:
-        t = re.sub('/+', '/', t)
     _validate_absolute(t, 'topic name')
     return t
 
