@@ -318,3 +318,22 @@ def test_wilson_interval_reference_values():
     for k, n in ((0, 10), (10, 10), (50, 100), (1, 3), (7, 40)):
         assert list(wilson_interval(k, n)) == pytest.approx(_wilson_ref(k, n), abs=1e-9)
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_late_recorder_ignores_replayed_summaries(tmp_path, enc):
+    """/sim/episode is transient-local: a late recorder gets summaries of episodes it never
+    saw step by step; they are named and not counted."""
+    from sim_bridge.bag import BagWriter
+
+    w = BagWriter(tmp_path / "late")
+    w.add_topic("/sim/episode", "diagnostic_msgs/msg/DiagnosticArray")
+    old = {"episode": 99, "env": "e", "task": "task1", "seed": 1, "length": 10, "return": -1.0,
+           "success": 1, "time_to_success": 5.0, "start_stamp_ns": 0, "end_stamp_ns": 1,
+           "rejected_actions": 0, "timeouts": 0}
+    w.write("/sim/episode", enc.diag(1, [(0, "sim_bridge/episode", "", old)]), 1)
+    write_rollout_bag(None, EPISODES[:2], encoder=enc, writer=w, base_log_ns=10)
+    w.close()
+    r, _ = analyze_bag(tmp_path / "late")
+    assert [e["episode"] for e in r["episodes"]] == [0, 1]
+    assert r["stale_summaries"] == [99]
+    assert any("transient-local" in x for x in r["warnings"])

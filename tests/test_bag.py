@@ -260,3 +260,33 @@ def test_recover_lone_mcap_and_cli(tmp_path, capsys):
     assert bagmod.main(["info", str(tmp_path / "fixed"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["message_count"] == rep["total"]
     assert bagmod.main(["recover", str(tmp_path / "missing")]) == 2
+
+
+def test_threads_and_deferred_close(tmp_path):
+    """Writes from several threads interleave safely; a close() re-entered during a write
+    (as from a signal handler) waits for that write to finish."""
+    import threading
+
+    w = BagWriter(tmp_path / "t", chunk_size=512, flush_every_s=0.01, fsync=True)
+    w.add_topic("/chatter", "std_msgs/msg/String")
+    S = T["std_msgs/msg/String"]
+
+    def worker(k):
+        for i in range(300):
+            w.write("/chatter", _ser(S(data=f"{k}:{i}"), "std_msgs/msg/String"), k * 10**6 + i)
+
+    th = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join()
+    assert w.message_count == 1200
+    w._tls.busy = True  # as if a signal handler ran inside write()
+    w.close()
+    assert not w.closed
+    w._tls.busy = False
+    w.write("/chatter", _ser(S(data="last"), "std_msgs/msg/String"), 5 * 10**6)
+    assert w.closed  # the deferred close ran when that write returned
+    with AnyReader([tmp_path / "t"], default_typestore=TS) as r:
+        got = sorted(r.deserialize(raw, c.msgtype).data for c, _, raw in r.messages())
+    assert len(got) == 1201 and "last" in got and "3:299" in got

@@ -139,6 +139,7 @@ class BagAnalyzer:
         # episodes
         self.steps: dict[int, list] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
         self.summaries: dict[int, dict[str, Any]] = {}
+        self.stale_summaries: list[int] = []
         # effector
         self.n_effector = 0
         self._step_ep: dict[int, int] = {}
@@ -512,6 +513,7 @@ class BagAnalyzer:
             "topics_ignored": ignored,
             "episodes": episodes,
             "incomplete_episodes": incomplete,
+            "stale_summaries": list(self.stale_summaries),
             "success": {
                 "episodes": len(episodes),
                 "successes": succ_n,
@@ -584,10 +586,19 @@ class BagAnalyzer:
                     W.append(f"episode {ep}: /sim/episode summary disagrees with /sim/step "
                              f"(summary vs recomputed): {'; '.join(diffs)}")
             elif have_steps:
+                # /sim/episode is transient-local: a recorder that joins late receives the
+                # summaries of episodes run before it started.  Not part of this recording.
+                self.stale_summaries.append(ep)
+                continue
+            else:
                 row["recomputed"] = None
                 row["agrees_with_steps"] = None
-                W.append(f"episode {ep}: summary but no /sim/step messages")
             episodes.append(row)
+        if self.stale_summaries:
+            W.append(
+                f"/sim/episode summaries without any /sim/step in the bag (episodes "
+                f"{', '.join(map(str, self.stale_summaries))}): transient-local replays from "
+                f"before the recording started?  Not counted")
         incomplete = []
         no_summaries = not self.summaries
         for ep in sorted(self.steps):
