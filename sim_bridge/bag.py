@@ -668,6 +668,10 @@ def iter_stream_records(path: Path, scan: StreamScan) -> Iterator[Any]:
     quietly at the first incomplete or corrupt record; ``scan`` says how it ended."""
     scan.bytes_total = path.stat().st_size
     with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) == 8 and head != _MAGIC:
+            raise ValueError(f"{path}: not an MCAP file (bad magic)")
+        f.seek(0)
         reader = StreamReader(f, validate_crcs=True, record_size_limit=1 << 34)
         it = reader.records
         while True:

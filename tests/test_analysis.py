@@ -337,3 +337,29 @@ def test_late_recorder_ignores_replayed_summaries(tmp_path, enc):
     assert [e["episode"] for e in r["episodes"]] == [0, 1]
     assert r["stale_summaries"] == [99]
     assert any("transient-local" in x for x in r["warnings"])
+
+
+def test_unchunked_mcap_and_bad_file(bag, tmp_path, capsys):
+    """Schemas, channels and messages outside chunks (as other MCAP writers may do)."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    path, truth = bag
+    out = tmp_path / "flat.mcap"
+    with open(path / "run_0.mcap", "rb") as f, open(out, "wb") as g:
+        rd = make_reader(f)
+        w = Writer(g, use_chunking=False, compression=CompressionType.NONE)
+        w.start(profile="ros2")
+        ids = {}
+        for sch, ch, m in rd.iter_messages(log_time_order=False):
+            if ch.id not in ids:
+                sid = w.register_schema(sch.name, sch.encoding, sch.data)
+                ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid, ch.metadata)
+            w.add_message(ids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    r, _ = analyze_bag(out)
+    _check_report(r, truth)
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"this is not an mcap file")
+    assert main([str(bad)]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err

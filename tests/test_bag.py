@@ -260,6 +260,15 @@ def test_recover_lone_mcap_and_cli(tmp_path, capsys):
     assert bagmod.main(["info", str(tmp_path / "fixed"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["message_count"] == rep["total"]
     assert bagmod.main(["recover", str(tmp_path / "missing")]) == 2
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
+    assert bagmod.main(["info", str(tmp_path / "junk.mcap")]) == 2
+    # a writer that died before its first chunk leaves a recognisable, recoverable bag
+    w = BagWriter(tmp_path / "early")
+    w.add_topic("/clock", "rosgraph_msgs/msg/Clock")
+    w.abort()
+    rep = recover(tmp_path / "early")
+    assert rep.total == 0 and not rep.complete
+    assert bag_info(tmp_path / "early_recovered")["complete"]
 
 
 def test_threads_and_deferred_close(tmp_path):

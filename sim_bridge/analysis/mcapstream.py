@@ -207,12 +207,12 @@ class McapStream:
         res.bytes_total = self.path.stat().st_size
         with open(self.path, "rb", buffering=0) as f:
             read = f.read
+            magic = read(8)
+            if len(magic) == 8 and magic != MAGIC:
+                raise ValueError("not an MCAP file (bad magic)")
             try:
-                magic = read(8)
                 if len(magic) < 8:
                     raise _Truncated("file shorter than the MCAP magic")
-                if magic != MAGIC:
-                    raise ValueError("not an MCAP file (bad magic)")
                 pos = 8
                 res.bytes_ok = pos
                 while True:
