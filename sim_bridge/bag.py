@@ -19,16 +19,17 @@ in the kernel's page cache as soon as the ``write(2)`` returns, and a killed pro
 not take it along.  The only data held in process memory is the **open chunk**.  The open
 chunk is closed and written out (``flush()``) as soon as ANY of these holds:
 
-* it holds ``chunk_size`` bytes of records or more  (checked on every ``write()``);
-* it holds ``flush_every_n`` messages               (checked on every ``write()``);
-* its oldest message was written ``flush_every_s`` seconds ago (checked on every ``write()``
-  and by a background flusher thread that wakes every ``flush_every_s / 10``, so a quiet
-  topic does not leave old messages in memory).
+* its message records add up to ``chunk_size`` bytes or more  (checked on every ``write()``);
+* it holds ``flush_every_n`` messages                         (checked on every ``write()``);
+* its oldest message is ``flush_every_s`` seconds old (checked on every ``write()`` and by a
+  background flusher thread that wakes every ``flush_every_s / 10``, so a topic that goes
+  quiet does not leave its last messages in memory).
 
-Hence **a SIGKILL loses at most the messages of the open chunk, i.e. at most**
-``flush_every_n`` **messages and at most** ``chunk_size`` **bytes of records (plus the one
-message whose write() was in progress), and only messages whose write() returned less than**
-``flush_every_s * 1.1`` **seconds (plus the time of one chunk write) before the kill.**
+Hence, **a SIGKILL loses at most the messages of the open chunk: fewer than**
+``flush_every_n`` **messages, together fewer than** ``chunk_size`` **bytes of records, all of
+whose write() returned less than** ``1.1 * flush_every_s`` **seconds before the kill** (plus
+the time the flusher may wait for the lock: one write or one chunk write), **plus the one
+message whose write() was in progress.**  Defaults: 64 KiB, 1000 messages, 0.5 s.
 Everything older is a sequence of complete chunks that a streaming reader recovers
 (:func:`recover`).  Losing power is a different matter: the page cache is then lost too;
 ``fsync=True`` fsyncs the file after every periodic flush, and ``close()`` always fsyncs the

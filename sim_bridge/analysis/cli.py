@@ -7,6 +7,41 @@ summaries that disagree with the per-step data, ...) go to stderr, and into the 
 
 BAG: a rosbag2 directory (ours or ``ros2 bag record -s mcap``; metadata.yaml optional) or a
 ``.mcap`` file.  Exit status: 0, or 2 when a bag cannot be read at all.
+
+``--json`` document (``schema: "laser-analyze/1"``)::
+
+    schema, bags: [report, ...], comparison: [row per bag], warnings: ["label: ...", ...]
+
+    report: bag, label, files, complete, truncated, recovered_messages, bytes{total, read},
+      metadata_yaml, messages_by_topic, topics_missing, topics_ignored,
+      episodes: [{episode, env, task, seed, length, return, success, time_to_success,
+                  start_stamp_ns, end_stamp_ns, rejected_actions, timeouts, source,
+                  recomputed{length, return, success, time_to_success, timeout_hold_steps},
+                  agrees_with_steps}],
+      incomplete_episodes, stale_summaries,
+      success{episodes, successes, rate, ci95[lo, hi], ci_method: "wilson", by_task},
+      returns{count, mean, std, min, p50, p90, p95, p99, max}, time_to_success{...},
+      latency{observation_to_action_ms{...}, observations, action_chunks, matched,
+              unanswered_observations, unmatched_action_chunks, policy_reported},
+      actions{chunks, actions, action_dim, horizon{min, max, mode, histogram},
+              per_dim[{dim, name, count, mean, std, min, max, saturation_frac,
+                       saturated_low_frac, saturated_high_frac}], saturation_frac,
+              non_finite, out_of_range, malformed_chunks},
+      chunk_usage{chunks, chunks_used, chunks_unused, mean_actions_used,
+                  mean_fraction_used, histogram{used: chunks}, policy_steps,
+                  timeout_hold_steps, steps_referencing_unreceived_chunks},
+      rejections{episode_rejected_actions, episode_timeouts, diagnostics_counters,
+                 diagnostics_reasons, diagnostics_error_reports},
+      diagnostics{status name: {reports, levels, last_message, last_values}},
+      effector{messages, episodes_with_effector}, trace_episode, warnings,
+      plots (with --plots), csv (with --csv)
+
+NaN (e.g. time_to_success of a failed episode) is written as null.  Conventions:
+time_to_success (recomputed) = number of steps up to and including the first step with
+success=1; latency = recorder receive time of /laser/action_chunk minus that of the
+/laser/observation with the same header.stamp; /diagnostics keys containing "latency" are
+reported under policy_reported, keys containing reject/drop/invalid/timeout/error/skip/late/nan
+under rejections (last value: counters are cumulative).
 """
 
 from __future__ import annotations
