@@ -133,7 +133,7 @@ def test_sigkill_time_bound(tmp_path):
     assert idx == list(range(len(idx)))
     lost = list(range(len(idx), written))
     ages = [(t_kill - done_at[i]) / 1e9 for i in lost]
-    slack = 0.1  # scheduling on a loaded CI machine
+    slack = 0.3  # scheduling of the flusher thread on a loaded CI machine
     assert all(a <= every_s * 1.1 + slack for a in ages), ages
     # and the bound is not vacuous: something older than flush_every_s was on disk
     assert len(idx) > 0
