@@ -51,6 +51,18 @@ class RosArgs:
     non_ros_args: list[str] = field(default_factory=list)
     ros_args: list[str] = field(default_factory=list)  # the tokens that were ROS arguments
 
+    def rcl_args(self) -> list[str]:
+        """The ROS arguments for rcl without the parameter ones (`-p`, `--params-file`):
+        parameters are resolved and type-checked by laser_ros on both backends."""
+        out = ['--ros-args']
+        for r in self.remaps:
+            out += ['-r', f'{r.node + ":" if r.node else ""}{r.from_}:={r.to}']
+        for logger, level in self.log_levels.items():
+            out += ['--log-level', f'{logger}:={level}' if logger else level]
+        if self.enclave:
+            out += ['-e', self.enclave]
+        return out if len(out) > 1 else []
+
     def node_name_remap(self, original: str) -> str | None:
         for r in self.remaps:
             if r.from_ in ('__node', '__name') and r.applies_to(original):

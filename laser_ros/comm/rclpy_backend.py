@@ -23,6 +23,7 @@ from typing import Any, Callable
 from laser_ros.msgs import normalize_type_name
 
 from . import params as P
+from .args import ArgumentError
 from .node import CallbackGuard, MessageInfo, Node
 from .qos import BEST_EFFORT, KEEP_ALL, RELIABLE, TRANSIENT_LOCAL, VOLATILE, QoSProfile
 
@@ -209,14 +210,18 @@ class RclpyNode(Node):
         from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
         from rclpy.node import Node as RNode  # noqa: PLC0415
 
-        self._rnode = RNode(
-            default_name,
-            namespace=namespace or '',
-            cli_args=list(self._args.ros_args) or None,
-            use_global_arguments=False,
-            allow_undeclared_parameters=False,
-            automatically_declare_parameters_from_overrides=False,
-        )
+        try:
+            self._rnode = RNode(
+                default_name,
+                namespace=namespace or '',
+                cli_args=self._args.rcl_args() or None,
+                use_global_arguments=False,
+                allow_undeclared_parameters=False,
+                automatically_declare_parameters_from_overrides=False,
+            )
+        except Exception as e:  # noqa: BLE001  (rcl rejected an argument or a name)
+            first = str(e).split(', at ')[0].strip().splitlines()[0] if str(e) else type(e).__name__
+            raise ArgumentError(f'rcl: {first}') from None
         # rcl applied __node/__ns itself; they must agree with ours
         self._name = self._rnode.get_name()
         self._namespace = self._rnode.get_namespace()

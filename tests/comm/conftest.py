@@ -26,6 +26,18 @@ DOMAIN_ID = 100 + (os.getpid() % 100)
 os.environ['CYCLONEDDS_URI'] = loopback_config_xml()
 os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
 os.environ.setdefault('LASER_ROS_BACKEND', 'dds')
+# rclpy-backend peers (rmw_fastrtps_cpp, Jazzy's default RMW): loopback only, no multicast
+os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(Path(__file__).with_name('fastdds_loopback.xml'))
+
+
+# The interpreter for rclpy-backend processes: this one (on a ROS 2 Jazzy host, where pytest
+# runs in the ROS environment), or LASER_ROS_RCLPY_PYTHON, e.g. a throwaway venv with PyPI's
+# `ros-jazzy-rclpy[fastrtps]` wheels (see laser_ros/comm/README.md).
+RCLPY_PYTHON = os.environ.get('LASER_ROS_RCLPY_PYTHON') or sys.executable
+
+
+def python_for(backend: str) -> str:
+    return RCLPY_PYTHON if backend == 'rclpy' else sys.executable
 
 
 def rclpy_available() -> tuple[bool, str]:
@@ -35,8 +47,11 @@ def rclpy_available() -> tuple[bool, str]:
             'ok, why = rclpy_backend.probe()\n'
             'print(why)\n'
             'sys.exit(0 if ok else 1)\n')
-    r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                       cwd=REPO, timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    try:
+        r = subprocess.run([RCLPY_PYTHON, '-c', code], capture_output=True, text=True,
+                           cwd=REPO, timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO)))
+    except OSError as e:
+        return False, f'{RCLPY_PYTHON}: {e}'
     return r.returncode == 0, (r.stdout.strip() or r.stderr.strip()[-300:])
 
 
@@ -74,7 +89,7 @@ class Proc:
         if env:
             e.update(env)
         self.args = args
-        self.p = subprocess.Popen([sys.executable, *args], cwd=REPO, env=e, text=True,
+        self.p = subprocess.Popen([python_for(backend), *args], cwd=REPO, env=e, text=True,
                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, start_new_session=True)
         self.out: list[str] = []

@@ -46,10 +46,19 @@ def make_msg(type_name: str, i: int, text: str | None = None):  # noqa: ANN201
         return cls(data=[float(i)] * 40)
     if type_name.endswith('/Float64'):
         return cls(data=float(i))
+    if type_name.endswith('/JointState'):
+        m = cls(name=['a', 'b', 'c'], position=[float(i), 0.5, -1.0], effort=[2.0])
+        m.header.stamp.sec = i
+        m.header.frame_id = f'0:{i}'
+        return m
     raise ValueError(type_name)
 
 
 def value_of(msg) -> object:  # noqa: ANN001
+    if hasattr(msg, 'position'):  # JointState: check every field made the trip
+        assert list(msg.name) == ['a', 'b', 'c'] and list(msg.effort) == [2.0]
+        assert msg.header.frame_id == f'0:{msg.header.stamp.sec}'
+        return int(msg.position[0])
     d = msg.data
     if isinstance(d, str):
         return d
@@ -85,7 +94,7 @@ def mode_sub(a: argparse.Namespace) -> None:
         say('MSG', json.dumps(v))
         if a.raise_on is not None and v == a.raise_on:
             raise RuntimeError(f'callback asked to fail on {v!r}')
-        if a.count and len(got) >= a.count:
+        if (a.count and len(got) >= a.count) or (a.until is not None and v == a.until):
             node.request_shutdown()
 
     def on_raw(data: bytes, info) -> None:  # noqa: ANN001
@@ -207,6 +216,7 @@ def main() -> None:
     ap.add_argument('--timeout', type=float, default=None)
     ap.add_argument('--hold-until-stdin', action='store_true')
     ap.add_argument('--raise-on', default=None)
+    ap.add_argument('--until', default=None, help='stop after this value')
     ap.add_argument('--wait-subs', type=int, default=0)
     ap.add_argument('--hold', action='store_true')
     ap.add_argument('extra', nargs='*')

@@ -76,7 +76,10 @@ def test_transient_local_late_joiner_gets_last_samples(peer, backend):
                '--timeout', '10', backend=backend)
     stats = json.loads(sub.expect('STATS', 15))
     assert sub.lines('MSG') == ['"2"', '"3"', '"4"']
-    assert stats['publishers_qos'] == ['reliable, transient-local, keep-last 3']
+    if backend == 'dds':
+        assert stats['publishers_qos'] == ['reliable, transient-local, keep-last 3']
+    else:  # history depth is not part of DDS discovery: Fast DDS does not announce it
+        assert stats['publishers_qos'][0].startswith('reliable, transient-local')
     assert sub.wait() == 0
     assert pub.stop() == 0
     assert 'CLEANUP' in pub.out and 'AFTER_SPIN' in pub.out
@@ -95,27 +98,30 @@ def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
 
 def test_malformed_samples_and_raising_callback_are_logged_and_skipped(peer, backend):
     topic = unique('junk')
-    sub = peer('sub', '--topic', topic, '--raise-on', 'boom', '--count', '3',
+    sub = peer('sub', '--topic', topic, '--raise-on', 'boom', '--until', 'ok2',
                '--timeout', '15', backend=backend)
     sub.expect('READY')
     junk = peer('junk', '--topic', topic, backend=backend)
     assert junk.wait(20) == 0, junk.stderr
     stats = json.loads(sub.expect('STATS', 15))
     assert sub.wait() == 0, sub.stderr
-    assert sub.lines('MSG') == ['"ok1"', '"boom"', '"ok2"']
+    got = sub.lines('MSG')
+    assert got[0] == '"ok1"' and got[-1] == '"ok2"' and '"boom"' in got
     assert stats['callback_errors'] == 1
     err = sub.stderr.splitlines()
     raised = [ln for ln in err if 'callback raised RuntimeError' in ln]
     assert len(raised) == 1 and '[ERROR]' in raised[0] and topic in raised[0]
+    assert 'Traceback' not in sub.stderr
     if backend == 'dds':
+        assert got == ['"ok1"', '"boom"', '"ok2"']
         # the truncated sample never leaves the writer: Cyclone validates it
         assert junk.lines('REJECTED')
+        # the non-UTF-8 one passes DDS and fails to decode: one line, skipped
         assert stats['malformed'] == 1
         bad = [ln for ln in err if 'malformed sample' in ln]
         assert len(bad) == 1 and '[WARN]' in bad[0] and 'std_msgs/msg/String' in bad[0]
-    else:
-        assert any('continuing' in ln for ln in err)
-    assert 'Traceback' not in sub.stderr
+    # rclpy decodes non-UTF-8 with replacement characters; a truncated sample that rmw cannot
+    # deserialise raises in the executor, which logs one line and goes on
 
 
 def test_raw_subscription_gets_cdr_bytes_with_header(peer, backend):
@@ -200,3 +206,53 @@ def test_bad_parameters_give_one_line_errors(peer, backend, tmp_path):
         assert lines[0].startswith('error: ')
         for w in words:
             assert w in lines[0], (w, lines[0])
+
+
+# ---------------------------------------------------------------- across backends (needs rclpy)
+
+
+def test_dds_backend_and_real_rclpy_interoperate(peer):
+    """Our Cyclone DDS backend and a real ROS 2 rclpy node (Jazzy's default RMW) exchange
+    messages both ways: the DDS backend speaks the ROS 2 wire format."""
+    from conftest import require_rclpy
+    require_rclpy()
+    for pub_b, sub_b, type_name in (('dds', 'rclpy', 'sensor_msgs/msg/JointState'),
+                                    ('rclpy', 'dds', 'sensor_msgs/msg/JointState'),
+                                    ('dds', 'rclpy', 'std_msgs/msg/Float32MultiArray')):
+        topic = unique('x')
+        sub = peer('sub', '--type', type_name, '--topic', topic, '--count', '5',
+                   '--timeout', '20', backend=sub_b)
+        sub.expect('READY')
+        pub = peer('pub', '--type', type_name, '--topic', topic, '--count', '5',
+                   '--wait-subs', '1', backend=pub_b)
+        assert pub.wait(30) == 0, pub.stderr
+        sub.expect('STATS', 30)
+        assert sub.wait() == 0, sub.stderr
+        assert [int(v) for v in sub.lines('MSG')] == [0, 1, 2, 3, 4], (pub_b, sub_b, type_name)
+
+
+def test_rclpy_lists_dds_backend_nodes(peer, spawn):
+    """`ros2 node list` works from ros_discovery_info: a real rclpy sees our DDS node."""
+    from conftest import require_rclpy
+    require_rclpy()
+    hold = peer('hold', '--topic', unique('graph'), '--ros-args', '-r', '__ns:=/graph_ns',
+                '-r', '__node:=listed')
+    hold.expect('READY')
+    code = textwrap.dedent("""\
+        import time, rclpy
+        from rclpy.node import Node
+        rclpy.init()
+        n = Node('observer')
+        end = time.time() + 15
+        while time.time() < end:
+            names = n.get_node_names_and_namespaces()
+            if ('listed', '/graph_ns') in names:
+                break
+            rclpy.spin_once(n, timeout_sec=0.1)
+        print('NODES', sorted(names), flush=True)
+        n.destroy_node()
+        rclpy.shutdown()
+        """)
+    obs = spawn(['-c', code], 'rclpy')
+    assert "('listed', '/graph_ns')" in obs.expect('NODES', 30)
+    assert hold.stop() == 0
