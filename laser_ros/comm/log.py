@@ -21,7 +21,7 @@ class Logger:
         self.name = name
         self._level = LEVELS[level] if isinstance(level, str) else int(level)
         self._stream = stream
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # reentrant: a signal handler may log mid-line
         self._once: set[tuple[str, int]] = set()
         self._last: dict[tuple[str, int], float] = {}
         self._seen: set[tuple[str, int]] = set()

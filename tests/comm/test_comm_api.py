@@ -9,7 +9,7 @@ import threading
 import time
 
 import pytest
-from conftest import REPO, unique
+from comm_support import REPO, unique
 
 from laser_ros.comm import (
     QOS_CLOCK,

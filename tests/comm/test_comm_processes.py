@@ -7,7 +7,7 @@ import json
 import signal
 import textwrap
 
-from conftest import unique
+from comm_support import unique
 
 
 def test_entry_points_exchange_messages_with_remaps(spawn, backend):
@@ -214,7 +214,7 @@ def test_bad_parameters_give_one_line_errors(peer, backend, tmp_path):
 def test_dds_backend_and_real_rclpy_interoperate(peer):
     """Our Cyclone DDS backend and a real ROS 2 rclpy node (Jazzy's default RMW) exchange
     messages both ways: the DDS backend speaks the ROS 2 wire format."""
-    from conftest import require_rclpy
+    from comm_support import require_rclpy
     require_rclpy()
     for pub_b, sub_b, type_name in (('dds', 'rclpy', 'sensor_msgs/msg/JointState'),
                                     ('rclpy', 'dds', 'sensor_msgs/msg/JointState'),
@@ -233,7 +233,7 @@ def test_dds_backend_and_real_rclpy_interoperate(peer):
 
 def test_rclpy_lists_dds_backend_nodes(peer, spawn):
     """`ros2 node list` works from ros_discovery_info: a real rclpy sees our DDS node."""
-    from conftest import require_rclpy
+    from comm_support import require_rclpy
     require_rclpy()
     hold = peer('hold', '--topic', unique('graph'), '--ros-args', '-r', '__ns:=/graph_ns',
                 '-r', '__node:=listed')
