@@ -250,43 +250,54 @@ class LaserAgent(Agent):
 
     # -- the rollouts -------------------------------------------------------------------------------
     @torch.no_grad()
-    def policy_paths(self, s: torch.Tensor, w0: torch.Tensor, s_next: torch.Tensor, w0_next: torch.Tensor,
-                     noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def policy_paths(self, s: torch.Tensor, w0: torch.Tensor, s_next: torch.Tensor | None = None,
+                     w0_next: torch.Tensor | None = None, noise: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """The two latent rollouts of an adjoint-matching update, one ``v_pol`` call per step on 2B rows.
 
         * rows ``[:B]``: the memoryless SDE (eq. 16, discretised by eq. 49) at ``s`` from ``w0 ~ q_B``,
           last step noise-free with the base: ``w_N = w_{N-1} + dt v_base(w_{N-1}, t_{N-1})``;
         * rows ``[B:]``: the latent policy's ODE ``mu_pol(w0_next; s')`` (eq. 10, 47), as in acting.
 
-        Returns ``ws`` (N, B, d) = ``w_0..w_{N-1}``, ``w_N`` (B, d), and ``mu_pol(w0_next; s')`` (B', d).
-        ``noise`` (N-1, B, d) defaults to fresh standard normals.
+        Returns ``ws`` (N, B, d) = ``w_0..w_{N-1}``, ``w_N`` (B, d), and ``mu_pol(w0_next; s')`` (B', d)
+        (``None`` without ``s_next``). ``noise`` (N-1, B, d) defaults to fresh standard normals.
         """
         n, dt = self.spec.flow_steps, 1.0 / self.spec.flow_steps
         b = s.shape[0]
         if noise is None:
             noise = torch.randn(n - 1, *w0.shape, device=w0.device)
         v_pol = self.policy.latent_policy
-        s_both = torch.cat([s, s_next])
+        both = s_next is not None
+        s_both = torch.cat([s, s_next]) if both else s
         w, z = w0, w0_next
         ws = [w]
         for i in range(n - 1):
             t = self._am_t[i]
-            v = v_pol(torch.cat([w, z]), t, s_both)
+            v = v_pol(torch.cat([w, z]) if both else w, t, s_both)
             w = memoryless_sde_step(w, v[:b], t, self._am_sigma[i], dt, noise[i])
-            z = z + dt * v[b:]
+            if both:
+                z = z + dt * v[b:]
             ws.append(w)
         t = self._am_t[n - 1]
         w_final = w + dt * self.am_base(w, t)
-        z = z + dt * v_pol(z, t, s_next)
+        if both:
+            z = z + dt * v_pol(z, t, s_next)
         return torch.stack(ws), w_final, z
 
-    def terminal_adjoint(self, w_final: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    def latent_q(self, w: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The latent-space Q (eq. 7): ``Qbar(s, clip(mu_dec(proj(w); s)))``, ``Qbar`` the mean of the
+        online ensemble; and which ``w`` needed projection."""
+        z, outside = self.policy.to_ball(w)
+        return self.critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0), outside
+
+    def terminal_adjoint(self, w_final: torch.Tensor, s: torch.Tensor,
+                         latent_q: Callable | None = None) -> tuple[torch.Tensor, dict]:
         """Alg. 1 l.22: ``g_N = -(1/alpha) grad_w Qbar(s, clip(mu_dec(proj(w_N); s)))`` w.r.t. ``w_N``
-        only (through the decoder's 10 steps, no parameter gradients), then reward clipping."""
+        only (through the decoder's 10 steps, no parameter gradients), then reward clipping.
+        ``latent_q(w, s) -> (q (B,), outside (B,))`` replaces the decoder + critic (tests: analytic Q)."""
         with torch.enable_grad():
             w = w_final.detach().requires_grad_(True)
-            z, outside = self.policy.to_ball(w)
-            q = self.critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0)
+            q, outside = (latent_q or self.latent_q)(w, s)
             grad, = torch.autograd.grad(q.sum(), w)
         g = -grad / self.alpha
         g_clipped = clip_terminal_adjoint(g, self.cfg.reward_clip, self.cfg.reward_clip_quantile)
@@ -295,11 +306,12 @@ class LaserAgent(Agent):
         return g_clipped, info
 
     # -- 4. latent policy losses -------------------------------------------------------------------
-    def adjoint_matching_step(self, s: torch.Tensor, ws: torch.Tensor, w_final: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    def adjoint_matching_step(self, s: torch.Tensor, ws: torch.Tensor, w_final: torch.Tensor,
+                              latent_q: Callable | None = None) -> tuple[torch.Tensor, dict]:
         """Alg. 1 l.19-25 given the forward rollout: terminal adjoint, lean adjoint, regression (eq. 18-20)."""
         n, b, d = ws.shape
         dt = 1.0 / n
-        g_final, info = self.terminal_adjoint(w_final, s)
+        g_final, info = self.terminal_adjoint(w_final, s, latent_q)
         gs = lean_adjoint(self.am_base, ws, g_final, self._am_t, dt)
         # all N time steps in one call per network, over N*B rows
         x = ws.reshape(n * b, d)
