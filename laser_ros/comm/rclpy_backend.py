@@ -225,6 +225,7 @@ class RclpyNode(Node):
         # rcl applied __node/__ns itself; they must agree with ours
         self._name = self._rnode.get_name()
         self._namespace = self._rnode.get_namespace()
+        self._fqn = self._rnode.get_fully_qualified_name()
         self._executor = SingleThreadedExecutor(context=self._rnode.context)
         self._executor.add_node(self._rnode)
         self._wake_gc = self._rnode.create_guard_condition(lambda: None)
