@@ -254,7 +254,6 @@ class RclpyNode(Node):
 
     def _b_declare_parameter(self, name: str, ptype: str, value: Any, description: str) -> None:
         from rcl_interfaces.msg import ParameterDescriptor  # noqa: PLC0415
-        from rclpy.parameter import Parameter  # noqa: PLC0415
 
         rtype = _rcl_param_type(ptype)
         desc = ParameterDescriptor(name=name, type=rtype.value, description=description)
