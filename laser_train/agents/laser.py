@@ -343,43 +343,45 @@ class LaserAgent(Agent):
             return -(q + self.alpha * ent).mean(), info
         return -q.mean(), info
 
-    # -- one update ----------------------------------------------------------------------------------
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    # -- 3. critic (eq. 2 / 48) -------------------------------------------------------------------
+    def critic_loss(self, batch: dict[str, torch.Tensor], w_next: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """TD loss ``mean_{k,b} (Q_k(s, a) - y)^2`` with the pessimistic chunked target ``y``
+        (``pessimistic_td_target``) at ``a' = clip(mu_dec(proj(w_next); s'))``, where ``w_next =
+        mu_pol(w; s')``, ``w ~ q_B``, is the acting path's latent (computed without gradients)."""
         s, s_next = batch["observations"], batch["next_observations"]
-        b = s.shape[0]
-        a_data = batch["actions"].reshape(b, -1)
-
-        # latent rollouts (no grad): critic's next latent at s', and the AM paths at s
-        if self.variant == "adjoint":
-            ws, w_final, z_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
-                                                    self.sample_base(b, s.device))
-        else:
-            with torch.no_grad():
-                z_next = self.policy.latent_ode(self.sample_base(b, s.device), s_next)
-
-        # 3. critic: TD with the pessimistic chunked target (eq. 2 / 48)
         with torch.no_grad():
-            z_next, outside = self.policy.to_ball(z_next)
+            z_next, outside = self.policy.to_ball(w_next)
             a_next = self.policy.decode(z_next, s_next).clamp(-1.0, 1.0)
             next_q = self.target_critic(s_next, a_next)
-            target = pessimistic_td_target(next_q, batch["rewards"], batch["discounts"], self.cfg.rho, self.cfg.std_mode)
-        q = self.critic(s, a_data)
-        critic_loss = (q - target).pow(2).mean()
+            target = pessimistic_td_target(next_q, batch["rewards"], batch["discounts"], self.cfg.rho,
+                                           self.cfg.std_mode)
+        q = self.critic(s, batch["actions"].reshape(s.shape[0], -1))
+        info = {"q_mean": q.detach().mean(), "q_std": ensemble_std(q.detach(), self.cfg.std_mode).mean(),
+                "target_q_mean": target.mean(), "next_q_mean": next_q.mean(),
+                "next_q_std": ensemble_std(next_q, self.cfg.std_mode).mean(),
+                "projected_fraction": outside.float().mean()}
+        return (q - target).pow(2).mean(), info
 
-        # 4. latent policy
+    # -- one update ----------------------------------------------------------------------------------
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """All four losses on the same batch, one Adam step (global clipping), then the Polyak targets."""
+        s, s_next = batch["observations"], batch["next_observations"]
+        b = s.shape[0]
         if self.variant == "adjoint":
-            policy_loss, info = self.adjoint_matching_step(s, ws, w_final)
+            # one rollout pass for both: the critic's next latent at s' (ODE) and the AM paths at s (SDE)
+            ws, w_final, w_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
+                                                    self.sample_base(b, s.device))
+            critic_loss, info = self.critic_loss(batch, w_next)
+            policy_loss, policy_info = self.adjoint_matching_step(s, ws, w_final)
         else:
-            policy_loss, info = self.reparameterised_policy_loss(s)
-
+            with torch.no_grad():
+                w_next = self.policy.latent_ode(self.sample_base(b, s.device), s_next)
+            critic_loss, info = self.critic_loss(batch, w_next)
+            policy_loss, policy_info = self.reparameterised_policy_loss(s)
         metrics = self.optimize({"decoder": self.decoder_loss(batch), "base": self.base_loss(b, s.device),
                                  "critic": critic_loss, "latent_policy": policy_loss})
         self.update_targets()
-        metrics.update({k: float(v) for k, v in info.items()})
-        metrics.update(q_mean=float(q.detach().mean()), q_std=float(ensemble_std(q.detach()).mean()),
-                       target_q_mean=float(target.mean()), next_q_mean=float(next_q.mean()),
-                       next_q_std=float(ensemble_std(next_q, self.cfg.std_mode).mean()),
-                       projected_fraction=float(outside.float().mean()))
+        metrics.update({k: float(v) for k, v in {**info, **policy_info}.items()})
         return metrics
 
     @torch.no_grad()
