@@ -183,3 +183,32 @@ def test_bptt_hutchinson_option_runs():
     c = make_config("cpu", agent="laser", variant="bptt", horizon=H, rho=0.5, hidden_dims=(32, 32), num_critics=4)
     agent = LaserAgent(c, OBS, ACT, divergence_exact=False)
     assert all(math.isfinite(v) for v in agent.update(synthetic_batch()).values())
+
+
+class _ZeroQ(torch.nn.Module):
+    def forward(self, s, a):
+        return torch.zeros(3, s.shape[0]) + 0.0 * a.sum(-1)
+
+
+@pytest.mark.parametrize("variant", ["bptt", "no-entropy"])
+def test_reparameterised_losses_are_eq11_and_q_ascent(variant):
+    """bptt: ``-(Qbar + alpha H)`` (eq. 11); no-entropy: ``-Qbar``; with Q = 0 the bptt gradient
+    raises the entropy (expands the flow)."""
+    torch.manual_seed(0)
+    agent = tiny(variant)
+    s = torch.randn(32, OBS)
+    loss, info = agent.reparameterised_policy_loss(s)
+    if variant == "bptt":
+        assert loss.item() == pytest.approx(-(info["policy_q"] + agent.alpha * info["entropy"]).item(), rel=1e-5)
+        agent.critic = _ZeroQ()
+        torch.manual_seed(1)
+        loss, info = agent.reparameterised_policy_loss(s)
+        loss.backward()
+        with torch.no_grad():   # a small step along -grad raises the (same-noise) entropy estimate
+            for p in agent.policy.latent_policy.parameters():
+                p -= 1e-2 * p.grad
+        torch.manual_seed(1)
+        _, info2 = agent.reparameterised_policy_loss(s)
+        assert info2["entropy"] > info["entropy"]
+    else:
+        assert loss.item() == pytest.approx(-info["policy_q"].item(), rel=1e-5)
