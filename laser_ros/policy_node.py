@@ -1,0 +1,353 @@
+"""laser_policy_node: a trained LASER policy as a ROS 2 node (docs/TOPICS.md).
+
+    laser_policy_node --ros-args -p checkpoint:=runs/laser/checkpoints/latest -p seed:=0
+
+Subscribes ``/laser/observation`` (sensor_msgs/JointState: ``position`` = observation vector)
+and answers each observation with one ``/laser/action_chunk`` (trajectory_msgs/JointTrajectory:
+``h`` points of ``A`` actions, in [-1, 1], finite) whose ``header`` (stamp and frame_id) is the
+observation's: the stamp says which observation a chunk answers. The chunk is the deployable
+policy's (latent flow policy, then flow decoder, then clip; ``laser_ros.policy_server``). Its
+sampling noise comes from ``torch.Generator().manual_seed(seed)``, drawn once per answered
+observation in arrival order, exactly as ``laser_train.evaluate.evaluate(..., seed=seed)`` draws
+it: a lockstep rollout over DDS reproduces an in-process evaluation bit for bit.
+
+Every input is validated (size against the checkpoint's ``obs_dim``, finite values; samples that
+do not even decode are dropped by the transport and counted); a rejected observation gets no
+answer, one throttled log line and a count. An action chunk that is not finite or not in
+[-1, 1] is never published. ``/diagnostics`` (status ``laser_policy_node``) carries, every
+``diagnostics_period_s`` and whenever a new subscriber appears: the model identity (checkpoint,
+weights sha256, agent, env, training step, sizes), rejection counters and the last reason,
+latency percentiles, and how many subscribers the action chunks reach (the bridge waits on it).
+
+A missing, corrupt or mismatched checkpoint stops start-up with a one-line ``error: ...``
+(exit status 1), before anything is published.
+
+Faster path (``fast_path``, default on): the deterministic part of acting (latent ODE, ball
+projection, decoder ODE, clip) is traced once with ``torch.jit.trace`` at batch 1; the noise is
+still drawn eagerly from the same generator in the same order. The traced function is checked
+bit for bit against the eager policy at start-up; if it differs it is not used.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from laser_ros.comm import (
+    QOS_DEFAULT,
+    QoSProfile,
+    create_node,
+    msg_type,
+)
+
+DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / 'policies' / 'cube-single-play-task2')
+STATUS_NAME = 'laser_policy_node'
+
+# name -> (default, type, description): declared by the node, used by laser-rollout and the
+# launch file, and listed in the README's parameter table.
+PARAMETERS: dict[str, tuple[Any, Any, str]] = {
+    'checkpoint': (DEFAULT_CHECKPOINT, str, 'policy directory (policy.json + policy.safetensors) or its policy.json'),
+    'device': ('cpu', str, 'torch device'),
+    'deterministic': (False, bool, 'w = 0 instead of w ~ q_B (no sampling noise)'),
+    'seed': (0, int, 'seed of the sampling-noise generator (one draw per answered observation)'),
+    'threads': (1, int, 'torch intra-op threads (batch 1: more threads do not help)'),
+    'fast_path': (True, bool, 'use the traced act function (only if bit-identical to eager)'),
+    'observation_topic': ('/laser/observation', str, 'input: sensor_msgs/JointState'),
+    'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory'),
+    'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray'),
+    'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
+}
+
+
+def declare_parameters(node: Any, table: dict[str, tuple[Any, Any, str]]) -> dict[str, Any]:
+    """Declare every parameter of ``table`` on ``node``; returns {name: value}."""
+    return {k: node.declare_parameter(k, d, t, desc) for k, (d, t, desc) in table.items()}
+
+
+def stamp_ns(t: Any) -> int:
+    """builtin_interfaces/Time -> int ns."""
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def one_line(text: str, limit: int = 300) -> str:
+    text = ' '.join(str(text).split())
+    return text if len(text) <= limit else text[:limit - 3] + '...'
+
+
+# ---------------------------------------------------------------------------- fast path
+
+
+def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tuple[Any, str]:
+    """A drop-in for ``policy`` (a ChunkPolicy) whose ``act`` at batch 1 runs a traced function,
+    or ``(None, reason)`` when tracing fails or the traced outputs differ from eager ones."""
+    import torch  # noqa: PLC0415
+
+    class _Core(torch.nn.Module):
+        def __init__(self, pol: Any) -> None:
+            super().__init__()
+            self.pol = pol
+
+        def forward(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            p = self.pol
+            if p.latent_policy is None:  # BC: the latent is the sample itself
+                z = w
+                outside = torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
+            else:
+                z, outside = p.to_ball(p.latent_ode(w, obs))
+            return p.decode(z, obs).clamp(-1.0, 1.0), outside
+
+    class TracedChunkPolicy(torch.nn.Module):
+        """``act(obs, deterministic, generator)`` with ChunkPolicy's exact noise draws; batch 1
+        goes through the traced core, anything else through the eager policy."""
+
+        def __init__(self, pol: Any, traced: Any) -> None:
+            super().__init__()
+            self.eager = pol
+            self.traced = traced
+            self.spec = pol.spec
+
+        def _latent_noise(self, obs: torch.Tensor, deterministic: bool,
+                          generator: torch.Generator | None) -> torch.Tensor:
+            # the draws of ChunkPolicy.sample_latent, before its ODE
+            from laser_train.flows import sample_uniform_ball  # noqa: PLC0415
+
+            n, d = obs.shape[0], self.spec.latent_dim
+            if deterministic:
+                return torch.zeros(n, d, device=obs.device)
+            if self.eager.latent_policy is None:
+                return sample_uniform_ball(n, d, self.spec.ball_radius, generator=generator,
+                                           device=obs.device)
+            return self.spec.sigma0 * torch.randn(n, d, generator=generator, device=obs.device)
+
+        @torch.no_grad()
+        def act(self, obs: torch.Tensor, deterministic: bool = False,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+            if obs.shape[0] != 1:
+                return self.eager.act(obs, deterministic, generator)
+            w = self._latent_noise(obs, deterministic, generator)
+            a, outside = self.traced(obs, w)
+            return a.view(1, self.spec.horizon, self.spec.action_dim), \
+                {'projected_fraction': outside.float().mean().item()}
+
+    spec = policy.spec
+    policy = policy.eval()
+    core = _Core(policy).eval()
+    dev = next(policy.parameters()).device
+    gen = torch.Generator(device=dev).manual_seed(12345)
+    obs0 = torch.randn(1, spec.obs_dim, generator=gen, device=dev)
+    w0 = torch.randn(1, spec.latent_dim, generator=gen, device=dev)
+    try:
+        import warnings  # noqa: PLC0415
+
+        with warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter('ignore')
+            traced = torch.jit.trace(core, (obs0, w0), check_trace=False)
+            for _ in range(warmup):  # the profiling executor optimises after the first runs
+                traced(obs0, w0)
+            for i in range(checks):
+                scale = 3.0 * i
+                o = scale * torch.randn(1, spec.obs_dim, generator=gen, device=dev)
+                w = (1.0 + scale) * torch.randn(1, spec.latent_dim, generator=gen, device=dev)
+                ref_a, ref_out = core(o, w)
+                got_a, got_out = traced(o, w)
+                if not (torch.equal(ref_a, got_a) and torch.equal(ref_out, got_out)):
+                    return None, 'traced outputs differ from eager ones'
+    except Exception as e:  # noqa: BLE001  (tracing is an optimisation: never fatal)
+        return None, f'tracing failed: {one_line(f"{type(e).__name__}: {e}", 160)}'
+    return TracedChunkPolicy(policy, traced), 'traced'
+
+
+# ---------------------------------------------------------------------------- the node
+
+
+class PolicyNode:
+    def __init__(self, node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any],
+                 inference_path: str) -> None:
+        import numpy as np  # noqa: PLC0415
+
+        self._np = np
+        self.node = node
+        self.server = server
+        self.meta = meta
+        self.p = params
+        self.inference_path = inference_path
+        self.log = node.get_logger()
+        spec = server.spec
+        self.spec = spec
+        self.JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
+        self.Point = msg_type('trajectory_msgs/msg/JointTrajectoryPoint')
+        self.Duration = msg_type('builtin_interfaces/msg/Duration')
+        self.Header = msg_type('std_msgs/msg/Header')
+        self.Time = msg_type('builtin_interfaces/msg/Time')
+        self.DiagnosticArray = msg_type('diagnostic_msgs/msg/DiagnosticArray')
+        self.DiagnosticStatus = msg_type('diagnostic_msgs/msg/DiagnosticStatus')
+        self.KeyValue = msg_type('diagnostic_msgs/msg/KeyValue')
+        self.joint_names = [f'a{i}' for i in range(spec.action_dim)]
+        dt_ns = int(round(float(spec.control_dt) * 1e9))
+        self.times = [(j * dt_ns // 1_000_000_000, j * dt_ns % 1_000_000_000)
+                      for j in range(spec.horizon)]
+        self.received = 0
+        self.published = 0
+        self.last_level = 0
+        self._rejected_at_report = 0
+        self._wrong_size_at_report = 0
+        self._diag_subs = -1
+        self._last_reject_log = 0.0
+        self._skipped_logs = 0
+
+        self.chunk_pub = node.create_publisher(self.JointTrajectory, params['action_topic'],
+                                               QOS_DEFAULT)
+        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
+                                              QOS_DEFAULT)
+        self.obs_sub = node.create_subscription('sensor_msgs/msg/JointState',
+                                                params['observation_topic'], self.on_observation,
+                                                QoSProfile(depth=10))
+        node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
+        # a new subscriber (the bridge, a recorder) gets the identity at once, not after a period
+        node.create_timer(0.1, self._diag_on_new_subscriber)
+
+    # -- observations -> chunks ------------------------------------------------------------
+    def on_observation(self, msg: Any) -> None:
+        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
+
+        self.received += 1
+        try:
+            chunk = self.server.answer(msg.position)
+        except InputRejected as e:
+            self._log_rejection(str(e))
+            return
+        out = self.JointTrajectory()
+        out.header = self.Header(stamp=self.Time(sec=msg.header.stamp.sec,
+                                                 nanosec=msg.header.stamp.nanosec),
+                                 frame_id=msg.header.frame_id)
+        out.joint_names = list(self.joint_names)
+        Point, Duration = self.Point, self.Duration
+        out.points = [Point(positions=row.tolist(), time_from_start=Duration(sec=s, nanosec=ns))
+                      for row, (s, ns) in zip(chunk, self.times)]
+        self.chunk_pub.publish(out)
+        self.published += 1
+
+    def _log_rejection(self, reason: str) -> None:
+        now = time.monotonic()
+        if now - self._last_reject_log < 1.0:
+            self._skipped_logs += 1
+            return
+        extra = f' ({self._skipped_logs} more since the last line)' if self._skipped_logs else ''
+        self._last_reject_log, self._skipped_logs = now, 0
+        self.log.warning(f'rejected observation: {one_line(reason)}; no action published{extra}')
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def _diag_on_new_subscriber(self) -> None:
+        n = self.diag_pub.get_subscription_count()
+        if n > self._diag_subs:
+            self._diag_subs = n
+            self.publish_diagnostics()
+        else:
+            self._diag_subs = n
+
+    def values(self) -> dict[str, str]:
+        s, srv, spec = self, self.server, self.spec
+        rej = srv.rejected
+        malformed = int(getattr(s.obs_sub, 'malformed', 0))
+        lat = srv.latency_stats_ms()
+        v = {
+            'checkpoint': str(s.p['checkpoint']),
+            'weights_sha256': str(s.meta.get('weights_sha256', '')),
+            'agent': str(s.meta.get('agent', spec.agent)),
+            'variant': str(s.meta.get('variant', '')),
+            'env': str(s.meta.get('env', spec.env)),
+            'step': str(s.meta.get('step', '')),
+            'obs_dim': str(spec.obs_dim),
+            'action_dim': str(spec.action_dim),
+            'horizon': str(spec.horizon),
+            'control_dt': repr(float(spec.control_dt)),
+            'deterministic': str(int(bool(s.p['deterministic']))),
+            'seed': str(s.p['seed']),
+            'device': str(s.p['device']),
+            'inference_path': s.inference_path,
+            'observations_received': str(s.received),
+            'chunks_published': str(s.published),
+            'rejected_inputs': str(sum(rej.values()) + malformed),
+            'rejected_wrong_size': str(rej.get('wrong_size', 0)),
+            'rejected_non_finite': str(rej.get('non_finite', 0)),
+            'rejected_malformed': str(malformed),
+            'rejected_bad_action': str(rej.get('bad_action', 0)),
+            'last_reject_reason': one_line(srv.last_rejection) if srv.last_rejection else '',
+            'action_chunk_subscribers': str(s.chunk_pub.get_subscription_count()),
+        }
+        for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):
+            v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
+        return v
+
+    def publish_diagnostics(self) -> None:
+        v = self.values()
+        rejected = int(v['rejected_inputs'])
+        wrong = int(v['rejected_wrong_size'])
+        if wrong > self._wrong_size_at_report:
+            level, message = 2, (f'observations of the wrong size: the checkpoint expects '
+                                 f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
+        elif rejected > self._rejected_at_report:
+            level, message = 1, f'rejected inputs: {v["last_reject_reason"]}'
+        else:
+            level, message = 0, f'ok: {v["agent"]} policy for {v["env"]} ({self.inference_path})'
+        self._rejected_at_report, self._wrong_size_at_report = rejected, wrong
+        st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=message,
+                                   hardware_id=self.node.fully_qualified_name,
+                                   values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
+        self.diag_pub.publish(self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()),
+                                                   status=[st]))
+
+
+def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
+    """(PolicyServer, metadata, inference path); raises CheckpointError (one line)."""
+    import torch  # noqa: PLC0415
+
+    from laser_ros.policy_server import PolicyServer  # noqa: PLC0415
+    from laser_train.policy import load_policy, weights_digest  # noqa: PLC0415
+
+    torch.set_num_threads(max(1, int(params['threads'])))
+    path = Path(params['checkpoint'])
+    policy, meta = load_policy(path, device=params['device'])
+    meta = {**meta, 'weights_sha256': weights_digest(path if path.is_dir() else path.parent)}
+    actor, why = (build_traced_policy(policy) if params['fast_path'] else (None, 'fast_path off'))
+    server = PolicyServer(actor if actor is not None else policy,
+                          deterministic=bool(params['deterministic']), seed=int(params['seed']),
+                          device=params['device'])
+    return server, meta, ('traced' if actor is not None else f'eager ({why})')
+
+
+def main(argv: list[str] | None = None) -> int:
+    node = create_node('laser_policy_node', argv=sys.argv if argv is None else argv)
+    try:
+        params = declare_parameters(node, PARAMETERS)
+        node.check_parameters()  # a typo in -p fails now, not after loading the model
+        from laser_train.policy import CheckpointError  # noqa: PLC0415
+
+        try:
+            server, meta, path = load_server(params)
+        except CheckpointError as e:
+            raise SystemExit(f'error: {one_line(e)}') from None
+        except (OSError, RuntimeError, ValueError) as e:  # e.g. an unknown torch device
+            raise SystemExit(f'error: cannot load {params["checkpoint"]}: '
+                             f'{one_line(f"{type(e).__name__}: {e}")}') from None
+        pn = PolicyNode(node, server, meta, params, path)
+        spec = server.spec
+        node.get_logger().info(
+            f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
+            f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
+            f'sha256 {str(meta["weights_sha256"])[:12]}; {path}; seed {params["seed"]}, '
+            f'{"deterministic" if params["deterministic"] else "stochastic"}) from '
+            f'{params["checkpoint"]}: answering {pn.obs_sub.topic_name} on '
+            f'{pn.chunk_pub.topic_name}')
+        print('READY', flush=True)
+        node.spin()
+        node.get_logger().info(f'answered {pn.published} of {pn.received} observations')
+    finally:
+        node.shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

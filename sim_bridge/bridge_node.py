@@ -1,0 +1,502 @@
+"""sim_bridge_node: an OGBench single-task environment in MuJoCo, behind the topics of
+docs/TOPICS.md.
+
+    sim_bridge_node --ros-args -p env:=cube-single-play-singletask-task2-v0 -p episodes:=10
+
+Episode ``i`` resets with ``seed + i``. The bridge publishes ``/laser/observation`` at every
+reset and whenever the current action chunk is used up, and applies the chunk whose
+``header.stamp`` equals that observation's:
+
+* ``lockstep`` (``control_period_s`` = 0, the default): the whole chunk (``h`` steps) as soon as
+  it arrives, then the next observation -- exactly ``laser_train.evaluate``'s loop, so with the
+  policy node's ``seed`` equal to ours a rollout reproduces ``evaluate(env, policy, K, seed)``;
+* ``realtime`` (``control_period_s`` > 0): one action per timer tick (a tick with no action yet
+  leaves the simulation where it is, counted as ``waiting_ticks``).
+
+Per step: ``/sim/step`` (reward, success, termination, which observation and chunk index),
+``/sim/effector``, ``/clock``; per finished episode: ``/sim/episode`` (transient-local).
+
+Safety. A chunk is applied only if every point has ``A`` finite values in [-1, 1] and there are
+1..``max_chunk_points`` points (exactly the policy's ``h`` once its identity is known); a bad
+chunk is rejected (one throttled log line, counted in the episode's ``rejected_actions`` and on
+``/diagnostics``) and never applied. A chunk for another stamp (late, duplicate, unknown) is
+dropped and counted as stale. When no valid chunk arrives within ``action_timeout_s`` of an
+observation, the bridge applies ONE hold action (all zeros: OGBench manipulation actions are
+relative, so zero keeps the arm and gripper where they are), counts a timeout
+(``action_source`` ``timeout_hold``) and publishes a fresh observation.
+``max_consecutive_timeouts`` > 0 makes the bridge give up (exit status 3) after that many in a
+row.
+
+Start-up: the first observation goes out only once ``wait_for_subscribers`` readers have
+matched ``/laser/observation`` (and, with ``wait_for_recorder``, every other topic has a reader),
+and -- with ``policy_check`` -- once the policy node's ``/diagnostics`` identity arrived, its
+sizes match the environment (else: one-line error, exit status 2) and its action chunks reach
+as many readers. ``wait_timeout_s`` bounds the wait (exit status 2).
+
+After ``episodes`` episodes (0: run until stopped) the bridge publishes the last summary, waits
+for the readers' acknowledgements, prints ``SUMMARY {json}`` on stdout and exits 0. Each finished
+episode is also printed as ``EPISODE {json}``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+from laser_ros.comm import QOS_CLOCK, QOS_DEFAULT, QoSProfile, create_node, latched, msg_type
+from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, declare_parameters, one_line, stamp_ns
+
+# gymnasium's passive env checker warns about OGBench's float64 bounds at the first reset
+warnings.filterwarnings('ignore', message='.*precision lowered by casting.*')
+
+DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
+STATUS_NAME = 'sim_bridge_node'
+EXIT_STARTUP = 2
+EXIT_TIMEOUTS = 3
+
+PARAMETERS: dict[str, tuple[Any, Any, str]] = {
+    'env': (DEFAULT_ENV, str, 'OGBench single-task environment'),
+    'seed': (0, int, 'episode i resets with seed + i'),
+    'episodes': (0, int, 'exit after this many episodes (0: run until stopped)'),
+    'control_period_s': (0.0, float, '0: lockstep (apply a chunk as soon as it arrives); > 0: realtime, one action per period'),
+    'action_timeout_s': (10.0, float, 'no valid chunk this long after an observation: one hold action, a fresh observation'),
+    'max_consecutive_timeouts': (0, int, 'give up (exit 3) after this many timeouts in a row (0: never)'),
+    'max_chunk_points': (256, int, 'largest accepted chunk (until the policy identity gives h)'),
+    'wait_for_subscribers': (1, int, 'readers of the observation topic needed before the first observation'),
+    'wait_for_recorder': (False, bool, 'also wait for a reader on every other topic'),
+    'policy_check': (True, bool, "wait for the policy node's identity on /diagnostics and check its sizes"),
+    'wait_timeout_s': (60.0, float, 'give up start-up after this long (0: wait forever)'),
+    'observation_topic': ('/laser/observation', str, 'output: sensor_msgs/JointState'),
+    'action_topic': ('/laser/action_chunk', str, 'input: trajectory_msgs/JointTrajectory'),
+    'step_topic': ('/sim/step', str, 'output: diagnostic_msgs/DiagnosticArray per step'),
+    'effector_topic': ('/sim/effector', str, 'output: geometry_msgs/PointStamped per step'),
+    'episode_topic': ('/sim/episode', str, 'output: diagnostic_msgs/DiagnosticArray per episode (transient-local)'),
+    'clock_topic': ('/clock', str, 'output: rosgraph_msgs/Clock (sim time)'),
+    'diagnostics_topic': ('/diagnostics', str, 'output (own status) and input (policy identity)'),
+    'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
+}
+
+
+def _time_fields(ns: int) -> tuple[int, int]:
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+class BridgeNode:
+    def __init__(self, node: Any, params: dict[str, Any]) -> None:
+        from sim_bridge.simulation import Simulation  # noqa: PLC0415  (imports MuJoCo)
+
+        self.node = node
+        self.p = params
+        self.log = node.get_logger()
+        self.sim = Simulation(params['env'], seed=params['seed'], episodes=params['episodes'])
+        self.lockstep = float(params['control_period_s']) <= 0
+        self.timeout_s = float(params['action_timeout_s'])
+        if self.timeout_s <= 0:
+            raise SystemExit('error: action_timeout_s must be > 0')
+        self.exit_code = 0
+
+        T = msg_type
+        self.Time, self.Header = T('builtin_interfaces/msg/Time'), T('std_msgs/msg/Header')
+        self.JointState = T('sensor_msgs/msg/JointState')
+        self.DiagnosticArray = T('diagnostic_msgs/msg/DiagnosticArray')
+        self.DiagnosticStatus = T('diagnostic_msgs/msg/DiagnosticStatus')
+        self.KeyValue = T('diagnostic_msgs/msg/KeyValue')
+        self.PointStamped, self.Point = T('geometry_msgs/msg/PointStamped'), T('geometry_msgs/msg/Point')
+        self.Clock = T('rosgraph_msgs/msg/Clock')
+
+        self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], QOS_DEFAULT)
+        self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], QoSProfile(depth=100))
+        self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], QoSProfile(depth=100))
+        self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], latched(100))
+        self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], QOS_CLOCK)
+        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], QOS_DEFAULT)
+        self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
+                                                  params['action_topic'], self.on_chunk, QoSProfile(depth=10))
+        self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
+                                                 params['diagnostics_topic'], self.on_diagnostics,
+                                                 QoSProfile(depth=10))
+
+        # run state
+        self.state = 'starting'           # -> 'settling' -> 'running' -> 'done'
+        self.t_start = time.monotonic()
+        self.t_settle = 0.0
+        self.policy_identity: dict[str, str] | None = None
+        self.horizon: int | None = None
+        self.cur_stamp = -1               # the observation waiting for its chunk (-1: none)
+        self.cur_sent = 0.0
+        self.queue: list[np.ndarray] = []
+        self.qi = 0
+        self.chunk_stamp = -1
+        # counters (whole run)
+        self.steps = 0
+        self.policy_steps = 0
+        self.timeouts = 0
+        self.consecutive_timeouts = 0
+        self.stale = 0
+        self.rejected = 0
+        self.rejected_kinds: dict[str, int] = {}
+        self.last_reject_reason = ''
+        self.waiting_ticks = 0
+        self.observations = 0
+        self.t_first_obs: float | None = None
+        self.t_last_step: float | None = None
+        self._log_state: dict[str, list[float]] = {}
+
+        node.create_timer(0.02, self.on_control)
+        if not self.lockstep:
+            node.create_timer(float(params['control_period_s']), self.on_tick)
+        node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
+
+    # ---------------------------------------------------------------- logging
+    def _throttled(self, kind: str, text: str, level: str = 'warning') -> None:
+        st = self._log_state.setdefault(kind, [-1e9, 0])
+        now = time.monotonic()
+        if now - st[0] < 1.0:
+            st[1] += 1
+            return
+        extra = f' ({int(st[1])} more since the last line)' if st[1] else ''
+        st[0], st[1] = now, 0
+        getattr(self.log, level)(text + extra)
+
+    def fail(self, code: int, text: str) -> None:
+        self.log.error(text)
+        self.exit_code = code
+        self.state = 'done'
+        self.node.request_shutdown()
+
+    # ---------------------------------------------------------------- start-up
+    def _matched(self) -> tuple[bool, str]:
+        p = self.p
+        need = int(p['wait_for_subscribers'])
+        missing = []
+        n_obs = self.obs_pub.get_subscription_count()
+        if n_obs < need:
+            missing.append(f'{n_obs}/{need} readers of {self.obs_pub.topic_name}')
+        if need > 0 and self.chunk_sub.get_publisher_count() < 1:
+            missing.append(f'no publisher of {self.chunk_sub.topic_name}')
+        if p['wait_for_recorder']:
+            for pub in (self.step_pub, self.eff_pub, self.episode_pub, self.clock_pub, self.diag_pub):
+                if pub.get_subscription_count() < 1:
+                    missing.append(f'no reader of {pub.topic_name}')
+        if p['policy_check']:
+            ident = self.policy_identity
+            if ident is None:
+                missing.append(f'no {POLICY_STATUS} identity on {self.diag_sub.topic_name}')
+            else:
+                want = 1 + (1 if p['wait_for_recorder'] else 0)
+                got = int(ident.get('action_chunk_subscribers', '0') or 0)
+                if got < want:
+                    missing.append(f'policy chunks reach {got}/{want} readers')
+        return not missing, '; '.join(missing)
+
+    def _check_identity(self, v: dict[str, str]) -> None:
+        try:
+            od, ad, h = int(v['obs_dim']), int(v['action_dim']), int(v['horizon'])
+        except (KeyError, ValueError):
+            return
+        sim = self.sim
+        if od != sim.obs_dim or ad != sim.action_dim:
+            self.fail(EXIT_STARTUP,
+                      f"policy checkpoint {v.get('checkpoint', '?')} (trained for {v.get('env') or '?'}) "
+                      f'expects observations of {od} and actions of {ad} values; {sim.env_name} has '
+                      f'observations of {sim.obs_dim} and actions of {sim.action_dim}: not starting')
+            return
+        self.horizon = h
+        if self.policy_identity is None:
+            self.log.info(f"policy node: {v.get('agent', '?')} policy for {v.get('env', '?')}, "
+                          f"sha256 {v.get('weights_sha256', '')[:12]}, h {h}; sizes match {sim.env_name}")
+        self.policy_identity = v
+
+    def on_diagnostics(self, msg: Any) -> None:
+        for st in msg.status:
+            if st.name == POLICY_STATUS and self.state != 'done':
+                self._check_identity({kv.key: kv.value for kv in st.values})
+
+    def on_control(self) -> None:
+        now = time.monotonic()
+        if self.state == 'starting':
+            ok, why = self._matched()
+            if ok:
+                self.state, self.t_settle = 'settling', now
+                self.log.info('subscribers matched; starting in 0.3 s')
+            elif self.p['wait_timeout_s'] > 0 and now - self.t_start > self.p['wait_timeout_s']:
+                self.fail(EXIT_STARTUP, f'not starting after {self.p["wait_timeout_s"]:g} s: {why}')
+            else:
+                self._throttled('waiting', f'waiting for the run to be wired up: {why}', 'info')
+            return
+        if self.state == 'settling':
+            # the writers see the readers; give the readers the same time to see the writers
+            if now - self.t_settle >= 0.3:
+                self.state = 'running'
+                self.log.info(f'{self.sim.env_name}: {"lockstep" if self.lockstep else "realtime"} '
+                              f'mode, seed {self.sim.seed}, '
+                              f'{self.sim.max_episodes or "unlimited"} episodes')
+                self.start_episode()
+            return
+        if self.state == 'running' and self.lockstep and self.cur_stamp >= 0 \
+                and now - self.cur_sent > self.timeout_s:
+            self.on_timeout()
+
+    # ---------------------------------------------------------------- observations
+    def start_episode(self) -> None:
+        self.sim.reset()
+        self.publish_clock()
+        self.publish_observation()
+
+    def publish_observation(self) -> None:
+        sim = self.sim
+        ns = sim.stamp_ns
+        sec, nsec = _time_fields(ns)
+        m = self.JointState(header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec),
+                                               frame_id=sim.frame_id),
+                            position=np.asarray(sim.obs, dtype=np.float64).tolist())
+        self.cur_stamp, self.cur_sent = ns, time.monotonic()
+        self.queue, self.qi = [], 0
+        self.observations += 1
+        if self.t_first_obs is None:
+            self.t_first_obs = self.cur_sent
+        self.obs_pub.publish(m)
+
+    # ---------------------------------------------------------------- chunks
+    def validate_chunk(self, msg: Any) -> list[np.ndarray]:
+        from sim_bridge.simulation import ActionRejected  # noqa: PLC0415
+
+        pts = msg.points
+        n = len(pts)
+        if self.horizon is not None and n != self.horizon:
+            raise ActionRejected(f'chunk has {n} points, the policy node announced h = {self.horizon}')
+        if not 1 <= n <= int(self.p['max_chunk_points']):
+            raise ActionRejected(f'chunk has {n} points (accepted: 1..{self.p["max_chunk_points"]})')
+        return [self.sim.validate_action(pt.positions) for pt in pts]
+
+    def on_chunk(self, msg: Any) -> None:
+        from sim_bridge.simulation import ActionRejected  # noqa: PLC0415
+
+        stamp = stamp_ns(msg.header.stamp)
+        if self.state != 'running' or stamp != self.cur_stamp:
+            self.stale += 1
+            self._throttled('stale', f'dropped a stale action chunk (stamp {stamp} ns, frame '
+                                     f'{msg.header.frame_id!r}; waiting for {self.cur_stamp} ns)')
+            return
+        try:
+            actions = self.validate_chunk(msg)
+        except ActionRejected as e:
+            self.reject(e)
+            return
+        self.cur_stamp = -1
+        self.consecutive_timeouts = 0
+        self.queue, self.qi, self.chunk_stamp = actions, 0, stamp
+        if self.lockstep:
+            while self.qi < len(self.queue) and self.apply_next():
+                pass
+            if self.state == 'running' and self.cur_stamp < 0:
+                self.after_chunk()
+
+    def reject(self, e: Exception) -> None:
+        text = one_line(e)
+        kind = ('wrong_size' if 'expects' in text else 'non_finite' if 'finite' in text
+                else 'out_of_range' if 'outside' in text else 'points')
+        self.rejected += 1
+        self.rejected_kinds[kind] = self.rejected_kinds.get(kind, 0) + 1
+        self.last_reject_reason = text
+        self.sim.reject()
+        self._throttled('reject', f'rejected an action chunk, not applied: {text}')
+
+    def apply_next(self) -> bool:
+        """Apply the next action of the queue; False when the episode ended."""
+        a = self.queue[self.qi]
+        self.qi += 1
+        rec = self.sim.step(a, obs_stamp_ns=self.chunk_stamp, chunk_index=self.qi - 1)
+        self.policy_steps += 1
+        self.publish_step(rec)
+        if rec.done:
+            self.queue, self.qi = [], 0
+            self.end_episode()
+            return False
+        return True
+
+    def after_chunk(self) -> None:
+        """The chunk is used up (episode still running): ask for the next one."""
+        self.queue, self.qi = [], 0
+        self.publish_observation()
+
+    # ---------------------------------------------------------------- realtime ticks
+    def on_tick(self) -> None:
+        if self.state != 'running':
+            return
+        if self.qi < len(self.queue):
+            if self.apply_next() and self.qi >= len(self.queue):
+                self.after_chunk()
+        elif self.cur_stamp >= 0:
+            if time.monotonic() - self.cur_sent > self.timeout_s:
+                self.on_timeout()
+            else:
+                self.waiting_ticks += 1
+
+    # ---------------------------------------------------------------- timeouts
+    def on_timeout(self) -> None:
+        stamp = self.cur_stamp
+        self.cur_stamp = -1
+        self.timeouts += 1
+        self.consecutive_timeouts += 1
+        self._throttled('timeout', f'no valid action chunk {self.timeout_s:g} s after observation '
+                                   f'{stamp} ns: applying one hold action (zeros)')
+        rec = self.sim.step(np.zeros(self.sim.action_dim), obs_stamp_ns=stamp, chunk_index=0,
+                            source='timeout_hold')
+        self.publish_step(rec)
+        limit = int(self.p['max_consecutive_timeouts'])
+        if limit > 0 and self.consecutive_timeouts >= limit:
+            self.fail(EXIT_TIMEOUTS, f'{self.consecutive_timeouts} consecutive action timeouts '
+                                     f'({self.timeout_s:g} s each): is the policy node running and '
+                                     f'answering {self.obs_pub.topic_name}?')
+            return
+        if rec.done:
+            self.end_episode()
+        else:
+            self.publish_observation()
+
+    # ---------------------------------------------------------------- per step / episode
+    def publish_clock(self) -> None:
+        sec, nsec = _time_fields(self.sim.stamp_ns)
+        self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
+
+    def publish_step(self, rec: Any) -> None:
+        self.steps += 1
+        self.t_last_step = time.monotonic()
+        sec, nsec = _time_fields(rec.stamp_ns)
+        KV = self.KeyValue
+        vals = [KV(key='episode', value=str(rec.episode)), KV(key='step', value=str(rec.step)),
+                KV(key='reward', value=repr(float(rec.reward))),
+                KV(key='success', value=str(int(rec.success))),
+                KV(key='terminated', value=str(int(rec.terminated))),
+                KV(key='truncated', value=str(int(rec.truncated))),
+                KV(key='obs_stamp_ns', value=str(rec.obs_stamp_ns)),
+                KV(key='chunk_index', value=str(rec.chunk_index)),
+                KV(key='action_source', value=rec.action_source)]
+        self.step_pub.publish(self.DiagnosticArray(
+            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
+            status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)]))
+        e = rec.effector
+        self.eff_pub.publish(self.PointStamped(
+            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
+            point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2]))))
+        self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
+
+    @staticmethod
+    def summary_json(s: Any) -> dict[str, Any]:
+        tts = None if math.isnan(s.time_to_success) else int(s.time_to_success)
+        return {'episode': s.episode, 'seed': s.seed, 'success': bool(s.success),
+                'return': float(s.episode_return), 'length': s.length, 'time_to_success': tts,
+                'rejected_actions': s.rejected_actions, 'timeouts': s.timeouts}
+
+    def end_episode(self) -> None:
+        s = self.sim.summaries[-1]
+        sec, nsec = _time_fields(s.end_stamp_ns)
+        vals = [self.KeyValue(key=k, value=v) for k, v in s.as_strings().items()]
+        self.episode_pub.publish(self.DiagnosticArray(
+            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
+            status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/episode',
+                                          message='success' if s.success else 'failure',
+                                          values=vals)]))
+        total = self.sim.max_episodes or '-'
+        self.log.info(f'episode {s.episode + 1}/{total} (seed {s.seed}): '
+                      f'{"success" if s.success else "failure"}, return {s.episode_return:g}, '
+                      f'length {s.length}, rejected {s.rejected_actions}, timeouts {s.timeouts}')
+        print('EPISODE', json.dumps(self.summary_json(s)), flush=True)
+        if self.sim.finished:
+            self.finish()
+        else:
+            self.start_episode()
+
+    def run_summary(self) -> dict[str, Any]:
+        eps = [self.summary_json(s) for s in self.sim.summaries]
+        n = len(eps)
+        busy = (self.t_last_step - self.t_first_obs) if (self.t_first_obs and self.t_last_step) else 0.0
+        return {
+            'env': self.sim.env_name, 'seed': self.sim.seed,
+            'mode': 'lockstep' if self.lockstep else 'realtime', 'episodes': n,
+            'successes': sum(e['success'] for e in eps),
+            'success_rate': (sum(e['success'] for e in eps) / n) if n else None,
+            'return_mean': (sum(e['return'] for e in eps) / n) if n else None,
+            'length_mean': (sum(e['length'] for e in eps) / n) if n else None,
+            'steps': self.steps, 'policy_steps': self.policy_steps,
+            'observations': self.observations, 'timeouts': self.timeouts,
+            'rejected_chunks': self.rejected, 'stale_chunks': self.stale,
+            'run_s': busy, 'steps_per_s': (self.steps / busy) if busy > 0 else None,
+            'per_episode': eps,
+        }
+
+    def finish(self) -> None:
+        self.state = 'done'
+        self.cur_stamp = -1
+        self.publish_diagnostics()
+        for pub in (self.episode_pub, self.step_pub, self.eff_pub, self.obs_pub, self.diag_pub):
+            pub.wait_for_acks(5.0)
+        s = self.run_summary()
+        self.log.info(f'{s["episodes"]} episodes done: success rate {s["success_rate"]:.3f}, '
+                      f'{s["steps"]} steps in {s["run_s"]:.2f} s')
+        print('SUMMARY', json.dumps(s), flush=True)
+        self.node.request_shutdown()
+
+    # ---------------------------------------------------------------- diagnostics
+    def publish_diagnostics(self) -> None:
+        sim = self.sim
+        v = {'env': sim.env_name, 'seed': str(sim.seed),
+             'mode': 'lockstep' if self.lockstep else 'realtime',
+             'control_period_s': repr(float(self.p['control_period_s'])),
+             'action_timeout_s': repr(self.timeout_s), 'state': self.state,
+             'episodes_done': str(len(sim.summaries)), 'steps': str(self.steps),
+             'observations': str(self.observations),
+             'success_rate': repr(sum(s.success for s in sim.summaries) / len(sim.summaries))
+             if sim.summaries else 'nan',
+             'rejected_actions': str(self.rejected),
+             **{f'rejected_{k}': str(n) for k, n in sorted(self.rejected_kinds.items())},
+             'last_reject_reason': self.last_reject_reason,
+             'timeouts': str(self.timeouts), 'stale_chunks': str(self.stale),
+             'waiting_ticks': str(self.waiting_ticks)}
+        level = 1 if (self.rejected or self.timeouts) else 0
+        if self.exit_code:
+            level = 2
+        msg = (f'{len(sim.summaries)} episodes, {self.steps} steps'
+               + (f', {self.rejected} rejected chunks' if self.rejected else '')
+               + (f', {self.timeouts} timeouts' if self.timeouts else ''))
+        st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=msg,
+                                   hardware_id=self.node.fully_qualified_name,
+                                   values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
+        self.diag_pub.publish(self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()),
+                                                   status=[st]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    node = create_node('sim_bridge_node', argv=sys.argv if argv is None else argv)
+    try:
+        params = declare_parameters(node, PARAMETERS)
+        node.check_parameters()
+        try:
+            bridge = BridgeNode(node, params)
+        except SystemExit:
+            raise
+        except Exception as e:  # noqa: BLE001  (unknown env name, MuJoCo failure: one line)
+            raise SystemExit(f'error: cannot make env {params["env"]!r}: '
+                             f'{one_line(f"{type(e).__name__}: {e}")}') from None
+        sim = bridge.sim
+        node.get_logger().info(f'{sim.env_name}: observations of {sim.obs_dim}, actions of '
+                               f'{sim.action_dim}, dt {sim.dt:g} s; publishing '
+                               f'{bridge.obs_pub.topic_name}, waiting for the policy node')
+        print('READY', flush=True)
+        node.spin()
+        if bridge.state != 'done' and bridge.exit_code == 0:
+            node.get_logger().info(f'stopped after {len(sim.summaries)} episodes')
+        return bridge.exit_code
+    finally:
+        node.shutdown()
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,220 @@
+"""mcap_recorder: record the topics of a run into a rosbag2 bag directory (MCAP storage).
+
+    mcap_recorder --ros-args -p bag:=bags/my_run
+
+Raw subscriptions (the CDR bytes exactly as received) on every topic of docs/TOPICS.md (or the
+``topics`` parameter), each with the contract's QoS (best-effort for ``/clock``,
+transient-local for ``/sim/episode``), written by ``sim_bridge.bag.BagWriter``: MCAP profile
+ros2, ``cdr`` messages, ``ros2msg`` schemas, channel metadata ``offered_qos_profiles`` (the
+matched publishers' QoS) and ``topic_type_hash``, ``metadata.yaml`` version 9. ``log_time`` is
+the receive time (ns since the epoch), ``publish_time`` the message's ``header.stamp`` (sim
+time; ``/clock``: its time) or the receive time for types without one.
+
+Stopping. SIGINT/SIGTERM: the recorder stops taking new work, drains what DDS already
+delivered, and finalises the bag (summary, footer, metadata.yaml, fsync); exit status 0. A
+second signal closes it at once. SIGKILL (or a crash) loses at most the open chunk: fewer
+than ``flush_every_n`` messages, together fewer than ``chunk_size`` bytes, all received in the
+last ``1.1 * flush_every_s`` seconds (defaults: 1000 messages, 64 KiB, 0.25 s -> 0.275 s);
+``laser-bag recover BAG`` rewrites what survived into a valid indexed bag (see sim_bridge/bag.py).
+
+stdout: ``RECORDING <bag dir>`` once subscribed, ``BAG <bag dir> <messages>`` once closed.
+"""
+
+from __future__ import annotations
+
+import signal
+import struct
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from laser_ros.comm import (
+    BEST_EFFORT,
+    RELIABLE,
+    TRANSIENT_LOCAL,
+    VOLATILE,
+    QoSProfile,
+    create_node,
+    offered_qos_profiles_yaml,
+)
+from laser_ros.policy_node import declare_parameters
+
+# docs/TOPICS.md: topic -> (type, reliability, durability, depth)
+CONTRACT: dict[str, tuple[str, str, str, int]] = {
+    '/laser/observation': ('sensor_msgs/msg/JointState', RELIABLE, VOLATILE, 10),
+    '/laser/action_chunk': ('trajectory_msgs/msg/JointTrajectory', RELIABLE, VOLATILE, 10),
+    '/sim/step': ('diagnostic_msgs/msg/DiagnosticArray', RELIABLE, VOLATILE, 100),
+    '/sim/effector': ('geometry_msgs/msg/PointStamped', RELIABLE, VOLATILE, 100),
+    '/sim/episode': ('diagnostic_msgs/msg/DiagnosticArray', RELIABLE, TRANSIENT_LOCAL, 100),
+    '/clock': ('rosgraph_msgs/msg/Clock', BEST_EFFORT, VOLATILE, 1),
+    '/diagnostics': ('diagnostic_msgs/msg/DiagnosticArray', RELIABLE, VOLATILE, 10),
+}
+# the recorder's readers keep more than the writers: a burst must not overflow them
+READER_DEPTH = 1000
+
+PARAMETERS: dict[str, tuple[Any, Any, str]] = {
+    'bag': ('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
+    'bags_dir': ('bags', str, 'where the default bag directory goes'),
+    'topics': ([], 'string[]', 'topics: "name" (a docs/TOPICS.md topic) or "name:pkg/msg/Type"; empty: all of TOPICS.md'),
+    'chunk_size': (64 * 1024, int, 'MCAP chunk size in bytes (bounds the SIGKILL loss)'),
+    'flush_every_s': (0.25, float, 'write the open chunk out when its oldest message is this old'),
+    'flush_every_n': (1000, int, 'write the open chunk out at this many messages'),
+    'compression': ('none', str, 'chunk compression: none, zstd or lz4'),
+    'fsync': (False, bool, 'fsync after every periodic flush (power-loss safety, slower)'),
+}
+
+
+def default_bag_dir(bags_dir: str | Path = 'bags', prefix: str = 'rollout') -> Path:
+    """``<bags_dir>/<prefix>_YYYY_MM_DD-HH_MM_SS`` (rosbag2's naming), made unique."""
+    base = Path(bags_dir) / f'{prefix}_{datetime.now().strftime("%Y_%m_%d-%H_%M_%S")}'
+    p, i = base, 2
+    while p.exists():
+        p = base.with_name(f'{base.name}_{i}')
+        i += 1
+    return p
+
+
+def _stamp_reader(type_name: str):
+    """A function CDR bytes -> the ns of the leading header.stamp / Time, or None."""
+    from laser_ros import msgs  # noqa: PLC0415
+
+    try:
+        first = msgs.get_spec(type_name).fields[0][1].base
+    except Exception:  # noqa: BLE001  (unknown type: no stamp)
+        return None
+    if first not in ('std_msgs/msg/Header', 'builtin_interfaces/msg/Time'):
+        return None
+
+    def read(data: bytes) -> int | None:
+        if len(data) < 12:
+            return None
+        fmt = '<iI' if data[1] & 1 else '>iI'
+        sec, nsec = struct.unpack_from(fmt, data, 4)
+        return sec * 1_000_000_000 + nsec if sec >= 0 else None
+    return read
+
+
+def parse_topics(entries: list[str]) -> dict[str, tuple[str, str, str, int]]:
+    if not entries:
+        return dict(CONTRACT)
+    out = {}
+    for e in entries:
+        name, _, typ = e.partition(':')
+        name = name.strip()
+        if typ:
+            base = CONTRACT.get(name, (typ, RELIABLE, VOLATILE, 10))
+            out[name] = (typ.strip(),) + base[1:]
+        elif name in CONTRACT:
+            out[name] = CONTRACT[name]
+        else:
+            raise SystemExit(f"error: topic {name!r} is not in docs/TOPICS.md: give its type "
+                             f"as '{name}:pkg/msg/Type'")
+    return out
+
+
+class Recorder:
+    def __init__(self, node: Any, params: dict[str, Any]) -> None:
+        from sim_bridge.bag import BagWriter  # noqa: PLC0415
+
+        self.node = node
+        self.log = node.get_logger()
+        bag = params['bag'] or str(default_bag_dir(params['bags_dir']))
+        self.topics = parse_topics(list(params['topics']))
+        comp = params['compression'].strip().lower()
+        try:
+            self.writer = BagWriter(bag, chunk_size=params['chunk_size'],
+                                    flush_every_s=params['flush_every_s'],
+                                    flush_every_n=params['flush_every_n'],
+                                    compression=None if comp in ('', 'none') else comp,
+                                    fsync=params['fsync'],
+                                    custom_data={'recorder': 'mcap_recorder (laser-ros)'})
+        except (FileExistsError, ValueError, OSError) as e:
+            raise SystemExit(f'error: cannot create bag {bag}: {e}') from None
+        self.path = self.writer.path
+        self.subs: dict[str, Any] = {}
+        self.channels: dict[str, int] = {}
+        self.lock = threading.Lock()
+        for topic, (typ, rel, dur, depth) in self.topics.items():
+            qos = QoSProfile(depth=max(depth, 100 if rel == BEST_EFFORT else READER_DEPTH),
+                             reliability=rel, durability=dur)
+            if dur == TRANSIENT_LOCAL:
+                qos = QoSProfile(depth=max(depth, 100), reliability=rel, durability=dur)
+            self.subs[topic] = node.create_subscription(typ, topic, self._callback(topic, typ),
+                                                        qos, raw=True)
+
+    def _callback(self, topic: str, typ: str):
+        stamp_of = _stamp_reader(typ)
+        writer = self.writer
+        state: dict[str, Any] = {'cid': None}
+
+        def on_raw(data: bytes, info: Any) -> None:
+            cid = state['cid']
+            if cid is None:
+                cid = state['cid'] = self._add(topic, typ)
+            pub = stamp_of(data) if stamp_of is not None else None
+            writer.write(cid, data, info.recv_ns, pub if pub is not None else info.recv_ns)
+        return on_raw
+
+    def _add(self, topic: str, typ: str) -> int:
+        sub = self.subs[topic]
+        try:
+            offered = sub.offered_qos_profiles()
+        except Exception:  # noqa: BLE001
+            offered = []
+        qos_yaml = offered_qos_profiles_yaml(offered) if offered else None  # None: TOPICS.md's
+        cid = self.writer.add_topic(sub.topic_name, typ, qos_yaml)
+        self.channels[topic] = cid
+        return cid
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    node = create_node('mcap_recorder', argv=sys.argv if argv is None else argv,
+                       handle_signals=False)
+    stop: dict[str, Any] = {'signal': None, 'count': 0}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop['count'] += 1  # a second signal skips the drain: close now
+        if stop['signal'] is None:
+            stop['signal'] = signum
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    rec = None
+    try:
+        params = declare_parameters(node, PARAMETERS)
+        node.check_parameters()
+        rec = Recorder(node, params)
+        node.get_logger().info(f'recording {len(rec.topics)} topics into {rec.path}')
+        print(f'RECORDING {rec.path}', flush=True)
+        while stop['signal'] is None and node.ok():
+            node.spin_once(0.1)
+        if stop['signal'] is not None:
+            node.get_logger().info(f'{signal.Signals(stop["signal"]).name} received: draining, '
+                                   'closing the bag')
+        # take what DDS already delivered: until 0.2 s without a sample (at most 3 s)
+        end = time.monotonic() + 3.0
+        quiet_since = time.monotonic()
+        while (time.monotonic() < end and time.monotonic() - quiet_since < 0.2
+               and stop['count'] < 2):
+            if node.spin_once(0.05):
+                quiet_since = time.monotonic()
+    finally:
+        if rec is not None:
+            rec.close()
+            counts = rec.writer.counts
+            node.get_logger().info(
+                f'bag {rec.path} closed: {rec.writer.message_count} messages ('
+                + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())) + ')')
+            print(f'BAG {rec.path} {rec.writer.message_count}', flush=True)
+        node.shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,432 @@
+"""laser-rollout: one command for a recorded rollout (policy node + bridge + recorder).
+
+    laser-rollout --episodes 10                       # the shipped policy on its task
+    laser-rollout --checkpoint runs/laser/checkpoints/latest --env cube-single-play-singletask-task2-v0 \\
+        --episodes 50 --seed 0 --out bags/laser-task2 --analyze
+
+Like a launch file, it starts ``mcap_recorder``, ``laser_policy_node`` and ``sim_bridge_node`` as
+three separate processes (each with its own ``--ros-args``), on a private ``ROS_DOMAIN_ID`` and
+a loopback-only DDS configuration (:func:`loopback_env`: nothing leaves the machine), waits for
+the bridge to finish K episodes, stops the policy node and the recorder with SIGINT (the
+recorder finalises the bag), checks every exit status and prints where the bag is and the
+bridge's own summary (``--analyze``: also ``laser-analyze`` on the bag). Output is one ordered
+line per event (``[rollout]``, ``[recorder]``, ``[policy]``, ``[bridge]``); ``-v`` also forwards
+the nodes' INFO lines. When a process fails, the others are stopped (bridge, policy node, then
+recorder, so the bag is still finalised) and the failed one's last stderr lines are printed.
+
+Exit status: 0; 1 a process failed or the run timed out; 2 bad arguments or no policy;
+130 interrupted (Ctrl-C: the run is stopped cleanly, the bag kept).
+
+Determinism: in lockstep mode (the default) with ``--seed S`` the observations and actions are
+exactly those of ``laser_train.evaluate.evaluate(env, policy, K, seed=S)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, Iterable
+
+from laser_ros.policy_node import DEFAULT_CHECKPOINT
+
+POLICY_MODULE = 'laser_ros.policy_node'
+BRIDGE_MODULE = 'sim_bridge.bridge_node'
+RECORDER_MODULE = 'sim_bridge.recorder_node'
+DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
+TRAIN_HINT = ('laser-train train --agent laser --env cube-single-play-singletask-task2-v0 '
+              '--dataset data/cube-single-play-v0.npz --out runs/laser, then pass '
+              '--checkpoint runs/laser/checkpoints/latest')
+
+
+# ---------------------------------------------------------------------------- DDS environment
+
+
+def private_domain_id(salt: int | None = None) -> int:
+    """A ROS domain id in 1..99 derived from the pid: parallel runs (and the comm tests, which
+    use 100..199) stay apart; 0, the default domain, is never used."""
+    return 1 + (os.getpid() if salt is None else salt) % 99
+
+
+def loopback_env(domain_id: int | None = None, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment for the processes of one run: a private ``ROS_DOMAIN_ID``,
+    ``CYCLONEDDS_URI`` = laser_ros.comm's loopback-only configuration (127.0.0.1, no
+    multicast), ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` for rclpy nodes, unbuffered output,
+    one OpenMP thread. Shared by laser-rollout, the tests and the benchmark."""
+    from laser_ros.comm.dds_backend import loopback_config_xml  # noqa: PLC0415
+
+    env = dict(os.environ if base is None else base)
+    env['ROS_DOMAIN_ID'] = str(private_domain_id() if domain_id is None else int(domain_id))
+    env['CYCLONEDDS_URI'] = loopback_config_xml()
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    env.setdefault('OMP_NUM_THREADS', '1')
+    env.setdefault('MUJOCO_GL', 'egl')
+    return env
+
+
+def ros_value(v: Any) -> str:
+    """A parameter value as `-p name:=VALUE` text (YAML)."""
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return '[' + ', '.join(ros_value(x) for x in v) + ']'
+    return str(v)
+
+
+def node_command(module: str, params: dict[str, Any], ros_args: Iterable[str] = ()) -> list[str]:
+    """``python -m module --ros-args -p k:=v ...`` with this interpreter."""
+    cmd = [sys.executable, '-m', module, '--ros-args']
+    for k, v in params.items():
+        cmd += ['-p', f'{k}:={ros_value(v)}']
+    return cmd + list(ros_args)
+
+
+# ---------------------------------------------------------------------------- processes
+
+
+class Child:
+    """A node process whose output lines go to a shared event queue."""
+
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], events: queue.Queue,
+                 cwd: str | None = None) -> None:
+        self.name = name
+        self.cmd = cmd
+        self.stderr_tail: deque[str] = deque(maxlen=40)
+        self.stdout_lines: list[str] = []
+        self.p = subprocess.Popen(cmd, env=env, cwd=cwd, text=True, stdin=subprocess.DEVNULL,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  start_new_session=True)
+        self.rc: int | None = None
+        self._open = 2
+        self._events = events
+        for stream, kind in ((self.p.stdout, 'out'), (self.p.stderr, 'err')):
+            threading.Thread(target=self._pump, args=(stream, kind), daemon=True).start()
+
+    def _pump(self, stream: Any, kind: str) -> None:
+        for line in stream:
+            line = line.rstrip('\n')
+            (self.stdout_lines if kind == 'out' else self.stderr_tail).append(line)
+            self._events.put((self, kind, line))
+        self._events.put((self, 'eof', kind))
+
+    @property
+    def pid(self) -> int:
+        return self.p.pid
+
+    def poll(self) -> int | None:
+        if self.rc is None:
+            self.rc = self.p.poll()
+        return self.rc
+
+    def signal(self, sig: int = signal.SIGINT) -> None:
+        if self.poll() is None:
+            try:
+                self.p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def stop(self, timeout: float = 15.0) -> int:
+        """SIGINT, then SIGKILL after ``timeout`` s; the exit status (negative: killed)."""
+        self.signal(signal.SIGINT)
+        try:
+            self.rc = self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.rc = self.p.wait(5)
+        return self.rc
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            self.p.kill()
+            self.rc = self.p.wait(5)
+
+
+def policy_params(checkpoint: str, *, seed: int = 0, deterministic: bool = False,
+                  device: str = 'cpu', **extra: Any) -> dict[str, Any]:
+    return {'checkpoint': checkpoint, 'seed': seed, 'deterministic': deterministic,
+            'device': device, **extra}
+
+
+def bridge_params(env: str, episodes: int, *, seed: int = 0, control_period_s: float = 0.0,
+                  action_timeout_s: float = 10.0, recorder: bool = True,
+                  max_consecutive_timeouts: int = 10, wait_timeout_s: float = 120.0,
+                  **extra: Any) -> dict[str, Any]:
+    return {'env': env, 'episodes': episodes, 'seed': seed,
+            'control_period_s': float(control_period_s), 'action_timeout_s': float(action_timeout_s),
+            'max_consecutive_timeouts': max_consecutive_timeouts,
+            'wait_for_subscribers': 2 if recorder else 1, 'wait_for_recorder': recorder,
+            'policy_check': True, 'wait_timeout_s': float(wait_timeout_s), **extra}
+
+
+def read_policy_spec(checkpoint: str | Path) -> dict[str, Any] | None:
+    """The policy.json spec of a checkpoint (no torch needed), or None."""
+    p = Path(checkpoint)
+    f = p if p.is_file() else p / 'policy.json'
+    try:
+        return json.loads(f.read_text()).get('spec')
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+# ---------------------------------------------------------------------------- the run
+
+
+class Rollout:
+    """Start the processes of a run, follow them, stop them (used by main, tests, benchmark)."""
+
+    def __init__(self, *, env: dict[str, str], verbose: bool = False, out=None) -> None:
+        self.env = env
+        self.verbose = verbose
+        self.out = out or sys.stdout
+        self.events: queue.Queue = queue.Queue()
+        self.children: dict[str, Child] = {}
+        self.summary: dict[str, Any] | None = None
+        self.bag: str | None = None
+        self.bag_messages: int | None = None
+        self.episodes: list[dict[str, Any]] = []
+        self.failed: list[tuple[str, str]] = []
+        self.t0 = time.monotonic()
+
+    def say(self, who: str, text: str) -> None:
+        print(f'[{who}] {text}', file=self.out, flush=True)
+
+    def start(self, name: str, cmd: list[str]) -> Child:
+        c = self.children[name] = Child(name, cmd, self.env, self.events)
+        self.say('rollout', f'started {name} (pid {c.pid})')
+        return c
+
+    # -- events ---------------------------------------------------------------------------
+    def _on_line(self, c: Child, kind: str, line: str) -> None:
+        if kind == 'out':
+            word, _, rest = line.partition(' ')
+            if word == 'READY':
+                self.say(c.name, 'ready')
+            elif word == 'RECORDING':
+                self.bag = rest.strip()
+                self.say(c.name, f'recording to {self.bag}')
+            elif word == 'BAG':
+                path, _, n = rest.rpartition(' ')
+                self.bag, self.bag_messages = path, int(n) if n.isdigit() else None
+                self.say(c.name, f'bag closed: {path} ({n} messages)')
+            elif word == 'EPISODE':
+                e = json.loads(rest)
+                self.episodes.append(e)
+                self.say(c.name, f"episode {e['episode']} (seed {e['seed']}): "
+                                 f"{'success' if e['success'] else 'failure'}, return "
+                                 f"{e['return']:g}, length {e['length']}"
+                                 + (f", {e['timeouts']} timeouts" if e['timeouts'] else '')
+                                 + (f", {e['rejected_actions']} rejected" if e['rejected_actions'] else ''))
+            elif word == 'SUMMARY':
+                self.summary = json.loads(rest)
+            elif self.verbose:
+                self.say(c.name, line)
+        elif kind == 'err':
+            important = not line.startswith(('[INFO]', '[DEBUG]'))
+            if important or self.verbose:
+                self.say(c.name, line)
+
+    def pump(self, timeout: float) -> None:
+        """Handle the events of the next ``timeout`` seconds (at least one wait)."""
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            try:
+                c, kind, line = self.events.get(timeout=max(0.0, left))
+            except queue.Empty:
+                return
+            if kind != 'eof':
+                self._on_line(c, kind, line)
+            if time.monotonic() >= end:
+                return
+
+    def drain(self) -> None:
+        while True:
+            try:
+                c, kind, line = self.events.get_nowait()
+            except queue.Empty:
+                return
+            if kind != 'eof':
+                self._on_line(c, kind, line)
+
+    # -- running --------------------------------------------------------------------------
+    def wait_for(self, name: str, *, others: Iterable[str], timeout: float | None,
+                 stop_flag: threading.Event | None = None) -> str:
+        """Until ``name`` exits ('exited'), one of ``others`` exits ('failed'), the timeout
+        ('timeout') or ``stop_flag`` ('interrupted')."""
+        end = None if not timeout else time.monotonic() + timeout
+        while True:
+            self.pump(0.1)
+            if self.children[name].poll() is not None:
+                time.sleep(0.1)
+                return 'exited'
+            for o in others:
+                if self.children[o].poll() is not None:
+                    return 'failed'
+            if stop_flag is not None and stop_flag.is_set():
+                return 'interrupted'
+            if end is not None and time.monotonic() > end:
+                return 'timeout'
+
+    def stop(self, names: Iterable[str], timeout: float = 15.0) -> dict[str, int]:
+        """Stop ``names`` in order (SIGINT, SIGKILL after ``timeout``); their exit statuses."""
+        rcs = {}
+        for n in names:
+            c = self.children.get(n)
+            if c is None:
+                continue
+            was_running = c.poll() is None
+            rc = c.stop(timeout)
+            rcs[n] = rc
+            self.pump(0.05)
+            if was_running:
+                self.say('rollout', f'stopped {n}: exit status {rc}')
+        time.sleep(0.1)
+        self.drain()
+        return rcs
+
+    def report_failure(self, name: str, why: str) -> None:
+        self.failed.append((name, why))
+        self.say('rollout', f'FAILED: {name} {why}; its last stderr lines:')
+        for line in list(self.children[name].stderr_tail)[-12:]:
+            print(f'    {line}', file=self.out, flush=True)
+
+    def kill_all(self) -> None:
+        for c in self.children.values():
+            c.kill()
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog='laser-rollout', description=__doc__.split('\n\n')[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--checkpoint', default=None,
+                    help=f'policy directory (default: the shipped policy, {DEFAULT_CHECKPOINT})')
+    ap.add_argument('--env', default=None, help="OGBench single-task env (default: the policy's)")
+    ap.add_argument('--episodes', type=int, default=10, help='episodes to run (default 10)')
+    ap.add_argument('--out', default=None,
+                    help='bag directory to create (default: bags/rollout_<date-time>)')
+    ap.add_argument('--seed', type=int, default=0,
+                    help='episode i resets with seed+i; the policy noise generator is seeded with it')
+    ap.add_argument('--deterministic', action='store_true', help='policy without sampling noise')
+    ap.add_argument('--control-period', type=float, default=0.0, metavar='S',
+                    help='0: lockstep (default); > 0: realtime, one action every S seconds')
+    ap.add_argument('--action-timeout', type=float, default=10.0, metavar='S',
+                    help='hold and re-ask when no valid chunk arrives within S seconds (default 10)')
+    ap.add_argument('--max-timeouts', type=int, default=10,
+                    help='give up after this many consecutive timeouts (0: never; default 10)')
+    ap.add_argument('--device', default='cpu', help='torch device of the policy node')
+    ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (default: private, from the pid)')
+    ap.add_argument('--timeout', type=float, default=0.0, metavar='S',
+                    help='stop everything after S seconds (0: no limit)')
+    ap.add_argument('--analyze', action='store_true', help='run laser-analyze on the bag at the end')
+    ap.add_argument('-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines")
+    a = ap.parse_args(argv)
+    if a.episodes < 1:
+        ap.error('--episodes must be >= 1')
+    return a
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parse(argv)
+    ckpt = a.checkpoint or DEFAULT_CHECKPOINT
+    spec = read_policy_spec(ckpt)
+    if spec is None:
+        if a.checkpoint is None:
+            print(f'laser-rollout: error: no policy at {DEFAULT_CHECKPOINT} (none shipped in this '
+                  f'checkout); train one: {TRAIN_HINT}', file=sys.stderr)
+        else:
+            print(f'laser-rollout: error: {ckpt}: not a policy checkpoint (no readable '
+                  f'policy.json)', file=sys.stderr)
+        return 2
+    env_name = a.env or spec.get('env') or DEFAULT_ENV
+    from sim_bridge.recorder_node import default_bag_dir  # noqa: PLC0415
+
+    bag = Path(a.out) if a.out else default_bag_dir('bags')
+    if bag.exists() and any(bag.glob('*.mcap')):
+        print(f'laser-rollout: error: {bag} already holds a bag; choose another --out',
+              file=sys.stderr)
+        return 2
+    env = loopback_env(a.domain_id)
+    run = Rollout(env=env, verbose=a.verbose)
+    run.say('rollout', f'{Path(ckpt)} on {env_name}: {a.episodes} episodes, seed {a.seed}, '
+                       f'{"lockstep" if a.control_period <= 0 else f"realtime {a.control_period:g} s"}; '
+                       f'ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, loopback only')
+    stop_flag = threading.Event()
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        stop_flag.set()
+
+    old = {s: signal.signal(s, on_sigint) for s in (signal.SIGINT, signal.SIGTERM)}
+    order = ('bridge', 'policy', 'recorder')  # stop order: the recorder last
+    rc = 0
+    try:
+        run.start('recorder', node_command(RECORDER_MODULE, {'bag': str(bag)}))
+        run.start('policy', node_command(POLICY_MODULE, policy_params(
+            str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device)))
+        run.start('bridge', node_command(BRIDGE_MODULE, bridge_params(
+            env_name, a.episodes, seed=a.seed, control_period_s=a.control_period,
+            action_timeout_s=a.action_timeout, max_consecutive_timeouts=a.max_timeouts)))
+        how = run.wait_for('bridge', others=('policy', 'recorder'), timeout=a.timeout,
+                           stop_flag=stop_flag)
+        if how == 'exited':
+            brc = run.children['bridge'].poll()
+            if brc != 0:
+                run.report_failure('bridge', f'exited with status {brc}')
+                rc = 1
+            rcs = run.stop(('policy', 'recorder'))
+            for n, r in rcs.items():
+                if r != 0 and not any(f[0] == n for f in run.failed):
+                    run.report_failure(n, f'exited with status {r} when stopped')
+                    rc = 1
+        elif how == 'failed':
+            dead = [n for n in ('policy', 'recorder') if run.children[n].poll() is not None]
+            run.pump(0.2)
+            for n in dead:
+                run.report_failure(n, f'exited with status {run.children[n].poll()} during the run')
+            run.stop(order)
+            rc = 1
+        elif how == 'timeout':
+            run.say('rollout', f'FAILED: timed out after {a.timeout:g} s; stopping the run')
+            run.stop(order)
+            rc = 1
+        else:
+            run.say('rollout', 'interrupted: stopping the run')
+            run.stop(order)
+            rc = 130
+    finally:
+        run.kill_all()
+        for s, h in old.items():
+            signal.signal(s, h)
+    s = run.summary
+    if run.bag:
+        n = f' ({run.bag_messages} messages)' if run.bag_messages is not None else ''
+        run.say('rollout', f'bag: {run.bag}{n}')
+    if s:
+        run.say('rollout', f"{s['env']}: {s['episodes']} episodes, seed {s['seed']}: success rate "
+                           f"{s['success_rate']:.3f} ({s['successes']}/{s['episodes']}), mean return "
+                           f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
+                           f"steps in {s['run_s']:.2f} s ({(s['steps_per_s'] or 0):.0f} steps/s), "
+                           f"{s['timeouts']} timeouts, {s['rejected_chunks']} rejected chunks, "
+                           f"{s['stale_chunks']} stale chunks")
+    if a.analyze and run.bag and rc == 0:
+        from sim_bridge.analysis.cli import main as analyze  # noqa: PLC0415
+
+        run.say('rollout', f'laser-analyze {run.bag}')
+        sys.stdout.flush()
+        arc = analyze([run.bag])
+        rc = rc or (1 if arc else 0)
+    return rc
+
+
+if __name__ == '__main__':
+    sys.exit(main())
