@@ -256,7 +256,6 @@ class BridgeNode:
     # ---------------------------------------------------------------- observations
     def start_episode(self) -> None:
         self.sim.reset()
-        self.publish_clock()
         self.publish_observation()
 
     def publish_observation(self) -> None:
@@ -372,10 +371,6 @@ class BridgeNode:
             self.publish_observation()
 
     # ---------------------------------------------------------------- per step / episode
-    def publish_clock(self) -> None:
-        sec, nsec = _time_fields(self.sim.stamp_ns)
-        self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
-
     def publish_step(self, rec: Any) -> None:
         self.steps += 1
         self.t_last_step = time.monotonic()
@@ -502,8 +497,9 @@ def main(argv: list[str] | None = None) -> int:
                                f'{bridge.obs_pub.topic_name}, waiting for the policy node')
         print('READY', flush=True)
         node.spin()
-        if bridge.state != 'done' and bridge.exit_code == 0:
+        if bridge.state != 'done' and bridge.exit_code == 0:  # stopped by a signal
             node.get_logger().info(f'stopped after {len(sim.summaries)} episodes')
+            print('SUMMARY', json.dumps(bridge.run_summary()), flush=True)
         return bridge.exit_code
     finally:
         node.shutdown()

@@ -392,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
             dead = [n for n in ('policy', 'recorder') if run.children[n].poll() is not None]
             run.pump(0.2)
             for n in dead:
-                run.report_failure(n, f'exited with status {run.children[n].poll()} during the run')
+                run.report_failure(n, f'exited with status {run.children[n].poll()} before the bridge finished')
             run.stop(order)
             rc = 1
         elif how == 'timeout':
@@ -411,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     if run.bag:
         n = f' ({run.bag_messages} messages)' if run.bag_messages is not None else ''
         run.say('rollout', f'bag: {run.bag}{n}')
-    if s:
+    if s and s['episodes']:
         run.say('rollout', f"{s['env']}: {s['episodes']} episodes, seed {s['seed']}: success rate "
                            f"{s['success_rate']:.3f} ({s['successes']}/{s['episodes']}), mean return "
                            f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
