@@ -153,10 +153,24 @@ def write_policy_files(directory: str | Path, policy: ChunkPolicy, metadata: dic
     _atomic_write_bytes(directory / POLICY_SPEC, json.dumps(doc, indent=2, sort_keys=True).encode())
 
 
+def resolve_policy_dir(path: str | Path) -> Path:
+    """A policy directory from what a user may pass: the directory, its ``policy.json``, a run
+    directory (its latest checkpoint) or a run's ``checkpoints/latest`` pointer file."""
+    path = Path(path)
+    if path.is_file() and path.name == "latest":
+        return path.parent / path.read_text().strip()
+    if path.is_file():
+        return path.parent
+    if path.is_dir() and not (path / POLICY_SPEC).exists():
+        for pointer in (path / "latest", path / "checkpoints" / "latest"):
+            if pointer.is_file():
+                return pointer.parent / pointer.read_text().strip()
+    return path
+
+
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dict[str, Any]]:
     """Load a policy directory (or its ``policy.json``). Raises ``CheckpointError`` (one line)."""
-    path = Path(path)
-    directory = path.parent if path.is_file() else path
+    directory = resolve_policy_dir(path)
     spec_path, weights_path = directory / POLICY_SPEC, directory / POLICY_WEIGHTS
     if not directory.exists():
         raise CheckpointError(f"checkpoint not found: {directory}")
@@ -192,6 +206,6 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
     return policy, doc.get("metadata", {})
 
 
-def weights_digest(directory: str | Path) -> str:
-    doc = json.loads((Path(directory) / POLICY_SPEC).read_text())
+def weights_digest(path: str | Path) -> str:
+    doc = json.loads((resolve_policy_dir(path) / POLICY_SPEC).read_text())
     return doc.get("weights_sha256", "")
