@@ -165,9 +165,6 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
 class PolicyNode:
     def __init__(self, node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any],
                  inference_path: str) -> None:
-        import numpy as np  # noqa: PLC0415
-
-        self._np = np
         self.node = node
         self.server = server
         self.meta = meta
@@ -190,7 +187,6 @@ class PolicyNode:
                       for j in range(spec.horizon)]
         self.received = 0
         self.published = 0
-        self.last_level = 0
         self._rejected_at_report = 0
         self._wrong_size_at_report = 0
         self._diag_subs = -1

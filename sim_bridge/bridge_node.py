@@ -164,13 +164,14 @@ class BridgeNode:
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
 
     # ---------------------------------------------------------------- logging
-    def _throttled(self, kind: str, text: str, level: str = 'warning') -> None:
+    def _throttled(self, kind: str, text: str, level: str = 'warning', period: float = 1.0,
+                   count: bool = True) -> None:
         st = self._log_state.setdefault(kind, [-1e9, 0])
         now = time.monotonic()
-        if now - st[0] < 1.0:
+        if now - st[0] < period:
             st[1] += 1
             return
-        extra = f' ({int(st[1])} more since the last line)' if st[1] else ''
+        extra = f' ({int(st[1])} more since the last line)' if st[1] and count else ''
         st[0], st[1] = now, 0
         getattr(self.log, level)(text + extra)
 
@@ -238,7 +239,8 @@ class BridgeNode:
             elif self.p['wait_timeout_s'] > 0 and now - self.t_start > self.p['wait_timeout_s']:
                 self.fail(EXIT_STARTUP, f'not starting after {self.p["wait_timeout_s"]:g} s: {why}')
             else:
-                self._throttled('waiting', f'waiting for the run to be wired up: {why}', 'info')
+                self._throttled('waiting', f'waiting for the run to be wired up: {why}', 'info',
+                                period=5.0, count=False)
             return
         if self.state == 'settling':
             # the writers see the readers; give the readers the same time to see the writers

@@ -25,7 +25,6 @@ from __future__ import annotations
 import signal
 import struct
 import sys
-import threading
 import time
 from datetime import datetime
 from pathlib import Path
@@ -136,7 +135,6 @@ class Recorder:
         self.path = self.writer.path
         self.subs: dict[str, Any] = {}
         self.channels: dict[str, int] = {}
-        self.lock = threading.Lock()
         for topic, (typ, rel, dur, depth) in self.topics.items():
             qos = QoSProfile(depth=max(depth, 100 if rel == BEST_EFFORT else READER_DEPTH),
                              reliability=rel, durability=dur)
