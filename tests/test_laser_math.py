@@ -154,6 +154,21 @@ def test_terminal_adjoint_is_decoder_critic_gradient_wrt_w_final():
     assert info["projected_fraction_am"].item() == pytest.approx(2 / 6)
 
 
+@pytest.mark.parametrize("mode", ["norm", "element", "off"])
+def test_terminal_adjoint_applies_configured_reward_clipping(mode):
+    torch.manual_seed(0)
+    agent, raw = small_agent(reward_clip=mode), small_agent(reward_clip="off")
+    raw.load_state_dict(agent.state_dict())
+    s, w = torch.randn(50, 3), agent.sample_base(50) * 2
+    g, info = agent.terminal_adjoint(w, s)
+    g_raw, _ = raw.terminal_adjoint(w, s)
+    assert torch.allclose(g, clip_terminal_adjoint(g_raw, mode, 0.9), atol=1e-6)
+    assert info["adjoint_norm"].item() == pytest.approx(g_raw.norm(dim=-1).mean().item(), rel=1e-5)
+    if mode == "norm":
+        assert g.norm(dim=-1).max() <= torch.quantile(g_raw.norm(dim=-1), 0.9) * (1 + 1e-5)
+        assert info["adjoint_norm_clipped"] < info["adjoint_norm"]
+
+
 def test_reward_clipping_per_sample_norm_at_quantile():
     norms = torch.arange(1.0, 11.0)                             # 1..10; p90 (linear) = 9.1
     direction = torch.nn.functional.normalize(torch.randn(10, 3), dim=-1)
