@@ -31,7 +31,6 @@ bit for bit against the eager policy at start-up; if it differs it is not used.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -190,8 +189,9 @@ class PolicyNode:
         self._rejected_at_report = 0
         self._wrong_size_at_report = 0
         self._diag_subs = -1
-        self._last_reject_log = 0.0
-        self._skipped_logs = 0
+        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
+
+        self.InputRejected = InputRejected
 
         self.chunk_pub = node.create_publisher(self.JointTrajectory, params['action_topic'],
                                                QOS_DEFAULT)
@@ -206,13 +206,12 @@ class PolicyNode:
 
     # -- observations -> chunks ------------------------------------------------------------
     def on_observation(self, msg: Any) -> None:
-        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
-
         self.received += 1
         try:
             chunk = self.server.answer(msg.position)
-        except InputRejected as e:
-            self._log_rejection(str(e))
+        except self.InputRejected as e:
+            self.log.warning(f'rejected observation: {one_line(e)}; no action published',
+                             throttle_duration_sec=1.0)
             return
         out = self.JointTrajectory()
         out.header = self.Header(stamp=self.Time(sec=msg.header.stamp.sec,
@@ -224,15 +223,6 @@ class PolicyNode:
                       for row, (s, ns) in zip(chunk, self.times)]
         self.chunk_pub.publish(out)
         self.published += 1
-
-    def _log_rejection(self, reason: str) -> None:
-        now = time.monotonic()
-        if now - self._last_reject_log < 1.0:
-            self._skipped_logs += 1
-            return
-        extra = f' ({self._skipped_logs} more since the last line)' if self._skipped_logs else ''
-        self._last_reject_log, self._skipped_logs = now, 0
-        self.log.warning(f'rejected observation: {one_line(reason)}; no action published{extra}')
 
     # -- diagnostics -------------------------------------------------------------------------
     def _diag_on_new_subscriber(self) -> None:

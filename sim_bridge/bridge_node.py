@@ -156,7 +156,6 @@ class BridgeNode:
         self.observations = 0
         self.t_first_obs: float | None = None
         self.t_last_step: float | None = None
-        self._log_state: dict[str, list[float]] = {}
 
         node.create_timer(0.02, self.on_control)
         if not self.lockstep:
@@ -164,17 +163,6 @@ class BridgeNode:
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
 
     # ---------------------------------------------------------------- logging
-    def _throttled(self, kind: str, text: str, level: str = 'warning', period: float = 1.0,
-                   count: bool = True) -> None:
-        st = self._log_state.setdefault(kind, [-1e9, 0])
-        now = time.monotonic()
-        if now - st[0] < period:
-            st[1] += 1
-            return
-        extra = f' ({int(st[1])} more since the last line)' if st[1] and count else ''
-        st[0], st[1] = now, 0
-        getattr(self.log, level)(text + extra)
-
     def fail(self, code: int, text: str) -> None:
         self.log.error(text)
         self.exit_code = code
@@ -239,8 +227,7 @@ class BridgeNode:
             elif self.p['wait_timeout_s'] > 0 and now - self.t_start > self.p['wait_timeout_s']:
                 self.fail(EXIT_STARTUP, f'not starting after {self.p["wait_timeout_s"]:g} s: {why}')
             else:
-                self._throttled('waiting', f'waiting for the run to be wired up: {why}', 'info',
-                                period=5.0, count=False)
+                self.log.info(f'waiting for the run to be wired up: {why}', throttle_duration_sec=5.0)
             return
         if self.state == 'settling':
             # the writers see the readers; give the readers the same time to see the writers
@@ -292,8 +279,9 @@ class BridgeNode:
         stamp = stamp_ns(msg.header.stamp)
         if self.state != 'running' or stamp != self.cur_stamp:
             self.stale += 1
-            self._throttled('stale', f'dropped a stale action chunk (stamp {stamp} ns, frame '
-                                     f'{msg.header.frame_id!r}; waiting for {self.cur_stamp} ns)')
+            self.log.warning(f'dropped a stale action chunk (stamp {stamp} ns, frame '
+                             f'{msg.header.frame_id!r}; waiting for {self.cur_stamp} ns)',
+                             throttle_duration_sec=1.0)
             return
         try:
             actions = self.validate_chunk(msg)
@@ -317,7 +305,7 @@ class BridgeNode:
         self.rejected_kinds[kind] = self.rejected_kinds.get(kind, 0) + 1
         self.last_reject_reason = text
         self.sim.reject()
-        self._throttled('reject', f'rejected an action chunk, not applied: {text}')
+        self.log.warning(f'rejected an action chunk, not applied: {text}', throttle_duration_sec=1.0)
 
     def apply_next(self) -> bool:
         """Apply the next action of the queue; False when the episode ended."""
@@ -356,8 +344,8 @@ class BridgeNode:
         self.cur_stamp = -1
         self.timeouts += 1
         self.consecutive_timeouts += 1
-        self._throttled('timeout', f'no valid action chunk {self.timeout_s:g} s after observation '
-                                   f'{stamp} ns: applying one hold action (zeros)')
+        self.log.warning(f'no valid action chunk {self.timeout_s:g} s after observation {stamp} ns: '
+                         'applying one hold action (zeros)', throttle_duration_sec=1.0)
         rec = self.sim.step(np.zeros(self.sim.action_dim), obs_stamp_ns=stamp, chunk_index=0,
                             source='timeout_hold')
         self.publish_step(rec)
