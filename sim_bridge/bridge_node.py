@@ -18,8 +18,8 @@ Per step: ``/sim/step`` (reward, success, termination, which observation and chu
 
 Safety. A chunk is applied only if every point has ``A`` finite values in [-1, 1] and there are
 1..``max_chunk_points`` points (exactly the policy's ``h`` once its identity is known); a bad
-chunk is rejected (one throttled log line, counted in the episode's ``rejected_actions`` and on
-``/diagnostics``) and never applied. A chunk for another stamp (late, duplicate, unknown) is
+chunk is rejected (one throttled log line; counted, one per rejected chunk message, in the
+episode's ``rejected_actions`` and by kind on ``/diagnostics``) and never applied. A chunk for another stamp (late, duplicate, unknown) is
 dropped and counted as stale. When no valid chunk arrives within ``action_timeout_s`` of an
 observation, the bridge applies ONE hold action (all zeros: OGBench manipulation actions are
 relative, so zero keeps the arm and gripper where they are), counts a timeout
@@ -81,6 +81,14 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'diagnostics_topic': ('/diagnostics', str, 'output (own status) and input (policy identity)'),
     'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
 }
+
+
+class ChunkRejected(ValueError):
+    """A chunk the bridge refuses (``kind``: wrong_size, non_finite, out_of_range, points)."""
+
+    def __init__(self, kind: str, reason: str) -> None:
+        super().__init__(reason)
+        self.kind = kind
 
 
 def wait_for_acks(pub: Any, timeout_s: float) -> bool:
@@ -263,19 +271,29 @@ class BridgeNode:
 
     # ---------------------------------------------------------------- chunks
     def validate_chunk(self, msg: Any) -> list[np.ndarray]:
+        """The chunk's actions, or ChunkRejected(kind, one-line reason)."""
         from sim_bridge.simulation import ActionRejected  # noqa: PLC0415
 
         pts = msg.points
         n = len(pts)
         if self.horizon is not None and n != self.horizon:
-            raise ActionRejected(f'chunk has {n} points, the policy node announced h = {self.horizon}')
+            raise ChunkRejected('points', f'chunk has {n} points, the policy node announced '
+                                          f'h = {self.horizon}')
         if not 1 <= n <= int(self.p['max_chunk_points']):
-            raise ActionRejected(f'chunk has {n} points (accepted: 1..{self.p["max_chunk_points"]})')
-        return [self.sim.validate_action(pt.positions) for pt in pts]
+            raise ChunkRejected('points', f'chunk has {n} points (accepted: '
+                                          f'1..{self.p["max_chunk_points"]})')
+        out = []
+        for j, pt in enumerate(pts):
+            a = np.asarray(pt.positions, dtype=np.float64)
+            try:
+                out.append(self.sim.validate_action(a))
+            except ActionRejected as e:
+                kind = ('wrong_size' if a.size != self.sim.action_dim else
+                        'non_finite' if not np.isfinite(a).all() else 'out_of_range')
+                raise ChunkRejected(kind, f'point {j}: {e}') from None
+        return out
 
     def on_chunk(self, msg: Any) -> None:
-        from sim_bridge.simulation import ActionRejected  # noqa: PLC0415
-
         stamp = stamp_ns(msg.header.stamp)
         if self.state != 'running' or stamp != self.cur_stamp:
             self.stale += 1
@@ -285,7 +303,7 @@ class BridgeNode:
             return
         try:
             actions = self.validate_chunk(msg)
-        except ActionRejected as e:
+        except ChunkRejected as e:
             self.reject(e)
             return
         self.cur_stamp = -1
@@ -297,12 +315,11 @@ class BridgeNode:
             if self.state == 'running' and self.cur_stamp < 0:
                 self.after_chunk()
 
-    def reject(self, e: Exception) -> None:
+    def reject(self, e: 'ChunkRejected') -> None:
+        """Count and log a bad chunk (Simulation.reject: the episode's rejected_actions)."""
         text = one_line(e)
-        kind = ('wrong_size' if 'expects' in text else 'non_finite' if 'finite' in text
-                else 'out_of_range' if 'outside' in text else 'points')
         self.rejected += 1
-        self.rejected_kinds[kind] = self.rejected_kinds.get(kind, 0) + 1
+        self.rejected_kinds[e.kind] = self.rejected_kinds.get(e.kind, 0) + 1
         self.last_reject_reason = text
         self.sim.reject()
         self.log.warning(f'rejected an action chunk, not applied: {text}', throttle_duration_sec=1.0)
