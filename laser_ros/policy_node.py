@@ -47,7 +47,7 @@ STATUS_NAME = 'laser_policy_node'
 # name -> (default, type, description): declared by the node, used by laser-rollout and the
 # launch file, and listed in the README's parameter table.
 PARAMETERS: dict[str, tuple[Any, Any, str]] = {
-    'checkpoint': (DEFAULT_CHECKPOINT, str, 'policy directory (policy.json + policy.safetensors) or its policy.json'),
+    'checkpoint': (DEFAULT_CHECKPOINT, str, 'policy directory (policy.json + policy.safetensors), its policy.json, a training run directory or its checkpoints/latest'),
     'device': ('cpu', str, 'torch device'),
     'deterministic': (False, bool, 'w = 0 instead of w ~ q_B (no sampling noise)'),
     'seed': (0, int, 'seed of the sampling-noise generator (one draw per answered observation)'),
@@ -239,7 +239,7 @@ class PolicyNode:
         malformed = int(getattr(s.obs_sub, 'malformed', 0))
         lat = srv.latency_stats_ms()
         v = {
-            'checkpoint': str(s.p['checkpoint']),
+            'checkpoint': str(s.meta.get('directory', s.p['checkpoint'])),
             'weights_sha256': str(s.meta.get('weights_sha256', '')),
             'agent': str(s.meta.get('agent', spec.agent)),
             'variant': str(s.meta.get('variant', '')),
@@ -291,12 +291,12 @@ def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
     import torch  # noqa: PLC0415
 
     from laser_ros.policy_server import PolicyServer  # noqa: PLC0415
-    from laser_train.policy import load_policy, weights_digest  # noqa: PLC0415
+    from laser_train.policy import load_policy, resolve_policy_dir, weights_digest  # noqa: PLC0415
 
     torch.set_num_threads(max(1, int(params['threads'])))
-    path = Path(params['checkpoint'])
-    policy, meta = load_policy(path, device=params['device'])
-    meta = {**meta, 'weights_sha256': weights_digest(path if path.is_dir() else path.parent)}
+    policy, meta = load_policy(params['checkpoint'], device=params['device'])
+    directory = resolve_policy_dir(params['checkpoint'])
+    meta = {**meta, 'weights_sha256': weights_digest(directory), 'directory': str(directory)}
     actor, why = (build_traced_policy(policy) if params['fast_path'] else (None, 'fast_path off'))
     server = PolicyServer(actor if actor is not None else policy,
                           deterministic=bool(params['deterministic']), seed=int(params['seed']),
@@ -325,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
             f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
             f'sha256 {str(meta["weights_sha256"])[:12]}; {path}; seed {params["seed"]}, '
             f'{"deterministic" if params["deterministic"] else "stochastic"}) from '
-            f'{params["checkpoint"]}: answering {pn.obs_sub.topic_name} on '
+            f'{meta["directory"]}: answering {pn.obs_sub.topic_name} on '
             f'{pn.chunk_pub.topic_name}')
         print('READY', flush=True)
         node.spin()

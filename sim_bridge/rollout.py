@@ -1,7 +1,7 @@
 """laser-rollout: one command for a recorded rollout (policy node + bridge + recorder).
 
     laser-rollout --episodes 10                       # the shipped policy on its task
-    laser-rollout --checkpoint runs/laser/checkpoints/latest --env cube-single-play-singletask-task2-v0 \\
+    laser-rollout --checkpoint runs/laser --env cube-single-play-singletask-task2-v0 \\
         --episodes 50 --seed 0 --out bags/laser-task2 --analyze
 
 Like a launch file, it starts ``mcap_recorder``, ``laser_policy_node`` and ``sim_bridge_node`` as
@@ -44,7 +44,7 @@ RECORDER_MODULE = 'sim_bridge.recorder_node'
 DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
 TRAIN_HINT = ('laser-train train --agent laser --env cube-single-play-singletask-task2-v0 '
               '--dataset data/cube-single-play-v0.npz --out runs/laser, then pass '
-              '--checkpoint runs/laser/checkpoints/latest')
+              '--checkpoint runs/laser')
 
 
 # ---------------------------------------------------------------------------- DDS environment
@@ -170,11 +170,11 @@ def bridge_params(env: str, episodes: int, *, seed: int = 0, control_period_s: f
 
 
 def read_policy_spec(checkpoint: str | Path) -> dict[str, Any] | None:
-    """The policy.json spec of a checkpoint (no torch needed), or None."""
-    p = Path(checkpoint)
-    f = p if p.is_file() else p / 'policy.json'
+    """The policy.json spec of a checkpoint (anything load_policy accepts), or None."""
+    from laser_train.policy import POLICY_SPEC, resolve_policy_dir  # noqa: PLC0415
+
     try:
-        return json.loads(f.read_text()).get('spec')
+        return json.loads((resolve_policy_dir(checkpoint) / POLICY_SPEC).read_text()).get('spec')
     except (OSError, ValueError, AttributeError):
         return None
 
