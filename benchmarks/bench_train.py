@@ -53,7 +53,7 @@ RUNS = {  # name -> (agent, variant, extra kwargs)
     "bc": ("bc", "adjoint", {}),
     "laser": ("laser", "adjoint", {}),
     "bptt": ("laser", "bptt", {}),
-    "bptt_hutchinson": ("laser", "bptt", {"divergence_exact": False}),
+    "bptt_hutchinson": ("laser", "bptt", {"entropy_estimator": "hutchinson"}),
 }
 
 

@@ -178,10 +178,10 @@ def test_state_dict_holds_training_state_without_transient_buffers():
     clone.load_state_dict(agent.state_dict(), strict=True)
 
 
-def test_bptt_hutchinson_option_runs():
+def test_bptt_hutchinson_entropy_option_runs():
     torch.manual_seed(0)
     c = make_config("cpu", agent="laser", variant="bptt", horizon=H, rho=0.5, hidden_dims=(32, 32), num_critics=4)
-    agent = LaserAgent(c, OBS, ACT, divergence_exact=False)
+    agent = LaserAgent(c, OBS, ACT, entropy_estimator="hutchinson")
     assert all(math.isfinite(v) for v in agent.update(synthetic_batch()).values())
 
 

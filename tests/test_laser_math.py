@@ -289,3 +289,5 @@ def test_flow_entropy_on_linear_field_closed_form():
     nlp = 0.5 * d * math.log(2 * math.pi * sigma0 ** 2) + w.pow(2).sum(-1) / (2 * sigma0 ** 2)
     assert torch.allclose(gaussian_neg_log_prob(w, sigma0), nlp, atol=1e-5)
     assert torch.allclose(ent, nlp + d * c, atol=1e-5)
+    _, ent_h = flow_with_entropy(lambda x, t: c * x, w.clone(), steps=10, sigma0=sigma0, estimator="hutchinson")
+    assert torch.allclose(ent_h, nlp + d * c, atol=1e-5)       # Rademacher probes are exact for c*I

@@ -156,15 +156,20 @@ def adjoint_matching_loss(v_pol_all: torch.Tensor, v_base_all: torch.Tensor, gs:
 # the `bptt` variant: entropy by the continuity equation (eq. 12)
 # ---------------------------------------------------------------------------------------------------
 
-def divergence(v: torch.Tensor, x: torch.Tensor, exact: bool = True) -> torch.Tensor:
-    """``div_x v = tr(dv/dx)`` per row, differentiable (``create_graph``). Exact: the Jacobian's
-    diagonal from ``d`` VJPs batched in one backward call (``is_grads_batched``). Otherwise
-    Hutchinson's estimator with one Rademacher probe."""
+def input_jacobian(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``J[b, j, k] = dv_j / dx_k`` per row, differentiable (``create_graph``): ``d`` VJPs batched in
+    one backward call (``is_grads_batched``)."""
     b, d = x.shape
+    eye = torch.eye(d, dtype=x.dtype, device=x.device).unsqueeze(1).expand(d, b, d)
+    jac, = torch.autograd.grad(v, x, grad_outputs=eye, is_grads_batched=True, create_graph=True)
+    return jac.transpose(0, 1)  # (d, B, d) [j, b, k] -> (B, d, d)
+
+
+def divergence(v: torch.Tensor, x: torch.Tensor, exact: bool = True) -> torch.Tensor:
+    """``div_x v = tr(dv/dx)`` per row, differentiable. Exact: the Jacobian's trace (small ``d``);
+    otherwise Hutchinson's estimator with one Rademacher probe."""
     if exact:
-        eye = torch.eye(d, dtype=x.dtype, device=x.device).unsqueeze(1).expand(d, b, d)
-        jac, = torch.autograd.grad(v, x, grad_outputs=eye, is_grads_batched=True, create_graph=True)
-        return jac.diagonal(dim1=0, dim2=2).sum(-1)  # jac[j, b, k] = dv_j/dx_k
+        return input_jacobian(v, x).diagonal(dim1=1, dim2=2).sum(-1)
     eps = torch.randint(0, 2, x.shape, device=x.device).to(x.dtype) * 2 - 1
     vjp, = torch.autograd.grad(v, x, grad_outputs=eps, create_graph=True)
     return (vjp * eps).sum(-1)
@@ -176,16 +181,22 @@ def gaussian_neg_log_prob(w: torch.Tensor, sigma0: float) -> torch.Tensor:
     return 0.5 * d * math.log(2 * math.pi * sigma0 ** 2) + w.pow(2).sum(-1) / (2 * sigma0 ** 2)
 
 
+ENTROPY_ESTIMATORS = ("trace", "hutchinson")
+
+
 def flow_with_entropy(velocity: Callable, w: torch.Tensor, steps: int, sigma0: float,
-                      exact: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+                      estimator: str = "trace") -> tuple[torch.Tensor, torch.Tensor]:
     """``mu_pol(w)`` by eq. 47 and the per-sample entropy term of eq. 12,
-    ``-log q_B(w) + sum_k dt * div v(x_k, t_k)`` (the continuity equation, Euler in time)."""
+    ``-log q_B(w) + sum_k dt * div v(x_k, t_k)`` (the continuity equation, Euler in time), with the
+    exact Jacobian trace (``trace``, small ``d``) or one-probe Hutchinson (``hutchinson``)."""
+    if estimator not in ENTROPY_ESTIMATORS:
+        raise ValueError(f"entropy estimator must be one of {ENTROPY_ESTIMATORS}, got {estimator!r}")
     dt = 1.0 / steps
     x = w if w.requires_grad else w.requires_grad_(True)
     ent = gaussian_neg_log_prob(w.detach(), sigma0)
     for k in range(steps):
         v = velocity(x, k * dt)
-        ent = ent + dt * divergence(v, x, exact)
+        ent = ent + dt * divergence(v, x, exact=estimator == "trace")
         x = x + dt * v
     return x, ent
 
@@ -205,7 +216,8 @@ class LaserAgent(Agent):
     name = "laser"
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
-        self.divergence_exact = kw.pop("divergence_exact", True)  # bptt only; Hutchinson if False
+        # bptt only: how eq. 12's volume change is computed (flow_with_entropy); not a Config field
+        self.entropy_estimator = kw.pop("entropy_estimator", "trace")
         super().__init__(cfg, obs_dim, action_dim, latent_policy=True,
                          latent_map="tanh_squash" if cfg.variant == "no-entropy" else "project", **kw)
         self.variant = cfg.variant
@@ -330,7 +342,7 @@ class LaserAgent(Agent):
         velocity = lambda x, t: v_pol(x, t, s)
         info = {}
         if self.variant == "bptt":
-            z, ent = flow_with_entropy(velocity, w, self.spec.flow_steps, self.spec.sigma0, self.divergence_exact)
+            z, ent = flow_with_entropy(velocity, w, self.spec.flow_steps, self.spec.sigma0, self.entropy_estimator)
         else:
             z = euler_integrate(velocity, w, self.spec.flow_steps)
         zb, outside = self.policy.to_ball(z)
