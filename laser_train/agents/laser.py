@@ -26,6 +26,16 @@ Shared work in one adjoint-matching update (``LaserAgent.update``):
 
 Module-level functions are the pieces with equation numbers; they take networks/callables so the
 tests can drive each in isolation (analytic fields and Q's).
+
+Choices ALGORITHM.md leaves open, fixed here:
+
+* critic loss = mean over members and batch (the JAX agents' ``.mean()``); no ``valid`` weighting:
+  the batch's ``discounts = gamma^n * mask`` already truncates a chunk at an episode end;
+* every policy loss is stopped at the critic and the decoder (adjoint matching differentiates w.r.t.
+  ``w_N`` only; ``bptt`` / ``no-entropy`` use parameter-detached copies), so the one summed backward
+  of ``Agent.optimize`` gives each network only its own loss's gradient;
+* ``bptt``: eq. 12's entropy is that of ``mu_pol`` before the projection (the projected law has no
+  density on the sphere); the ``projected_fraction`` metric is the acting path's (ODE at ``s'``).
 """
 from __future__ import annotations
 
