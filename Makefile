@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m laser_train.demo
+	$(BIN)/python -m sim_bridge.demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

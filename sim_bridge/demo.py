@@ -1,0 +1,81 @@
+"""``laser-demo``: the main job, end to end, on an embedded default.
+
+1. Get a trained policy: the shipped one (``laser_ros/policies/cube-single-play-task2``, with its
+   provenance in ``PROVENANCE.md`` and ``policy.json``), or, with ``--train`` or when none is
+   shipped, one trained on the spot (regenerate a small ``cube-single-play`` dataset with
+   OGBench's oracles, train the BC agent for a short while).
+2. Run a recorded rollout: ``laser-rollout`` starts the MCAP recorder, the policy node and the
+   MuJoCo bridge as three processes talking over loopback DDS, and writes a bag under ``bags/``.
+3. Print the bag's analysis (``laser-analyze``) and write its plots beside the bag.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from laser_ros.policy_node import DEFAULT_CHECKPOINT
+
+ENV = "cube-single-play-singletask-task2-v0"
+
+
+def _say(text: str) -> None:
+    print(f"[demo] {text}", flush=True)
+
+
+def train_on_the_spot(root: Path) -> Path:
+    """Regenerate 20 episodes (20k transitions) and train BC for 2000 steps (a few minutes here)."""
+    from laser_train.config import make_config
+    from laser_train.data.generate import generate_dataset
+    from laser_train.trainer import train
+
+    data = root / "data" / "demo"
+    npz = data / "cube-single-play-v0.npz"
+    if not npz.exists():
+        _say("regenerating 20 episodes of cube-single-play with OGBench's scripted oracles ...")
+        generate_dataset("cube-single-play", episodes=20, seed=0, out_dir=str(data), workers=2)
+    out = root / "runs" / "demo-bc"
+    if not (out / "checkpoints" / "latest").exists() or not (out / "eval.json").exists():
+        _say("training the BC agent (cpu preset, 2000 steps) ...")
+        cfg = make_config("cpu", agent="bc", env=ENV, dataset=str(npz), steps=2000, eval_episodes=10,
+                          out=str(out))
+        res = train(cfg, resume=(out / "checkpoints" / "latest").exists())
+        _say(f"in-process evaluation: success {res['success_rate']:.2f} over {res['episodes']} episodes")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="laser-demo", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train", action="store_true", help="train a policy on the spot instead of the shipped one")
+    ap.add_argument("--out", help="bag directory (default bags/demo_<date-time>)")
+    args = ap.parse_args(argv)
+    root = Path.cwd()
+
+    shipped = Path(DEFAULT_CHECKPOINT)
+    if not args.train and (shipped / "policy.json").exists():
+        checkpoint = shipped
+        _say(f"policy: the shipped one, {shipped} (provenance: {shipped / 'PROVENANCE.md'})")
+    else:
+        checkpoint = train_on_the_spot(root)
+        _say(f"policy: trained on the spot, {checkpoint}")
+
+    from sim_bridge.rollout import main as rollout_main
+    bag = Path(args.out) if args.out else root / "bags" / time.strftime("demo_%Y%m%d-%H%M%S")
+    _say(f"rollout: {args.episodes} episodes over DDS, recording to {bag}")
+    rc = rollout_main(["--checkpoint", str(checkpoint), "--episodes", str(args.episodes), "--seed", str(args.seed),
+                       "--out", str(bag)])
+    if rc != 0:
+        _say(f"rollout failed (exit status {rc})")
+        return rc
+
+    from sim_bridge.analysis.cli import main as analyze_main
+    _say(f"analysis of {bag} (plots in {bag}_plots):")
+    return analyze_main([str(bag), "--plots", f"{bag}_plots"])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
