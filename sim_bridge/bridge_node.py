@@ -91,16 +91,6 @@ class ChunkRejected(ValueError):
         self.kind = kind
 
 
-def wait_for_acks(pub: Any, timeout_s: float) -> bool:
-    """pub.wait_for_acks, False on a timeout. (Works around cyclonedds-python 11.0.1, whose
-    DataWriter.wait_for_acks raises AttributeError instead of returning on a timeout, e.g. when a
-    matched reader's process was killed and its participant has not yet expired.)"""
-    try:
-        return bool(pub.wait_for_acks(timeout_s))
-    except AttributeError:
-        return False
-
-
 def _time_fields(ns: int) -> tuple[int, int]:
     return ns // 1_000_000_000, ns % 1_000_000_000
 
@@ -450,7 +440,7 @@ class BridgeNode:
         self.publish_diagnostics()
         deadline = time.monotonic() + 5.0
         for pub in (self.episode_pub, self.step_pub, self.eff_pub, self.obs_pub, self.diag_pub):
-            wait_for_acks(pub, max(0.1, deadline - time.monotonic()))
+            pub.wait_for_acks(max(0.1, deadline - time.monotonic()))
         s = self.run_summary()
         self.log.info(f'{s["episodes"]} episodes done: success rate {s["success_rate"]:.3f}, '
                       f'{s["steps"]} steps in {s["run_s"]:.2f} s')

@@ -21,7 +21,6 @@ import yaml
 from test_nodes import ENV_NAME, REPO, harness, policy_dir, time_msg  # noqa: F401
 
 from laser_ros.comm import QoSProfile, msg_type
-from sim_bridge.bridge_node import wait_for_acks
 from sim_bridge.rollout import RECORDER_MODULE, private_domain_id
 
 ROLLOUT = [sys.executable, '-m', 'sim_bridge.rollout']
@@ -247,7 +246,7 @@ def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, 
             os.kill(rec_a.pid, signal.SIGKILL)
             t_kill = time.monotonic()
         time.sleep(0.002)
-    wait_for_acks(pub, 2.0)  # A's reader is a ghost until its lease expires: this times out
+    pub.wait_for_acks(2.0)  # A's reader is a ghost until its lease expires: this times out
     h.spin(0.3)
     rec_b.signal(signal.SIGTERM)
     assert h.wait_exit(rec_b, 20) == 0, h.dump()

@@ -197,8 +197,15 @@ class DdsPublisher:
         return True
 
     def wait_for_acks(self, timeout_s: float = 5.0) -> bool:
-        """Block until every matched reliable subscriber acknowledged what was published."""
-        return bool(self._writer.wait_for_acks(duration(seconds=timeout_s)))
+        """Block until every matched reliable subscriber acknowledged what was published;
+        False on a timeout."""
+        try:
+            return bool(self._writer.wait_for_acks(duration(seconds=timeout_s)))
+        except AttributeError:
+            # cyclonedds-python 11.0.1 raises AttributeError (it looks up a missing
+            # Exception.DDS_RETCODE_TIMEOUT) instead of returning on a timeout, e.g. while a
+            # matched reader's killed process has not yet expired.
+            return False
 
     def destroy(self) -> None:
         self.node._remove(self)
