@@ -34,12 +34,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from laser_ros.comm import (
-    QOS_DEFAULT,
-    QoSProfile,
-    create_node,
-    msg_type,
-)
+from laser_ros import topics
+from laser_ros.comm import create_node, msg_type
+from laser_ros.topics import TOPICS
 
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / 'policies' / 'cube-single-play-task2')
 STATUS_NAME = 'laser_policy_node'
@@ -194,12 +191,12 @@ class PolicyNode:
         self.InputRejected = InputRejected
 
         self.chunk_pub = node.create_publisher(self.JointTrajectory, params['action_topic'],
-                                               QOS_DEFAULT)
+                                               TOPICS[topics.ACTION_CHUNK].qos)
         self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
-                                              QOS_DEFAULT)
+                                              TOPICS[topics.DIAGNOSTICS].qos)
         self.obs_sub = node.create_subscription('sensor_msgs/msg/JointState',
                                                 params['observation_topic'], self.on_observation,
-                                                QoSProfile(depth=10))
+                                                TOPICS[topics.OBSERVATION].qos)
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
         # a new subscriber (the bridge, a recorder) gets the identity at once, not after a period
         node.create_timer(0.1, self._diag_on_new_subscriber)

@@ -50,11 +50,9 @@ the main thread is deferred until that ``write()`` has finished.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import signal
-import struct
 import sys
 import threading
 import time
@@ -83,10 +81,6 @@ ROSBAG2_VERSION = 9
 MCAP_PROFILE = "ros2"
 _MAGIC = b"\x89MCAP0\r\n"
 
-# ROS 2 "infinite" duration as rosbag2 (Jazzy) serialises it.
-_INFINITE = {"sec": 9223372036, "nsec": 854775807}
-
-
 def qos_profile_yaml(
     *,
     reliability: str = "reliable",
@@ -95,37 +89,20 @@ def qos_profile_yaml(
     depth: int = 10,
 ) -> str:
     """One offered QoS profile as the YAML list rosbag2 (Jazzy, metadata v9) stores."""
-    prof = [
-        {
-            "history": history,
-            "depth": int(depth),
-            "reliability": reliability,
-            "durability": durability,
-            "deadline": dict(_INFINITE),
-            "lifespan": dict(_INFINITE),
-            "liveliness": "automatic",
-            "liveliness_lease_duration": dict(_INFINITE),
-            "avoid_ros_namespace_conventions": False,
-        }
-    ]
-    return yaml.safe_dump(prof, sort_keys=False, default_flow_style=False).strip()
+    from laser_ros.comm.qos import QoSProfile, offered_qos_profiles_yaml
 
-
-# QoS per topic from docs/TOPICS.md (default: reliable, volatile, keep-last 10).
-_TOPIC_QOS: dict[str, dict[str, Any]] = {
-    "/laser/observation": {},
-    "/laser/action_chunk": {},
-    "/sim/step": {"depth": 100},
-    "/sim/effector": {"depth": 100},
-    "/sim/episode": {"durability": "transient_local", "depth": 100},
-    "/clock": {"reliability": "best_effort", "depth": 1},
-    "/diagnostics": {},
-}
+    return offered_qos_profiles_yaml([QoSProfile(depth=int(depth), reliability=reliability,
+                                                 durability=durability, history=history)])
 
 
 def default_qos_yaml(topic: str) -> str:
     """The offered QoS of ``topic`` according to docs/TOPICS.md (reliable keep-last 10 else)."""
-    return qos_profile_yaml(**_TOPIC_QOS.get(topic, {}))
+    from laser_ros.topics import TOPICS
+
+    from laser_ros.comm.qos import QoSProfile, offered_qos_profiles_yaml
+
+    t = TOPICS.get(topic)
+    return offered_qos_profiles_yaml([t.qos if t is not None else QoSProfile()])
 
 
 _TYPESTORE = None

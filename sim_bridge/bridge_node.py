@@ -49,7 +49,9 @@ from typing import Any
 
 import numpy as np
 
-from laser_ros.comm import QOS_CLOCK, QOS_DEFAULT, QoSProfile, create_node, latched, msg_type
+from laser_ros import topics
+from laser_ros.comm import create_node, msg_type
+from laser_ros.topics import TOPICS
 from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, declare_parameters, one_line, stamp_ns
 
 # gymnasium's passive env checker warns about OGBench's float64 bounds at the first reset
@@ -118,17 +120,18 @@ class BridgeNode:
         self.PointStamped, self.Point = T('geometry_msgs/msg/PointStamped'), T('geometry_msgs/msg/Point')
         self.Clock = T('rosgraph_msgs/msg/Clock')
 
-        self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], QOS_DEFAULT)
-        self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], QoSProfile(depth=100))
-        self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], QoSProfile(depth=100))
-        self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], latched(100))
-        self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], QOS_CLOCK)
-        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], QOS_DEFAULT)
+        q = {name: t.qos for name, t in TOPICS.items()}  # docs/TOPICS.md
+        self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], q[topics.OBSERVATION])
+        self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], q[topics.STEP])
+        self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], q[topics.EFFECTOR])
+        self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE])
+        self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], q[topics.CLOCK])
+        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS])
         self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
-                                                  params['action_topic'], self.on_chunk, QoSProfile(depth=10))
+                                                  params['action_topic'], self.on_chunk, q[topics.ACTION_CHUNK])
         self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
                                                  params['diagnostics_topic'], self.on_diagnostics,
-                                                 QoSProfile(depth=10))
+                                                 q[topics.DIAGNOSTICS])
 
         # run state
         self.state = 'starting'           # -> 'settling' -> 'running' -> 'done'

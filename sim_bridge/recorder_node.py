@@ -40,17 +40,11 @@ from laser_ros.comm import (
     offered_qos_profiles_yaml,
 )
 from laser_ros.policy_node import declare_parameters
+from laser_ros.topics import TOPICS
 
 # docs/TOPICS.md: topic -> (type, reliability, durability, depth)
 CONTRACT: dict[str, tuple[str, str, str, int]] = {
-    '/laser/observation': ('sensor_msgs/msg/JointState', RELIABLE, VOLATILE, 10),
-    '/laser/action_chunk': ('trajectory_msgs/msg/JointTrajectory', RELIABLE, VOLATILE, 10),
-    '/sim/step': ('diagnostic_msgs/msg/DiagnosticArray', RELIABLE, VOLATILE, 100),
-    '/sim/effector': ('geometry_msgs/msg/PointStamped', RELIABLE, VOLATILE, 100),
-    '/sim/episode': ('diagnostic_msgs/msg/DiagnosticArray', RELIABLE, TRANSIENT_LOCAL, 100),
-    '/clock': ('rosgraph_msgs/msg/Clock', BEST_EFFORT, VOLATILE, 1),
-    '/diagnostics': ('diagnostic_msgs/msg/DiagnosticArray', RELIABLE, VOLATILE, 10),
-}
+    name: (t.type_name, t.qos.reliability, t.qos.durability, t.qos.depth) for name, t in TOPICS.items()}
 # the recorder's readers keep more than the writers: a burst must not overflow them
 READER_DEPTH = 1000
 

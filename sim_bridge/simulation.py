@@ -8,7 +8,7 @@ monotonic over the whole run, so an observation's stamp identifies it uniquely.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -17,21 +17,15 @@ import numpy as np
 from sim_bridge.bag import resolve_bag_files
 
 from . import cdr
+from laser_ros.topics import TOPIC_TYPES
+
 from .mcapstream import ChannelInfo, McapStream, ScanResult
 from .stats import summarize, wilson_interval
 
 SCHEMA_VERSION = "laser-analyze/1"
 
 # docs/TOPICS.md
-CONTRACT_TOPICS = {
-    "/laser/observation": "sensor_msgs/msg/JointState",
-    "/laser/action_chunk": "trajectory_msgs/msg/JointTrajectory",
-    "/sim/step": "diagnostic_msgs/msg/DiagnosticArray",
-    "/sim/effector": "geometry_msgs/msg/PointStamped",
-    "/sim/episode": "diagnostic_msgs/msg/DiagnosticArray",
-    "/clock": "rosgraph_msgs/msg/Clock",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
+CONTRACT_TOPICS = dict(TOPIC_TYPES)
 # what each missing topic costs the analysis
 _MISSING_EFFECT = {
     "/laser/observation": "no policy latency",

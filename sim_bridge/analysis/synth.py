@@ -22,17 +22,9 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from laser_ros.topics import TOPIC_TYPES
 from sim_bridge.bag import BagWriter
 
-TOPIC_TYPES = {
-    "/laser/observation": "sensor_msgs/msg/JointState",
-    "/laser/action_chunk": "trajectory_msgs/msg/JointTrajectory",
-    "/sim/step": "diagnostic_msgs/msg/DiagnosticArray",
-    "/sim/effector": "geometry_msgs/msg/PointStamped",
-    "/sim/episode": "diagnostic_msgs/msg/DiagnosticArray",
-    "/clock": "rosgraph_msgs/msg/Clock",
-    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-}
 UNKNOWN_TOPIC = ("/extra/chatter", "std_msgs/msg/String")
 
 _TS = None

@@ -1,0 +1,37 @@
+"""The topic contract of a run (docs/TOPICS.md), defined once: default name -> (type, QoS).
+
+The bridge, the policy node, the recorder, the bag writer's default ``offered_qos_profiles``
+and the analysis all read it from here. Topic names are node parameters (and remappable);
+these are the defaults and the names the analysis looks for in a bag.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from laser_ros.comm.qos import BEST_EFFORT, QoSProfile, TRANSIENT_LOCAL
+
+
+class Topic(NamedTuple):
+    type_name: str
+    qos: QoSProfile
+
+
+OBSERVATION = "/laser/observation"
+ACTION_CHUNK = "/laser/action_chunk"
+STEP = "/sim/step"
+EFFECTOR = "/sim/effector"
+EPISODE = "/sim/episode"
+CLOCK = "/clock"
+DIAGNOSTICS = "/diagnostics"
+
+TOPICS: dict[str, Topic] = {
+    OBSERVATION: Topic("sensor_msgs/msg/JointState", QoSProfile(depth=10)),
+    ACTION_CHUNK: Topic("trajectory_msgs/msg/JointTrajectory", QoSProfile(depth=10)),
+    STEP: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100)),
+    EFFECTOR: Topic("geometry_msgs/msg/PointStamped", QoSProfile(depth=100)),
+    EPISODE: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100, durability=TRANSIENT_LOCAL)),
+    CLOCK: Topic("rosgraph_msgs/msg/Clock", QoSProfile(depth=1, reliability=BEST_EFFORT)),
+    DIAGNOSTICS: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=10)),
+}
+
+TOPIC_TYPES: dict[str, str] = {name: t.type_name for name, t in TOPICS.items()}
