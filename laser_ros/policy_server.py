@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from laser_train.policy import ChunkPolicy, load_policy, weights_digest
+from laser_train.policy import ChunkPolicy
 
 
 class InputRejected(ValueError):
@@ -35,12 +34,6 @@ class PolicyServer:
         self.last_rejection = ""
         self.latencies_s: deque[float] = deque(maxlen=latency_window)
         self.projected = 0.0
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path, **kw) -> tuple["PolicyServer", dict]:
-        policy, meta = load_policy(path, device=kw.get("device", "cpu"))
-        meta = {**meta, "weights_sha256": weights_digest(Path(path) if Path(path).is_dir() else Path(path).parent)}
-        return cls(policy, **kw), meta
 
     def _reject(self, kind: str, reason: str) -> InputRejected:
         self.rejected[kind] += 1
