@@ -12,7 +12,6 @@ from scipy.stats import chi2
 from laser_train.agents import make_agent
 from laser_train.agents.laser import LaserAgent
 from laser_train.config import make_config
-from laser_train.networks import Critic, VelocityField
 
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 OBS, ACT, H = 6, 2, 3   # d = 6

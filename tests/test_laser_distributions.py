@@ -12,7 +12,6 @@ the measured figures.
 """
 from __future__ import annotations
 
-import math
 
 import pytest
 import torch

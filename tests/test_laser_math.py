@@ -198,7 +198,7 @@ def test_adjoint_matching_step_equals_per_step_evaluation():
     """The batched (N*B rows) regression equals the loss evaluated step by step."""
     torch.manual_seed(0)
     agent = small_agent(reward_clip="off")
-    b, n, d = 7, 10, agent.spec.latent_dim
+    b, n = 7, 10
     s = torch.randn(b, 3)
     ws, w_final, _ = agent.policy_paths(s, agent.sample_base(b))
     torch.manual_seed(1)
