@@ -87,12 +87,12 @@ def test_transient_local_late_joiner_gets_last_samples(peer, backend):
 
 def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
     topic = unique('be')
-    sub = peer('sub', '--topic', topic, '--best-effort', '--count', '3', '--timeout', '10',
+    sub = peer('sub', '--topic', topic, '--best-effort', '--count', '3', '--timeout', '30',
                backend=backend)
     sub.expect('READY')
     pub = peer('pub', '--topic', topic, '--count', '3', '--wait-subs', '1', backend=backend)
-    assert pub.wait(15) == 0
-    sub.expect('STATS', 15)
+    assert pub.wait(40) == 0, pub.stderr
+    sub.expect('STATS', 40)
     assert sub.lines('MSG') == ['"0"', '"1"', '"2"']
 
 
@@ -126,12 +126,13 @@ def test_malformed_samples_and_raising_callback_are_logged_and_skipped(peer, bac
 
 def test_raw_subscription_gets_cdr_bytes_with_header(peer, backend):
     topic = unique('raw')
-    sub = peer('sub', '--topic', topic, '--raw', '--count', '2', '--timeout', '10',
+    # generous budgets: they only matter when discovery is slow (a loaded CI machine)
+    sub = peer('sub', '--topic', topic, '--raw', '--count', '2', '--timeout', '30',
                backend=backend)
     sub.expect('READY')
     pub = peer('pub', '--topic', topic, '--count', '2', '--wait-subs', '1', backend=backend)
-    assert pub.wait(15) == 0
-    sub.expect('STATS', 15)
+    assert pub.wait(40) == 0, pub.stderr
+    sub.expect('STATS', 40)
     raws = [json.loads(x) for x in sub.lines('RAW')]
     assert len(raws) == 2
     from laser_ros.msgs import deserialize
