@@ -35,7 +35,7 @@ from laser_ros.msgs import DeserializationError, normalize_type_name, rihs01, ty
 
 from ._dds_types import idl_type
 from .log import Logger
-from .node import CallbackGuard, MessageInfo, Node
+from .node import CallbackGuard, MessageInfo, Node, PublisherBase
 from .qos import (
     BEST_EFFORT,
     KEEP_ALL,
@@ -153,7 +153,7 @@ def _pad4(data: bytes) -> bytes:
     return data + b'\x00' * (4 - r) if r else data
 
 
-class DdsPublisher:
+class DdsPublisher(PublisherBase):
     def __init__(self, node: 'DdsNode', type_name: str, topic: str, qos: QoSProfile) -> None:
         self.node = node
         self.type_name = type_name
@@ -187,14 +187,6 @@ class DdsPublisher:
 
     def get_subscription_count(self) -> int:
         return len(self._writer.get_matched_subscriptions())
-
-    def wait_for_subscribers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
-        end = time.monotonic() + timeout_s
-        while self.get_subscription_count() < count:
-            if time.monotonic() > end:
-                return False
-            time.sleep(0.01)
-        return True
 
     def wait_for_acks(self, timeout_s: float = 5.0) -> bool:
         """Block until every matched reliable subscriber acknowledged what was published;

@@ -99,6 +99,21 @@ def _where(exc: BaseException) -> str:
     return f' at {os.path.basename(fr.filename)}:{fr.lineno}'
 
 
+class PublisherBase:
+    """What both backends' publishers share (each provides ``get_subscription_count``)."""
+
+    def get_subscription_count(self) -> int:
+        raise NotImplementedError
+
+    def wait_for_subscribers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
+        end = time.monotonic() + timeout_s
+        while self.get_subscription_count() < count:
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.01)
+        return True
+
+
 class CallbackGuard:
     """Runs user callbacks; an exception is logged as one line (each kind of problem at most
     once a second per guard, with a count of the lines skipped) and the node keeps running."""

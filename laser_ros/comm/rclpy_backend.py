@@ -24,7 +24,7 @@ from laser_ros.msgs import normalize_type_name
 
 from . import params as P
 from .args import ArgumentError
-from .node import CallbackGuard, MessageInfo, Node
+from .node import CallbackGuard, MessageInfo, Node, PublisherBase
 from .qos import BEST_EFFORT, KEEP_ALL, RELIABLE, TRANSIENT_LOCAL, VOLATILE, QoSProfile
 
 _STATE: dict[str, Any] = {'probed': None}
@@ -117,7 +117,7 @@ def _rcl_param_type(ptype: str) -> Any:
     }[ptype]
 
 
-class RclpyPublisher:
+class RclpyPublisher(PublisherBase):
     def __init__(self, node: 'RclpyNode', cls: type, type_name: str, pub: Any,
                  qos: QoSProfile) -> None:
         self.node = node
@@ -141,14 +141,6 @@ class RclpyPublisher:
 
     def get_subscription_count(self) -> int:
         return int(self._pub.get_subscription_count())
-
-    def wait_for_subscribers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
-        end = time.monotonic() + timeout_s
-        while self.get_subscription_count() < count:
-            if time.monotonic() > end:
-                return False
-            time.sleep(0.01)
-        return True
 
     def wait_for_acks(self, timeout_s: float = 5.0) -> bool:
         from rclpy.duration import Duration  # noqa: PLC0415
