@@ -35,7 +35,7 @@ from laser_ros.msgs import DeserializationError, normalize_type_name, rihs01, ty
 
 from ._dds_types import idl_type
 from .log import Logger
-from .node import CallbackGuard, MessageInfo, Node, PublisherBase
+from .node import CallbackGuard, MessageInfo, Node, PublisherBase, SubscriptionBase
 from .qos import (
     BEST_EFFORT,
     KEEP_ALL,
@@ -203,7 +203,7 @@ class DdsPublisher(PublisherBase):
         self.node._remove(self)
 
 
-class DdsSubscription:
+class DdsSubscription(SubscriptionBase):
     def __init__(self, node: 'DdsNode', type_name: str, topic: str, callback: Callable[..., Any],
                  qos: QoSProfile, raw: bool) -> None:
         self.node = node
@@ -254,14 +254,6 @@ class DdsSubscription:
 
     def get_publisher_count(self) -> int:
         return len(self._reader.get_matched_publications())
-
-    def wait_for_publishers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
-        end = time.monotonic() + timeout_s
-        while self.get_publisher_count() < count:
-            if time.monotonic() > end:
-                return False
-            time.sleep(0.01)
-        return True
 
     def offered_qos_profiles(self) -> list[QoSProfile]:
         """The QoS of the publishers currently matched (for rosbag2's offered_qos_profiles)."""

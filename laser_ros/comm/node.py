@@ -99,6 +99,15 @@ def _where(exc: BaseException) -> str:
     return f' at {os.path.basename(fr.filename)}:{fr.lineno}'
 
 
+def _wait_until(count_fn: Callable[[], int], count: int, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while count_fn() < count:
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 class PublisherBase:
     """What both backends' publishers share (each provides ``get_subscription_count``)."""
 
@@ -106,12 +115,17 @@ class PublisherBase:
         raise NotImplementedError
 
     def wait_for_subscribers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
-        end = time.monotonic() + timeout_s
-        while self.get_subscription_count() < count:
-            if time.monotonic() > end:
-                return False
-            time.sleep(0.01)
-        return True
+        return _wait_until(self.get_subscription_count, count, timeout_s)
+
+
+class SubscriptionBase:
+    """What both backends' subscriptions share (each provides ``get_publisher_count``)."""
+
+    def get_publisher_count(self) -> int:
+        raise NotImplementedError
+
+    def wait_for_publishers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
+        return _wait_until(self.get_publisher_count, count, timeout_s)
 
 
 class CallbackGuard:

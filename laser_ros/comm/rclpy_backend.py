@@ -24,7 +24,7 @@ from laser_ros.msgs import normalize_type_name
 
 from . import params as P
 from .args import ArgumentError
-from .node import CallbackGuard, MessageInfo, Node, PublisherBase
+from .node import CallbackGuard, MessageInfo, Node, PublisherBase, SubscriptionBase
 from .qos import BEST_EFFORT, KEEP_ALL, RELIABLE, TRANSIENT_LOCAL, VOLATILE, QoSProfile
 
 _STATE: dict[str, Any] = {'probed': None}
@@ -151,7 +151,7 @@ class RclpyPublisher(PublisherBase):
         self.node._rnode.destroy_publisher(self._pub)
 
 
-class RclpySubscription:
+class RclpySubscription(SubscriptionBase):
     def __init__(self, node: 'RclpyNode', type_name: str, qos: QoSProfile, raw: bool,
                  guard: CallbackGuard) -> None:
         self.node = node
@@ -173,14 +173,6 @@ class RclpySubscription:
 
     def get_publisher_count(self) -> int:
         return int(self.node._rnode.count_publishers(self.topic_name))
-
-    def wait_for_publishers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
-        end = time.monotonic() + timeout_s
-        while self.get_publisher_count() < count:
-            if time.monotonic() > end:
-                return False
-            time.sleep(0.01)
-        return True
 
     def offered_qos_profiles(self) -> list[QoSProfile]:
         infos = self.node._rnode.get_publishers_info_by_topic(self.topic_name)
