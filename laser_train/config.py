@@ -45,6 +45,19 @@ def dataset_name(env_name: str) -> str:
     return base if base.endswith("-v0") else base + "-v0"
 
 
+def default_precision(device: str = "cpu") -> str:
+    """``bf16`` where the hardware has bf16 matrix units (CPU: AMX or AVX512-BF16; CUDA: compute
+    capability >= 8), else ``fp32``. The fp32-vs-bf16 comparison behind this default is in the README."""
+    if device.startswith("cuda"):
+        import torch
+        return "bf16" if torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 8 else "fp32"
+    try:
+        flags = set(open("/proc/cpuinfo").read().split())
+    except OSError:
+        return "fp32"
+    return "bf16" if flags & {"amx_bf16", "avx512_bf16"} else "fp32"
+
+
 @dataclass
 class Config:
     # what to train
@@ -56,6 +69,10 @@ class Config:
     seed: int = 0
     steps: int = 20_000
     device: str = "cpu"
+    # execution (issue 9): how fast, not what is computed
+    precision: str = "auto"              # 'fp32' | 'bf16' (autocast matmuls, fp32 master weights) | 'auto'
+    fused: bool = True                   # fused bias+GELU(+LayerNorm) kernels (laser_train.kernels)
+    threads: int = 0                     # torch threads of one run; 0 -> every core
     # Table 1
     lr: float = 3e-4
     batch_size: int = 256
@@ -102,6 +119,15 @@ class Config:
                               ("reward_clip", ("norm", "element", "off"))):
             if getattr(c, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
+        if c.precision == "auto":
+            c.precision = default_precision(c.device)
+        if c.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32, bf16 or auto, got {c.precision!r}")
+        for name in ("steps", "batch_size", "num_critics", "flow_steps", "log_every"):
+            if getattr(c, name) <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(c, name)}")
+        if c.threads < 0:
+            raise ValueError(f"threads must be >= 0 (0 = every core), got {c.threads}")
         if c.save_every <= 0:
             c.save_every = max(1, c.steps // 10)
         return c

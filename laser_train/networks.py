@@ -8,6 +8,18 @@
 
 All weights are Xavier-uniform, all biases zero. This module holds no training code: the
 deployable policy (``laser_train.policy``) builds its networks from here too.
+
+Two execution paths, the same maths (issue 9):
+
+* eager (default, and always when acting): ATen ``Linear`` -> ``gelu(approximate='tanh')``;
+* fused (``laser_train.kernels.use(True)``, the trainer's default): matmul without bias, then one
+  fused bias + GELU kernel forward and backward.
+
+Under bf16 autocast (``precision='bf16'``) the matmuls run in bf16 on the CPU's AMX units
+(fp32 accumulation) with fp32 master weights and fp32 biases inside the fused kernel. Outputs are
+returned as fp32, so every ODE state, loss and reduction stays fp32: a velocity is rounded to bf16
+once (relative 2^-9, far below the flow-matching noise), the critic's Q (~ -100, where bf16's
+step is 0.5) is computed by an fp32 output layer from the bf16 features.
 """
 from __future__ import annotations
 
@@ -18,9 +30,22 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from . import kernels
+
 
 def _gelu(x: torch.Tensor) -> torch.Tensor:
     return F.gelu(x, approximate="tanh")
+
+
+def _autocast_on(x: torch.Tensor) -> bool:
+    return torch.is_autocast_enabled(x.device.type)
+
+
+def _widen(y: torch.Tensor) -> torch.Tensor:
+    """bf16/fp16 outputs (autocast) back to fp32; fp32 and fp64 unchanged."""
+    return y.float() if y.dtype in (torch.bfloat16, torch.float16) else y
+
+
 
 
 class MLP(nn.Module):
@@ -37,11 +62,17 @@ class MLP(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if kernels.active():
+            for i, layer in enumerate(self.hidden):
+                x = kernels.bias_gelu(F.linear(x, layer.weight), layer.bias)
+                if self.norms is not None:
+                    x = self.norms[i](x)
+            return _widen(self.out(x))
         for i, layer in enumerate(self.hidden):
             x = _gelu(layer(x))
             if self.norms is not None:
                 x = self.norms[i](x)
-        return self.out(x)
+        return _widen(self.out(x))
 
 
 class EnsembleMLP(nn.Module):
@@ -73,13 +104,22 @@ class EnsembleMLP(nn.Module):
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.num_members, -1, -1)
         n_layers = len(self.weights)
-        for i in range(n_layers):
-            x = torch.baddbmm(self.biases[i], x, self.weights[i])
-            if i < n_layers - 1:
-                x = _gelu(x)
-                if self.layer_norm:
-                    x = F.layer_norm(x, x.shape[-1:], eps=1e-6) * self.ln_weights[i] + self.ln_biases[i]
-        return x
+        fused = kernels.active()
+        for i in range(n_layers - 1):
+            if fused and self.layer_norm:
+                x = kernels.bias_gelu_ln(torch.bmm(x, self.weights[i]), self.biases[i].squeeze(1),
+                                         self.ln_weights[i].squeeze(1), self.ln_biases[i].squeeze(1), 1e-6)
+                continue
+            if fused:
+                x = kernels.bias_gelu(torch.bmm(x, self.weights[i]), self.biases[i].squeeze(1))
+            else:
+                x = _gelu(torch.baddbmm(self.biases[i], x, self.weights[i]))
+            if self.layer_norm:
+                x = F.layer_norm(x, x.shape[-1:], eps=1e-6) * self.ln_weights[i] + self.ln_biases[i]
+        if _autocast_on(x):  # the Q values in fp32 (see the module docstring)
+            with torch.autocast(x.device.type, enabled=False):
+                return torch.baddbmm(self.biases[-1], x.float(), self.weights[-1])
+        return torch.baddbmm(self.biases[-1], x, self.weights[-1])
 
 
 class VelocityField(nn.Module):

@@ -6,9 +6,11 @@ optimiser moments and the step, so ``--resume`` continues bit-for-bit where the 
 """
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -73,12 +75,18 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
         raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
 
+    threads = cfg.threads or os.cpu_count() or 1
+    torch.set_num_threads(threads)
+    from . import kernels
+    fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
+    print(f"[{cfg.agent}] device {cfg.device}, {threads} thread(s), precision {cfg.precision}, "
+          f"fused kernels {'on' if fused else 'off'}", file=sys.stderr, flush=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
     sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed)
-    agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env))
+    agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
 
     start = 0
     ckpt = latest_checkpoint(run_dir) if resume else None
@@ -98,7 +106,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
         tb = None
 
     def log_eval(step: int) -> dict[str, Any]:
-        res = evaluate(cfg.env, agent.policy, cfg.eval_episodes, seed=10_000 + cfg.seed * 1000, env=env)
+        policy = agent.policy if cfg.device == "cpu" else copy.deepcopy(agent.policy).cpu()
+        res = evaluate(cfg.env, policy, cfg.eval_episodes, seed=10_000 + cfg.seed * 1000, env=env)
         row = {"step": step, "success_rate": res["success_rate"], "return_mean": res["return_mean"],
                "length_mean": res["length_mean"], "episodes": res["episodes"]}
         eval_log.write(row)
@@ -113,13 +122,19 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     for step in range(start + 1, cfg.steps + 1):
-        batch = sampler.sample(cfg.batch_size)
-        metrics = agent.update(batch)
-        if not all(math.isfinite(v) for v in metrics.values()):
-            bad = next(k for k, v in metrics.items() if not math.isfinite(v))
-            raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact")
+        batch = sampler.sample(cfg.batch_size, device=None if cfg.device == "cpu" else cfg.device)
+        tensors = agent.update(batch)
         bar.update(1)
-        if step % cfg.log_every == 0 or step == cfg.steps:
+        saving = step % cfg.save_every == 0 or step == cfg.steps
+        logging = step % cfg.log_every == 0 or step == cfg.steps
+        # metrics stay tensors (no device sync) except where they are logged or a checkpoint is
+        # written; on a CPU every step is checked (it costs nothing there)
+        if logging or saving or tensors and next(iter(tensors.values())).device.type == "cpu":
+            metrics = {k: float(v) for k, v in tensors.items()}
+            if not all(math.isfinite(v) for v in metrics.values()):
+                bad = next(k for k, v in metrics.items() if not math.isfinite(v))
+                raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact")
+        if logging:
             rate = (step - start) / max(time.time() - t0, 1e-9)
             train_log.write({"step": step, "it_per_s": rate, "wall_s": time.time() - t0, **metrics})
             if tb:
@@ -134,7 +149,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
         if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
             res = log_eval(step)
             bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
-        if step % cfg.save_every == 0 or step == cfg.steps:
+        if saving:
             save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
                             extra={"train_seconds": time.time() - t0})
     bar.close()

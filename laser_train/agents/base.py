@@ -6,11 +6,13 @@ performs one gradient step on all components at once and returns scalar metrics.
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import torch
 from torch import nn
 
+from .. import kernels
 from ..config import Config
 from ..flows import ball_radius, base_sigma0
 from ..policy import ChunkPolicy, PolicySpec
@@ -33,6 +35,18 @@ class Agent(nn.Module):
                                control_dt=control_dt)
         self.policy = ChunkPolicy(self.spec)
 
+    # -- execution ------------------------------------------------------------------------------
+    def compute(self):
+        """The context the losses are computed in: bf16 autocast for ``precision='bf16'`` (matmuls in
+        bf16, fp32 master weights, fp32 outputs and reductions: ``networks``) and the fused kernels
+        for ``fused``. The backward pass and the optimiser step run outside it, in fp32."""
+        stack = contextlib.ExitStack()
+        device = torch.device(self.cfg.device).type
+        if getattr(self.cfg, "precision", "fp32") == "bf16":
+            stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
+        stack.enter_context(kernels.use(getattr(self.cfg, "fused", False) and device == "cpu"))
+        return stack
+
     # -- optimisation -----------------------------------------------------------------------------
     def networks(self) -> dict[str, nn.Module]:
         """Trainable networks by name (one optimiser group each, for per-network clipping and logs)."""
@@ -40,9 +54,10 @@ class Agent(nn.Module):
 
     def make_optimizer(self) -> None:
         groups = [{"params": list(m.parameters()), "name": n} for n, m in self.networks().items()]
-        self.optimizer = torch.optim.Adam(groups, lr=self.cfg.lr)
+        # fused: one multi-tensor kernel for the whole step (CPU and CUDA), same update as the loop
+        self.optimizer = torch.optim.Adam(groups, lr=self.cfg.lr, fused=True)
 
-    def optimize(self, losses: dict[str, torch.Tensor]) -> dict[str, float]:
+    def optimize(self, losses: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One Adam step on the sum of ``losses`` with gradient-norm clipping (Table 1: 10).
 
         ``global`` clips one norm over all networks, as the JAX reference codebases do with one
@@ -50,15 +65,16 @@ class Agent(nn.Module):
         """
         self.optimizer.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
-        metrics: dict[str, float] = {}
+        metrics: dict[str, torch.Tensor] = {}
         if self.cfg.grad_clip == "global":
             params = [p for g in self.optimizer.param_groups for p in g["params"]]
-            metrics["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm))
+            metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm, foreach=True)
         else:
             for g in self.optimizer.param_groups:
-                metrics[f"grad_norm/{g['name']}"] = float(torch.nn.utils.clip_grad_norm_(g["params"], self.cfg.max_grad_norm))
+                metrics[f"grad_norm/{g['name']}"] = torch.nn.utils.clip_grad_norm_(g["params"], self.cfg.max_grad_norm,
+                                                                                   foreach=True)
         self.optimizer.step()
-        metrics.update({f"loss/{k}": float(v.detach()) for k, v in losses.items()})
+        metrics.update({f"loss/{k}": v.detach() for k, v in losses.items()})
         return metrics
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:

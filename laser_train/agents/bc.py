@@ -38,5 +38,6 @@ class BCAgent(Agent):
         return {"decoder": self.policy.decoder}
 
     def update(self, batch):
-        loss = decoder_flow_matching_loss(self.policy, batch["observations"], batch["actions"], batch["valid"])
+        with self.compute():
+            loss = decoder_flow_matching_loss(self.policy, batch["observations"], batch["actions"], batch["valid"])
         return self.optimize({"decoder": loss})

@@ -385,25 +385,28 @@ class LaserAgent(Agent):
         return (q - target).pow(2).mean(), info
 
     # -- one update ----------------------------------------------------------------------------------
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        """All four losses on the same batch, one Adam step (global clipping), then the Polyak targets."""
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """All four losses on the same batch (in ``self.compute()``: precision, fused kernels), one Adam
+        step (global clipping), then the Polyak targets. Metrics are 0-d tensors."""
         s, s_next = batch["observations"], batch["next_observations"]
         b = s.shape[0]
-        if self.variant == "adjoint":
-            # one rollout pass for both: the critic's next latent at s' (ODE) and the AM paths at s (SDE)
-            ws, w_final, w_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
-                                                    self.sample_base(b, s.device))
-            critic_loss, info = self.critic_loss(batch, w_next)
-            policy_loss, policy_info = self.adjoint_matching_step(s, ws, w_final)
-        else:
-            with torch.no_grad():
-                w_next = self.policy.latent_ode(self.sample_base(b, s.device), s_next)
-            critic_loss, info = self.critic_loss(batch, w_next)
-            policy_loss, policy_info = self.reparameterised_policy_loss(s)
-        metrics = self.optimize({"decoder": self.decoder_loss(batch), "base": self.base_loss(b, s.device),
-                                 "critic": critic_loss, "latent_policy": policy_loss})
+        with self.compute():
+            if self.variant == "adjoint":
+                # one rollout pass for both: the critic's next latent at s' (ODE) and the AM paths at s (SDE)
+                ws, w_final, w_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
+                                                        self.sample_base(b, s.device))
+                critic_loss, info = self.critic_loss(batch, w_next)
+                policy_loss, policy_info = self.adjoint_matching_step(s, ws, w_final)
+            else:
+                with torch.no_grad():
+                    w_next = self.policy.latent_ode(self.sample_base(b, s.device), s_next)
+                critic_loss, info = self.critic_loss(batch, w_next)
+                policy_loss, policy_info = self.reparameterised_policy_loss(s)
+            losses = {"decoder": self.decoder_loss(batch), "base": self.base_loss(b, s.device),
+                      "critic": critic_loss, "latent_policy": policy_loss}
+        metrics = self.optimize(losses)
         self.update_targets()
-        metrics.update({k: float(v) for k, v in {**info, **policy_info}.items()})
+        metrics.update({k: v.detach() for k, v in {**info, **policy_info}.items()})
         return metrics
 
     @torch.no_grad()
