@@ -1,22 +1,29 @@
-"""Training throughput (it/s) of BC, LASER (adjoint matching) and the bptt variant, one run, one machine.
+"""Training throughput: BC, LASER (adjoint matching) and ``bptt``, fp32 vs bf16, eager vs fused, 1 vs all
+threads, both presets; GFLOP per step and the fraction of a plain matmul's speed; policy act latency.
 
 Synthetic batches of cube-single-play's shapes (obs 28, action 5, h = 5, so d = 25) in the format of
 ``laser_train.batches.ChunkSampler``; networks from ``config.make_config(preset)`` ('cpu' and
-'paper' = Table 1). Prints one JSON document. The paper reports 123 it/s (LASER) vs 34 it/s (BPTT),
-3.6x, on an RTX 4090 (Table 4, Sec. 5 Q3).
+'paper' = Table 1). Prints one JSON document (and a markdown table on stderr). The paper reports
+123 it/s (LASER) vs 34 it/s (BPTT), 3.6x, on an RTX 4090 (Table 4, Sec. 5 Q3).
 
-    python benchmarks/bench_train.py                      # both presets, JSON on stdout
+    python benchmarks/bench_train.py                      # everything (~10 min on 2 cores)
+    python benchmarks/bench_train.py --quick              # LASER cpu preset only
+    python benchmarks/bench_train.py --device cuda        # the same on a GPU (benchmarks/bench_gpu.sh)
     python benchmarks/bench_train.py --profile laser      # + torch.profiler table of one LASER step
+Run it on an idle machine: the numbers are ratios measured side by side in one process.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import sys
 import time
 
 import torch
 
+from laser_train import kernels
 from laser_train.agents import make_agent
 from laser_train.config import make_config
 
@@ -24,77 +31,154 @@ OBS, ACT, H = 28, 5, 5
 ENV = "cube-single-play-singletask-task2-v0"
 
 
-def synthetic_batch(b: int, gamma: float = 0.995, seed: int = 0) -> dict[str, torch.Tensor]:
+def synthetic_batch(b: int, gamma: float = 0.995, seed: int = 0, device: str = "cpu") -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     n = torch.randint(1, H + 1, (b,), generator=g)
     mask = (torch.rand(b, generator=g) > 0.1).float()
-    return {"observations": torch.randn(b, OBS, generator=g),
-            "actions": torch.rand(b, H, ACT, generator=g) * 2 - 1,
-            "valid": (torch.arange(H)[None, :] < n[:, None]).float(),
-            "rewards": -torch.rand(b, generator=g) * n, "next_observations": torch.randn(b, OBS, generator=g),
-            "discounts": gamma ** n.float() * mask, "horizon_steps": n.float()}
+    out = {"observations": torch.randn(b, OBS, generator=g),
+           "actions": torch.rand(b, H, ACT, generator=g) * 2 - 1,
+           "valid": (torch.arange(H)[None, :] < n[:, None]).float(),
+           "rewards": -torch.rand(b, generator=g) * n, "next_observations": torch.randn(b, OBS, generator=g),
+           "discounts": gamma ** n.float() * mask, "horizon_steps": n.float()}
+    return {k: v.to(device) for k, v in out.items()}
 
 
-def build(preset: str, agent: str, variant: str = "adjoint", **kw):
-    cfg = make_config(preset, agent=agent, variant=variant, env=ENV, horizon=H, rho=0.5).resolved()
-    return make_agent(cfg, OBS, ACT, **kw), cfg
+def build(preset: str, agent: str, variant: str = "adjoint", device: str = "cpu", **kw):
+    cfg_kw = {k: kw.pop(k) for k in ("precision", "fused") if k in kw}
+    cfg = make_config(preset, agent=agent, variant=variant, env=ENV, horizon=H, rho=0.5, device=device,
+                      **cfg_kw).resolved()
+    return make_agent(cfg, OBS, ACT, **kw).to(device), cfg
 
 
-def its_per_s(agent, batch, iters: int, warmup: int) -> float:
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def its_per_s(agent, batch, iters: int, warmup: int, device: str = "cpu") -> float:
     for _ in range(warmup):
         agent.update(batch)
+    _sync(device)
     t0 = time.perf_counter()
     for _ in range(iters):
         agent.update(batch)
+    _sync(device)
     return iters / (time.perf_counter() - t0)
 
 
-RUNS = {  # name -> (agent, variant, extra kwargs)
-    "bc": ("bc", "adjoint", {}),
-    "laser": ("laser", "adjoint", {}),
-    "bptt": ("laser", "bptt", {}),
-    "bptt_hutchinson": ("laser", "bptt", {"entropy_estimator": "hutchinson"}),
-}
+def gflop_per_step(agent, batch) -> float:
+    """Matmul FLOPs of one update (forward + backward), counted by torch's FlopCounterMode."""
+    from torch.utils.flop_counter import FlopCounterMode
+    counter = FlopCounterMode(display=False)
+    with counter:
+        agent.update(batch)
+    return counter.get_total_flops() / 1e9
+
+
+def matmul_peak(dtype: torch.dtype, device: str, n: int = 2560, k: int = 512, m: int = 512, iters: int = 20) -> float:
+    """GFLOP/s of a plain ``(n, k) @ (k, m)`` matmul: the reference for 'fraction of peak'."""
+    a, b = torch.randn(n, k, device=device, dtype=dtype), torch.randn(k, m, device=device, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        a @ b
+    _sync(device)
+    return 2 * n * k * m * iters / (time.perf_counter() - t0) / 1e9
+
+
+def act_latency(preset: str, device: str, iters: int) -> dict[str, float]:
+    """Batch-1 ``ChunkPolicy.act`` latency (eager fp32, as the node runs it): p50/p99 in ms."""
+    agent, cfg = build(preset, "laser", device=device)
+    policy = agent.policy.eval()
+    obs = torch.randn(1, OBS, device=device)
+    g = torch.Generator(device=device).manual_seed(0)
+    for _ in range(5):
+        policy.act(obs, generator=g)
+    times = []
+    for _ in range(iters):
+        _sync(device)
+        t0 = time.perf_counter()
+        policy.act(obs, generator=g)
+        _sync(device)
+        times.append((time.perf_counter() - t0) * 1e3)
+    times.sort()
+    return {"p50_ms": round(times[len(times) // 2], 3), "p99_ms": round(times[int(len(times) * 0.99) - 1], 3)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="cpu,paper")
-    ap.add_argument("--runs", default="bc,laser,bptt,bptt_hutchinson")
-    ap.add_argument("--iters", default="cpu=20,paper=3", help="timed iterations per preset")
-    ap.add_argument("--bptt-iters", default="cpu=3,paper=1", help="timed iterations of the (slow) exact-divergence bptt")
-    ap.add_argument("--warmup", type=int, default=1)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--profile", default="", help="'laser' (or another run name): profile one step of it on the cpu preset")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", default=f"1,{os.cpu_count()}", help="thread counts to compare (CPU)")
+    ap.add_argument("--seconds", type=float, default=6.0, help="target timed seconds per configuration")
+    ap.add_argument("--quick", action="store_true", help="LASER, cpu preset, all-threads only")
+    ap.add_argument("--profile", default="", help="'laser' (or bc, bptt): profile one fastest-config step, cpu preset")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    iters = dict(kv.split("=") for kv in args.iters.split(","))
-    bptt_iters = dict(kv.split("=") for kv in args.bptt_iters.split(","))
-    out = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__,
-           "threads": torch.get_num_threads(), "shapes": {"obs": OBS, "action": ACT, "h": H, "d": H * ACT},
-           "it_per_s": {}}
-    for preset in args.presets.split(","):
-        res = {}
-        for name in args.runs.split(","):
-            agent_name, variant, kw = RUNS[name]
-            agent, cfg = build(preset, agent_name, variant, **kw)
-            batch = synthetic_batch(cfg.batch_size)
-            n = int((bptt_iters if name == "bptt" else iters)[preset])
-            res[name] = round(its_per_s(agent, batch, n, args.warmup), 3)
-        if "laser" in res and "bptt" in res:
-            res["ratio_laser_over_bptt"] = round(res["laser"] / res["bptt"], 2)
-        if "laser" in res and "bptt_hutchinson" in res:
-            res["ratio_laser_over_bptt_hutchinson"] = round(res["laser"] / res["bptt_hutchinson"], 2)
-        out["it_per_s"][preset] = {"hidden_dims": list(cfg.hidden_dims), "batch_size": cfg.batch_size, **res}
+    dev = args.device
+    presets = ["cpu"] if args.quick else args.presets.split(",")
+    threads = [os.cpu_count()] if args.quick else [int(t) for t in args.threads.split(",")]
+    if dev != "cpu":
+        threads = [torch.get_num_threads()]
+    fused_opts = [False, True] if dev == "cpu" and kernels.available() else [False]
+    out = {"machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+           "torch": torch.__version__, "device": dev, "fused_kernels": kernels.available(),
+           "shapes": {"obs": OBS, "action": ACT, "h": H, "d": H * ACT}, "matmul_gflops": {}, "runs": []}
+    for t in threads:
+        torch.set_num_threads(t)
+        out["matmul_gflops"][t] = {p: round(matmul_peak(getattr(torch, {"fp32": "float32", "bf16": "bfloat16"}[p]), dev), 1)
+                                   for p in ("fp32", "bf16")}
+    for preset in presets:
+        for t in threads:
+            torch.set_num_threads(t)
+            for name, agent_name, variant in (("bc", "bc", "adjoint"), ("laser", "laser", "adjoint"), ("bptt", "laser", "bptt")):
+                if args.quick and name != "laser":
+                    continue
+                for precision in ("fp32", "bf16"):
+                    for fused in fused_opts:
+                        # bptt (exact divergence, minutes per step at 4x512) only fp32 eager and the fastest path
+                        if name == "bptt" and (precision, fused) not in (("fp32", False), ("bf16", fused_opts[-1])):
+                            continue
+                        agent, cfg = build(preset, agent_name, variant, device=dev, precision=precision, fused=fused)
+                        batch = synthetic_batch(cfg.batch_size, device=dev)
+                        t0 = time.perf_counter()
+                        agent.update(batch)  # warm-up (and the kernels' first build)
+                        per = max(time.perf_counter() - t0, 1e-3)
+                        iters = max(2, min(200, int(args.seconds / per)))
+                        rate = its_per_s(agent, batch, iters, 1, dev)
+                        row = {"preset": preset, "run": name, "threads": t, "precision": precision, "fused": fused,
+                               "it_per_s": round(rate, 3), "iters": iters}
+                        if (precision, fused) == ("fp32", False) or (precision, fused) == ("bf16", fused_opts[-1]):
+                            gf = gflop_per_step(agent, batch)
+                            row["gflop_per_step"] = round(gf, 2)
+                            row["fraction_of_matmul"] = round(gf * rate / out["matmul_gflops"][t][precision], 3)
+                        out["runs"].append(row)
+                        print(json.dumps(row), file=sys.stderr, flush=True)
+    # LASER / bptt at the same settings
+    ratios = []
+    for r in out["runs"]:
+        if r["run"] == "bptt":
+            las = next((x for x in out["runs"] if x["run"] == "laser" and all(x[k] == r[k] for k in ("preset", "threads", "precision", "fused"))), None)
+            if las:
+                ratios.append({**{k: r[k] for k in ("preset", "threads", "precision", "fused")},
+                               "laser_over_bptt": round(las["it_per_s"] / r["it_per_s"], 2)})
+    out["laser_over_bptt"] = ratios
+    torch.set_num_threads(threads[-1])
+    out["act_latency_batch1"] = {p: act_latency(p, dev, 300) for p in presets}
     print(json.dumps(out, indent=2))
+    print("\n| preset | run | threads | precision | fused | it/s | GFLOP/step | of matmul peak |\n|---|---|---|---|---|---|---|---|",
+          file=sys.stderr)
+    for r in out["runs"]:
+        print(f"| {r['preset']} | {r['run']} | {r['threads']} | {r['precision']} | {r['fused']} | {r['it_per_s']} | "
+              f"{r.get('gflop_per_step', '')} | {r.get('fraction_of_matmul', '')} |", file=sys.stderr)
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
-        agent_name, variant, kw = RUNS[args.profile]
-        agent, cfg = build("cpu", agent_name, variant, **kw)
-        batch = synthetic_batch(cfg.batch_size)
+        agent_name, variant = {"bc": ("bc", "adjoint"), "laser": ("laser", "adjoint"), "bptt": ("laser", "bptt")}[args.profile]
+        agent, cfg = build("cpu", agent_name, variant, device=dev)
+        batch = synthetic_batch(cfg.batch_size, device=dev)
         agent.update(batch)
-        with profile(activities=[ProfilerActivity.CPU], record_shapes=False) as prof:
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
             agent.update(batch)
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
 

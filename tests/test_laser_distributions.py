@@ -24,6 +24,16 @@ from laser_train.flows import euler_integrate, project_to_ball, sample_uniform_b
 HIDDEN = (64, 64)
 
 
+# every statistical check runs in both precisions (issue 9: bf16 must pass the same bounds); the
+# losses are computed inside ``agent.compute()`` (bf16 autocast + fused kernels) as in training
+PRECISIONS = ("fp32", "bf16")
+
+
+@pytest.fixture(scope="module", params=PRECISIONS)
+def precision(request) -> str:
+    return request.param
+
+
 def toy_agent(action_dim: int, lr: float, hidden=HIDDEN, **cfg) -> LaserAgent:
     """A state-free LASER agent (obs_dim 1, always s = 0) with ``d = action_dim`` (h = 1)."""
     return LaserAgent(make_config("cpu", horizon=1, rho=0.5, hidden_dims=hidden, lr=lr, **cfg), 1, action_dim)
@@ -44,21 +54,24 @@ def radial_ks(z: torch.Tensor, radius: float) -> float:
 # base flow q_B -> q_L
 # ---------------------------------------------------------------------------------------------------
 
-def train_base(d: int, hidden, steps: int, seed: int = 0) -> LaserAgent:
+def train_base(d: int, hidden, steps: int, seed: int = 0, precision: str = "fp32") -> LaserAgent:
     """``steps`` Adam steps of Alg. 1 l.13-18 (lr 1e-3, then 1e-4 for the last 500), batch 512."""
     torch.manual_seed(seed)
-    agent = toy_agent(d, lr=1e-3, hidden=hidden)
+    agent = toy_agent(d, lr=1e-3, hidden=hidden, precision=precision)
     for i in range(steps):
         if i == steps - 500:
             set_lr(agent, 1e-4)
-        agent.optimize({"base": agent.base_loss(512)})
+        with agent.compute():
+            loss = agent.base_loss(512)
+        agent.optimize({"base": loss})
     return agent
 
 
 @pytest.fixture(scope="module")
-def base_flows() -> dict[int, LaserAgent]:
+def base_flows(precision) -> dict[int, LaserAgent]:
     """d = 2 (also the adjoint-matching tests' base): 2 x 64, 1.5k steps; d = 5: 3 x 64, 2.5k steps."""
-    return {2: train_base(2, HIDDEN, 1500), 5: train_base(5, (64, 64, 64), 2500)}
+    return {2: train_base(2, HIDDEN, 1500, precision=precision),
+            5: train_base(5, (64, 64, 64), 2500, precision=precision)}
 
 
 @pytest.mark.parametrize("d", [2, 5])
@@ -90,9 +103,10 @@ MODES = torch.tensor([[0.5, 0.5], [-0.5, -0.4]])
 MODE0_WEIGHT, MODE_STD = 0.7, 0.05
 
 
-def test_decoder_reproduces_bimodal_actions():
+@pytest.mark.parametrize("precision_", PRECISIONS)
+def test_decoder_reproduces_bimodal_actions(precision_):
     torch.manual_seed(0)
-    agent = toy_agent(2, lr=2e-3)
+    agent = toy_agent(2, lr=2e-3, precision=precision_)
     b = 256
     for i in range(1000):
         if i == 800:
@@ -100,7 +114,9 @@ def test_decoder_reproduces_bimodal_actions():
         k = (torch.rand(b) > MODE0_WEIGHT).long()
         a = (MODES[k] + MODE_STD * torch.randn(b, 2)).clamp(-1, 1)
         batch = {"observations": torch.zeros(b, 1), "actions": a.view(b, 1, 2), "valid": torch.ones(b, 1)}
-        agent.optimize({"decoder": agent.decoder_loss(batch)})
+        with agent.compute():
+            loss = agent.decoder_loss(batch)
+        agent.optimize({"decoder": loss})
     with torch.no_grad():   # decode z ~ q_L (the BC path of the same decoder)
         z = sample_uniform_ball(8000, 2, agent.spec.ball_radius)
         x = agent.policy.decode(z, torch.zeros(8000, 1)).clamp(-1, 1)
@@ -171,7 +187,8 @@ def train_adjoint_matching(base_agent: LaserAgent, alpha: float, iters: int, bat
                            from_base: bool = True, seed: int = 1, **cfg) -> LaserAgent:
     """Only the latent policy, only the adjoint-matching loss, with ``Q(proj(w))`` as the latent Q."""
     torch.manual_seed(seed)
-    agent = toy_agent(2, lr=lr, hidden=base_agent.cfg.hidden_dims, inv_alpha=1 / alpha, **cfg)
+    agent = toy_agent(2, lr=lr, hidden=base_agent.cfg.hidden_dims, inv_alpha=1 / alpha,
+                      precision=base_agent.cfg.precision, **cfg)
     agent.base.load_state_dict(base_agent.base.state_dict())
     if from_base:
         init_policy_from_base(agent)
@@ -185,8 +202,9 @@ def train_adjoint_matching(base_agent: LaserAgent, alpha: float, iters: int, bat
     for i in range(iters):
         if i == int(0.75 * iters):
             set_lr(agent, lr / 10)
-        ws, w_final, _ = agent.policy_paths(s, agent.sample_base(batch))
-        loss, _ = agent.adjoint_matching_step(s, ws, w_final, latent_q=latent_q)
+        with agent.compute():
+            ws, w_final, _ = agent.policy_paths(s, agent.sample_base(batch))
+            loss, _ = agent.adjoint_matching_step(s, ws, w_final, latent_q=latent_q)
         agent.optimize({"latent_policy": loss})
     return agent
 
@@ -227,7 +245,7 @@ def am_figures(base_flows) -> dict[float, dict[str, float]]:
     for alpha in ALPHAS:
         agent = train_adjoint_matching(base, alpha, iters=800, batch=128, lr=2e-3)
         out[alpha] = tilt_figures(agent, base, alpha)
-        print(f"\nadjoint matching alpha={alpha}: " + "  ".join(f"{k} {v:.3f}" for k, v in out[alpha].items()))
+        print(f"\nadjoint matching ({base.cfg.precision}) alpha={alpha}: " + "  ".join(f"{k} {v:.3f}" for k, v in out[alpha].items()))
     return out
 
 

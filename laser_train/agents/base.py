@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from .. import kernels
-from ..config import Config
+from ..config import Config, default_precision
 from ..flows import ball_radius, base_sigma0
 from ..policy import ChunkPolicy, PolicySpec
 
@@ -42,7 +42,8 @@ class Agent(nn.Module):
         for ``fused``. The backward pass and the optimiser step run outside it, in fp32."""
         stack = contextlib.ExitStack()
         device = torch.device(self.cfg.device).type
-        if getattr(self.cfg, "precision", "fp32") == "bf16":
+        precision = self.cfg.precision if self.cfg.precision != "auto" else default_precision(self.cfg.device)
+        if precision == "bf16":
             stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
         stack.enter_context(kernels.use(getattr(self.cfg, "fused", False) and device == "cpu"))
         return stack
