@@ -26,7 +26,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from .policy import CheckpointError, load_policy, write_policy_files, _atomic_write_bytes
+from .policy import (CHECKSUMS, CheckpointError, load_policy, sha256_file, verify_checksums, write_checksums,
+                     write_policy_files, _atomic_write_bytes)
 
 TRAIN_FORMAT = "laser-train-state/1"
 TRAIN_WEIGHTS = "train_state.safetensors"
@@ -83,10 +84,14 @@ def save_checkpoint(run_dir: str | Path, step: int, agent, *, sampler_state: dic
         opt_tensors, opt_meta = _flatten_optimizer(agent.optimizer)
         tensors.update(opt_tensors)
         tensors["rng.torch"] = torch.get_rng_state()
+        bad = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+        if bad is not None:
+            raise FloatingPointError(f"step {step}: non-finite values in {bad}; checkpoint not written")
         save_file(tensors, str(tmp / TRAIN_WEIGHTS))
         doc = {"format": TRAIN_FORMAT, "step": step, "config": agent.cfg.to_json(), "sampler_state": sampler_state,
-               "optimizer": opt_meta, "metadata": meta}
+               "optimizer": opt_meta, "metadata": meta, "weights_sha256": sha256_file(tmp / TRAIN_WEIGHTS)}
         (tmp / TRAIN_SPEC).write_text(json.dumps(doc, indent=2, sort_keys=True))
+        write_checksums(tmp)   # every file: policy and training state, weights and JSON
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
@@ -109,11 +114,28 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return path if path.is_dir() else None
 
 
+def checkpoint_to_resume(run_dir: str | Path) -> Path:
+    """The checkpoint ``--resume`` continues from; ``CheckpointError`` naming what is missing (never
+    ``None``: a resume that cannot resume must not start a new run)."""
+    run_dir = Path(run_dir)
+    pointer = run_dir / "checkpoints" / "latest"
+    if not run_dir.is_dir():
+        raise CheckpointError(f"--resume: run directory {run_dir} does not exist (start a run without --resume)")
+    if not pointer.is_file():
+        raise CheckpointError(f"--resume: {pointer} does not exist: {run_dir} has no checkpoint to resume")
+    name = pointer.read_text(errors="replace").strip()
+    path = pointer.parent / name
+    if not name or not path.is_dir():
+        raise CheckpointError(f"--resume: {pointer} names {name!r}, which does not exist")
+    return path
+
+
 def read_train_spec(ckpt: str | Path) -> dict[str, Any]:
     ckpt = Path(ckpt)
     spec_path = ckpt / TRAIN_SPEC
     if not spec_path.is_file() or not (ckpt / TRAIN_WEIGHTS).is_file():
         raise CheckpointError(f"{ckpt} has no training state ({TRAIN_SPEC}, {TRAIN_WEIGHTS}); it cannot be resumed")
+    verify_checksums(ckpt, required=(TRAIN_SPEC, TRAIN_WEIGHTS))
     try:
         doc = json.loads(spec_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
@@ -127,6 +149,10 @@ def load_checkpoint(ckpt: str | Path, agent) -> dict[str, Any]:
     """Restore ``agent`` (weights, optimiser, torch RNG) from ``ckpt``; returns its train_state.json."""
     ckpt = Path(ckpt)
     doc = read_train_spec(ckpt)
+    if doc.get("weights_sha256") and sha256_file(ckpt / TRAIN_WEIGHTS) != doc["weights_sha256"]:
+        raise CheckpointError(f"{ckpt / TRAIN_WEIGHTS}: sha256 mismatch (truncated or modified file)")
+    if not (ckpt / CHECKSUMS).is_file() and not doc.get("weights_sha256"):
+        raise CheckpointError(f"{ckpt}: no checksums ({CHECKSUMS}); its training state cannot be verified")
     policy, _ = load_policy(ckpt)
     if policy.spec != agent.spec:
         raise CheckpointError(f"{ckpt}: policy spec does not match this run's (checkpoint {policy.spec}, run {agent.spec})")
@@ -134,6 +160,9 @@ def load_checkpoint(ckpt: str | Path, agent) -> dict[str, Any]:
         tensors = load_file(str(ckpt / TRAIN_WEIGHTS))
     except Exception as e:
         raise CheckpointError(f"{ckpt / TRAIN_WEIGHTS}: unreadable safetensors ({str(e).splitlines()[0]})") from None
+    bad = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+    if bad is not None:
+        raise CheckpointError(f"{ckpt / TRAIN_WEIGHTS}: non-finite values in {bad}")
     rng = tensors.pop("rng.torch", None)
     opt_tensors = {k: v for k, v in tensors.items() if k.startswith("optim.")}
     model = {k: v for k, v in tensors.items() if not k.startswith("optim.")}

@@ -16,7 +16,7 @@ from .config import AGENTS, PRESETS, VARIANTS, Config, make_config, parse_overri
 
 
 def _train(args: argparse.Namespace) -> int:
-    from .checkpoint import latest_checkpoint, read_train_spec
+    from .checkpoint import checkpoint_to_resume, read_train_spec
     from .trainer import train
 
     overrides = dict(parse_override(Config, s) for s in args.set)
@@ -24,8 +24,8 @@ def _train(args: argparse.Namespace) -> int:
              "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_every": args.eval_every,
              "seed": args.seed, "out": args.out}
     named = {k: v for k, v in named.items() if v is not None}
-    ckpt = latest_checkpoint(args.out) if (args.resume and args.out) else None
-    if ckpt is not None:  # resume: the saved config is the base, the command line may extend it
+    if args.resume:  # the saved config is the base, the command line may extend it; no checkpoint: error
+        ckpt = checkpoint_to_resume(args.out)
         cfg = Config.from_json({**read_train_spec(ckpt)["config"], **named, **overrides})
     else:
         cfg = make_config(args.preset, **named, **overrides)

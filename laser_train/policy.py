@@ -31,6 +31,7 @@ from .networks import VelocityField
 POLICY_FORMAT = "laser-policy/1"
 POLICY_WEIGHTS = "policy.safetensors"
 POLICY_SPEC = "policy.json"
+CHECKSUMS = "SHA256SUMS"   # ``sha256sum -c`` format: every file of a policy or checkpoint directory
 
 
 class CheckpointError(ValueError):
@@ -68,6 +69,22 @@ class PolicySpec:
         if missing:
             raise CheckpointError(f"policy spec is missing field(s): {', '.join(missing)}")
         kw = {k: v for k, v in d.items() if k in names}
+        types = {f.name: f.type for f in dataclasses.fields(cls)}
+        for k, v in kw.items():   # JSON types exactly: a wrong type is a one-line error, not a traceback later
+            want = types[k]
+            ok = (isinstance(v, bool) if want == "bool" else
+                  isinstance(v, int) and not isinstance(v, bool) if want == "int" else
+                  isinstance(v, (int, float)) and not isinstance(v, bool) if want == "float" else
+                  isinstance(v, str) if want == "str" else
+                  isinstance(v, list) and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in v))
+            if not ok:
+                raise CheckpointError(f"policy spec field {k!r} must be {want}, got {v!r}")
+        for k in ("obs_dim", "action_dim", "horizon", "latent_dim", "flow_steps"):
+            if kw[k] <= 0:
+                raise CheckpointError(f"policy spec field {k!r} must be positive, got {kw[k]}")
+        if kw["latent_dim"] != kw["horizon"] * kw["action_dim"]:
+            raise CheckpointError(f"policy spec: latent_dim {kw['latent_dim']} != horizon * action_dim "
+                                  f"({kw['horizon']} * {kw['action_dim']})")
         kw["hidden_dims"] = tuple(int(x) for x in kw["hidden_dims"])
         return cls(**kw)
 
@@ -133,8 +150,52 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_checksums(directory: str | Path, names: list[str] | None = None) -> None:
+    """``directory/SHA256SUMS`` over ``names`` (default: every regular file but itself), written
+    atomically; ``sha256sum -c SHA256SUMS`` checks it without this project."""
+    directory = Path(directory)
+    names = sorted(names if names is not None else
+                   [p.name for p in directory.iterdir() if p.is_file() and p.name != CHECKSUMS and not p.name.startswith(".")])
+    text = "".join(f"{sha256_file(directory / n)}  {n}\n" for n in names)
+    _atomic_write_bytes(directory / CHECKSUMS, text.encode())
+
+
+def verify_checksums(directory: str | Path, required: tuple[str, ...] = ()) -> bool:
+    """Check ``directory/SHA256SUMS``; ``False`` if the directory has none (a legacy folder). Raises
+    ``CheckpointError`` naming the first file that is missing or differs, or a required file not listed."""
+    directory = Path(directory)
+    manifest = directory / CHECKSUMS
+    if not manifest.is_file():
+        return False
+    listed: dict[str, str] = {}
+    for line in manifest.read_text(errors="replace").splitlines():
+        digest, sep, name = line.partition("  ")
+        if not sep or len(digest) != 64:
+            raise CheckpointError(f"{manifest}: malformed line {line[:80]!r}")
+        listed[name] = digest
+    for name in required:
+        if name not in listed:
+            raise CheckpointError(f"{manifest}: does not cover {name}")
+    for name, digest in listed.items():
+        path = directory / name
+        if not path.is_file():
+            raise CheckpointError(f"{path}: missing (listed in {CHECKSUMS})")
+        if sha256_file(path) != digest:
+            raise CheckpointError(f"{path}: sha256 mismatch (truncated or modified file)")
+    return True
+
+
 def write_policy_files(directory: str | Path, policy: ChunkPolicy, metadata: dict[str, Any]) -> None:
-    """Write ``policy.safetensors`` + ``policy.json`` into ``directory`` (each file atomically)."""
+    """Write ``policy.safetensors`` + ``policy.json`` into ``directory`` (each file atomically), then
+    ``SHA256SUMS`` over every file there."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
@@ -150,6 +211,7 @@ def write_policy_files(directory: str | Path, policy: ChunkPolicy, metadata: dic
         raise
     doc = {"format": POLICY_FORMAT, "spec": policy.spec.to_json(), "weights_sha256": digest, "metadata": metadata}
     _atomic_write_bytes(directory / POLICY_SPEC, json.dumps(doc, indent=2, sort_keys=True).encode())
+    write_checksums(directory)
 
 
 def resolve_policy_dir(path: str | Path) -> Path:
@@ -175,6 +237,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
         raise CheckpointError(f"checkpoint not found: {directory}")
     if not spec_path.is_file() or not weights_path.is_file():
         raise CheckpointError(f"{directory} is not a policy checkpoint (needs {POLICY_SPEC} and {POLICY_WEIGHTS})")
+    verify_checksums(directory, required=(POLICY_SPEC, POLICY_WEIGHTS))   # legacy folders: weights_sha256 below
     try:
         doc = json.loads(spec_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

@@ -22,14 +22,15 @@ from tqdm import tqdm
 
 from .agents import make_agent
 from .batches import ChunkSampler
-from .checkpoint import latest_checkpoint, load_checkpoint, read_train_spec, save_checkpoint
+from .checkpoint import checkpoint_to_resume, latest_checkpoint, load_checkpoint, read_train_spec, save_checkpoint
 from .config import Config
 from .data.load import load_task
 from .evaluate import control_dt, evaluate
 from .policy import CheckpointError
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
-RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "dataset"}
+RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "dataset",
+                     "threads", "fused", "device"}  # execution details, not the maths
 
 
 class CsvLog:
@@ -71,8 +72,15 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
     """Train ``cfg.agent`` on ``cfg.env``'s dataset; returns the final evaluation summary."""
     cfg = cfg.resolved()
     run_dir = Path(cfg.out)
-    if latest_checkpoint(run_dir) is not None and not resume:
-        raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+    if resume:
+        ckpt = checkpoint_to_resume(run_dir)   # a resume never starts a new run: no checkpoint is an error
+    else:
+        ckpt = None
+        held = [p.name for p in (run_dir / "checkpoints", run_dir / "config.json", run_dir / "train_metrics.csv")
+                if p.exists()]
+        if held:
+            raise FileExistsError(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to continue it "
+                                  f"or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
 
     threads = cfg.threads or os.cpu_count() or 1
@@ -89,7 +97,6 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
     agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
 
     start = 0
-    ckpt = latest_checkpoint(run_dir) if resume else None
     if ckpt is not None:
         _check_resume_config(read_train_spec(ckpt)["config"], cfg, ckpt)
         doc = load_checkpoint(ckpt, agent)

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from laser_train.flows import base_sigma0
-from laser_train.policy import CheckpointError, ChunkPolicy, PolicySpec, load_policy, write_policy_files
+from laser_train.policy import CheckpointError, ChunkPolicy, PolicySpec, load_policy, write_checksums, write_policy_files
 
 
 def _spec(**kw):
@@ -62,19 +62,55 @@ def test_truncated_weights(saved):
     assert "sha256" in _one_line(e)
 
 
+def _edit(path, name, text, reseal=True):
+    """Replace a file of a policy folder; ``reseal``: rewrite SHA256SUMS (the edit is 'legitimate',
+    so the check under test is the one after the checksums)."""
+    (path / name).write_text(text)
+    if reseal:
+        write_checksums(path)
+
+
 def test_corrupt_json(saved):
     _, path = saved
-    (path / "policy.json").write_text("{not json")
+    _edit(path, "policy.json", "{not json")
     with pytest.raises(CheckpointError) as e:
         load_policy(path)
     assert "corrupt JSON" in _one_line(e)
+
+
+def test_json_edited_after_writing_fails_its_checksum(saved):
+    """A changed digit in policy.json (sigma0 here) still parses: only the checksum catches it."""
+    _, path = saved
+    doc = json.loads((path / "policy.json").read_text())
+    doc["spec"]["sigma0"] *= 1.001
+    _edit(path, "policy.json", json.dumps(doc), reseal=False)
+    with pytest.raises(CheckpointError) as e:
+        load_policy(path)
+    assert "policy.json: sha256 mismatch" in _one_line(e)
+    (path / "SHA256SUMS").unlink()             # a legacy folder without SHA256SUMS still loads
+    load_policy(path)
+
+
+@pytest.mark.parametrize("field,value,words", [("obs_dim", "abc", "'obs_dim' must be int"),
+                                               ("horizon", 0, "'horizon' must be positive"),
+                                               ("hidden_dims", [32, "x"], "'hidden_dims' must be"),
+                                               ("latent_dim", 7, "latent_dim 7 != horizon")])
+def test_bad_spec_field_is_one_line_error(saved, field, value, words):
+    """Issue 14 (4): ``spec.obs_dim: "abc"`` gave a Python traceback."""
+    _, path = saved
+    doc = json.loads((path / "policy.json").read_text())
+    doc["spec"][field] = value
+    _edit(path, "policy.json", json.dumps(doc))
+    with pytest.raises(CheckpointError) as e:
+        load_policy(path)
+    assert words in _one_line(e)
 
 
 def test_spec_weights_mismatch(saved):
     _, path = saved
     doc = json.loads((path / "policy.json").read_text())
     doc["spec"]["hidden_dims"] = [32, 32]
-    (path / "policy.json").write_text(json.dumps(doc))
+    _edit(path, "policy.json", json.dumps(doc))
     with pytest.raises(CheckpointError) as e:
         load_policy(path)
     assert "do not match" in _one_line(e)
