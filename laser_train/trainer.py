@@ -83,8 +83,23 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
                                   f"or choose another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    threads = cfg.threads or os.cpu_count() or 1
+    threads = cfg.threads or default_threads()
+    prev_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
+    try:
+        return _train(cfg, ckpt, progress, threads)
+    finally:
+        torch.set_num_threads(prev_threads)
+
+
+def default_threads() -> int:
+    """Every core, unless ``OMP_NUM_THREADS`` says otherwise (parallel workers set it to 1)."""
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    return int(env) if env.isdigit() and int(env) > 0 else (os.cpu_count() or 1)
+
+
+def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) -> dict[str, Any]:
+    run_dir = Path(cfg.out)
     from . import kernels
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
     print(f"[{cfg.agent}] device {cfg.device}, {threads} thread(s), precision {cfg.precision}, "

@@ -168,6 +168,9 @@ class BridgeNode:
         self.log.error(text)
         self.exit_code = code
         self.state = 'done'
+        # an aborted run still reports what it did (issue 14): the episodes finished so far, and why
+        print('SUMMARY', json.dumps({**self.run_summary(), 'aborted': True, 'exit_code': code,
+                                     'error': one_line(text)}), flush=True)
         self.node.request_shutdown()
 
     # ---------------------------------------------------------------- start-up

@@ -91,6 +91,11 @@ def main(argv: list[str] | None = None) -> int:
         except (FileNotFoundError, ValueError, OSError) as exc:
             print(f"laser-analyze: error: {bag}: {exc}", file=sys.stderr)
             return 2
+        if sum(rep["messages_by_topic"].values()) == 0:
+            # an empty or unreadable file is not an empty rollout: say so and fail (issue 14)
+            print(f"laser-analyze: error: {bag}: no messages could be read (empty, not an MCAP file, "
+                  f"or truncated before its first chunk)", file=sys.stderr)
+            return 2
         if not args.quiet:
             for w in rep["warnings"]:
                 print(f"warning: {lab}: {w}", file=sys.stderr)
