@@ -1,0 +1,119 @@
+"""Faults of the training side (issue 14): each test reproduces a defect found by trying it.
+
+1. ``--resume`` with a dangling ``checkpoints/latest`` or no checkpoint silently started a new run;
+2. bytes flipped inside ``train_state.safetensors`` resumed into a diverging run;
+5. ``--steps 0`` / ``-3`` exited 0 without a checkpoint, ``batch_size=0`` surfaced as a NaN loss;
+and, with them, the promise that a refused command leaves every file of the run as it was.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from laser_train.cli import main as train_cli
+from laser_train.data.generate import generate_dataset
+
+ENV = "cube-single-play-singletask-task2-v0"
+TINY = ["--set", "hidden_dims=16,16", "--set", "batch_size=32", "--set", "num_critics=2", "--set", "log_every=10"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    generate_dataset("cube-single-play", episodes=2, seed=0, out_dir=str(out), workers=1, max_steps=60, progress=False)
+    return str(out / "cube-single-play-v0.npz")
+
+
+def _args(dataset, out, steps, agent="bc", extra=()):
+    return ["train", "--agent", agent, "--env", ENV, "--dataset", dataset, "--steps", str(steps),
+            "--eval-episodes", "0", "--out", str(out), *TINY, *extra]
+
+
+def _snapshot(run: Path) -> dict[str, str]:
+    return {str(p.relative_to(run)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(run.rglob("*")) if p.is_file() and "tb" not in p.parts}
+
+
+@pytest.fixture(scope="module")
+def finished_run(dataset, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "bc"
+    assert train_cli(_args(dataset, run, 20, extra=["--set", "save_every=10"])) == 0
+    return run
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    import shutil
+    dst = tmp_path / "run"
+    shutil.copytree(run, dst)
+    return dst
+
+
+def _error(capsys) -> str:
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("laser-train: error")]
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_resume_with_dangling_latest_is_an_error_and_changes_nothing(finished_run, dataset, tmp_path, capsys):
+    run = _copy(finished_run, tmp_path)
+    (run / "checkpoints" / "latest").write_text("step_00000099")
+    before = _snapshot(run)
+    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "40"]) == 2
+    assert "names 'step_00000099', which does not exist" in _error(capsys)
+    assert _snapshot(run) == before
+    assert json.loads((run / "config.json").read_text())["agent"] == "bc"
+
+
+def test_resume_of_a_run_without_checkpoint_is_an_error(dataset, tmp_path, capsys):
+    run = tmp_path / "fresh"
+    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset]) == 2
+    assert "does not exist" in _error(capsys)
+    assert not run.exists()                       # nothing was started
+
+
+def test_run_without_checkpoint_is_not_overwritten(finished_run, dataset, tmp_path, capsys):
+    run = _copy(finished_run, tmp_path)
+    import shutil
+    shutil.rmtree(run / "checkpoints")            # killed before its first checkpoint: logs remain
+    before = _snapshot(run)
+    assert train_cli(_args(dataset, run, 20, agent="laser")) == 2
+    assert "already holds a run" in _error(capsys)
+    assert _snapshot(run) == before
+
+
+@pytest.mark.parametrize("victim", ["train_state.safetensors", "train_state.json", "policy.safetensors", "policy.json"])
+def test_flipped_bytes_in_any_checkpoint_file_stop_the_resume(finished_run, dataset, tmp_path, capsys, victim):
+    run = _copy(finished_run, tmp_path)
+    path = run / "checkpoints" / "step_00000020" / victim
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = bytes(b ^ 0x5A for b in data[mid:mid + 64])
+    path.write_bytes(bytes(data))
+    before = _snapshot(run)
+    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "40"]) == 2
+    msg = _error(capsys)
+    assert victim in msg and ("sha256 mismatch" in msg or "corrupt JSON" in msg)
+    assert _snapshot(run) == before               # no new 'latest', no rewritten logs
+
+
+def test_checkpoint_directory_verifies_with_sha256sum(finished_run):
+    import subprocess
+    ckpt = finished_run / "checkpoints" / "step_00000020"
+    names = sorted(line.split("  ", 1)[1] for line in (ckpt / "SHA256SUMS").read_text().splitlines())
+    assert names == ["policy.json", "policy.safetensors", "train_state.json", "train_state.safetensors"]
+    assert subprocess.run(["sha256sum", "--quiet", "-c", "SHA256SUMS"], cwd=ckpt).returncode == 0
+
+
+@pytest.mark.parametrize("bad", [["--steps", "0"], ["--steps", "-3"], ["--set", "batch_size=0"]])
+def test_nonpositive_steps_or_batch_are_refused(dataset, tmp_path, capsys, bad):
+    args = _args(dataset, tmp_path / "r", 10)
+    if bad[0] == "--steps":
+        args[args.index("--steps") + 1] = bad[1]
+    else:
+        args += bad
+    assert train_cli(args) == 2
+    assert "must be a positive integer" in _error(capsys)
+    assert not (tmp_path / "r").exists()
