@@ -197,6 +197,10 @@ class PolicyNode:
         self.obs_sub = node.create_subscription('sensor_msgs/msg/JointState',
                                                 params['observation_topic'], self.on_observation,
                                                 TOPICS[topics.OBSERVATION].qos)
+        if hasattr(self.obs_sub, 'max_sample_bytes'):
+            # a JointState of obs_dim positions is ~100 + 8 * obs_dim bytes; anything 64x larger than
+            # that bound is hostile and is dropped before decoding (bounded memory, issue 14)
+            self.obs_sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
         # a new subscriber (the bridge, a recorder) gets the identity at once, not after a period
         node.create_timer(0.1, self._diag_on_new_subscriber)
@@ -234,6 +238,8 @@ class PolicyNode:
         s, srv, spec = self, self.server, self.spec
         rej = srv.rejected
         malformed = int(getattr(s.obs_sub, 'malformed', 0))
+        oversized = int(getattr(s.obs_sub, 'oversized', 0))
+        drop_reason = str(getattr(s.obs_sub, 'last_drop_reason', ''))
         lat = srv.latency_stats_ms()
         v = {
             'checkpoint': str(s.meta.get('directory', s.p['checkpoint'])),
@@ -252,12 +258,15 @@ class PolicyNode:
             'inference_path': s.inference_path,
             'observations_received': str(s.received),
             'chunks_published': str(s.published),
-            'rejected_inputs': str(sum(rej.values()) + malformed),
+            'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
             'rejected_wrong_size': str(rej.get('wrong_size', 0)),
             'rejected_non_finite': str(rej.get('non_finite', 0)),
+            'rejected_out_of_range': str(rej.get('out_of_range', 0)),
             'rejected_malformed': str(malformed),
+            'rejected_oversized': str(oversized),
+            # the policy's own fault (never an input's): a chunk it produced and the node withheld
             'rejected_bad_action': str(rej.get('bad_action', 0)),
-            'last_reject_reason': one_line(srv.last_rejection) if srv.last_rejection else '',
+            'last_reject_reason': one_line(srv.last_rejection or drop_reason),
             'action_chunk_subscribers': str(s.chunk_pub.get_subscription_count()),
         }
         for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):

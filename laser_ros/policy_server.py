@@ -49,6 +49,10 @@ class PolicyServer:
         if not np.isfinite(obs).all():
             bad = int(np.flatnonzero(~np.isfinite(obs))[0])
             raise self._reject("non_finite", f"observation value {bad} is {obs[bad]}")
+        big = np.abs(obs) > np.finfo(np.float32).max   # finite in float64, inf in the float32 network
+        if big.any():
+            bad = int(np.flatnonzero(big)[0])
+            raise self._reject("out_of_range", f"observation value {bad} is {obs[bad]:g}, beyond float32's range")
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         chunk, info = self.policy.act(x, self.deterministic, self.generator)
         out = chunk[0].double().cpu().numpy()

@@ -188,12 +188,17 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
     obs_pub.publish(obs(1_000, good[:27]))                    # wrong size
     obs_pub.publish(obs(2_000, bad_nan))                      # non-finite
     obs_pub.publish(obs(3_000, bad_inf))                      # non-finite
+    big = good.copy()
+    big[5] = 1e39                                             # finite in float64, inf in float32
+    obs_pub.publish(obs(4_000, big))                          # out of range: the input's fault
+    # 2M positions (16 MB): dropped by size before decoding (issue 14: RSS grew for good)
+    obs_pub.publish(obs(5_000, np.zeros(2_000_000)))
     # a sample DDS delivers that does not decode: JointState whose frame_id is not UTF-8
     obs_pub.publish_raw(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\x03\x00\x00\x00\xff\xfe\x00\x00'
                         + b'\x00' * 16)
     obs_pub.publish(obs(7_000_000_123, good))                 # the only valid one
     h.until(lambda: chunks, 10, 'an action chunk')
-    h.until(lambda: any(d and d['rejected_inputs'] == '4' for d in diags), 10,
+    h.until(lambda: any(d and d['rejected_inputs'] == '6' for d in diags), 10,
             'the rejections on /diagnostics')
     h.spin(0.3)
     assert len(chunks) == 1, 'only the valid observation is answered'
@@ -211,9 +216,11 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
                          torch.Generator().manual_seed(3))
     assert np.array_equal(a, ref[0].double().numpy())
 
-    d = [x for x in diags if x and x['rejected_inputs'] == '4'][-1]
+    d = [x for x in diags if x and x['rejected_inputs'] == '6'][-1]
     assert (d['rejected_wrong_size'], d['rejected_non_finite'], d['rejected_malformed']) == ('1', '2', '1')
-    assert d['chunks_published'] == '1' and d['observations_received'] == '4'
+    # beyond float32 is the input's fault, not the policy's (issue 14: it counted as bad_action)
+    assert (d['rejected_out_of_range'], d['rejected_oversized'], d['rejected_bad_action']) == ('1', '1', '0')
+    assert d['chunks_published'] == '1' and d['observations_received'] == '5'
     assert d['obs_dim'] == '28' and d['action_dim'] == '5' and d['horizon'] == '5'
     assert len(d['weights_sha256']) == 64 and d['inference_path'] == 'traced'
     assert float(d['latency_p50_ms']) > 0

@@ -219,6 +219,9 @@ class DdsSubscription(SubscriptionBase):
         self.gid = self._reader.guid.bytes
         self.guard = CallbackGuard(node, f'subscription {topic} [{type_name}]')
         self.malformed = 0  # samples dropped because they did not decode
+        self.oversized = 0  # samples dropped unread because they exceed max_sample_bytes
+        self.max_sample_bytes = 0  # 0: no limit; else larger samples are dropped before decoding
+        self.last_drop_reason = ''
         self.received = 0
 
     @property
@@ -241,12 +244,19 @@ class DdsSubscription(SubscriptionBase):
                     self.guard.call(self.callback, data,
                                     MessageInfo(time.time_ns(), int(info.source_timestamp)))
                     continue
+                if self.max_sample_bytes and len(data) > self.max_sample_bytes:
+                    # never decode a hostile sample: decoding 10M floats grew the node's RSS for good
+                    self.oversized += 1
+                    self.last_drop_reason = (f'dropped an oversized sample ({len(data)} bytes > '
+                                             f'{self.max_sample_bytes})')
+                    self.guard.report(self.last_drop_reason, 'warning', 'oversized')
+                    continue
                 try:
                     msg = msgs.deserialize(data, self.type_name)
                 except DeserializationError as e:
                     self.malformed += 1
-                    self.guard.report(f'dropped a malformed sample ({len(data)} bytes): {e}',
-                                      'warning', 'malformed')
+                    self.last_drop_reason = f'dropped a malformed sample ({len(data)} bytes): {e}'
+                    self.guard.report(self.last_drop_reason, 'warning', 'malformed')
                     continue
                 self.guard.call(self.callback, msg)
             if len(samples) < _TAKE_BATCH or not self.node.ok():
