@@ -278,8 +278,10 @@ std::vector<torch::Tensor> bias_gelu_ln_backward(torch::Tensor gy, torch::Tensor
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vec_size", []() { return (int)fVec::size(); });
-  m.def("forward", &bias_gelu_forward, "y = gelu_tanh(x + b)");
-  m.def("backward", &bias_gelu_backward, "(gy * gelu_tanh'(x + b), sum_rows of it)");
-  m.def("ln_forward", &bias_gelu_ln_forward, "layer_norm(gelu_tanh(x + b)) * gamma + beta");
-  m.def("ln_backward", &bias_gelu_ln_backward, "gradients of ln_forward");
+  // the GIL is released inside the kernels, as ATen's own ops do, so that Python threads overlap
+  using release = py::call_guard<py::gil_scoped_release>;
+  m.def("forward", &bias_gelu_forward, "y = gelu_tanh(x + b)", release());
+  m.def("backward", &bias_gelu_backward, "(gy * gelu_tanh'(x + b), sum_rows of it)", release());
+  m.def("ln_forward", &bias_gelu_ln_forward, "layer_norm(gelu_tanh(x + b)) * gamma + beta", release());
+  m.def("ln_backward", &bias_gelu_ln_backward, "gradients of ln_forward", release());
 }
