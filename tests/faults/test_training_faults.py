@@ -117,3 +117,30 @@ def test_nonpositive_steps_or_batch_are_refused(dataset, tmp_path, capsys, bad):
     assert train_cli(args) == 2
     assert "must be a positive integer" in _error(capsys)
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("victim", ["safetensors", "json"])
+def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(finished_run, dataset, tmp_path, capsys,
+                                                                      monkeypatch, victim):
+    """ENOSPC in the middle of writing a checkpoint (injected): the run stops with one line, the
+    previous checkpoint stays ``latest`` and verifies, no temporary directory is left behind."""
+    import errno
+
+    import laser_train.checkpoint as ck
+    from laser_train.checkpoint import checkpoint_to_resume
+    from laser_train.policy import verify_checksums
+
+    run = _copy(finished_run, tmp_path)
+
+    def full(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    if victim == "safetensors":
+        monkeypatch.setattr(ck, "save_file", full)
+    else:
+        monkeypatch.setattr(ck, "write_checksums", full)
+    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "30"]) == 2
+    assert "No space left on device" in _error(capsys)
+    ckpts = run / "checkpoints"
+    assert (ckpts / "latest").read_text() == "step_00000020"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["latest", "step_00000010", "step_00000020"]
+    assert verify_checksums(checkpoint_to_resume(run))
