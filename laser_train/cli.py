@@ -5,6 +5,7 @@
     laser-train train --out runs/laser --resume          # continue a stopped run exactly
     laser-train eval --checkpoint runs/laser/checkpoints/step_00020000 --episodes 50
     laser-train plot runs/laser
+    laser-train diagnose --checkpoint runs/laser --episodes 10   # critic Q vs Monte Carlo returns
 """
 from __future__ import annotations
 
@@ -50,6 +51,12 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _diagnose(args: argparse.Namespace) -> int:
+    from .diagnose import diagnose
+    print(json.dumps(diagnose(args.checkpoint, args.episodes, args.seed), indent=2))
+    return 0
+
+
 def _plot(args: argparse.Namespace) -> int:
     from .plots import plot_run
     print(plot_run(args.run_dir))
@@ -81,6 +88,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--deterministic", action="store_true", help="w = 0 instead of w ~ q_B")
     e.add_argument("--per-episode", action="store_true")
     e.set_defaults(func=_eval)
+    d = sub.add_parser("diagnose", help="critic Q vs Monte Carlo returns of the policy's own rollouts, log summary")
+    d.add_argument("--checkpoint", required=True, help="a run directory, its checkpoints/latest or a step directory")
+    d.add_argument("--episodes", type=int, default=10)
+    d.add_argument("--seed", type=int, default=20_000)
+    d.set_defaults(func=_diagnose)
     pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png")
     pl.add_argument("run_dir")
     pl.set_defaults(func=_plot)

@@ -48,3 +48,39 @@ def plot_run(run_dir: str | Path) -> Path:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, title: str = "") -> Path:
+    """One figure for several runs (label -> run directory): evaluation success vs steps (with the
+    95% Wilson interval of each evaluation), the critic's mean Q and the projected fraction of
+    acting latents vs steps (where logged)."""
+    from .stats import wilson_interval
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    for label, run_dir in runs.items():
+        run_dir = Path(run_dir)
+        tr, ev = _read(run_dir / "train_metrics.csv"), _read(run_dir / "eval_metrics.csv")
+        if ev:
+            n = [int(e) for e in ev.get("episodes", [0] * len(ev["step"]))]
+            lo_hi = [wilson_interval(round(r * k), k) if k else (r, r) for r, k in zip(ev["success_rate"], n)]
+            line, = axes[0].plot(ev["step"], ev["success_rate"], "o-", label=label)
+            axes[0].fill_between(ev["step"], [a for a, _ in lo_hi], [b for _, b in lo_hi], alpha=0.15,
+                                 color=line.get_color())
+        if tr.get("q_mean"):
+            axes[1].plot(tr["step"], tr["q_mean"], label=label)
+        if tr.get("projected_fraction"):
+            axes[2].plot(tr["step"], tr["projected_fraction"], label=label)
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[0].set_title("success (50 episodes, 95% Wilson band)")
+    axes[1].set_title("critic mean Q (training batch)")
+    axes[2].set_title("acting latents projected onto the ball")
+    for ax in axes:
+        ax.set_xlabel("gradient step")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper left")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -7,21 +7,7 @@ from typing import Iterable
 
 import numpy as np
 
-Z95 = 1.959963984540054
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
-    """Wilson score interval for a binomial proportion (95% by default)."""
-    if n <= 0:
-        return None, None
-    p = successes / n
-    z2 = z * z
-    denom = 1.0 + z2 / n
-    centre = (p + z2 / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
-    lo = 0.0 if successes <= 0 else max(0.0, centre - half)
-    hi = 1.0 if successes >= n else min(1.0, centre + half)
-    return lo, hi
+from laser_train.stats import Z95, wilson_interval  # noqa: F401  (re-exported)
 
 
 _KEYS = ("count", "mean", "std", "min", "p50", "p90", "p95", "p99", "max")
