@@ -3,6 +3,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# The backend the user's commands get (auto: real rclpy where it is installed, as in .venv), kept
+# before tests/comm pins its in-process probes to one backend: rollout tests run on this one.
+os.environ.setdefault("LASER_ROS_BACKEND_UNDER_TEST", os.environ.get("LASER_ROS_BACKEND", "") or "auto")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

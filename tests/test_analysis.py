@@ -363,3 +363,18 @@ def test_unchunked_mcap_and_bad_file(bag, tmp_path, capsys):
     bad.write_bytes(b"this is not an mcap file")
     assert main([str(bad)]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_empty_or_foreign_file_is_an_error_not_an_empty_report(tmp_path, capsys):
+    """Issue 14 (8): an empty file was reported as a bag with no episodes, exit 0."""
+    from sim_bridge.analysis.cli import main as analyze_main
+
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    foreign = tmp_path / "notes.mcap"
+    foreign.write_bytes(b"these are not the bytes you are looking for\n" * 10)
+    for path in (empty, foreign):
+        assert analyze_main([str(path), "-q"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("laser-analyze: error:")
+        assert ("no messages" if path is empty else "not an MCAP file") in err[0]

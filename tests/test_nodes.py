@@ -270,7 +270,11 @@ def test_checkpoint_that_does_not_fit_the_environment_is_refused(harness, tmp_pa
     err = not_info(bridge.stderr_tail)
     assert len(err) == 1 and '[ERROR]' in err[0], err
     assert 'observations of 30' in err[0] and 'observations of 28' in err[0] and str(wrong) in err[0]
-    assert not [ln for ln in bridge.stdout_lines if ln.startswith(('EPISODE', 'SUMMARY'))]
+    assert not [ln for ln in bridge.stdout_lines if ln.startswith('EPISODE')]
+    # an aborted run still prints its SUMMARY (issue 14): nothing done, and why it stopped
+    summary = [json.loads(ln.split(' ', 1)[1]) for ln in bridge.stdout_lines if ln.startswith('SUMMARY')]
+    assert len(summary) == 1 and summary[0]['aborted'] and summary[0]['episodes'] == 0
+    assert summary[0]['exit_code'] == 2 and 'observations of 30' in summary[0]['error']
     h.spin(0.3)
     assert seen == []
     assert pol.poll() is None  # the policy node itself keeps serving (and rejecting)

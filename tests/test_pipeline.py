@@ -73,8 +73,8 @@ class Recording:
 def rollout(policy_dir, tmp_path_factory):  # noqa: F811
     """One `laser-rollout` of 3 episodes (seed 5), shared by the checks below."""
     bag = tmp_path_factory.mktemp('rollout') / 'bag'
-    env = dict(os.environ)
-    env.setdefault('LASER_ROS_BACKEND', 'dds')
+    # the backend a user's laser-rollout gets (rclpy where it is installed; `make test-dds`: DDS)
+    env = dict(os.environ, LASER_ROS_BACKEND=os.environ['LASER_ROS_BACKEND_UNDER_TEST'])
     t = time.monotonic()
     r = subprocess.run(ROLLOUT + ['--checkpoint', str(policy_dir), '--episodes', '3', '--seed', '5',
                                   '--out', str(bag), '--timeout', '150',
@@ -125,7 +125,11 @@ def test_bag_is_rosbag2_mcap_and_rosbags_reads_every_message(rollout):
     qos = {n: t['topic_metadata']['offered_qos_profiles'][0] for n, t in topics.items()}
     assert qos['/clock']['reliability'] == 'best_effort'
     assert qos['/sim/episode']['durability'] == 'transient_local'
-    assert qos['/sim/step']['depth'] == 100 and qos['/laser/observation']['reliability'] == 'reliable'
+    assert qos['/laser/observation']['reliability'] == 'reliable'
+    if os.environ['LASER_ROS_BACKEND_UNDER_TEST'] == 'dds':
+        assert qos['/sim/step']['depth'] == 100
+    # (over rclpy the recorder learns offered QoS from DDS discovery, which carries no history
+    # depth: rclpy reports a placeholder, as rosbag2 itself records it)
 
     with open(next(bag.glob('*.mcap')), 'rb') as f:
         reader = make_reader(f)
@@ -358,9 +362,10 @@ def test_shipped_policy_success_over_dds_equals_in_process(tmp_path):
     if not (Path(DEFAULT_CHECKPOINT) / 'policy.json').exists():
         pytest.skip(f'no shipped policy at {DEFAULT_CHECKPOINT}')
     bag = tmp_path / 'bag'
+    env = dict(os.environ, LASER_ROS_BACKEND=os.environ['LASER_ROS_BACKEND_UNDER_TEST'])
     r = subprocess.run(ROLLOUT + ['--episodes', '10', '--seed', '0', '--out', str(bag),
                                   '--timeout', '600'], capture_output=True, text=True, cwd=REPO,
-                       timeout=700)
+                       env=env, timeout=700)
     assert r.returncode == 0, r.stdout + r.stderr
     pol, _ = load_policy(DEFAULT_CHECKPOINT)
     res = evaluate(pol.spec.env, pol, 10, seed=0)
