@@ -86,13 +86,7 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
             self.pol = pol
 
         def forward(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            p = self.pol
-            if p.latent_policy is None:  # BC: the latent is the sample itself
-                z = w
-                outside = torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
-            else:
-                z, outside = p.to_ball(p.latent_ode(w, obs))
-            return p.decode(z, obs).clamp(-1.0, 1.0), outside
+            return self.pol.act_from_noise(obs, w)   # every acting kind: flow, one-step
 
     class TracedChunkPolicy(torch.nn.Module):
         """``act(obs, deterministic, generator)`` with ChunkPolicy's exact noise draws; batch 1
@@ -106,16 +100,8 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
 
         def _latent_noise(self, obs: torch.Tensor, deterministic: bool,
                           generator: torch.Generator | None) -> torch.Tensor:
-            # the draws of ChunkPolicy.sample_latent, before its ODE
-            from laser_train.flows import sample_uniform_ball  # noqa: PLC0415
-
-            n, d = obs.shape[0], self.spec.latent_dim
-            if deterministic:
-                return torch.zeros(n, d, device=obs.device)
-            if self.eager.latent_policy is None:
-                return sample_uniform_ball(n, d, self.spec.ball_radius, generator=generator,
-                                           device=obs.device)
-            return self.spec.sigma0 * torch.randn(n, d, generator=generator, device=obs.device)
+            # exactly ChunkPolicy.act's draws
+            return self.eager.draw_noise(obs.shape[0], deterministic, generator, obs.device)
 
         @torch.no_grad()
         def act(self, obs: torch.Tensor, deterministic: bool = False,

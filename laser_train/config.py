@@ -27,7 +27,19 @@ TABLE2: dict[str, tuple[int, float]] = {
     "scene-noisy": (5, 0.5),
 }
 
-AGENTS = ("bc", "laser")
+# Table 3 (unique hyperparameters of the baselines), by dataset prefix; only FQL's alpha is used so far
+TABLE3: dict[str, dict[str, float]] = {
+    "antmaze-large-navigate": {"fql_alpha": 3.0, "dsrl_sigma_z": 1.25, "qam_tau": 10.0},
+    "antmaze-large-explore": {"fql_alpha": 0.3, "dsrl_sigma_z": 1.25, "qam_tau": 10.0},
+    "cube-single-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0},
+    "cube-single-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0},
+    "cube-double-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0},
+    "cube-double-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0},
+    "scene-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
+    "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
+}
+
+AGENTS = ("bc", "laser", "fql")
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 
 
@@ -37,6 +49,14 @@ def table2(env_name: str) -> tuple[int, float]:
         if env_name.startswith(prefix):
             return value
     raise ValueError(f"no Table 2 entry for env {env_name!r}; set horizon and rho explicitly")
+
+
+def table3(env_name: str, key: str) -> float:
+    """A Table 3 value (e.g. ``fql_alpha``) for an OGBench singletask env name."""
+    for prefix, value in TABLE3.items():
+        if env_name.startswith(prefix):
+            return value[key]
+    raise ValueError(f"no Table 3 entry for env {env_name!r}; set {key} explicitly")
 
 
 def dataset_name(env_name: str) -> str:
@@ -95,6 +115,8 @@ class Config:
     reward_clip: str = "norm"            # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
     reward_clip_quantile: float = 0.9
     base_ema: float = 0.0                # EMA rate of the base flow used in adjoint matching; 0 -> current net
+    # baselines (Table 3; 0 -> looked up by task)
+    fql_alpha: float = 0.0               # FQL: weight of the distillation term (eq. 51)
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0                  # 0 -> only at the end
@@ -111,6 +133,8 @@ class Config:
                 c.horizon = h
             if c.rho < 0:
                 c.rho = rho
+        if c.agent == "fql" and c.fql_alpha <= 0:
+            c.fql_alpha = table3(c.env, "fql_alpha")
         if c.agent not in AGENTS:
             raise ValueError(f"unknown agent {c.agent!r}; choose from {', '.join(AGENTS)}")
         if c.variant not in VARIANTS:

@@ -149,3 +149,14 @@ class Critic(nn.Module):
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return self.ensemble(torch.cat([s, a], dim=-1)).squeeze(-1)
+
+
+class OneStepPolicy(nn.Module):
+    """FQL's one-step policy ``mu_w(s, z)``: MLP on ``[s, z]`` -> a flattened action chunk (eq. 51)."""
+
+    def __init__(self, x_dim: int, cond_dim: int, hidden_dims: Sequence[int]):
+        super().__init__()
+        self.net = MLP(cond_dim + x_dim, x_dim, hidden_dims, layer_norm=False)
+
+    def forward(self, s: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([s, z], dim=-1))

@@ -26,12 +26,16 @@ from torch import nn
 from safetensors.torch import load_file, save_file
 
 from .flows import euler_integrate, project_to_ball, sample_uniform_ball, tanh_radial_squash
-from .networks import VelocityField
+from .networks import OneStepPolicy, VelocityField
 
 POLICY_FORMAT = "laser-policy/1"
 POLICY_WEIGHTS = "policy.safetensors"
 POLICY_SPEC = "policy.json"
 CHECKSUMS = "SHA256SUMS"   # ``sha256sum -c`` format: every file of a policy or checkpoint directory
+
+
+ACTING = ("flow", "one_step")
+PRIORS = ("ball", "gaussian")
 
 
 class CheckpointError(ValueError):
@@ -55,6 +59,8 @@ class PolicySpec:
     latent_map: str = "project"  # 'project' (LASER, bptt) | 'tanh_squash' (no-entropy)
     env: str = ""
     control_dt: float = 0.05   # seconds per environment step (for trajectory time stamps)
+    acting: str = "flow"       # 'flow': [latent ODE ->] ball -> decoder ODE; 'one_step': a = mu_w(s, z) (FQL)
+    latent_prior: str = "ball"  # q_L of the decoder: 'ball' = U(B_l^d) (LASER, BC) | 'gaussian' = N(0, I) (FQL)
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -82,6 +88,9 @@ class PolicySpec:
         for k in ("obs_dim", "action_dim", "horizon", "latent_dim", "flow_steps"):
             if kw[k] <= 0:
                 raise CheckpointError(f"policy spec field {k!r} must be positive, got {kw[k]}")
+        if kw.get("acting", "flow") not in ACTING or kw.get("latent_prior", "ball") not in PRIORS:
+            raise CheckpointError(f"policy spec: acting must be one of {ACTING} and latent_prior one of {PRIORS}, "
+                                  f"got {kw.get('acting')!r}, {kw.get('latent_prior')!r}")
         if kw["latent_dim"] != kw["horizon"] * kw["action_dim"]:
             raise CheckpointError(f"policy spec: latent_dim {kw['latent_dim']} != horizon * action_dim "
                                   f"({kw['horizon']} * {kw['action_dim']})")
@@ -98,6 +107,8 @@ class ChunkPolicy(nn.Module):
         d = spec.latent_dim
         self.decoder = VelocityField(d, spec.obs_dim, spec.hidden_dims)          # v_dec(x, t; s)
         self.latent_policy = VelocityField(d, spec.obs_dim, spec.hidden_dims) if spec.latent_policy else None  # v_pol(w, t; s)
+        # FQL's one-step policy mu_w(s, z) (eq. 51): acts alone; the decoder is its distillation target
+        self.onestep = OneStepPolicy(d, spec.obs_dim, spec.hidden_dims) if spec.acting == "one_step" else None
 
     # -- the pieces, also used by the agents' losses ---------------------------------------------
     def decode(self, z: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -113,24 +124,44 @@ class ChunkPolicy(nn.Module):
             return tanh_radial_squash(z, self.spec.ball_radius), torch.zeros(z.shape[0], dtype=torch.bool, device=z.device)
         return project_to_ball(z, self.spec.ball_radius)
 
+    def draw_noise(self, n: int, deterministic: bool = False, generator: torch.Generator | None = None,
+                   device=None) -> torch.Tensor:
+        """The only random draw of acting: ``w ~ q_B`` (latent policy), ``z ~ q_L`` (BC: the ball,
+        FQL: ``N(0, I)``), or zeros in the deterministic mode."""
+        d, spec = self.spec.latent_dim, self.spec
+        if deterministic:
+            return torch.zeros(n, d, device=device)
+        if self.latent_policy is not None:
+            return spec.sigma0 * torch.randn(n, d, generator=generator, device=device)
+        if spec.latent_prior == "gaussian":
+            return torch.randn(n, d, generator=generator, device=device)
+        return sample_uniform_ball(n, d, spec.ball_radius, generator=generator, device=device)
+
+    def latent_from_noise(self, w: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The decoder's latent for noise ``w``: ``proj(mu_pol(w; s))`` with a latent policy, else ``w``
+        itself; and which rows needed projection."""
+        if self.latent_policy is None:
+            return w, torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
+        return self.to_ball(self.latent_ode(w, s))
+
+    def act_from_noise(self, s: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The deterministic part of acting: flattened chunks ``(B, d)`` in [-1, 1] and the projected rows."""
+        if self.onestep is not None:
+            return self.onestep(s, w).clamp(-1.0, 1.0), torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
+        z, outside = self.latent_from_noise(w, s)
+        return self.decode(z, s).clamp(-1.0, 1.0), outside
+
     def sample_latent(self, s: torch.Tensor, deterministic: bool = False,
                       generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Latent ``z`` in the ball for each state, and which samples needed projection."""
-        n, d = s.shape[0], self.spec.latent_dim
-        if self.latent_policy is None:  # BC: z ~ q_L, or the ball's centre
-            z = torch.zeros(n, d, device=s.device) if deterministic else \
-                sample_uniform_ball(n, d, self.spec.ball_radius, generator=generator, device=s.device)
-            return z, torch.zeros(n, dtype=torch.bool, device=s.device)
-        w = torch.zeros(n, d, device=s.device) if deterministic else \
-            self.spec.sigma0 * torch.randn(n, d, generator=generator, device=s.device)
-        return self.to_ball(self.latent_ode(w, s))
+        return self.latent_from_noise(self.draw_noise(s.shape[0], deterministic, generator, s.device), s)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False,
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """Action chunks ``(B, h, A)`` clipped to [-1, 1], and ``{'projected_fraction': ...}``."""
-        z, outside = self.sample_latent(obs, deterministic, generator)
-        a = self.decode(z, obs).clamp(-1.0, 1.0)
+        w = self.draw_noise(obs.shape[0], deterministic, generator, obs.device)
+        a, outside = self.act_from_noise(obs, w)
         return a.view(obs.shape[0], self.spec.horizon, self.spec.action_dim), \
             {"projected_fraction": outside.float().mean().item()}
 

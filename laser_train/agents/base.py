@@ -22,7 +22,8 @@ class Agent(nn.Module):
     name = "agent"
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, *, latent_policy: bool,
-                 latent_map: str = "project", control_dt: float = 0.05):
+                 latent_map: str = "project", control_dt: float = 0.05, acting: str = "flow",
+                 latent_prior: str = "ball"):
         super().__init__()
         self.cfg = cfg
         h = cfg.horizon
@@ -32,7 +33,7 @@ class Agent(nn.Module):
                                latent_dim=d, ball_radius=radius, sigma0=base_sigma0(d, radius, cfg.sigma0_p),
                                flow_steps=cfg.flow_steps, hidden_dims=tuple(cfg.hidden_dims),
                                latent_policy=latent_policy, latent_map=latent_map, env=cfg.env,
-                               control_dt=control_dt)
+                               control_dt=control_dt, acting=acting, latent_prior=latent_prior)
         self.policy = ChunkPolicy(self.spec)
 
     # -- execution ------------------------------------------------------------------------------

@@ -50,6 +50,7 @@ from ..flows import euler_integrate, sample_uniform_ball
 from ..networks import Critic, VelocityField
 from .base import Agent
 from .bc import decoder_flow_matching_loss
+from .critic import chunked_td_loss, ensemble_std, pessimistic_td_target  # noqa: F401  (eq. 2 / 48)
 
 Velocity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x, t) -> v; t a float or a (n, 1) tensor
 
@@ -72,21 +73,8 @@ def base_flow_matching_loss(v_base: nn.Module, n: int, d: int, radius: float, si
 # 3. critic
 # ---------------------------------------------------------------------------------------------------
 
-def ensemble_std(q: torch.Tensor, mode: str = "population") -> torch.Tensor:
-    """Std over the ensemble axis 0 of ``q`` (K, B): ``population`` = sqrt(mean_k (Q_k - mean)^2);
-    ``sum`` = eq. 48 as printed, sqrt(sum_k (Q_k - mean)^2) (no 1/K)."""
-    dev2 = (q - q.mean(0)).pow(2)
-    return (dev2.mean(0) if mode == "population" else dev2.sum(0)).sqrt()
-
-
-def pessimistic_td_target(next_q: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor,
-                          rho: float, std_mode: str = "population") -> torch.Tensor:
-    """Eq. 2 / eq. 48 with chunking: ``y = R^(n) + discounts * (mean_k Q'_k - rho * std_k Q'_k)``.
-
-    ``next_q`` is the target ensemble at ``(s', a')``, shape (K, B); ``rewards`` the discounted chunk
-    return ``sum_{j<n} gamma^j r_{t+j}``; ``discounts = gamma^n * mask`` (the whole bootstrap factor).
-    """
-    return rewards + discounts * (next_q.mean(0) - rho * ensemble_std(next_q, std_mode))
+# ``ensemble_std`` and ``pessimistic_td_target`` (eq. 2 / 48) live in ``critic.py``, shared with the
+# baselines; imported above.
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -370,19 +358,13 @@ class LaserAgent(Agent):
         """TD loss ``mean_{k,b} (Q_k(s, a) - y)^2`` with the pessimistic chunked target ``y``
         (``pessimistic_td_target``) at ``a' = clip(mu_dec(proj(w_next); s'))``, where ``w_next =
         mu_pol(w; s')``, ``w ~ q_B``, is the acting path's latent (computed without gradients)."""
-        s, s_next = batch["observations"], batch["next_observations"]
+        s_next = batch["next_observations"]
         with torch.no_grad():
             z_next, outside = self.policy.to_ball(w_next)
             a_next = self.policy.decode(z_next, s_next).clamp(-1.0, 1.0)
-            next_q = self.target_critic(s_next, a_next)
-            target = pessimistic_td_target(next_q, batch["rewards"], batch["discounts"], self.cfg.rho,
-                                           self.cfg.std_mode)
-        q = self.critic(s, batch["actions"].reshape(s.shape[0], -1))
-        info = {"q_mean": q.detach().mean(), "q_std": ensemble_std(q.detach(), self.cfg.std_mode).mean(),
-                "target_q_mean": target.mean(), "next_q_mean": next_q.mean(),
-                "next_q_std": ensemble_std(next_q, self.cfg.std_mode).mean(),
-                "projected_fraction": outside.float().mean()}
-        return (q - target).pow(2).mean(), info
+        loss, info = chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
+        info["projected_fraction"] = outside.float().mean()
+        return loss, info
 
     # -- one update ----------------------------------------------------------------------------------
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
