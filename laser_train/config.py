@@ -39,7 +39,7 @@ TABLE3: dict[str, dict[str, float]] = {
     "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
 }
 
-AGENTS = ("bc", "laser", "fql")
+AGENTS = ("bc", "laser", "fql", "reform")
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 
 

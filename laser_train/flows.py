@@ -54,3 +54,22 @@ def euler_integrate(velocity: Callable[[torch.Tensor, float], torch.Tensor], x0:
     for k in range(steps):
         x = x + dt * velocity(x, k * dt)
     return x
+
+
+def reflected_euler_integrate(velocity: Callable[[torch.Tensor, float], torch.Tensor], x0: torch.Tensor,
+                              steps: int, radius: float) -> torch.Tensor:
+    """ReFORM's modified Euler step, eq. (41): ``x_hat = x_k + dt v(x_k, k dt)``; where ``x_hat``
+    leaves the ball, the step's component along the outward normal ``n = x_hat/|x_hat|`` is
+    removed: ``x_{k+1} = x_hat - <dt v, n> n`` (else ``x_{k+1} = x_hat``). Differentiable
+    (ReFORM trains through it); a velocity along ``n`` leaves ``x`` where it was (eq. 42, the
+    "static flow")."""
+    x = x0
+    dt = 1.0 / steps
+    for k in range(steps):
+        step = dt * velocity(x, k * dt)
+        x_hat = x + step
+        norm = x_hat.norm(dim=-1, keepdim=True)
+        n = x_hat / norm.clamp_min(1e-12)
+        reflected = x_hat - (step * n).sum(-1, keepdim=True) * n
+        x = torch.where(norm > radius, reflected, x_hat)
+    return x

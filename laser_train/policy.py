@@ -25,7 +25,8 @@ import torch
 from torch import nn
 from safetensors.torch import load_file, save_file
 
-from .flows import euler_integrate, project_to_ball, sample_uniform_ball, tanh_radial_squash
+from .flows import (euler_integrate, project_to_ball, reflected_euler_integrate, sample_uniform_ball,
+                    tanh_radial_squash)
 from .networks import OneStepPolicy, VelocityField
 
 POLICY_FORMAT = "laser-policy/1"
@@ -56,7 +57,7 @@ class PolicySpec:
     flow_steps: int            # Euler steps of every ODE (10)
     hidden_dims: tuple[int, ...]
     latent_policy: bool        # False for BC (latent ~ q_L)
-    latent_map: str = "project"  # 'project' (LASER, bptt) | 'tanh_squash' (no-entropy)
+    latent_map: str = "project"  # 'project' (LASER, bptt) | 'tanh_squash' (no-entropy) | 'reflect' (ReFORM)
     env: str = ""
     control_dt: float = 0.05   # seconds per environment step (for trajectory time stamps)
     acting: str = "flow"       # 'flow': [latent ODE ->] ball -> decoder ODE; 'one_step': a = mu_w(s, z) (FQL)
@@ -88,6 +89,8 @@ class PolicySpec:
         for k in ("obs_dim", "action_dim", "horizon", "latent_dim", "flow_steps"):
             if kw[k] <= 0:
                 raise CheckpointError(f"policy spec field {k!r} must be positive, got {kw[k]}")
+        if kw.get("latent_map", "project") not in ("project", "tanh_squash", "reflect"):
+            raise CheckpointError(f"policy spec: unknown latent_map {kw.get('latent_map')!r}")
         if kw.get("acting", "flow") not in ACTING or kw.get("latent_prior", "ball") not in PRIORS:
             raise CheckpointError(f"policy spec: acting must be one of {ACTING} and latent_prior one of {PRIORS}, "
                                   f"got {kw.get('acting')!r}, {kw.get('latent_prior')!r}")
@@ -116,7 +119,11 @@ class ChunkPolicy(nn.Module):
         return euler_integrate(lambda x, t: self.decoder(x, t, s), z, self.spec.flow_steps)
 
     def latent_ode(self, w: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        """``mu_pol(w; s)``: the latent policy's flow map at ``t = 1`` (eq. 10)."""
+        """``mu_pol(w; s)``: the latent policy's flow map at ``t = 1`` (eq. 10); ReFORM integrates it
+        with the reflected Euler step (eq. 41)."""
+        if self.spec.latent_map == "reflect":
+            return reflected_euler_integrate(lambda x, t: self.latent_policy(x, t, s), w, self.spec.flow_steps,
+                                             self.spec.ball_radius)
         return euler_integrate(lambda x, t: self.latent_policy(x, t, s), w, self.spec.flow_steps)
 
     def to_ball(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,4 +15,7 @@ def make_agent(cfg: Config, obs_dim: int, action_dim: int, **kw) -> Agent:
     if cfg.agent == "fql":
         from .fql import FQLAgent
         return FQLAgent(cfg, obs_dim, action_dim, **kw)
+    if cfg.agent == "reform":
+        from .reform import ReformAgent
+        return ReformAgent(cfg, obs_dim, action_dim, **kw)
     raise ValueError(f"unknown agent {cfg.agent!r}")
