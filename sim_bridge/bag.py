@@ -529,7 +529,9 @@ class BagWriter:
                 inner = self._metadata_dict()["rosbag2_bagfile_information"]
                 self._mw.add_metadata(
                     "rosbag2",
-                    {"serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip()},
+                    # as rosbag2 Jazzy's MCAP plugin writes it: the metadata and the distro
+                    {"serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip(),
+                     "ROS_DISTRO": ROS_DISTRO},
                 )
                 self._mw.finish()  # summary (schemas, channels, statistics, indexes), footer
                 self._file.fsync()

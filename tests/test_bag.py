@@ -129,6 +129,7 @@ def test_roundtrip_mcap_readers(tmp_path):
         assert got[3][2:] == (1_003_000, 503)
         meta = {m.name: m.metadata for m in rd.iter_metadata()}
         assert yaml.safe_load(meta["rosbag2"]["serialized_metadata"])["message_count"] == len(msgs)
+        assert meta["rosbag2"]["ROS_DISTRO"] == "jazzy"   # as rosbag2 Jazzy writes the record
     # decoding with mcap's ROS 2 decoder (mcap-ros2-support)
     decoder = pytest.importorskip("mcap_ros2.decoder")
     with open(path, "rb") as f:
