@@ -92,11 +92,12 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
         """``act(obs, deterministic, generator)`` with ChunkPolicy's exact noise draws; batch 1
         goes through the traced core, anything else through the eager policy."""
 
-        def __init__(self, pol: Any, traced: Any) -> None:
+        def __init__(self, pol: Any, traced: Any, w_shape: Any) -> None:
             super().__init__()
             self.eager = pol
             self.traced = traced
             self.spec = pol.spec
+            self.w_shape = w_shape
 
         def _latent_noise(self, obs: torch.Tensor, deterministic: bool,
                           generator: torch.Generator | None) -> torch.Tensor:
@@ -109,6 +110,10 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
             if obs.shape[0] != 1:
                 return self.eager.act(obs, deterministic, generator)
             w = self._latent_noise(obs, deterministic, generator)
+            if w.shape != self.w_shape:  # traced for one shape of noise (e.g. rejection's N candidates)
+                a, outside = self.eager.act_from_noise(obs, w)
+                return a.view(1, self.spec.horizon, self.spec.action_dim), \
+                    {'projected_fraction': outside.float().mean().item()}
             a, outside = self.traced(obs, w)
             return a.view(1, self.spec.horizon, self.spec.action_dim), \
                 {'projected_fraction': outside.float().mean().item()}
@@ -119,7 +124,7 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
     dev = next(policy.parameters()).device
     gen = torch.Generator(device=dev).manual_seed(12345)
     obs0 = torch.randn(1, spec.obs_dim, generator=gen, device=dev)
-    w0 = torch.randn(1, spec.latent_dim, generator=gen, device=dev)
+    w0 = torch.randn(policy.draw_noise(1, False, gen, dev).shape, generator=gen, device=dev)
     try:
         import warnings  # noqa: PLC0415
 
@@ -131,14 +136,14 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
             for i in range(checks):
                 scale = 3.0 * i
                 o = scale * torch.randn(1, spec.obs_dim, generator=gen, device=dev)
-                w = (1.0 + scale) * torch.randn(1, spec.latent_dim, generator=gen, device=dev)
+                w = (1.0 + scale) * torch.randn(w0.shape, generator=gen, device=dev)
                 ref_a, ref_out = core(o, w)
                 got_a, got_out = traced(o, w)
                 if not (torch.equal(ref_a, got_a) and torch.equal(ref_out, got_out)):
                     return None, 'traced outputs differ from eager ones'
     except Exception as e:  # noqa: BLE001  (tracing is an optimisation: never fatal)
         return None, f'tracing failed: {one_line(f"{type(e).__name__}: {e}", 160)}'
-    return TracedChunkPolicy(policy, traced), 'traced'
+    return TracedChunkPolicy(policy, traced, w0.shape), 'traced'
 
 
 # ---------------------------------------------------------------------------- the node

@@ -39,7 +39,7 @@ TABLE3: dict[str, dict[str, float]] = {
     "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
 }
 
-AGENTS = ("bc", "laser", "fql", "reform")
+AGENTS = ("bc", "laser", "fql", "reform", "ifql")
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 
 
@@ -117,6 +117,8 @@ class Config:
     base_ema: float = 0.0                # EMA rate of the base flow used in adjoint matching; 0 -> current net
     # baselines (Table 3; 0 -> looked up by task)
     fql_alpha: float = 0.0               # FQL: weight of the distillation term (eq. 51)
+    iql_expectile: float = 0.9           # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)
+    ifql_samples: int = 32               # IFQL: decoder samples per state for rejection sampling (eq. 55)
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0                  # 0 -> only at the end

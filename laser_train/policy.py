@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 
 from .flows import (euler_integrate, project_to_ball, reflected_euler_integrate, sample_uniform_ball,
                     tanh_radial_squash)
-from .networks import OneStepPolicy, VelocityField
+from .networks import Critic, OneStepPolicy, VelocityField
 
 POLICY_FORMAT = "laser-policy/1"
 POLICY_WEIGHTS = "policy.safetensors"
@@ -35,7 +35,7 @@ POLICY_SPEC = "policy.json"
 CHECKSUMS = "SHA256SUMS"   # ``sha256sum -c`` format: every file of a policy or checkpoint directory
 
 
-ACTING = ("flow", "one_step")
+ACTING = ("flow", "one_step", "rejection")
 PRIORS = ("ball", "gaussian")
 
 
@@ -62,6 +62,8 @@ class PolicySpec:
     control_dt: float = 0.05   # seconds per environment step (for trajectory time stamps)
     acting: str = "flow"       # 'flow': [latent ODE ->] ball -> decoder ODE; 'one_step': a = mu_w(s, z) (FQL)
     latent_prior: str = "ball"  # q_L of the decoder: 'ball' = U(B_l^d) (LASER, BC) | 'gaussian' = N(0, I) (FQL)
+    num_samples: int = 0       # 'rejection' (IFQL, eq. 55): decoder samples per state, argmax of the critic
+    num_critics: int = 0       # 'rejection': members of the critic ensemble shipped in the policy file
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -94,6 +96,8 @@ class PolicySpec:
         if kw.get("acting", "flow") not in ACTING or kw.get("latent_prior", "ball") not in PRIORS:
             raise CheckpointError(f"policy spec: acting must be one of {ACTING} and latent_prior one of {PRIORS}, "
                                   f"got {kw.get('acting')!r}, {kw.get('latent_prior')!r}")
+        if kw.get("acting") == "rejection" and (kw.get("num_samples", 0) <= 0 or kw.get("num_critics", 0) <= 0):
+            raise CheckpointError("policy spec: acting 'rejection' needs positive num_samples and num_critics")
         if kw["latent_dim"] != kw["horizon"] * kw["action_dim"]:
             raise CheckpointError(f"policy spec: latent_dim {kw['latent_dim']} != horizon * action_dim "
                                   f"({kw['horizon']} * {kw['action_dim']})")
@@ -112,6 +116,8 @@ class ChunkPolicy(nn.Module):
         self.latent_policy = VelocityField(d, spec.obs_dim, spec.hidden_dims) if spec.latent_policy else None  # v_pol(w, t; s)
         # FQL's one-step policy mu_w(s, z) (eq. 51): acts alone; the decoder is its distillation target
         self.onestep = OneStepPolicy(d, spec.obs_dim, spec.hidden_dims) if spec.acting == "one_step" else None
+        # IFQL acts by rejection sampling (eq. 55): the critic ensemble travels with the policy
+        self.critic = Critic(spec.obs_dim, d, spec.hidden_dims, spec.num_critics) if spec.acting == "rejection" else None
 
     # -- the pieces, also used by the agents' losses ---------------------------------------------
     def decode(self, z: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -137,9 +143,11 @@ class ChunkPolicy(nn.Module):
         FQL: ``N(0, I)``), or zeros in the deterministic mode."""
         d, spec = self.spec.latent_dim, self.spec
         if deterministic:
-            return torch.zeros(n, d, device=device)
+            return torch.zeros(n, d, device=device)   # (rejection: one candidate per state, z = 0)
         if self.latent_policy is not None:
             return spec.sigma0 * torch.randn(n, d, generator=generator, device=device)
+        if spec.acting == "rejection":   # N candidates per state, flattened (n * N, d)
+            return torch.randn(n * spec.num_samples, d, generator=generator, device=device)
         if spec.latent_prior == "gaussian":
             return torch.randn(n, d, generator=generator, device=device)
         return sample_uniform_ball(n, d, spec.ball_radius, generator=generator, device=device)
@@ -155,8 +163,20 @@ class ChunkPolicy(nn.Module):
         """The deterministic part of acting: flattened chunks ``(B, d)`` in [-1, 1] and the projected rows."""
         if self.onestep is not None:
             return self.onestep(s, w).clamp(-1.0, 1.0), torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
+        if self.critic is not None:
+            return self.rejection_sample(s, w), torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
         z, outside = self.latent_from_noise(w, s)
         return self.decode(z, s).clamp(-1.0, 1.0), outside
+
+    def rejection_sample(self, s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Eq. 55: ``a* = argmax_i Qbar(s, a_i)``, ``a_i = clip(mu_dec(z_i; s))``, ``z_i`` the ``N`` rows
+        of ``w`` per state (``(B * N, d)``; all zeros in the deterministic mode: one candidate)."""
+        b, n_cand = s.shape[0], w.shape[0] // s.shape[0]
+        s_rep = s.repeat_interleave(n_cand, 0)
+        a = self.decode(w, s_rep).clamp(-1.0, 1.0)
+        q = self.critic(s_rep, a).mean(0).view(b, n_cand)
+        best = q.argmax(-1)
+        return a.view(b, n_cand, -1)[torch.arange(b, device=s.device), best]
 
     def sample_latent(self, s: torch.Tensor, deterministic: bool = False,
                       generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:

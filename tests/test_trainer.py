@@ -76,3 +76,15 @@ def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
     out = tmp_path / "run"
     assert train_cli(_args(dataset, out, 20)) == 0
     assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30", "--set", "lr=0.1"]) == 2
+
+
+@pytest.mark.parametrize("agent", ["fql", "reform", "ifql"])
+def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent):
+    """Each baseline goes through the same trainer, checkpoint, resume and evaluation as LASER."""
+    out = tmp_path / agent
+    assert train_cli(_args(dataset, out, 20, agent=agent, extra=["--set", "save_every=10"])) == 0
+    assert train_cli(["train", "--out", str(out), "--resume", "--dataset", dataset, "--steps", "30"]) == 0
+    assert (out / "checkpoints" / "latest").read_text() == "step_00000030"
+    meta = json.loads((out / "checkpoints" / "step_00000030" / "policy.json").read_text())
+    assert meta["metadata"]["agent"] == agent
+    assert train_cli(["eval", "--checkpoint", str(out), "--episodes", "1"]) == 0

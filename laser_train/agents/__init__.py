@@ -18,4 +18,7 @@ def make_agent(cfg: Config, obs_dim: int, action_dim: int, **kw) -> Agent:
     if cfg.agent == "reform":
         from .reform import ReformAgent
         return ReformAgent(cfg, obs_dim, action_dim, **kw)
+    if cfg.agent == "ifql":
+        from .ifql import IFQLAgent
+        return IFQLAgent(cfg, obs_dim, action_dim, **kw)
     raise ValueError(f"unknown agent {cfg.agent!r}")

@@ -23,7 +23,7 @@ class Agent(nn.Module):
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, *, latent_policy: bool,
                  latent_map: str = "project", control_dt: float = 0.05, acting: str = "flow",
-                 latent_prior: str = "ball"):
+                 latent_prior: str = "ball", num_samples: int = 0):
         super().__init__()
         self.cfg = cfg
         h = cfg.horizon
@@ -33,7 +33,8 @@ class Agent(nn.Module):
                                latent_dim=d, ball_radius=radius, sigma0=base_sigma0(d, radius, cfg.sigma0_p),
                                flow_steps=cfg.flow_steps, hidden_dims=tuple(cfg.hidden_dims),
                                latent_policy=latent_policy, latent_map=latent_map, env=cfg.env,
-                               control_dt=control_dt, acting=acting, latent_prior=latent_prior)
+                               control_dt=control_dt, acting=acting, latent_prior=latent_prior,
+                               num_samples=num_samples, num_critics=cfg.num_critics if acting == "rejection" else 0)
         self.policy = ChunkPolicy(self.spec)
 
     # -- execution ------------------------------------------------------------------------------

@@ -1,0 +1,77 @@
+"""IFQL (eq. 53-55): expectile regression, the in-sample critic target, rejection sampling as the
+policy file's acting path, served by the node's traced path unchanged."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from laser_train.agents import make_agent
+from laser_train.agents.ifql import expectile_loss, iql_critic_target
+from laser_train.config import make_config
+from laser_train.policy import load_policy, write_policy_files
+
+OBS, ACT, H = 6, 2, 3
+
+
+def small_ifql(**cfg):
+    c = make_config("cpu", agent="ifql", env="cube-single-play-singletask-task2-v0", horizon=H, rho=0.5,
+                    hidden_dims=(32, 32), num_critics=4, precision="fp32", ifql_samples=8, **cfg).resolved()
+    return make_agent(c, OBS, ACT)
+
+
+def batch(b=16):
+    return {"observations": torch.randn(b, OBS), "next_observations": torch.randn(b, OBS),
+            "actions": torch.rand(b, H, ACT) * 2 - 1, "valid": torch.ones(b, H), "rewards": -torch.rand(b),
+            "discounts": torch.full((b,), 0.99)}
+
+
+def test_expectile_weights_and_target():
+    u = torch.tensor([2.0, -2.0])
+    assert expectile_loss(u, 0.9).item() == pytest.approx((0.9 * 4 + 0.1 * 4) / 2)
+    assert expectile_loss(torch.tensor([-1.0]), 0.9).item() == pytest.approx(0.1)   # below: weight 1-kappa
+    # the minimiser of the expectile loss over a constant is the kappa-expectile (above the mean)
+    x = torch.tensor([0.0, 0.0, 0.0, 10.0])
+    v = torch.zeros((), requires_grad=True)
+    opt = torch.optim.SGD([v], lr=0.05)
+    for _ in range(2000):
+        opt.zero_grad()
+        expectile_loss(x - v, 0.9).backward()
+        opt.step()
+    assert v.item() == pytest.approx(0.9 * 10 / (0.9 + 3 * 0.1), rel=1e-3)          # = 7.5, mean is 2.5
+    assert torch.equal(iql_critic_target(torch.tensor([2.0]), torch.tensor([1.0]), torch.tensor([0.5])),
+                       torch.tensor([2.0]))
+
+
+def test_update_moves_every_network():
+    torch.manual_seed(0)
+    agent = small_ifql()
+    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
+    m = agent.update(batch())
+    assert all(torch.isfinite(v) for v in m.values())
+    for n, mod in agent.networks().items():
+        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+
+
+def test_rejection_sampling_picks_the_critics_best_candidate_and_serves_traced(tmp_path):
+    torch.manual_seed(0)
+    agent = small_ifql()
+    agent.update(batch())
+    write_policy_files(tmp_path / "ifql", agent.policy, agent.policy_metadata())
+    pol, _ = load_policy(tmp_path / "ifql")
+    assert pol.spec.acting == "rejection" and pol.spec.num_samples == 8 and pol.spec.num_critics == 4
+    obs = torch.randn(2, OBS)
+    a, _ = pol.act(obs, generator=torch.Generator().manual_seed(3))
+    z = torch.randn(2 * 8, H * ACT, generator=torch.Generator().manual_seed(3))
+    s_rep = obs.repeat_interleave(8, 0)
+    cand = pol.decode(z, s_rep).clamp(-1, 1)
+    q = pol.critic(s_rep, cand).mean(0).view(2, 8)
+    for i in range(2):
+        best = cand.view(2, 8, -1)[i, q[i].argmax()]
+        assert torch.allclose(a[i].reshape(-1), best)
+        assert q[i].max() >= q[i].mean()
+    from laser_ros.policy_node import build_traced_policy
+    traced, why = build_traced_policy(pol)
+    assert traced is not None, why
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    assert torch.equal(traced.act(obs[:1], False, g1)[0], pol.act(obs[:1], False, g2)[0])
+    assert torch.equal(traced.act(obs[:1], True)[0], pol.act(obs[:1], True)[0])       # one candidate, eager
