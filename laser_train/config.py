@@ -39,7 +39,7 @@ TABLE3: dict[str, dict[str, float]] = {
     "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
 }
 
-AGENTS = ("bc", "laser", "fql", "reform", "ifql")
+AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl")
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 
 
@@ -119,6 +119,8 @@ class Config:
     fql_alpha: float = 0.0               # FQL: weight of the distillation term (eq. 51)
     iql_expectile: float = 0.9           # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)
     ifql_samples: int = 32               # IFQL: decoder samples per state for rejection sampling (eq. 55)
+    dsrl_sigma_z: float = 0.0            # DSRL: bound of the squashed Gaussian latent policy (Table 3)
+    dsrl_target_entropy: float = 0.0     # DSRL: SAC's entropy target of the latent policy; 0 -> -d (SAC's default)
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0                  # 0 -> only at the end
@@ -135,6 +137,8 @@ class Config:
                 c.horizon = h
             if c.rho < 0:
                 c.rho = rho
+        if c.agent == "dsrl" and c.dsrl_sigma_z <= 0:
+            c.dsrl_sigma_z = table3(c.env, "dsrl_sigma_z")
         if c.agent == "fql" and c.fql_alpha <= 0:
             c.fql_alpha = table3(c.env, "fql_alpha")
         if c.agent not in AGENTS:

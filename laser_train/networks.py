@@ -160,3 +160,17 @@ class OneStepPolicy(nn.Module):
 
     def forward(self, s: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([s, z], dim=-1))
+
+
+class GaussianActor(nn.Module):
+    """A diagonal Gaussian ``N(mu(s), sigma(s)^2)`` over ``d`` dimensions (DSRL's latent policy before
+    its tanh squashing): MLP on ``s`` -> ``(mu, log sigma)``, ``log sigma`` clipped to [-5, 2] (SAC)."""
+
+    def __init__(self, x_dim: int, cond_dim: int, hidden_dims: Sequence[int]):
+        super().__init__()
+        self.x_dim = x_dim
+        self.net = MLP(cond_dim, 2 * x_dim, hidden_dims, layer_norm=False)
+
+    def forward(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = self.net(s).split(self.x_dim, dim=-1)
+        return mu, log_std.clamp(-5.0, 2.0)

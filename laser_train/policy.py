@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 
 from .flows import (euler_integrate, project_to_ball, reflected_euler_integrate, sample_uniform_ball,
                     tanh_radial_squash)
-from .networks import Critic, OneStepPolicy, VelocityField
+from .networks import Critic, GaussianActor, OneStepPolicy, VelocityField
 
 POLICY_FORMAT = "laser-policy/1"
 POLICY_WEIGHTS = "policy.safetensors"
@@ -35,7 +35,7 @@ POLICY_SPEC = "policy.json"
 CHECKSUMS = "SHA256SUMS"   # ``sha256sum -c`` format: every file of a policy or checkpoint directory
 
 
-ACTING = ("flow", "one_step", "rejection")
+ACTING = ("flow", "one_step", "rejection", "squashed_gaussian")
 PRIORS = ("ball", "gaussian")
 
 
@@ -64,6 +64,7 @@ class PolicySpec:
     latent_prior: str = "ball"  # q_L of the decoder: 'ball' = U(B_l^d) (LASER, BC) | 'gaussian' = N(0, I) (FQL)
     num_samples: int = 0       # 'rejection' (IFQL, eq. 55): decoder samples per state, argmax of the critic
     num_critics: int = 0       # 'rejection': members of the critic ensemble shipped in the policy file
+    latent_scale: float = 0.0  # 'squashed_gaussian' (DSRL): z = sigma_z tanh(u), u ~ N(mu(s), sigma(s)^2)
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -96,6 +97,8 @@ class PolicySpec:
         if kw.get("acting", "flow") not in ACTING or kw.get("latent_prior", "ball") not in PRIORS:
             raise CheckpointError(f"policy spec: acting must be one of {ACTING} and latent_prior one of {PRIORS}, "
                                   f"got {kw.get('acting')!r}, {kw.get('latent_prior')!r}")
+        if kw.get("acting") == "squashed_gaussian" and not kw.get("latent_scale", 0) > 0:
+            raise CheckpointError("policy spec: acting 'squashed_gaussian' needs a positive latent_scale")
         if kw.get("acting") == "rejection" and (kw.get("num_samples", 0) <= 0 or kw.get("num_critics", 0) <= 0):
             raise CheckpointError("policy spec: acting 'rejection' needs positive num_samples and num_critics")
         if kw["latent_dim"] != kw["horizon"] * kw["action_dim"]:
@@ -116,6 +119,8 @@ class ChunkPolicy(nn.Module):
         self.latent_policy = VelocityField(d, spec.obs_dim, spec.hidden_dims) if spec.latent_policy else None  # v_pol(w, t; s)
         # FQL's one-step policy mu_w(s, z) (eq. 51): acts alone; the decoder is its distillation target
         self.onestep = OneStepPolicy(d, spec.obs_dim, spec.hidden_dims) if spec.acting == "one_step" else None
+        # DSRL's latent policy: a squashed Gaussian over the N(0, I) decoder's latent, bounded by sigma_z
+        self.latent_actor = GaussianActor(d, spec.obs_dim, spec.hidden_dims) if spec.acting == "squashed_gaussian" else None
         # IFQL acts by rejection sampling (eq. 55): the critic ensemble travels with the policy
         self.critic = Critic(spec.obs_dim, d, spec.hidden_dims, spec.num_critics) if spec.acting == "rejection" else None
 
@@ -165,8 +170,16 @@ class ChunkPolicy(nn.Module):
             return self.onestep(s, w).clamp(-1.0, 1.0), torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
         if self.critic is not None:
             return self.rejection_sample(s, w), torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
+        if self.latent_actor is not None:
+            z = self.squashed_latent(s, w)
+            return self.decode(z, s).clamp(-1.0, 1.0), torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
         z, outside = self.latent_from_noise(w, s)
         return self.decode(z, s).clamp(-1.0, 1.0), outside
+
+    def squashed_latent(self, s: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """DSRL: ``z = sigma_z tanh(mu(s) + sigma(s) eps)``, ``eps ~ N(0, I)`` (``eps = 0``: ``sigma_z tanh(mu(s))``)."""
+        mu, log_std = self.latent_actor(s)
+        return self.spec.latent_scale * torch.tanh(mu + log_std.exp() * eps)
 
     def rejection_sample(self, s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """Eq. 55: ``a* = argmax_i Qbar(s, a_i)``, ``a_i = clip(mu_dec(z_i; s))``, ``z_i`` the ``N`` rows

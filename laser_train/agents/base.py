@@ -23,7 +23,7 @@ class Agent(nn.Module):
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, *, latent_policy: bool,
                  latent_map: str = "project", control_dt: float = 0.05, acting: str = "flow",
-                 latent_prior: str = "ball", num_samples: int = 0):
+                 latent_prior: str = "ball", num_samples: int = 0, latent_scale: float = 0.0):
         super().__init__()
         self.cfg = cfg
         h = cfg.horizon
@@ -34,7 +34,8 @@ class Agent(nn.Module):
                                flow_steps=cfg.flow_steps, hidden_dims=tuple(cfg.hidden_dims),
                                latent_policy=latent_policy, latent_map=latent_map, env=cfg.env,
                                control_dt=control_dt, acting=acting, latent_prior=latent_prior,
-                               num_samples=num_samples, num_critics=cfg.num_critics if acting == "rejection" else 0)
+                               num_samples=num_samples, num_critics=cfg.num_critics if acting == "rejection" else 0,
+                               latent_scale=latent_scale)
         self.policy = ChunkPolicy(self.spec)
 
     # -- execution ------------------------------------------------------------------------------
