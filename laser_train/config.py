@@ -39,7 +39,7 @@ TABLE3: dict[str, dict[str, float]] = {
     "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
 }
 
-AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl")
+AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam")
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 
 
@@ -98,7 +98,7 @@ class Config:
     batch_size: int = 256
     gamma: float = 0.995
     tau: float = 0.005                   # Polyak coefficient of the target critic
-    max_grad_norm: float = 10.0
+    max_grad_norm: float = 0.0           # 0 -> Table 1: 1 for QAM (and QAM-E), 10 for the others
     grad_clip: str = "global"            # 'global' (one norm over all four losses) | 'per_network'
     hidden_dims: tuple[int, ...] = (512, 512, 512, 512)
     num_critics: int = 8
@@ -121,6 +121,7 @@ class Config:
     ifql_samples: int = 32               # IFQL: decoder samples per state for rejection sampling (eq. 55)
     dsrl_sigma_z: float = 0.0            # DSRL: bound of the squashed Gaussian latent policy (Table 3)
     dsrl_target_entropy: float = 0.0     # DSRL: SAC's entropy target of the latent policy; 0 -> -d (SAC's default)
+    qam_tau: float = 0.0                 # QAM: inverse temperature of the tilt pi_beta exp(tau Q) (eq. 52, Table 3)
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0                  # 0 -> only at the end
@@ -139,6 +140,10 @@ class Config:
                 c.rho = rho
         if c.agent == "dsrl" and c.dsrl_sigma_z <= 0:
             c.dsrl_sigma_z = table3(c.env, "dsrl_sigma_z")
+        if c.max_grad_norm <= 0:
+            c.max_grad_norm = 1.0 if c.agent == "qam" else 10.0
+        if c.agent == "qam" and c.qam_tau <= 0:
+            c.qam_tau = table3(c.env, "qam_tau")
         if c.agent == "fql" and c.fql_alpha <= 0:
             c.fql_alpha = table3(c.env, "fql_alpha")
         if c.agent not in AGENTS:

@@ -24,4 +24,7 @@ def make_agent(cfg: Config, obs_dim: int, action_dim: int, **kw) -> Agent:
     if cfg.agent == "dsrl":
         from .dsrl import DSRLAgent
         return DSRLAgent(cfg, obs_dim, action_dim, **kw)
+    if cfg.agent == "qam":
+        from .qam import QAMAgent
+        return QAMAgent(cfg, obs_dim, action_dim, **kw)
     raise ValueError(f"unknown agent {cfg.agent!r}")

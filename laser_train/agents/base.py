@@ -7,6 +7,7 @@ performs one gradient step on all components at once and returns scalar metrics.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from typing import Any
 
 import torch
@@ -25,6 +26,8 @@ class Agent(nn.Module):
                  latent_map: str = "project", control_dt: float = 0.05, acting: str = "flow",
                  latent_prior: str = "ball", num_samples: int = 0, latent_scale: float = 0.0):
         super().__init__()
+        if cfg.max_grad_norm <= 0:   # an unresolved config (tests, notebooks): Table 1's value
+            cfg = dataclasses.replace(cfg, max_grad_norm=1.0 if cfg.agent == "qam" else 10.0)
         self.cfg = cfg
         h = cfg.horizon
         d = h * action_dim
