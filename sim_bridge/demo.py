@@ -5,7 +5,8 @@
    shipped, one trained on the spot (regenerate a small ``cube-single-play`` dataset with
    OGBench's oracles, train the BC agent for a short while).
 2. Run a recorded rollout: ``laser-rollout`` starts the MCAP recorder, the policy node and the
-   MuJoCo bridge as three processes talking over loopback DDS, and writes a bag under ``bags/``.
+   MuJoCo bridge as three processes talking over ROS 2 (real rclpy by default, loopback only), and
+   writes a bag under ``bags/``.
 3. Print the bag's analysis (``laser-analyze``) and write its plots beside the bag.
 """
 from __future__ import annotations
@@ -48,7 +49,8 @@ def train_on_the_spot(root: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="laser-demo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=5)
+    # 20 episodes: enough for a Wilson interval that separates a working policy from a failing one
+    ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train", action="store_true", help="train a policy on the spot instead of the shipped one")
     ap.add_argument("--out", help="bag directory (default bags/demo_<date-time>)")
@@ -65,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from sim_bridge.rollout import main as rollout_main
     bag = Path(args.out) if args.out else root / "bags" / time.strftime("demo_%Y%m%d-%H%M%S")
-    _say(f"rollout: {args.episodes} episodes over DDS, recording to {bag}")
+    _say(f"rollout: {args.episodes} episodes over ROS 2 (three node processes), recording to {bag}")
     rc = rollout_main(["--checkpoint", str(checkpoint), "--episodes", str(args.episodes), "--seed", str(args.seed),
                        "--out", str(bag)])
     if rc != 0:
@@ -74,7 +76,21 @@ def main(argv: list[str] | None = None) -> int:
 
     from sim_bridge.analysis.cli import main as analyze_main
     _say(f"analysis of {bag} (plots in {bag}_plots):")
-    return analyze_main([str(bag), "--plots", f"{bag}_plots"])
+    rc = analyze_main([str(bag), "--plots", f"{bag}_plots"])
+    if rc == 0:
+        _say_successes(bag)
+    return rc
+
+
+def _say_successes(bag: Path) -> None:
+    """The headline: successes out of episodes, with the 95% Wilson interval."""
+    from laser_train.stats import wilson_interval
+    from sim_bridge.analysis.core import BagAnalyzer
+    rep = BagAnalyzer(str(bag)).run()
+    k, n = rep["success"]["successes"], rep["success"]["episodes"]
+    lo, hi = wilson_interval(k, n)
+    if n:
+        _say(f"successes: {k}/{n} episodes ({100 * k / n:.0f}%, 95% Wilson interval {100 * lo:.0f}%..{100 * hi:.0f}%)")
 
 
 if __name__ == "__main__":
