@@ -67,12 +67,12 @@ def its_per_s(agent, batch, iters: int, warmup: int, device: str = "cpu") -> flo
 
 
 def gflop_per_step(agent, batch) -> float:
-    """Matmul FLOPs of one update (forward + backward), counted by torch's FlopCounterMode."""
-    from torch.utils.flop_counter import FlopCounterMode
-    counter = FlopCounterMode(display=False)
-    with counter:
+    """Matmul FLOPs of one update (forward, backward, the adjoints' VJPs), as torch.profiler counts
+    them (``with_flops``; FlopCounterMode cannot follow ``autograd.grad`` inside a step)."""
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
         agent.update(batch)
-    return counter.get_total_flops() / 1e9
+    return sum(e.flops for e in prof.key_averages() if e.flops) / 1e9
 
 
 def matmul_peak(dtype: torch.dtype, device: str, n: int = 2560, k: int = 512, m: int = 512, iters: int = 20) -> float:
@@ -138,7 +138,8 @@ def main() -> None:
                 for precision in ("fp32", "bf16"):
                     for fused in fused_opts:
                         # bptt (exact divergence, minutes per step at 4x512) only fp32 eager and the fastest path
-                        if name == "bptt" and (precision, fused) not in (("fp32", False), ("bf16", fused_opts[-1])):
+                        # (bptt never uses the fused kernels: their double-backward fallback is slower)
+                        if name == "bptt" and (precision, fused) not in (("fp32", False), ("bf16", False)):
                             continue
                         agent, cfg = build(preset, agent_name, variant, device=dev, precision=precision, fused=fused)
                         batch = synthetic_batch(cfg.batch_size, device=dev)
@@ -149,7 +150,7 @@ def main() -> None:
                         rate = its_per_s(agent, batch, iters, 1, dev)
                         row = {"preset": preset, "run": name, "threads": t, "precision": precision, "fused": fused,
                                "it_per_s": round(rate, 3), "iters": iters}
-                        if (precision, fused) == ("fp32", False) or (precision, fused) == ("bf16", fused_opts[-1]):
+                        if (precision, fused) in (("fp32", False), ("bf16", fused_opts[-1])) or name == "bptt":
                             gf = gflop_per_step(agent, batch)
                             row["gflop_per_step"] = round(gf, 2)
                             row["fraction_of_matmul"] = round(gf * rate / out["matmul_gflops"][t][precision], 3)

@@ -51,7 +51,7 @@ class Agent(nn.Module):
         precision = self.cfg.precision if self.cfg.precision != "auto" else default_precision(self.cfg.device)
         if precision == "bf16":
             stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
-        stack.enter_context(kernels.use(getattr(self.cfg, "fused", False) and device == "cpu"))
+        stack.enter_context(kernels.use(self.cfg.fused and device == "cpu" and getattr(self, "fused_ok", True)))
         return stack
 
     # -- optimisation -----------------------------------------------------------------------------

@@ -219,6 +219,9 @@ class LaserAgent(Agent):
         super().__init__(cfg, obs_dim, action_dim, latent_policy=True,
                          latent_map="tanh_squash" if cfg.variant == "no-entropy" else "project", **kw)
         self.variant = cfg.variant
+        # bptt differentiates a divergence (create_graph): the fused kernels' exact double-backward
+        # fallback recomputes every layer in ATen and measured far slower than plain ATen there
+        self.fused_ok = cfg.variant != "bptt"
         d = self.spec.latent_dim
         self.alpha = 1.0 / cfg.inv_alpha
         self.base = VelocityField(d, 0, cfg.hidden_dims)                       # v_base(w, t)
