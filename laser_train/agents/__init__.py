@@ -1,30 +1,25 @@
-"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``."""
+"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``; one module per agent, imported on use."""
 from __future__ import annotations
+
+import importlib
 
 from ..config import Config
 from .base import Agent
 
+# agent name -> (module, class): the agents of the paper's comparison (Sec. F.2) and LASER
+REGISTRY = {
+    "bc": ("bc", "BCAgent"),
+    "laser": ("laser", "LaserAgent"),
+    "fql": ("fql", "FQLAgent"),
+    "ifql": ("ifql", "IFQLAgent"),
+    "dsrl": ("dsrl", "DSRLAgent"),
+    "reform": ("reform", "ReformAgent"),
+    "qam": ("qam", "QAMAgent"),
+}
+
 
 def make_agent(cfg: Config, obs_dim: int, action_dim: int, **kw) -> Agent:
-    if cfg.agent == "bc":
-        from .bc import BCAgent
-        return BCAgent(cfg, obs_dim, action_dim, **kw)
-    if cfg.agent == "laser":
-        from .laser import LaserAgent
-        return LaserAgent(cfg, obs_dim, action_dim, **kw)
-    if cfg.agent == "fql":
-        from .fql import FQLAgent
-        return FQLAgent(cfg, obs_dim, action_dim, **kw)
-    if cfg.agent == "reform":
-        from .reform import ReformAgent
-        return ReformAgent(cfg, obs_dim, action_dim, **kw)
-    if cfg.agent == "ifql":
-        from .ifql import IFQLAgent
-        return IFQLAgent(cfg, obs_dim, action_dim, **kw)
-    if cfg.agent == "dsrl":
-        from .dsrl import DSRLAgent
-        return DSRLAgent(cfg, obs_dim, action_dim, **kw)
-    if cfg.agent == "qam":
-        from .qam import QAMAgent
-        return QAMAgent(cfg, obs_dim, action_dim, **kw)
-    raise ValueError(f"unknown agent {cfg.agent!r}")
+    if cfg.agent not in REGISTRY:
+        raise ValueError(f"unknown agent {cfg.agent!r}; choose from {', '.join(REGISTRY)}")
+    module, cls = REGISTRY[cfg.agent]
+    return getattr(importlib.import_module(f"{__name__}.{module}"), cls)(cfg, obs_dim, action_dim, **kw)

@@ -87,6 +87,13 @@ class Agent(nn.Module):
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         raise NotImplementedError
 
+    @torch.no_grad()
+    def update_targets(self) -> None:
+        """Polyak ``phi' <- phi' + tau (phi - phi')`` of the target critic (agents that have one)."""
+        target = getattr(self, "target_critic", None)
+        if target is not None:
+            torch._foreach_lerp_(list(target.parameters()), list(self.critic.parameters()), self.cfg.tau)
+
     # -- bookkeeping --------------------------------------------------------------------------------
     def policy_metadata(self) -> dict[str, Any]:
         return {"agent": self.name, "variant": getattr(self, "variant", ""), "config": self.cfg.to_json()}

@@ -96,8 +96,3 @@ class FQLAgent(Agent):
         self.update_targets()
         metrics.update({k: v.detach() for k, v in {**info, **actor_info}.items()})
         return metrics
-
-    @torch.no_grad()
-    def update_targets(self) -> None:
-        """Polyak ``phi' <- phi' + tau (phi - phi')``."""
-        torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), self.cfg.tau)

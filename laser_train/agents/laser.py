@@ -397,6 +397,6 @@ class LaserAgent(Agent):
     @torch.no_grad()
     def update_targets(self) -> None:
         """Polyak ``phi' <- phi' + tau (phi - phi')``; the base EMA likewise with rate ``base_ema``."""
-        torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), self.cfg.tau)
+        super().update_targets()
         if self.base_ema is not None:
             torch._foreach_lerp_(list(self.base_ema.parameters()), list(self.base.parameters()), self.cfg.base_ema)

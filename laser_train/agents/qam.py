@@ -113,8 +113,3 @@ class QAMAgent(Agent):
         self.update_targets()
         metrics.update({k: v.detach() for k, v in {**info, **finfo}.items()})
         return metrics
-
-    @torch.no_grad()
-    def update_targets(self) -> None:
-        """Polyak ``phi' <- phi' + tau (phi - phi')``."""
-        torch._foreach_lerp_(list(self.target_critic.parameters()), list(self.critic.parameters()), self.cfg.tau)
