@@ -129,7 +129,10 @@ def mode_pub(a: argparse.Namespace) -> None:
     if a.wait_subs and not pub.wait_for_subscribers(a.wait_subs, timeout_s=10):
         say('NO_SUBSCRIBER')
     if a.wait_subs:
-        time.sleep(0.2)  # let the subscriber side finish matching too
+        # let the subscriber side finish matching too: a publisher sees the match before the
+        # subscriber does, and a best-effort reader misses what is sent in between (0.2 s lost
+        # all 3 samples once in a CI run over rclpy/Fast DDS; ROS_WIRE.md: none lost after 1 s)
+        time.sleep(1.0)
     for i in range(a.count):
         pub.publish(make_msg(a.type, i))
     if a.wait_subs:
