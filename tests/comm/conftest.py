@@ -35,3 +35,13 @@ def peer(spawn):  # noqa: ANN001
     def make(mode: str, *args: str, backend: str = 'dds', env: dict | None = None) -> Proc:
         return spawn([PEER, mode, *args], backend, env)
     return make
+
+
+def pytest_collection_modifyitems(config, items):  # noqa: ANN001
+    """Multi-process transport tests on rclpy get one rerun: Fast DDS discovery between freshly
+    started processes stalls now and then on this machine (about 1 run in 20 of one such test,
+    e.g. a reader that never matched within the test's budget). A second failure fails the run; a
+    rerun is reported by pytest (`R` in the progress line), never hidden."""
+    for item in items:
+        if 'test_comm_processes' in item.nodeid and '[rclpy]' in item.nodeid:
+            item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))
