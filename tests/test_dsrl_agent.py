@@ -6,18 +6,14 @@ import math
 
 import torch
 
-from laser_train.agents import make_agent
 from laser_train.agents.dsrl import squashed_gaussian_log_prob
-from laser_train.config import make_config
 from laser_train.policy import load_policy, write_policy_files
 
-OBS, ACT, H = 6, 2, 3
+from baseline_support import ACT, H, OBS, small_agent, toy_batch
 
 
 def small_dsrl():
-    c = make_config("cpu", agent="dsrl", env="cube-single-play-singletask-task2-v0", horizon=H, rho=0.5,
-                    hidden_dims=(32, 32), num_critics=4, precision="fp32").resolved()
-    return make_agent(c, OBS, ACT)
+    return small_agent("dsrl")
 
 
 def test_log_prob_is_the_change_of_variables_density():
@@ -43,10 +39,7 @@ def test_sigma_z_from_table3_bounds_the_latent_and_update_moves_everything():
     s = torch.randn(64, OBS) * 10
     z, _ = agent.sample_policy(s)
     assert z.abs().max() <= 0.5
-    b = 16
-    batch = {"observations": torch.randn(b, OBS), "next_observations": torch.randn(b, OBS),
-             "actions": torch.rand(b, H, ACT) * 2 - 1, "valid": torch.ones(b, H), "rewards": -torch.rand(b),
-             "discounts": torch.full((b,), 0.99)}
+    batch = toy_batch()
     before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
     m = agent.update(batch)
     assert all(torch.isfinite(v) for v in m.values())

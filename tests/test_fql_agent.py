@@ -5,25 +5,18 @@ from __future__ import annotations
 import pytest
 import torch
 
-from laser_train.agents import make_agent
 from laser_train.agents.fql import distillation_loss, onestep_policy_loss
-from laser_train.config import make_config
 from laser_train.policy import load_policy, write_policy_files
 
-OBS, ACT, H = 6, 2, 3
+from baseline_support import ACT, H, OBS, small_agent, toy_batch
 
 
 def small_fql(**cfg):
-    c = make_config("cpu", agent="fql", env="cube-single-play-singletask-task2-v0", horizon=H, rho=0.5,
-                    hidden_dims=(32, 32), num_critics=4, precision="fp32", **cfg).resolved()
-    return make_agent(c, OBS, ACT)
+    return small_agent("fql", **cfg)
 
 
 def batch(b=16, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    return {"observations": torch.randn(b, OBS, generator=g), "next_observations": torch.randn(b, OBS, generator=g),
-            "actions": torch.rand(b, H, ACT, generator=g) * 2 - 1, "valid": torch.ones(b, H),
-            "rewards": -torch.rand(b, generator=g), "discounts": torch.full((b,), 0.99)}
+    return toy_batch(b, seed)
 
 
 def test_table3_alpha_and_spec():

@@ -5,24 +5,18 @@ from __future__ import annotations
 import pytest
 import torch
 
-from laser_train.agents import make_agent
 from laser_train.agents.ifql import expectile_loss, iql_critic_target
-from laser_train.config import make_config
 from laser_train.policy import load_policy, write_policy_files
 
-OBS, ACT, H = 6, 2, 3
+from baseline_support import ACT, H, OBS, small_agent, toy_batch
 
 
 def small_ifql(**cfg):
-    c = make_config("cpu", agent="ifql", env="cube-single-play-singletask-task2-v0", horizon=H, rho=0.5,
-                    hidden_dims=(32, 32), num_critics=4, precision="fp32", ifql_samples=8, **cfg).resolved()
-    return make_agent(c, OBS, ACT)
+    return small_agent("ifql", ifql_samples=8, **cfg)
 
 
 def batch(b=16):
-    return {"observations": torch.randn(b, OBS), "next_observations": torch.randn(b, OBS),
-            "actions": torch.rand(b, H, ACT) * 2 - 1, "valid": torch.ones(b, H), "rewards": -torch.rand(b),
-            "discounts": torch.full((b,), 0.99)}
+    return toy_batch(b)
 
 
 def test_expectile_weights_and_target():

@@ -3,18 +3,14 @@ from __future__ import annotations
 
 import torch
 
-from laser_train.agents import make_agent
-from laser_train.config import make_config
 from laser_train.flows import euler_integrate, reflected_euler_integrate
 from laser_train.policy import load_policy, write_policy_files
 
-OBS, ACT, H = 6, 2, 3
+from baseline_support import ACT, H, OBS, small_agent, toy_batch
 
 
 def small_reform():
-    c = make_config("cpu", agent="reform", env="cube-single-play-singletask-task2-v0", horizon=H, rho=0.5,
-                    hidden_dims=(32, 32), num_critics=4, precision="fp32").resolved()
-    return make_agent(c, OBS, ACT)
+    return small_agent("reform")
 
 
 def test_reflected_step_inside_is_euler_and_outward_step_is_static():
@@ -35,10 +31,7 @@ def test_reflected_step_inside_is_euler_and_outward_step_is_static():
 def test_update_moves_every_network_and_policy_loss_reaches_only_the_latent_policy():
     torch.manual_seed(0)
     agent = small_reform()
-    b = 16
-    batch = {"observations": torch.randn(b, OBS), "next_observations": torch.randn(b, OBS),
-             "actions": torch.rand(b, H, ACT) * 2 - 1, "valid": torch.ones(b, H), "rewards": -torch.rand(b),
-             "discounts": torch.full((b,), 0.99)}
+    batch = toy_batch()
     before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
     m = agent.update(batch)
     assert all(torch.isfinite(v) for v in m.values())

@@ -84,8 +84,19 @@ class Agent(nn.Module):
         metrics.update({f"loss/{k}": v.detach() for k, v in losses.items()})
         return metrics
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Every network's loss on one batch (named as in ``networks()``) and extra metrics."""
         raise NotImplementedError
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """All losses on the same batch (in ``self.compute()``: precision, fused kernels), one Adam
+        step (Table 1's clip), then the Polyak targets. Metrics are 0-d tensors."""
+        with self.compute():
+            losses, info = self.losses(batch)
+        metrics = self.optimize(losses)
+        self.update_targets()
+        metrics.update({k: v.detach() for k, v in info.items()})
+        return metrics
 
     @torch.no_grad()
     def update_targets(self) -> None:

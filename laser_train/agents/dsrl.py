@@ -103,15 +103,11 @@ class DSRLAgent(Agent):
         temp = -(self.temperature.log_alpha * (logp.detach() + self.target_entropy)).mean()
         return actor, temp, {"policy_q": q.detach().mean(), "entropy": -logp.detach().mean(), "alpha": alpha.detach()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]
-        with self.compute():
-            critic_loss, info = self.critic_loss(batch)
-            actor_loss, temp_loss, ainfo = self.actor_losses(s)
-            losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                      "critic": critic_loss, "latent_critic": self.latent_critic_loss(s),
-                      "latent_actor": actor_loss, "temperature": temp_loss}
-        metrics = self.optimize(losses)
-        self.update_targets()
-        metrics.update({k: v.detach() for k, v in {**info, **ainfo}.items()})
-        return metrics
+        critic_loss, info = self.critic_loss(batch)
+        actor_loss, temp_loss, ainfo = self.actor_losses(s)
+        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+                  "critic": critic_loss, "latent_critic": self.latent_critic_loss(s),
+                  "latent_actor": actor_loss, "temperature": temp_loss}
+        return losses, {**info, **ainfo}

@@ -84,15 +84,11 @@ class FQLAgent(Agent):
         return onestep_policy_loss(q, distill, self.alpha), {"policy_q": q.detach().mean(),
                                                               "distill": distill.detach()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Decoder, critic and one-step policy on the same batch, one Adam step, then Polyak."""
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
+        """Decoder flow matching, chunked TD, eq. 51 (``Agent.update`` takes one step on their sum)."""
         s = batch["observations"]
-        with self.compute():
-            critic_loss, info = self.critic_loss(batch)
-            actor_loss, actor_info = self.actor_loss(s)
-            losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                      "critic": critic_loss, "onestep": actor_loss}
-        metrics = self.optimize(losses)
-        self.update_targets()
-        metrics.update({k: v.detach() for k, v in {**info, **actor_info}.items()})
-        return metrics
+        critic_loss, info = self.critic_loss(batch)
+        actor_loss, actor_info = self.actor_loss(s)
+        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+                  "critic": critic_loss, "onestep": actor_loss}
+        return losses, {**info, **actor_info}

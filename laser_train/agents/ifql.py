@@ -75,14 +75,10 @@ class IFQLAgent(Agent):
         v = self.v(s)
         return expectile_loss(q - v, self.kappa), {"v_mean": v.detach().mean()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]
-        with self.compute():
-            critic_loss, info = self.critic_loss(batch)
-            value_loss, vinfo = self.value_loss(batch)
-            losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                      "critic": critic_loss, "value": value_loss}
-        metrics = self.optimize(losses)
-        self.update_targets()
-        metrics.update({k: v.detach() for k, v in {**info, **vinfo}.items()})
-        return metrics
+        critic_loss, info = self.critic_loss(batch)
+        value_loss, vinfo = self.value_loss(batch)
+        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+                  "critic": critic_loss, "value": value_loss}
+        return losses, {**info, **vinfo}

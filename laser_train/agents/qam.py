@@ -103,13 +103,9 @@ class QAMAgent(Agent):
         return adjoint_matching_loss(v_theta, v_beta, gs, self.am_sigma), {
             "policy_q": q.detach().mean(), "adjoint_norm": g_final.norm(dim=-1).mean()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]
-        with self.compute():
-            critic_loss, info = self.critic_loss(batch)
-            flow_loss, finfo = self.flow_loss(s)
-            losses = {"behaviour": self.behaviour_loss(batch), "critic": critic_loss, "flow": flow_loss}
-        metrics = self.optimize(losses)
-        self.update_targets()
-        metrics.update({k: v.detach() for k, v in {**info, **finfo}.items()})
-        return metrics
+        critic_loss, info = self.critic_loss(batch)
+        flow_loss, finfo = self.flow_loss(s)
+        losses = {"behaviour": self.behaviour_loss(batch), "critic": critic_loss, "flow": flow_loss}
+        return losses, {**info, **finfo}

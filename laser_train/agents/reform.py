@@ -75,14 +75,10 @@ class ReformAgent(Agent):
         return reform_policy_loss(q), {"policy_q": q.detach().mean(),
                                        "projected_fraction_policy": outside.float().mean()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]
-        with self.compute():
-            critic_loss, info = self.critic_loss(batch)
-            policy_loss, policy_info = self.latent_policy_loss(s)
-            losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                      "critic": critic_loss, "latent_policy": policy_loss}
-        metrics = self.optimize(losses)
-        self.update_targets()
-        metrics.update({k: v.detach() for k, v in {**info, **policy_info}.items()})
-        return metrics
+        critic_loss, info = self.critic_loss(batch)
+        policy_loss, policy_info = self.latent_policy_loss(s)
+        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+                  "critic": critic_loss, "latent_policy": policy_loss}
+        return losses, {**info, **policy_info}

@@ -14,22 +14,13 @@ from pathlib import Path
 import pytest
 
 from laser_train.cli import main as train_cli
-from laser_train.data.generate import generate_dataset
 
-ENV = "cube-single-play-singletask-task2-v0"
-TINY = ["--set", "hidden_dims=16,16", "--set", "batch_size=32", "--set", "num_critics=2", "--set", "log_every=10"]
+from trainer_support import ENV, make_tiny_dataset, train_args as _args  # noqa: F401
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data")
-    generate_dataset("cube-single-play", episodes=2, seed=0, out_dir=str(out), workers=1, max_steps=60, progress=False)
-    return str(out / "cube-single-play-v0.npz")
-
-
-def _args(dataset, out, steps, agent="bc", extra=()):
-    return ["train", "--agent", agent, "--env", ENV, "--dataset", dataset, "--steps", str(steps),
-            "--eval-episodes", "0", "--out", str(out), *TINY, *extra]
+    return make_tiny_dataset(tmp_path_factory.mktemp("data"))
 
 
 def _snapshot(run: Path) -> dict[str, str]:
