@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -62,6 +63,13 @@ class CsvLog:
 
 
 def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None:
+    # A checkpoint written before a field existed ran with that field's default (every field was added
+    # with the default that keeps the old behaviour): fill it in and resolve, then compare.
+    missing = [k for k in cfg.to_json() if k not in saved]
+    if missing:
+        known = {f.name for f in dataclasses.fields(Config)}
+        saved = {**Config.from_json({k: v for k, v in saved.items() if k in known}).resolved().to_json(),
+                 **{k: v for k, v in saved.items() if k in known}}
     diffs = [k for k, v in cfg.to_json().items() if k not in RESUMABLE_CHANGES and saved.get(k) != v]
     if diffs:
         k = diffs[0]

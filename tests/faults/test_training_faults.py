@@ -135,3 +135,30 @@ def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(finished_r
     assert (ckpts / "latest").read_text() == "step_00000020"
     assert sorted(p.name for p in ckpts.iterdir()) == ["latest", "step_00000010", "step_00000020"]
     assert verify_checksums(checkpoint_to_resume(run))
+
+
+def _rewrite_saved_config(ckpt: Path, edit) -> None:
+    from laser_train.policy import write_checksums
+    spec = ckpt / "train_state.json"
+    doc = json.loads(spec.read_text())
+    edit(doc["config"])
+    spec.write_text(json.dumps(doc, indent=2))
+    write_checksums(ckpt)
+
+
+def test_checkpoint_from_before_a_config_field_existed_resumes(finished_run, dataset, tmp_path, capsys):
+    """A run started before ``fql_alpha``/``qam_tau`` existed failed to resume ("checkpoint None, now
+    0.0"): a missing field ran with its default, so it must resume; a changed value must still not."""
+    run = _copy(finished_run, tmp_path)
+    ckpt = run / "checkpoints" / (run / "checkpoints" / "latest").read_text().strip()
+    _rewrite_saved_config(ckpt, lambda c: [c.pop(k) for k in ("fql_alpha", "qam_tau", "iql_expectile")])
+    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "30"]) == 0
+    assert (run / "checkpoints" / "step_00000030").is_dir()
+
+    run2 = _copy(finished_run, tmp_path / "b")
+    ckpt2 = run2 / "checkpoints" / (run2 / "checkpoints" / "latest").read_text().strip()
+    _rewrite_saved_config(ckpt2, lambda c: c.pop("iql_expectile"))   # missing: ran with the default 0.9
+    capsys.readouterr()
+    assert train_cli(["train", "--out", str(run2), "--resume", "--dataset", dataset, "--steps", "30",
+                      "--set", "iql_expectile=0.7"]) == 2
+    assert "different iql_expectile (checkpoint 0.9, now 0.7)" in _error(capsys)
