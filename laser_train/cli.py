@@ -63,6 +63,16 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _figure(args: argparse.Namespace) -> int:
+    from .figures.reach_avoid import METHODS, run_figure
+    methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    res = run_figure(args.out, steps=args.steps, seed=args.seed, rollouts=args.rollouts, bandit_iters=args.bandit_iters,
+                     episodes=args.episodes, workers=args.workers, dataset=args.dataset, methods=methods)
+    print(json.dumps({"figures": res["figures"], "wall_s": round(res["wall_s"], 1),
+                      "success": {k: v["success"] for k, v in res["methods"].items()}}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="laser-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
@@ -96,6 +106,18 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png")
     pl.add_argument("run_dir")
     pl.set_defaults(func=_plot)
+    f = sub.add_parser("figure", help="reproduce a paper figure: reach-avoid (Figures 1, 2, 3, 7)")
+    f.add_argument("name", choices=["reach-avoid"])
+    f.add_argument("--out", required=True, help="output directory (PNGs, results.json, policies/)")
+    f.add_argument("--steps", type=int, default=3000, help="offline training steps per method (default 3000)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--rollouts", type=int, default=10, help="rollouts per start range and method (default 10)")
+    f.add_argument("--bandit-iters", type=int, default=600, help="iterations of each Figure 3/7 bandit (default 600)")
+    f.add_argument("--episodes", type=int, default=300, help="behaviour episodes to generate (default 300)")
+    f.add_argument("--dataset", help="an existing reach-avoid .npz (laser-data generate reach-avoid)")
+    f.add_argument("--workers", type=int, default=0, help="parallel processes, one thread each (0: min(2, cores))")
+    f.add_argument("--methods", help="comma-separated subset of the methods (LASER is always needed)")
+    f.set_defaults(func=_figure)
     return p
 
 

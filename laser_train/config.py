@@ -115,6 +115,9 @@ class Config:
     reward_clip: str = "norm"            # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
     reward_clip_quantile: float = 0.9
     base_ema: float = 0.0                # EMA rate of the base flow used in adjoint matching; 0 -> current net
+    # target policy smoothing (TD3; the paper's Fig. 2b on `no-entropy`): noise on a' in the TD target
+    tps_noise: float = 0.0               # std of the Gaussian added to each action of a'; 0 -> off
+    tps_clip: float = 0.5                # the noise is clipped to [-tps_clip, tps_clip] (TD3's 0.5)
     # baselines (Table 3; 0 -> looked up by task)
     fql_alpha: float = 0.0               # FQL: weight of the distillation term (eq. 51)
     iql_expectile: float = 0.9           # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)

@@ -365,6 +365,9 @@ class LaserAgent(Agent):
         with torch.no_grad():
             z_next, outside = self.policy.to_ball(w_next)
             a_next = self.policy.decode(z_next, s_next).clamp(-1.0, 1.0)
+            if self.cfg.tps_noise > 0:   # target policy smoothing (TD3), Fig. 2b: a' + clip(eps), eps ~ N(0, s^2)
+                eps = (self.cfg.tps_noise * torch.randn_like(a_next)).clamp(-self.cfg.tps_clip, self.cfg.tps_clip)
+                a_next = (a_next + eps).clamp(-1.0, 1.0)
         loss, info = chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
         info["projected_fraction"] = outside.float().mean()
         return loss, info

@@ -1,6 +1,7 @@
 """``laser-data``: regenerate OGBench manipulation datasets; inspect a dataset.
 
     laser-data generate cube-single-play --episodes 1000 --seed 0 --out ~/.ogbench/data [--workers 2]
+    laser-data generate reach-avoid --episodes 300 --seed 0 --out data     # the paper's 2-D example
     laser-data describe cube-single-play-singletask-task2-v0 [--dataset-path F | --dataset-dir D]
 """
 
@@ -40,8 +41,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _generate_reach_avoid(args) -> int:
+    """The paper's 2-D reach-avoid example (``laser_train.envs.reach_avoid``): seconds, not hours."""
+    from laser_train.envs.reach_avoid import generate_dataset, save_dataset
+
+    out = os.path.expanduser(args.out)
+    os.makedirs(out, exist_ok=True)
+    paths = {}
+    held = [p for p in ('reach-avoid-v0.npz', 'reach-avoid-v0-val.npz') if os.path.exists(os.path.join(out, p))]
+    if held:
+        print(f'laser-data: {os.path.join(out, held[0])} already exists; remove it or choose another --out',
+              file=sys.stderr)
+        return 2
+    for split, episodes, seed in (('train', args.episodes, args.seed),
+                                  ('val', args.val_episodes or max(1, args.episodes // 10), args.seed + 1_000_000)):
+        if episodes <= 0:
+            print(f'laser-data: --episodes must be positive, got {episodes}', file=sys.stderr)
+            return 2
+        path = os.path.join(out, 'reach-avoid-v0.npz' if split == 'train' else 'reach-avoid-v0-val.npz')
+        data = generate_dataset(episodes, seed)
+        save_dataset(data, path)
+        paths[split] = {'path': path, 'episodes': episodes, 'transitions': int(len(data['actions'])),
+                        'success_episodes': int((data['masks'] == 0).sum())}
+    print(json.dumps(paths, sort_keys=True))
+    return 0
+
+
 def _generate(args) -> int:
     from laser_train.data.generate import EPISODE_STEPS, GenerationError, generate_dataset, write_metadata
+
+    if args.name.removesuffix('-v0') == 'reach-avoid':
+        return _generate_reach_avoid(args)
 
     try:
         summary = generate_dataset(

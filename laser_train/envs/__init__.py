@@ -1,0 +1,1 @@
+"""Small environments of this project's own (the paper's illustrative examples)."""

@@ -1,0 +1,1 @@
+"""Paper figures reproduced by one command each (`laser-train figure NAME`)."""
