@@ -50,6 +50,8 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'seed': (0, int, 'seed of the sampling-noise generator (one draw per answered observation)'),
     'threads': (1, int, 'torch intra-op threads (batch 1: more threads do not help)'),
     'fast_path': (True, bool, 'use the traced act function (only if bit-identical to eager)'),
+    'runtime': ('torch', str, "'torch' (eager or traced, see fast_path) or 'onnx' (onnxruntime, onnx_file)"),
+    'onnx_file': ('', str, "runtime onnx: the laser-train export file ('' -> <policy dir>/policy.onnx)"),
     'observation_topic': ('/laser/observation', str, 'input: sensor_msgs/JointState'),
     'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory'),
     'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray'),
@@ -288,12 +290,22 @@ def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
     import torch  # noqa: PLC0415
 
     from laser_ros.policy_server import PolicyServer  # noqa: PLC0415
-    from laser_train.policy import load_policy, resolve_policy_dir, weights_digest  # noqa: PLC0415
+    from laser_train.policy import CheckpointError, load_policy, resolve_policy_dir, weights_digest  # noqa: PLC0415
 
     torch.set_num_threads(max(1, int(params['threads'])))
     policy, meta = load_policy(params['checkpoint'], device=params['device'])
     directory = resolve_policy_dir(params['checkpoint'])
     meta = {**meta, 'weights_sha256': weights_digest(directory), 'directory': str(directory)}
+    if params['runtime'] not in ('torch', 'onnx'):
+        raise CheckpointError(f"runtime must be 'torch' or 'onnx', got {params['runtime']!r}")
+    if params['runtime'] == 'onnx':
+        from laser_train.onnx_policy import OnnxChunkPolicy  # noqa: PLC0415
+        onnx_file = params['onnx_file'] or str(directory / 'policy.onnx')
+        actor = OnnxChunkPolicy(onnx_file, policy, meta['weights_sha256'], threads=max(1, int(params['threads'])))
+        meta['onnx_file'] = onnx_file
+        server = PolicyServer(actor, deterministic=bool(params['deterministic']), seed=int(params['seed']),
+                              device=params['device'])
+        return server, meta, 'onnx'
     actor, why = (build_traced_policy(policy) if params['fast_path'] else (None, 'fast_path off'))
     server = PolicyServer(actor if actor is not None else policy,
                           deterministic=bool(params['deterministic']), seed=int(params['seed']),

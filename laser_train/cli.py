@@ -3,6 +3,8 @@
     laser-train train --agent laser --preset cpu --env cube-single-play-singletask-task2-v0 \\
         --dataset data/cube-single-play-v0.npz --steps 20000 --eval-episodes 50 --out runs/laser
     laser-train train --out runs/laser --resume          # continue a stopped run exactly
+    laser-train export runs/laser --onnx policy.onnx     # acting path for onnxruntime / C++
+    laser-train figure reach-avoid --out figures/reach-avoid   # the paper's Figures 1, 2, 3, 7
     laser-train eval --checkpoint runs/laser/checkpoints/step_00020000 --episodes 50
     laser-train plot runs/laser
     laser-train diagnose --checkpoint runs/laser --episodes 10   # critic Q vs Monte Carlo returns
@@ -63,6 +65,12 @@ def _plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from .onnx_policy import export_onnx
+    print(json.dumps(export_onnx(args.policy, args.onnx), indent=2))
+    return 0
+
+
 def _figure(args: argparse.Namespace) -> int:
     from .figures.reach_avoid import METHODS, run_figure
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
@@ -106,6 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png")
     pl.add_argument("run_dir")
     pl.set_defaults(func=_plot)
+    x = sub.add_parser("export", help="export a policy's acting path to ONNX (checked against torch)")
+    x.add_argument("policy", help="a run directory, its checkpoints/latest, a checkpoint or a policy directory")
+    x.add_argument("--onnx", required=True, help="output .onnx file (never replaced)")
+    x.set_defaults(func=_export)
     f = sub.add_parser("figure", help="reproduce a paper figure: reach-avoid (Figures 1, 2, 3, 7)")
     f.add_argument("name", choices=["reach-avoid"])
     f.add_argument("--out", required=True, help="output directory (PNGs, results.json, policies/)")
