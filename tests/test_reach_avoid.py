@@ -114,7 +114,7 @@ def test_figure_command_smoke(tmp_path, capsys):
     from laser_train.cli import main
     out = tmp_path / "fig"
     args = ["figure", "reach-avoid", "--out", str(out), "--steps", "12", "--rollouts", "1", "--bandit-iters", "2",
-            "--episodes", "8", "--workers", "1"]
+            "--episodes", "8", "--workers", "1", "--set", "hidden_dims=16,16"]
     assert main(args) == 0
     res = json.loads((out / "results.json").read_text())
     assert set(res["methods"]) == set(METHODS)
@@ -126,7 +126,8 @@ def test_figure_command_smoke(tmp_path, capsys):
     assert all(m["episodes"] == 2 for m in res["methods"].values())
     from laser_train.policy import load_policy
     policy, meta = load_policy(res["methods"]["LASER"]["policy_dir"])
-    assert meta["method"] == "LASER" and policy.spec.horizon == 1
+    assert meta["method"] == "LASER" and policy.spec.horizon == 1 and policy.spec.hidden_dims == (16, 16)
+    assert res["overrides"] == {"hidden_dims": [16, 16]}
     before = (out / "results.json").read_bytes()
     capsys.readouterr()
     assert main(args) == 2                                           # never replaces a finished run
@@ -139,6 +140,8 @@ def test_figure_refuses_bad_arguments(tmp_path):
         run_figure(tmp_path / "a", steps=0)
     with pytest.raises(ValueError, match="must include LASER"):
         run_figure(tmp_path / "b", methods=["DSRL"])
+    with pytest.raises(ValueError, match="grad_clip must be one of"):
+        run_figure(tmp_path / "c", overrides={"grad_clip": "sometimes"})
 
 
 def test_laser_data_generates_reach_avoid_and_never_replaces_it(tmp_path, capsys):
@@ -152,3 +155,16 @@ def test_laser_data_generates_reach_avoid_and_never_replaces_it(tmp_path, capsys
     assert main(["generate", "reach-avoid", "--episodes", "9", "--out", str(tmp_path)]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (tmp_path / "reach-avoid-v0.npz").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_full_figure_run_shows_the_papers_story(tmp_path):
+    """The default command (minutes on 2 cores): LASER reaches the goal from both start ranges,
+    the no-entropy ablation does not, the no-support variant leaves the data's support, and every
+    Gaussian (DSRL) operating point of Figure 3 is dominated by a flow-latent (LASER) one."""
+    res = run_figure(tmp_path / "full")
+    m = res["methods"]
+    assert m["LASER"]["success_left"] >= 0.5 and m["LASER"]["success_right"] >= 0.5
+    assert m["no entropy"]["success"] < m["LASER"]["success"] - 0.3
+    assert m["no support (QAM, tau=100)"]["off_support_fraction"] > m["LASER"]["off_support_fraction"] + 0.2
+    assert all(res["figure3_dsrl_points_dominated_by_laser"].values())

@@ -28,7 +28,9 @@ temperature ``tau`` (100, against Table 3's 1 on cube: the tilt ``pi_beta exp(ta
 dominated by ``Q``, away from the data); DSRL (squashed-Gaussian latent, ``sigma_z = 1`` so that its
 box lies inside LASER's ball) and ReFORM. Shared sizes (``base_config``): action chunks of length 1
 (so latents and actions are 2-D and can be drawn), 3 x 128 networks, 4 critics, ``gamma = 0.99``,
-``rho = 0.5``, batch 256, fp32 (the networks are too small for bf16 to pay).
+``rho = 0.5``, batch 256, 8000 steps, fp32 (the networks are too small for bf16 to pay). Measured
+here: LASER reached 85% at 8000 steps and 50% at 3000 with 3 x 128 networks, 25% at 8000 with
+3 x 64 (one seed each), hence these sizes.
 
 Everything is seeded; ``results.json`` holds each method's success rates (left, right, all), the
 fraction of rollout states off the data's support (farther than 0.1 from every dataset state) and
@@ -113,7 +115,7 @@ def train_method(job: dict[str, Any]) -> dict[str, Any]:
     from ..policy import write_policy_files
     t0 = time.time()
     name, seed, steps = job["name"], job["seed"], job["steps"]
-    cfg = base_config(steps, seed, **METHODS[name])
+    cfg = base_config(steps, seed, **{**METHODS[name], **job.get("overrides", {})})
     torch.manual_seed(seed)
     data = dict(np.load(job["dataset"]))
     sampler = ChunkSampler(data, cfg.horizon, cfg.gamma, seed=seed)
@@ -161,7 +163,8 @@ def train_method(job: dict[str, Any]) -> dict[str, Any]:
 def _bandit_agent(kind: str, alpha: float, job: dict[str, Any]):
     from ..agents import make_agent
     agent_name = {"laser": "laser", "dsrl": "dsrl", "reform": "reform"}[kind]
-    cfg = base_config(1, job["seed"], agent=agent_name, inv_alpha=1.0 / alpha, lr=1e-3)
+    cfg = base_config(1, job["seed"], **{**job.get("overrides", {}), "agent": agent_name, "inv_alpha": 1.0 / alpha,
+                                         "lr": 1e-3})
     torch.manual_seed(job["seed"])
     agent = make_agent(cfg, 2, 2)
     agent.policy.decoder.load_state_dict({k: torch.from_numpy(v) for k, v in job["decoder"].items()})
@@ -173,9 +176,10 @@ def _bandit_agent(kind: str, alpha: float, job: dict[str, Any]):
 
 def train_bandit(job: dict[str, Any]) -> dict[str, Any]:
     """One latent policy at the probe state against ``Q*``: ``kind`` in laser (adjoint matching at
-    ``alpha``), dsrl (squashed Gaussian, entropy coefficient ``alpha``), reform (eq. 56, reflected)."""
+    ``alpha``), dsrl (squashed Gaussian, entropy coefficient ``alpha``), reform (eq. 56, reflected).
+    Batch 256 of the one state, Adam at 1e-3 (the bandit has no critic to keep pace with)."""
     from ..flows import euler_integrate
-    kind, alpha, iters, n = job["kind"], job["alpha"], job["iters"], 512
+    kind, alpha, iters, n = job["kind"], job["alpha"], job["iters"], 256
     agent = _bandit_agent(kind, alpha, job)
     q_star = OptimalQ(GAMMA)
     s = torch.tensor([LAYOUT.probe], dtype=torch.float32).expand(n, 2)
@@ -209,6 +213,13 @@ def train_bandit(job: dict[str, Any]) -> dict[str, Any]:
             "latents": z[:1000].numpy(), "actions": a[:1000].numpy()}
 
 
+def dominated_points(points: list[dict]) -> dict[str, bool]:
+    """Per DSRL point (by its alpha): is there a LASER point with both higher entropy and higher E[Q*]?"""
+    laser = [p for p in points if p["kind"] == "laser"]
+    return {f"{p['alpha']:g}": any(q["entropy"] > p["entropy"] and q["q_mean"] > p["q_mean"] for q in laser)
+            for p in points if p["kind"] == "dsrl"}
+
+
 # -- drawing ------------------------------------------------------------------------------------
 def _arena(ax, data_obs: np.ndarray | None = None) -> None:
     import matplotlib.patches as mpatches
@@ -230,6 +241,8 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
     sub = data_obs[np.random.default_rng(0).permutation(len(data_obs))[:4000]]
 
     fig, axes = plt.subplots(2, 3, figsize=(12, 8))
+    for ax in axes.flat[len(runs):]:
+        ax.axis("off")
     for ax, r in zip(axes.flat, runs):
         _arena(ax, sub)
         for p, ok in zip(r["paths"], r["success"]):
@@ -248,11 +261,14 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
     with torch.no_grad():
         qs = q_star(torch.tensor([LAYOUT.probe]).expand(len(grid), 2), grid).reshape(61, 61).numpy()
     panels = [("ground truth Q*", qs, None)] + [(r["name"], r["q_grid"], r["samples"]) for r in runs]
-    fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels), 3.0))
-    for ax, (title, q, samples) in zip(axes, panels):
+    cols = math.ceil(len(panels) / 2)
+    fig, axes = plt.subplots(2, cols, figsize=(3.2 * cols, 6.2))
+    for ax in axes.flat[len(panels):]:
+        ax.axis("off")
+    for ax, (title, q, samples) in zip(axes.flat, panels):
         im = ax.imshow(q, origin="lower", extent=(-1, 1, -1, 1), cmap="viridis")
-        if samples is not None:
-            ax.scatter(samples[:, 0], samples[:, 1], s=2, c="white", alpha=0.6)
+        if samples is not None:   # black-edged so that a collapsed (deterministic) policy stays visible
+            ax.scatter(samples[:, 0], samples[:, 1], s=6, c="white", edgecolors="black", linewidths=0.3, alpha=0.7)
         ax.set_title(title, fontsize=8); ax.set_xlabel("a_x", fontsize=7); ax.set_ylabel("a_y", fontsize=7)
         ax.tick_params(labelsize=6)
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02).ax.tick_params(labelsize=6)
@@ -301,10 +317,11 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
 
 
 # -- the command ----------------------------------------------------------------------------------
-def run_figure(out: str | Path, *, steps: int = 3000, seed: int = 0, rollouts: int = 10, bandit_iters: int = 600,
+def run_figure(out: str | Path, *, steps: int = 8000, seed: int = 0, rollouts: int = 10, bandit_iters: int = 600,
                episodes: int = 300, workers: int = 0, dataset: str | None = None,
-               methods: list[str] | None = None) -> dict[str, Any]:
-    """Train every method, run the bandits, draw the four figures and write ``results.json``."""
+               methods: list[str] | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train every method, run the bandits, draw the four figures and write ``results.json``.
+    ``overrides``: config fields set for every method (e.g. ``hidden_dims``), over ``base_config``."""
     out = Path(out)
     if (out / "results.json").exists():
         raise FileExistsError(f"{out} already holds a reach-avoid figure run (results.json); choose another --out")
@@ -315,6 +332,8 @@ def run_figure(out: str | Path, *, steps: int = 3000, seed: int = 0, rollouts: i
     unknown = [m for m in names if m not in METHODS]
     if unknown or "LASER" not in names:
         raise ValueError(f"methods must include LASER and come from {list(METHODS)}; got {names}")
+    overrides = dict(overrides or {})
+    base_config(1, seed, **overrides)   # a bad override fails here, before anything is written
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     if dataset is None:
@@ -322,7 +341,8 @@ def run_figure(out: str | Path, *, steps: int = 3000, seed: int = 0, rollouts: i
         save_dataset(generate_dataset(episodes, seed), dataset)
     data_obs = np.load(dataset)["observations"]
     workers = workers or min(2, os.cpu_count() or 1)
-    jobs = [{"name": n, "seed": seed, "steps": steps, "rollouts": rollouts, "dataset": dataset, "out": str(out)}
+    jobs = [{"name": n, "seed": seed, "steps": steps, "rollouts": rollouts, "dataset": dataset, "out": str(out),
+             "overrides": overrides}
             for n in sorted(names, key=lambda n: n != "LASER")]   # LASER first: the bandits need its decoder
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init_worker) as pool:
@@ -332,18 +352,22 @@ def run_figure(out: str | Path, *, steps: int = 3000, seed: int = 0, rollouts: i
             print(f"[reach-avoid] {r['name']}: success {r['summary']['success']:.0%} "
                   f"({r['summary']['train_wall_s']:.0f} s)", file=sys.stderr, flush=True)
         laser = next(r for r in runs if r["name"] == "LASER")
-        shared = {"seed": seed, "iters": bandit_iters, "decoder": laser["decoder"], "base": laser["base"]}
+        shared = {"seed": seed, "iters": bandit_iters, "overrides": overrides, "decoder": laser["decoder"], "base": laser["base"]}
         bjobs = ([{**shared, "kind": "laser", "alpha": a} for a in FIG3_ALPHAS] +
                  [{**shared, "kind": "dsrl", "alpha": a} for a in FIG3_ALPHAS] +
                  [{**shared, "kind": "reform", "alpha": FIG7_ALPHA}])
         bandits = pool.map(train_bandit, bjobs)
     runs.sort(key=lambda r: names.index(r["name"]))
     files = draw_figures(out, runs, bandits, data_obs)
+    fig3 = [{k: b[k] for k in ("kind", "alpha", "entropy", "q_mean")} for b in bandits]
     results = {
         "command": "laser-train figure reach-avoid", "seed": seed, "steps": steps, "dataset": dataset,
-        "bandit_iters": bandit_iters, "wall_s": time.time() - t0, "figures": files,
+        "bandit_iters": bandit_iters, "overrides": {k: list(v) if isinstance(v, tuple) else v
+                                                    for k, v in overrides.items()}, "wall_s": time.time() - t0, "figures": files,
         "methods": {r["name"]: r["summary"] for r in runs},
-        "figure3": [{k: b[k] for k in ("kind", "alpha", "entropy", "q_mean")} for b in bandits],
+        "figure3": fig3,
+        # the paper's Figure 3 claim: every Gaussian operating point is dominated by a flow one
+        "figure3_dsrl_points_dominated_by_laser": dominated_points(fig3),
     }
     tmp = out / "results.json.tmp"
     tmp.write_text(json.dumps(results, indent=2))
