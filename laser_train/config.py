@@ -27,19 +27,19 @@ TABLE2: dict[str, tuple[int, float]] = {
     "scene-noisy": (5, 0.5),
 }
 
-# Table 3 (unique hyperparameters of the baselines), by dataset prefix; only FQL's alpha is used so far
+# Table 3 (unique hyperparameters of the baselines), by dataset prefix; QAM-E's column is (tau, sigma_a)
 TABLE3: dict[str, dict[str, float]] = {
-    "antmaze-large-navigate": {"fql_alpha": 3.0, "dsrl_sigma_z": 1.25, "qam_tau": 10.0},
-    "antmaze-large-explore": {"fql_alpha": 0.3, "dsrl_sigma_z": 1.25, "qam_tau": 10.0},
-    "cube-single-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0},
-    "cube-single-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0},
-    "cube-double-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0},
-    "cube-double-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0},
-    "scene-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
-    "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0},
+    "antmaze-large-navigate": {"fql_alpha": 3.0, "dsrl_sigma_z": 1.25, "qam_tau": 10.0, "qame_tau": 1.0, "qame_sigma_a": 0.1},
+    "antmaze-large-explore": {"fql_alpha": 0.3, "dsrl_sigma_z": 1.25, "qam_tau": 10.0, "qame_tau": 1.0, "qame_sigma_a": 0.1},
+    "cube-single-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
+    "cube-single-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0, "qame_tau": 3.0, "qame_sigma_a": 0.5},
+    "cube-double-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
+    "cube-double-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
+    "scene-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
+    "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
 }
 
-AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam")
+AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam", "qam-e")
 VARIANTS = ("adjoint", "bptt", "no-entropy")
 
 
@@ -125,6 +125,8 @@ class Config:
     dsrl_sigma_z: float = 0.0            # DSRL: bound of the squashed Gaussian latent policy (Table 3)
     dsrl_target_entropy: float = 0.0     # DSRL: SAC's entropy target of the latent policy; 0 -> -d (SAC's default)
     qam_tau: float = 0.0                 # QAM: inverse temperature of the tilt pi_beta exp(tau Q) (eq. 52, Table 3)
+    qame_sigma_a: float = 0.0            # QAM-E: bound of the edit policy's change to each action (Table 3)
+    qame_target_entropy: float = 0.0     # QAM-E: SAC entropy target of the edit policy; 0 -> -d
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0                  # 0 -> only at the end
@@ -144,9 +146,14 @@ class Config:
         if c.agent == "dsrl" and c.dsrl_sigma_z <= 0:
             c.dsrl_sigma_z = table3(c.env, "dsrl_sigma_z")
         if c.max_grad_norm <= 0:
-            c.max_grad_norm = 1.0 if c.agent == "qam" else 10.0
+            c.max_grad_norm = 1.0 if c.agent in ("qam", "qam-e") else 10.0
         if c.agent == "qam" and c.qam_tau <= 0:
             c.qam_tau = table3(c.env, "qam_tau")
+        if c.agent == "qam-e":   # Table 3's QAM-E column: its own (tau, sigma_a)
+            if c.qam_tau <= 0:
+                c.qam_tau = table3(c.env, "qame_tau")
+            if c.qame_sigma_a <= 0:
+                c.qame_sigma_a = table3(c.env, "qame_sigma_a")
         if c.agent == "fql" and c.fql_alpha <= 0:
             c.fql_alpha = table3(c.env, "fql_alpha")
         if c.agent not in AGENTS:

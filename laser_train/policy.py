@@ -65,6 +65,7 @@ class PolicySpec:
     num_samples: int = 0       # 'rejection' (IFQL, eq. 55): decoder samples per state, argmax of the critic
     num_critics: int = 0       # 'rejection': members of the critic ensemble shipped in the policy file
     latent_scale: float = 0.0  # 'squashed_gaussian' (DSRL): z = sigma_z tanh(u), u ~ N(mu(s), sigma(s)^2)
+    edit_scale: float = 0.0    # QAM-E: a = clip(a_flow + sigma_a tanh(u)), u ~ N(mu(s, a_flow), sigma^2); 0 -> no edit
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -101,6 +102,9 @@ class PolicySpec:
             raise CheckpointError("policy spec: acting 'squashed_gaussian' needs a positive latent_scale")
         if kw.get("acting") == "rejection" and (kw.get("num_samples", 0) <= 0 or kw.get("num_critics", 0) <= 0):
             raise CheckpointError("policy spec: acting 'rejection' needs positive num_samples and num_critics")
+        if kw.get("edit_scale", 0.0) < 0 or (kw.get("edit_scale", 0.0) > 0 and kw.get("acting", "flow") != "flow"):
+            raise CheckpointError(f"policy spec: edit_scale must be >= 0 and only with acting 'flow', got "
+                                  f"{kw.get('edit_scale')!r} with {kw.get('acting', 'flow')!r}")
         if kw["latent_dim"] != kw["horizon"] * kw["action_dim"]:
             raise CheckpointError(f"policy spec: latent_dim {kw['latent_dim']} != horizon * action_dim "
                                   f"({kw['horizon']} * {kw['action_dim']})")
@@ -123,6 +127,8 @@ class ChunkPolicy(nn.Module):
         self.latent_actor = GaussianActor(d, spec.obs_dim, spec.hidden_dims) if spec.acting == "squashed_gaussian" else None
         # IFQL acts by rejection sampling (eq. 55): the critic ensemble travels with the policy
         self.critic = Critic(spec.obs_dim, d, spec.hidden_dims, spec.num_critics) if spec.acting == "rejection" else None
+        # QAM-E's edit policy: a squashed Gaussian on (s, a_flow), scaled by sigma_a, added to the flow's chunk
+        self.edit_actor = GaussianActor(d, spec.obs_dim + d, spec.hidden_dims) if spec.edit_scale > 0 else None
 
     # -- the pieces, also used by the agents' losses ---------------------------------------------
     def decode(self, z: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
@@ -147,6 +153,10 @@ class ChunkPolicy(nn.Module):
         """The only random draw of acting: ``w ~ q_B`` (latent policy), ``z ~ q_L`` (BC: the ball,
         FQL: ``N(0, I)``), or zeros in the deterministic mode."""
         d, spec = self.spec.latent_dim, self.spec
+        if self.edit_actor is not None:   # QAM-E: (flow noise x_0 ~ N(0, I), edit noise eps ~ N(0, I)), (n, 2d)
+            if deterministic:
+                return torch.zeros(n, 2 * d, device=device)
+            return torch.randn(n, 2 * d, generator=generator, device=device)
         if deterministic:
             return torch.zeros(n, d, device=device)   # (rejection: one candidate per state, z = 0)
         if self.latent_policy is not None:
@@ -173,8 +183,17 @@ class ChunkPolicy(nn.Module):
         if self.latent_actor is not None:
             z = self.squashed_latent(s, w)
             return self.decode(z, s).clamp(-1.0, 1.0), torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
+        if self.edit_actor is not None:
+            d = self.spec.latent_dim
+            a = self.decode(w[:, :d], s).clamp(-1.0, 1.0)
+            return self.edited(s, a, w[:, d:]), torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
         z, outside = self.latent_from_noise(w, s)
         return self.decode(z, s).clamp(-1.0, 1.0), outside
+
+    def edited(self, s: torch.Tensor, a: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """QAM-E: ``clip(a + sigma_a tanh(mu + sigma eps))``, ``(mu, log sigma) = edit_actor(s, a)``."""
+        mu, log_std = self.edit_actor(torch.cat([s, a], -1))
+        return (a + self.spec.edit_scale * torch.tanh(mu + log_std.exp() * eps)).clamp(-1.0, 1.0)
 
     def squashed_latent(self, s: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """DSRL: ``z = sigma_z tanh(mu(s) + sigma(s) eps)``, ``eps ~ N(0, I)`` (``eps = 0``: ``sigma_z tanh(mu(s))``)."""

@@ -36,7 +36,8 @@ def laser_export(tmp_path_factory):
 
 
 @pytest.mark.parametrize("agent,variant", [("bc", "adjoint"), ("laser", "no-entropy"), ("reform", "adjoint"),
-                                           ("dsrl", "adjoint"), ("fql", "adjoint")])
+                                           ("dsrl", "adjoint"), ("fql", "adjoint"), ("qam", "adjoint"),
+                                           ("qam-e", "adjoint")])
 def test_every_acting_kind_exports_and_matches_torch(tmp_path, agent, variant):
     d = _policy_dir(tmp_path, agent, variant)
     report = export_onnx(d, tmp_path / "p.onnx", check_batches=(1, 7))

@@ -69,7 +69,7 @@ def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
     assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30", "--set", "lr=0.1"]) == 2
 
 
-@pytest.mark.parametrize("agent", ["fql", "reform", "ifql", "dsrl", "qam"])
+@pytest.mark.parametrize("agent", ["fql", "reform", "ifql", "dsrl", "qam", "qam-e"])
 def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent):
     """Each baseline goes through the same trainer, checkpoint, resume and evaluation as LASER."""
     out = tmp_path / agent

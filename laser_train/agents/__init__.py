@@ -15,6 +15,7 @@ REGISTRY = {
     "dsrl": ("dsrl", "DSRLAgent"),
     "reform": ("reform", "ReformAgent"),
     "qam": ("qam", "QAMAgent"),
+    "qam-e": ("qam_e", "QAMEAgent"),
 }
 
 

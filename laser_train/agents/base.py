@@ -24,10 +24,11 @@ class Agent(nn.Module):
 
     def __init__(self, cfg: Config, obs_dim: int, action_dim: int, *, latent_policy: bool,
                  latent_map: str = "project", control_dt: float = 0.05, acting: str = "flow",
-                 latent_prior: str = "ball", num_samples: int = 0, latent_scale: float = 0.0):
+                 latent_prior: str = "ball", num_samples: int = 0, latent_scale: float = 0.0,
+                 edit_scale: float = 0.0):
         super().__init__()
         if cfg.max_grad_norm <= 0:   # an unresolved config (tests, notebooks): Table 1's value
-            cfg = dataclasses.replace(cfg, max_grad_norm=1.0 if cfg.agent == "qam" else 10.0)
+            cfg = dataclasses.replace(cfg, max_grad_norm=1.0 if cfg.agent in ("qam", "qam-e") else 10.0)
         self.cfg = cfg
         h = cfg.horizon
         d = h * action_dim
@@ -38,7 +39,7 @@ class Agent(nn.Module):
                                latent_policy=latent_policy, latent_map=latent_map, env=cfg.env,
                                control_dt=control_dt, acting=acting, latent_prior=latent_prior,
                                num_samples=num_samples, num_critics=cfg.num_critics if acting == "rejection" else 0,
-                               latent_scale=latent_scale)
+                               latent_scale=latent_scale, edit_scale=edit_scale)
         self.policy = ChunkPolicy(self.spec)
 
     # -- execution ------------------------------------------------------------------------------

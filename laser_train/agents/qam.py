@@ -67,8 +67,9 @@ class QAMAgent(Agent):
     def critic_loss(self, batch) -> tuple[torch.Tensor, dict]:
         s_next = batch["next_observations"]
         with torch.no_grad():
-            a_next, _ = self.policy.act_from_noise(s_next, torch.randn(s_next.shape[0], self.spec.latent_dim,
-                                                                      device=s_next.device))
+            # the acting path's noise (QAM: x_0 ~ N(0, I); QAM-E: x_0 and the edit's eps)
+            a_next, _ = self.policy.act_from_noise(s_next, self.policy.draw_noise(s_next.shape[0],
+                                                                                  device=s_next.device))
         return chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
 
     @torch.no_grad()
