@@ -5,8 +5,9 @@
    are first checked to give bit-identical chunks for the same seed and observations.
 2. Closed-loop rate (environment steps per second, first observation to last step):
    * in-process: ``laser_train.evaluate.run_episode`` stepping the same policy (eager, traced);
-   * over DDS: ``sim_bridge_node`` + ``laser_policy_node`` as two processes (lockstep), and the
-     full ``laser-rollout`` trio (+ ``mcap_recorder``).
+   * over ROS 2: ``sim_bridge_node`` + ``laser_policy_node`` as two processes (lockstep) on real
+     rclpy and on the fallback DDS backend, each as a fraction of the in-process rate; and the full
+     ``laser-rollout`` trio (+ ``mcap_recorder``) on rclpy.
 
     .venv/bin/python benchmarks/bench_pipeline.py                 # shipped policy, or a cpu-preset-sized one
     .venv/bin/python benchmarks/bench_pipeline.py --checkpoint runs/laser/checkpoints/latest --episodes 5
@@ -101,7 +102,9 @@ def in_process(ckpt: Path, episodes: int, seed: int) -> dict:
     return out
 
 
-def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int) -> dict:
+def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, backend: str = '') -> dict:
+    """The closed loop as separate node processes; ``backend`` (rclpy | dds) sets LASER_ROS_BACKEND
+    for every node ('' = default)."""
     from sim_bridge.rollout import (
         BRIDGE_MODULE,
         POLICY_MODULE,
@@ -114,7 +117,10 @@ def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int) ->
     )
 
     tmp = Path(tempfile.mkdtemp(prefix='bench_pipeline_'))
-    run = Rollout(env=loopback_env(domain), out=open(os.devnull, 'w'))
+    env = loopback_env(domain)
+    if backend:
+        env['LASER_ROS_BACKEND'] = backend
+    run = Rollout(env=env, out=open(os.devnull, 'w'))
     names = ['bridge', 'policy'] + (['recorder'] if record else [])
     try:
         if record:
@@ -170,9 +176,16 @@ def main() -> int:
         'env': ENV, 'episodes': a.episodes, 'seed': a.seed,
         'latency_per_chunk_batch1': latency(ckpt, a.n),
         'closed_loop_in_process': in_process(ckpt, a.episodes, a.seed),
-        'closed_loop_dds_bridge_policy': over_dds(ckpt, a.episodes, a.seed, False, domain),
-        'closed_loop_dds_with_recorder': over_dds(ckpt, a.episodes, a.seed, True, domain),
     }
+    inproc = res['closed_loop_in_process']['traced']['steps_per_s']
+    loops = {}
+    for backend in ('rclpy', 'dds'):
+        key = backend
+        row = over_dds(ckpt, a.episodes, a.seed, False, domain, backend)
+        row['of_in_process_traced'] = round(row['steps_per_s'] / inproc, 3)
+        loops[key] = row
+    res['closed_loop_bridge_policy'] = loops
+    res['closed_loop_with_recorder_rclpy'] = over_dds(ckpt, a.episodes, a.seed, True, domain, 'rclpy')
     print(json.dumps(res, indent=2))
     return 0
 

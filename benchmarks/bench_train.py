@@ -10,6 +10,7 @@ Synthetic batches of cube-single-play's shapes (obs 28, action 5, h = 5, so d = 
     python benchmarks/bench_train.py --quick              # LASER cpu preset only
     python benchmarks/bench_train.py --device cuda        # the same on a GPU (benchmarks/bench_gpu.sh)
     python benchmarks/bench_train.py --profile laser      # + torch.profiler table of one LASER step
+    python benchmarks/bench_train.py --agents             # every agent (Table 4's comparison), cpu preset
 Run it on an idle machine: the numbers are ratios measured side by side in one process.
 """
 from __future__ import annotations
@@ -107,6 +108,24 @@ def act_latency(preset: str, device: str, iters: int) -> dict[str, float]:
     return {"p50_ms": round(times[len(times) // 2], 3), "p99_ms": round(times[int(len(times) * 0.99) - 1], 3)}
 
 
+def bench_agents(dev: str, seconds: float) -> None:
+    """Table 4's comparison here: every registered agent, cpu preset, bf16 + fused, one thread."""
+    from laser_train.agents import REGISTRY
+    torch.set_num_threads(1)
+    rows = []
+    for name in REGISTRY:
+        agent, cfg = build("cpu", name, device=dev)
+        batch = synthetic_batch(cfg.batch_size, device=dev)
+        t0 = time.perf_counter()
+        agent.update(batch)
+        per = max(time.perf_counter() - t0, 1e-3)
+        rate = its_per_s(agent, batch, max(3, min(300, int(seconds / per))), 2, dev)
+        rows.append({"agent": name, "it_per_s": round(rate, 2), "precision": cfg.precision, "fused": cfg.fused})
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    print(json.dumps({"machine": platform.processor() or platform.machine(), "torch": torch.__version__,
+                      "preset": "cpu", "threads": 1, "agents": rows}, indent=2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="cpu,paper")
@@ -114,9 +133,13 @@ def main() -> None:
     ap.add_argument("--threads", default=f"1,{os.cpu_count()}", help="thread counts to compare (CPU)")
     ap.add_argument("--seconds", type=float, default=6.0, help="target timed seconds per configuration")
     ap.add_argument("--quick", action="store_true", help="LASER, cpu preset, all-threads only")
+    ap.add_argument("--agents", action="store_true",
+                    help="only: it/s of every agent (bc, laser, the baselines), cpu preset, bf16 + fused, 1 thread")
     ap.add_argument("--profile", default="", help="'laser' (or bc, bptt): profile one fastest-config step, cpu preset")
     args = ap.parse_args()
     dev = args.device
+    if args.agents:
+        return bench_agents(dev, args.seconds)
     presets = ["cpu"] if args.quick else args.presets.split(",")
     threads = [os.cpu_count()] if args.quick else [int(t) for t in args.threads.split(",")]
     if dev != "cpu":

@@ -3,6 +3,9 @@
 The bridge, the policy node, the recorder, the bag writer's default ``offered_qos_profiles``
 and the analysis all read it from here. Topic names are node parameters (and remappable);
 these are the defaults and the names the analysis looks for in a bag.
+
+An ``optional`` topic is published only when a node is asked to (the bridge's camera, issue
+16): a bag without it is complete, and the analysis does not warn that it is missing.
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from laser_ros.comm.qos import BEST_EFFORT, QoSProfile, TRANSIENT_LOCAL
 class Topic(NamedTuple):
     type_name: str
     qos: QoSProfile
+    optional: bool = False
 
 
 OBSERVATION = "/laser/observation"
@@ -23,6 +27,7 @@ EFFECTOR = "/sim/effector"
 EPISODE = "/sim/episode"
 CLOCK = "/clock"
 DIAGNOSTICS = "/diagnostics"
+CAMERA = "/sim/camera/image/compressed"
 
 TOPICS: dict[str, Topic] = {
     OBSERVATION: Topic("sensor_msgs/msg/JointState", QoSProfile(depth=10)),
@@ -32,6 +37,9 @@ TOPICS: dict[str, Topic] = {
     EPISODE: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100, durability=TRANSIENT_LOCAL)),
     CLOCK: Topic("rosgraph_msgs/msg/Clock", QoSProfile(depth=1, reliability=BEST_EFFORT)),
     DIAGNOSTICS: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=10)),
+    # only with the bridge's camera:=true; reliable, so a recorded video has no gaps
+    CAMERA: Topic("sensor_msgs/msg/CompressedImage", QoSProfile(depth=10), optional=True),
 }
 
 TOPIC_TYPES: dict[str, str] = {name: t.type_name for name, t in TOPICS.items()}
+OPTIONAL_TOPICS: frozenset[str] = frozenset(name for name, t in TOPICS.items() if t.optional)

@@ -8,6 +8,8 @@
     laser-train eval --checkpoint runs/laser/checkpoints/step_00020000 --episodes 50
     laser-train plot runs/laser
     laser-train diagnose --checkpoint runs/laser --episodes 10   # critic Q vs Monte Carlo returns
+    laser-train sweep --agents laser,fql --envs ENV1,ENV2 --seeds 0,1,2 --steps 20000 --out sweeps/s
+    laser-train table sweeps/s --paper                   # Table 5 from a sweep
 """
 from __future__ import annotations
 
@@ -74,8 +76,10 @@ def _export(args: argparse.Namespace) -> int:
 def _figure(args: argparse.Namespace) -> int:
     from .figures.reach_avoid import METHODS, run_figure
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
+    overrides = dict(parse_override(Config, s) for s in args.set)
     res = run_figure(args.out, steps=args.steps, seed=args.seed, rollouts=args.rollouts, bandit_iters=args.bandit_iters,
-                     episodes=args.episodes, workers=args.workers, dataset=args.dataset, methods=methods)
+                     episodes=args.episodes, workers=args.workers, dataset=args.dataset, methods=methods,
+                     overrides=overrides)
     print(json.dumps({"figures": res["figures"], "wall_s": round(res["wall_s"], 1),
                       "success": {k: v["success"] for k, v in res["methods"].items()}}, indent=2))
     return 0
@@ -121,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("figure", help="reproduce a paper figure: reach-avoid (Figures 1, 2, 3, 7)")
     f.add_argument("name", choices=["reach-avoid"])
     f.add_argument("--out", required=True, help="output directory (PNGs, results.json, policies/)")
-    f.add_argument("--steps", type=int, default=3000, help="offline training steps per method (default 3000)")
+    f.add_argument("--steps", type=int, default=8000, help="offline training steps per method (default 8000)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--rollouts", type=int, default=10, help="rollouts per start range and method (default 10)")
     f.add_argument("--bandit-iters", type=int, default=600, help="iterations of each Figure 3/7 bandit (default 600)")
@@ -129,7 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--dataset", help="an existing reach-avoid .npz (laser-data generate reach-avoid)")
     f.add_argument("--workers", type=int, default=0, help="parallel processes, one thread each (0: min(2, cores))")
     f.add_argument("--methods", help="comma-separated subset of the methods (LASER is always needed)")
+    f.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config field for every method, e.g. hidden_dims=64,64,64")
     f.set_defaults(func=_figure)
+    from . import sweep, table  # issue 15; neither imports Ray, torch or matplotlib here
+    sweep.add_parser(sub)
+    table.add_parser(sub)
     return p
 
 

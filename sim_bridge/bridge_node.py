@@ -16,6 +16,16 @@ reset and whenever the current action chunk is used up, and applies the chunk wh
 Per step: ``/sim/step`` (reward, success, termination, which observation and chunk index),
 ``/sim/effector``, ``/clock``; per finished episode: ``/sim/episode`` (transient-local).
 
+Camera (``camera:=true``, off by default): ``sensor_msgs/CompressedImage`` frames
+(``camera_width`` x ``camera_height``, ``camera_format`` jpeg or png) on
+``/sim/camera/image/compressed``, one at every reset, one every
+``round(1 / (camera_fps * dt))`` steps (sim time) and one of each episode's last state;
+``header.stamp`` = the sim time of the state rendered (that of its ``/sim/step``, or of the
+reset's observation), ``frame_id`` ``camera``.
+Rendering only reads the simulation: the rollout is the same with the camera on, only slower
+(``benchmarks/bench_camera.py``). When off-screen rendering does not work (``MUJOCO_GL``), the
+bridge says so in one line at start-up and exits with status 2.
+
 Safety. A chunk is applied only if every point has ``A`` finite values in [-1, 1] and there are
 1..``max_chunk_points`` points (exactly the policy's ``h`` once its identity is known); a bad
 chunk is rejected (one throttled log line; counted, one per rejected chunk message, in the
@@ -40,6 +50,7 @@ episode is also printed as ``EPISODE {json}``.
 
 from __future__ import annotations
 
+import array
 import json
 import math
 import sys
@@ -82,6 +93,13 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'clock_topic': ('/clock', str, 'output: rosgraph_msgs/Clock (sim time)'),
     'diagnostics_topic': ('/diagnostics', str, 'output (own status) and input (policy identity)'),
     'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
+    'camera': (False, bool, 'also publish rendered camera frames (sensor_msgs/CompressedImage)'),
+    'camera_width': (160, int, 'camera frame width in pixels'),
+    'camera_height': (120, int, 'camera frame height in pixels'),
+    'camera_fps': (10.0, float, 'frames per second of SIM time: one every round(1/(fps*dt)) steps, plus reset and last state'),
+    'camera_format': ('jpeg', str, 'frame encoding: jpeg or png'),
+    'camera_quality': (85, int, 'JPEG quality (1..100)'),
+    'camera_topic': (topics.CAMERA, str, 'output: sensor_msgs/CompressedImage (with camera:=true)'),
 }
 
 
@@ -97,6 +115,18 @@ def _time_fields(ns: int) -> tuple[int, int]:
     return ns // 1_000_000_000, ns % 1_000_000_000
 
 
+def camera_config(params: dict[str, Any]) -> Any:
+    """The CameraConfig of ``camera:=true`` (ValueError: one line), or None."""
+    if not params['camera']:
+        return None
+    from sim_bridge.camera import CameraConfig  # noqa: PLC0415
+
+    return CameraConfig(width=int(params['camera_width']), height=int(params['camera_height']),
+                        fps=float(params['camera_fps']),
+                        format=str(params['camera_format']).strip().lower(),
+                        quality=int(params['camera_quality']))
+
+
 class BridgeNode:
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
         from sim_bridge.simulation import Simulation  # noqa: PLC0415  (imports MuJoCo)
@@ -104,7 +134,8 @@ class BridgeNode:
         self.node = node
         self.p = params
         self.log = node.get_logger()
-        self.sim = Simulation(params['env'], seed=params['seed'], episodes=params['episodes'])
+        self.sim = Simulation(params['env'], seed=params['seed'], episodes=params['episodes'],
+                              camera=camera_config(params))
         self.lockstep = float(params['control_period_s']) <= 0
         self.timeout_s = float(params['action_timeout_s'])
         if self.timeout_s <= 0:
@@ -119,6 +150,7 @@ class BridgeNode:
         self.KeyValue = T('diagnostic_msgs/msg/KeyValue')
         self.PointStamped, self.Point = T('geometry_msgs/msg/PointStamped'), T('geometry_msgs/msg/Point')
         self.Clock = T('rosgraph_msgs/msg/Clock')
+        self.CompressedImage = T('sensor_msgs/msg/CompressedImage')
 
         q = {name: t.qos for name, t in TOPICS.items()}  # docs/TOPICS.md
         self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], q[topics.OBSERVATION])
@@ -127,6 +159,11 @@ class BridgeNode:
         self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE])
         self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], q[topics.CLOCK])
         self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS])
+        # no camera, no camera topic: a recording without it has no camera channel at all
+        self.camera_pub = (node.create_publisher(self.CompressedImage, params['camera_topic'],
+                                                 q[topics.CAMERA])
+                           if self.sim.camera is not None else None)
+        self.frames = 0
         self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
                                                   params['action_topic'], self.on_chunk, q[topics.ACTION_CHUNK])
         self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
@@ -184,7 +221,7 @@ class BridgeNode:
         if need > 0 and self.chunk_sub.get_publisher_count() < 1:
             missing.append(f'no publisher of {self.chunk_sub.topic_name}')
         if p['wait_for_recorder']:
-            for pub in (self.step_pub, self.eff_pub, self.episode_pub, self.clock_pub, self.diag_pub):
+            for pub in self._output_pubs():
                 if pub.get_subscription_count() < 1:
                     missing.append(f'no reader of {pub.topic_name}')
         if p['policy_check']:
@@ -197,6 +234,11 @@ class BridgeNode:
                 if got < want:
                     missing.append(f'policy chunks reach {got}/{want} readers')
         return not missing, '; '.join(missing)
+
+    def _output_pubs(self) -> list[Any]:
+        """The publishers a recorder reads, besides the observation topic."""
+        pubs = [self.step_pub, self.eff_pub, self.episode_pub, self.clock_pub, self.diag_pub]
+        return pubs + ([self.camera_pub] if self.camera_pub is not None else [])
 
     def _check_identity(self, v: dict[str, str]) -> None:
         try:
@@ -249,7 +291,19 @@ class BridgeNode:
     # ---------------------------------------------------------------- observations
     def start_episode(self) -> None:
         self.sim.reset()
+        self.publish_frame()
         self.publish_observation()
+
+    def publish_frame(self) -> None:
+        """The camera frame of the last reset or step, if one was rendered."""
+        f = self.sim.take_frame()
+        if f is None or self.camera_pub is None:
+            return
+        sec, nsec = _time_fields(f.stamp_ns)
+        self.frames += 1
+        self.camera_pub.publish(self.CompressedImage(
+            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='camera'),
+            format=f.format, data=array.array('B', f.data)))
 
     def publish_observation(self) -> None:
         sim = self.sim
@@ -395,6 +449,7 @@ class BridgeNode:
             header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
             point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2]))))
         self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
+        self.publish_frame()
 
     @staticmethod
     def summary_json(s: Any) -> dict[str, Any]:
@@ -434,6 +489,7 @@ class BridgeNode:
             'return_mean': (sum(e['return'] for e in eps) / n) if n else None,
             'length_mean': (sum(e['length'] for e in eps) / n) if n else None,
             'steps': self.steps, 'policy_steps': self.policy_steps,
+            **({'camera_frames': self.frames} if self.camera_pub is not None else {}),
             'observations': self.observations, 'timeouts': self.timeouts,
             'rejected_chunks': self.rejected, 'stale_chunks': self.stale,
             'run_s': busy, 'steps_per_s': (self.steps / busy) if busy > 0 else None,
@@ -445,7 +501,8 @@ class BridgeNode:
         self.cur_stamp = -1
         self.publish_diagnostics()
         deadline = time.monotonic() + 5.0
-        for pub in (self.episode_pub, self.step_pub, self.eff_pub, self.obs_pub, self.diag_pub):
+        cam = [self.camera_pub] if self.camera_pub is not None else []
+        for pub in (self.episode_pub, self.step_pub, self.eff_pub, self.obs_pub, self.diag_pub, *cam):
             pub.wait_for_acks(max(0.1, deadline - time.monotonic()))
         s = self.run_summary()
         self.log.info(f'{s["episodes"]} episodes done: success rate {s["success_rate"]:.3f}, '
@@ -469,6 +526,8 @@ class BridgeNode:
              'last_reject_reason': self.last_reject_reason,
              'timeouts': str(self.timeouts), 'stale_chunks': str(self.stale),
              'waiting_ticks': str(self.waiting_ticks)}
+        if self.camera_pub is not None:
+            v['camera_frames'] = str(self.frames)
         level = 1 if (self.rejected or self.timeouts) else 0
         if self.exit_code:
             level = 2
@@ -487,10 +546,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = declare_parameters(node, PARAMETERS)
         node.check_parameters()
+        from sim_bridge.camera import RenderError  # noqa: PLC0415
+
+        try:
+            camera_config(params)
+        except ValueError as e:  # a bad camera_* value (with camera:=true)
+            print(f'error: {one_line(e)}', file=sys.stderr, flush=True)
+            return EXIT_STARTUP
         try:
             bridge = BridgeNode(node, params)
         except SystemExit:
             raise
+        except RenderError as e:  # camera:=true, but off-screen GL does not work here: one line
+            print(f'error: {one_line(e, 600)}', file=sys.stderr, flush=True)
+            return EXIT_STARTUP
         except Exception as e:  # noqa: BLE001  (unknown env name, MuJoCo failure: one line)
             raise SystemExit(f'error: cannot make env {params["env"]!r}: '
                              f'{one_line(f"{type(e).__name__}: {e}")}') from None

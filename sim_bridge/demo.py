@@ -6,8 +6,10 @@
    OGBench's oracles, train the BC agent for a short while).
 2. Run a recorded rollout: ``laser-rollout`` starts the MCAP recorder, the policy node and the
    MuJoCo bridge as three processes talking over ROS 2 (real rclpy by default, loopback only), and
-   writes a bag under ``bags/``.
-3. Print the bag's analysis (``laser-analyze``) and write its plots beside the bag.
+   writes a bag under ``bags/``; with the bridge's camera on (``--camera``: rendered 160x120
+   frames at 10 fps of sim time, in the bag), unless ``--no-camera``.
+3. Print the bag's analysis (``laser-analyze``) and write its plots beside the bag, and one MP4
+   per episode from the camera frames (``laser-analyze --video``) beside the plots.
 """
 from __future__ import annotations
 
@@ -54,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--train", action="store_true", help="train a policy on the spot instead of the shipped one")
     ap.add_argument("--out", help="bag directory (default bags/demo_<date-time>)")
+    ap.add_argument("--no-camera", action="store_true",
+                    help="no camera frames, no videos (faster: software rendering dominates the rollout)")
     args = ap.parse_args(argv)
     root = Path.cwd()
 
@@ -67,16 +71,19 @@ def main(argv: list[str] | None = None) -> int:
 
     from sim_bridge.rollout import main as rollout_main
     bag = Path(args.out) if args.out else root / "bags" / time.strftime("demo_%Y%m%d-%H%M%S")
-    _say(f"rollout: {args.episodes} episodes over ROS 2 (three node processes), recording to {bag}")
+    camera = not args.no_camera
+    _say(f"rollout: {args.episodes} episodes over ROS 2 (three node processes), recording to {bag}"
+         + (" (with camera frames)" if camera else ""))
     rc = rollout_main(["--checkpoint", str(checkpoint), "--episodes", str(args.episodes), "--seed", str(args.seed),
-                       "--out", str(bag)])
+                       "--out", str(bag)] + (["--camera"] if camera else []))
     if rc != 0:
         _say(f"rollout failed (exit status {rc})")
         return rc
 
     from sim_bridge.analysis.cli import main as analyze_main
-    _say(f"analysis of {bag} (plots in {bag}_plots):")
-    rc = analyze_main([str(bag), "--plots", f"{bag}_plots"])
+    plots = f"{bag}_plots"
+    _say(f"analysis of {bag} (plots{' and videos' if camera else ''} in {plots}):")
+    rc = analyze_main([str(bag), "--plots", plots] + (["--video", plots] if camera else []))
     if rc == 0:
         _say_successes(bag)
     return rc

@@ -14,6 +14,10 @@ line per event (``[rollout]``, ``[recorder]``, ``[policy]``, ``[bridge]``); ``-v
 the nodes' INFO lines. When a process fails, the others are stopped (bridge, policy node, then
 recorder, so the bag is still finalised) and the failed one's last stderr lines are printed.
 
+``--camera`` also records rendered frames of the scene (``sensor_msgs/CompressedImage`` on
+``/sim/camera/image/compressed``; ``laser-analyze BAG --video DIR`` turns them into one MP4 per
+episode); off by default, since software rendering costs far more than the simulation.
+
 Exit status: 0; 1 a process failed or the run timed out; 2 bad arguments or no policy;
 130 interrupted (Ctrl-C: the run is stopped cleanly, the bag kept).
 
@@ -328,12 +332,35 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (default: private, from the pid)')
     ap.add_argument('--timeout', type=float, default=0.0, metavar='S',
                     help='stop everything after S seconds (0: no limit)')
+    ap.add_argument('--camera', action='store_true',
+                    help='record rendered camera frames too (/sim/camera/image/compressed; '
+                         'laser-analyze BAG --video DIR makes MP4s of them); slower')
+    ap.add_argument('--camera-width', type=int, default=160, metavar='PX', help='frame width (default 160)')
+    ap.add_argument('--camera-height', type=int, default=120, metavar='PX', help='frame height (default 120)')
+    ap.add_argument('--camera-fps', type=float, default=10.0, metavar='FPS',
+                    help='frames per second of sim time (default 10)')
     ap.add_argument('--analyze', action='store_true', help='run laser-analyze on the bag at the end')
     ap.add_argument('-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error('--episodes must be >= 1')
+    if a.camera:
+        from sim_bridge.camera import CameraConfig  # noqa: PLC0415
+
+        try:
+            CameraConfig(width=a.camera_width, height=a.camera_height, fps=a.camera_fps)
+        except ValueError as e:
+            ap.error(str(e))
     return a
+
+
+def camera_params(a: argparse.Namespace) -> dict[str, Any]:
+    """The bridge's camera parameters for ``--camera`` (none without it: the bridge's default
+    is off)."""
+    if not a.camera:
+        return {}
+    return {'camera': True, 'camera_width': a.camera_width, 'camera_height': a.camera_height,
+            'camera_fps': float(a.camera_fps)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -358,9 +385,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     env = loopback_env(a.domain_id)
     run = Rollout(env=env, verbose=a.verbose)
+    cam = (f'camera {a.camera_width}x{a.camera_height} at {a.camera_fps:g} fps (sim time); '
+           if a.camera else '')
     run.say('rollout', f'{Path(ckpt)} on {env_name}: {a.episodes} episodes, seed {a.seed}, '
                        f'{"lockstep" if a.control_period <= 0 else f"realtime {a.control_period:g} s"}; '
-                       f'ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, loopback only')
+                       f'{cam}ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, loopback only')
     stop_flag = threading.Event()
 
     def on_sigint(signum: int, frame: Any) -> None:
@@ -375,7 +404,8 @@ def main(argv: list[str] | None = None) -> int:
             str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device)))
         run.start('bridge', node_command(BRIDGE_MODULE, bridge_params(
             env_name, a.episodes, seed=a.seed, control_period_s=a.control_period,
-            action_timeout_s=a.action_timeout, max_consecutive_timeouts=a.max_timeouts)))
+            action_timeout_s=a.action_timeout, max_consecutive_timeouts=a.max_timeouts,
+            **camera_params(a))))
         how = run.wait_for('bridge', others=('policy', 'recorder'), timeout=a.timeout,
                            stop_flag=stop_flag)
         if how == 'exited':
@@ -417,7 +447,8 @@ def main(argv: list[str] | None = None) -> int:
                            f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
                            f"steps in {s['run_s']:.2f} s ({(s['steps_per_s'] or 0):.0f} steps/s), "
                            f"{s['timeouts']} timeouts, {s['rejected_chunks']} rejected chunks, "
-                           f"{s['stale_chunks']} stale chunks")
+                           f"{s['stale_chunks']} stale chunks"
+                           + (f", {s['camera_frames']} camera frames" if 'camera_frames' in s else ''))
     if a.analyze and run.bag and rc == 0:
         from sim_bridge.analysis.cli import main as analyze  # noqa: PLC0415
 

@@ -4,6 +4,12 @@ Episode ``i`` (0-based) resets with ``seed + i``, as ``laser_train.evaluate`` do
 over DDS and an in-process evaluation of the same checkpoint and seeds see the same episodes.
 Sim time is a tick counter that advances at every reset and every step (``t = tick * dt``): it is
 monotonic over the whole run, so an observation's stamp identifies it uniquely.
+
+With a ``camera`` (:class:`sim_bridge.camera.CameraConfig`) the simulation also renders the
+scene at every reset, every ``camera.interval`` steps and at the end of every episode;
+:meth:`Simulation.take_frame` hands the encoded frame (stamped with the sim time of the state
+rendered) to the bridge. Rendering only reads the state: the rollout is the same with and
+without it.
 """
 from __future__ import annotations
 
@@ -13,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from laser_train.evaluate import control_dt, make_eval_env
+from sim_bridge.camera import Camera, CameraConfig, Frame, make_camera_env, probe_gl
 
 
 class ActionRejected(ValueError):
@@ -62,10 +69,19 @@ class EpisodeSummary:
 
 
 class Simulation:
-    def __init__(self, env_name: str, *, seed: int = 0, episodes: int = 0):
+    def __init__(self, env_name: str, *, seed: int = 0, episodes: int = 0,
+                 camera: CameraConfig | None = None):
+        """``camera``: render frames too; RenderError (one line) when off-screen GL does not
+        work here -- checked now, before the first episode."""
         self.env_name = env_name
-        self.env = make_eval_env(env_name)
+        if camera is None:
+            self.env = make_eval_env(env_name)
+        else:
+            probe_gl(camera.width, camera.height)
+            self.env = make_camera_env(env_name, camera)
         self.dt = control_dt(self.env)
+        self.camera = Camera(self.env, camera, self.dt) if camera is not None else None
+        self._frame: Frame | None = None
         self.action_dim = int(self.env.action_space.shape[0])
         self.obs_dim = int(self.env.observation_space.shape[0])
         self.seed = seed
@@ -99,7 +115,18 @@ class Simulation:
         self.summary = EpisodeSummary(self.episode, self.env_name, self.env_name.split("-singletask-")[-1].replace("-v0", ""),
                                       seed, start_stamp_ns=self.stamp_ns, end_stamp_ns=self.stamp_ns)
         self.needs_reset = False
+        self._capture(0)
         return self.obs
+
+    # -- camera ---------------------------------------------------------------------------------
+    def _capture(self, step: int, last: bool = False) -> None:
+        if self.camera is not None and self.camera.due(step, last):
+            self._frame = self.camera.capture(self.stamp_ns, self.episode, step)
+
+    def take_frame(self) -> Frame | None:
+        """The frame rendered at the last reset or step (once), or None."""
+        f, self._frame = self._frame, None
+        return f
 
     def validate_action(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -131,6 +158,7 @@ class Simulation:
         rec = StepRecord(self.episode, s.length, float(reward), success, bool(terminated), bool(truncated),
                          obs_stamp_ns, chunk_index, source, self.stamp_ns,
                          np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64))
+        self._capture(s.length, last=rec.done)
         if rec.done:
             s.success = success
             s.end_stamp_ns = self.stamp_ns

@@ -88,3 +88,14 @@ def test_point_stamped_and_clock(frame, le):
     c = T["rosgraph_msgs/msg/Clock"](clock=T["builtin_interfaces/msg/Time"](sec=12, nanosec=34))
     buf = _ser(c, "rosgraph_msgs/msg/Clock", le)
     assert cdr.decode_clock(buf, 3, len(buf)) == 12_000_000_034
+
+
+@pytest.mark.parametrize("le", ENDIAN)
+@pytest.mark.parametrize("frame", FRAMES[:5])
+def test_compressed_image(frame, le):
+    for fmt, data in (("jpeg", b"\xff\xd8\xff" + bytes(range(256)) * 3), ("png", b""),
+                      ("", b"x")):
+        m = T["sensor_msgs/msg/CompressedImage"](header=_hdr(4, 5, frame), format=fmt,
+                                                 data=np.frombuffer(data, dtype=np.uint8))
+        buf = _ser(m, "sensor_msgs/msg/CompressedImage", le)
+        assert cdr.decode_compressed_image(buf, 3, len(buf)) == (4_000_000_005, frame, fmt, data)

@@ -16,8 +16,15 @@ and ``--ros-args -p name:=value`` passes the parameters exactly as ``Node(parame
 would. With rclpy importable the nodes pick laser_ros.comm's rclpy backend themselves
 (``LASER_ROS_BACKEND=auto``), so they are ordinary ROS 2 nodes (``ros2 node list``,
 ``ros2 param``, remapping).
+
+Built as a ROS 2 package instead (``colcon build --packages-select laser_ros``, package.xml),
+this file is installed to ``<prefix>/share/laser_ros/launch/`` (``ros2 launch laser_ros
+laser_rollout.launch.py ...``), the shipped policy is found in the installed Python package,
+and the executables to ``<prefix>/lib/laser_ros/`` (setup.cfg), where ``ros2 run`` looks but
+``PATH`` does not: there, that directory is put first on the nodes' ``PATH``.
 """
 
+import importlib.util
 import os
 from datetime import datetime
 
@@ -33,8 +40,24 @@ from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 
-SHIPPED_POLICY = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)),
-                                               '..', 'policies', 'cube-single-play-task2'))
+
+def _shipped_policy(name='cube-single-play-task2'):
+    """laser_ros/policies/<name>: beside this file in the source tree, else in the installed
+    laser_ros Python package (colcon or pip install; located without importing it)."""
+    here = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                         '..', 'policies', name))
+    spec = None if os.path.isdir(here) else importlib.util.find_spec('laser_ros')
+    if spec is None or not spec.submodule_search_locations:
+        return here
+    return os.path.join(list(spec.submodule_search_locations)[0], 'policies', name)
+
+
+SHIPPED_POLICY = _shipped_policy()
+# colcon install: <prefix>/share/laser_ros/launch/ -> <prefix>/lib/laser_ros/ (the executables)
+COLCON_LIB = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                           '..', '..', '..', 'lib', 'laser_ros'))
+NODE_ENV = ({'PATH': COLCON_LIB + os.pathsep + os.environ.get('PATH', '')}
+            if os.path.isfile(os.path.join(COLCON_LIB, 'laser_policy_node')) else None)
 
 
 def _params(**params):
@@ -62,23 +85,26 @@ def generate_launch_description():
                               description='0: lockstep; > 0: realtime, one action per period'),
         DeclareLaunchArgument('action_timeout_s', default_value='10.0',
                               description='hold and re-ask after this long without a valid chunk'),
+        DeclareLaunchArgument('camera', default_value='false',
+                              description='also record rendered camera frames (laser-analyze --video)'),
         DeclareLaunchArgument('bag', default_value=f'bags/rollout_{datetime.now():%Y_%m_%d-%H_%M_%S}',
                               description='bag directory to create'),
     ]
     recorder = ExecuteProcess(
-        name='mcap_recorder', output='screen', sigterm_timeout='15',
+        name='mcap_recorder', output='screen', sigterm_timeout='15', additional_env=NODE_ENV,
         cmd=['mcap_recorder', '--ros-args', *_params(bag=arg('bag'))])
     policy = ExecuteProcess(
-        name='laser_policy_node', output='screen',
+        name='laser_policy_node', output='screen', additional_env=NODE_ENV,
         cmd=['laser_policy_node', '--ros-args', *_params(
             checkpoint=arg('checkpoint'), seed=arg('seed'), deterministic=arg('deterministic'),
             device=arg('device'))])
     bridge = ExecuteProcess(
-        name='sim_bridge_node', output='screen',
+        name='sim_bridge_node', output='screen', additional_env=NODE_ENV,
         cmd=['sim_bridge_node', '--ros-args', *_params(
             env=arg('env'), episodes=arg('episodes'), seed=arg('seed'),
             control_period_s=arg('control_period_s'), action_timeout_s=arg('action_timeout_s'),
-            wait_for_subscribers='2', wait_for_recorder='true', policy_check='true')])
+            camera=arg('camera'), wait_for_subscribers='2', wait_for_recorder='true',
+            policy_check='true')])
     # the bridge exits after its episodes: then stop the others (SIGINT; the recorder finalises)
     done = RegisterEventHandler(OnProcessExit(
         target_action=bridge,

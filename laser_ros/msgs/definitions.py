@@ -68,6 +68,11 @@ float64[] position
 float64[] velocity
 float64[] effort
 """,
+    'sensor_msgs/msg/CompressedImage': """
+std_msgs/Header header
+string format
+uint8[] data
+""",
     # trajectory_msgs
     'trajectory_msgs/msg/JointTrajectoryPoint': """
 float64[] positions

@@ -19,6 +19,7 @@ __all__ = [
     "decode_diagnostic_array",
     "decode_point_stamped",
     "decode_clock",
+    "decode_compressed_image",
     "CdrError",
 ]
 
@@ -206,3 +207,17 @@ def decode_clock(buf, start: int = 0, end: int | None = None) -> int:
     f, _ = _fmt(buf, start)
     sec, nsec = f["iI"](buf, start + 4)
     return sec * 1_000_000_000 + nsec
+
+
+def decode_compressed_image(buf, start: int = 0, end: int | None = None):
+    """sensor_msgs/msg/CompressedImage -> ``(stamp_ns, frame_id, format, data bytes)``."""
+    f, _ = _fmt(buf, start)
+    base = start + 4
+    stamp, frame, o = _header(buf, base, base, f)
+    fmt, o = _string(buf, o, base, f["I"])
+    o += (-(o - base)) & 3
+    (n,) = f["I"](buf, o)
+    o += 4
+    if end is not None and o + n > end:
+        raise CdrError("CompressedImage data runs past the message")
+    return stamp, frame, fmt, bytes(buf[o:o + n])

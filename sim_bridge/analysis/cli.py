@@ -1,4 +1,4 @@
-"""``laser-analyze BAG [BAG ...] [--json] [--csv FILE_OR_DIR] [--plots DIR]``
+"""``laser-analyze BAG [BAG ...] [--json] [--csv FILE_OR_DIR] [--plots DIR] [--video DIR]``
 
 Per-episode table, success rate with a 95% Wilson interval, policy latency, action
 statistics, chunk usage and rejected/dropped counters for each bag; with several bags also
@@ -6,7 +6,12 @@ a comparison table (and ``compare.png``).  Warnings (truncated bag, missing topi
 summaries that disagree with the per-step data, ...) go to stderr, and into the JSON.
 
 BAG: a rosbag2 directory (ours or ``ros2 bag record -s mcap``; metadata.yaml optional) or a
-``.mcap`` file.  Exit status: 0, or 2 when a bag cannot be read at all.
+``.mcap`` file.  Exit status: 0, or 2 when a bag cannot be read at all (or, with ``--video``,
+has no camera frames, or a video to write already exists).
+
+``--video DIR``: one MP4 per episode (``DIR/episode_NNN.mp4``; several bags: ``DIR/<label>/``)
+from the camera frames of a ``laser-rollout --camera`` bag, captioned with episode, step,
+success and return so far (see :mod:`sim_bridge.analysis.video`).
 
 ``--json`` document (``schema: "laser-analyze/1"``)::
 
@@ -33,8 +38,9 @@ BAG: a rosbag2 directory (ours or ``ros2 bag record -s mcap``; metadata.yaml opt
       rejections{episode_rejected_actions, episode_timeouts, diagnostics_counters,
                  diagnostics_reasons, diagnostics_error_reports},
       diagnostics{status name: {reports, levels, last_message, last_values}},
-      effector{messages, episodes_with_effector}, trace_episode, warnings,
-      plots (with --plots), csv (with --csv)
+      effector{messages, episodes_with_effector}, camera{frames}, trace_episode, warnings,
+      plots (with --plots), csv (with --csv),
+      videos (with --video): [{episode, path, frames, fps, width, height}]
 
 NaN (e.g. time_to_success of a failed episode) is written as null.  Conventions:
 time_to_success (recomputed) = number of steps up to and including the first step with
@@ -77,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--csv", metavar="FILE_OR_DIR",
                     help="FILE.csv: episode table; DIR: episodes/summary/actions/latency.csv")
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
+    ap.add_argument("--video", metavar="DIR",
+                    help="write one MP4 per episode into DIR from the camera frames "
+                         "(recorded with laser-rollout --camera)")
     ap.add_argument("--episode", type=int, default=None,
                     help="episode for the action/effector traces (default: the first)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no warnings on stderr")
@@ -102,6 +111,22 @@ def main(argv: list[str] | None = None) -> int:
         reports.append(rep)
         analyzers.append(an)
 
+    video_plans = []
+    if args.video:
+        from .video import VideoError, no_frames, plan_videos
+
+        root = Path(args.video)
+        for rep in reports:
+            # before writing anything: every bag has frames, no video would be overwritten
+            try:
+                if not rep["camera"]["frames"]:
+                    raise no_frames(rep["bag"])
+                video_plans.append(plan_videos(rep["bag"], root if len(reports) == 1
+                                               else root / rep["label"]))
+            except VideoError as exc:
+                print(f"laser-analyze: error: {exc}", file=sys.stderr)
+                return 2
+
     if args.plots:
         from .plots import plot_comparison, write_plots
 
@@ -114,6 +139,13 @@ def main(argv: list[str] | None = None) -> int:
             p = plot_comparison(reports, analyzers, root / "compare.png")
             for rep in reports:
                 rep.setdefault("plots", []).append(str(p))
+
+    for rep, plan in zip(reports, video_plans):
+        try:
+            rep["videos"] = plan.write()
+        except VideoError as exc:
+            print(f"laser-analyze: error: {exc}", file=sys.stderr)
+            return 2
 
     if args.csv:
         samples = {rep["label"]: [(s, d / 1e6) for s, d in zip(an.lat_stamp, an.lat_ns)]
@@ -131,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.plots:
             out.append("plots: " + ", ".join(sorted({p for r in reports
                                                       for p in r.get("plots", [])})))
+        if args.video:
+            out.append("videos: " + ", ".join(
+                f"{v['path']} ({v['frames']} frames)" for r in reports for v in r.get("videos", []))
+                + f" at {video_plans[0].fps:g} fps")
         if args.csv:
             out.append("csv: " + ", ".join(reports[0].get("csv", [])))
         sys.stdout.write("\n\n".join(out) + "\n")

@@ -17,7 +17,7 @@ import numpy as np
 from sim_bridge.bag import resolve_bag_files
 
 from . import cdr
-from laser_ros.topics import TOPIC_TYPES
+from laser_ros.topics import CAMERA, OPTIONAL_TOPICS, TOPIC_TYPES
 
 from .mcapstream import ChannelInfo, McapStream, ScanResult
 from .stats import summarize, wilson_interval
@@ -35,6 +35,7 @@ _MISSING_EFFECT = {
     "/sim/episode": "no episode table from the bridge (recomputed from /sim/step instead)",
     "/clock": "nothing lost",
     "/diagnostics": "no rejected/dropped counters, no policy-reported latency",
+    CAMERA: "no video (record with laser-rollout --camera)",
 }
 _SAT_EPS = 1e-9
 _PENDING_MAX = 4096
@@ -174,8 +175,7 @@ class BagAnalyzer:
             "/sim/effector": self._h_effector,
             "/sim/episode": self._h_episode,
             "/diagnostics": self._h_diag,
-            "/clock": None,
-        }[topic]
+        }.get(topic)  # /clock, the camera: counted only (frames: analysis.video)
         return fn
 
     def _select(self, ep: int | None) -> None:
@@ -453,7 +453,9 @@ class BagAnalyzer:
     def report(self) -> dict[str, Any]:
         W = self.warnings
         present = {t for t, n in self.topic_counts.items() if n > 0}
-        missing = [t for t in CONTRACT_TOPICS if t not in present or t in self.type_mismatch]
+        # an optional topic (the camera) is missing only if it is there with the wrong type
+        missing = [t for t in CONTRACT_TOPICS if t in self.type_mismatch
+                   or (t not in present and t not in OPTIONAL_TOPICS)]
         for t in missing:
             why = (f" (type {self.type_mismatch[t]}, expected {CONTRACT_TOPICS[t]})"
                    if t in self.type_mismatch else "")
@@ -543,6 +545,8 @@ class BagAnalyzer:
                 "messages": self.n_effector,
                 "episodes_with_effector": len(self.eff_by_episode),
             },
+            "camera": {"frames": 0 if CAMERA in self.type_mismatch
+                       else self.topic_counts.get(CAMERA, 0)},
             "trace_episode": sel,
             "warnings": list(W),
         }

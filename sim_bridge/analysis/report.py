@@ -177,6 +177,9 @@ def text_report(r: dict[str, Any]) -> str:
     if ident:
         L.append("model          " + "  ".join(f"{k}={v}" for k, v in ident.items()))
     L.append("")
+    frames = r.get("camera", {}).get("frames", 0)
+    if frames:
+        L.append(f"camera         {frames} frames (laser-analyze --video DIR: one MP4 per episode)")
     L.append("topics         missing: " + (", ".join(r["topics_missing"]) or "none")
              + "; ignored: " + (", ".join(r["topics_ignored"]) or "none"))
     return "\n".join(L)

@@ -12,6 +12,12 @@ applies actions ``0..h-1`` (one ``/sim/step``, ``/sim/effector``, ``/clock`` per
 again.  An episode that ends mid-chunk leaves the rest of the chunk unused.  ``timeout_steps``
 makes the first chunk of an episode late: the bridge applies that many ``timeout_hold`` steps
 while it waits.
+
+``camera``: also the bridge's camera frames (``/sim/camera/image/compressed``, synthetic JPEG or
+PNG images), one at each reset, one every ``every`` steps and one at the end of each episode,
+as the bridge renders them; a reset then advances sim time by
+one tick, as the bridge's does, so every frame's stamp is unique. Without it the bag has no
+camera channel, like a rollout without ``--camera``.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from laser_ros.topics import TOPIC_TYPES
+from laser_ros.topics import CAMERA, OPTIONAL_TOPICS, TOPIC_TYPES
 from sim_bridge.bag import BagWriter
 
 UNKNOWN_TOPIC = ("/extra/chatter", "std_msgs/msg/String")
@@ -59,6 +65,7 @@ class Encoder:
         self.Point = T["geometry_msgs/msg/Point"]
         self.Clock = T["rosgraph_msgs/msg/Clock"]
         self.String = T["std_msgs/msg/String"]
+        self.CompressedImage = T["sensor_msgs/msg/CompressedImage"]
         self._empty = np.zeros(0, dtype=np.float64)
 
     def time(self, ns: int):
@@ -108,6 +115,24 @@ class Encoder:
     def string(self, s: str) -> bytes:
         return self.ser(self.String(data=s))
 
+    def image(self, stamp: int, fmt: str, data: bytes) -> bytes:
+        return self.ser(self.CompressedImage(header=self.header(stamp, "camera"), format=fmt,
+                                             data=np.frombuffer(data, dtype=np.uint8)))
+
+
+def synthetic_frame(width: int, height: int, episode: int, step: int, fmt: str = "jpeg") -> bytes:
+    """An encoded ``width`` x ``height`` test image: a gradient whose colour moves with the
+    step, a block whose position encodes the episode (never one flat colour)."""
+    from sim_bridge.camera import encode
+
+    y, x = np.mgrid[0:height, 0:width]
+    img = np.stack([(x * 255 // max(1, width - 1) + 9 * step) % 256,
+                    (y * 255 // max(1, height - 1)) % 256,
+                    np.full_like(x, (60 * episode) % 256)], axis=-1).astype(np.uint8)
+    bx = (episode * 7) % max(1, width - width // 4)
+    img[: height // 4, bx: bx + width // 4] = 255
+    return encode(img, fmt)
+
 
 def _fmt_float(x: float) -> str:
     return "nan" if isinstance(x, float) and math.isnan(x) else repr(float(x))
@@ -134,6 +159,7 @@ def write_rollout_bag(
     writer_kwargs: dict[str, Any] | None = None,
     encoder: Encoder | None = None,
     close: bool = True,
+    camera: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write a rollout bag; return its ground truth.
 
@@ -141,13 +167,20 @@ def write_rollout_bag(
     which it succeeds and terminates, or None), optional ``task``, ``seed``,
     ``rejected_actions``, ``timeout_steps``, ``summary`` (values that override what the
     bridge's /sim/episode reports, to make it disagree with /sim/step).
+
+    ``camera``: ``{"width", "height", "every", "format"}`` (each optional; defaults 32, 24, 2,
+    "jpeg"; ``{}``: all defaults): write camera frames; the ground truth then has ``frames``
+    (per frame: stamp, episode, step, return and success so far, as a caption shows them) and
+    ``camera_fps``.
     """
     rng = np.random.default_rng(seed)
     enc = encoder or Encoder()
-    omit = set(omit_topics)
+    with_camera = camera is not None
+    omit = set(omit_topics) | (set() if with_camera else {CAMERA})
+    cam = {"width": 32, "height": 24, "every": 2, "format": "jpeg", **(camera or {})}
     w = writer or BagWriter(bag_dir, **(writer_kwargs or {}))
     for t, ty in TOPIC_TYPES.items():
-        if t not in omit:
+        if t not in omit and (t not in OPTIONAL_TOPICS or with_camera):
             w.add_topic(t, ty)
     if unknown_topic:
         w.add_topic(*UNKNOWN_TOPIC)
@@ -169,10 +202,23 @@ def write_rollout_bag(
     first_ep_actions: list[np.ndarray] = []  # applied actions of episode 0 (policy steps)
     first_ep_effector: list[tuple[float, float, float]] = []
     effector = np.zeros(3)
+    frames: list[dict[str, Any]] = []
 
     def put(topic: str, data_fn, t_log: int):
         if topic not in omit:
             w.write(topic, data_fn(), t_log)
+
+    def put_frame(ei: int, step: int, ret: float, success: bool, t_log: int,
+                  last: bool = False) -> None:
+        """The bridge's camera frame of the state at sim time ``gstep`` (after ``step`` steps;
+        ``last``: the episode's final step, which always gets one)."""
+        if not with_camera or (step % int(cam["every"]) and not last):
+            return
+        st = gstep * dt_ns
+        data = synthetic_frame(int(cam["width"]), int(cam["height"]), ei, step, cam["format"])
+        put(CAMERA, lambda: enc.image(st, cam["format"], data), t_log)
+        frames.append({"stamp_ns": st, "episode": ei, "step": step, "return": ret,
+                       "success": success})
 
     for ei, spec in enumerate(episodes):
         length = int(spec["length"])
@@ -189,6 +235,11 @@ def write_rollout_bag(
         ep_timeouts = 0
         effector = rng.normal(0, 0.1, 3)
         first_chunk = True
+        if with_camera:  # the bridge's reset advances sim time (stamps stay unique), then renders
+            gstep += 1
+            start_stamp = gstep * dt_ns
+            put_frame(ei, 0, 0.0, False, log)
+            log += 1000
         while step_in_ep < n_steps:
             # observation -> chunk
             obs_stamp = gstep * dt_ns
@@ -222,6 +273,8 @@ def write_rollout_bag(
                     put("/sim/step", lambda: enc.diag(st, [(0, "sim_bridge/step", "", vals)]), log)
                     put("/sim/effector", lambda: enc.point(st, effector), log + 10_000)
                     put("/clock", lambda: enc.clock(st), log + 20_000)
+                    put_frame(ei, step_in_ep, sum(rewards), first_success is not None,
+                              log + 25_000, last=step_in_ep == n_steps)
                     if ei == 0:
                         first_ep_effector.append(tuple(float(x) for x in effector))
                     log += 30_000
@@ -258,6 +311,8 @@ def write_rollout_bag(
                 put("/sim/step", lambda: enc.diag(st, [(0, "sim_bridge/step", "", vals)]), log)
                 put("/sim/effector", lambda: enc.point(st, effector), log + 10_000)
                 put("/clock", lambda: enc.clock(st), log + 20_000)
+                put_frame(ei, step_in_ep, sum(rewards), first_success is not None, log + 25_000,
+                          last=step_in_ep == n_steps)
                 if ei == 0:
                     first_ep_actions.append(actions[j].copy())
                     first_ep_effector.append(tuple(float(x) for x in effector))
@@ -324,4 +379,6 @@ def write_rollout_bag(
         "h": h,
         "action_dim": action_dim,
         "message_count": getattr(w, "message_count", None),
+        "frames": frames,
+        "camera_fps": 1e9 / (int(cam["every"]) * dt_ns) if with_camera else None,
     }
