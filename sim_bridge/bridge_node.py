@@ -38,7 +38,8 @@ relative, so zero keeps the arm and gripper where they are), counts a timeout
 row.
 
 Start-up: the first observation goes out only once ``wait_for_subscribers`` readers have
-matched ``/laser/observation`` (and, with ``wait_for_recorder``, every other topic has a reader),
+matched ``/laser/observation`` (and, with ``wait_for_recorder``, every other topic has a reader;
+``extra_readers`` more on each, for a live viewer such as ``foxglove_bridge_node``),
 and -- with ``policy_check`` -- once the policy node's ``/diagnostics`` identity arrived, its
 sizes match the environment (else: one-line error, exit status 2) and its action chunks reach
 as many readers. ``wait_timeout_s`` bounds the wait (exit status 2).
@@ -83,6 +84,8 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'max_chunk_points': (256, int, 'largest accepted chunk (until the policy identity gives h)'),
     'wait_for_subscribers': (1, int, 'readers of the observation topic needed before the first observation'),
     'wait_for_recorder': (False, bool, 'also wait for a reader on every other topic'),
+    'extra_readers': (0, int, 'readers besides the policy node and the recorder (laser-rollout --foxglove: '
+                              'the foxglove_bridge_node) that every topic and the action chunks need too'),
     'policy_check': (True, bool, "wait for the policy node's identity on /diagnostics and check its sizes"),
     'wait_timeout_s': (60.0, float, 'give up start-up after this long (0: wait forever)'),
     'observation_topic': ('/laser/observation', str, 'output: sensor_msgs/JointState'),
@@ -220,16 +223,21 @@ class BridgeNode:
             missing.append(f'{n_obs}/{need} readers of {self.obs_pub.topic_name}')
         if need > 0 and self.chunk_sub.get_publisher_count() < 1:
             missing.append(f'no publisher of {self.chunk_sub.topic_name}')
-        if p['wait_for_recorder']:
+        # every reader must have matched: with more of them counted than the recorder alone
+        # (extra_readers), a viewer cannot stand in for a recorder that has not matched yet
+        extra = max(0, int(p['extra_readers']))
+        per_topic = (1 if p['wait_for_recorder'] else 0) + extra
+        if per_topic:
             for pub in self._output_pubs():
-                if pub.get_subscription_count() < 1:
-                    missing.append(f'no reader of {pub.topic_name}')
+                n = pub.get_subscription_count()
+                if n < per_topic:
+                    missing.append(f'{n}/{per_topic} readers of {pub.topic_name}')
         if p['policy_check']:
             ident = self.policy_identity
             if ident is None:
                 missing.append(f'no {POLICY_STATUS} identity on {self.diag_sub.topic_name}')
             else:
-                want = 1 + (1 if p['wait_for_recorder'] else 0)
+                want = 1 + (1 if p['wait_for_recorder'] else 0) + extra
                 got = int(ident.get('action_chunk_subscribers', '0') or 0)
                 if got < want:
                     missing.append(f'policy chunks reach {got}/{want} readers')

@@ -18,6 +18,14 @@ recorder, so the bag is still finalised) and the failed one's last stderr lines 
 ``/sim/camera/image/compressed``; ``laser-analyze BAG --video DIR`` turns them into one MP4 per
 episode); off by default, since software rendering costs far more than the simulation.
 
+``--foxglove [PORT]`` also starts ``foxglove_bridge_node`` (sim_bridge/foxglove_node.py; needs
+``pip install 'laser-ros[foxglove]'``): a live view of the run's topics in Foxglove over the
+Foxglove WebSocket protocol on ws://127.0.0.1:PORT (default 8765; 0: any free port; loopback
+only, like the rest of the run). The bridge waits for its subscriptions as for the recorder's
+(one reader never stands in for the other). A Foxglove client gets what is published after it
+subscribed, and a lockstep run can be over within seconds: to watch, ``--control-period 0.05``
+runs it in real time.
+
 Exit status: 0; 1 a process failed or the run timed out; 2 bad arguments or no policy;
 130 interrupted (Ctrl-C: the run is stopped cleanly, the bag kept).
 
@@ -45,6 +53,8 @@ from laser_ros.policy_node import DEFAULT_CHECKPOINT
 POLICY_MODULE = 'laser_ros.policy_node'
 BRIDGE_MODULE = 'sim_bridge.bridge_node'
 RECORDER_MODULE = 'sim_bridge.recorder_node'
+FOXGLOVE_MODULE = 'sim_bridge.foxglove_node'
+FOXGLOVE_PORT = 8765
 DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
 TRAIN_HINT = ('laser-train train --agent laser --env cube-single-play-singletask-task2-v0 '
               '--dataset data/cube-single-play-v0.npz --out runs/laser, then pass '
@@ -165,12 +175,17 @@ def policy_params(checkpoint: str, *, seed: int = 0, deterministic: bool = False
 def bridge_params(env: str, episodes: int, *, seed: int = 0, control_period_s: float = 0.0,
                   action_timeout_s: float = 10.0, recorder: bool = True,
                   max_consecutive_timeouts: int = 10, wait_timeout_s: float = 120.0,
-                  **extra: Any) -> dict[str, Any]:
-    return {'env': env, 'episodes': episodes, 'seed': seed,
-            'control_period_s': float(control_period_s), 'action_timeout_s': float(action_timeout_s),
-            'max_consecutive_timeouts': max_consecutive_timeouts,
-            'wait_for_subscribers': 2 if recorder else 1, 'wait_for_recorder': recorder,
-            'policy_check': True, 'wait_timeout_s': float(wait_timeout_s), **extra}
+                  viewers: int = 0, **extra: Any) -> dict[str, Any]:
+    """``viewers``: readers of every topic besides the policy node and the recorder (1 with
+    ``--foxglove``): the bridge waits for them too, so one cannot stand in for the recorder."""
+    p = {'env': env, 'episodes': episodes, 'seed': seed,
+         'control_period_s': float(control_period_s), 'action_timeout_s': float(action_timeout_s),
+         'max_consecutive_timeouts': max_consecutive_timeouts,
+         'wait_for_subscribers': (2 if recorder else 1) + viewers, 'wait_for_recorder': recorder,
+         'policy_check': True, 'wait_timeout_s': float(wait_timeout_s)}
+    if viewers:
+        p['extra_readers'] = viewers
+    return {**p, **extra}
 
 
 def read_policy_spec(checkpoint: str | Path) -> dict[str, Any] | None:
@@ -231,6 +246,9 @@ class Rollout:
                                  f"{e['return']:g}, length {e['length']}"
                                  + (f", {e['timeouts']} timeouts" if e['timeouts'] else '')
                                  + (f", {e['rejected_actions']} rejected" if e['rejected_actions'] else ''))
+            elif word == 'FOXGLOVE':
+                self.say(c.name, f'live view on {rest.strip()} (Foxglove: Open connection > '
+                                 f'Foxglove WebSocket > {rest.strip()})')
             elif word == 'SUMMARY':
                 self.summary = json.loads(rest)
             elif self.verbose:
@@ -339,11 +357,21 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument('--camera-height', type=int, default=120, metavar='PX', help='frame height (default 120)')
     ap.add_argument('--camera-fps', type=float, default=10.0, metavar='FPS',
                     help='frames per second of sim time (default 10)')
+    ap.add_argument('--foxglove', nargs='?', type=int, const=FOXGLOVE_PORT, default=None, metavar='PORT',
+                    help='also serve the live topics to Foxglove on ws://127.0.0.1:PORT (default '
+                         f'{FOXGLOVE_PORT}; 0: any free port); needs foxglove-sdk')
     ap.add_argument('--analyze', action='store_true', help='run laser-analyze on the bag at the end')
     ap.add_argument('-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error('--episodes must be >= 1')
+    if a.foxglove is not None:
+        if not 0 <= a.foxglove <= 65535:
+            ap.error(f'--foxglove: {a.foxglove} is not a TCP port (0..65535)')
+        import importlib.util  # noqa: PLC0415
+
+        if importlib.util.find_spec('foxglove') is None:
+            ap.error("--foxglove needs the foxglove-sdk package: pip install 'laser-ros[foxglove]'")
     if a.camera:
         from sim_bridge.camera import CameraConfig  # noqa: PLC0415
 
@@ -361,6 +389,21 @@ def camera_params(a: argparse.Namespace) -> dict[str, Any]:
         return {}
     return {'camera': True, 'camera_width': a.camera_width, 'camera_height': a.camera_height,
             'camera_fps': float(a.camera_fps)}
+
+
+def plan(a: argparse.Namespace, ckpt: str | Path, env_name: str, bag: str | Path) -> dict[str, list[str]]:
+    """The node processes of a run, in start order: name -> command (``foxglove`` only with
+    ``--foxglove``)."""
+    cmds = {'recorder': node_command(RECORDER_MODULE, {'bag': str(bag)})}
+    if a.foxglove is not None:
+        cmds['foxglove'] = node_command(FOXGLOVE_MODULE, {'host': '127.0.0.1', 'port': a.foxglove})
+    cmds['policy'] = node_command(POLICY_MODULE, policy_params(
+        str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device))
+    cmds['bridge'] = node_command(BRIDGE_MODULE, bridge_params(
+        env_name, a.episodes, seed=a.seed, control_period_s=a.control_period,
+        action_timeout_s=a.action_timeout, max_consecutive_timeouts=a.max_timeouts,
+        viewers=1 if a.foxglove is not None else 0, **camera_params(a)))
+    return cmds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -396,30 +439,26 @@ def main(argv: list[str] | None = None) -> int:
         stop_flag.set()
 
     old = {s: signal.signal(s, on_sigint) for s in (signal.SIGINT, signal.SIGTERM)}
-    order = ('bridge', 'policy', 'recorder')  # stop order: the recorder last
+    cmds = plan(a, ckpt, env_name, bag)
+    others = tuple(n for n in ('policy', 'foxglove', 'recorder') if n in cmds)
+    order = ('bridge',) + others  # stop order: the recorder last
     rc = 0
     try:
-        run.start('recorder', node_command(RECORDER_MODULE, {'bag': str(bag)}))
-        run.start('policy', node_command(POLICY_MODULE, policy_params(
-            str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device)))
-        run.start('bridge', node_command(BRIDGE_MODULE, bridge_params(
-            env_name, a.episodes, seed=a.seed, control_period_s=a.control_period,
-            action_timeout_s=a.action_timeout, max_consecutive_timeouts=a.max_timeouts,
-            **camera_params(a))))
-        how = run.wait_for('bridge', others=('policy', 'recorder'), timeout=a.timeout,
-                           stop_flag=stop_flag)
+        for name, cmd in cmds.items():
+            run.start(name, cmd)
+        how = run.wait_for('bridge', others=others, timeout=a.timeout, stop_flag=stop_flag)
         if how == 'exited':
             brc = run.children['bridge'].poll()
             if brc != 0:
                 run.report_failure('bridge', f'exited with status {brc}')
                 rc = 1
-            rcs = run.stop(('policy', 'recorder'))
+            rcs = run.stop(others)
             for n, r in rcs.items():
                 if r != 0 and not any(f[0] == n for f in run.failed):
                     run.report_failure(n, f'exited with status {r} when stopped')
                     rc = 1
         elif how == 'failed':
-            dead = [n for n in ('policy', 'recorder') if run.children[n].poll() is not None]
+            dead = [n for n in others if run.children[n].poll() is not None]
             run.pump(0.2)
             for n in dead:
                 run.report_failure(n, f'exited with status {run.children[n].poll()} before the bridge finished')

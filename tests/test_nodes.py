@@ -28,6 +28,11 @@ from sim_bridge.rollout import (
     private_domain_id,
 )
 
+# The in-process test nodes inject raw (malformed) samples, which only the DDS backend can send:
+# pin this process to it, as tests/comm does, whichever file pytest collects first. The backend is
+# chosen once per process, so the harness gives its node processes the one actually selected.
+os.environ.setdefault('LASER_ROS_BACKEND', 'dds')
+
 REPO = Path(__file__).resolve().parents[1]
 ENV_NAME = 'cube-single-play-singletask-task2-v0'
 _DOMAINS = iter(range(1000))
@@ -65,7 +70,8 @@ class Harness:
         # a fresh domain per test: a killed process's participant lingers in discovery
         self.domain = private_domain_id(os.getpid() + 17 * next(_DOMAINS))
         self.env = loopback_env(self.domain)
-        self.env['LASER_ROS_BACKEND'] = os.environ.get('LASER_ROS_BACKEND', 'dds') or 'dds'
+        from laser_ros.comm import backend_name
+        self.env['LASER_ROS_BACKEND'] = backend_name()   # the same backend as this process's test nodes
         self._saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'CYCLONEDDS_URI')}
         os.environ['ROS_DOMAIN_ID'] = self.env['ROS_DOMAIN_ID']
         os.environ['CYCLONEDDS_URI'] = self.env['CYCLONEDDS_URI']
