@@ -180,10 +180,9 @@ def main() -> int:
     inproc = res['closed_loop_in_process']['traced']['steps_per_s']
     loops = {}
     for backend in ('rclpy', 'dds'):
-        key = backend
         row = over_dds(ckpt, a.episodes, a.seed, False, domain, backend)
         row['of_in_process_traced'] = round(row['steps_per_s'] / inproc, 3)
-        loops[key] = row
+        loops[backend] = row
     res['closed_loop_bridge_policy'] = loops
     res['closed_loop_with_recorder_rclpy'] = over_dds(ckpt, a.episodes, a.seed, True, domain, 'rclpy')
     print(json.dumps(res, indent=2))

@@ -74,7 +74,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _figure(args: argparse.Namespace) -> int:
-    from .figures.reach_avoid import METHODS, run_figure
+    from .figures.reach_avoid import run_figure
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else None
     overrides = dict(parse_override(Config, s) for s in args.set)
     res = run_figure(args.out, steps=args.steps, seed=args.seed, rollouts=args.rollouts, bandit_iters=args.bandit_iters,

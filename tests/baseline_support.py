@@ -21,3 +21,14 @@ def toy_batch(b: int = 16, seed: int = 0) -> dict[str, torch.Tensor]:
     return {"observations": torch.randn(b, OBS, generator=g), "next_observations": torch.randn(b, OBS, generator=g),
             "actions": torch.rand(b, H, ACT, generator=g) * 2 - 1, "valid": torch.ones(b, H),
             "rewards": -torch.rand(b, generator=g), "discounts": torch.full((b,), 0.99)}
+
+
+def update_moves_every_network(agent, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """One ``agent.update(batch)``: every metric finite and every network of ``agent.networks()``
+    changed (a loss that misses a network, or a detached term, fails here); returns the metrics."""
+    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
+    metrics = agent.update(batch)
+    assert all(torch.isfinite(v) for v in metrics.values())
+    for n, mod in agent.networks().items():
+        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+    return metrics

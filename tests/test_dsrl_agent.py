@@ -9,7 +9,7 @@ import torch
 from laser_train.agents.dsrl import squashed_gaussian_log_prob
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch
+from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def small_dsrl():
@@ -40,11 +40,7 @@ def test_sigma_z_from_table3_bounds_the_latent_and_update_moves_everything():
     z, _ = agent.sample_policy(s)
     assert z.abs().max() <= 0.5
     batch = toy_batch()
-    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
-    m = agent.update(batch)
-    assert all(torch.isfinite(v) for v in m.values())
-    for n, mod in agent.networks().items():
-        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+    update_moves_every_network(agent, batch)
     agent.optimizer.zero_grad(set_to_none=True)
     actor, _, _ = agent.actor_losses(batch["observations"])
     actor.backward()

@@ -8,7 +8,7 @@ import torch
 from laser_train.agents.fql import distillation_loss, onestep_policy_loss
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch
+from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def small_fql(**cfg):
@@ -40,11 +40,7 @@ def test_eq51_terms():
 def test_update_moves_every_network_and_the_actor_loss_reaches_only_the_onestep_policy():
     torch.manual_seed(0)
     agent = small_fql()
-    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
-    m = agent.update(batch())
-    assert all(torch.isfinite(v) for v in m.values())
-    for n, mod in agent.networks().items():
-        assert any(not torch.equal(a, b) for a, b in zip(before[n], mod.parameters())), n
+    update_moves_every_network(agent, batch())
     agent.optimizer.zero_grad(set_to_none=True)
     loss, _ = agent.actor_loss(batch()["observations"])
     loss.backward()

@@ -8,7 +8,7 @@ import torch
 from laser_train.agents.ifql import expectile_loss, iql_critic_target
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch
+from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def small_ifql(**cfg):
@@ -39,11 +39,7 @@ def test_expectile_weights_and_target():
 def test_update_moves_every_network():
     torch.manual_seed(0)
     agent = small_ifql()
-    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
-    m = agent.update(batch())
-    assert all(torch.isfinite(v) for v in m.values())
-    for n, mod in agent.networks().items():
-        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+    update_moves_every_network(agent, batch())
 
 
 def test_rejection_sampling_picks_the_critics_best_candidate_and_serves_traced(tmp_path):

@@ -9,6 +9,8 @@ import torch
 from laser_train.agents import make_agent
 from laser_train.config import make_config
 
+from baseline_support import update_moves_every_network
+
 M, S, TAU = 0.2, 0.3, 2.0
 
 
@@ -31,11 +33,7 @@ def test_update_moves_every_network():
     batch = {"observations": torch.zeros(b, 1), "next_observations": torch.zeros(b, 1),
              "actions": (M + S * torch.randn(b, 1, 1)).clamp(-1, 1), "valid": torch.ones(b, 1),
              "rewards": -torch.rand(b), "discounts": torch.full((b,), 0.99)}
-    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
-    m = agent.update(batch)
-    assert all(torch.isfinite(v) for v in m.values())
-    for n, mod in agent.networks().items():
-        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+    update_moves_every_network(agent, batch)
 
 
 def test_adjoint_matching_on_the_action_flow_shifts_a_gaussian_by_tau_sigma_squared():

@@ -11,7 +11,7 @@ from laser_train.agents.qam_e import edit_policy_losses
 from laser_train.config import make_config
 from laser_train.policy import CheckpointError, PolicySpec, load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch
+from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def test_table3_tau_and_sigma_a_and_clip_1():
@@ -34,11 +34,7 @@ def test_edit_loss_rewards_q_and_temperature_tracks_the_target():
 def test_update_moves_every_network_and_the_edit_stays_within_sigma_a():
     torch.manual_seed(0)
     agent = small_agent("qam-e", qame_sigma_a=0.2)
-    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
-    m = agent.update(toy_batch())
-    assert all(torch.isfinite(v) for v in m.values())
-    for n, mod in agent.networks().items():
-        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+    update_moves_every_network(agent, toy_batch())
     s = torch.randn(64, OBS)
     w = agent.policy.draw_noise(64)
     assert w.shape == (64, 2 * H * ACT)

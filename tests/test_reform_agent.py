@@ -6,7 +6,7 @@ import torch
 from laser_train.flows import euler_integrate, reflected_euler_integrate
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch
+from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def small_reform():
@@ -32,11 +32,7 @@ def test_update_moves_every_network_and_policy_loss_reaches_only_the_latent_poli
     torch.manual_seed(0)
     agent = small_reform()
     batch = toy_batch()
-    before = {n: [p.detach().clone() for p in m.parameters()] for n, m in agent.networks().items()}
-    m = agent.update(batch)
-    assert all(torch.isfinite(v) for v in m.values())
-    for n, mod in agent.networks().items():
-        assert any(not torch.equal(a, c) for a, c in zip(before[n], mod.parameters())), n
+    update_moves_every_network(agent, batch)
     agent.optimizer.zero_grad(set_to_none=True)
     agent.latent_policy_loss(batch["observations"])[0].backward()
     assert all(p.grad is None for p in agent.critic.parameters())

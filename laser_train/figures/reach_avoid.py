@@ -162,8 +162,7 @@ def train_method(job: dict[str, Any]) -> dict[str, Any]:
 # -- Figures 3 and 7: the bandit at the probe state with Q* ---------------------------------------
 def _bandit_agent(kind: str, alpha: float, job: dict[str, Any]):
     from ..agents import make_agent
-    agent_name = {"laser": "laser", "dsrl": "dsrl", "reform": "reform"}[kind]
-    cfg = base_config(1, job["seed"], **{**job.get("overrides", {}), "agent": agent_name, "inv_alpha": 1.0 / alpha,
+    cfg = base_config(1, job["seed"], **{**job.get("overrides", {}), "agent": kind, "inv_alpha": 1.0 / alpha,
                                          "lr": 1e-3})
     torch.manual_seed(job["seed"])
     agent = make_agent(cfg, 2, 2)
