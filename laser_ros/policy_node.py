@@ -26,6 +26,12 @@ Faster path (``fast_path``, default on): the deterministic part of acting (laten
 projection, decoder ODE, clip) is traced once with ``torch.jit.trace`` at batch 1; the noise is
 still drawn eagerly from the same generator in the same order. The traced function is checked
 bit for bit against the eager policy at start-up; if it differs it is not used.
+
+Fleet mode (``robots:=N`` or ``robot_namespaces:=[...]``; ``laser_ros.fleet``): one node serves N
+robots, robot ``i`` on ``<ns_i>/laser/observation`` -> ``<ns_i>/laser/action_chunk`` (``ns_i``
+= ``/robot_<i>`` by default), the observations of one tick answered in one forward pass, each
+robot's noise from its own generator (``seeds``, default ``seed + i``): robot ``i`` gets the chunks
+a single-robot node with seed ``seed_i`` would send (bit for bit with ``batching:=exact``).
 """
 
 from __future__ import annotations
@@ -56,6 +62,18 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory'),
     'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray'),
     'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
+    # fleet mode (laser_ros.fleet): 0 robots and no namespaces = the single robot above
+    'robots': (0, int, 'fleet mode: serve N robots, robot i on /robot_<i>/<observation_topic> -> '
+                       '/robot_<i>/<action_topic> (0: one robot on observation_topic, action_topic)'),
+    'robot_namespaces': ([], 'string[]', 'fleet mode with these robot namespaces instead of /robot_<i> '
+                                         '(robots, if set, must equal their number)'),
+    'seeds': ([], 'int[]', "fleet mode: robot i's noise seed (empty: seed + i)"),
+    'batching': ('exact', str, "fleet mode: 'exact' (one forward pass per tick, every chunk bit-identical to "
+                               "a single-robot node's), 'fast' (batched matmuls: equal to float tolerance) "
+                               "or 'none' (one forward pass per observation)"),
+    'max_batch': (0, int, 'fleet mode: most observations in one forward pass (0: the number of robots)'),
+    'batch_window_s': (0.0, float, 'fleet mode: after the first observation of a tick wait this long for '
+                                   'more (0: take what has arrived, no added latency)'),
 }
 
 
@@ -67,6 +85,10 @@ def declare_parameters(node: Any, table: dict[str, tuple[Any, Any, str]]) -> dic
 def stamp_ns(t: Any) -> int:
     """builtin_interfaces/Time -> int ns."""
     return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def _count_or_na(n: int | None) -> str:
+    return 'n/a' if n is None else str(int(n))
 
 
 def one_line(text: str, limit: int = 300) -> str:
@@ -105,6 +127,13 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
                           generator: torch.Generator | None) -> torch.Tensor:
             # exactly ChunkPolicy.act's draws
             return self.eager.draw_noise(obs.shape[0], deterministic, generator, obs.device)
+
+        @torch.no_grad()
+        def act_from_noise(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """The deterministic part, as ChunkPolicy's: traced at batch 1, else eager."""
+            if obs.shape[0] != 1 or w.shape != self.w_shape:
+                return self.eager.act_from_noise(obs, w)
+            return self.traced(obs, w)
 
         @torch.no_grad()
         def act(self, obs: torch.Tensor, deterministic: bool = False,
@@ -151,6 +180,53 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
 # ---------------------------------------------------------------------------- the node
 
 
+class ChunkWriter:
+    """Action chunks as ``trajectory_msgs/JointTrajectory`` (docs/TOPICS.md): the answered
+    observation's header, joint names ``a<i>``, point ``j`` at ``j * control_dt``."""
+
+    def __init__(self, spec: Any) -> None:
+        self.JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
+        self.Point = msg_type('trajectory_msgs/msg/JointTrajectoryPoint')
+        self.Duration = msg_type('builtin_interfaces/msg/Duration')
+        self.Header = msg_type('std_msgs/msg/Header')
+        self.Time = msg_type('builtin_interfaces/msg/Time')
+        self.joint_names = [f'a{i}' for i in range(spec.action_dim)]
+        dt_ns = int(round(float(spec.control_dt) * 1e9))
+        self.times = [(j * dt_ns // 1_000_000_000, j * dt_ns % 1_000_000_000)
+                      for j in range(spec.horizon)]
+
+    def message(self, header: Any, chunk: Any) -> Any:
+        out = self.JointTrajectory()
+        out.header = self.Header(stamp=self.Time(sec=header.stamp.sec, nanosec=header.stamp.nanosec),
+                                 frame_id=header.frame_id)
+        out.joint_names = list(self.joint_names)
+        Point, Duration = self.Point, self.Duration
+        out.points = [Point(positions=row.tolist(), time_from_start=Duration(sec=s, nanosec=ns))
+                      for row, (s, ns) in zip(chunk, self.times)]
+        return out
+
+
+def identity_values(meta: dict[str, Any], params: dict[str, Any], spec: Any,
+                    inference_path: str) -> dict[str, str]:
+    """The model identity of the /diagnostics status (the bridge checks the sizes)."""
+    return {
+        'checkpoint': str(meta.get('directory', params['checkpoint'])),
+        'weights_sha256': str(meta.get('weights_sha256', '')),
+        'agent': str(meta.get('agent', spec.agent)),
+        'variant': str(meta.get('variant', '')),
+        'env': str(meta.get('env', spec.env)),
+        'step': str(meta.get('step', '')),
+        'obs_dim': str(spec.obs_dim),
+        'action_dim': str(spec.action_dim),
+        'horizon': str(spec.horizon),
+        'control_dt': repr(float(spec.control_dt)),
+        'deterministic': str(int(bool(params['deterministic']))),
+        'seed': str(params['seed']),
+        'device': str(params['device']),
+        'inference_path': inference_path,
+    }
+
+
 class PolicyNode:
     def __init__(self, node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any],
                  inference_path: str) -> None:
@@ -162,22 +238,17 @@ class PolicyNode:
         self.log = node.get_logger()
         spec = server.spec
         self.spec = spec
-        self.JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
-        self.Point = msg_type('trajectory_msgs/msg/JointTrajectoryPoint')
-        self.Duration = msg_type('builtin_interfaces/msg/Duration')
-        self.Header = msg_type('std_msgs/msg/Header')
-        self.Time = msg_type('builtin_interfaces/msg/Time')
+        self.chunks = ChunkWriter(spec)
+        self.JointTrajectory = self.chunks.JointTrajectory
+        self.Header = self.chunks.Header
         self.DiagnosticArray = msg_type('diagnostic_msgs/msg/DiagnosticArray')
         self.DiagnosticStatus = msg_type('diagnostic_msgs/msg/DiagnosticStatus')
         self.KeyValue = msg_type('diagnostic_msgs/msg/KeyValue')
-        self.joint_names = [f'a{i}' for i in range(spec.action_dim)]
-        dt_ns = int(round(float(spec.control_dt) * 1e9))
-        self.times = [(j * dt_ns // 1_000_000_000, j * dt_ns % 1_000_000_000)
-                      for j in range(spec.horizon)]
         self.received = 0
         self.published = 0
         self._rejected_at_report = 0
         self._wrong_size_at_report = 0
+        self._dropped_at_report = 0
         self._diag_subs = -1
         from laser_ros.policy_server import InputRejected  # noqa: PLC0415
 
@@ -207,15 +278,7 @@ class PolicyNode:
             self.log.warning(f'rejected observation: {one_line(e)}; no action published',
                              throttle_duration_sec=1.0)
             return
-        out = self.JointTrajectory()
-        out.header = self.Header(stamp=self.Time(sec=msg.header.stamp.sec,
-                                                 nanosec=msg.header.stamp.nanosec),
-                                 frame_id=msg.header.frame_id)
-        out.joint_names = list(self.joint_names)
-        Point, Duration = self.Point, self.Duration
-        out.points = [Point(positions=row.tolist(), time_from_start=Duration(sec=s, nanosec=ns))
-                      for row, (s, ns) in zip(chunk, self.times)]
-        self.chunk_pub.publish(out)
+        self.chunk_pub.publish(self.chunks.message(msg.header, chunk))
         self.published += 1
 
     # -- diagnostics -------------------------------------------------------------------------
@@ -235,22 +298,13 @@ class PolicyNode:
         drop_reason = str(getattr(s.obs_sub, 'last_drop_reason', ''))
         lat = srv.latency_stats_ms()
         v = {
-            'checkpoint': str(s.meta.get('directory', s.p['checkpoint'])),
-            'weights_sha256': str(s.meta.get('weights_sha256', '')),
-            'agent': str(s.meta.get('agent', spec.agent)),
-            'variant': str(s.meta.get('variant', '')),
-            'env': str(s.meta.get('env', spec.env)),
-            'step': str(s.meta.get('step', '')),
-            'obs_dim': str(spec.obs_dim),
-            'action_dim': str(spec.action_dim),
-            'horizon': str(spec.horizon),
-            'control_dt': repr(float(spec.control_dt)),
-            'deterministic': str(int(bool(s.p['deterministic']))),
-            'seed': str(s.p['seed']),
-            'device': str(s.p['device']),
-            'inference_path': s.inference_path,
+            **identity_values(s.meta, s.p, spec, s.inference_path),
             'observations_received': str(s.received),
             'chunks_published': str(s.published),
+            # published to us but never taken (overwritten in the keep-last queue under a flood,
+            # or undecodable): from the publisher's sequence numbers (rclpy backend; 'n/a' where
+            # the transport has none); observations_received + this = what the publisher sent
+            'dropped_observations': _count_or_na(getattr(s.obs_sub, 'lost', None)),
             'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
             'rejected_wrong_size': str(rej.get('wrong_size', 0)),
             'rejected_non_finite': str(rej.get('non_finite', 0)),
@@ -275,9 +329,14 @@ class PolicyNode:
                                  f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
         elif rejected > self._rejected_at_report:
             level, message = 1, f'rejected inputs: {v["last_reject_reason"]}'
+        elif v['dropped_observations'].isdigit() and int(v['dropped_observations']) > self._dropped_at_report:
+            level, message = 1, (f'{v["dropped_observations"]} observations dropped unread so far (sent '
+                                 f'faster than answered: the keep-last queue overwrote them)')
         else:
             level, message = 0, f'ok: {v["agent"]} policy for {v["env"]} ({self.inference_path})'
         self._rejected_at_report, self._wrong_size_at_report = rejected, wrong
+        if v['dropped_observations'].isdigit():
+            self._dropped_at_report = int(v['dropped_observations'])
         st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=message,
                                    hardware_id=self.node.fully_qualified_name,
                                    values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
@@ -318,8 +377,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         params = declare_parameters(node, PARAMETERS)
         node.check_parameters()  # a typo in -p fails now, not after loading the model
+        from laser_ros import fleet  # noqa: PLC0415
         from laser_train.policy import CheckpointError  # noqa: PLC0415
 
+        config = None
+        if fleet.is_fleet(params):
+            try:
+                config = fleet.fleet_config(params)
+            except ValueError as e:
+                raise SystemExit(f'error: {one_line(e)}') from None
         try:
             server, meta, path = load_server(params)
         except CheckpointError as e:
@@ -327,6 +393,9 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, RuntimeError, ValueError) as e:  # e.g. an unknown torch device
             raise SystemExit(f'error: cannot load {params["checkpoint"]}: '
                              f'{one_line(f"{type(e).__name__}: {e}")}') from None
+        if config is not None:
+            fleet.run_fleet(node, server, meta, params, config, path)
+            return 0
         pn = PolicyNode(node, server, meta, params, path)
         spec = server.spec
         node.get_logger().info(

@@ -162,6 +162,13 @@ class OnnxChunkPolicy:
         return self
 
     @torch.no_grad()
+    def act_from_noise(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``ChunkPolicy.act_from_noise`` on onnxruntime: chunks ``(B, h * A)`` and the projected rows."""
+        a, outside = self.session.run(None, {"observation": obs.cpu().numpy().astype(np.float32, copy=False),
+                                             "noise": w.cpu().numpy()})
+        return torch.from_numpy(a), torch.from_numpy(np.asarray(outside))
+
+    @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False,
             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         w = self.eager.draw_noise(obs.shape[0], deterministic, generator, obs.device)

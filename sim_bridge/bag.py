@@ -42,6 +42,20 @@ has no MCAP footer/summary; seeking readers (rosbags, ``mcap`` ``SeekingReader``
 it, streaming readers read it up to the last complete chunk, and ``laser-bag recover``
 rewrites it into a valid indexed bag.
 
+Disk full -- a full disk never leaves a corrupt bag
+---------------------------------------------------
+Before a message joins the open chunk, the writer makes sure the disk holds the blocks for
+everything still to be written: the open chunk with it, its message indexes, and the summary,
+footer and ``metadata.yaml`` of a close (``fallocate(FALLOC_FL_KEEP_SIZE)`` beyond the end of
+the file: the file does not grow, the blocks are its own). When the disk cannot give them
+(ENOSPC, a quota), the message is refused (counted in ``dropped``), the bag is closed at once
+into the space already held -- complete, indexed, every message before the refused one in it --
+and ``write()`` raises :class:`BagWriteError` (``complete=True``), as every later call does.
+Where ``fallocate`` is not supported, or a write fails anyway (EFBIG: a file-size limit), the
+file is cut back to the end of its last complete chunk and closed without a footer
+(``complete=False``): streaming readers and ``laser-bag recover`` read every chunk before it.
+``tests/faults/test_recorder_disk_full.py`` fills a 2 MiB tmpfs and a file-size rlimit.
+
 SIGTERM: :meth:`BagWriter.close_on_signals` installs handlers that close the bag (footer,
 summary, metadata.yaml, fsync) and exit; a signal arriving in the middle of a ``write()`` in
 the main thread is deferred until that ``write()`` has finished.
@@ -50,6 +64,8 @@ the main thread is deferred until that ``write()`` has finished.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import errno
 import json
 import os
 import signal
@@ -66,6 +82,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 __all__ = [
+    "BagWriteError",
     "BagWriter",
     "RecoveryReport",
     "recover",
@@ -124,16 +141,103 @@ def _type_hash(type_name: str) -> str:
         return ""
 
 
+class BagWriteError(OSError):
+    """Writing the bag failed (disk full, file-size limit, I/O error); the bag is closed.
+
+    ``complete``: closed with its summary and footer (every message written before the failure is
+    in it); False: cut back to its last complete chunk, without a footer (``laser-bag recover``).
+    The message is one line."""
+
+    def __init__(self, err: OSError, path: Path, *, complete: bool, messages: int, dropped: int,
+                 lost: int = 0):
+        self.what = os.strerror(err.errno) if err.errno else str(err)
+        super().__init__(err.errno, self.what)
+        self.complete = complete
+        self.messages = messages  # in the bag
+        self.lost = lost          # accepted, then lost with the chunk whose write failed
+        self.dropped = dropped    # refused (kept up to date: every write() after adds one)
+        self.path = path
+
+    def __str__(self) -> str:
+        if self.complete:
+            return (f"{self.what} writing {self.path}: recording stopped; the bag is closed and "
+                    f"complete with {self.messages} messages ({self.dropped} refused after it "
+                    f"filled up)")
+        return (f"{self.what} writing {self.path}: recording stopped; the bag ends with its last "
+                f"complete chunk ({self.messages} messages; {self.lost} lost with the chunk being "
+                f"written, {self.dropped} refused after), without an index: `laser-bag recover "
+                f"{self.path} --out DIR` (on a disk with space) rewrites it")
+
+
+def _load_fallocate():
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).fallocate
+    except (OSError, AttributeError):  # not Linux/glibc: no reserve, the cut-back path only
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_FALLOCATE = _load_fallocate()
+_FALLOC_FL_KEEP_SIZE = 0x01
+_FALLOC_FL_PUNCH_HOLE = 0x02
+
+
 class _UnbufferedFile:
     """Write-only file whose every ``write`` goes straight to the kernel.
 
     Deliberately not an ``io.RawIOBase``: mcap's Writer would wrap that in a BufferedWriter,
     which is exactly the process-side buffer a SIGKILL loses.
+
+    ``reserve(n)`` makes the disk hold blocks for the next ``n`` bytes (beyond the end of the
+    file, which does not grow), so that writing them cannot fail for want of space.
     """
 
     def __init__(self, path: Path):
+        self.path = path
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         self._pos = 0
+        self._reserved_to = 0  # [0, _reserved_to) has blocks
+        self.can_reserve = _FALLOCATE is not None
+
+    def reserve(self, nbytes: int, slack: int = 0) -> None:
+        """Blocks for ``[pos, pos + nbytes)`` (and ``slack`` bytes more where the disk has them);
+        OSError (ENOSPC, EDQUOT, ...) when it has not. A file system without ``fallocate``
+        turns the reserve off (``can_reserve`` False)."""
+        end = self._pos + int(nbytes)
+        if not self.can_reserve or end <= self._reserved_to:
+            return
+        err = 0
+        for length in ((end - self._pos + int(slack), end - self._pos) if slack else (end - self._pos,)):
+            if _FALLOCATE(self._fd, _FALLOC_FL_KEEP_SIZE, self._pos, length) == 0:
+                self._reserved_to = self._pos + length
+                return
+            err = ctypes.get_errno()
+            if err in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL, errno.ENODEV):
+                self.can_reserve = False
+                return
+        raise OSError(err, os.strerror(err), str(self.path))
+
+    def release(self) -> None:
+        """Give the blocks reserved beyond the end of the file back to the disk."""
+        if self.can_reserve and self._fd >= 0 and self._reserved_to > self._pos:
+            # tmpfs, xfs: a hole punched beyond the end; ext4 ignores that but frees the blocks
+            # past the end on a truncate to the same size
+            _FALLOCATE(self._fd, _FALLOC_FL_PUNCH_HOLE | _FALLOC_FL_KEEP_SIZE, self._pos,
+                       self._reserved_to - self._pos)
+            try:
+                os.ftruncate(self._fd, self._pos)
+            except OSError:
+                pass
+        self._reserved_to = self._pos
+
+    def truncate(self, size: int) -> None:
+        """Cut the file back to ``size`` bytes (a record boundary) and continue from there."""
+        os.ftruncate(self._fd, size)
+        os.lseek(self._fd, size, os.SEEK_SET)
+        self._pos = size
+        self._reserved_to = min(self._reserved_to, size)
 
     def write(self, data) -> int:
         mv = memoryview(data).cast("B")
@@ -174,11 +278,18 @@ def _fsync_dir(path: Path) -> None:
 
 def _atomic_write_text(path: Path, text: str, *, fsync: bool = True) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        if fsync:
-            os.fsync(f.fileno())
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+    except OSError:  # e.g. a full disk: the previous file stays, no half-written temporary
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
     os.replace(tmp, path)
     if fsync:
         _fsync_dir(path.parent)
@@ -271,6 +382,18 @@ class BagWriter:
         self._open_since = 0.0  # monotonic time of the open chunk's first message
         self.flush_count = 0
         self.closed = False
+        # a failed write (disk full): the bag was closed by it; later writes raise it again
+        self.error: BagWriteError | None = None
+        self.dropped = 0  # messages refused after the disk filled up
+        self.metadata_error: OSError | None = None
+        self.lost = 0     # accepted, then lost with a chunk whose write failed (cut-back)
+        # what the reserve must cover besides the open chunk (see _reserve_needed)
+        self._summary_bytes = 0   # schema and channel records: repeated in the summary
+        self._open_meta = 0       # schema and channel records in the open chunk
+        self._metadata_bytes = 1024
+        # the end of the last complete chunk, and the counts there (for a cut-back)
+        self._good_end = self._file.tell()
+        self._good: tuple[int, dict[int, int], int | None, int | None] = (0, {}, None, None)
         self._tls = threading.local()  # .busy: this thread is inside write/flush/add_topic
         self._pending_signal: int | None = None
         self._pending_close = False
@@ -313,7 +436,10 @@ class BagWriter:
             try:
                 cid = self._add_channel_raw(topic, type_name, "ros2msg", msgdef.encode(), meta)
                 self._register(topic, type_name, cid, qos, thash)
-                self._write_metadata(fsync=False)
+                try:
+                    self._write_metadata(fsync=False)
+                except OSError:  # a full disk: close() writes it again (its space is reserved)
+                    pass
             finally:
                 self._tls.busy = False
         self._after_deferred()
@@ -325,9 +451,16 @@ class BagWriter:
     ) -> int:
         key = (schema_name, schema_encoding, bytes(schema_data))
         sid = self._schemas.get(key)
+        n = 0
         if sid is None:
             sid = self._mw.register_schema(schema_name, schema_encoding, bytes(schema_data))
             self._schemas[key] = sid
+            n += 32 + len(schema_name) + len(schema_encoding) + len(schema_data)
+        n += 48 + len(topic) + len(message_encoding) + sum(
+            8 + len(k) + len(v) for k, v in metadata.items())
+        # the records go into the open chunk now and into the summary at close
+        self._summary_bytes += n
+        self._open_meta += n
         return self._mw.register_channel(topic, message_encoding, sid, dict(metadata))
 
     def _register(self, topic: str, type_name: str, cid: int, qos: str, thash: str) -> None:
@@ -379,10 +512,17 @@ class BagWriter:
                             f"topic {topic!r} was not added (call add_topic first)") from None
                 cid = t.channel_id
                 log_time_ns = int(log_time_ns)
+                data = bytes(cdr_bytes)
+                if self._file.can_reserve:
+                    try:  # the disk space of this message, its chunk and a close, or refuse it
+                        self._file.reserve(self._reserve_needed(31 + len(data)),
+                                           slack=self.chunk_size)
+                    except OSError as e:
+                        self.dropped += 1
+                        self._fail_locked(e)
                 if sequence is None:
                     sequence = self._seq[cid]
                     self._seq[cid] = sequence + 1
-                data = bytes(cdr_bytes)
                 self._mw.add_message(
                     cid, log_time_ns, data,
                     log_time_ns if publish_time_ns is None else int(publish_time_ns),
@@ -433,12 +573,73 @@ class BagWriter:
 
     def _flush_locked(self, fsync: bool | None = None) -> None:
         if self._open_msgs:
-            self._mw.flush()
+            try:
+                self._mw.flush()
+            except OSError as e:  # no reserve here, or an error it cannot prevent (EFBIG, EIO)
+                self._fail_locked(e)
             self.flush_count += 1
+            self._good_end = self._file.tell()
+            self._good = (self.message_count, {c: t.count for c, t in self._by_channel.items()},
+                          self._t_min, self._t_max)
         self._open_msgs = 0
         self._open_bytes = 0
+        self._open_meta = 0
         if self.fsync_on_flush if fsync is None else fsync:
             self._file.fsync()
+
+    def _reserve_needed(self, message_bytes: int) -> int:
+        """Bytes still to be written, with one more message of ``message_bytes``, by closing the
+        bag: the open chunk (records, message indexes), the summary (schemas, channels, one chunk
+        index per chunk, statistics, the rosbag2 metadata record), the footer, and the blocks of
+        ``metadata.yaml`` (written once the reserve is given back). Generous by design: tests
+        check it against what a close writes."""
+        n_ch = len(self._by_channel) + 1
+        chunk = 128 + self._open_bytes + message_bytes + self._open_meta
+        if self.compression:
+            chunk += chunk // 64 + 1024  # incompressible data grows a little in a frame
+        index = 32 * n_ch + 16 * (self._open_msgs + 1)
+        summary = (self._summary_bytes + (self.flush_count + 2) * (128 + 16 * n_ch)
+                   + 64 * n_ch + 2 * self._metadata_bytes + 4096)
+        return chunk + index + summary + 2 * (self._metadata_bytes + 512 * n_ch) + 8192
+
+    def _fail_locked(self, err: OSError) -> None:
+        """A write failed or could not be reserved: close the bag with what it holds and raise
+        BagWriteError (lock held)."""
+        if self.error is None:
+            complete = False
+            if not self.closed and self._file.can_reserve:
+                try:  # the open chunk and the close have their blocks: finish normally
+                    self._close_locked()
+                    complete = True
+                except OSError:  # the reserve fell short after all (a nested failure cut back)
+                    pass
+            if self.error is None:
+                if not complete:
+                    self._cut_back_locked()
+                self.error = BagWriteError(err, self.path, complete=complete,
+                                           messages=self.message_count, dropped=self.dropped,
+                                           lost=self.lost)
+        raise self.error
+
+    def _cut_back_locked(self) -> None:
+        """End the file with its last complete chunk, without a footer; metadata.yaml with what
+        is in it (if the disk has room for it)."""
+        self.closed = True
+        self._stop.set()
+        self.lost = self.message_count - self._good[0]
+        self.message_count, counts, self._t_min, self._t_max = self._good
+        for cid, t in self._by_channel.items():
+            t.count = counts.get(cid, 0)
+        try:
+            self._file.truncate(self._good_end)
+            self._file.fsync()
+        except OSError:
+            pass
+        self._file.close()
+        try:
+            self._write_metadata(fsync=True)
+        except OSError:
+            pass
 
     @property
     def unflushed_messages(self) -> int:
@@ -505,10 +706,15 @@ class BagWriter:
 
     def _write_metadata(self, *, fsync: bool) -> None:
         text = yaml.safe_dump(self._metadata_dict(), sort_keys=False, default_flow_style=False)
+        self._metadata_bytes = max(self._metadata_bytes, len(text))
         _atomic_write_text(self.metadata_path, text, fsync=fsync)
 
     # ------------------------------------------------------------------ closing
     def _check_open(self) -> None:
+        if self.error is not None:
+            self.dropped += 1
+            self.error.dropped = self.dropped
+            raise self.error
         if self.closed:
             raise ValueError(f"bag {self.path} is closed")
 
@@ -522,25 +728,41 @@ class BagWriter:
         with self._lock:
             if self.closed:
                 return
-            self.closed = True
             try:
-                self._flush_locked(fsync=False)
-                # rosbag2 also embeds its metadata in the MCAP (Metadata record "rosbag2")
-                inner = self._metadata_dict()["rosbag2_bagfile_information"]
-                self._mw.add_metadata(
-                    "rosbag2",
-                    # as rosbag2 Jazzy's MCAP plugin writes it: the metadata and the distro
-                    {"serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip(),
-                     "ROS_DISTRO": ROS_DISTRO},
-                )
-                self._mw.finish()  # summary (schemas, channels, statistics, indexes), footer
-                self._file.fsync()
-            finally:
-                self._file.close()
-            self._write_metadata(fsync=True)
-            _fsync_dir(self.path)
+                self._close_locked()
+            except OSError as e:  # the summary did not fit (no reserve here): cut back
+                if self.error is None:
+                    self._cut_back_locked()
+                    self.error = BagWriteError(e, self.path, complete=False,
+                                               messages=self.message_count, dropped=self.dropped,
+                                               lost=self.lost)
+                raise self.error from None
         if self._flusher is not None and self._flusher is not threading.current_thread():
             self._flusher.join(timeout=1.0)
+
+    def _close_locked(self) -> None:
+        """Last chunk, summary, footer, metadata.yaml (lock held). An OSError leaves the file
+        open for a cut-back."""
+        self._stop.set()
+        self.closed = True
+        self._flush_locked(fsync=False)
+        # rosbag2 also embeds its metadata in the MCAP (Metadata record "rosbag2")
+        inner = self._metadata_dict()["rosbag2_bagfile_information"]
+        self._mw.add_metadata(
+            "rosbag2",
+            # as rosbag2 Jazzy's MCAP plugin writes it: the metadata and the distro
+            {"serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip(),
+             "ROS_DISTRO": ROS_DISTRO},
+        )
+        self._mw.finish()  # summary (schemas, channels, statistics, indexes), footer
+        self._file.fsync()
+        self._file.release()  # the rest of the reserve: the room metadata.yaml needs
+        self._file.close()
+        try:
+            self._write_metadata(fsync=True)
+        except OSError as e:  # the MCAP is complete; metadata.yaml keeps its last version
+            self.metadata_error = e
+        _fsync_dir(self.path)
 
     def abort(self) -> None:
         """Stop without finalising (as a crash would, but releasing the file)."""

@@ -267,9 +267,22 @@ class BridgeNode:
         self.policy_identity = v
 
     def on_diagnostics(self, msg: Any) -> None:
+        if self.state == 'done':
+            return
+        ident, mine = None, None
         for st in msg.status:
-            if st.name == POLICY_STATUS and self.state != 'done':
-                self._check_identity({kv.key: kv.value for kv in st.values})
+            if st.name == POLICY_STATUS:
+                ident = {kv.key: kv.value for kv in st.values}
+            elif st.name.startswith(POLICY_STATUS + '/'):
+                # a fleet node (robots:=N) also reports each robot: ours is the one publishing our
+                # chunk topic, and only its readers matter here, not those of the fleet's other robots
+                v = {kv.key: kv.value for kv in st.values}
+                if v.get('action_topic') == self.chunk_sub.topic_name:
+                    mine = v
+        if ident is not None:
+            if mine is not None:
+                ident['action_chunk_subscribers'] = mine.get('action_chunk_subscribers', '0')
+            self._check_identity(ident)
 
     def on_control(self) -> None:
         now = time.monotonic()
@@ -319,7 +332,8 @@ class BridgeNode:
         sec, nsec = _time_fields(ns)
         m = self.JointState(header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec),
                                                frame_id=sim.frame_id),
-                            position=np.asarray(sim.obs, dtype=np.float64).tolist())
+                            # array('d') is taken as is (a list is type-checked per element)
+                            position=array.array('d', np.asarray(sim.obs, dtype=np.float64).tobytes()))
         self.cur_stamp, self.cur_sent = ns, time.monotonic()
         self.queue, self.qi = [], 0
         self.observations += 1
@@ -437,9 +451,25 @@ class BridgeNode:
 
     # ---------------------------------------------------------------- per step / episode
     def publish_step(self, rec: Any) -> None:
+        """/sim/step, /sim/effector, /clock (and the camera frame) of one step. A message nobody
+        reads is not built: a subscriber that joins later gets every step from then on, as a
+        volatile topic would give it anyway, and a lockstep step without readers costs the
+        bridge ~50 us less (a third of its ROS overhead per step: benchmarks/bench_pipeline.py)."""
         self.steps += 1
         self.t_last_step = time.monotonic()
         sec, nsec = _time_fields(rec.stamp_ns)
+        if self.step_pub.get_subscription_count():
+            self._publish_step_record(rec, sec, nsec)
+        if self.eff_pub.get_subscription_count():
+            e = rec.effector
+            self.eff_pub.publish(self.PointStamped(
+                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
+                point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2]))))
+        if self.clock_pub.get_subscription_count():
+            self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
+        self.publish_frame()
+
+    def _publish_step_record(self, rec: Any, sec: int, nsec: int) -> None:
         KV = self.KeyValue
         vals = [KV(key='episode', value=str(rec.episode)), KV(key='step', value=str(rec.step)),
                 KV(key='reward', value=repr(float(rec.reward))),
@@ -452,12 +482,6 @@ class BridgeNode:
         self.step_pub.publish(self.DiagnosticArray(
             header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
             status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)]))
-        e = rec.effector
-        self.eff_pub.publish(self.PointStamped(
-            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
-            point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2]))))
-        self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
-        self.publish_frame()
 
     @staticmethod
     def summary_json(s: Any) -> dict[str, Any]:

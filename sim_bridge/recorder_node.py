@@ -17,6 +17,11 @@ than ``flush_every_n`` messages, together fewer than ``chunk_size`` bytes, all r
 last ``1.1 * flush_every_s`` seconds (defaults: 1000 messages, 64 KiB, 0.25 s -> 0.275 s);
 ``laser-bag recover BAG`` rewrites what survived into a valid indexed bag (see sim_bridge/bag.py).
 
+Disk full (or any failed write): the recorder stops at once, with the bag closed complete and
+indexed holding every message before the one that did not fit (or, where the disk cannot
+reserve space ahead, cut back to its last complete chunk: ``laser-bag recover``), one line
+``error: ...`` on stderr (what is in the bag and what was not recorded) and exit status 1.
+
 stdout: ``RECORDING <bag dir>`` once subscribed, ``BAG <bag dir> <messages>`` once closed.
 """
 
@@ -41,6 +46,7 @@ from laser_ros.comm import (
 )
 from laser_ros.policy_node import declare_parameters
 from laser_ros.topics import TOPICS
+from sim_bridge.bag import BagWriteError
 
 # docs/TOPICS.md: topic -> (type, reliability, durability, depth)
 CONTRACT: dict[str, tuple[str, str, str, int]] = {
@@ -127,6 +133,7 @@ class Recorder:
         except (FileExistsError, ValueError, OSError) as e:
             raise SystemExit(f'error: cannot create bag {bag}: {e}') from None
         self.path = self.writer.path
+        self.error: Exception | None = None   # the write failure that stopped the recording
         self.subs: dict[str, Any] = {}
         self.channels: dict[str, int] = {}
         for topic, (typ, rel, dur, depth) in self.topics.items():
@@ -143,11 +150,16 @@ class Recorder:
         state: dict[str, Any] = {'cid': None}
 
         def on_raw(data: bytes, info: Any) -> None:
-            cid = state['cid']
-            if cid is None:
-                cid = state['cid'] = self._add(topic, typ)
-            pub = stamp_of(data) if stamp_of is not None else None
-            writer.write(cid, data, info.recv_ns, pub if pub is not None else info.recv_ns)
+            try:  # (after a failure, every write raises it again and counts one refused)
+                cid = state['cid']
+                if cid is None:
+                    cid = state['cid'] = self._add(topic, typ)
+                pub = stamp_of(data) if stamp_of is not None else None
+                writer.write(cid, data, info.recv_ns, pub if pub is not None else info.recv_ns)
+            except BagWriteError as e:  # disk full: the writer closed the bag; stop recording
+                if self.error is None:
+                    self.error = e
+                    self.node.request_shutdown()
         return on_raw
 
     def _add(self, topic: str, typ: str) -> int:
@@ -162,7 +174,10 @@ class Recorder:
         return cid
 
     def close(self) -> None:
-        self.writer.close()
+        try:
+            self.writer.close()
+        except BagWriteError as e:  # the close itself did not fit (no reserve on this disk)
+            self.error = self.error or e
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
         # take what DDS already delivered: until 0.2 s without a sample (at most 3 s)
         end = time.monotonic() + 3.0
         quiet_since = time.monotonic()
-        while (time.monotonic() < end and time.monotonic() - quiet_since < 0.2
-               and stop['count'] < 2):
+        while (rec.error is None and time.monotonic() < end
+               and time.monotonic() - quiet_since < 0.2 and stop['count'] < 2):
             if node.spin_once(0.05):
                 quiet_since = time.monotonic()
     finally:
@@ -205,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
                 + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())) + ')')
             print(f'BAG {rec.path} {rec.writer.message_count}', flush=True)
         node.shutdown()
+    if rec is not None and rec.error is not None:
+        print(f'error: {rec.error}', file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

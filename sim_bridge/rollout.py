@@ -166,6 +166,21 @@ class Child:
             self.rc = self.p.wait(5)
 
 
+def robot_remaps(namespace: str) -> list[str]:
+    """``--ros-args`` that put a node of one robot of a fleet (``laser_policy_node -p robots:=N``)
+    under ``namespace``: the node itself (``__ns``) and every per-robot topic of docs/TOPICS.md
+    (observation, action chunk, steps, effector, episodes, clock, camera), by remapping; only
+    ``/diagnostics`` stays shared. N bridges started with these run side by side."""
+    from laser_ros import topics  # noqa: PLC0415
+
+    ns = '/' + namespace.strip('/')
+    args = ['-r', f'__ns:={ns}']
+    for t in (topics.OBSERVATION, topics.ACTION_CHUNK, topics.STEP, topics.EFFECTOR, topics.EPISODE,
+              topics.CLOCK, topics.CAMERA):
+        args += ['-r', f'{t}:={ns}{t}']
+    return args
+
+
 def policy_params(checkpoint: str, *, seed: int = 0, deterministic: bool = False,
                   device: str = 'cpu', **extra: Any) -> dict[str, Any]:
     return {'checkpoint': checkpoint, 'seed': seed, 'deterministic': deterministic,

@@ -66,15 +66,17 @@ def policy_dir(tmp_path_factory) -> Path:
 class Harness:
     """Node processes plus in-process test nodes on a private loopback domain."""
 
-    def __init__(self) -> None:
-        # a fresh domain per test: a killed process's participant lingers in discovery
-        self.domain = private_domain_id(os.getpid() + 17 * next(_DOMAINS))
+    def __init__(self, domain: int | None = None) -> None:
+        # a fresh domain per test: a killed process's participant lingers in discovery. (rclpy
+        # reads ROS_DOMAIN_ID once, at init: a process whose test nodes are on rclpy passes the
+        # domain it was started with, tests/faults/backend_child.py.)
+        self.domain = private_domain_id(os.getpid() + 17 * next(_DOMAINS)) if domain is None else domain
         self.env = loopback_env(self.domain)
-        from laser_ros.comm import backend_name
-        self.env['LASER_ROS_BACKEND'] = backend_name()   # the same backend as this process's test nodes
         self._saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'CYCLONEDDS_URI')}
         os.environ['ROS_DOMAIN_ID'] = self.env['ROS_DOMAIN_ID']
         os.environ['CYCLONEDDS_URI'] = self.env['CYCLONEDDS_URI']
+        from laser_ros.comm import backend_name
+        self.env['LASER_ROS_BACKEND'] = backend_name()   # the same backend as this process's test nodes
         self.events: queue.Queue = queue.Queue()
         self.children: list[Child] = []
         self.nodes: list[Any] = []

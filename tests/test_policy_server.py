@@ -51,3 +51,86 @@ def test_non_finite_policy_output_never_returned():
     with pytest.raises(InputRejected, match="not published"):
         srv.answer(np.zeros(6))
     assert srv.rejected["bad_action"] == 1
+
+
+# ---------------------------------------------------------------------------- fleet (issue 15)
+
+def _fleet(pol, batching, seeds, largest=8):
+    from laser_ros.fleet import build_fleet_actor
+    from laser_ros.policy_node import build_traced_policy
+    from laser_ros.policy_server import FleetServer
+
+    traced, _ = build_traced_policy(pol)
+    single = traced if traced is not None else pol
+    actor = build_fleet_actor(single, batching, largest=largest)
+    return FleetServer(pol, actor, seeds=seeds), actor, [PolicyServer(single, seed=s) for s in seeds]
+
+
+def _ticks(n_robots, obs_dim, rng, ticks=12):
+    """Ticks of (robot, observation) with 1..8 observations each, robots interleaved, repeats."""
+    return [[(int(rng.integers(n_robots)), rng.normal(size=obs_dim) * float(rng.choice([0.5, 3.0])))
+             for _ in range(int(rng.integers(1, 9)))] for _ in range(ticks)]
+
+
+@pytest.mark.parametrize("hidden", [(16, 16), (64, 64)])   # small layers: row loop; large: one baddbmm
+def test_fleet_batches_are_bit_identical_to_one_server_per_robot(hidden):
+    d = 3 * 2
+    pol = ChunkPolicy(PolicySpec("laser", 6, 2, 3, d, d ** 0.5, base_sigma0(d, d ** 0.5), 10, hidden, True))
+    with torch.no_grad():   # weights that move the ODEs and reach the ball's boundary
+        for p in pol.parameters():
+            p.mul_(3.0)
+    fleet, actor, singles = _fleet(pol, "exact", [5, 6, 7, 8])
+    assert "row-exact batched" in actor.description and "bit-identical" in actor.description
+    for tick in _ticks(4, 6, np.random.default_rng(0)):
+        got = fleet.answer_batch([(i, o, 0.0) for i, o in tick])
+        for (i, o), g in zip(tick, got):
+            assert np.array_equal(g, singles[i].answer(o))
+    assert fleet.largest_batch > 1 and fleet.batches == 12
+    assert [s.answered for s in fleet.robots] == [s.answered for s in singles]
+
+
+def test_fleet_rejects_a_bad_observation_for_its_robot_only():
+    fleet, _, singles = _fleet(_policy(), "exact", [0, 1, 2])
+    rng = np.random.default_rng(1)
+    good = rng.normal(size=(5, 6))
+    got = fleet.answer_batch([(0, good[0], 0.0), (1, np.array([0, 0, np.nan, 0, 0, 0.0]), 0.0), (2, good[1], 0.0),
+                              (1, np.zeros(5), 0.0), (1, good[2], 0.0)])
+    assert isinstance(got[1], InputRejected) and isinstance(got[3], InputRejected) and "\n" not in str(got[3])
+    assert fleet.robots[1].rejected == {"non_finite": 1, "wrong_size": 1}
+    assert not fleet.robots[0].rejected and not fleet.robots[2].rejected
+    # the rejected ones drew no noise: robot 1's answer is seed 1's first draw
+    for k, (i, o) in {0: (0, good[0]), 2: (2, good[1]), 4: (1, good[2])}.items():
+        assert np.array_equal(got[k], singles[i].answer(o))
+    assert fleet.robots[1].answered == 1 and fleet.batched_observations == 3
+
+
+def test_fleet_fast_batching_is_within_tolerance_and_never_returns_a_bad_action():
+    pol = _policy()
+    fleet, actor, singles = _fleet(pol, "fast", [3, 4])
+    assert "batched matmuls" in actor.description
+    for tick in _ticks(2, 6, np.random.default_rng(2), ticks=5):
+        for (i, o), g in zip(tick, fleet.answer_batch([(i, o, 0.0) for i, o in tick])):
+            np.testing.assert_allclose(g, singles[i].answer(o), atol=1e-4, rtol=0)
+    with torch.no_grad():
+        pol.decoder.net.out.bias.fill_(float("nan"))
+    got = fleet.answer_batch([(0, np.zeros(6), 0.0), (1, np.ones(6), 0.0)])
+    assert all(isinstance(g, InputRejected) and "not published" in str(g) for g in got)
+    assert fleet.robots[0].rejected["bad_action"] == 1 and fleet.robots[1].rejected["bad_action"] == 1
+
+
+@pytest.mark.parametrize("agent,variant", [("bc", "adjoint"), ("laser", "no-entropy"), ("reform", "adjoint"),
+                                           ("dsrl", "adjoint"), ("fql", "adjoint"), ("qam-e", "adjoint"),
+                                           ("ifql", "adjoint")])
+def test_every_acting_kind_batches_exactly_or_falls_back_to_one_pass_per_observation(agent, variant):
+    from laser_train.agents import make_agent
+    from laser_train.config import make_config
+
+    cfg = make_config("cpu", agent=agent, variant=variant, hidden_dims=(32, 32), num_critics=2, horizon=3,
+                      flow_steps=4, dsrl_sigma_z=1.0, fql_alpha=10.0).resolved()
+    pol = make_agent(cfg, 5, 2).policy.eval()
+    fleet, actor, singles = _fleet(pol, "exact", [0, 1, 2])
+    # IFQL's critic ensemble runs all candidates in one baddbmm: not row-exact, so it falls back
+    assert ("one forward pass per observation" in actor.description) == (agent == "ifql"), actor.description
+    for tick in _ticks(3, 5, np.random.default_rng(3), ticks=4):
+        for (i, o), g in zip(tick, fleet.answer_batch([(i, o, 0.0) for i, o in tick])):
+            assert np.array_equal(g, singles[i].answer(o))

@@ -121,11 +121,67 @@ class PublisherBase:
 class SubscriptionBase:
     """What both backends' subscriptions share (each provides ``get_publisher_count``)."""
 
+    # samples published to this subscription that never reached it (SequenceGaps), or None where
+    # the transport gives no sequence numbers (the DDS backend: Cyclone's sample info has none)
+    lost: int | None = None
+
     def get_publisher_count(self) -> int:
         raise NotImplementedError
 
     def wait_for_publishers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
         return _wait_until(self.get_publisher_count, count, timeout_s)
+
+
+class SequenceGaps:
+    """Samples a subscription never received, counted from the publishers' sequence numbers.
+
+    A DDS writer numbers its samples 1, 2, 3, ...; a reliable reader gets them in that order.
+    A sample that one of the history queues overwrote before this node took it (the writer's
+    keep-last history, the reader's) or that rmw could not decode leaves a hole: ``see(seq)``
+    of a sample after ``last`` adds ``seq - last - 1`` to ``lost``.
+
+    rclpy's message info carries the sequence number but not the publisher's gid, so samples
+    are sorted into *lanes*, one per publisher (``publishers()``: how many are matched). A
+    sample continues the lane whose last number is the largest below its own; one that no lane
+    can take starts a lane (a new or restarted publisher: numbers start again at 1), replacing
+    the longest-idle lane when there are already as many as publishers.
+
+    Exact for one publisher per topic. What is never counted: samples lost before the first one
+    this subscription received from a publisher (they may as well have been published before it
+    matched) and after the last one. With several publishers on one topic, no loss never counts
+    as one; real losses may be attributed to the wrong lane (and then under-counted).
+    """
+
+    def __init__(self, publishers: Callable[[], int] | None = None, max_lanes: int = 64) -> None:
+        self.lost = 0
+        self.restarts = 0                     # lanes started while every lane was in use
+        self._lanes: list[list[float]] = []   # [last sequence number, monotonic time of it]
+        self._publishers = publishers or (lambda: 1)
+        self._max_lanes = max_lanes
+
+    def see(self, seq: int) -> None:
+        lanes = self._lanes
+        best = None
+        for lane in lanes:
+            if lane[0] < seq and (best is None or lane[0] > best[0]):
+                best = lane
+        if best is not None and best[0] == seq - 1:  # the common case: nothing missing
+            best[0], best[1] = seq, time.monotonic()
+            return
+        n = max(1, min(self._max_lanes, int(self._publishers())))
+        if len(lanes) > n:                    # publishers went away: keep the busiest lanes
+            lanes.sort(key=lambda lane: lane[1])
+            del lanes[:len(lanes) - n]
+            if best is not None and best not in lanes:
+                best = None
+        if best is not None and len(lanes) >= n:
+            self.lost += int(seq - best[0] - 1)
+            best[0], best[1] = seq, time.monotonic()
+            return
+        if len(lanes) >= n:
+            lanes.remove(min(lanes, key=lambda lane: lane[1]))
+            self.restarts += 1
+        lanes.append([seq, time.monotonic()])
 
 
 class CallbackGuard:

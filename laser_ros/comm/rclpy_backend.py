@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import atexit
 import importlib
+import os
 import time
 from typing import Any, Callable
 
@@ -24,7 +25,7 @@ from laser_ros.msgs import normalize_type_name
 
 from . import params as P
 from .args import ArgumentError
-from .node import CallbackGuard, MessageInfo, Node, PublisherBase, SubscriptionBase
+from .node import CallbackGuard, MessageInfo, Node, PublisherBase, SequenceGaps, SubscriptionBase
 from .qos import BEST_EFFORT, KEEP_ALL, RELIABLE, TRANSIENT_LOCAL, VOLATILE, QoSProfile
 
 _STATE: dict[str, Any] = {'probed': None}
@@ -162,6 +163,35 @@ class RclpySubscription(SubscriptionBase):
         self.received = 0
         self.malformed = 0  # rmw drops those before us; see RclpyNode._b_spin_once
         self._sub: Any = None
+        # what never reached us (overwritten in a keep-last queue, undecodable), from the
+        # publication sequence numbers rmw_fastrtps puts in the message info
+        self.gaps = SequenceGaps(self._publishers_cached)
+        self._sequenced: bool | None = None   # None: no sample yet; False: rmw gives none
+        self._n_pub = (0.0, 1)
+
+    @property
+    def lost(self) -> int | None:  # type: ignore[override]
+        return None if self._sequenced is False else self.gaps.lost
+
+    def _publishers_cached(self) -> int:
+        t, n = self._n_pub
+        now = time.monotonic()
+        if now - t > 0.2:  # a graph query: at most 5 a second, and only when samples are missing
+            n = self.get_publisher_count()
+            self._n_pub = (now, n)
+        return n
+
+    def _sequence(self, info: Any) -> None:
+        try:
+            seq = info.get('publication_sequence_number')
+        except AttributeError:
+            seq = None
+        if not seq:  # rmw: RMW_MESSAGE_INFO_SEQUENCE_NUMBER_UNSUPPORTED (None or 0)
+            if self._sequenced is None:
+                self._sequenced = False
+            return
+        self._sequenced = True
+        self.gaps.see(int(seq))
 
     @property
     def topic_name(self) -> str:
@@ -215,6 +245,9 @@ class RclpyNode(Node):
         self._wake_gc = self._rnode.create_guard_condition(lambda: None)
         self._exec_guard = CallbackGuard(self, 'executor')
         self._ran = 0
+        self._exact_wait = os.environ.get('LASER_RCLPY_EXECUTOR', 'exact') != 'stock'
+        self._wait_set: Any = None
+        self._wait_counts: tuple = ()
         level = self._initial_log_level()
         if level != 'info':
             try:
@@ -272,15 +305,18 @@ class RclpyNode(Node):
         guard = CallbackGuard(self, f'subscription {resolved} [{type_name}]')
         wrapper = RclpySubscription(self, type_name, qos, raw, guard)
 
+        # two parameters: rclpy passes the message info too (its sequence number: wrapper.lost)
         if raw:
-            def on_msg(data: Any) -> None:
+            def on_msg(data: Any, info: Any) -> None:
                 wrapper.received += 1
                 self._ran += 1
+                wrapper._sequence(info)
                 guard.call(callback, bytes(data), MessageInfo(time.time_ns(), 0))
         else:
-            def on_msg(msg: Any) -> None:
+            def on_msg(msg: Any, info: Any) -> None:
                 wrapper.received += 1
                 self._ran += 1
+                wrapper._sequence(info)
                 guard.call(callback, msg)
 
         wrapper._sub = self._rnode.create_subscription(cls, topic, on_msg, to_rclpy_qos(qos),
@@ -309,12 +345,82 @@ class RclpyNode(Node):
         except Exception:  # noqa: BLE001
             pass
 
+    def _wait_exact(self, timeout_s: float) -> None:
+        """One wait on exactly this node's entities, then its ready subscriptions taken and run here.
+
+        rclpy's ``SingleThreadedExecutor.spin_once`` rebuilds its wait set through a Python
+        generator on every call (a context manager per entity, a timeout ``Timer``, a ``Task`` per
+        callback): measured here ~0.1-0.3 ms per message, the largest share of a closed-loop
+        step's ROS overhead (issue 11). Here one ``WaitSet`` (re-used while the entity counts stay
+        the same) holds every entity the executor would wait on; ready subscriptions are taken
+        and their callbacks called directly; anything else that is ready (timers, parameter
+        services, clients, QoS events) is handed to the executor, which dispatches it exactly as
+        before. ``LASER_RCLPY_EXECUTOR=stock`` uses the executor alone (benchmarks compare both).
+        """
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
+
+        n = self._rnode
+        ex = self._executor
+        subs, timers, clients, services = (list(n.subscriptions), list(n.timers), list(n.clients),
+                                           list(n.services))
+        guards = [*n.guards, ex._guard, ex._sigint_gc]
+        waitables = list(n.waitables)
+        n_events = sum(w.get_num_entities().num_events for w in waitables)
+        counts = (len(subs), len(guards), len(timers), len(clients), len(services), n_events,
+                  sum(w.get_num_entities().num_subscriptions for w in waitables))
+        if counts[6] or any(w.get_num_entities().num_timers or w.get_num_entities().num_clients
+                            or w.get_num_entities().num_services
+                            or w.get_num_entities().num_guard_conditions for w in waitables):
+            ex.spin_once(timeout_sec=timeout_s)   # a waitable we do not model: the stock path
+            return
+        if self._wait_set is None or self._wait_counts != counts:
+            self._wait_set = _rclpy.WaitSet(counts[0], counts[1], counts[2], counts[3], counts[4],
+                                            counts[5], n.context.handle)
+            self._wait_counts = counts
+        ws = self._wait_set
+        ws.clear_entities()
+        for e in subs:
+            ws.add_subscription(e.handle)
+        for e in clients:
+            ws.add_client(e.handle)
+        for e in services:
+            ws.add_service(e.handle)
+        for e in timers:
+            ws.add_timer(e.handle)
+        for e in guards:
+            ws.add_guard_condition(e.handle)
+        for w in waitables:
+            w.add_to_wait_set(ws)
+        ws.wait(int(timeout_s * 1e9))
+        ready = ws.get_ready_entities('subscription')
+        for sub in subs:
+            if sub.handle.pointer in ready:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is not None:
+                    if sub._callback_type is sub.CallbackType.MessageOnly:
+                        sub.callback(taken[0])
+                    else:
+                        sub.callback(*taken)
+        # guard conditions are consumed by the wait: ours only wakes us; the executor's own
+        # (_guard: node added/removed) is retriggered so that its next spin sees it
+        gready = ws.get_ready_entities('guard_condition')
+        if ex._guard.handle.pointer in gready:
+            ex._guard.trigger()
+        if (ws.get_ready_entities('timer') or ws.get_ready_entities('client')
+                or ws.get_ready_entities('service') or ex._guard.handle.pointer in gready
+                or any(w.is_ready(ws) for w in waitables)
+                or any(g.handle.pointer in gready for g in n.guards if g is not self._wake_gc)):
+            ex.spin_once(timeout_sec=0)
+
     def _b_spin_once(self, timeout_s: float) -> int:
         from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
 
         before = self._ran
         try:
-            self._executor.spin_once(timeout_sec=min(timeout_s, 0.1))
+            if self._exact_wait:
+                self._wait_exact(min(timeout_s, 0.1))
+            else:
+                self._executor.spin_once(timeout_sec=min(timeout_s, 0.1))
         except ExternalShutdownException:
             self._stop.set()
         except (KeyboardInterrupt, SystemExit):

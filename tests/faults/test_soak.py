@@ -5,8 +5,11 @@ memory, while 1% wrong-size observations interleaved among them get no answer an
 
     OMP_NUM_THREADS=1 pytest -m slow tests/faults/test_soak.py -s
 
-prints one line ``SOAK {json}`` (n, answered, rss_warm_mib, rss_end_mib, latency p50/p99/max ms,
-wall s) for the README."""
+Twice: on the DDS backend (in this process, whose harness can inject raw samples) and on rclpy
+(node and test nodes real rclpy / Fast DDS: the run is the same function in a child process,
+tests/faults/backend_child.py, since a process picks its backend once). Each prints one line
+``SOAK {json}`` (n, answered, rss_warm_mib, rss_end_mib, latency p50/p99/max ms, wall s,
+backend) for the README."""
 
 from __future__ import annotations
 
@@ -24,8 +27,9 @@ import pytest
 # the helpers (and the DDS pin of this process, and the children's backend) of tests/test_nodes.py
 from test_nodes import Harness, diag_values, ns, time_msg, write_policy  # noqa: E402
 
+from faults.backend_child import rclpy_usable, run_on_backend
 from laser_ros.comm import QoSProfile, msg_type
-from sim_bridge.rollout import POLICY_MODULE
+from sim_bridge.rollout import POLICY_MODULE, private_domain_id
 
 N = int(os.environ.get('LASER_SOAK_N', '20000'))
 WARMUP = 1000          # valid observations answered before the first RSS sample
@@ -55,7 +59,28 @@ def test_policy_node_soak_lockstep_bounded_memory(tmp_path):
         h.close()
 
 
-def _soak(h: Harness, policy_dir: Path) -> None:
+@pytest.mark.slow
+def test_policy_node_soak_lockstep_bounded_memory_rclpy(tmp_path):
+    ok, why = rclpy_usable()
+    if not ok:
+        pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
+    policy_dir = write_policy(tmp_path / 'small')
+    summary = run_on_backend('rclpy', 'faults.test_soak', 'soak_scenario',
+                             {'policy_dir': str(policy_dir)},
+                             domain=private_domain_id(os.getpid() + 11), timeout=120 + 0.02 * N)
+    assert summary['backend'] == 'rclpy' and summary['lost'] == 0, summary
+
+
+def soak_scenario(policy_dir: str) -> dict[str, Any]:
+    """The soak with this process's backend (run by backend_child.py)."""
+    h = Harness(domain=int(os.environ['ROS_DOMAIN_ID']))
+    try:
+        return _soak(h, Path(policy_dir))
+    finally:
+        h.close()
+
+
+def _soak(h: Harness, policy_dir: Path) -> dict[str, Any]:
     pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(policy_dir), 'seed': 3,
                                             'diagnostics_period_s': 0.5})
     node = h.node()
@@ -149,8 +174,11 @@ def _soak(h: Harness, policy_dir: Path) -> None:
     assert d['rejected_wrong_size'] == str(n_bad), d
     assert int(d['chunks_published']) == n_valid and int(d['observations_received']) == N, d
     assert d['rejected_bad_action'] == '0' and d['rejected_malformed'] == '0', d
+    # lockstep over reliable loopback: the sequence-number count must not invent a loss
+    assert d['dropped_observations'] == ('0' if h.env['LASER_ROS_BACKEND'] == 'rclpy' else 'n/a'), d
     assert rss_end - rss_warm < MAX_RSS_GROWTH_MIB, summary
     assert pol.poll() is None
     pol.signal(signal.SIGINT)
     assert h.wait_exit(pol, 15) == 0
     assert 'Traceback' not in '\n'.join(pol.stderr_tail)
+    return summary

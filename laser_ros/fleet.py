@@ -1,0 +1,466 @@
+"""Fleet mode of ``laser_policy_node``: one node, one policy, N robots (docs/TOPICS.md, *Fleet*).
+
+    laser_policy_node --ros-args -p robots:=4 -p seed:=0
+    laser_policy_node --ros-args -p robot_namespaces:='[/arm_left, /arm_right]' -p seeds:='[7, 9]'
+
+Robot ``i`` (namespace ``ns_i``: ``/robot_<i>`` for ``robots:=N``, else the ``robot_namespaces``
+entry) publishes ``<ns_i>/laser/observation`` and gets each answer on ``<ns_i>/laser/action_chunk``
+(the ``observation_topic`` and ``action_topic`` parameters put under the robot's namespace), with
+the observation's header, exactly as from a single-robot node. ``/diagnostics`` stays global: the
+status ``laser_policy_node`` (model identity, totals, batching; ``action_chunk_subscribers`` is the
+fewest readers any robot's chunks have) and one status ``laser_policy_node/<ns_i>`` per robot
+(its topics, seed, counters, rejections, latency).
+
+Batching. Subscription callbacks only queue ``(robot, observation, arrival time)``. The node's
+loop waits for the first observation, then runs every callback that is ready at once (a tick:
+what arrived while the previous batch was computed; ``batch_window_s`` > 0 also waits that long
+for more), at most ``max_batch`` observations, and answers them in one forward pass. Each valid
+observation draws its noise from its robot's own generator (``torch.Generator().manual_seed(seed_i)``,
+``seed_i = seeds[i]`` or ``seed + i``) in that robot's arrival order, exactly as a single-robot node
+draws it; rejected ones draw nothing and never enter the batch. So robot ``i``'s chunks are those of
+a single-robot node with seed ``seed_i`` given the same observations, whatever the other robots send:
+
+* ``batching:=exact`` (default): the deterministic part runs batched with every ``Linear`` layer
+  evaluated row by row inside one ``baddbmm`` (per row the same kernel as batch 1: CPU batched
+  matmuls differ from batch-1 ones in the last bits, ~1e-6). Checked bit for bit against batch-1
+  acting at start-up at several batch sizes; if it differs (e.g. IFQL's critic ensemble), one
+  forward pass per observation is used instead, which is exact by construction;
+* ``batching:=fast``: plain batched matmuls, checked to 1e-4 at start-up (max error reported);
+* ``batching:=none``: one forward pass per observation (the single-robot node's path, batch 1).
+
+A batch of one always takes the single-robot node's own path (traced at batch 1). With
+``fast_path`` the batched function is traced once (dynamic batch size) and checked like the rest;
+``runtime:=onnx`` runs a batch as one onnxruntime session run, checked the same way (bit for bit
+with ``exact``: it was, for the exports tried here), else one run per observation.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any, Callable, NamedTuple
+
+from laser_ros import topics
+from laser_ros.comm.names import NameError_, normalize_namespace
+from laser_ros.policy_node import STATUS_NAME, ChunkWriter, identity_values, one_line
+from laser_ros.topics import TOPICS
+
+BATCHING = ('exact', 'fast', 'none')
+FAST_ATOL = 1e-4   # as the ONNX export's parity check
+
+
+class FleetConfig(NamedTuple):
+    namespaces: list[str]
+    seeds: list[int]
+    batching: str
+    max_batch: int
+    batch_window_s: float
+
+
+def is_fleet(params: dict[str, Any]) -> bool:
+    return int(params['robots']) != 0 or bool(params['robot_namespaces'])
+
+
+def fleet_config(params: dict[str, Any]) -> FleetConfig:
+    """The fleet of the node's parameters, or ValueError (one line)."""
+    n, names = int(params['robots']), list(params['robot_namespaces'])
+    if n < 0:
+        raise ValueError(f'robots must be >= 0, got {n}')
+    if names:
+        if n and n != len(names):
+            raise ValueError(f'robots:={n} but robot_namespaces names {len(names)} robots')
+        try:
+            namespaces = [normalize_namespace(x) for x in names]
+        except NameError_ as e:
+            raise ValueError(f'robot_namespaces: {e}') from None
+        if '/' in namespaces:
+            raise ValueError("robot_namespaces: '/' is not a robot namespace (use robots:=0 for one robot)")
+        dup = sorted({x for x in namespaces if namespaces.count(x) > 1})
+        if dup:
+            raise ValueError(f'robot_namespaces: {", ".join(dup)} given twice')
+    else:
+        namespaces = [f'/robot_{i}' for i in range(n)]
+    seeds = [int(s) for s in params['seeds']] or [int(params['seed']) + i for i in range(len(namespaces))]
+    if len(seeds) != len(namespaces):
+        raise ValueError(f'seeds names {len(seeds)} seeds for {len(namespaces)} robots')
+    batching = str(params['batching']).strip().lower()
+    if batching not in BATCHING:
+        raise ValueError(f"batching must be one of {', '.join(BATCHING)}, got {params['batching']!r}")
+    max_batch = int(params['max_batch'])
+    if max_batch < 0:
+        raise ValueError(f'max_batch must be >= 0, got {max_batch}')
+    window = float(params['batch_window_s'])
+    if window < 0:
+        raise ValueError(f'batch_window_s must be >= 0, got {window:g}')
+    return FleetConfig(namespaces, seeds, batching, max_batch or len(namespaces), window)
+
+
+def robot_topic(namespace: str, topic: str) -> str:
+    """``topic`` under a robot's namespace: ('/robot_0', '/laser/observation') -> '/robot_0/laser/observation'."""
+    return namespace.rstrip('/') + '/' + topic.lstrip('/')
+
+
+# ---------------------------------------------------------------------------- batched acting
+
+
+# ATen's baddbmm runs one MKL addmm per batch item (the kernel F.linear runs at batch 1) only
+# when an item's product has at least this many multiply-adds; smaller ones take a naive loop
+ATEN_SMALL_BMM = 400
+
+
+def _rowwise_copy(policy: Any) -> tuple[Any, bool]:
+    """A copy of ``policy`` (sharing its weights) whose ``Linear`` layers compute each row of a
+    batch as its own batch-1 product, and whether every layer does it in one op (traceable).
+
+    A layer of ``K * N >= ATEN_SMALL_BMM`` weights is one ``baddbmm`` over the batch with the
+    weight expanded (stride 0): one ``addmm`` per row, as ``F.linear`` at batch 1; a smaller one
+    is ``F.linear`` row by row (its few multiply-adds cost less than the ops)."""
+    import copy  # noqa: PLC0415
+
+    import torch  # noqa: PLC0415
+    import torch.nn.functional as F  # noqa: PLC0415
+
+    class RowwiseLinear(torch.nn.Module):
+        def __init__(self, lin: torch.nn.Linear) -> None:
+            super().__init__()
+            self.weight, self.bias = lin.weight, lin.bias
+            self.small = lin.in_features * lin.out_features < ATEN_SMALL_BMM
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            if self.small:
+                return torch.cat([F.linear(x[i:i + 1], self.weight, self.bias) for i in range(x.shape[0])])
+            b, (n, k) = x.shape[0], self.weight.shape
+            bias = self.bias if self.bias is not None else x.new_zeros(n)
+            return torch.baddbmm(bias.expand(b, 1, n), x.unsqueeze(1),
+                                 self.weight.t().expand(b, k, n)).squeeze(1)
+
+    # the copy's modules, not its tensors: weights stay shared with the node's policy
+    memo = {id(t): t for t in [*policy.parameters(), *policy.buffers()]}
+    twin = copy.deepcopy(policy, memo)
+    one_op = True
+    for m in list(twin.modules()):
+        for name, child in list(m.named_children()):
+            if isinstance(child, torch.nn.Linear):
+                setattr(m, name, RowwiseLinear(child))
+                one_op = one_op and not getattr(m, name).small
+    return twin.eval(), one_op
+
+
+def _traced(fn_module: Any, obs: Any, w: Any) -> Any:
+    """``torch.jit.trace`` of ``fn_module(obs, w)``; the batch size stays dynamic (checked after)."""
+    import warnings  # noqa: PLC0415
+
+    import torch  # noqa: PLC0415
+
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter('ignore')
+        return torch.jit.trace(fn_module, (obs, w), check_trace=False)
+
+
+class FleetActor:
+    """``actor(obs (B, obs_dim), w) -> (chunks (B, h * A), projected (B,))`` for a batch: a batch
+    of one through the single-robot node's actor, larger ones through ``batched`` (or row by row
+    through the single actor when there is none)."""
+
+    def __init__(self, single: Any, batched: Callable[[Any, Any], Any] | None, description: str) -> None:
+        self.single = single
+        self.batched = batched
+        self.description = description
+
+    def __call__(self, obs: Any, w: Any) -> tuple[Any, Any]:
+        import torch  # noqa: PLC0415
+
+        with torch.no_grad():
+            b = obs.shape[0]
+            if b == 1:
+                return self.single.act_from_noise(obs, w)
+            if self.batched is not None:
+                return self.batched(obs, w)
+            k = w.shape[0] // b   # noise rows per observation (IFQL: N candidates)
+            rows = [self.single.act_from_noise(obs[i:i + 1], w[i * k:(i + 1) * k]) for i in range(b)]
+            return torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
+
+
+def _check(fn: Callable[[Any, Any], Any], single: Any, policy: Any, sizes: list[int], exact: bool,
+           warmup: int = 3) -> tuple[bool, float]:
+    """Whether ``fn`` equals batch-1 acting row for row at each batch size of ``sizes`` (bit for
+    bit, or to FAST_ATOL), and the largest difference seen."""
+    import torch  # noqa: PLC0415
+
+    spec = policy.spec
+    dev = next(policy.parameters()).device
+    gen = torch.Generator(device=dev).manual_seed(54321)
+    worst = 0.0
+    with torch.no_grad():
+        for j, b in enumerate(sizes * 2):   # the second round runs after the JIT's profiling runs
+            scale = 3.0 * (j % 3)
+            obs = scale * torch.randn(b, spec.obs_dim, generator=gen, device=dev)
+            w = (1.0 + scale) * policy.draw_noise(b, False, gen, dev)
+            for _ in range(warmup if j == 0 else 1):
+                got_a, got_out = fn(obs, w)
+            ref_a, ref_out = FleetActor(single, None, '')(obs, w)
+            if got_a.shape != ref_a.shape or not torch.equal(got_out.bool(), ref_out.bool()):
+                return False, float('inf')
+            err = float((got_a.float() - ref_a.float()).abs().max())
+            worst = max(worst, err)
+            if (exact and not torch.equal(got_a, ref_a)) or err > FAST_ATOL:
+                return False, worst
+    return True, worst
+
+
+def build_fleet_actor(single: Any, batching: str, *, largest: int, fast_path: bool = True,
+                      onnx: bool = False) -> FleetActor:
+    """The fleet's actor for ``single`` (the single-robot node's: traced, eager or onnx), checked
+    at start-up against batch-1 acting at batch sizes up to ``largest``; falls back to one forward
+    pass per observation, which is exact by construction."""
+    import torch  # noqa: PLC0415
+
+    policy = getattr(single, 'eager', single)   # the ChunkPolicy behind a traced or onnx actor
+    if batching == 'none' or largest < 2:
+        return FleetActor(single, None, 'one forward pass per observation')
+    sizes = sorted({b for b in (2, 3, 5, 8, 13, 32, largest) if b <= largest})
+
+    class _Core(torch.nn.Module):
+        def __init__(self, pol: Any) -> None:
+            super().__init__()
+            self.pol = pol
+
+        def forward(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            return self.pol.act_from_noise(obs, w)
+
+    candidates: list[tuple[str, Callable[[], Callable[[Any, Any], Any]]]] = []
+    if onnx:   # one session run for the batch (B is dynamic in the export), checked like the rest
+        candidates.append(('onnxruntime, batched', lambda: single.act_from_noise))
+    else:
+        twin, one_op = _rowwise_copy(policy) if batching == 'exact' else (policy, True)
+        what = 'row-exact batched' if batching == 'exact' else 'batched matmuls'
+        dev = next(policy.parameters()).device
+        if fast_path and one_op:   # a trace would unroll a row loop at the traced batch size
+            def traced() -> Callable[[Any, Any], Any]:
+                g = torch.Generator(device=dev).manual_seed(1)
+                o = torch.randn(2, policy.spec.obs_dim, generator=g, device=dev)
+                return _traced(_Core(twin).eval(), o, policy.draw_noise(2, False, g, dev))
+            candidates.append((f'{what}, traced', traced))
+        candidates.append((f'{what}, eager', lambda: twin.act_from_noise))
+    why = []
+    for name, make in candidates:
+        try:
+            fn = make()
+            ok, err = _check(fn, single, policy, sizes, exact=(batching == 'exact'))
+        except Exception as e:  # noqa: BLE001  (batching is an optimisation: never fatal)
+            why.append(f'{name}: {one_line(f"{type(e).__name__}: {e}", 120)}')
+            continue
+        if ok:
+            detail = 'bit-identical' if batching == 'exact' else f'max abs error {err:.1e}'
+            return FleetActor(single, fn, f'{name} ({detail} at B = {", ".join(map(str, sizes))})')
+        why.append(f'{name}: differs from batch-1 acting' + ('' if err == float('inf') else f' by {err:.1e}'))
+    return FleetActor(single, None, f'one forward pass per observation ({"; ".join(why)})')
+
+
+# ---------------------------------------------------------------------------- the node
+
+
+class FleetPolicyNode:
+    def __init__(self, node: Any, fleet: Any, meta: dict[str, Any], params: dict[str, Any],
+                 config: FleetConfig, inference_path: str) -> None:
+        from laser_ros.comm import msg_type  # noqa: PLC0415
+        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
+
+        self.node = node
+        self.fleet = fleet
+        self.meta = meta
+        self.p = params
+        self.cfg = config
+        self.inference_path = inference_path
+        self.log = node.get_logger()
+        self.spec = spec = fleet.spec
+        self.InputRejected = InputRejected
+        self.chunks = ChunkWriter(spec)
+        self.Header = self.chunks.Header
+        self.DiagnosticArray = msg_type('diagnostic_msgs/msg/DiagnosticArray')
+        self.DiagnosticStatus = msg_type('diagnostic_msgs/msg/DiagnosticStatus')
+        self.KeyValue = msg_type('diagnostic_msgs/msg/KeyValue')
+        n = len(config.namespaces)
+        self.received = [0] * n
+        self.published = [0] * n
+        self._at_report = [(0, 0)] * n   # (rejected, wrong size) per robot at the last status
+        self._diag_subs = -1
+        self.queue: deque[tuple[int, Any, float]] = deque()
+
+        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
+                                              TOPICS[topics.DIAGNOSTICS].qos)
+        self.chunk_pubs, self.obs_subs = [], []
+        for i, ns in enumerate(config.namespaces):
+            self.chunk_pubs.append(node.create_publisher(
+                self.chunks.JointTrajectory, robot_topic(ns, params['action_topic']),
+                TOPICS[topics.ACTION_CHUNK].qos))
+            sub = node.create_subscription('sensor_msgs/msg/JointState',
+                                           robot_topic(ns, params['observation_topic']),
+                                           lambda msg, i=i: self.on_observation(i, msg),
+                                           TOPICS[topics.OBSERVATION].qos)
+            if hasattr(sub, 'max_sample_bytes'):  # as the single-robot node (issue 14)
+                sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
+            self.obs_subs.append(sub)
+        node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
+        node.create_timer(0.1, self._diag_on_new_subscriber)
+
+    # -- observations -> chunks ------------------------------------------------------------
+    def on_observation(self, i: int, msg: Any) -> None:
+        # only queued: the loop answers a tick's observations in one forward pass
+        self.received[i] += 1
+        self.queue.append((i, msg, time.perf_counter()))
+
+    def spin(self) -> None:
+        """Until shutdown: wait for an observation, gather the tick's others, answer them all."""
+        node, cfg = self.node, self.cfg
+        while node.ok():
+            if not self.queue:
+                node.spin_once(0.1)
+                if not self.queue:
+                    continue
+            deadline = time.perf_counter() + cfg.batch_window_s
+            while len(self.queue) < cfg.max_batch and node.ok():
+                left = deadline - time.perf_counter()
+                if node.spin_once(max(0.0, left)) == 0 and left <= 0:
+                    break   # nothing else is ready: the tick is complete
+            self.flush()
+
+    def flush(self) -> None:
+        items = [self.queue.popleft() for _ in range(min(len(self.queue), self.cfg.max_batch))]
+        if not items:
+            return
+        results = self.fleet.answer_batch([(i, msg.position, t) for i, msg, t in items])
+        for (i, msg, _), r in zip(items, results):
+            if isinstance(r, self.InputRejected):
+                self.log.warning(f'{self.cfg.namespaces[i]}: rejected observation: {one_line(r)}; '
+                                 'no action published', throttle_duration_sec=1.0)
+                continue
+            self.chunk_pubs[i].publish(self.chunks.message(msg.header, r))
+            self.published[i] += 1
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def _diag_on_new_subscriber(self) -> None:
+        n = self.diag_pub.get_subscription_count()
+        if n > self._diag_subs:
+            self._diag_subs = n
+            self.publish_diagnostics()
+        else:
+            self._diag_subs = n
+
+    def robot_values(self, i: int) -> dict[str, str]:
+        srv, sub = self.fleet.robots[i], self.obs_subs[i]
+        rej = srv.rejected
+        malformed = int(getattr(sub, 'malformed', 0))
+        oversized = int(getattr(sub, 'oversized', 0))
+        lat = srv.latency_stats_ms()
+        v = {
+            'namespace': self.cfg.namespaces[i],
+            'observation_topic': sub.topic_name,
+            'action_topic': self.chunk_pubs[i].topic_name,
+            'seed': str(self.cfg.seeds[i]),
+            'observations_received': str(self.received[i]),
+            'chunks_published': str(self.published[i]),
+            # sent to this robot's topic but never taken (keep-last overflow), where the transport
+            # says so ('n/a' where it has no sequence numbers), as the single-robot node reports it
+            'dropped_observations': 'n/a' if getattr(sub, 'lost', None) is None else str(int(sub.lost)),
+            'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
+            'rejected_wrong_size': str(rej.get('wrong_size', 0)),
+            'rejected_non_finite': str(rej.get('non_finite', 0)),
+            'rejected_out_of_range': str(rej.get('out_of_range', 0)),
+            'rejected_malformed': str(malformed),
+            'rejected_oversized': str(oversized),
+            'rejected_bad_action': str(rej.get('bad_action', 0)),
+            'last_reject_reason': one_line(srv.last_rejection or str(getattr(sub, 'last_drop_reason', ''))),
+            'action_chunk_subscribers': str(self.chunk_pubs[i].get_subscription_count()),
+        }
+        for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):   # arrival at the node -> chunk ready
+            v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
+        return v
+
+    def values(self, robots: list[dict[str, str]]) -> dict[str, str]:
+        f = self.fleet
+        total = lambda key: str(sum(int(r[key]) for r in robots))  # noqa: E731
+        lat = f.latency_stats_ms()
+        dropped = [r['dropped_observations'] for r in robots]
+        v = {
+            **identity_values(self.meta, self.p, self.spec, self.inference_path),
+            'robots': str(len(robots)),
+            'robot_namespaces': ','.join(self.cfg.namespaces),
+            'seeds': ','.join(map(str, self.cfg.seeds)),
+            'batching': self.cfg.batching,
+            'max_batch': str(self.cfg.max_batch),
+            'batch_window_s': repr(self.cfg.batch_window_s),
+            'batches': str(f.batches),
+            'batch_size_mean': repr(f.batched_observations / f.batches) if f.batches else 'nan',
+            'batch_size_max': str(f.largest_batch),
+            **{k: total(k) for k in ('observations_received', 'chunks_published', 'rejected_inputs',
+                                     'rejected_wrong_size', 'rejected_non_finite', 'rejected_out_of_range',
+                                     'rejected_malformed', 'rejected_oversized', 'rejected_bad_action')},
+            'dropped_observations': str(sum(map(int, dropped))) if all(x.isdigit() for x in dropped) else 'n/a',
+            'last_reject_reason': next((f'{r["namespace"]}: {r["last_reject_reason"]}' for r in robots
+                                        if r['last_reject_reason']), ''),
+            # the bridge waits until its chunks reach its readers: the fewest any robot has
+            'action_chunk_subscribers': str(min(int(r['action_chunk_subscribers']) for r in robots)),
+        }
+        for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):
+            v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
+        return v
+
+    def publish_diagnostics(self) -> None:
+        robots = [self.robot_values(i) for i in range(len(self.cfg.namespaces))]
+        statuses, levels = [], []
+        for i, v in enumerate(robots):
+            rejected, wrong = int(v['rejected_inputs']), int(v['rejected_wrong_size'])
+            if wrong > self._at_report[i][1]:
+                level, message = 2, (f'observations of the wrong size: the checkpoint expects '
+                                     f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
+            elif rejected > self._at_report[i][0]:
+                level, message = 1, f'rejected inputs: {v["last_reject_reason"]}'
+            else:
+                level, message = 0, f'ok: {v["chunks_published"]} chunks'
+            self._at_report[i] = (rejected, wrong)
+            levels.append((level, message, v['namespace']))
+            statuses.append(self._status(f'{STATUS_NAME}{v["namespace"]}', level, message, v))
+        v = self.values(robots)
+        level, message, ns = max(levels, key=lambda x: x[0])
+        message = (f'{ns}: {message}' if level else
+                   f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots ({self.inference_path})')
+        statuses.insert(0, self._status(STATUS_NAME, level, message, v))
+        self.diag_pub.publish(self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()),
+                                                   status=statuses))
+
+    def _status(self, name: str, level: int, message: str, v: dict[str, str]) -> Any:
+        return self.DiagnosticStatus(level=bytes([level]), name=name, message=message,
+                                     hardware_id=self.node.fully_qualified_name,
+                                     values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
+
+
+def run_fleet(node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any], config: FleetConfig,
+              path: str) -> None:
+    """Serve the fleet of ``config`` with the single-robot node's ``server`` actor until shutdown."""
+    from laser_ros.policy_server import FleetServer  # noqa: PLC0415
+
+    single = server.policy
+    actor = build_fleet_actor(single, config.batching, largest=config.max_batch,
+                              fast_path=bool(params['fast_path']), onnx=(path == 'onnx'))
+    fleet = FleetServer(getattr(single, 'eager', single), actor, seeds=config.seeds,
+                        deterministic=bool(params['deterministic']), device=params['device'])
+    inference = f'{path} (batch 1); batching {config.batching}: {actor.description}'
+    fn = FleetPolicyNode(node, fleet, meta, params, config, inference)
+    spec = fleet.spec
+    n = len(config.namespaces)
+    node.get_logger().info(
+        f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
+        f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
+        f'sha256 {str(meta["weights_sha256"])[:12]}; {inference}; seeds '
+        f'{",".join(map(str, config.seeds))}, '
+        f'{"deterministic" if params["deterministic"] else "stochastic"}) from {meta["directory"]}: '
+        f'a fleet of {n} robots, answering {fn.obs_subs[0].topic_name} on {fn.chunk_pubs[0].topic_name}'
+        + (f' ... {fn.obs_subs[-1].topic_name} on {fn.chunk_pubs[-1].topic_name}' if n > 1 else '')
+        + f'; up to {config.max_batch} observations per forward pass')
+    print('READY', flush=True)
+    fn.spin()
+    f = fleet
+    node.get_logger().info(f'answered {sum(fn.published)} of {sum(fn.received)} observations from '
+                           f'{n} robots in {f.batches} forward passes'
+                           + (f' (mean batch {f.batched_observations / f.batches:.2f})' if f.batches else ''))
