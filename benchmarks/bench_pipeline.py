@@ -6,7 +6,8 @@
 2. Closed-loop rate (environment steps per second, first observation to last step):
    * in-process: ``laser_train.evaluate.run_episode`` stepping the same policy (eager, traced);
    * over ROS 2: ``sim_bridge_node`` + ``laser_policy_node`` as two processes (lockstep) on real
-     rclpy and on the fallback DDS backend, each as a fraction of the in-process rate; and the full
+     rclpy (our exact-entity wait, and rclpy's stock executor) and on the fallback DDS backend,
+     each as a fraction of the in-process rate; and the full
      ``laser-rollout`` trio (+ ``mcap_recorder``) on rclpy.
 
     .venv/bin/python benchmarks/bench_pipeline.py                 # shipped policy, or a cpu-preset-sized one
@@ -102,9 +103,10 @@ def in_process(ckpt: Path, episodes: int, seed: int) -> dict:
     return out
 
 
-def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, backend: str = '') -> dict:
+def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, backend: str = '',
+             extra_env: dict[str, str] | None = None) -> dict:
     """The closed loop as separate node processes; ``backend`` (rclpy | dds) sets LASER_ROS_BACKEND
-    for every node ('' = default)."""
+    for every node ('' = default); ``extra_env`` is added to every node's environment."""
     from sim_bridge.rollout import (
         BRIDGE_MODULE,
         POLICY_MODULE,
@@ -120,6 +122,7 @@ def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, ba
     env = loopback_env(domain)
     if backend:
         env['LASER_ROS_BACKEND'] = backend
+    env.update(extra_env or {})
     run = Rollout(env=env, out=open(os.devnull, 'w'))
     names = ['bridge', 'policy'] + (['recorder'] if record else [])
     try:
@@ -139,7 +142,7 @@ def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, ba
     return {'steps': s['steps'], 'seconds': round(s['run_s'], 3), 'steps_per_s': round(s['steps_per_s'], 1),
             'chunks': chunks, 'ms_per_chunk_round_trip': round(1e3 * s['run_s'] / chunks, 3),
             'success_rate': s['success_rate'], 'timeouts': s['timeouts'],
-            'bag_messages': run.bag_messages}
+            'round_trip_ms': s.get('round_trip_ms'), 'bag_messages': run.bag_messages}
 
 
 def main() -> int:
@@ -149,6 +152,9 @@ def main() -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('-n', type=int, default=1000, help='latency samples per path')
     ap.add_argument('--domain-id', type=int, default=None)
+    ap.add_argument('--repeats', type=int, default=1,
+                    help='closed loops run this many times, interleaved (in-process, then each ROS '
+                         'configuration); the medians and the median of the per-repeat ratios are reported')
     a = ap.parse_args()
     torch.set_num_threads(1)
     from laser_ros.policy_node import DEFAULT_CHECKPOINT
@@ -175,15 +181,33 @@ def main() -> int:
                    'hidden_dims': list(spec.hidden_dims), 'flow_steps': spec.flow_steps},
         'env': ENV, 'episodes': a.episodes, 'seed': a.seed,
         'latency_per_chunk_batch1': latency(ckpt, a.n),
-        'closed_loop_in_process': in_process(ckpt, a.episodes, a.seed),
     }
-    inproc = res['closed_loop_in_process']['traced']['steps_per_s']
-    loops = {}
-    for backend in ('rclpy', 'dds'):
-        row = over_dds(ckpt, a.episodes, a.seed, False, domain, backend)
-        row['of_in_process_traced'] = round(row['steps_per_s'] / inproc, 3)
-        loops[backend] = row
-    res['closed_loop_bridge_policy'] = loops
+    # rclpy: our exact-entity wait (default) and rclpy's stock SingleThreadedExecutor
+    # (laser_ros/comm/README.md, "Spinning on rclpy"); then the fallback DDS backend
+    configs = (('rclpy', 'rclpy', {}), ('rclpy_stock_executor', 'rclpy', {'LASER_RCLPY_EXECUTOR': 'stock'}),
+               ('dds', 'dds', {}))
+    # interleaved repeats: this VM's timings drift by +-10% from one run to the next, so a
+    # ratio is taken within each repeat (in-process and ROS runs back to back) and the median kept
+    reps = []
+    for _ in range(max(1, a.repeats)):
+        rep = {'in_process': in_process(ckpt, a.episodes, a.seed)}
+        inproc = rep['in_process']['traced']['steps_per_s']
+        for name, backend, extra in configs:
+            row = over_dds(ckpt, a.episodes, a.seed, False, domain, backend, extra)
+            row['of_in_process_traced'] = round(row['steps_per_s'] / inproc, 3)
+            rep[name] = row
+        reps.append(rep)
+    med = lambda xs: round(float(np.median(xs)), 3)  # noqa: E731
+    res['closed_loop_in_process'] = reps[-1]['in_process']
+    res['closed_loop_bridge_policy'] = {name: reps[-1][name] for name, _, _ in configs}
+    res['closed_loop_repeats'] = {
+        'repeats': len(reps),
+        'in_process_traced_steps_per_s': [r['in_process']['traced']['steps_per_s'] for r in reps],
+        **{name: {'steps_per_s': [r[name]['steps_per_s'] for r in reps],
+                  'of_in_process_traced': [r[name]['of_in_process_traced'] for r in reps],
+                  'median_of_in_process_traced': med([r[name]['of_in_process_traced'] for r in reps]),
+                  'round_trip_p50_ms': [(r[name].get('round_trip_ms') or {}).get('p50') for r in reps]}
+           for name, _, _ in configs}}
     res['closed_loop_with_recorder_rclpy'] = over_dds(ckpt, a.episodes, a.seed, True, domain, 'rclpy')
     print(json.dumps(res, indent=2))
     return 0

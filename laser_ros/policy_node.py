@@ -17,7 +17,9 @@ answer, one throttled log line and a count. An action chunk that is not finite o
 [-1, 1] is never published. ``/diagnostics`` (status ``laser_policy_node``) carries, every
 ``diagnostics_period_s`` and whenever a new subscriber appears: the model identity (checkpoint,
 weights sha256, agent, env, training step, sizes), rejection counters and the last reason,
-latency percentiles, and how many subscribers the action chunks reach (the bridge waits on it).
+``dropped_observations`` (published to the node but overwritten in its keep-last queue before it
+took them: counted from the publisher's sequence numbers on rclpy, ``n/a`` on DDS), latency
+percentiles, and how many subscribers the action chunks reach (the bridge waits on it).
 
 A missing, corrupt or mismatched checkpoint stops start-up with a one-line ``error: ...``
 (exit status 1), before anything is published.
@@ -407,7 +409,10 @@ def main(argv: list[str] | None = None) -> int:
             f'{pn.chunk_pub.topic_name}')
         print('READY', flush=True)
         node.spin()
-        node.get_logger().info(f'answered {pn.published} of {pn.received} observations')
+        lat = pn.server.latency_stats_ms()
+        node.get_logger().info(f'answered {pn.published} of {pn.received} observations'
+                               + (f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms"
+                                  if lat else ''))
     finally:
         node.shutdown()
     return 0

@@ -160,10 +160,10 @@ class BagWriteError(OSError):
 
     def __str__(self) -> str:
         if self.complete:
-            return (f"{self.what} writing {self.path}: recording stopped; the bag is closed and "
+            return (f"{self.what} writing {self.path}: stopped; the bag is closed and "
                     f"complete with {self.messages} messages ({self.dropped} refused after it "
                     f"filled up)")
-        return (f"{self.what} writing {self.path}: recording stopped; the bag ends with its last "
+        return (f"{self.what} writing {self.path}: stopped; the bag ends with its last "
                 f"complete chunk ({self.messages} messages; {self.lost} lost with the chunk being "
                 f"written, {self.dropped} refused after), without an index: `laser-bag recover "
                 f"{self.path} --out DIR` (on a disk with space) rewrites it")
@@ -434,6 +434,12 @@ class BagWriter:
                 meta["topic_type_hash"] = thash
             self._tls.busy = True
             try:
+                if self._file.can_reserve:  # the new schema and channel records, twice
+                    try:
+                        self._file.reserve(self._reserve_needed(2 * (len(msgdef) + len(qos)) + 512),
+                                           slack=self.chunk_size)
+                    except OSError as e:
+                        self._fail_locked(e)
                 cid = self._add_channel_raw(topic, type_name, "ros2msg", msgdef.encode(), meta)
                 self._register(topic, type_name, cid, qos, thash)
                 try:
@@ -1099,7 +1105,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(rep)
         return 0
-    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+    except (OSError, ValueError) as exc:  # a missing bag, an existing --out, a full disk, ...
         print(f"laser-bag: error: {exc}", file=sys.stderr)
         return 2
 

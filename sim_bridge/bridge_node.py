@@ -195,6 +195,7 @@ class BridgeNode:
         self.last_reject_reason = ''
         self.waiting_ticks = 0
         self.observations = 0
+        self.round_trips: list[float] = []   # s, observation published -> its valid chunk taken
         self.t_first_obs: float | None = None
         self.t_last_step: float | None = None
 
@@ -380,6 +381,7 @@ class BridgeNode:
             return
         self.cur_stamp = -1
         self.consecutive_timeouts = 0
+        self.round_trips.append(time.monotonic() - self.cur_sent)
         self.queue, self.qi, self.chunk_stamp = actions, 0, stamp
         if self.lockstep:
             while self.qi < len(self.queue) and self.apply_next():
@@ -525,8 +527,18 @@ class BridgeNode:
             'observations': self.observations, 'timeouts': self.timeouts,
             'rejected_chunks': self.rejected, 'stale_chunks': self.stale,
             'run_s': busy, 'steps_per_s': (self.steps / busy) if busy > 0 else None,
+            # the policy's share of the run: observation out -> chunk in (ROS both ways + inference)
+            'round_trip_ms': self._percentiles(self.round_trips),
             'per_episode': eps,
         }
+
+    @staticmethod
+    def _percentiles(xs: list[float]) -> dict[str, float] | None:
+        if not xs:
+            return None
+        a = np.asarray(xs) * 1e3
+        return {'p50': round(float(np.percentile(a, 50)), 3), 'p99': round(float(np.percentile(a, 99)), 3),
+                'mean': round(float(a.mean()), 3), 'total_s': round(float(a.sum()) / 1e3, 3)}
 
     def finish(self) -> None:
         self.state = 'done'

@@ -218,6 +218,10 @@ def test_success_rate_in_the_bag_equals_the_bridges(rollout, in_process):
     assert rep['actions']['out_of_range'] == 0
     assert rep['rejections']['episode_rejected_actions'] == 0 and rep['rejections']['episode_timeouts'] == 0
     assert 'laser_policy_node' in rep['diagnostics'] and 'sim_bridge_node' in rep['diagnostics']
+    # lockstep: nothing dropped, and the sequence-number count (rclpy) does not invent a loss
+    # ('n/a': the DDS backend, which has no sequence numbers to count with)
+    dropped = rep['diagnostics']['laser_policy_node']['last_values']['dropped_observations']
+    assert dropped == 'n/a' if os.environ['LASER_ROS_BACKEND_UNDER_TEST'] == 'dds' else dropped in ('0', 'n/a')
 
 
 # ------------------------------------------------------------------------------ recorder

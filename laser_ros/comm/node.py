@@ -148,8 +148,10 @@ class SequenceGaps:
 
     Exact for one publisher per topic. What is never counted: samples lost before the first one
     this subscription received from a publisher (they may as well have been published before it
-    matched) and after the last one. With several publishers on one topic, no loss never counts
-    as one; real losses may be attributed to the wrong lane (and then under-counted).
+    matched) and after the last one. With several publishers on one topic it is an estimate: once
+    each has its lane, no loss counts none, but a real loss may be taken for a new lane (and not
+    counted) or counted in the wrong lane, and a publisher the graph does not list yet may look
+    like a loss of another.
     """
 
     def __init__(self, publishers: Callable[[], int] | None = None, max_lanes: int = 64) -> None:

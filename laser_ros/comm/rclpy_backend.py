@@ -165,21 +165,13 @@ class RclpySubscription(SubscriptionBase):
         self._sub: Any = None
         # what never reached us (overwritten in a keep-last queue, undecodable), from the
         # publication sequence numbers rmw_fastrtps puts in the message info
-        self.gaps = SequenceGaps(self._publishers_cached)
+        # (the publisher count, a graph lookup of ~4 us, is asked only when a sample is missing)
+        self.gaps = SequenceGaps(self.get_publisher_count)
         self._sequenced: bool | None = None   # None: no sample yet; False: rmw gives none
-        self._n_pub = (0.0, 1)
 
     @property
     def lost(self) -> int | None:  # type: ignore[override]
         return None if self._sequenced is False else self.gaps.lost
-
-    def _publishers_cached(self) -> int:
-        t, n = self._n_pub
-        now = time.monotonic()
-        if now - t > 0.2:  # a graph query: at most 5 a second, and only when samples are missing
-            n = self.get_publisher_count()
-            self._n_pub = (now, n)
-        return n
 
     def _sequence(self, info: Any) -> None:
         try:
@@ -246,8 +238,8 @@ class RclpyNode(Node):
         self._exec_guard = CallbackGuard(self, 'executor')
         self._ran = 0
         self._exact_wait = os.environ.get('LASER_RCLPY_EXECUTOR', 'exact') != 'stock'
-        self._wait_set: Any = None
-        self._wait_counts: tuple = ()
+        self._plan: tuple[Any, ...] | None = None   # _wait_plan's cache
+        self._events_polled = 0.0
         level = self._initial_log_level()
         if level != 'info':
             try:
@@ -345,71 +337,105 @@ class RclpyNode(Node):
         except Exception:  # noqa: BLE001
             pass
 
+    # Services, clients and QoS events (incompatible QoS or type...) are waited on at most this
+    # often: each is one more condition in every rmw wait (a node has 7 services for parameters
+    # and type descriptions, ~2 event handlers per publisher and subscription), measured ~6 us
+    # each per wait; a `ros2 param` answer or a QoS warning 0.1 s later is still prompt.
+    EVENT_POLL_S = 0.1
+
+    def _wait_plan(self) -> tuple[Any, ...]:
+        """The node's entities, and per entity set (their identities) the two wait sets:
+        ``fast`` (subscriptions, timers, clients, services, guard conditions) and ``full``
+        (``fast`` plus the QoS-event waitables); None where a waitable is of a kind we do not
+        model (it then goes through the stock executor)."""
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
+
+        n, ex = self._rnode, self._executor
+        subs, timers, clients, services = (list(n.subscriptions), list(n.timers), list(n.clients),
+                                           list(n.services))
+        guards = [*n.guards, ex._guard, ex._sigint_gc]
+        waitables = list(n.waitables)
+        key = tuple(map(id, (*subs, *timers, *clients, *services, *guards, *waitables)))
+        if self._plan is not None and self._plan[0] == key:
+            return self._plan
+        nums = [w.get_num_entities() for w in waitables]
+        modeled = not any(k.num_subscriptions or k.num_timers or k.num_clients or k.num_services
+                          or k.num_guard_conditions for k in nums)
+        fast = _rclpy.WaitSet(len(subs), len(guards), len(timers), 0, 0, 0, n.context.handle)
+        full = _rclpy.WaitSet(len(subs), len(guards), len(timers), len(clients), len(services),
+                              sum(k.num_events for k in nums), n.context.handle)
+        self._plan = (key, modeled, subs, timers, clients, services, guards, waitables, fast, full)
+        return self._plan
+
     def _wait_exact(self, timeout_s: float) -> None:
         """One wait on exactly this node's entities, then its ready subscriptions taken and run here.
 
         rclpy's ``SingleThreadedExecutor.spin_once`` rebuilds its wait set through a Python
         generator on every call (a context manager per entity, a timeout ``Timer``, a ``Task`` per
-        callback): measured here ~0.1-0.3 ms per message, the largest share of a closed-loop
-        step's ROS overhead (issue 11). Here one ``WaitSet`` (re-used while the entity counts stay
-        the same) holds every entity the executor would wait on; ready subscriptions are taken
-        and their callbacks called directly; anything else that is ready (timers, parameter
-        services, clients, QoS events) is handed to the executor, which dispatches it exactly as
-        before. ``LASER_RCLPY_EXECUTOR=stock`` uses the executor alone (benchmarks compare both).
+        callback), and waits on every QoS-event handler each time: measured here 212 us per
+        ``spin_once(0)`` of an idle bridge-sized node (170 us of it in rmw's wait and the event
+        handlers), the largest share of a closed-loop step's ROS overhead (issue 11). Here the
+        wait sets are built once per set of entities; subscriptions, timers, clients, services
+        and guard conditions are waited on every time, the QoS events every ``EVENT_POLL_S``;
+        ready subscriptions are taken and their callbacks called directly, and anything else that
+        is ready (timers, parameter services, clients, events) is handed to the executor, which
+        dispatches it exactly as before. ``LASER_RCLPY_EXECUTOR=stock`` uses the executor alone
+        (benchmarks/bench_pipeline.py compares both).
         """
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
-
-        n = self._rnode
+        (_, modeled, subs, timers, clients, services, guards, waitables, fast,
+         full) = self._wait_plan()
         ex = self._executor
-        subs, timers, clients, services = (list(n.subscriptions), list(n.timers), list(n.clients),
-                                           list(n.services))
-        guards = [*n.guards, ex._guard, ex._sigint_gc]
-        waitables = list(n.waitables)
-        n_events = sum(w.get_num_entities().num_events for w in waitables)
-        counts = (len(subs), len(guards), len(timers), len(clients), len(services), n_events,
-                  sum(w.get_num_entities().num_subscriptions for w in waitables))
-        if counts[6] or any(w.get_num_entities().num_timers or w.get_num_entities().num_clients
-                            or w.get_num_entities().num_services
-                            or w.get_num_entities().num_guard_conditions for w in waitables):
+        if not modeled:
             ex.spin_once(timeout_sec=timeout_s)   # a waitable we do not model: the stock path
             return
-        if self._wait_set is None or self._wait_counts != counts:
-            self._wait_set = _rclpy.WaitSet(counts[0], counts[1], counts[2], counts[3], counts[4],
-                                            counts[5], n.context.handle)
-            self._wait_counts = counts
-        ws = self._wait_set
+        now = time.monotonic()
+        slow = bool(waitables or services or clients)
+        with_events = slow and now - self._events_polled >= self.EVENT_POLL_S
+        if with_events:
+            self._events_polled = now
+        ws = full if with_events else fast
         ws.clear_entities()
         for e in subs:
             ws.add_subscription(e.handle)
-        for e in clients:
-            ws.add_client(e.handle)
-        for e in services:
-            ws.add_service(e.handle)
         for e in timers:
             ws.add_timer(e.handle)
         for e in guards:
             ws.add_guard_condition(e.handle)
-        for w in waitables:
-            w.add_to_wait_set(ws)
+        if with_events:
+            for e in clients:
+                ws.add_client(e.handle)
+            for e in services:
+                ws.add_service(e.handle)
+            for w in waitables:
+                w.add_to_wait_set(ws)
+            # block no longer than the next poll of the slow entities is due
+            timeout_s = min(timeout_s, self.EVENT_POLL_S)
+        elif slow:
+            timeout_s = min(timeout_s, max(0.0, self._events_polled + self.EVENT_POLL_S - now))
         ws.wait(int(timeout_s * 1e9))
         ready = ws.get_ready_entities('subscription')
-        for sub in subs:
-            if sub.handle.pointer in ready:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                if taken is not None:
-                    if sub._callback_type is sub.CallbackType.MessageOnly:
-                        sub.callback(taken[0])
-                    else:
-                        sub.callback(*taken)
+        if ready:
+            for sub in subs:
+                if sub.handle.pointer in ready:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if taken is not None:
+                        if sub._callback_type is sub.CallbackType.MessageOnly:
+                            sub.callback(taken[0])
+                        else:
+                            sub.callback(*taken)
         # guard conditions are consumed by the wait: ours only wakes us; the executor's own
         # (_guard: node added/removed) is retriggered so that its next spin sees it
         gready = ws.get_ready_entities('guard_condition')
-        if ex._guard.handle.pointer in gready:
-            ex._guard.trigger()
-        if (ws.get_ready_entities('timer') or ws.get_ready_entities('client')
-                or ws.get_ready_entities('service') or ex._guard.handle.pointer in gready
-                or any(w.is_ready(ws) for w in waitables)
-                or any(g.handle.pointer in gready for g in n.guards if g is not self._wake_gc)):
+        other_guard = False
+        if gready:
+            if ex._guard.handle.pointer in gready:
+                ex._guard.trigger()
+                other_guard = True
+            other_guard = other_guard or any(g.handle.pointer in gready for g in guards[:-2]
+                                             if g is not self._wake_gc)
+        if (other_guard or ws.get_ready_entities('timer')
+                or (with_events and (ws.get_ready_entities('client') or ws.get_ready_entities('service')
+                                     or any(w.is_ready(ws) for w in waitables)))):
             ex.spin_once(timeout_sec=0)
 
     def _b_spin_once(self, timeout_s: float) -> int:

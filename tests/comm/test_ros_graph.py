@@ -77,3 +77,37 @@ def test_plain_rclpy_process_lists_our_node_gets_sets_parameters_and_reads_rosou
     assert out['wrong_type_refused'], 'a parameter of the wrong type must be refused'
     assert out['rosout'] and out['rosout'][0].startswith('published "hi'), out['rosout']
     assert talker.stop(signal.SIGINT) == 0, talker.stderr
+
+
+INCOMPATIBLE_SUBSCRIBER = textwrap.dedent('''
+    import sys, time
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+    from std_msgs.msg import String
+    rclpy.init()
+    node = Node('picky')
+    # the talker offers volatile: a transient-local request cannot be matched (a QoS event on both sides)
+    node.create_subscription(String, sys.argv[1], lambda m: None,
+                             QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    end = time.time() + float(sys.argv[2])
+    while time.time() < end:
+        rclpy.spin_once(node, timeout_sec=0.1)
+''')
+
+
+def test_incompatible_qos_reaches_our_node_as_a_qos_event(spawn):
+    """rclpy's default QoS-event handlers still fire on our node under the exact-entity wait
+    (laser_ros/comm/README.md, "Spinning on rclpy"), which waits on events every EVENT_POLL_S
+    and hands ready ones to rclpy's executor."""
+    require_rclpy()
+    ns = '/' + unique('qos')
+    talker = spawn(['-m', 'laser_ros.examples.talker', '--ros-args', '-r', f'__ns:={ns}',
+                    '-p', 'rate_hz:=20.0'], 'rclpy')
+    env = dict(os.environ, PYTHONPATH=str(REPO), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    r = subprocess.run([RCLPY_PYTHON, '-c', INCOMPATIBLE_SUBSCRIBER, f'{ns}/chatter', '6'],
+                       capture_output=True, text=True, timeout=60, env=env, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert talker.stop(signal.SIGINT) == 0, talker.stderr
+    text = '\n'.join(talker.err + talker.out)
+    assert 'incompatible QoS' in text and 'DURABILITY' in text, text[-3000:]

@@ -31,10 +31,13 @@ from test_nodes import Harness, diag_values, ns, time_msg, write_policy  # noqa:
 from faults.backend_child import rclpy_usable, run_on_backend
 
 N_FLOOD = 5000
-BAD_EVERY = 100          # every 100th observation of the flood has the wrong size
+# every 100th observation of the flood has the wrong size, the last one included: the newest ones
+# always reach the node (the keep-last queues keep them), so at least one rejection is seen
+BAD_EVERY = 100
+assert N_FLOOD % BAD_EVERY == 0
 LOCKSTEP = 20            # observations answered one at a time before and after the flood
-# Node RSS growth across the flood. Measured +0.0 to +0.3 MiB (node ~314 MiB; 2 cores, rclpy and
-# DDS): the queues are keep-last 10, so a flood cannot pile up. 16 MiB is 50x that; a node that
+# Node RSS growth across the flood. Measured +0.0 to +0.3 MiB (node ~314 MiB on DDS, ~341 MiB on
+# rclpy; 2 cores): the queues are keep-last 10, so a flood cannot pile up. 16 MiB is 50x that; a node that
 # buffered the flood (5,000 x ~0.5 KiB decoded) or leaked per sample would still pass it only if it
 # kept less than ~3 KiB a sample, so the flood size is also asserted through the counters.
 MAX_RSS_GROWTH_MIB = 16.0
@@ -222,11 +225,12 @@ def test_flood_every_observation_is_answered_rejected_or_counted_dropped_rclpy(f
     dropped = int(d['dropped_observations'])
     assert dropped > 0, 'a flood faster than the node must overflow the keep-last queue'
     # a wrong-size observation either reached the node (rejected and counted) or was dropped
-    assert int(d['rejected_wrong_size']) <= r['flood_wrong_size']
+    assert 1 <= int(d['rejected_wrong_size']) <= r['flood_wrong_size']
     assert r['diag_after']['dropped_observations'] == d['dropped_observations'], \
         'lockstep after the flood: nothing more dropped'
 
 
+@pytest.mark.slow
 def test_flood_on_dds_backend_bounded_and_still_answering(flood_policy):
     r = _run('dds', flood_policy)
     d = r['diag_flood']
@@ -235,7 +239,7 @@ def test_flood_on_dds_backend_bounded_and_still_answering(flood_policy):
     assert int(r['diag_after']['observations_received']) == int(d['observations_received']) + LOCKSTEP
 
 
-def test_sequence_gaps_count_holes_per_publisher_and_never_invent_one():
+def test_sequence_gaps_count_holes_per_publisher_and_none_without_a_loss():
     from laser_ros.comm.node import SequenceGaps
 
     g = SequenceGaps()

@@ -25,18 +25,16 @@ from __future__ import annotations
 import json
 import math
 import os
-import queue
 import signal
 import subprocess
 import sys
 import time
-from collections import deque
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 
-from test_nodes import ENV_NAME, REPO, write_policy  # noqa: E402
+from test_nodes import ENV_NAME, REPO, Harness, write_policy  # noqa: E402
 from test_pipeline import read_bag  # noqa: E402
 
 from sim_bridge.rollout import (
@@ -45,56 +43,27 @@ from sim_bridge.rollout import (
     RECORDER_MODULE,
     Child,
     bridge_params,
-    loopback_env,
-    node_command,
     policy_params,
-    private_domain_id,
 )
 
 TIMEOUT_S = 0.5          # the bridge's action_timeout_s in these runs
-_DOMAINS = iter(range(1000))
 
 
-class Run:
-    """Node processes of one run on the backend under test, on a private loopback domain."""
+class Run(Harness):
+    """tests/test_nodes.py's harness without in-process test nodes: every node is a process on the
+    backend under test (not the pytest process's)."""
 
     def __init__(self) -> None:
-        self.env = loopback_env(private_domain_id(os.getpid() + 31 * next(_DOMAINS) + 7))
+        super().__init__()
         self.env['LASER_ROS_BACKEND'] = os.environ.get('LASER_ROS_BACKEND_UNDER_TEST', 'auto')
-        self.events: queue.Queue = queue.Queue()
-        self.children: list[Child] = []
 
     def start(self, name: str, module: str, params: dict[str, Any]) -> Child:
-        c = Child(name, node_command(module, params), self.env, self.events, cwd=str(REPO))
-        c.stderr_tail = deque(maxlen=2000)
+        c = super().start(name, module, params)
         c.t_start = time.time()
-        self.children.append(c)
         return c
 
-    def until(self, cond: Callable[[], Any], timeout: float, what: str) -> Any:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            v = cond()
-            if v:
-                return v
-            time.sleep(0.01)
-        raise AssertionError(f'timed out ({timeout} s) waiting for {what}\n' + self.dump())
-
-    def wait_exit(self, c: Child, timeout: float) -> int:
-        self.until(lambda: c.poll() is not None, timeout, f'{c.name} to exit')
-        time.sleep(0.2)  # let the pump threads read the last lines
-        return c.poll()
-
-    def dump(self) -> str:
-        out = []
-        for c in self.children:
-            out.append(f'--- {c.name} (rc {c.poll()}) stdout:\n' + '\n'.join(c.stdout_lines[-20:]))
-            out.append(f'--- {c.name} stderr:\n' + '\n'.join(list(c.stderr_tail)[-30:]))
-        return '\n'.join(out)
-
-    def close(self) -> None:
-        for c in self.children:
-            c.kill()
+    def spin(self, seconds: float = 0.05) -> None:  # nothing to spin here: wait
+        time.sleep(seconds)
 
 
 def records(c: Child, word: str) -> list[dict[str, Any]]:

@@ -151,6 +151,30 @@ def test_bag_writer_on_a_full_tmpfs_every_compression_and_the_reserve_given_back
         shutil.rmtree(bag)                             # room for the next one
 
 
+def test_recover_onto_a_full_disk_is_one_line_and_leaves_a_complete_prefix(small_fs, tmp_path):
+    """`laser-bag recover --out` on a disk that fills up: exit 2, one line; what it wrote is a
+    complete bag (the same reserve), never a corrupt one."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from sim_bridge.bag import BagWriter
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    w = BagWriter(tmp_path / 'killed')                 # 3 MiB of messages, then a "crash"
+    w.add_topic('/a', 'std_msgs/msg/String')
+    for i in range(6000):
+        w.write('/a', bytes(ts.serialize_cdr(ts.types['std_msgs/msg/String'](data=f'{i:08d}' + 'y' * 500),
+                                             'std_msgs/msg/String')), i)
+    w.flush()
+    w.abort()
+    r = subprocess.run([sys.executable, '-m', 'sim_bridge.bag', 'recover', str(tmp_path / 'killed'),
+                        '--out', str(small_fs / 'rec')], capture_output=True, text=True, cwd=REPO,
+                       timeout=120)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(err) == 1 and 'No space left on device' in err[0], r.stderr
+    got = [int(m.data[:8]) for t, _, m in read_bag(small_fs / 'rec')]
+    assert got == list(range(len(got))) and 0 < len(got) < 6000 and _mcap_count(small_fs / 'rec') == len(got)
+
+
 _FSIZE = 1024 * 1024
 _RLIMIT_WRAPPER = ('import os, resource, sys\n'
                    f'resource.setrlimit(resource.RLIMIT_FSIZE, ({_FSIZE}, {_FSIZE}))\n'
