@@ -37,7 +37,6 @@ import os
 import platform
 import queue
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -230,17 +229,10 @@ def main() -> int:
     ap.add_argument('--start-timeout', type=float, default=300.0)
     ap.add_argument('--domain-id', type=int, default=None)
     a = ap.parse_args()
-    from laser_ros.policy_node import DEFAULT_CHECKPOINT
     from sim_bridge.rollout import loopback_env, private_domain_id
 
-    if a.checkpoint:
-        ckpt, which = Path(a.checkpoint), a.checkpoint
-    elif (Path(DEFAULT_CHECKPOINT) / 'policy.json').exists():
-        ckpt, which = Path(DEFAULT_CHECKPOINT), 'shipped'
-    else:
-        from bench_pipeline import make_policy
-        ckpt, which = make_policy(Path(tempfile.mkdtemp(prefix='bench_policy_')) / 'p'), \
-            'cpu-preset-sized random policy (hidden 256x3)'
+    from bench_pipeline import benchmark_policy
+    ckpt, which = benchmark_policy(a.checkpoint)
     spec = json.loads((ckpt / 'policy.json').read_text())['spec'] if (ckpt / 'policy.json').exists() else {}
     a.obs_dim = int(spec.get('obs_dim', 28))
     env = loopback_env(a.domain_id if a.domain_id is not None else private_domain_id())

@@ -85,6 +85,19 @@ def latency(ckpt: Path, n: int) -> dict:
     return out
 
 
+def benchmark_policy(checkpoint: str | None) -> tuple[Path, str]:
+    """(policy directory, how it was chosen): ``checkpoint``, else the shipped policy, else a
+    cpu-preset-sized random one (``make_policy``)."""
+    from laser_ros.policy_node import DEFAULT_CHECKPOINT
+
+    if checkpoint:
+        return Path(checkpoint), checkpoint
+    if (Path(DEFAULT_CHECKPOINT) / 'policy.json').exists():
+        return Path(DEFAULT_CHECKPOINT), 'shipped'
+    return (make_policy(Path(tempfile.mkdtemp(prefix='bench_policy_')) / 'p'),
+            'cpu-preset-sized random policy (hidden 256x3)')
+
+
 def in_process(ckpt: Path, episodes: int, seed: int) -> dict:
     from laser_ros.policy_node import build_traced_policy
     from laser_train.evaluate import make_eval_env, run_episode
@@ -157,16 +170,9 @@ def main() -> int:
                          'configuration); the medians and the median of the per-repeat ratios are reported')
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from laser_ros.policy_node import DEFAULT_CHECKPOINT
     from sim_bridge.rollout import private_domain_id
 
-    if a.checkpoint:
-        ckpt, which = Path(a.checkpoint), a.checkpoint
-    elif (Path(DEFAULT_CHECKPOINT) / 'policy.json').exists():
-        ckpt, which = Path(DEFAULT_CHECKPOINT), 'shipped'
-    else:
-        ckpt, which = make_policy(Path(tempfile.mkdtemp(prefix='bench_policy_')) / 'p'), \
-            'cpu-preset-sized random policy (hidden 256x3)'
+    ckpt, which = benchmark_policy(a.checkpoint)
     from laser_train.policy import load_policy
 
     spec = load_policy(ckpt)[0].spec

@@ -42,7 +42,7 @@ from typing import Any, Callable, NamedTuple
 
 from laser_ros import topics
 from laser_ros.comm.names import NameError_, normalize_namespace
-from laser_ros.policy_node import STATUS_NAME, ChunkWriter, identity_values, one_line
+from laser_ros.policy_node import STATUS_NAME, ChunkWriter, answer_values, identity_values, one_line
 from laser_ros.topics import TOPICS
 
 BATCHING = ('exact', 'fast', 'none')
@@ -348,34 +348,12 @@ class FleetPolicyNode:
             self._diag_subs = n
 
     def robot_values(self, i: int) -> dict[str, str]:
-        srv, sub = self.fleet.robots[i], self.obs_subs[i]
-        rej = srv.rejected
-        malformed = int(getattr(sub, 'malformed', 0))
-        oversized = int(getattr(sub, 'oversized', 0))
-        lat = srv.latency_stats_ms()
-        v = {
-            'namespace': self.cfg.namespaces[i],
-            'observation_topic': sub.topic_name,
-            'action_topic': self.chunk_pubs[i].topic_name,
-            'seed': str(self.cfg.seeds[i]),
-            'observations_received': str(self.received[i]),
-            'chunks_published': str(self.published[i]),
-            # sent to this robot's topic but never taken (keep-last overflow), where the transport
-            # says so ('n/a' where it has no sequence numbers), as the single-robot node reports it
-            'dropped_observations': 'n/a' if getattr(sub, 'lost', None) is None else str(int(sub.lost)),
-            'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
-            'rejected_wrong_size': str(rej.get('wrong_size', 0)),
-            'rejected_non_finite': str(rej.get('non_finite', 0)),
-            'rejected_out_of_range': str(rej.get('out_of_range', 0)),
-            'rejected_malformed': str(malformed),
-            'rejected_oversized': str(oversized),
-            'rejected_bad_action': str(rej.get('bad_action', 0)),
-            'last_reject_reason': one_line(srv.last_rejection or str(getattr(sub, 'last_drop_reason', ''))),
-            'action_chunk_subscribers': str(self.chunk_pubs[i].get_subscription_count()),
-        }
-        for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):   # arrival at the node -> chunk ready
-            v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
-        return v
+        return {'namespace': self.cfg.namespaces[i],
+                'observation_topic': self.obs_subs[i].topic_name,
+                'action_topic': self.chunk_pubs[i].topic_name,
+                'seed': str(self.cfg.seeds[i]),
+                **answer_values(self.fleet.robots[i], self.obs_subs[i], self.chunk_pubs[i],
+                                self.received[i], self.published[i])}
 
     def values(self, robots: list[dict[str, str]]) -> dict[str, str]:
         f = self.fleet

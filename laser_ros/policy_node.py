@@ -179,6 +179,37 @@ def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tup
     return TracedChunkPolicy(policy, traced, w0.shape), 'traced'
 
 
+def answer_values(srv: Any, sub: Any, chunk_pub: Any, received: int, published: int) -> dict[str, str]:
+    """The /diagnostics counters of one robot's observation -> chunk path (``srv`` a
+    PolicyServer, ``sub`` its observation subscription, ``chunk_pub`` its chunk publisher): shared
+    by the single-robot status and each fleet robot's."""
+    rej = srv.rejected
+    malformed = int(getattr(sub, 'malformed', 0))
+    oversized = int(getattr(sub, 'oversized', 0))
+    lat = srv.latency_stats_ms()
+    v = {
+        'observations_received': str(received),
+        'chunks_published': str(published),
+        # published to us but never taken (overwritten in the keep-last queue under a flood,
+        # or undecodable): from the publisher's sequence numbers (rclpy backend; 'n/a' where
+        # the transport has none); observations_received + this = what the publisher sent
+        'dropped_observations': _count_or_na(getattr(sub, 'lost', None)),
+        'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
+        'rejected_wrong_size': str(rej.get('wrong_size', 0)),
+        'rejected_non_finite': str(rej.get('non_finite', 0)),
+        'rejected_out_of_range': str(rej.get('out_of_range', 0)),
+        'rejected_malformed': str(malformed),
+        'rejected_oversized': str(oversized),
+        # the policy's own fault (never an input's): a chunk it produced and the node withheld
+        'rejected_bad_action': str(rej.get('bad_action', 0)),
+        'last_reject_reason': one_line(srv.last_rejection or str(getattr(sub, 'last_drop_reason', ''))),
+        'action_chunk_subscribers': str(chunk_pub.get_subscription_count()),
+    }
+    for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):   # arrival at the node -> chunk ready
+        v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
+    return v
+
+
 # ---------------------------------------------------------------------------- the node
 
 
@@ -293,34 +324,8 @@ class PolicyNode:
             self._diag_subs = n
 
     def values(self) -> dict[str, str]:
-        s, srv, spec = self, self.server, self.spec
-        rej = srv.rejected
-        malformed = int(getattr(s.obs_sub, 'malformed', 0))
-        oversized = int(getattr(s.obs_sub, 'oversized', 0))
-        drop_reason = str(getattr(s.obs_sub, 'last_drop_reason', ''))
-        lat = srv.latency_stats_ms()
-        v = {
-            **identity_values(s.meta, s.p, spec, s.inference_path),
-            'observations_received': str(s.received),
-            'chunks_published': str(s.published),
-            # published to us but never taken (overwritten in the keep-last queue under a flood,
-            # or undecodable): from the publisher's sequence numbers (rclpy backend; 'n/a' where
-            # the transport has none); observations_received + this = what the publisher sent
-            'dropped_observations': _count_or_na(getattr(s.obs_sub, 'lost', None)),
-            'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
-            'rejected_wrong_size': str(rej.get('wrong_size', 0)),
-            'rejected_non_finite': str(rej.get('non_finite', 0)),
-            'rejected_out_of_range': str(rej.get('out_of_range', 0)),
-            'rejected_malformed': str(malformed),
-            'rejected_oversized': str(oversized),
-            # the policy's own fault (never an input's): a chunk it produced and the node withheld
-            'rejected_bad_action': str(rej.get('bad_action', 0)),
-            'last_reject_reason': one_line(srv.last_rejection or drop_reason),
-            'action_chunk_subscribers': str(s.chunk_pub.get_subscription_count()),
-        }
-        for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):
-            v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
-        return v
+        return {**identity_values(self.meta, self.p, self.spec, self.inference_path),
+                **answer_values(self.server, self.obs_sub, self.chunk_pub, self.received, self.published)}
 
     def publish_diagnostics(self) -> None:
         v = self.values()

@@ -57,6 +57,7 @@ import math
 import sys
 import time
 import warnings
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -195,7 +196,8 @@ class BridgeNode:
         self.last_reject_reason = ''
         self.waiting_ticks = 0
         self.observations = 0
-        self.round_trips: list[float] = []   # s, observation published -> its valid chunk taken
+        # s, observation published -> its valid chunk taken: the last 100k (a bridge may run forever)
+        self.round_trips: deque[float] = deque(maxlen=100_000)
         self.t_first_obs: float | None = None
         self.t_last_step: float | None = None
 
@@ -533,12 +535,12 @@ class BridgeNode:
         }
 
     @staticmethod
-    def _percentiles(xs: list[float]) -> dict[str, float] | None:
+    def _percentiles(xs: 'deque[float]') -> dict[str, float] | None:
         if not xs:
             return None
         a = np.asarray(xs) * 1e3
         return {'p50': round(float(np.percentile(a, 50)), 3), 'p99': round(float(np.percentile(a, 99)), 3),
-                'mean': round(float(a.mean()), 3), 'total_s': round(float(a.sum()) / 1e3, 3)}
+                'mean': round(float(a.mean()), 3), 'n': int(a.size)}
 
     def finish(self) -> None:
         self.state = 'done'
