@@ -96,3 +96,26 @@ def test_use_is_scoped():
             assert not kernels.active()
         assert kernels.active()
     assert not kernels.active()
+
+
+def test_kernels_split_rows_across_threads_with_the_same_results():
+    """Built with OpenMP (else ATen's header-only ``parallel_for`` runs serially and a second core
+    sits idle), and 2 threads give the 1-thread forward bit for bit and the gradients to rounding."""
+    assert kernels._load().openmp()
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(8, 300, 64, generator=g)
+    params = [torch.randn(8, 64, generator=g), 1 + 0.3 * torch.randn(8, 64, generator=g),
+              0.3 * torch.randn(8, 64, generator=g)]
+    gy = torch.randn(x.shape, generator=g)
+    prev, out = torch.get_num_threads(), []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            xs, ps = x.clone().requires_grad_(), [p.clone().requires_grad_() for p in params]
+            with kernels.use(True):
+                out.append(_grads(lambda x, *p: kernels.bias_gelu_ln(x, *p, 1e-6), xs, ps, gy))
+    finally:
+        torch.set_num_threads(prev)
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+    for a, b in zip(out[0][2:], out[1][2:]):     # per-thread partial sums: only the summation order differs
+        assert _rel(a, b) < 1e-5

@@ -59,8 +59,11 @@ def _load():
     try:
         from torch.utils import cpp_extension
         src = Path(__file__).with_name("bias_gelu.cpp")
+        # -fopenmp: ATen's at::parallel_for is a header template that runs serially unless the
+        # extension itself is built with OpenMP; libgomp.so.1 resolves to the copy torch already loaded
         _ext = cpp_extension.load(name="laser_bias_gelu", sources=[str(src)],
-                                  extra_cflags=["-O3", *_isa_flags()], verbose=False)
+                                  extra_cflags=["-O3", "-fopenmp", *_isa_flags()],
+                                  extra_ldflags=["-fopenmp"], verbose=False)
     except Exception as e:  # no compiler / ninja / headers: eager ATen path instead
         _error = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         print(f"laser_train.kernels: fused kernels unavailable ({_error}); using eager ATen ops", file=sys.stderr)

@@ -278,6 +278,11 @@ std::vector<torch::Tensor> bias_gelu_ln_backward(torch::Tensor gy, torch::Tensor
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vec_size", []() { return (int)fVec::size(); });
+#ifdef _OPENMP
+  m.def("openmp", []() { return true; });   // at::parallel_for really splits work across threads
+#else
+  m.def("openmp", []() { return false; });
+#endif
   // the GIL is released inside the kernels, as ATen's own ops do, so that Python threads overlap
   using release = py::call_guard<py::gil_scoped_release>;
   m.def("forward", &bias_gelu_forward, "y = gelu_tanh(x + b)", release());
