@@ -101,7 +101,7 @@ def test_use_is_scoped():
 def test_kernels_split_rows_across_threads_with_the_same_results():
     """Built with OpenMP (else ATen's header-only ``parallel_for`` runs serially and a second core
     sits idle), and 2 threads give the 1-thread forward bit for bit and the gradients to rounding."""
-    assert kernels._load().openmp()
+    assert kernels.multithreaded()
     g = torch.Generator().manual_seed(2)
     x = torch.randn(8, 300, 64, generator=g)
     params = [torch.randn(8, 64, generator=g), 1 + 0.3 * torch.randn(8, 64, generator=g),

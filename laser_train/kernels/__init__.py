@@ -76,6 +76,11 @@ def available() -> bool:
     return _load() is not None
 
 
+def multithreaded() -> bool:
+    """True if the built kernels split their rows across torch's threads (built with OpenMP)."""
+    return available() and bool(_ext.openmp())
+
+
 def unavailable_reason() -> str:
     _load()
     return _error

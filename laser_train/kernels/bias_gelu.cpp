@@ -276,13 +276,16 @@ std::vector<torch::Tensor> bias_gelu_ln_backward(torch::Tensor gy, torch::Tensor
   return {gx, gb, ggamma, gbeta};
 }
 
+// at::parallel_for splits rows across threads only when this file is compiled with OpenMP
+#ifdef _OPENMP
+constexpr bool kOpenMP = true;
+#else
+constexpr bool kOpenMP = false;
+#endif
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("vec_size", []() { return (int)fVec::size(); });
-#ifdef _OPENMP
-  m.def("openmp", []() { return true; });   // at::parallel_for really splits work across threads
-#else
-  m.def("openmp", []() { return false; });
-#endif
+  m.def("openmp", []() { return kOpenMP; });
   // the GIL is released inside the kernels, as ATen's own ops do, so that Python threads overlap
   using release = py::call_guard<py::gil_scoped_release>;
   m.def("forward", &bias_gelu_forward, "y = gelu_tanh(x + b)", release());
