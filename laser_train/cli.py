@@ -48,7 +48,7 @@ def _eval(args: argparse.Namespace) -> int:
     env = args.env or policy.spec.env
     res = evaluate(env, policy, args.episodes, seed=args.seed, deterministic=args.deterministic)
     out = {"env": env, "checkpoint": str(args.checkpoint), "agent": meta.get("agent"), "step": meta.get("step"),
-           **{k: res[k] for k in ("episodes", "success_rate", "return_mean", "length_mean")}}
+           **{k: res[k] for k in ("episodes", "success_rate", "return_mean", "length_mean", "failure_modes")}}
     if args.per_episode:
         out["per_episode"] = res["per_episode"]
     print(json.dumps(out, indent=2))

@@ -79,3 +79,25 @@ def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent
     meta = json.loads((out / "checkpoints" / "step_00000030" / "policy.json").read_text())
     assert meta["metadata"]["agent"] == agent
     assert train_cli(["eval", "--checkpoint", str(out), "--episodes", "1"]) == 0
+
+
+def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, tmp_path):
+    """``laser-train diagnose`` on a barely trained LASER run: one rollout, its chunk starts scored, the
+    log summarised at the checkpoint's step, and the (failed) episode classified by where the cube went."""
+    from laser_train.diagnose import diagnose
+
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 20, agent="laser", extra=["--set", "save_every=20"])) == 0
+    d = diagnose(out, episodes=1, seed=7)
+    assert d["step"] == 20 and d["checkpoint"].endswith("step_00000020")
+    cm = d["critic_vs_monte_carlo"]
+    assert cm["episodes"] == 1 and cm["success_rate"] == 0.0
+    # a failed 200-step rollout: every chunk start is within `tail` of the truncation, so none enters
+    # the Monte Carlo comparison; all 40 are scored against the return up to the horizon instead
+    assert cm["chunk_starts"] == 0
+    tr = cm["truncated_rollouts"]
+    assert tr["chunk_starts"] == 40 and -200.0 < tr["partial_return"] < 0.0
+    assert 0.0 <= tr["fraction_q_above_partial_return"] <= 1.0
+    assert tr["never_succeeding_return"] == pytest.approx(-1.0 / (1.0 - 0.995))
+    assert sum(cm["failure_modes"].values()) == 1
+    assert set(d["train_log"]) >= {"loss/critic", "loss/decoder"}
