@@ -57,7 +57,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _diagnose(args: argparse.Namespace) -> int:
     from .diagnose import diagnose
-    print(json.dumps(diagnose(args.checkpoint, args.episodes, args.seed), indent=2))
+    print(json.dumps(diagnose(args.checkpoint, args.episodes, args.seed, args.ranking_episodes), indent=2))
     return 0
 
 
@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--checkpoint", required=True, help="a run directory, its checkpoints/latest or a step directory")
     d.add_argument("--episodes", type=int, default=10)
     d.add_argument("--seed", type=int, default=20_000)
+    d.add_argument("--ranking-episodes", type=int, default=0,
+                   help="also branch the policy's candidate chunks at its rollouts' states: does Q rank "
+                        "them as their returns do? (~20 s per episode)")
     d.set_defaults(func=_diagnose)
     pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png")
     pl.add_argument("run_dir")

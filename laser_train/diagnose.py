@@ -107,10 +107,112 @@ def log_summary(run_dir: Path, step: int, window: int = 1000) -> dict:
             for k in keys if rows and any(r.get(k) for r in rows)}
 
 
-def diagnose(path: str | Path, episodes: int = 10, seed: int = 20_000) -> dict:
+class PhysicsSnapshot:
+    """Save and restore the physics of an OGBench MuJoCo env (``env.unwrapped``), to branch rollouts
+    from one state: a full copy of its ``MjData`` (``mj_copyData``), derived quantities included.
+    Only the integration state (``mj_getState``) plus ``mj_forward`` would not do: after ``mj_step``
+    the site poses are those of the step's start, and OGBench's control (an IK solve from the
+    effector's site pose) reads them, so a branch would drift by ~1e-4 at once. With the full copy a
+    restored branch replays bit for bit (``tests/test_evaluate.py``)."""
+
+    def __init__(self, env):
+        import copy
+        self.env = env.unwrapped
+        if not all(hasattr(self.env, a) for a in ("_model", "_data")):
+            raise ValueError(f"{type(self.env).__name__} is not a MuJoCo env: cannot branch rollouts")
+        self.data = copy.copy(self.env._data)
+
+    def restore(self) -> None:
+        import mujoco
+        mujoco.mj_copyData(self.env._data, self.env._model, self.data)
+        if hasattr(self.env, "_success"):
+            self.env._success = False   # branches start from states that were not yet a success
+
+
+def _branch_return(env, agent, chunk: np.ndarray, steps: int, gamma: float, gen: torch.Generator) -> float:
+    """Discounted return of ``chunk`` then the policy, for at most ``steps`` steps of the raw env
+    (``env.unwrapped``: the time limit is the caller's), stopping at termination (success)."""
+    total, t, actions = 0.0, 0, list(chunk)
+    while True:
+        for a in actions:
+            obs, r, terminated, _, _ = env.step(a)
+            total += gamma ** t * float(r)
+            t += 1
+            if terminated or t >= steps:
+                return total
+        nxt, _ = agent.policy.act(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0), False, gen)
+        actions = list(nxt[0].numpy())
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+@torch.no_grad()
+def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizon: int = 60,
+                   every: int = 2) -> dict:
+    """Does the critic rank the policy's own candidate chunks the way the environment does?
+
+    What adjoint matching uses is the *difference* of Q between actions at one state (the tilt
+    ``exp(Q/alpha)``), which the Monte Carlo comparison above cannot see. At every ``every``-th chunk
+    start of the policy's rollouts: draw ``candidates`` chunks from the policy at that state, score
+    each with ``Qbar``, then play each (restoring the physics, ``PhysicsSnapshot``) followed by the
+    policy for up to ``horizon`` steps and take its discounted return ``G_k``. Per state where the
+    returns differ: Spearman's correlation of Q and G, and ``G[argmax Q] - mean G`` (what choosing
+    by Q gains over a random candidate) and ``max G - G[argmax Q]`` (what it misses).
+    Returns truncated at ``horizon`` are upper bounds when rewards are <= 0; all candidates of a
+    state are truncated alike.
+    """
+    env = make_eval_env(agent.cfg.env)
+    raw = env.unwrapped
+    limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
+    gen, cand_gen = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed + 1)
+    states, corr, gain, miss, spread = 0, [], [], [], []
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        t, j, done = 0, 0, False
+        while not done:
+            s = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+            if j % every == 0:
+                snap = PhysicsSnapshot(env)
+                chunks, _ = agent.policy.act(s.expand(candidates, -1).contiguous(), False, cand_gen)
+                q = agent.critic(s.expand(candidates, -1), chunks.reshape(candidates, -1)).mean(0).numpy()
+                g = []
+                for k in range(candidates):
+                    snap.restore()
+                    g.append(_branch_return(raw, agent, chunks[k].numpy(), min(horizon, limit - t),
+                                            agent.cfg.gamma, cand_gen))
+                snap.restore()
+                g = np.asarray(g)
+                states += 1
+                if g.std() > 1e-6:
+                    spread.append(float(g.std()))
+                    best = int(np.argmax(q))
+                    corr.append(_spearman(q, g))
+                    gain.append(float(g[best] - g.mean()))
+                    miss.append(float(g.max() - g[best]))
+            chunk, _ = agent.policy.act(s, False, gen)
+            for a in chunk[0].numpy():
+                obs, r, terminated, truncated, info = env.step(a)
+                t += 1
+                if terminated or truncated:
+                    done = True
+                    break
+            j += 1
+    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")
+    return {"episodes": episodes, "candidates": candidates, "horizon": horizon, "states": states,
+            "states_where_returns_differ": len(corr), "spearman_q_vs_return": mean(corr),
+            "return_std_across_candidates": mean(spread),
+            "gain_of_argmax_q_over_mean": mean(gain), "miss_of_argmax_q_from_best": mean(miss)}
+
+
+def diagnose(path: str | Path, episodes: int = 10, seed: int = 20_000, ranking_episodes: int = 0) -> dict:
     agent, ckpt, doc = load_agent(path)
     out = {"checkpoint": str(ckpt), "step": int(doc["step"]),
            "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed)}
+    if ranking_episodes:
+        out["critic_ranking"] = critic_ranking(agent, ranking_episodes, seed)
     run_dir = ckpt.parent.parent
     out["train_log"] = log_summary(run_dir, int(doc["step"]))
     return out

@@ -68,3 +68,28 @@ def test_evaluate_counts_a_still_arm_as_untouched():
     assert not ep["success"] and ep["length"] == 200
     assert ep["cube_moved"] < 1e-3 and ep["min_target_distance"] > 0.04
     assert res["failure_modes"] == {"untouched": 1, "pushed": 0, "lifted_far": 0, "near_miss": 0}
+
+
+def test_physics_snapshot_replays_a_branch_exactly():
+    """Restoring a snapshot and replaying the same actions gives the same trajectory bit for bit;
+    without restoring the velocities it would not (the arm is moving when the snapshot is taken)."""
+    from laser_train.diagnose import PhysicsSnapshot
+
+    env = make_eval_env(ENV_NAME)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for a in rng.uniform(-1, 1, (8, 5)):
+        env.step(a)
+    raw = env.unwrapped
+    snap = PhysicsSnapshot(env)
+    actions = rng.uniform(-1, 1, (10, 5))
+
+    def branch():
+        return np.stack([raw.step(a)[0] for a in actions])
+
+    first = branch()
+    snap.restore()
+    assert np.array_equal(branch(), first)
+    snap.restore()
+    raw._data.qvel[:] = 0.0       # a restore that forgot the velocities
+    assert not np.allclose(branch(), first)

@@ -101,3 +101,17 @@ def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, 
     assert tr["never_succeeding_return"] == pytest.approx(-1.0 / (1.0 - 0.995))
     assert sum(cm["failure_modes"].values()) == 1
     assert set(d["train_log"]) >= {"loss/critic", "loss/decoder"}
+
+
+def test_critic_ranking_branches_candidates_from_the_policys_states(dataset, tmp_path):
+    from laser_train.diagnose import critic_ranking, load_agent
+
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 20, agent="laser", extra=["--set", "save_every=20"])) == 0
+    agent, _, _ = load_agent(out)
+    r = critic_ranking(agent, episodes=1, seed=3, candidates=4, horizon=10, every=10)
+    assert r["states"] == 4                                  # chunk starts 0, 10, 20, 30 of a 40-chunk episode
+    assert 0 <= r["states_where_returns_differ"] <= 4
+    if r["states_where_returns_differ"]:
+        assert -1.0 <= r["spearman_q_vs_return"] <= 1.0
+        assert r["miss_of_argmax_q_from_best"] >= 0.0          # the best candidate is at least argmax Q's
