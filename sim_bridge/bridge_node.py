@@ -13,7 +13,8 @@ reset and whenever the current action chunk is used up, and applies the chunk wh
 * ``realtime`` (``control_period_s`` > 0): one action per timer tick (a tick with no action yet
   leaves the simulation where it is, counted as ``waiting_ticks``).
 
-Per step: ``/sim/step`` (reward, success, termination, which observation and chunk index),
+Per step: ``/sim/step`` (reward, success, termination, which observation and chunk index, and
+the action applied: its record in the bag does not depend on the chunk's),
 ``/sim/effector``, ``/clock``; per finished episode: ``/sim/episode`` (transient-local).
 
 Camera (``camera:=true``, off by default): ``sensor_msgs/CompressedImage`` frames
@@ -105,6 +106,16 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'camera_quality': (85, int, 'JPEG quality (1..100)'),
     'camera_topic': (topics.CAMERA, str, 'output: sensor_msgs/CompressedImage (with camera:=true)'),
 }
+
+
+def format_action(a: np.ndarray) -> str:
+    """``/sim/step``'s ``action`` value: comma-separated, each value's shortest round-trip repr
+    (float32 values, exact in float64), so ``parse_action`` gives back the applied action bit for bit."""
+    return ','.join([repr(float(x)) for x in a])
+
+
+def parse_action(text: str) -> np.ndarray:
+    return np.asarray([float(x) for x in text.split(',')], dtype=np.float64) if text else np.zeros(0)
 
 
 class ChunkRejected(ValueError):
@@ -482,7 +493,12 @@ class BridgeNode:
                 KV(key='truncated', value=str(int(rec.truncated))),
                 KV(key='obs_stamp_ns', value=str(rec.obs_stamp_ns)),
                 KV(key='chunk_index', value=str(rec.chunk_index)),
-                KV(key='action_source', value=rec.action_source)]
+                KV(key='action_source', value=rec.action_source),
+                # the action applied, in the same message as the step: the bag holds every command
+                # the simulation got even where the chunk that carried it was not recorded (a policy
+                # node killed mid-publish reaches the bridge but not the recorder; a recorder that
+                # matched the policy node late) -- sim_bridge.analysis checks it
+                KV(key='action', value=format_action(rec.action))]
         self.step_pub.publish(self.DiagnosticArray(
             header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
             status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)]))

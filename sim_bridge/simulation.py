@@ -39,6 +39,7 @@ class StepRecord:
     action_source: str       # 'policy' | 'timeout_hold'
     stamp_ns: int            # sim time after the step
     effector: np.ndarray     # world-frame effector position after the step
+    action: np.ndarray       # the action applied, exactly as the environment got it (float32)
 
     @property
     def done(self) -> bool:
@@ -145,7 +146,8 @@ class Simulation:
     def step(self, action: np.ndarray, *, obs_stamp_ns: int, chunk_index: int, source: str = "policy") -> StepRecord:
         """Apply one validated action; closes the episode summary when the episode ends."""
         assert self.summary is not None and not self.needs_reset
-        self.obs, reward, terminated, truncated, info = self.env.step(action.astype(np.float32))
+        applied = action.astype(np.float32)
+        self.obs, reward, terminated, truncated, info = self.env.step(applied)
         self.tick += 1
         s = self.summary
         s.length += 1
@@ -157,7 +159,8 @@ class Simulation:
             s.timeouts += 1
         rec = StepRecord(self.episode, s.length, float(reward), success, bool(terminated), bool(truncated),
                          obs_stamp_ns, chunk_index, source, self.stamp_ns,
-                         np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64))
+                         np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64),
+                         applied)
         self._capture(s.length, last=rec.done)
         if rec.done:
             s.success = success

@@ -95,6 +95,9 @@ def _check_report(r, truth):
     assert {int(k): v for k, v in u["histogram"].items()} == truth["usage_hist"]
     assert u["policy_steps"] == truth["policy_steps"]
     assert u["timeout_hold_steps"] == truth["timeout_steps"] == 3
+    ap = r["applied_actions"]
+    assert ap["steps"] == truth["policy_steps"] + 3 and ap["steps_without_action"] == 0 and ap["bad"] == 0
+    assert ap["max_abs"] == pytest.approx(1.0)  # the synthetic chunks saturate
     rj = r["rejections"]
     assert rj["episode_rejected_actions"] == 3 and rj["episode_timeouts"] == 3
     assert rj["diagnostics_counters"]["laser_policy_node"]["rejected_inputs"] == \
@@ -249,6 +252,17 @@ def test_compare_two_bags(tmp_path, enc, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "== comparison" in out and "ckpt_a" in out and "ckpt_b" in out
+
+
+def test_bad_applied_action_is_counted_and_warned(tmp_path, enc, capsys):
+    """A /sim/step recording a non-finite, out-of-range or unreadable applied action is a bad
+    command the simulation got: counted, and named in a warning."""
+    write_rollout_bag(tmp_path / "badcmd", EPISODES[:2], encoder=enc,
+                      applied_actions={3: "nan,0.0,0.0", 5: "0.0,1.5,0.0", 7: "0.1,zz", 9: "-1.0,1.0,0.0"})
+    doc, err = _json(capsys, [str(tmp_path / "badcmd"), "--json"])
+    ap = doc["bags"][0]["applied_actions"]
+    assert ap["bad"] == 3 and ap["steps_without_action"] == 0
+    assert "3 applied action(s) in /sim/step" in err
 
 
 def test_summary_disagreement_warns(tmp_path, enc, capsys):

@@ -378,6 +378,10 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
     first = fake.steps[:6]
     assert [(s['obs_stamp_ns'], s['chunk_index'], s['action_source']) for s in first] == \
         [(str(s0), str(i), 'policy') for i in range(5)] + [(str(s1), '0', 'timeout_hold')]
+    # each step says what it applied: the valid chunk's points (float32), then the hold's zeros
+    # (a bridge recording the rejected 1.5 chunk, or the stale one, would fail here)
+    applied = [[float(x) for x in s['action'].split(',')] for s in first]
+    assert applied == [[float(np.float32(0.1))] * 5] * 5 + [[0.0] * 5], applied
     assert sum(s['action_source'] == 'timeout_hold' for s in fake.steps) == 1
     used = {int(s['obs_stamp_ns']) for s in fake.steps}
     assert s0 + 1 not in used

@@ -172,6 +172,11 @@ def test_every_observation_is_answered_in_order_with_its_stamp(rollout):
         expect += [(str(stamp(o)), str(j)) for j in range(5)]
     got = [(st['obs_stamp_ns'], st['chunk_index']) for st in steps]
     assert all(st['action_source'] == 'policy' for st in steps)
+    # and the action each step records is that chunk's point, float32 bit for bit
+    by_stamp = {str(stamp(c)): c for c in chunks}
+    for st in steps:
+        point = by_stamp[st['obs_stamp_ns']].points[int(st['chunk_index'])].positions
+        assert [float(x) for x in st['action'].split(',')] == [float(np.float32(x)) for x in point], st
     i = 0
     for g in got:  # an episode may end mid-chunk: skip the unused rest of that chunk
         while expect[i] != g:

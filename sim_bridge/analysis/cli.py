@@ -35,6 +35,8 @@ success and return so far (see :mod:`sim_bridge.analysis.video`).
       chunk_usage{chunks, chunks_used, chunks_unused, mean_actions_used,
                   mean_fraction_used, histogram{used: chunks}, policy_steps,
                   timeout_hold_steps, steps_referencing_unreceived_chunks},
+      applied_actions{steps, steps_without_action, bad, max_abs} (/sim/step's record of
+                  each action the simulation got; bad = not finite, outside [-1, 1], unreadable),
       rejections{episode_rejected_actions, episode_timeouts, diagnostics_counters,
                  diagnostics_reasons, diagnostics_error_reports},
       diagnostics{status name: {reports, levels, last_message, last_values}},

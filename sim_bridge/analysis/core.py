@@ -130,6 +130,11 @@ class BagAnalyzer:
         self.chunks_unknown_h = 0
         self.policy_steps = 0
         self.hold_steps = 0
+        # the actions the bridge applied, as its /sim/step records say (key ``action``)
+        self.applied_n = 0
+        self.applied_without = 0
+        self.applied_bad_values = 0
+        self.applied_max_abs = 0.0
         self._last_final_stamp = -1
         # episodes
         self.steps: dict[int, list] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
@@ -286,6 +291,7 @@ class BagAnalyzer:
         succ = vals.get("success", "0") in ("1", "1.0", "true", "True")
         obs_stamp = int(vals.get("obs_stamp_ns", "-1"))
         src = vals.get("action_source", "policy")
+        self._applied(vals.get("action"))
         rec = self.steps.get(ep)
         if rec is None:
             rec = self.steps[ep] = [0, 0.0, None, 0, 0, 0, stamp, stamp]
@@ -325,6 +331,31 @@ class BagAnalyzer:
             if len(se) > _JOIN_WINDOW:
                 for k in list(se)[: _JOIN_WINDOW // 2]:
                     del se[k]
+
+    def _applied(self, text: str | None) -> None:
+        """Check one applied action (``/sim/step``'s ``action``): finite, in [-1, 1]."""
+        if text is None:  # a bag from a bridge before the key existed
+            self.applied_without += 1
+            return
+        self.applied_n += 1
+        try:
+            m = max(abs(float(x)) for x in text.split(","))
+        except ValueError:  # unparsable or empty: not a valid command
+            self.applied_bad_values += 1
+            return
+        if not m <= 1.0:  # also NaN
+            self.applied_bad_values += 1
+        elif m > self.applied_max_abs:
+            self.applied_max_abs = m
+
+    def _applied_stats(self) -> dict[str, Any]:
+        if self.applied_bad_values:
+            self.warnings.append(
+                f"{self.applied_bad_values} applied action(s) in /sim/step are not finite, not in "
+                "[-1, 1] or unreadable: the simulation got a bad command")
+        return {"steps": self.applied_n, "steps_without_action": self.applied_without,
+                "bad": self.applied_bad_values,
+                "max_abs": self.applied_max_abs if self.applied_n else None}
 
     def _finalize_usage(self, n: int | None) -> None:
         u = self._usage
@@ -531,6 +562,7 @@ class BagAnalyzer:
             },
             "actions": actions,
             "chunk_usage": usage,
+            "applied_actions": self._applied_stats(),
             "rejections": rejections,
             "diagnostics": {
                 name: {

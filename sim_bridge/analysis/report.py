@@ -158,6 +158,10 @@ def text_report(r: dict[str, Any]) -> str:
                  f"chunk ({_pct(u['mean_fraction_used'])} of its length); used:chunks {hist}")
         L.append(f"               unused chunks {u['chunks_unused']}, policy steps "
                  f"{u['policy_steps']}, timeout_hold steps {u['timeout_hold_steps']}")
+    ap = r.get("applied_actions") or {}
+    if ap.get("steps"):
+        L.append(f"applied        {ap['steps']} actions recorded in /sim/step, max |a| "
+                 f"{_f(ap['max_abs'], '{:.3f}')}, bad {ap['bad']}")
 
     rj = r["rejections"]
     L.append("")

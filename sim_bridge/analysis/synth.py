@@ -160,6 +160,7 @@ def write_rollout_bag(
     encoder: Encoder | None = None,
     close: bool = True,
     camera: dict[str, Any] | None = None,
+    applied_actions: dict[int, str] | None = None,
 ) -> dict[str, Any]:
     """Write a rollout bag; return its ground truth.
 
@@ -167,6 +168,9 @@ def write_rollout_bag(
     which it succeeds and terminates, or None), optional ``task``, ``seed``,
     ``rejected_actions``, ``timeout_steps``, ``summary`` (values that override what the
     bridge's /sim/episode reports, to make it disagree with /sim/step).
+
+    ``applied_actions``: {global step (1-based): text} replaces that step's ``action`` value in
+    /sim/step (a bad command, for the analysis to flag).
 
     ``camera``: ``{"width", "height", "every", "format"}`` (each optional; defaults 32, 24, 2,
     "jpeg"; ``{}``: all defaults): write camera frames; the ground truth then has ``frames``
@@ -189,6 +193,7 @@ def write_rollout_bag(
 
     log = base_log_ns
     gstep = 0  # global step: sim time = gstep * dt
+    applied = applied_actions or {}
     truth_eps: list[dict[str, Any]] = []
     latencies_ms: list[float] = []
     all_actions: list[np.ndarray] = []
@@ -269,7 +274,8 @@ def write_rollout_bag(
                             "success": succ, "terminated": succ,
                             "truncated": int(step_in_ep == n_steps and not succ_at),
                             "obs_stamp_ns": obs_stamp, "chunk_index": 0,
-                            "action_source": "timeout_hold"}
+                            "action_source": "timeout_hold",
+                            "action": applied.get(gstep, ",".join(["0.0"] * action_dim))}
                     put("/sim/step", lambda: enc.diag(st, [(0, "sim_bridge/step", "", vals)]), log)
                     put("/sim/effector", lambda: enc.point(st, effector), log + 10_000)
                     put("/clock", lambda: enc.clock(st), log + 20_000)
@@ -307,7 +313,8 @@ def write_rollout_bag(
                 vals = {"episode": ei, "step": step_in_ep, "reward": _fmt_float(r),
                         "success": succ, "terminated": succ,
                         "truncated": int(step_in_ep == n_steps and not succ_at),
-                        "obs_stamp_ns": obs_stamp, "chunk_index": j, "action_source": "policy"}
+                        "obs_stamp_ns": obs_stamp, "chunk_index": j, "action_source": "policy",
+                        "action": applied.get(gstep, ",".join(repr(float(x)) for x in actions[j]))}
                 put("/sim/step", lambda: enc.diag(st, [(0, "sim_bridge/step", "", vals)]), log)
                 put("/sim/effector", lambda: enc.point(st, effector), log + 10_000)
                 put("/clock", lambda: enc.clock(st), log + 20_000)

@@ -106,23 +106,37 @@ def run():
     r.close()
 
 
-def _check_applied_chunks(steps: list[dict[str, str]], chunks: dict[int, tuple[int, Any]]) -> None:
-    """No bad command: every policy step used a chunk that is in the bag, finite and in [-1, 1]."""
+def _check_applied_actions(steps: list[dict[str, str]], chunks: dict[int, tuple[int, Any]]) -> list[int]:
+    """No bad command, and the bag holds every command: each step's applied action (``/sim/step``'s
+    ``action``) is there, has 5 finite values in [-1, 1]; a hold is all zeros; a policy step's
+    action is its chunk's point ``chunk_index`` (float32, bit for bit) wherever the bag has that
+    chunk. Returns the observation stamps, in order, of the policy steps whose chunk the recorder
+    did not get (their actions are still in the bag): a chunk a node killed mid-publish delivered to
+    the bridge only, or one sent before the recorder had matched the policy node."""
+    import numpy as np
+
+    missing: list[int] = []
     for s in steps:
-        if s['action_source'] == 'policy':
-            assert int(s['obs_stamp_ns']) in chunks, s
+        a = np.asarray([float(x) for x in s['action'].split(',')])
+        assert a.shape == (5,) and np.isfinite(a).all() and np.abs(a).max() <= 1.0, s
+        if s['action_source'] != 'policy':
+            assert not a.any(), s
+            continue
+        stamp = int(s['obs_stamp_ns'])
+        if stamp in chunks:
+            point = chunks[stamp][1].points[int(s['chunk_index'])].positions
+            assert np.array_equal(a, np.asarray(point, dtype=np.float32)), (s, list(point))
+        elif not missing or missing[-1] != stamp:
+            missing.append(stamp)
     for _, m in chunks.values():
         for p in m.points:
             assert len(p.positions) == 5 and all(math.isfinite(x) and abs(x) <= 1.0 for x in p.positions)
+    return missing
 
 
 # ---------------------------------------------------------------------------- policy node
 
 
-# One rerun, reported as `R`: seen once in CI on 2026-12-15 (a policy step whose chunk the recorder
-# never received, around the SIGKILL: the killed node's last sample reached the bridge but not the
-# recorder). Open question for the reliability work, not hidden: a second failure fails the run.
-@pytest.mark.flaky(reruns=1, reruns_delay=1)
 def test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rollout(run, policy, tmp_path):
     bag = tmp_path / 'bag'
     rec = run.start('recorder', RECORDER_MODULE, {'bag': str(bag)})
@@ -155,8 +169,12 @@ def test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rol
 
     steps, chunks, episodes = bag_steps(bag)
     assert len(episodes) == 4 and len(steps) == s['steps'] == 4 * 200
-    _check_applied_chunks(steps, chunks)
+    missing = _check_applied_actions(steps, chunks)
     holds = [i for i, st in enumerate(steps) if st['action_source'] == 'timeout_hold']
+    # at most one chunk the bridge applied is not in the bag: the killed node's last, sent to the
+    # bridge but not (yet) to the recorder when the kill came; its actions are in /sim/step
+    last_before_kill = int(steps[holds[0] - 1]['obs_stamp_ns']) if holds else None
+    assert missing in ([], [last_before_kill]), (missing, last_before_kill)
     assert len(holds) == T and holds == list(range(holds[0], holds[0] + T)), \
         'one stretch of hold steps, while no policy node answered'
     # the bound: one hold per action_timeout_s from the kill to the restarted node's first answer
@@ -170,7 +188,9 @@ def test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rol
 
     rep, _ = analyze_bag(bag)
     lat = rep['latency']
-    assert lat['unanswered_observations'] + s['stale_chunks'] == T and s['stale_chunks'] <= 1, (lat, s)
+    assert lat['unanswered_observations'] + s['stale_chunks'] == T + len(missing) and s['stale_chunks'] <= 1, \
+        (lat, s, missing)
+    assert rep['applied_actions']['steps'] == 800 and rep['applied_actions']['bad'] == 0, rep['applied_actions']
     assert rep['success']['episodes'] == 4 and all(e['agrees_with_steps'] for e in rep['episodes'])
     assert rep['chunk_usage']['timeout_hold_steps'] == T == rep['rejections']['episode_timeouts']
     assert rep['actions']['non_finite'] == 0 and rep['actions']['out_of_range'] == 0
@@ -209,7 +229,7 @@ def test_bridge_sigkill_bag_keeps_every_finished_episode_new_bridge_is_answered_
     # bag 1: complete (rosbags' seeking reader needs the footer and summary), every finished
     # episode in it exactly as the bridge reported it, the cut one reported as incomplete
     steps, chunks, episodes = bag_steps(bag)
-    _check_applied_chunks(steps, chunks)
+    assert _check_applied_actions(steps, chunks) == [], 'the policy node lived: the bag has every chunk'
     assert [(int(e['episode']), int(e['seed']), int(e['length']), float(e['return']),
              bool(int(e['success']))) for e in episodes] == \
         [(e['episode'], e['seed'], e['length'], e['return'], e['success']) for e in finished]
@@ -241,7 +261,15 @@ def test_bridge_sigkill_bag_keeps_every_finished_episode_new_bridge_is_answered_
     errors = [ln for ln in b2.stderr_tail if '[ERROR]' in ln]
     assert len(errors) == 1 and 'consecutive action timeouts' in errors[0], errors
     steps2, chunks2, episodes2 = bag_steps(bag2)
-    _check_applied_chunks(steps2, chunks2)
+    # every applied action is in bag 2; its chunks may start late: the bridge's start-up gate
+    # counts the readers of the policy node's chunks, and bridge 1 (SIGKILLed: counted until its
+    # DDS lease runs out) and recorder 1 stand in for recorder 2 until it has matched the policy
+    # node (README, Reliability); besides those, only the killed node's last chunk may be missing
+    missing2 = _check_applied_actions(steps2, chunks2)
+    policy_obs = list(dict.fromkeys(int(st['obs_stamp_ns']) for st in steps2 if st['action_source'] == 'policy'))
+    late = [t for t in missing2 if t < min(chunks2, default=2**63)]
+    assert late == policy_obs[:len(late)], 'chunks missing at the start only'
+    assert missing2[len(late):] in ([], [policy_obs[-1]]), (missing2, policy_obs[-3:])
     assert len(episodes2) == len(eps) and len(steps2) == s2['steps']
     assert [st['action_source'] for st in steps2[-3:]] == ['timeout_hold'] * 3
     assert all(st['action_source'] == 'policy' for st in steps2[:-3]), \
@@ -280,9 +308,12 @@ def test_policy_node_killed_and_restarted_three_times_in_one_rollout(run, policy
     s = records(bridge, 'SUMMARY')[-1]
     assert s['episodes'] == 8 and not s.get('aborted'), s
     steps, chunks, _ = bag_steps(bag)
-    _check_applied_chunks(steps, chunks)
+    missing = _check_applied_actions(steps, chunks)
     holds = [i for i, st in enumerate(steps) if st['action_source'] == 'timeout_hold']
     assert len(holds) == s['timeouts']
+    # only a killed node's last chunk may be missing (one per kill, the one before its holds)
+    before_holds = {int(steps[i - 1]['obs_stamp_ns']) for i in holds if steps[i - 1]['action_source'] == 'policy'}
+    assert set(missing) <= before_holds and len(missing) <= 3, (missing, before_holds)
     stretches = [[holds[0]]]
     for i in holds[1:]:
         if i == stretches[-1][-1] + 1:
