@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,7 @@ import torch
 from .agents import make_agent
 from .checkpoint import load_checkpoint, read_train_spec
 from .config import Config
-from .evaluate import CubeProgress, failure_modes, make_eval_env
+from .evaluate import failure_modes, make_eval_env, run_episode
 from .policy import resolve_policy_dir
 
 
@@ -43,29 +44,25 @@ def load_agent(path: str | Path):
 @torch.no_grad()
 def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300) -> dict:
     env = make_eval_env(agent.cfg.env)
-    gamma, rho, h = agent.cfg.gamma, agent.cfg.rho, agent.spec.horizon
+    gamma, rho = agent.cfg.gamma, agent.cfg.rho
     gen = torch.Generator().manual_seed(seed)
     q_mean, q_pess, mc, succ, cube_eps = [], [], [], [], []
     q_trunc, mc_trunc = [], []   # chunk starts of truncated (failed) rollouts, and their partial returns
-    cube = CubeProgress(env)
     for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        cube.reset(info)
-        starts, rewards, done, terminated = [], [], False, False
-        while not done:
-            s = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-            chunk, _ = agent.policy.act(s, False, gen)
+        starts, rewards, ends = [], [], []
+
+        def score_chunk(s, chunk, t):
             q = agent.critic(s, chunk.reshape(1, -1))[:, 0]            # (K,)
-            starts.append((len(rewards), float(q.mean()), float(q.mean() - rho * q.std(unbiased=False))))
-            for a in chunk[0].numpy():
-                obs, r, terminated, truncated, info = env.step(a)
-                cube.observe(info)
-                rewards.append(float(r))
-                if terminated or truncated:
-                    done = True
-                    break
-        succ.append(bool(info.get("success", False)))
-        cube_eps.append({"success": succ[-1], **cube.fields()})
+            starts.append((t, float(q.mean()), float(q.mean() - rho * q.std(unbiased=False))))
+
+        def keep_reward(r, terminated, truncated, info):
+            rewards.append(r)
+            ends.append(terminated)
+
+        res = run_episode(env, agent.policy, seed + ep, generator=gen, on_chunk=score_chunk, on_step=keep_reward)
+        terminated = ends[-1]
+        succ.append(res.success)
+        cube_eps.append(asdict(res))
         rew = np.asarray(rewards)
         disc = gamma ** np.arange(len(rew))
         for t, qm, qp in starts:
@@ -169,37 +166,33 @@ def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizo
     limit = env.spec.max_episode_steps if env.spec and env.spec.max_episode_steps else 1000
     gen, cand_gen = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed + 1)
     states, corr, gain, miss, spread = 0, [], [], [], []
+    h = agent.spec.horizon
+
+    def rank_candidates(s, _chunk, t):
+        # the policy's own chunk is drawn (from ``gen``); the physics is still at its state
+        nonlocal states
+        if (t // h) % every:      # t // h: this chunk's index in the episode
+            return
+        snap = PhysicsSnapshot(env)
+        chunks, _ = agent.policy.act(s.expand(candidates, -1).contiguous(), False, cand_gen)
+        q = agent.critic(s.expand(candidates, -1), chunks.reshape(candidates, -1)).mean(0).numpy()
+        g = []
+        for k in range(candidates):
+            snap.restore()
+            g.append(_branch_return(raw, agent, chunks[k].numpy(), min(horizon, limit - t),
+                                    agent.cfg.gamma, cand_gen))
+        snap.restore()
+        g = np.asarray(g)
+        states += 1
+        if g.std() > 1e-6:
+            spread.append(float(g.std()))
+            best = int(np.argmax(q))
+            corr.append(_spearman(q, g))
+            gain.append(float(g[best] - g.mean()))
+            miss.append(float(g.max() - g[best]))
+
     for ep in range(episodes):
-        obs, info = env.reset(seed=seed + ep)
-        t, j, done = 0, 0, False
-        while not done:
-            s = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-            if j % every == 0:
-                snap = PhysicsSnapshot(env)
-                chunks, _ = agent.policy.act(s.expand(candidates, -1).contiguous(), False, cand_gen)
-                q = agent.critic(s.expand(candidates, -1), chunks.reshape(candidates, -1)).mean(0).numpy()
-                g = []
-                for k in range(candidates):
-                    snap.restore()
-                    g.append(_branch_return(raw, agent, chunks[k].numpy(), min(horizon, limit - t),
-                                            agent.cfg.gamma, cand_gen))
-                snap.restore()
-                g = np.asarray(g)
-                states += 1
-                if g.std() > 1e-6:
-                    spread.append(float(g.std()))
-                    best = int(np.argmax(q))
-                    corr.append(_spearman(q, g))
-                    gain.append(float(g[best] - g.mean()))
-                    miss.append(float(g.max() - g[best]))
-            chunk, _ = agent.policy.act(s, False, gen)
-            for a in chunk[0].numpy():
-                obs, r, terminated, truncated, info = env.step(a)
-                t += 1
-                if terminated or truncated:
-                    done = True
-                    break
-            j += 1
+        run_episode(env, agent.policy, seed + ep, generator=gen, on_chunk=rank_candidates)
     mean = lambda x: float(np.mean(x)) if len(x) else float("nan")
     return {"episodes": episodes, "candidates": candidates, "horizon": horizon, "states": states,
             "states_where_returns_differ": len(corr), "spearman_q_vs_return": mean(corr),

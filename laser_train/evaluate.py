@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import warnings
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -122,17 +123,31 @@ def failure_modes(per_episode: list[dict]) -> dict[str, int]:
 
 
 def run_episode(env, policy, seed: int, *, deterministic: bool = False,
-                generator: torch.Generator | None = None) -> EpisodeResult:
+                generator: torch.Generator | None = None,
+                on_chunk: Callable[[torch.Tensor, torch.Tensor, int], None] | None = None,
+                on_step: Callable[[float, bool, bool, dict], None] | None = None) -> EpisodeResult:
+    """One episode, a chunk of ``h`` actions open loop per policy call (ALGORITHM.md, Acting).
+
+    The diagnostics hook in here instead of copying the loop: ``on_chunk(obs, chunk, t)`` after
+    each policy call (``obs`` (1, obs_dim), ``chunk`` (1, h, A), ``t`` steps taken so far; the
+    environment is at the state the chunk was chosen for), ``on_step(reward, terminated,
+    truncated, info)`` after each environment step.
+    """
     obs, info = env.reset(seed=seed)
     cube = CubeProgress(env)
     cube.reset(info)
     total, length, first_success = 0.0, 0, None
     done = False
     while not done:
-        chunk, _ = policy.act(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0), deterministic, generator)
+        s = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        chunk, _ = policy.act(s, deterministic, generator)
+        if on_chunk is not None:
+            on_chunk(s, chunk, length)
         for action in chunk[0].numpy():
             obs, reward, terminated, truncated, info = env.step(action)
             cube.observe(info)
+            if on_step is not None:
+                on_step(float(reward), bool(terminated), bool(truncated), info)
             total += float(reward)
             length += 1
             if info.get("success") and first_success is None:

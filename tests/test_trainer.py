@@ -103,6 +103,23 @@ def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, 
     assert set(d["train_log"]) >= {"loss/critic", "loss/decoder"}
 
 
+def test_diagnose_scores_the_very_rollouts_evaluate_runs(dataset, tmp_path):
+    """Both go through ``evaluate.run_episode`` (diagnose through its hooks): with the same seeds,
+    diagnose's episodes end where evaluation's do, and every chunk start of them is scored once."""
+    from laser_train.diagnose import critic_vs_monte_carlo, load_agent
+    from laser_train.evaluate import evaluate
+
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 20, agent="laser", extra=["--set", "save_every=20"])) == 0
+    agent, _, _ = load_agent(out)
+    ev = evaluate(agent.cfg.env, agent.policy, 2, seed=11)
+    cm = critic_vs_monte_carlo(agent, 2, 11)
+    assert cm["failure_modes"] == ev["failure_modes"] and cm["success_rate"] == ev["success_rate"]
+    h = agent.spec.horizon
+    starts = sum(-(-e["length"] // h) for e in ev["per_episode"])    # ceil(length / h) chunks each
+    assert cm["chunk_starts"] + cm.get("truncated_rollouts", {}).get("chunk_starts", 0) == starts
+
+
 def test_critic_ranking_branches_candidates_from_the_policys_states(dataset, tmp_path):
     from laser_train.diagnose import critic_ranking, load_agent
 
