@@ -110,12 +110,9 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
 
 def format_action(a: np.ndarray) -> str:
     """``/sim/step``'s ``action`` value: comma-separated, each value's shortest round-trip repr
-    (float32 values, exact in float64), so ``parse_action`` gives back the applied action bit for bit."""
+    (float32 values, exact in float64): ``[float(x) for x in text.split(',')]`` gives back the
+    applied action bit for bit."""
     return ','.join([repr(float(x)) for x in a])
-
-
-def parse_action(text: str) -> np.ndarray:
-    return np.asarray([float(x) for x in text.split(',')], dtype=np.float64) if text else np.zeros(0)
 
 
 class ChunkRejected(ValueError):
