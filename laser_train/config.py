@@ -65,17 +65,33 @@ def dataset_name(env_name: str) -> str:
     return base if base.endswith("-v0") else base + "-v0"
 
 
+def cpu_has_bf16_units(cpuinfo: str | None = None) -> bool:
+    """Whether the CPU has bf16 matrix units (``amx_bf16`` or ``avx512_bf16`` in /proc/cpuinfo)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = open("/proc/cpuinfo").read()
+        except OSError:
+            return False
+    return bool(set(cpuinfo.split()) & {"amx_bf16", "avx512_bf16"})
+
+
 def default_precision(device: str = "cpu") -> str:
     """``bf16`` where the hardware has bf16 matrix units (CPU: AMX or AVX512-BF16; CUDA: compute
     capability >= 8), else ``fp32``. The fp32-vs-bf16 comparison behind this default is in the README."""
     if device.startswith("cuda"):
         import torch
         return "bf16" if torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 8 else "fp32"
-    try:
-        flags = set(open("/proc/cpuinfo").read().split())
-    except OSError:
-        return "fp32"
-    return "bf16" if flags & {"amx_bf16", "avx512_bf16"} else "fp32"
+    return "bf16" if cpu_has_bf16_units() else "fp32"
+
+
+def precision_warning(precision: str, device: str = "cpu", cpuinfo: str | None = None) -> str | None:
+    """One line when ``bf16`` is asked for on a CPU without bf16 matrix units: oneDNN then emulates
+    the bf16 matmuls, measured 20-27x slower than fp32 for LASER on a 2-core AVX2-only EPYC
+    (README, Performance). The maths is the same; only the speed suffers, so it is not an error."""
+    if precision != "bf16" or not device.startswith("cpu") or cpu_has_bf16_units(cpuinfo):
+        return None
+    return ("warning: precision bf16 on a CPU without bf16 matrix units (no amx_bf16 or avx512_bf16 in "
+            "/proc/cpuinfo): matmuls are emulated, ~20x slower than fp32 here; --set precision=auto picks fp32")
 
 
 @dataclass

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from .agents import make_agent
 from .batches import ChunkSampler
 from .checkpoint import checkpoint_to_resume, latest_checkpoint, load_checkpoint, read_train_spec, save_checkpoint
-from .config import Config
+from .config import Config, precision_warning
 from .data.load import load_task
 from .evaluate import control_dt, evaluate
 from .policy import CheckpointError
@@ -112,6 +112,9 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) 
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
     print(f"[{cfg.agent}] device {cfg.device}, {threads} thread(s), precision {cfg.precision}, "
           f"fused kernels {'on' if fused else 'off'}", file=sys.stderr, flush=True)
+    warn = precision_warning(cfg.precision, cfg.device)
+    if warn:
+        print(f"[{cfg.agent}] {warn}", file=sys.stderr, flush=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)

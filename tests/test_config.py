@@ -41,3 +41,21 @@ def test_overrides_are_typed():
 def test_bad_choice_is_rejected():
     with pytest.raises(ValueError, match="reward_clip"):
         make_config("cpu", reward_clip="sometimes").resolved()
+
+
+AMX_CPU = "flags : fpu sse avx2 avx512f avx512_bf16 amx_bf16 amx_tile"
+AVX2_CPU = "flags : fpu sse avx2 fma"
+
+
+def test_bf16_default_and_warning_follow_the_cpus_matrix_units():
+    """bf16 is the default only with bf16 matrix units; asked for without them, one warning line
+    (emulated bf16 matmuls ran 20-27x slower than fp32 on an AVX2-only CPU); fp32 never warns."""
+    from laser_train.config import cpu_has_bf16_units, precision_warning
+
+    assert cpu_has_bf16_units(AMX_CPU) and cpu_has_bf16_units("flags : avx512_bf16")
+    assert not cpu_has_bf16_units(AVX2_CPU) and not cpu_has_bf16_units("flags : avx512f amx_tile")
+    assert precision_warning("bf16", "cpu", AMX_CPU) is None
+    w = precision_warning("bf16", "cpu", AVX2_CPU)
+    assert w and w.startswith("warning: precision bf16") and "\n" not in w and "precision=auto" in w
+    assert precision_warning("fp32", "cpu", AVX2_CPU) is None
+    assert precision_warning("bf16", "cuda", AVX2_CPU) is None     # the GPU's own bf16 path
