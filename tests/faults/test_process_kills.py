@@ -11,7 +11,9 @@ The bounds checked (README, "Reliability"):
 * policy node killed: the bridge applies nothing after the node's last complete chunk but ONE hold
   action (zeros) per ``action_timeout_s`` without an answer, each with a fresh observation, so
   ``timeouts <= (first answer of a restarted node - kill) / action_timeout_s + 1`` and what is lost
-  is exactly those observations (unanswered in the bag, or answered too late: stale). A restarted
+  is exactly those observations (unanswered in the bag, or answered too late: stale), besides at
+  most the killed node's last chunk, which can reach the bridge and not the recorder (its actions
+  are in the bag all the same: ``/sim/step`` records every applied action). A restarted
   node (same checkpoint) answers the next fresh observation and the rollout runs to its end; with
   ``max_consecutive_timeouts`` > 0 and no node the bridge stops after that many, exit 3, with its
   ``SUMMARY`` (``aborted``) and every episode finished before the kill;
