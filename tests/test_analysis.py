@@ -258,11 +258,12 @@ def test_bad_applied_action_is_counted_and_warned(tmp_path, enc, capsys):
     """A /sim/step recording a non-finite, out-of-range or unreadable applied action is a bad
     command the simulation got: counted, and named in a warning."""
     write_rollout_bag(tmp_path / "badcmd", EPISODES[:2], encoder=enc,
-                      applied_actions={3: "nan,0.0,0.0", 5: "0.0,1.5,0.0", 7: "0.1,zz", 9: "-1.0,1.0,0.0"})
+                      applied_actions={3: "nan,0.0,0.0", 4: "0.5,nan,0.0", 5: "0.0,1.5,0.0", 6: "0.0,0.0,-inf",
+                                       7: "0.1,zz", 8: "", 9: "-1.0,1.0,0.0"})
     doc, err = _json(capsys, [str(tmp_path / "badcmd"), "--json"])
     ap = doc["bags"][0]["applied_actions"]
-    assert ap["bad"] == 3 and ap["steps_without_action"] == 0
-    assert "3 applied action(s) in /sim/step" in err
+    assert ap["bad"] == 6 and ap["steps_without_action"] == 0 and ap["max_abs"] == 1.0
+    assert "6 applied action(s) in /sim/step" in err
 
 
 def test_summary_disagreement_warns(tmp_path, enc, capsys):

@@ -339,14 +339,14 @@ class BagAnalyzer:
             return
         self.applied_n += 1
         try:
-            m = max(abs(float(x)) for x in text.split(","))
+            mags = [abs(float(x)) for x in text.split(",")]
         except ValueError:  # unparsable or empty: not a valid command
             self.applied_bad_values += 1
             return
-        if not m <= 1.0:  # also NaN
+        if not all(v <= 1.0 for v in mags):  # `not <=`: NaN anywhere counts too (max() would skip it)
             self.applied_bad_values += 1
-        elif m > self.applied_max_abs:
-            self.applied_max_abs = m
+        elif max(mags) > self.applied_max_abs:
+            self.applied_max_abs = max(mags)
 
     def _applied_stats(self) -> dict[str, Any]:
         if self.applied_bad_values:
