@@ -98,6 +98,9 @@ def _check_report(r, truth):
     ap = r["applied_actions"]
     assert ap["steps"] == truth["policy_steps"] + 3 and ap["steps_without_action"] == 0 and ap["bad"] == 0
     assert ap["max_abs"] == pytest.approx(1.0)  # the synthetic chunks saturate
+    # every policy step applied its chunk's point (the late chunk of episode 2 is recorded too)
+    assert ap["equal_to_chunk"] == truth["policy_steps"] and ap["differs_from_chunk"] == 0
+    assert ap["chunk_not_in_bag"] == 0
     rj = r["rejections"]
     assert rj["episode_rejected_actions"] == 3 and rj["episode_timeouts"] == 3
     assert rj["diagnostics_counters"]["laser_policy_node"]["rejected_inputs"] == \
@@ -264,6 +267,9 @@ def test_bad_applied_action_is_counted_and_warned(tmp_path, enc, capsys):
     ap = doc["bags"][0]["applied_actions"]
     assert ap["bad"] == 6 and ap["steps_without_action"] == 0 and ap["max_abs"] == 1.0
     assert "6 applied action(s) in /sim/step" in err
+    # step 9 is a valid command but not its chunk's point; the bad ones are not compared
+    assert ap["differs_from_chunk"] == 1 and "1 policy step(s) in /sim/step applied an action that differs" in err
+    assert ap["equal_to_chunk"] + ap["differs_from_chunk"] + 6 == ap["steps"]   # no holds in EPISODES[:2]
 
 
 def test_summary_disagreement_warns(tmp_path, enc, capsys):

@@ -221,6 +221,9 @@ def test_success_rate_in_the_bag_equals_the_bridges(rollout, in_process):
     assert lat['matched'] == lat['observations'] == lat['action_chunks'] > 0
     assert lat['unanswered_observations'] == 0 and rep['actions']['non_finite'] == 0
     assert rep['actions']['out_of_range'] == 0
+    ap = rep['applied_actions']   # every step's recorded action is its chunk's point, in the analysis too
+    assert ap['bad'] == 0 and ap['differs_from_chunk'] == 0 and ap['chunk_not_in_bag'] == 0
+    assert ap['equal_to_chunk'] == ap['steps'] == rep['chunk_usage']['policy_steps'] > 0
     assert rep['rejections']['episode_rejected_actions'] == 0 and rep['rejections']['episode_timeouts'] == 0
     assert 'laser_policy_node' in rep['diagnostics'] and 'sim_bridge_node' in rep['diagnostics']
     # lockstep: nothing dropped, and the sequence-number count (rclpy) does not invent a loss

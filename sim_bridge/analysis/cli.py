@@ -35,8 +35,10 @@ success and return so far (see :mod:`sim_bridge.analysis.video`).
       chunk_usage{chunks, chunks_used, chunks_unused, mean_actions_used,
                   mean_fraction_used, histogram{used: chunks}, policy_steps,
                   timeout_hold_steps, steps_referencing_unreceived_chunks},
-      applied_actions{steps, steps_without_action, bad, max_abs} (/sim/step's record of
-                  each action the simulation got; bad = not finite, outside [-1, 1], unreadable),
+      applied_actions{steps, steps_without_action, bad, max_abs, equal_to_chunk,
+                  differs_from_chunk, chunk_not_in_bag} (/sim/step's record of each action the
+                  simulation got; bad = not finite, outside [-1, 1], unreadable; a policy step's
+                  compared, in float32, with the point of the chunk it names),
       rejections{episode_rejected_actions, episode_timeouts, diagnostics_counters,
                  diagnostics_reasons, diagnostics_error_reports},
       diagnostics{status name: {reports, levels, last_message, last_values}},

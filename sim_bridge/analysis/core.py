@@ -135,6 +135,10 @@ class BagAnalyzer:
         self.applied_without = 0
         self.applied_bad_values = 0
         self.applied_max_abs = 0.0
+        self.applied_equal = 0          # a policy step's action == its chunk's point (float32)
+        self.applied_differs = 0        # ... != : the bridge applied what the policy did not send
+        self.applied_unverified = 0     # its chunk is not in the bag (or not in the window)
+        self._chunk_f32: dict[int, list[list[float]]] = {}  # recent chunks' points, float32-rounded
         self._last_final_stamp = -1
         # episodes
         self.steps: dict[int, list] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
@@ -235,6 +239,12 @@ class BagAnalyzer:
             if len(self._act_rows) >= 8192:
                 self._flush_actions()
         self._chunk_h[stamp] = h
+        if ok and len(ok) == h:  # what the bridge applies is float32: compare in float32
+            cf = self._chunk_f32
+            cf[stamp] = np.asarray(ok, dtype=np.float32).astype(np.float64).tolist()
+            if len(cf) > _PENDING_MAX:
+                for k in list(cf)[: _PENDING_MAX // 2]:
+                    del cf[k]
         ep = _episode_of_frame(frame)
         if self.sel_episode is None:
             self._select(ep)
@@ -291,7 +301,16 @@ class BagAnalyzer:
         succ = vals.get("success", "0") in ("1", "1.0", "true", "True")
         obs_stamp = int(vals.get("obs_stamp_ns", "-1"))
         src = vals.get("action_source", "policy")
-        self._applied(vals.get("action"))
+        applied = self._applied(vals.get("action"))
+        if applied is not None and src == "policy":
+            points = self._chunk_f32.get(obs_stamp)
+            j = _inum(vals.get("chunk_index"), -1)
+            if points is None or not 0 <= j < len(points):
+                self.applied_unverified += 1
+            elif points[j] == applied:
+                self.applied_equal += 1
+            else:
+                self.applied_differs += 1
         rec = self.steps.get(ep)
         if rec is None:
             rec = self.steps[ep] = [0, 0.0, None, 0, 0, 0, stamp, stamp]
@@ -332,30 +351,40 @@ class BagAnalyzer:
                 for k in list(se)[: _JOIN_WINDOW // 2]:
                     del se[k]
 
-    def _applied(self, text: str | None) -> None:
-        """Check one applied action (``/sim/step``'s ``action``): finite, in [-1, 1]."""
+    def _applied(self, text: str | None) -> list[float] | None:
+        """Check one applied action (``/sim/step``'s ``action``): finite, in [-1, 1]; the
+        values, or None where there are none or they are not a valid command."""
         if text is None:  # a bag from a bridge before the key existed
             self.applied_without += 1
-            return
+            return None
         self.applied_n += 1
         try:
-            mags = [abs(float(x)) for x in text.split(",")]
+            a = [float(x) for x in text.split(",")]
         except ValueError:  # unparsable or empty: not a valid command
             self.applied_bad_values += 1
-            return
+            return None
+        mags = [abs(v) for v in a]
         if not all(v <= 1.0 for v in mags):  # `not <=`: NaN anywhere counts too (max() would skip it)
             self.applied_bad_values += 1
-        elif max(mags) > self.applied_max_abs:
+            return None
+        if max(mags) > self.applied_max_abs:
             self.applied_max_abs = max(mags)
+        return a
 
     def _applied_stats(self) -> dict[str, Any]:
         if self.applied_bad_values:
             self.warnings.append(
                 f"{self.applied_bad_values} applied action(s) in /sim/step are not finite, not in "
                 "[-1, 1] or unreadable: the simulation got a bad command")
+        if self.applied_differs:
+            self.warnings.append(
+                f"{self.applied_differs} policy step(s) in /sim/step applied an action that differs from "
+                "the point of the chunk they name: the simulation got what the policy did not send")
         return {"steps": self.applied_n, "steps_without_action": self.applied_without,
                 "bad": self.applied_bad_values,
-                "max_abs": self.applied_max_abs if self.applied_n else None}
+                "max_abs": self.applied_max_abs if self.applied_n else None,
+                "equal_to_chunk": self.applied_equal, "differs_from_chunk": self.applied_differs,
+                "chunk_not_in_bag": self.applied_unverified}
 
     def _finalize_usage(self, n: int | None) -> None:
         u = self._usage

@@ -161,7 +161,9 @@ def text_report(r: dict[str, Any]) -> str:
     ap = r.get("applied_actions") or {}
     if ap.get("steps"):
         L.append(f"applied        {ap['steps']} actions recorded in /sim/step, max |a| "
-                 f"{_f(ap['max_abs'], '{:.3f}')}, bad {ap['bad']}")
+                 f"{_f(ap['max_abs'], '{:.3f}')}, bad {ap['bad']}; equal to their chunk's point "
+                 f"{ap['equal_to_chunk']}, different {ap['differs_from_chunk']}, chunk not in the bag "
+                 f"{ap['chunk_not_in_bag']}")
 
     rj = r["rejections"]
     L.append("")

@@ -314,7 +314,8 @@ def write_rollout_bag(
                         "success": succ, "terminated": succ,
                         "truncated": int(step_in_ep == n_steps and not succ_at),
                         "obs_stamp_ns": obs_stamp, "chunk_index": j, "action_source": "policy",
-                        "action": applied.get(gstep, ",".join(repr(float(x)) for x in actions[j]))}
+                        # the bridge applies (and records) the chunk's point in float32
+                        "action": applied.get(gstep, ",".join(repr(float(x)) for x in actions[j].astype(np.float32)))}
                 put("/sim/step", lambda: enc.diag(st, [(0, "sim_bridge/step", "", vals)]), log)
                 put("/sim/effector", lambda: enc.point(st, effector), log + 10_000)
                 put("/clock", lambda: enc.clock(st), log + 20_000)

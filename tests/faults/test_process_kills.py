@@ -192,7 +192,9 @@ def test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rol
     lat = rep['latency']
     assert lat['unanswered_observations'] + s['stale_chunks'] == T + len(missing) and s['stale_chunks'] <= 1, \
         (lat, s, missing)
-    assert rep['applied_actions']['steps'] == 800 and rep['applied_actions']['bad'] == 0, rep['applied_actions']
+    ap = rep['applied_actions']
+    assert ap['steps'] == 800 and ap['bad'] == 0 and ap['differs_from_chunk'] == 0, ap
+    assert ap['equal_to_chunk'] + ap['chunk_not_in_bag'] == 800 - T and ap['chunk_not_in_bag'] <= 5, ap
     assert rep['success']['episodes'] == 4 and all(e['agrees_with_steps'] for e in rep['episodes'])
     assert rep['chunk_usage']['timeout_hold_steps'] == T == rep['rejections']['episode_timeouts']
     assert rep['actions']['non_finite'] == 0 and rep['actions']['out_of_range'] == 0
