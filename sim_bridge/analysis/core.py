@@ -8,6 +8,7 @@ episode chosen for plots.
 from __future__ import annotations
 
 import math
+import struct
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -138,7 +139,7 @@ class BagAnalyzer:
         self.applied_equal = 0          # a policy step's action == its chunk's point (float32)
         self.applied_differs = 0        # ... != : the bridge applied what the policy did not send
         self.applied_unverified = 0     # its chunk is not in the bag (or not in the window)
-        self._chunk_f32: dict[int, list[list[float]]] = {}  # recent chunks' points, float32-rounded
+        self._chunk_f32: dict[int, list[list[float]]] = {}  # recent chunks' points, rounded to float32
         self._last_final_stamp = -1
         # episodes
         self.steps: dict[int, list] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
@@ -241,7 +242,12 @@ class BagAnalyzer:
         self._chunk_h[stamp] = h
         if ok and len(ok) == h:  # what the bridge applies is float32: compare in float32
             cf = self._chunk_f32
-            cf[stamp] = np.asarray(ok, dtype=np.float32).astype(np.float64).tolist()
+            n = h * A
+            try:
+                flat = struct.unpack(f"<{n}f", struct.pack(f"<{n}f", *[x for p in ok for x in p]))
+                cf[stamp] = [list(flat[i:i + A]) for i in range(0, n, A)]
+            except (OverflowError, struct.error):  # beyond float32: no bridge applies it (counted above)
+                pass
             if len(cf) > _PENDING_MAX:
                 for k in list(cf)[: _PENDING_MAX // 2]:
                     del cf[k]
@@ -301,16 +307,7 @@ class BagAnalyzer:
         succ = vals.get("success", "0") in ("1", "1.0", "true", "True")
         obs_stamp = int(vals.get("obs_stamp_ns", "-1"))
         src = vals.get("action_source", "policy")
-        applied = self._applied(vals.get("action"))
-        if applied is not None and src == "policy":
-            points = self._chunk_f32.get(obs_stamp)
-            j = _inum(vals.get("chunk_index"), -1)
-            if points is None or not 0 <= j < len(points):
-                self.applied_unverified += 1
-            elif points[j] == applied:
-                self.applied_equal += 1
-            else:
-                self.applied_differs += 1
+        self._applied(vals.get("action"), obs_stamp if src == "policy" else None, vals.get("chunk_index"))
         rec = self.steps.get(ep)
         if rec is None:
             rec = self.steps[ep] = [0, 0.0, None, 0, 0, 0, stamp, stamp]
@@ -351,25 +348,34 @@ class BagAnalyzer:
                 for k in list(se)[: _JOIN_WINDOW // 2]:
                     del se[k]
 
-    def _applied(self, text: str | None) -> list[float] | None:
-        """Check one applied action (``/sim/step``'s ``action``): finite, in [-1, 1]; the
-        values, or None where there are none or they are not a valid command."""
+    def _applied(self, text: str | None, obs_stamp: int | None, chunk_index: str | None) -> None:
+        """Check one applied action (``/sim/step``'s ``action``): finite, in [-1, 1], and for a
+        policy step (``obs_stamp`` given) equal in float32 to the point of the chunk it names."""
         if text is None:  # a bag from a bridge before the key existed
             self.applied_without += 1
-            return None
+            return
         self.applied_n += 1
         try:
             a = [float(x) for x in text.split(",")]
         except ValueError:  # unparsable or empty: not a valid command
             self.applied_bad_values += 1
-            return None
+            return
         mags = [abs(v) for v in a]
         if not all(v <= 1.0 for v in mags):  # `not <=`: NaN anywhere counts too (max() would skip it)
             self.applied_bad_values += 1
-            return None
+            return
         if max(mags) > self.applied_max_abs:
             self.applied_max_abs = max(mags)
-        return a
+        if obs_stamp is None:
+            return
+        points = self._chunk_f32.get(obs_stamp)
+        j = _inum(chunk_index, -1)
+        if points is None or not 0 <= j < len(points):
+            self.applied_unverified += 1
+        elif points[j] == a:
+            self.applied_equal += 1
+        else:
+            self.applied_differs += 1
 
     def _applied_stats(self) -> dict[str, Any]:
         if self.applied_bad_values:
