@@ -144,3 +144,22 @@ def test_write_is_atomic(tmp_path, monkeypatch):
     with zipfile.ZipFile(path) as zf:
         assert {i.date_time for i in zf.infolist()} == {(1980, 1, 1, 0, 0, 0)}
     np.testing.assert_array_equal(np.load(path)['b'], np.arange(4))
+
+
+def test_metadata_records_versions_machine_and_checksums(tmp_path):
+    """The .json beside a dataset says what made it: the command, library versions, the CPU and
+    its instruction sets (MuJoCo's results can follow them), and each file's sha256."""
+    import hashlib
+    import json
+
+    train, val = _run(tmp_path, episodes=1, val=1, max_steps=20)
+    meta = json.loads(train.with_suffix('.json').read_text())
+    assert meta['command'][:3] == ['laser-data', 'generate', 'cube-single-play']
+    assert set(meta['versions']) >= {'ogbench', 'mujoco', 'numpy'}
+    assert meta['machine']['arch'] and isinstance(meta['machine']['simd'], list)
+    for p in (train, val):
+        assert meta['sha256'][p.name] == hashlib.sha256(p.read_bytes()).hexdigest()
+    amd = gen.machine_description('model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx avx2 fma\n')
+    assert amd['cpu'] == 'AMD EPYC' and amd['simd'] == ['sse4_2', 'avx', 'avx2', 'fma']
+    intel = gen.machine_description('model name : Xeon\nflags : avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n')
+    assert intel['simd'] == ['avx2', 'avx512f', 'avx512_bf16', 'amx_bf16']

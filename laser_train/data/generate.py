@@ -472,8 +472,31 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
     return summary
 
 
+_SIMD_FLAGS = ('sse4_2', 'avx', 'avx2', 'fma', 'avx512f', 'avx512_bf16', 'amx_bf16')
+
+
+def machine_description(cpuinfo: str | None = None) -> dict:
+    """The CPU a dataset was generated on: MuJoCo's arithmetic follows the instruction set it
+    runs with, so the same seeds and versions need not give the same bytes on another CPU (the
+    1M cube-single-play file of 2026-12-15 and that of 2026-12-17 differ; which of this and the
+    library versions made the difference was not recorded then)."""
+    import platform
+
+    if cpuinfo is None:
+        try:
+            with open('/proc/cpuinfo') as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = ''
+    model = next((ln.split(':', 1)[1].strip() for ln in cpuinfo.splitlines()
+                  if ln.startswith('model name')), platform.processor() or '')
+    flags = set(cpuinfo.split())
+    return {'arch': platform.machine(), 'cpu': model, 'simd': [f for f in _SIMD_FLAGS if f in flags]}
+
+
 def write_metadata(summary: dict, argv: list[str] | None = None) -> str:
-    """Write ``<train file>.json`` beside the dataset: how it was made and the files' sha256."""
+    """Write ``<train file>.json`` beside the dataset: how it was made (command, library versions,
+    the machine's CPU) and the files' sha256."""
     import importlib.metadata as md
 
     versions = {}
@@ -484,6 +507,7 @@ def write_metadata(summary: dict, argv: list[str] | None = None) -> str:
     meta.update(
         command=argv,
         versions=versions,
+        machine=machine_description(),
         sha256={os.path.basename(p): _sha256(p) for p in (summary['train_path'], summary['val_path'])},
     )
     path = summary['train_path'][: -len('.npz')] + '.json'
