@@ -272,6 +272,21 @@ def test_bad_applied_action_is_counted_and_warned(tmp_path, enc, capsys):
     assert ap["equal_to_chunk"] + ap["differs_from_chunk"] + 6 == ap["steps"]   # no holds in EPISODES[:2]
 
 
+def test_applied_actions_compared_when_the_chunk_is_logged_after_its_step(tmp_path, enc, capsys):
+    """DDS may hand the recorder the bridge's step before the policy's chunk (seen on the DDS
+    backend): those steps are compared once the chunk comes, not reported as chunks not in the bag."""
+    truth = write_rollout_bag(tmp_path / "late", EPISODES[:2], encoder=enc, chunks_after_first_step=True)
+    doc, err = _json(capsys, [str(tmp_path / "late"), "--json"])
+    ap = doc["bags"][0]["applied_actions"]
+    assert ap["equal_to_chunk"] == truth["policy_steps"] > 0 and ap["chunk_not_in_bag"] == 0
+    assert ap["differs_from_chunk"] == 0 and ap["bad"] == 0
+    # the same bag without its chunks: every policy step's chunk is not in the bag (never "equal")
+    write_rollout_bag(tmp_path / "nochunks", EPISODES[:2], encoder=enc, omit_topics=["/laser/action_chunk"])
+    doc, _ = _json(capsys, [str(tmp_path / "nochunks"), "--json"])
+    ap = doc["bags"][0]["applied_actions"]
+    assert ap["chunk_not_in_bag"] == truth["policy_steps"] and ap["equal_to_chunk"] == 0
+
+
 def test_summary_disagreement_warns(tmp_path, enc, capsys):
     eps = [dict(EPISODES[0], summary={"return": -1.0, "length": 99})] + EPISODES[1:2]
     write_rollout_bag(tmp_path / "bad", eps, encoder=enc)

@@ -140,6 +140,9 @@ class BagAnalyzer:
         self.applied_differs = 0        # ... != : the bridge applied what the policy did not send
         self.applied_unverified = 0     # its chunk is not in the bag (or not in the window)
         self._chunk_f32: dict[int, list[list[float]]] = {}  # recent chunks' points, rounded to float32
+        # policy steps logged before the chunk they name (DDS may deliver the bridge's step to the
+        # recorder before the policy's chunk): observation stamp -> [(chunk index, action)]
+        self._applied_waiting: dict[int, list[tuple[int, list[float]]]] = {}
         self._last_final_stamp = -1
         # episodes
         self.steps: dict[int, list] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
@@ -245,7 +248,9 @@ class BagAnalyzer:
             n = h * A
             try:
                 flat = struct.unpack(f"<{n}f", struct.pack(f"<{n}f", *[x for p in ok for x in p]))
-                cf[stamp] = [list(flat[i:i + A]) for i in range(0, n, A)]
+                cf[stamp] = pts = [list(flat[i:i + A]) for i in range(0, n, A)]
+                for j, a in self._applied_waiting.pop(stamp, ()):
+                    self._compare_applied(pts, j, a)
             except (OverflowError, struct.error):  # beyond float32: no bridge applies it (counted above)
                 pass
             if len(cf) > _PENDING_MAX:
@@ -370,7 +375,17 @@ class BagAnalyzer:
             return
         points = self._chunk_f32.get(obs_stamp)
         j = _inum(chunk_index, -1)
-        if points is None or not 0 <= j < len(points):
+        if points is not None:
+            self._compare_applied(points, j, a)
+            return
+        w = self._applied_waiting   # the chunk may still come: compared when it does
+        w.setdefault(obs_stamp, []).append((j, a))
+        if len(w) > _PENDING_MAX:
+            for k in list(w)[: _PENDING_MAX // 2]:
+                self.applied_unverified += len(w.pop(k))
+
+    def _compare_applied(self, points: list[list[float]], j: int, a: list[float]) -> None:
+        if not 0 <= j < len(points):
             self.applied_unverified += 1
         elif points[j] == a:
             self.applied_equal += 1
@@ -378,6 +393,9 @@ class BagAnalyzer:
             self.applied_differs += 1
 
     def _applied_stats(self) -> dict[str, Any]:
+        # steps whose chunk never came: not in the bag
+        self.applied_unverified += sum(len(v) for v in self._applied_waiting.values())
+        self._applied_waiting.clear()
         if self.applied_bad_values:
             self.warnings.append(
                 f"{self.applied_bad_values} applied action(s) in /sim/step are not finite, not in "

@@ -161,6 +161,7 @@ def write_rollout_bag(
     close: bool = True,
     camera: dict[str, Any] | None = None,
     applied_actions: dict[int, str] | None = None,
+    chunks_after_first_step: bool = False,
 ) -> dict[str, Any]:
     """Write a rollout bag; return its ground truth.
 
@@ -171,6 +172,9 @@ def write_rollout_bag(
 
     ``applied_actions``: {global step (1-based): text} replaces that step's ``action`` value in
     /sim/step (a bad command, for the analysis to flag).
+
+    ``chunks_after_first_step``: log each chunk just after the first step that applied it, as
+    DDS may deliver the bridge's step to a recorder before the policy node's chunk.
 
     ``camera``: ``{"width", "height", "every", "format"}`` (each optional; defaults 32, 24, 2,
     "jpeg"; ``{}``: all defaults): write camera frames; the ground truth then has ``frames``
@@ -288,8 +292,10 @@ def write_rollout_bag(
                         break
             first_chunk = False
             log = max(log, chunk_log)
-            put("/laser/action_chunk",
-                lambda: enc.action_chunk(obs_stamp, frame, actions, dt_ns), log)
+            put_chunk = (lambda t: put("/laser/action_chunk",
+                                       lambda: enc.action_chunk(obs_stamp, frame, actions, dt_ns), t))
+            if not chunks_after_first_step:
+                put_chunk(log)
             if "/laser/observation" not in omit and "/laser/action_chunk" not in omit:
                 latencies_ms.append((log - obs_log) / 1e6)
             chunks += 1
@@ -317,6 +323,8 @@ def write_rollout_bag(
                         # the bridge applies (and records) the chunk's point in float32
                         "action": applied.get(gstep, ",".join(repr(float(x)) for x in actions[j].astype(np.float32)))}
                 put("/sim/step", lambda: enc.diag(st, [(0, "sim_bridge/step", "", vals)]), log)
+                if chunks_after_first_step and j == 0:
+                    put_chunk(log + 5_000)
                 put("/sim/effector", lambda: enc.point(st, effector), log + 10_000)
                 put("/clock", lambda: enc.clock(st), log + 20_000)
                 put_frame(ei, step_in_ep, sum(rewards), first_success is not None, log + 25_000,
