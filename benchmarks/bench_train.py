@@ -9,7 +9,8 @@ Synthetic batches of cube-single-play's shapes (obs 28, action 5, h = 5, so d = 
     python benchmarks/bench_train.py                      # everything (~10 min on 2 cores)
     python benchmarks/bench_train.py --quick              # LASER cpu preset only
     python benchmarks/bench_train.py --device cuda        # the same on a GPU (benchmarks/bench_gpu.sh)
-    python benchmarks/bench_train.py --profile laser      # + torch.profiler table of one LASER step
+    python benchmarks/bench_train.py --profile laser      # only: torch.profiler table of one LASER step
+    python benchmarks/bench_train.py --mkl-compare        # only: MKL's default vs vectorised path (AMD CPUs)
     python benchmarks/bench_train.py --agents             # every agent (Table 4's comparison), cpu preset
 Run it on an idle machine: the numbers are ratios measured side by side in one process.
 """
@@ -24,7 +25,7 @@ import time
 
 import torch
 
-from laser_train import kernels
+from laser_train import kernels, mkl_path
 from laser_train.agents import make_agent
 from laser_train.config import make_config
 
@@ -126,6 +127,60 @@ def bench_agents(dev: str, seconds: float) -> None:
                       "preset": "cpu", "threads": 1, "agents": rows}, indent=2))
 
 
+def profile_step(which: str, dev: str) -> None:
+    from torch.profiler import ProfilerActivity, profile
+    agent_name, variant = {"bc": ("bc", "adjoint"), "laser": ("laser", "adjoint"), "bptt": ("laser", "bptt")}[which]
+    agent, cfg = build("cpu", agent_name, variant, device=dev)
+    batch = synthetic_batch(cfg.batch_size, device=dev)
+    for _ in range(2):
+        agent.update(batch)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        agent.update(batch)
+    print(f"{which}: cpu preset, precision {cfg.precision}, fused {cfg.fused}, {torch.get_num_threads()} thread(s), "
+          f"{mkl_path.describe() or 'MKL default path'}")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+
+
+def mkl_child(presets: list[str], seconds: float) -> None:
+    """One process's rows for ``mkl_compare``: BC and LASER, fp32 + fused, all threads."""
+    torch.set_num_threads(os.cpu_count() or 1)
+    rows = []
+    for preset in presets:
+        for name in ("bc", "laser"):
+            agent, cfg = build(preset, name, precision="fp32", fused=True)
+            batch = synthetic_batch(cfg.batch_size)
+            t0 = time.perf_counter()
+            agent.update(batch)
+            per = max(time.perf_counter() - t0, 1e-3)
+            rows.append({"preset": preset, "run": name, "it_per_s": its_per_s(agent, batch, max(3, min(300, int(seconds / per))), 2)})
+    print(json.dumps({"mkl_path": "vectorised" if mkl_path.loaded() else "default", "rows": rows}))
+
+
+def mkl_compare(presets: list[str], seconds: float, repeats: int = 2) -> None:
+    """MKL's default path vs the preloaded library (``laser_train.mkl_path``), each setting in a fresh
+    process (the choice is made when MKL loads), ``repeats`` times, interleaved."""
+    import subprocess
+    lib = mkl_path.build_shim()
+    base = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "LASER_MKL_SHIM_TRIED")}
+    envs = {"default": base, "vectorised": mkl_path.preload_env(lib, base)}
+    results: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for _ in range(repeats):
+        for mode, env in envs.items():
+            r = subprocess.run([sys.executable, __file__, "--mkl-child", "--presets", ",".join(presets),
+                                "--seconds", str(seconds)], env=env, capture_output=True, text=True, check=True)
+            doc = json.loads(r.stdout.strip().splitlines()[-1])
+            assert doc["mkl_path"] == mode, doc
+            for row in doc["rows"]:
+                results.setdefault((row["preset"], row["run"]), {}).setdefault(mode, []).append(row["it_per_s"])
+            print(json.dumps(doc), file=sys.stderr, flush=True)
+    print(f"machine: {mkl_path.cpu_vendor() or platform.machine()}, {os.cpu_count()} threads, fp32 + fused, torch {torch.__version__}")
+    print("| preset | run | MKL default (it/s) | vectorised (it/s) | ratio |\n|---|---|---|---|---|")
+    for (preset, name), by in results.items():
+        d, v = by["default"], by["vectorised"]
+        print(f"| {preset} | {name} | {' / '.join(f'{x:.2f}' for x in d)} | {' / '.join(f'{x:.2f}' for x in v)} | "
+              f"{(sum(v) / len(v)) / (sum(d) / len(d)):.2f}x |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="cpu,paper")
@@ -135,11 +190,21 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="LASER, cpu preset, all-threads only")
     ap.add_argument("--agents", action="store_true",
                     help="only: it/s of every agent (bc, laser, the baselines), cpu preset, bf16 + fused, 1 thread")
-    ap.add_argument("--profile", default="", help="'laser' (or bc, bptt): profile one fastest-config step, cpu preset")
+    ap.add_argument("--profile", default="", help="only: 'laser' (or bc, bptt): profile one step, cpu preset, default config")
+    ap.add_argument("--mkl-compare", action="store_true",
+                    help="only: BC and LASER (fp32, fused, all threads, both presets) on MKL's default path and with "
+                         "laser_train.mkl_path's library preloaded, each in its own process, twice, interleaved")
+    ap.add_argument("--mkl-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     dev = args.device
     if args.agents:
         return bench_agents(dev, args.seconds)
+    if args.profile:
+        return profile_step(args.profile, dev)
+    if args.mkl_compare:
+        return mkl_compare(args.presets.split(","), args.seconds)
+    if args.mkl_child:
+        return mkl_child(args.presets.split(","), args.seconds)
     presets = ["cpu"] if args.quick else args.presets.split(",")
     threads = [os.cpu_count()] if args.quick else [int(t) for t in args.threads.split(",")]
     if dev != "cpu":
@@ -147,6 +212,7 @@ def main() -> None:
     fused_opts = [False, True] if dev == "cpu" and kernels.available() else [False]
     out = {"machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
            "torch": torch.__version__, "device": dev, "fused_kernels": kernels.available(),
+           "mkl_path": mkl_path.describe() or "default",
            "shapes": {"obs": OBS, "action": ACT, "h": H, "d": H * ACT}, "matmul_gflops": {}, "runs": []}
     for t in threads:
         torch.set_num_threads(t)
@@ -196,15 +262,6 @@ def main() -> None:
     for r in out["runs"]:
         print(f"| {r['preset']} | {r['run']} | {r['threads']} | {r['precision']} | {r['fused']} | {r['it_per_s']} | "
               f"{r.get('gflop_per_step', '')} | {r.get('fraction_of_matmul', '')} |", file=sys.stderr)
-    if args.profile:
-        from torch.profiler import ProfilerActivity, profile
-        agent_name, variant = {"bc": ("bc", "adjoint"), "laser": ("laser", "adjoint"), "bptt": ("laser", "bptt")}[args.profile]
-        agent, cfg = build("cpu", agent_name, variant, device=dev)
-        batch = synthetic_batch(cfg.batch_size, device=dev)
-        agent.update(batch)
-        with profile(activities=[ProfilerActivity.CPU]) as prof:
-            agent.update(batch)
-        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
 
 
 if __name__ == "__main__":

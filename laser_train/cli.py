@@ -145,7 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+TRAINING_COMMANDS = ("train", "sweep")   # the ones that get MKL's vectorised path on AMD (mkl_path)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None and sys.argv[1:2] and sys.argv[1] in TRAINING_COMMANDS:
+        from . import mkl_path   # a process of its own only (an in-process call keeps its process)
+        mkl_path.reexec_for_training("laser-train")
     args = build_parser().parse_args(argv)
     from .data.load import DatasetError
     from .policy import CheckpointError

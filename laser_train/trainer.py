@@ -110,8 +110,10 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) 
     run_dir = Path(cfg.out)
     from . import kernels
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
+    from . import mkl_path
+    mkl = mkl_path.describe() if torch.device(cfg.device).type == "cpu" else ""
     print(f"[{cfg.agent}] device {cfg.device}, {threads} thread(s), precision {cfg.precision}, "
-          f"fused kernels {'on' if fused else 'off'}", file=sys.stderr, flush=True)
+          f"fused kernels {'on' if fused else 'off'}{', ' + mkl if mkl else ''}", file=sys.stderr, flush=True)
     warn = precision_warning(cfg.precision, cfg.device)
     if warn:
         print(f"[{cfg.agent}] {warn}", file=sys.stderr, flush=True)

@@ -46,7 +46,10 @@ def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
 
     killed = tmp_path / "killed"
     cmd = [sys.executable, "-m", "laser_train.cli", *_args(dataset, killed, steps, extra=["--set", "save_every=100"])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # MKL's default path, as the in-process reference and resume: on an AMD CPU a `train` process would
+    # otherwise re-execute with laser_train.mkl_path's library, whose kernels round differently
+    env = {**os.environ, "LASER_NO_MKL_SHIM": "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     latest = killed / "checkpoints" / "latest"
     deadline = time.time() + 120
     while not latest.exists() and proc.poll() is None and time.time() < deadline:
