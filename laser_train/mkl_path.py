@@ -135,4 +135,8 @@ def reexec_for_training(prog: str) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     argv = [sys.executable, *sys.orig_argv[1:]]   # orig_argv keeps `-m module` where that was used
-    os.execve(sys.executable, argv, preload_env(lib, os.environ))
+    try:
+        os.execve(sys.executable, argv, preload_env(lib, os.environ))
+    except OSError as e:   # exec refused (noexec mount, seccomp): carry on in this process
+        print(f"{prog}: warning: could not re-execute with MKL's vectorised path ({e.strerror or e}); "
+              f"training on MKL's default path", file=sys.stderr, flush=True)

@@ -115,3 +115,34 @@ def test_acting_commands_never_reexecute(monkeypatch):
         cli.main()
     assert calls == ["laser-train"]
     assert set(cli.TRAINING_COMMANDS) == {"train", "sweep"}
+
+
+def test_a_refused_exec_warns_once_and_the_process_carries_on(monkeypatch, tmp_path, capsys):
+    """``os.execve`` failing (a noexec mount, a sandbox) must not stop training: one warning, return."""
+    lib = tmp_path / "lib.so"
+    lib.write_text("")
+    monkeypatch.setattr(mkl_path, "cpu_vendor", lambda cpuinfo=None: "AuthenticAMD")
+    monkeypatch.setattr(mkl_path, "loaded", lambda: False)
+    monkeypatch.setattr(mkl_path, "build_shim", lambda cache_dir=None: lib)
+    monkeypatch.delenv("LASER_NO_MKL_SHIM", raising=False)
+    monkeypatch.delenv("LASER_MKL_SHIM_TRIED", raising=False)
+
+    def refuse(*a):
+        raise PermissionError(13, "Permission denied")
+    monkeypatch.setattr(os, "execve", refuse)
+    mkl_path.reexec_for_training("laser-train")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "could not re-execute" in err[0] and "Permission denied" in err[0]
+
+
+def test_a_library_that_cannot_be_built_warns_once_and_the_process_carries_on(monkeypatch, capsys):
+    monkeypatch.setattr(mkl_path, "cpu_vendor", lambda cpuinfo=None: "AuthenticAMD")
+    monkeypatch.setattr(mkl_path, "loaded", lambda: False)
+    monkeypatch.delenv("LASER_NO_MKL_SHIM", raising=False)
+    monkeypatch.delenv("LASER_MKL_SHIM_TRIED", raising=False)
+    monkeypatch.setattr(shutil, "which", lambda name: None)            # no compiler anywhere
+    monkeypatch.setenv("XDG_CACHE_HOME", "/nonexistent-cache-for-test")
+    monkeypatch.setattr(os, "execve", lambda *a: pytest.fail("must not exec without the library"))
+    mkl_path.reexec_for_training("laser-train")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unavailable (no C compiler" in err[0], err
