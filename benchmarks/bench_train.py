@@ -57,6 +57,14 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def its_per_s_for(agent, batch, seconds: float, device: str = "cpu") -> float:
+    """``its_per_s`` with the iteration count sized from one timed warm-up update to ~``seconds``."""
+    t0 = time.perf_counter()
+    agent.update(batch)
+    per = max(time.perf_counter() - t0, 1e-3)
+    return its_per_s(agent, batch, max(3, min(300, int(seconds / per))), 2, device)
+
+
 def its_per_s(agent, batch, iters: int, warmup: int, device: str = "cpu") -> float:
     for _ in range(warmup):
         agent.update(batch)
@@ -117,10 +125,7 @@ def bench_agents(dev: str, seconds: float) -> None:
     for name in REGISTRY:
         agent, cfg = build("cpu", name, device=dev)
         batch = synthetic_batch(cfg.batch_size, device=dev)
-        t0 = time.perf_counter()
-        agent.update(batch)
-        per = max(time.perf_counter() - t0, 1e-3)
-        rate = its_per_s(agent, batch, max(3, min(300, int(seconds / per))), 2, dev)
+        rate = its_per_s_for(agent, batch, seconds, dev)
         rows.append({"agent": name, "it_per_s": round(rate, 2), "precision": cfg.precision, "fused": cfg.fused})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"machine": platform.processor() or platform.machine(), "torch": torch.__version__,
@@ -149,10 +154,7 @@ def mkl_child(presets: list[str], seconds: float) -> None:
         for name in ("bc", "laser"):
             agent, cfg = build(preset, name, precision="fp32", fused=True)
             batch = synthetic_batch(cfg.batch_size)
-            t0 = time.perf_counter()
-            agent.update(batch)
-            per = max(time.perf_counter() - t0, 1e-3)
-            rows.append({"preset": preset, "run": name, "it_per_s": its_per_s(agent, batch, max(3, min(300, int(seconds / per))), 2)})
+            rows.append({"preset": preset, "run": name, "it_per_s": its_per_s_for(agent, batch, seconds)})
     print(json.dumps({"mkl_path": "vectorised" if mkl_path.loaded() else "default", "rows": rows}))
 
 
