@@ -22,7 +22,7 @@ from .config import AGENTS, PRESETS, VARIANTS, Config, make_config, parse_overri
 
 def _train(args: argparse.Namespace) -> int:
     from .checkpoint import checkpoint_to_resume, read_train_spec
-    from .trainer import train
+    from .trainer import TrainingStopped, train
 
     overrides = dict(parse_override(Config, s) for s in args.set)
     named = {"agent": args.agent, "variant": args.variant, "env": args.env, "dataset": args.dataset,
@@ -34,7 +34,11 @@ def _train(args: argparse.Namespace) -> int:
         cfg = Config.from_json({**read_train_spec(ckpt)["config"], **named, **overrides})
     else:
         cfg = make_config(args.preset, **named, **overrides)
-    result = train(cfg, resume=args.resume)
+    try:
+        result = train(cfg, resume=args.resume, stop_on_signals=True)
+    except TrainingStopped as e:   # asked to stop; nothing lost: the checkpoint of that step is written
+        print(f"laser-train: {e}", file=sys.stderr)
+        return 128 + e.signum
     print(json.dumps({k: result[k] for k in ("steps", "episodes", "success_rate", "return_mean", "length_mean",
                                               "train_wall_s", "checkpoint") if k in result}, indent=2))
     return 0

@@ -3,6 +3,10 @@
 Determinism: one seed drives the torch RNG (network init, loss noise) and the batch sampler's own
 numpy RNG; evaluation draws from a separate generator. A checkpoint stores both RNG states, the
 optimiser moments and the step, so ``--resume`` continues bit-for-bit where the run stopped.
+
+Stopping: with ``stop_on_signals`` (the CLI), SIGINT or SIGTERM finishes the step under way (and an
+evaluation under way), writes a checkpoint of that step and raises ``TrainingStopped``; ``--resume``
+continues from it exactly. A second signal stops at once (the previous checkpoint stays intact).
 """
 from __future__ import annotations
 
@@ -12,10 +16,13 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -32,6 +39,49 @@ from .policy import CheckpointError
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "dataset",
                      "threads", "fused", "device"}  # execution details, not the maths
+
+
+class TrainingStopped(Exception):
+    """A run stopped by a signal after writing the checkpoint of ``step`` (``--resume`` continues it)."""
+
+    def __init__(self, signum: int, step: int, checkpoint: Path):
+        self.signum, self.step, self.checkpoint = signum, step, checkpoint
+        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint {checkpoint} "
+                         f"written; continue with: laser-train train --out {checkpoint.parent.parent} --resume")
+
+
+class _StopRequest:
+    signum: int | None = None
+
+
+@contextmanager
+def _stop_signals(enabled: bool, agent_name: str) -> Iterator[_StopRequest]:
+    """While training, turn the first SIGINT/SIGTERM into a request to stop at the next step boundary;
+    the second one gets the default behaviour (stop now). Only the main thread can own signals."""
+    request = _StopRequest()
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    signums = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.getsignal(s) for s in signums}
+
+    def on_signal(signum, frame):
+        if request.signum is not None:   # asked twice: stop at once
+            for s, h in previous.items():
+                signal.signal(s, h)
+            signal.raise_signal(signum)
+            return
+        request.signum = signum
+        print(f"[{agent_name}] {signal.Signals(signum).name}: stopping after this step with a checkpoint "
+              f"(send it again to stop at once, keeping the previous checkpoint)", file=sys.stderr, flush=True)
+
+    for s in signums:
+        signal.signal(s, on_signal)
+    try:
+        yield request
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 class CsvLog:
@@ -76,8 +126,12 @@ def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None
         raise CheckpointError(f"{ckpt}: cannot resume with a different {k} (checkpoint {saved.get(k)!r}, now {cfg.to_json()[k]!r})")
 
 
-def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) -> dict[str, Any]:
-    """Train ``cfg.agent`` on ``cfg.env``'s dataset; returns the final evaluation summary."""
+def train(cfg: Config, *, resume: bool = False, progress: bool | None = None,
+          stop_on_signals: bool = False) -> dict[str, Any]:
+    """Train ``cfg.agent`` on ``cfg.env``'s dataset; returns the final evaluation summary.
+
+    ``stop_on_signals``: SIGINT/SIGTERM stop the run at a step boundary with a checkpoint
+    (``TrainingStopped``); for a process's main thread only (the CLI)."""
     cfg = cfg.resolved()
     run_dir = Path(cfg.out)
     if resume:
@@ -95,7 +149,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None) ->
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return _train(cfg, ckpt, progress, threads)
+        with _stop_signals(stop_on_signals, cfg.agent) as stop:
+            return _train(cfg, ckpt, progress, threads, stop)
     finally:
         torch.set_num_threads(prev_threads)
 
@@ -106,7 +161,8 @@ def default_threads() -> int:
     return int(env) if env.isdigit() and int(env) > 0 else (os.cpu_count() or 1)
 
 
-def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) -> dict[str, Any]:
+def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
+           stop: _StopRequest | None = None) -> dict[str, Any]:
     run_dir = Path(cfg.out)
     from . import kernels
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
@@ -124,12 +180,16 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) 
     sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed)
     agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
 
-    start = 0
+    start, earlier_s = 0, 0.0
     if ckpt is not None:
         _check_resume_config(read_train_spec(ckpt)["config"], cfg, ckpt)
         doc = load_checkpoint(ckpt, agent)
         sampler.set_state(doc["sampler_state"])
         start = int(doc["step"])
+        # training time of the earlier sittings; a checkpoint from before train_seconds_total existed
+        # has only its own sitting's train_seconds (exact for a run never resumed before)
+        meta = doc.get("metadata", {})
+        earlier_s = float(meta.get("train_seconds_total", meta.get("train_seconds", 0.0)))
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
 
     train_log = CsvLog(run_dir / "train_metrics.csv", keep_until_step=start if ckpt else None)
@@ -171,7 +231,7 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) 
                 raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact")
         if logging:
             rate = (step - start) / max(time.time() - t0, 1e-9)
-            train_log.write({"step": step, "it_per_s": rate, "wall_s": time.time() - t0, **metrics})
+            train_log.write({"step": step, "it_per_s": rate, "wall_s": earlier_s + time.time() - t0, **metrics})
             if tb:
                 for k, v in metrics.items():
                     tb.add_scalar(f"train/{k}", v, step)
@@ -184,13 +244,19 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int) 
         if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
             res = log_eval(step)
             bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
-        if saving:
-            save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
-                            extra={"train_seconds": time.time() - t0})
+        if saving or (stop is not None and stop.signum is not None):
+            written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
+                                      extra={"train_seconds": time.time() - t0,
+                                             "train_seconds_total": earlier_s + time.time() - t0})
+            if stop is not None and stop.signum is not None:
+                bar.close()
+                if tb:
+                    tb.close()
+                raise TrainingStopped(stop.signum, step, written)
     bar.close()
 
     result = log_eval(cfg.steps) if cfg.eval_episodes > 0 else {"episodes": 0}
-    result.update(steps=cfg.steps, train_wall_s=time.time() - t0, final_metrics=metrics,
+    result.update(steps=cfg.steps, train_wall_s=earlier_s + time.time() - t0, final_metrics=metrics,
                   checkpoint=str(latest_checkpoint(run_dir)))
     (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
     if tb:

@@ -66,6 +66,42 @@ def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
         assert (a[k] == b[k]).all(), f"{k} differs after resume from {stopped_at}"
 
 
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_stops_at_a_step_with_a_checkpoint_and_resume_is_exact(dataset, tmp_path, signum):
+    """SIGTERM/SIGINT mid-run: a checkpoint of the step under way (not the last periodic one), exit
+    128+signal, and the resumed run ends bit for bit where an uninterrupted one does."""
+    steps = 600
+    ref = tmp_path / "ref"
+    assert train_cli(_args(dataset, ref, steps)) == 0
+    out = tmp_path / "stopped"
+    cmd = [sys.executable, "-m", "laser_train.cli", *_args(dataset, out, steps, extra=["--set", "save_every=100000"])]
+    env = {**os.environ, "LASER_NO_MKL_SHIM": "1"}   # the reference's MKL path (see the SIGKILL test)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    log = out / "train_metrics.csv"
+    deadline = time.time() + 120
+    while (not log.exists() or len(log.read_text().splitlines()) < 3) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, err
+    stopped_at = (out / "checkpoints" / "latest").read_text()
+    step = int(stopped_at.removeprefix("step_"))
+    assert 20 <= step < steps, f"stopped at {stopped_at}: the signal came too late to prove anything"
+    assert f"stopped by {signal.Signals(signum).name} at step {step}" in err and "--resume" in err
+    spec = json.loads((out / "checkpoints" / stopped_at / "train_state.json").read_text())
+    first_sitting = spec["metadata"]["train_seconds_total"]
+    assert first_sitting > 0 and spec["step"] == step
+
+    assert train_cli(["train", "--out", str(out), "--resume"]) == 0
+    a, b = _weights(ref / "checkpoints" / f"step_{steps:08d}"), _weights(out / "checkpoints" / f"step_{steps:08d}")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert (a[k] == b[k]).all(), f"{k} differs after resume from {stopped_at}"
+    final = json.loads((out / "checkpoints" / f"step_{steps:08d}" / "train_state.json").read_text())["metadata"]
+    assert final["train_seconds_total"] > first_sitting > 0   # wall time adds up over sittings
+    assert final["train_seconds_total"] - final["train_seconds"] == pytest.approx(first_sitting, abs=1e-6)
+
+
 def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
     out = tmp_path / "run"
     assert train_cli(_args(dataset, out, 20)) == 0
