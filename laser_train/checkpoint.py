@@ -105,6 +105,20 @@ def save_checkpoint(run_dir: str | Path, step: int, agent, *, sampler_state: dic
     return final
 
 
+def prune_checkpoints(run_dir: str | Path, keep_every: int, newest: int) -> list[Path]:
+    """Remove the checkpoints older than step ``newest`` whose step is not a multiple of ``keep_every``
+    (config ``keep_every``); called after ``newest`` is written and ``latest`` names it, so a kill at any
+    point leaves the newest checkpoint and every kept one. Returns what was removed."""
+    root = Path(run_dir) / "checkpoints"
+    removed = []
+    for d in sorted(root.glob("step_*")):
+        step = int(d.name[5:]) if d.name[5:].isdigit() else None
+        if d.is_dir() and step is not None and step < newest and step % keep_every:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
     """The checkpoint ``RUN_DIR/checkpoints/latest`` names, or ``None`` if the run has none."""
     pointer = Path(run_dir) / "checkpoints" / "latest"

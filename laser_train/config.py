@@ -148,6 +148,8 @@ class Config:
     eval_every: int = 0                  # 0 -> only at the end
     eval_episodes: int = 10
     save_every: int = 0                  # 0 -> steps // 10
+    keep_every: int = 0                  # >0: a checkpoint at a step not a multiple of this is removed once a
+                                         # newer one is written (frequent resume points, few kept); 0 -> keep all
     out: str = "runs/default"
 
     def resolved(self) -> "Config":
@@ -187,6 +189,8 @@ class Config:
         for name in ("steps", "batch_size", "num_critics", "flow_steps", "log_every"):
             if getattr(c, name) <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(c, name)}")
+        if c.keep_every < 0:
+            raise ValueError(f"keep_every must be >= 0 (0 = keep every checkpoint), got {c.keep_every}")
         if c.threads < 0:
             raise ValueError(f"threads must be >= 0 (0 = every core), got {c.threads}")
         if c.save_every <= 0:

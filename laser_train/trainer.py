@@ -30,14 +30,15 @@ from tqdm import tqdm
 
 from .agents import make_agent
 from .batches import ChunkSampler
-from .checkpoint import checkpoint_to_resume, latest_checkpoint, load_checkpoint, read_train_spec, save_checkpoint
+from .checkpoint import (checkpoint_to_resume, latest_checkpoint, load_checkpoint, prune_checkpoints, read_train_spec,
+                         save_checkpoint)
 from .config import Config, precision_warning
 from .data.load import load_task
 from .evaluate import control_dt, evaluate
 from .policy import CheckpointError
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
-RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "dataset",
+RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "keep_every", "dataset",
                      "threads", "fused", "device"}  # execution details, not the maths
 
 
@@ -248,6 +249,8 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
             written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
                                       extra={"train_seconds": time.time() - t0,
                                              "train_seconds_total": earlier_s + time.time() - t0})
+            if cfg.keep_every:
+                prune_checkpoints(run_dir, cfg.keep_every, newest=step)
             if stop is not None and stop.signum is not None:
                 bar.close()
                 if tb:

@@ -39,6 +39,17 @@ def test_train_writes_logs_checkpoints_and_plot(dataset, tmp_path):
     assert train_cli(_args(dataset, out, 40)) == 2
 
 
+def test_keep_every_removes_the_resume_points_between_kept_checkpoints(dataset, tmp_path):
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 70, extra=["--set", "save_every=10", "--set", "keep_every=30"])) == 0
+    kept = sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir())
+    assert kept == ["step_00000030", "step_00000060", "step_00000070"]   # multiples of 30, and the newest
+    assert (out / "checkpoints" / "latest").read_text() == "step_00000070"
+    # the default keeps every checkpoint (the test above), and a negative value is refused up front
+    assert train_cli(_args(dataset, tmp_path / "bad", 10, extra=["--set", "keep_every=-1"])) == 2
+    assert not (tmp_path / "bad" / "checkpoints").exists()
+
+
 def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
     steps = 600
     ref = tmp_path / "ref"
