@@ -164,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, DatasetError, FileExistsError, ValueError, FloatingPointError) as e:
         print(f"laser-train: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # a second Ctrl-C while training, or one in any other command
+        print("laser-train: interrupted; the last complete checkpoint is kept", file=sys.stderr)
+        return 130
     except OSError as e:  # disk full, permissions: the last checkpoint is intact (written atomically)
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         print(f"laser-train: error: {e.strerror or e}{where}; the last complete checkpoint is kept", file=sys.stderr)
