@@ -10,6 +10,7 @@
     laser-train diagnose --checkpoint runs/laser --episodes 10   # critic Q vs Monte Carlo returns
     laser-train sweep --agents laser,fql --envs ENV1,ENV2 --seeds 0,1,2 --steps 20000 --out sweeps/s
     laser-train table sweeps/s --paper                   # Table 5 from a sweep
+    laser-train package runs/laser --out laser_ros/policies/NAME   # final checkpoint -> a policy folder
 """
 from __future__ import annotations
 
@@ -146,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     from . import sweep, table  # issue 15; neither imports Ray, torch or matplotlib here
     sweep.add_parser(sub)
     table.add_parser(sub)
+    from . import package
+    package.add_parser(sub)
     return p
 
 

@@ -215,6 +215,8 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
     show = sys.stderr.isatty() if progress is None else progress
     bar = tqdm(total=cfg.steps, initial=start, disable=not show, dynamic_ncols=True, unit="it",
                desc=f"{cfg.agent}{'/' + cfg.variant if cfg.agent == 'laser' else ''}")
+    from .checkpoint import git_commit
+    code = git_commit()   # the code this process runs, whatever the checkout moves to meanwhile
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     for step in range(start + 1, cfg.steps + 1):
@@ -247,7 +249,7 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
             bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
         if saving or (stop is not None and stop.signum is not None):
             written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
-                                      extra={"train_seconds": time.time() - t0,
+                                      extra={"git_commit": code, "train_seconds": time.time() - t0,
                                              "train_seconds_total": earlier_s + time.time() - t0})
             if cfg.keep_every:
                 prune_checkpoints(run_dir, cfg.keep_every, newest=step)
