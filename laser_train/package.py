@@ -84,17 +84,21 @@ def _fmt(x: Any, nd: int = 2) -> str:
 
 def provenance(run_dir: Path, ckpt: Path, meta: dict[str, Any], data_sha: str | None, compare: dict[str, Path]) -> str:
     from .checkpoint import checkpoint_to_resume
-    from .policy import CHECKSUMS
+    from .policy import CHECKSUMS, CheckpointError
     cfg = meta.get("config", {})
     step = int(meta["step"])
     evals = _read_csv(run_dir / "eval_metrics.csv", step)
     train = _read_csv(run_dir / "train_metrics.csv", step)
     last = train[-1] if train else {}
     history = _checkpoint_history(run_dir)
+    try:
+        is_latest = ckpt == checkpoint_to_resume(run_dir)
+    except CheckpointError:   # no (or a dangling) checkpoints/latest: --step named one
+        is_latest = False
     total = next((h["train_seconds_total"] for h in history if h["step"] == step), None)
     lines = [f"# Policy: {cfg.get('agent', meta.get('agent'))} on {meta.get('env')}", "",
              f"Step **{step:,}** of the run `{run_dir}` (checkpoint `{ckpt.name}`"
-             f"{', the one checkpoints/latest named' if ckpt == checkpoint_to_resume(run_dir) else ''}), "
+             f"{', the one checkpoints/latest named' if is_latest else ''}), "
              f"of the {int(cfg.get('steps', 0)):,} steps the run is declared for. Written by "
              f"`laser-train package` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} from the run's "
              "own files; the weights are byte for byte the checkpoint's.", "",
