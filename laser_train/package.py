@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shlex
 import shutil
 import tempfile
 import time
@@ -40,19 +41,21 @@ _NAMED = {"agent": "--agent", "variant": "--variant", "env": "--env", "dataset":
 
 
 def train_command(config: dict[str, Any]) -> str:
-    """The ``laser-train train`` command that starts this run: named options, then a ``--set`` for
-    every field that differs from the preset's default (fields the trainer fills in are left out)."""
+    """A ``laser-train train`` command that starts a run with this config: named options, then a
+    ``--set`` for every field that differs from the preset's default (fields the trainer fills in
+    are left out). Execution fields a resume may change (threads, save_every, ...) are those of
+    the last start, not necessarily the first."""
     preset = config.get("preset", "cpu")
     base = make_config(preset if preset in PRESETS else "cpu").to_json()
     resolved_defaults = Config.from_json({**base, "agent": config["agent"], "env": config["env"]}).resolved().to_json()
     parts = ["laser-train train", f"--preset {preset}"]
-    parts += [f"{flag} {config[k]}" for k, flag in _NAMED.items() if k in config and config[k] not in ("", None)
+    parts += [f"{flag} {shlex.quote(str(config[k]))}" for k, flag in _NAMED.items() if k in config and config[k] not in ("", None)
               and (k != "variant" or config["agent"] == "laser")]
     for k, v in config.items():
         if k in _NAMED or k == "preset" or (k not in _ALWAYS and (v == base.get(k) or v == resolved_defaults.get(k))):
             continue
         val = ",".join(str(x) for x in v) if isinstance(v, list) else str(v).lower() if isinstance(v, bool) else v
-        parts.append(f"--set {k}={val}")
+        parts.append(f"--set {shlex.quote(f'{k}={val}')}")
     return " ".join(parts)
 
 
@@ -109,7 +112,7 @@ def provenance(run_dir: Path, ckpt: Path, meta: dict[str, Any], data_sha: str | 
              f"rho = {cfg.get('rho')}, 1/alpha = {cfg.get('inv_alpha')} |",
              f"| dataset | `{cfg.get('dataset') or '(OGBench default path)'}`, sha256 "
              f"`{data_sha or 'not available here (file absent)'}` |",
-             f"| command | `{train_command(cfg)}`, then `laser-train train --out {cfg.get('out')} --resume` for each "
+             f"| command (rebuilds this config) | `{train_command(cfg)}`, then `laser-train train --out {cfg.get('out')} --resume` for each "
              "later sitting (a resume checks that the maths fields are unchanged) |",
              f"| execution | precision {cfg.get('precision')}, {cfg.get('threads') or 'all'} thread(s) at the last start, "
              f"fused kernels {'on' if cfg.get('fused') else 'off'}, device {cfg.get('device')}; training time to this "
