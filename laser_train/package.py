@@ -188,8 +188,9 @@ def package(run_dir: str | Path, out: str | Path, *, step: int | None = None, re
                 w.writeheader()
                 w.writerows(rows)
         from .plots import plot_learning_curves
-        curves = {label or meta.get("agent", "run"): run_dir, **compare}
-        plot_learning_curves(curves, tmp / "learning_curve.png",
+        name = label or meta.get("agent", "run")
+        curves = {name: run_dir, **compare}
+        plot_learning_curves(curves, tmp / "learning_curve.png", until_step={name: steps},
                              title=f"{meta.get('env')}: step {steps:,} of {run_dir.name}")
         (tmp / "PROVENANCE.md").write_text(provenance(run_dir, ckpt, meta, data_sha, compare))
         write_checksums(tmp)

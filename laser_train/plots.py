@@ -50,15 +50,24 @@ def plot_run(run_dir: str | Path) -> Path:
     return out
 
 
-def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, title: str = "") -> Path:
+def _until(cols: dict[str, list[float]], step: int | None) -> dict[str, list[float]]:
+    if step is None or not cols.get("step"):
+        return cols
+    keep = [i for i, s in enumerate(cols["step"]) if s <= step]
+    return {k: [v[i] for i in keep] for k, v in cols.items()}
+
+
+def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, title: str = "",
+                         until_step: dict[str, int] | None = None) -> Path:
     """One figure for several runs (label -> run directory): evaluation success vs steps (with the
     95% Wilson interval of each evaluation), the critic's mean Q and the projected fraction of
-    acting latents vs steps (where logged)."""
+    acting latents vs steps (where logged); ``until_step[label]`` cuts that run's curves there."""
     from .stats import wilson_interval
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
     for label, run_dir in runs.items():
         run_dir = Path(run_dir)
-        tr, ev = _read(run_dir / "train_metrics.csv"), _read(run_dir / "eval_metrics.csv")
+        cut = (until_step or {}).get(label)
+        tr, ev = _until(_read(run_dir / "train_metrics.csv"), cut), _until(_read(run_dir / "eval_metrics.csv"), cut)
         if ev:
             n = [int(e) for e in ev.get("episodes", [0] * len(ev["step"]))]
             lo_hi = [wilson_interval(round(r * k), k) if k else (r, r) for r, k in zip(ev["success_rate"], n)]

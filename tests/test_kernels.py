@@ -6,6 +6,9 @@ bias gradient summed over the wrong axis, a missing double-backward path.
 """
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -119,3 +122,25 @@ def test_kernels_split_rows_across_threads_with_the_same_results():
     assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
     for a, b in zip(out[0][2:], out[1][2:]):     # per-thread partial sums: only the summation order differs
         assert _rel(a, b) < 1e-5
+
+
+def test_a_stale_torch_build_lock_does_not_hang_the_next_load(tmp_path):
+    """A process killed while inside cpp_extension.load leaves torch's `lock` file behind, and torch
+    waits on it forever; the next load here removes it (under an OS lock) and builds/loads."""
+    import shutil
+    import subprocess
+    import sys
+    from torch.utils import cpp_extension
+    real = Path(cpp_extension._get_build_directory(kernels._NAME, verbose=False))
+    root = tmp_path / "ext"
+    if (real / f"{kernels._NAME}.so").exists():   # up to date: ninja has nothing to do in the copy
+        shutil.copytree(real, root / kernels._NAME, copy_function=shutil.copy2,
+                        ignore=shutil.ignore_patterns("lock", "laser.flock"))
+    (root / kernels._NAME).mkdir(parents=True, exist_ok=True)
+    (root / kernels._NAME / "lock").write_text("")   # what a SIGKILLed loader leaves
+    code = "from laser_train import kernels; import sys; sys.exit(0 if kernels.available() else 3)"
+    proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "TORCH_EXTENSIONS_DIR": str(root)},
+                          capture_output=True, text=True, timeout=400)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "removing" in proc.stderr and "killed" in proc.stderr
+    assert not (root / kernels._NAME / "lock").exists()

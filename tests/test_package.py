@@ -68,6 +68,8 @@ def test_an_existing_folder_is_replaced_only_when_asked(run, tmp_path):
     assert _files(out) == before
     assert train_cli(["package", str(run), "--out", str(out), "--step", "20", "--replace"]) == 0
     assert load_policy(out)[1]["step"] == 20
+    assert len((out / "eval_metrics.csv").read_text().splitlines()) == 1 + 1   # nothing past step 20
+    assert "| 40 |" not in (out / "PROVENANCE.md").read_text().split("## Checkpoints")[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p"]   # no temporary or old folder left
     assert train_cli(["package", str(run), "--out", str(tmp_path / "q"), "--step", "30"]) == 2   # no such step
     assert train_cli(["package", str(run), "--out", str(tmp_path / "q"), "--compare", f"x={tmp_path}"]) == 2

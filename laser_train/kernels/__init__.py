@@ -21,6 +21,7 @@ fast path compute exactly the same actions.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import sys
 import threading
@@ -48,6 +49,29 @@ def _isa_flags() -> list[str]:
     return ["-DCPU_CAPABILITY=DEFAULT", "-DCPU_CAPABILITY_DEFAULT"]
 
 
+_NAME = "laser_bias_gelu"
+
+
+@contextlib.contextmanager
+def _build_lock(build_dir: Path):
+    """Hold an OS lock (released by the kernel when its process dies, however it dies) around
+    ``cpp_extension.load``. torch's own lock is a plain ``lock`` file that a process killed while it
+    holds it leaves behind, and every later load then waits on it forever; under our lock no other
+    loader of ours is inside ``load``, so a ``lock`` file found there is stale and is removed."""
+    build_dir.mkdir(parents=True, exist_ok=True)
+    with open(build_dir / "laser.flock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        stale = build_dir / "lock"
+        if stale.exists():
+            print(f"laser_train.kernels: removing {stale}, left by a process killed while it built or "
+                  "loaded the fused kernels", file=sys.stderr)
+            stale.unlink(missing_ok=True)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def _load():
     global _ext, _tried, _error
     if _tried:
@@ -59,11 +83,13 @@ def _load():
     try:
         from torch.utils import cpp_extension
         src = Path(__file__).with_name("bias_gelu.cpp")
+        build_dir = Path(cpp_extension._get_build_directory(_NAME, verbose=False))
         # -fopenmp: ATen's at::parallel_for is a header template that runs serially unless the
         # extension itself is built with OpenMP; libgomp.so.1 resolves to the copy torch already loaded
-        _ext = cpp_extension.load(name="laser_bias_gelu", sources=[str(src)],
-                                  extra_cflags=["-O3", "-fopenmp", *_isa_flags()],
-                                  extra_ldflags=["-fopenmp"], verbose=False)
+        with _build_lock(build_dir):
+            _ext = cpp_extension.load(name=_NAME, sources=[str(src)], build_directory=str(build_dir),
+                                      extra_cflags=["-O3", "-fopenmp", *_isa_flags()],
+                                      extra_ldflags=["-fopenmp"], verbose=False)
     except Exception as e:  # no compiler / ninja / headers: eager ATen path instead
         _error = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         print(f"laser_train.kernels: fused kernels unavailable ({_error}); using eager ATen ops", file=sys.stderr)
