@@ -52,9 +52,10 @@ OBSERVER = textwrap.dedent('''
     res = call(SetParameters, 'set_parameters', SetParameters.Request(parameters=[bad]))
     out['wrong_type_refused'] = bool(res and not res.results[0].successful)
     deadline = time.time() + 10
-    while time.time() < deadline and not any(n.endswith(name) for n, _ in logs):
+    # /rosout is transient-local: the node's start-up line may arrive first; wait for a published one
+    while time.time() < deadline and not any(n.endswith(name) and m.startswith('published') for n, m in logs):
         rclpy.spin_once(node, timeout_sec=0.1)
-    out['rosout'] = [m for n, m in logs if n.endswith(name)][:1]
+    out['rosout'] = [m for n, m in logs if n.endswith(name)]
     print('RESULT', json.dumps(out), flush=True)
 ''')
 
@@ -75,7 +76,7 @@ def test_plain_rclpy_process_lists_our_node_gets_sets_parameters_and_reads_rosou
     assert out['get'] == [5.0, 'hi']
     assert out['set_ok'] and out['after_set'] == 'changed'
     assert out['wrong_type_refused'], 'a parameter of the wrong type must be refused'
-    assert out['rosout'] and out['rosout'][0].startswith('published "hi'), out['rosout']
+    assert any(m.startswith(('published "hi', 'published "changed')) for m in out['rosout']), out['rosout']
     assert talker.stop(signal.SIGINT) == 0, talker.stderr
 
 
