@@ -12,6 +12,13 @@ bounds the true return from above when rewards are <= 0 (a stuck policy's true r
 the run's own logs at that step: projected fraction of acting latents, adjoint-matching loss,
 terminal-adjoint norms, and how the failed rollouts failed (``evaluate.failure_modes``: the cube
 untouched, pushed but never lifted, lifted but never near the target, or a near miss).
+
+For agents with a latent policy and a base flow (LASER), ``latent_radii`` says how far outside the
+ball the acting latents land (ALGORITHM.md: the projected fraction should stay near 0): the radii
+``|z| / l`` of the base flow's map of ``q_B`` and of ``mu_pol(w; s)`` at the rollouts' chunk-start
+states, next to the exact quantiles of the uniform ball (``P(|z|/l <= r) = r^d``). A fraction
+outside with every radius within a few percent of ``l`` is a small radial correction by ``proj``;
+radii far beyond ``l`` would be the policy leaving the decoder's support.
 """
 from __future__ import annotations
 
@@ -42,7 +49,9 @@ def load_agent(path: str | Path):
 
 
 @torch.no_grad()
-def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300) -> dict:
+def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300,
+                          states_out: list | None = None) -> dict:
+    """See the module docstring; ``states_out`` (a list) collects every chunk-start state."""
     env = make_eval_env(agent.cfg.env)
     gamma, rho = agent.cfg.gamma, agent.cfg.rho
     gen = torch.Generator().manual_seed(seed)
@@ -53,6 +62,8 @@ def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300) -> d
 
         def score_chunk(s, chunk, t):
             q = agent.critic(s, chunk.reshape(1, -1))[:, 0]            # (K,)
+            if states_out is not None:
+                states_out.append(s.reshape(1, -1).clone())
             starts.append((t, float(q.mean()), float(q.mean() - rho * q.std(unbiased=False))))
 
         def keep_reward(r, terminated, truncated, info):
@@ -89,6 +100,35 @@ def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300) -> d
                                      "fraction_q_above_partial_return": mean(q_trunc > mc_trunc),
                                      "never_succeeding_return": float(-1.0 / (1.0 - gamma))}
     return out
+
+
+RADIUS_QUANTILES = (0.1, 0.5, 0.9, 0.99)
+
+
+def radius_summary(z: torch.Tensor, radius: float) -> dict:
+    """Of latents ``z`` (n, d): the fraction outside the ball of ``radius`` (what ``proj`` moves),
+    the quantiles and the maximum of ``|z| / radius``."""
+    r = (z.norm(dim=-1) / radius).double().cpu().numpy()
+    return {"outside": float((r > 1.0).mean()),
+            "r_over_l_quantiles": {str(q): float(np.quantile(r, q)) for q in RADIUS_QUANTILES},
+            "r_over_l_max": float(r.max())}
+
+
+@torch.no_grad()
+def latent_radii(agent, states: torch.Tensor, n_base: int = 4096, seed: int = 0) -> dict:
+    """Where the acting latents land relative to the ball ``B_l^d`` (see the module docstring): the
+    base flow's ``mu_base(w)`` and the latent policy's ``mu_pol(w; s)`` at ``states``, ``w ~ q_B``,
+    against the uniform ball's exact radius quantiles ``q^(1/d)``."""
+    spec = agent.spec
+    d, l = spec.latent_dim, spec.ball_radius
+    gen = torch.Generator().manual_seed(seed)
+    w = spec.sigma0 * torch.randn(n_base, d, generator=gen)
+    w_s = spec.sigma0 * torch.randn(states.shape[0], d, generator=gen)
+    return {"ball_radius": float(l),
+            "uniform_ball_r_over_l_quantiles": {str(q): float(q ** (1.0 / d)) for q in RADIUS_QUANTILES},
+            "base_flow": radius_summary(agent.base_ode(w), l),
+            "policy_at_rollout_states": {"states": int(states.shape[0]),
+                                         **radius_summary(agent.policy.latent_ode(w_s, states), l)}}
 
 
 def log_summary(run_dir: Path, step: int, window: int = 1000) -> dict:
@@ -202,8 +242,11 @@ def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizo
 
 def diagnose(path: str | Path, episodes: int = 10, seed: int = 20_000, ranking_episodes: int = 0) -> dict:
     agent, ckpt, doc = load_agent(path)
+    states: list[torch.Tensor] = []
     out = {"checkpoint": str(ckpt), "step": int(doc["step"]),
-           "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed)}
+           "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed, states_out=states)}
+    if hasattr(agent, "base_ode") and agent.spec.latent_map == "project" and states:
+        out["latent_radii"] = latent_radii(agent, torch.cat(states), seed=seed)
     if ranking_episodes:
         out["critic_ranking"] = critic_ranking(agent, ranking_episodes, seed)
     run_dir = ckpt.parent.parent

@@ -151,6 +151,28 @@ def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, 
     assert tr["never_succeeding_return"] == pytest.approx(-1.0 / (1.0 - 0.995))
     assert sum(cm["failure_modes"].values()) == 1
     assert set(d["train_log"]) >= {"loss/critic", "loss/decoder"}
+    # where the acting latents land: at every one of the 40 chunk-start states, beside the base flow
+    lr = d["latent_radii"]
+    assert lr["policy_at_rollout_states"]["states"] == 40
+    d_lat = 25   # h * action_dim
+    assert lr["uniform_ball_r_over_l_quantiles"]["0.5"] == pytest.approx(0.5 ** (1 / d_lat))
+    for part in ("base_flow", "policy_at_rollout_states"):
+        q = lr[part]["r_over_l_quantiles"]
+        assert 0.0 <= lr[part]["outside"] <= 1.0 and q["0.1"] <= q["0.5"] <= q["0.99"] <= lr[part]["r_over_l_max"]
+
+
+def test_radius_summary_measures_radii_relative_to_the_ball():
+    """The fraction outside counts only |z| > l (a latent on the sphere needs no projection), and the
+    radii are |z| / l: a wrong norm (squared), a wrong scale or >= would each change these numbers."""
+    import torch
+    from laser_train.diagnose import radius_summary
+
+    z = torch.zeros(4, 3)
+    z[0, 0], z[1, 1], z[2, 2], z[3, 0] = 1.0, 2.0, 2.0 + 1e-3, 4.0   # radii 0.5, 1, 1.0005, 2 of l = 2
+    r = radius_summary(z, 2.0)
+    assert r["outside"] == 0.5
+    assert r["r_over_l_max"] == pytest.approx(2.0)
+    assert r["r_over_l_quantiles"]["0.5"] == pytest.approx(1.00025)
 
 
 def test_diagnose_scores_the_very_rollouts_evaluate_runs(dataset, tmp_path):
