@@ -42,7 +42,7 @@ from typing import Any, Callable, NamedTuple
 
 from laser_ros import topics
 from laser_ros.comm.names import NameError_, normalize_namespace
-from laser_ros.policy_node import STATUS_NAME, ChunkWriter, answer_values, identity_values, one_line
+from laser_ros.policy_node import STATUS_NAME, ChunkWriter, OnNewSubscriber, answer_values, identity_values, one_line
 from laser_ros.topics import TOPICS
 
 BATCHING = ('exact', 'fast', 'none')
@@ -284,7 +284,6 @@ class FleetPolicyNode:
         self.received = [0] * n
         self.published = [0] * n
         self._at_report = [(0, 0)] * n   # (rejected, wrong size) per robot at the last status
-        self._diag_subs = -1
         self.queue: deque[tuple[int, Any, float]] = deque()
 
         self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
@@ -302,7 +301,7 @@ class FleetPolicyNode:
                 sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
             self.obs_subs.append(sub)
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
-        node.create_timer(0.1, self._diag_on_new_subscriber)
+        node.create_timer(0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics))  # identity at once
 
     # -- observations -> chunks ------------------------------------------------------------
     def on_observation(self, i: int, msg: Any) -> None:
@@ -339,14 +338,6 @@ class FleetPolicyNode:
             self.published[i] += 1
 
     # -- diagnostics -------------------------------------------------------------------------
-    def _diag_on_new_subscriber(self) -> None:
-        n = self.diag_pub.get_subscription_count()
-        if n > self._diag_subs:
-            self._diag_subs = n
-            self.publish_diagnostics()
-        else:
-            self._diag_subs = n
-
     def robot_values(self, i: int) -> dict[str, str]:
         return {'namespace': self.cfg.namespaces[i],
                 'observation_topic': self.obs_subs[i].topic_name,

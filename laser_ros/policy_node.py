@@ -213,6 +213,20 @@ def answer_values(srv: Any, sub: Any, chunk_pub: Any, received: int, published: 
 # ---------------------------------------------------------------------------- the node
 
 
+class OnNewSubscriber:
+    """A timer callback that calls ``publish`` as soon as ``publisher`` gains a subscriber (the
+    bridge, a recorder): they get the node's identity at once, not one diagnostics period later."""
+
+    def __init__(self, publisher: Any, publish: Any) -> None:
+        self.publisher, self.publish, self.count = publisher, publish, -1
+
+    def __call__(self) -> None:
+        n = self.publisher.get_subscription_count()
+        if n > self.count:
+            self.publish()
+        self.count = n
+
+
 class ChunkWriter:
     """Action chunks as ``trajectory_msgs/JointTrajectory`` (docs/TOPICS.md): the answered
     observation's header, joint names ``a<i>``, point ``j`` at ``j * control_dt``."""
@@ -282,7 +296,6 @@ class PolicyNode:
         self._rejected_at_report = 0
         self._wrong_size_at_report = 0
         self._dropped_at_report = 0
-        self._diag_subs = -1
         from laser_ros.policy_server import InputRejected  # noqa: PLC0415
 
         self.InputRejected = InputRejected
@@ -299,8 +312,7 @@ class PolicyNode:
             # that bound is hostile and is dropped before decoding (bounded memory, issue 14)
             self.obs_sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
-        # a new subscriber (the bridge, a recorder) gets the identity at once, not after a period
-        node.create_timer(0.1, self._diag_on_new_subscriber)
+        node.create_timer(0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics))
 
     # -- observations -> chunks ------------------------------------------------------------
     def on_observation(self, msg: Any) -> None:
@@ -315,14 +327,6 @@ class PolicyNode:
         self.published += 1
 
     # -- diagnostics -------------------------------------------------------------------------
-    def _diag_on_new_subscriber(self) -> None:
-        n = self.diag_pub.get_subscription_count()
-        if n > self._diag_subs:
-            self._diag_subs = n
-            self.publish_diagnostics()
-        else:
-            self._diag_subs = n
-
     def values(self) -> dict[str, str]:
         return {**identity_values(self.meta, self.p, self.spec, self.inference_path),
                 **answer_values(self.server, self.obs_sub, self.chunk_pub, self.received, self.published)}

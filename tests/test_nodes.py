@@ -418,3 +418,21 @@ def test_bridge_realtime_mode_applies_one_action_per_tick(harness):
     assert summary['observations'] == 40
     assert wall >= 200 * period * 0.9, 'one action per tick, not faster'
     assert math.isclose(summary['return_mean'], summary['per_episode'][0]['return'])
+
+
+def test_diagnostics_go_out_when_a_subscriber_appears_not_only_on_the_period():
+    """Both policy nodes publish their identity the moment the diagnostics publisher gains a
+    subscriber (the bridge waits for it); a subscriber leaving, or none changing, publishes nothing."""
+    from laser_ros.policy_node import OnNewSubscriber
+
+    counts = iter([0, 1, 1, 2, 1, 2, 2])
+    published = []
+
+    class Publisher:
+        def get_subscription_count(self):
+            return next(counts)
+
+    trigger = OnNewSubscriber(Publisher(), lambda: published.append(True))
+    for _ in range(7):
+        trigger()
+    assert len(published) == 4   # at start (0 > -1), 0 -> 1, 1 -> 2, and 1 -> 2 again after one left
