@@ -18,7 +18,12 @@ ball the acting latents land (ALGORITHM.md: the projected fraction should stay n
 ``|z| / l`` of the base flow's map of ``q_B`` and of ``mu_pol(w; s)`` at the rollouts' chunk-start
 states, next to the exact quantiles of the uniform ball (``P(|z|/l <= r) = r^d``). A fraction
 outside with every radius within a few percent of ``l`` is a small radial correction by ``proj``;
-radii far beyond ``l`` would be the policy leaving the decoder's support.
+radii far beyond ``l`` would be the policy leaving the decoder's support. ``policy_extraction``
+asks whether adjoint matching reached its target by the critic's own measure: at the same states,
+the mean ``Qbar`` of chunks from the latent policy, from the base flow's pushforward (the
+un-tilted prior), from the tilt ``pi* ∝ p_base exp(Q/alpha)`` (eq. 13, self-normalised importance
+weights over the base samples) and the best of those base samples. A policy at or above the tilt's
+Q extracts what its critic knows; a policy short of it points at the adjoint-matching step.
 """
 from __future__ import annotations
 
@@ -129,6 +134,34 @@ def latent_radii(agent, states: torch.Tensor, n_base: int = 4096, seed: int = 0)
             "base_flow": radius_summary(agent.base_ode(w), l),
             "policy_at_rollout_states": {"states": int(states.shape[0]),
                                          **radius_summary(agent.policy.latent_ode(w_s, states), l)}}
+
+
+@torch.no_grad()
+def policy_extraction(agent, states: torch.Tensor, samples: int = 32, seed: int = 0) -> dict:
+    """The critic's mean ``Qbar(s, clip(mu_dec(proj(z); s)))`` at ``states`` for ``samples`` latents
+    per state: ``z = mu_pol(w; s)`` (the latent policy), ``z = mu_base(w)`` (the prior it tilts),
+    the tilt ``pi*`` estimated from those base samples by self-normalised importance weights
+    ``softmax(Q/alpha)`` (with their effective sample size), and the best base sample per state."""
+    spec, n = agent.spec, samples
+    b, d = states.shape[0], spec.latent_dim
+    gen = torch.Generator().manual_seed(seed)
+    s = states.repeat_interleave(n, 0)
+
+    def q_at(z: torch.Tensor) -> torch.Tensor:
+        zb, _ = agent.policy.to_ball(z)
+        return agent.critic(s, agent.policy.decode(zb, s).clamp(-1.0, 1.0)).mean(0).view(b, n)
+
+    q_base = q_at(agent.base_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen)))
+    q_pol = q_at(agent.policy.latent_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen), s))
+    w = torch.softmax(q_base / agent.alpha, dim=1)
+    q_tilt = (w * q_base).sum(1)
+    return {"states": int(b), "samples_per_state": int(n),
+            "q_latent_policy": float(q_pol.mean()), "q_base_flow": float(q_base.mean()),
+            "q_tilt_target": float(q_tilt.mean()), "q_best_base_sample": float(q_base.max(1).values.mean()),
+            "tilt_effective_sample_size": float((1.0 / w.pow(2).sum(1)).mean()),
+            "fraction_states_policy_at_or_above_tilt": float((q_pol.mean(1) >= q_tilt).float().mean()),
+            "q_std_over_samples_policy": float(q_pol.std(1).mean()),
+            "q_std_over_samples_base": float(q_base.std(1).mean())}
 
 
 def log_summary(run_dir: Path, step: int, window: int = 1000) -> dict:
@@ -247,6 +280,7 @@ def diagnose(path: str | Path, episodes: int = 10, seed: int = 20_000, ranking_e
            "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed, states_out=states)}
     if hasattr(agent, "base_ode") and agent.spec.latent_map == "project" and states:
         out["latent_radii"] = latent_radii(agent, torch.cat(states), seed=seed)
+        out["policy_extraction"] = policy_extraction(agent, torch.cat(states), seed=seed)
     if ranking_episodes:
         out["critic_ranking"] = critic_ranking(agent, ranking_episodes, seed)
     run_dir = ckpt.parent.parent

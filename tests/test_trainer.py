@@ -159,6 +159,32 @@ def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, 
     for part in ("base_flow", "policy_at_rollout_states"):
         q = lr[part]["r_over_l_quantiles"]
         assert 0.0 <= lr[part]["outside"] <= 1.0 and q["0.1"] <= q["0.5"] <= q["0.99"] <= lr[part]["r_over_l_max"]
+    pe = d["policy_extraction"]
+    assert pe["states"] == 40 and pe["samples_per_state"] == 32
+    # the tilt's Q is a weighted mean of the base samples': between their mean and their best
+    assert pe["q_base_flow"] - 1e-4 <= pe["q_tilt_target"] <= pe["q_best_base_sample"] + 1e-4
+    assert 1.0 <= pe["tilt_effective_sample_size"] <= 32.0
+
+
+def test_policy_extraction_weights_base_samples_by_exp_q_over_alpha():
+    """The tilt target is ``pi* ∝ p_base exp(Q/alpha)`` (eq. 13): with an analytic critic whose Q is
+    the first latent coordinate, its importance-weighted Q matches the closed form of a Gaussian tilt
+    to 1/alpha and not to alpha (a wrong exponent's sign or factor moves it far)."""
+    import torch
+    from types import SimpleNamespace
+    from laser_train.diagnose import policy_extraction
+
+    d, sigma, inv_alpha = 2, 0.25, 4.0   # small enough that the action clip to [-1, 1] is ~never hit
+    identity = SimpleNamespace(to_ball=lambda z: (z, torch.zeros(z.shape[0], dtype=torch.bool)),
+                               decode=lambda z, s: z, latent_ode=lambda w, s: w)
+    agent = SimpleNamespace(spec=SimpleNamespace(sigma0=sigma, latent_dim=d), policy=identity,
+                            base_ode=lambda w: w, alpha=1.0 / inv_alpha,
+                            critic=lambda s, a: a[:, :1].T)        # (K=1, B): Q = first coordinate
+    pe = policy_extraction(agent, torch.zeros(400, 1), samples=4000, seed=0)
+    # N(0, sigma^2) tilted by exp(x / alpha) is N(sigma^2 / alpha, sigma^2): E[Q] = 0.25
+    assert pe["q_tilt_target"] == pytest.approx(sigma ** 2 * inv_alpha, abs=0.01)
+    assert pe["q_base_flow"] == pytest.approx(0.0, abs=0.01)
+    assert pe["q_latent_policy"] == pytest.approx(0.0, abs=0.01)
 
 
 def test_radius_summary_measures_radii_relative_to_the_ball():
