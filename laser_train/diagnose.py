@@ -146,10 +146,7 @@ def policy_extraction(agent, states: torch.Tensor, samples: int = 32, seed: int 
     b, d = states.shape[0], spec.latent_dim
     gen = torch.Generator().manual_seed(seed)
     s = states.repeat_interleave(n, 0)
-
-    def q_at(z: torch.Tensor) -> torch.Tensor:
-        zb, _ = agent.policy.to_ball(z)
-        return agent.critic(s, agent.policy.decode(zb, s).clamp(-1.0, 1.0)).mean(0).view(b, n)
+    q_at = lambda z: agent.latent_q(z, s)[0].view(b, n)   # eq. 7, as the terminal adjoint sees it
 
     q_base = q_at(agent.base_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen)))
     q_pol = q_at(agent.policy.latent_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen), s))
@@ -279,8 +276,9 @@ def diagnose(path: str | Path, episodes: int = 10, seed: int = 20_000, ranking_e
     out = {"checkpoint": str(ckpt), "step": int(doc["step"]),
            "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed, states_out=states)}
     if hasattr(agent, "base_ode") and agent.spec.latent_map == "project" and states:
-        out["latent_radii"] = latent_radii(agent, torch.cat(states), seed=seed)
-        out["policy_extraction"] = policy_extraction(agent, torch.cat(states), seed=seed)
+        visited = torch.cat(states)
+        out["latent_radii"] = latent_radii(agent, visited, seed=seed)
+        out["policy_extraction"] = policy_extraction(agent, visited, seed=seed)
     if ranking_episodes:
         out["critic_ranking"] = critic_ranking(agent, ranking_episodes, seed)
     run_dir = ckpt.parent.parent

@@ -175,11 +175,11 @@ def test_policy_extraction_weights_base_samples_by_exp_q_over_alpha():
     from laser_train.diagnose import policy_extraction
 
     d, sigma, inv_alpha = 2, 0.25, 4.0   # small enough that the action clip to [-1, 1] is ~never hit
-    identity = SimpleNamespace(to_ball=lambda z: (z, torch.zeros(z.shape[0], dtype=torch.bool)),
-                               decode=lambda z, s: z, latent_ode=lambda w, s: w)
-    agent = SimpleNamespace(spec=SimpleNamespace(sigma0=sigma, latent_dim=d), policy=identity,
-                            base_ode=lambda w: w, alpha=1.0 / inv_alpha,
-                            critic=lambda s, a: a[:, :1].T)        # (K=1, B): Q = first coordinate
+    # identity base flow, latent policy and decoder (with its clip); Q = the first coordinate
+    agent = SimpleNamespace(spec=SimpleNamespace(sigma0=sigma, latent_dim=d),
+                            policy=SimpleNamespace(latent_ode=lambda w, s: w), base_ode=lambda w: w,
+                            alpha=1.0 / inv_alpha,
+                            latent_q=lambda w, s: (w[:, 0].clamp(-1.0, 1.0), None))
     pe = policy_extraction(agent, torch.zeros(400, 1), samples=4000, seed=0)
     # N(0, sigma^2) tilted by exp(x / alpha) is N(sigma^2 / alpha, sigma^2): E[Q] = 0.25
     assert pe["q_tilt_target"] == pytest.approx(sigma ** 2 * inv_alpha, abs=0.01)
