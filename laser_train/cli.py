@@ -11,6 +11,7 @@
     laser-train sweep --agents laser,fql --envs ENV1,ENV2 --seeds 0,1,2 --steps 20000 --out sweeps/s
     laser-train table sweeps/s --paper                   # Table 5 from a sweep
     laser-train package runs/laser --out laser_ros/policies/NAME   # final checkpoint -> a policy folder
+    laser-train snapshot runs/laser --out kept/laser     # latest checkpoint + logs, resumable elsewhere
 """
 from __future__ import annotations
 
@@ -147,8 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     from . import sweep, table  # issue 15; neither imports Ray, torch or matplotlib here
     sweep.add_parser(sub)
     table.add_parser(sub)
-    from . import package
+    from . import package, snapshot
     package.add_parser(sub)
+    snapshot.add_parser(sub)
     return p
 
 

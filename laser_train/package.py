@@ -173,7 +173,8 @@ def package(run_dir: str | Path, out: str | Path, *, step: int | None = None, re
             raise ValueError(f"--compare {name}={d}: no eval_metrics.csv there")
     _, meta = load_policy(ckpt)   # verifies SHA256SUMS, the spec and the weights; returns the metadata
     data = Path(meta.get("config", {}).get("dataset") or "")
-    data_sha = sha256_file(data) if str(data) and data.is_file() else None
+    # the file's own hash where it is here, else the one the trainer recorded when it wrote the checkpoint
+    data_sha = sha256_file(data) if str(data) and data.is_file() else meta.get("dataset_sha256")
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.new-"))

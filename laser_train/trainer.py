@@ -33,9 +33,9 @@ from .batches import ChunkSampler
 from .checkpoint import (checkpoint_to_resume, latest_checkpoint, load_checkpoint, prune_checkpoints, read_train_spec,
                          save_checkpoint)
 from .config import Config, precision_warning
-from .data.load import load_task
+from .data.load import load_task, resolve_dataset_path
 from .evaluate import control_dt, evaluate
-from .policy import CheckpointError
+from .policy import CheckpointError, sha256_file
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "keep_every", "dataset",
@@ -176,6 +176,15 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
         print(f"[{cfg.agent}] {warn}", file=sys.stderr, flush=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
+    # the data a run trains on is part of the run: a resume on another file (a regenerated one that
+    # came out different, another task's) would silently train a different run
+    data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
+    if ckpt is not None:
+        trained_on = read_train_spec(ckpt).get("metadata", {}).get("dataset_sha256")
+        if trained_on and trained_on != data_sha:
+            raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
+                                  f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
+                                  "with the same `laser-data generate` command and seed gives it)")
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
     sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed)
@@ -249,7 +258,8 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
             bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
         if saving or (stop is not None and stop.signum is not None):
             written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
-                                      extra={"git_commit": code, "train_seconds": time.time() - t0,
+                                      extra={"git_commit": code, "dataset_sha256": data_sha,
+                                             "train_seconds": time.time() - t0,
                                              "train_seconds_total": earlier_s + time.time() - t0})
             if cfg.keep_every:
                 prune_checkpoints(run_dir, cfg.keep_every, newest=step)

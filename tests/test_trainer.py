@@ -119,6 +119,62 @@ def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
     assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30", "--set", "lr=0.1"]) == 2
 
 
+def test_a_snapshot_resumes_exactly_like_its_run(dataset, tmp_path):
+    """``laser-train snapshot``: only the latest checkpoint and the logs up to it, and a resume of the
+    snapshot ends bit for bit where a resume of the run itself does; an existing snapshot is
+    replaced only with --replace."""
+    run, kept = tmp_path / "run", tmp_path / "kept" / "laser"
+    assert train_cli(_args(dataset, run, 30, agent="laser", extra=["--set", "save_every=10"])) == 0
+    assert train_cli(["snapshot", str(run), "--out", str(kept)]) == 0
+    assert sorted(p.name for p in (kept / "checkpoints").iterdir()) == ["latest", "step_00000030"]
+    info = json.loads((kept / "SNAPSHOT.json").read_text())
+    assert info["step"] == 30 and info["dataset_sha256"] and info["continue"].endswith(f"--out {kept} --resume")
+    assert (kept / "train_metrics.csv").read_text() == (run / "train_metrics.csv").read_text()
+    assert json.loads((kept / "config.json").read_text())["out"] == str(kept)
+    assert train_cli(["snapshot", str(run), "--out", str(kept)]) == 2   # exists: refused
+    assert train_cli(["snapshot", str(run), "--out", str(kept), "--replace"]) == 0
+
+    assert train_cli(["train", "--out", str(run), "--resume", "--steps", "50"]) == 0
+    assert train_cli(["train", "--out", str(kept), "--resume", "--steps", "50"]) == 0
+    a, b = _weights(run / "checkpoints" / "step_00000050"), _weights(kept / "checkpoints" / "step_00000050")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert (a[k] == b[k]).all(), f"{k} differs between the run and its snapshot after resuming both"
+
+    def logged(d):   # the metrics, without the timings (it_per_s, wall_s) that differ between sittings
+        rows = [r.split(",") for r in (d / "train_metrics.csv").read_text().splitlines()]
+        return [[v for v, name in zip(r, rows[0]) if name not in ("it_per_s", "wall_s")] for r in rows]
+    assert logged(kept) == logged(run) and len(logged(run)) == 1 + 5
+
+
+def test_resume_refuses_another_dataset_file_by_its_content(dataset, tmp_path):
+    """A resume checks the data's sha256 against the one the checkpoint records: an identical copy
+    elsewhere is accepted, a file with one action changed is refused before any step."""
+    import numpy as np
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 20, extra=["--set", "save_every=10"])) == 0
+    meta = json.loads((out / "checkpoints" / "step_00000020" / "policy.json").read_text())["metadata"]
+    src = Path(dataset)
+    copy_dir, changed_dir = tmp_path / "copy", tmp_path / "changed"
+    for d in (copy_dir, changed_dir):
+        d.mkdir()
+        for f in src.parent.glob("cube-single-play-v0*.npz"):
+            (d / f.name).write_bytes(f.read_bytes())
+    import hashlib
+    assert meta["dataset_sha256"] == hashlib.sha256(src.read_bytes()).hexdigest()
+    changed = changed_dir / src.name
+    with np.load(changed) as z:
+        arrays = dict(z)
+    arrays["actions"][0, 0] += 0.5
+    np.savez(changed, **arrays)
+
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30", "--dataset", str(changed)]) == 2
+    assert (out / "checkpoints" / "latest").read_text() == "step_00000020"   # nothing trained
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30",
+                      "--dataset", str(copy_dir / src.name)]) == 0
+    assert (out / "checkpoints" / "latest").read_text() == "step_00000030"
+
+
 @pytest.mark.parametrize("agent", ["fql", "reform", "ifql", "dsrl", "qam", "qam-e"])
 def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent):
     """Each baseline goes through the same trainer, checkpoint, resume and evaluation as LASER."""
