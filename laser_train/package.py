@@ -196,18 +196,24 @@ def package(run_dir: str | Path, out: str | Path, *, step: int | None = None, re
         (tmp / "PROVENANCE.md").write_text(provenance(run_dir, ckpt, meta, data_sha, compare))
         write_checksums(tmp)
         load_policy(tmp)   # the folder a node will load, checked as it will be
-        if out.exists():
-            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
-            old.rmdir()
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
+        install_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def install_folder(tmp: Path, out: Path) -> None:
+    """Move the complete folder ``tmp`` to ``out``, replacing an existing ``out`` by two renames: a kill
+    leaves the old folder or the new one, and at worst the old one under ``.<name>.old-*``."""
+    if out.exists():
+        old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
+        old.rmdir()
+        out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(out)
 
 
 def add_parser(sub) -> None:

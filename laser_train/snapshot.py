@@ -47,6 +47,7 @@ def _copy_log_until(src: Path, dst: Path, step: int) -> int:
 def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> dict:
     """Write the resumable minimum of ``run_dir`` (its latest checkpoint) to ``out``; returns SNAPSHOT.json's content."""
     from .checkpoint import checkpoint_to_resume, read_train_spec
+    from .package import install_folder
     from .policy import load_policy
 
     run_dir, out = Path(run_dir), Path(out)
@@ -80,14 +81,7 @@ def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> 
                 "continue": f"laser-train train --out {out} --resume"}
         (tmp / "SNAPSHOT.json").write_text(json.dumps(info, indent=2) + "\n")
         read_train_spec(tmp / "checkpoints" / ckpt.name)   # the copy, checked as a resume will check it
-        if out.exists():
-            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
-            old.rmdir()
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
+        install_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
