@@ -28,18 +28,17 @@ LOGS = ("train_metrics.csv", "eval_metrics.csv")
 
 
 def _copy_log_until(src: Path, dst: Path, step: int) -> int:
-    """Copy the CSV log ``src`` to ``dst`` without rows past ``step`` (a resume would drop them anyway)."""
+    """Copy the CSV log ``src`` to ``dst`` without rows past ``step`` (a resume would drop them anyway)
+    or cut short; returns the rows copied."""
+    from .trainer import complete_log_rows
     if not src.is_file():
         return 0
-    with open(src, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        rows = [r for r in reader if r and header and int(float(r[0])) <= step]
-    if header is None:
+    fields, rows = complete_log_rows(src, step)
+    if not fields:
         return 0
     with open(dst, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
         w.writerows(rows)
     return len(rows)
 

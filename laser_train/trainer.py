@@ -85,6 +85,24 @@ def _stop_signals(enabled: bool, agent_name: str) -> Iterator[_StopRequest]:
             signal.signal(s, h)
 
 
+def complete_log_rows(path: Path, until_step: int) -> tuple[list[str] | None, list[dict[str, str]]]:
+    """The header and the complete rows of a metrics CSV up to ``until_step``; a row cut short (a kill
+    or a full disk mid-write) or with an unreadable step is left out, never half-kept."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = []
+        for r in reader:
+            if None in r or None in r.values():   # too many fields / too few
+                continue
+            try:
+                step = int(float(r["step"]))
+            except (KeyError, ValueError):
+                continue
+            if step <= until_step:
+                rows.append(r)
+        return reader.fieldnames, rows
+
+
 class CsvLog:
     """Append-only CSV of metric rows; on resume, rows past the resumed step are dropped."""
 
@@ -92,10 +110,9 @@ class CsvLog:
         self.path = path
         self.fields: list[str] | None = None
         if path.exists() and keep_until_step is not None:
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(float(r["step"])) <= keep_until_step]
+            fields, rows = complete_log_rows(path, keep_until_step)
             if rows:
-                self.fields = list(rows[0].keys())
+                self.fields = fields
             with open(path, "w", newline="") as f:
                 if self.fields:
                     w = csv.DictWriter(f, self.fields)

@@ -113,6 +113,25 @@ def test_a_signal_stops_at_a_step_with_a_checkpoint_and_resume_is_exact(dataset,
     assert final["train_seconds_total"] - final["train_seconds"] == pytest.approx(first_sitting, abs=1e-6)
 
 
+def test_resume_drops_a_log_row_cut_short_by_a_kill(dataset, tmp_path):
+    """A metrics row half-written when the process died (here cut inside its step field, "3" of "30")
+    is dropped on resume, not kept as step 3 with empty fields; the complete rows stay. The same for
+    a snapshot taken while a row is being written."""
+    out = tmp_path / "run"
+    assert train_cli(_args(dataset, out, 20, extra=["--set", "save_every=20"])) == 0
+    log = out / "train_metrics.csv"
+    whole = log.read_text()
+    assert whole.splitlines()[-1].startswith("20,")
+    log.write_text(whole + "3")                      # the next row, cut short after one character
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30"]) == 0
+    rows = log.read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["step", "10", "20", "30"]
+    assert all(len(r.split(",")) == len(rows[0].split(",")) and ",," not in r for r in rows)
+    log.write_text(log.read_text() + "4")             # only a digit of the next row's step
+    assert train_cli(["snapshot", str(out), "--out", str(tmp_path / "kept")]) == 0
+    assert (tmp_path / "kept" / "train_metrics.csv").read_text().splitlines() == rows
+
+
 def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
     out = tmp_path / "run"
     assert train_cli(_args(dataset, out, 20)) == 0
