@@ -18,7 +18,6 @@ only with ``--replace``, after the new one is complete.
 """
 from __future__ import annotations
 
-import csv
 import json
 import shutil
 import tempfile
@@ -27,27 +26,12 @@ from pathlib import Path
 LOGS = ("train_metrics.csv", "eval_metrics.csv")
 
 
-def _copy_log_until(src: Path, dst: Path, step: int) -> int:
-    """Copy the CSV log ``src`` to ``dst`` without rows past ``step`` (a resume would drop them anyway)
-    or cut short; returns the rows copied."""
-    from .trainer import complete_log_rows
-    if not src.is_file():
-        return 0
-    fields, rows = complete_log_rows(src, step)
-    if not fields:
-        return 0
-    with open(dst, "w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        w.writerows(rows)
-    return len(rows)
-
-
 def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> dict:
     """Write the resumable minimum of ``run_dir`` (its latest checkpoint) to ``out``; returns SNAPSHOT.json's content."""
     from .checkpoint import checkpoint_to_resume, read_train_spec
     from .package import install_folder
     from .policy import load_policy
+    from .trainer import trim_log
 
     run_dir, out = Path(run_dir), Path(out)
     if out.resolve() == run_dir.resolve():
@@ -69,7 +53,9 @@ def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> 
     try:
         config["out"] = str(out)   # the path a resume of the snapshot writes to
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
-        rows = {name: _copy_log_until(run_dir / name, tmp / name, step) for name in LOGS}
+        # the logs without rows past the step (a resume would drop them) or cut short
+        rows = {name: trim_log(run_dir / name, tmp / name, step)[1] if (run_dir / name).is_file() else 0
+                for name in LOGS}
         (tmp / "checkpoints").mkdir()
         shutil.copytree(ckpt, tmp / "checkpoints" / ckpt.name)
         (tmp / "checkpoints" / "latest").write_text(ckpt.name)

@@ -85,6 +85,20 @@ def _stop_signals(enabled: bool, agent_name: str) -> Iterator[_StopRequest]:
             signal.signal(s, h)
 
 
+def trim_log(src: Path, dst: Path, until_step: int) -> tuple[list[str] | None, int]:
+    """Write to ``dst`` (which may be ``src``) the complete rows of the metrics CSV ``src`` up to
+    ``until_step`` (``complete_log_rows``); an empty file if there are none. Returns the header kept
+    and the number of rows."""
+    fields, rows = complete_log_rows(src, until_step)
+    fields = fields if rows else None
+    with open(dst, "w", newline="") as f:
+        if fields:
+            w = csv.DictWriter(f, fields)
+            w.writeheader()
+            w.writerows(rows)
+    return fields, len(rows)
+
+
 def complete_log_rows(path: Path, until_step: int) -> tuple[list[str] | None, list[dict[str, str]]]:
     """The header and the complete rows of a metrics CSV up to ``until_step``; a row cut short (a kill
     or a full disk mid-write) or with an unreadable step is left out, never half-kept."""
@@ -110,14 +124,7 @@ class CsvLog:
         self.path = path
         self.fields: list[str] | None = None
         if path.exists() and keep_until_step is not None:
-            fields, rows = complete_log_rows(path, keep_until_step)
-            if rows:
-                self.fields = fields
-            with open(path, "w", newline="") as f:
-                if self.fields:
-                    w = csv.DictWriter(f, self.fields)
-                    w.writeheader()
-                    w.writerows(rows)
+            self.fields, _ = trim_log(path, path, keep_until_step)
         elif path.exists():
             path.unlink()
 
@@ -196,8 +203,9 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
     # the data a run trains on is part of the run: a resume on another file (a regenerated one that
     # came out different, another task's) would silently train a different run
     data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
-    if ckpt is not None:
-        trained_on = read_train_spec(ckpt).get("metadata", {}).get("dataset_sha256")
+    spec = read_train_spec(ckpt) if ckpt is not None else None   # verified once, used twice below
+    if spec is not None:
+        trained_on = spec.get("metadata", {}).get("dataset_sha256")
         if trained_on and trained_on != data_sha:
             raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
                                   f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
@@ -209,7 +217,7 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
 
     start, earlier_s = 0, 0.0
     if ckpt is not None:
-        _check_resume_config(read_train_spec(ckpt)["config"], cfg, ckpt)
+        _check_resume_config(spec["config"], cfg, ckpt)
         doc = load_checkpoint(ckpt, agent)
         sampler.set_state(doc["sampler_state"])
         start = int(doc["step"])
