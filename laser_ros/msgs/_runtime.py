@@ -546,29 +546,9 @@ def _make_field_writer(fname: str, ft: FieldType) -> Writer:
     fixed = ft.array == 'fixed'
     n_fixed = ft.size
     bound = 0 if fixed else ft.size
-    if ft.is_primitive:
-        size = PRIMITIVES[ft.base][1]
-        base = ft.base
 
-        def write_prim_array(buf: bytearray, v: Any) -> None:
-            data, n = _prim_bytes(v, base, None)
-            if fixed:
-                if n != n_fixed:
-                    raise ValueError(f'array needs {n_fixed} elements, got {n}')
-            else:
-                if bound and n > bound:
-                    raise ValueError(f'sequence longer than its bound {bound}')
-                _pad(buf, 4)
-                buf += struct.pack('<I', n)
-            if n:
-                _pad(buf, size)
-                buf += data
-        return write_prim_array
-    el = _make_scalar_writer(FieldType(ft.base, ft.string_bound))
-
-    def write_array(buf: bytearray, v: Any) -> None:
-        items = list(v)
-        n = len(items)
+    def write_length(buf: bytearray, n: int) -> None:
+        # a fixed array checks its size and writes none; a sequence checks its bound, writes n
         if fixed:
             if n != n_fixed:
                 raise ValueError(f'array needs {n_fixed} elements, got {n}')
@@ -577,6 +557,23 @@ def _make_field_writer(fname: str, ft: FieldType) -> Writer:
                 raise ValueError(f'sequence longer than its bound {bound}')
             _pad(buf, 4)
             buf += struct.pack('<I', n)
+
+    if ft.is_primitive:
+        size = PRIMITIVES[ft.base][1]
+        base = ft.base
+
+        def write_prim_array(buf: bytearray, v: Any) -> None:
+            data, n = _prim_bytes(v, base, None)
+            write_length(buf, n)
+            if n:
+                _pad(buf, size)
+                buf += data
+        return write_prim_array
+    el = _make_scalar_writer(FieldType(ft.base, ft.string_bound))
+
+    def write_array(buf: bytearray, v: Any) -> None:
+        items = list(v)
+        write_length(buf, len(items))
         for item in items:
             el(buf, item)
     return write_array

@@ -208,3 +208,11 @@ def test_bad_field_values_raise_a_clear_error():
         msgs.serialize(m)
     with pytest.raises(msgs.UnknownTypeError, match='unknown message type'):
         get_class('nav_msgs/msg/Odometry')
+    # a fixed-size array (char[16]) refuses another length, as a primitive array and nested
+    Gid = get_class('rmw_dds_common/msg/Gid')
+    with pytest.raises(msgs.SerializationError, match='array needs 16 elements, got 15'):
+        msgs.serialize(Gid(data=np.zeros(15, np.uint8)))
+    Info = get_class('rmw_dds_common/msg/NodeEntitiesInfo')
+    with pytest.raises(msgs.SerializationError, match='array needs 16 elements, got 17'):
+        msgs.serialize(Info(node_name='n', writer_gid_seq=[Gid(data=np.zeros(17, np.uint8))]))
+    assert len(msgs.serialize(Gid(data=np.zeros(16, np.uint8)))) == 4 + 16
