@@ -29,20 +29,14 @@ from typing import Any, Iterable
 import numpy as np
 
 from laser_ros.topics import CAMERA, OPTIONAL_TOPICS, TOPIC_TYPES
-from sim_bridge.bag import BagWriter
+from sim_bridge.bag import BagWriter, _typestore
 
 UNKNOWN_TOPIC = ("/extra/chatter", "std_msgs/msg/String")
 
-_TS = None
-
 
 def typestore():
-    global _TS
-    if _TS is None:
-        from rosbags.typesys import Stores, get_typestore
-
-        _TS = get_typestore(Stores.ROS2_JAZZY)
-    return _TS
+    """rosbags' ROS2_JAZZY typestore, built once (the recorder's own, :func:`sim_bridge.bag._typestore`)."""
+    return _typestore()
 
 
 class Encoder:
