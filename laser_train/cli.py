@@ -37,7 +37,7 @@ def _train(args: argparse.Namespace) -> int:
     else:
         cfg = make_config(args.preset, **named, **overrides)
     try:
-        result = train(cfg, resume=args.resume, stop_on_signals=True)
+        result = train(cfg, resume=args.resume, stop_on_signals=True, accept_data_change=args.accept_data_change)
     except TrainingStopped as e:   # asked to stop; nothing lost: the checkpoint of that step is written
         print(f"laser-train: {e}", file=sys.stderr)
         return 128 + e.signum
@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config field")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    t.add_argument("--accept-data-change", action="store_true",
+                   help="with --resume: go on although the dataset file differs from the one the run trained on "
+                        "(same size; recorded in the checkpoints' dataset_history)")
     t.set_defaults(func=_train)
     e = sub.add_parser("eval", help="evaluate a policy checkpoint in its OGBench env")
     e.add_argument("--checkpoint", required=True)

@@ -152,11 +152,14 @@ def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None
 
 
 def train(cfg: Config, *, resume: bool = False, progress: bool | None = None,
-          stop_on_signals: bool = False) -> dict[str, Any]:
+          stop_on_signals: bool = False, accept_data_change: bool = False) -> dict[str, Any]:
     """Train ``cfg.agent`` on ``cfg.env``'s dataset; returns the final evaluation summary.
 
     ``stop_on_signals``: SIGINT/SIGTERM stop the run at a step boundary with a checkpoint
-    (``TrainingStopped``); for a process's main thread only (the CLI)."""
+    (``TrainingStopped``); for a process's main thread only (the CLI).
+    ``accept_data_change``: resume although the dataset file is not the one the run trained on
+    (a regeneration that came out different on another CPU); it must have the same size, and every
+    later checkpoint records the files the run trained on and from which step (``dataset_history``)."""
     cfg = cfg.resolved()
     run_dir = Path(cfg.out)
     if resume:
@@ -175,7 +178,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None,
     torch.set_num_threads(threads)
     try:
         with _stop_signals(stop_on_signals, cfg.agent) as stop:
-            return _train(cfg, ckpt, progress, threads, stop)
+            return _train(cfg, ckpt, progress, threads, stop, accept_data_change)
     finally:
         torch.set_num_threads(prev_threads)
 
@@ -187,7 +190,7 @@ def default_threads() -> int:
 
 
 def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
-           stop: _StopRequest | None = None) -> dict[str, Any]:
+           stop: _StopRequest | None = None, accept_data_change: bool = False) -> dict[str, Any]:
     run_dir = Path(cfg.out)
     from . import kernels
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
@@ -204,12 +207,23 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
     # came out different, another task's) would silently train a different run
     data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
     spec = read_train_spec(ckpt) if ckpt is not None else None   # verified once, used twice below
+    # which files the run trained on, from which step: one entry unless a resume accepted a change
+    history = [{"sha256": data_sha, "from_step": 0}]
     if spec is not None:
-        trained_on = spec.get("metadata", {}).get("dataset_sha256")
+        meta = spec.get("metadata", {})
+        trained_on = meta.get("dataset_sha256")
+        if trained_on:
+            history = meta.get("dataset_history") or [{"sha256": trained_on, "from_step": 0}]
         if trained_on and trained_on != data_sha:
-            raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
-                                  f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
-                                  "with the same `laser-data generate` command and seed gives it)")
+            if not accept_data_change:
+                raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
+                                      f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
+                                      "with the same `laser-data generate` command and seed on a CPU like the one "
+                                      "that made it gives it), or pass --accept-data-change to go on with this one")
+            step = int(spec.get("step", 0))
+            history = [*history, {"sha256": data_sha, "from_step": step}]
+            print(f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step {step}; "
+                  f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)", file=sys.stderr, flush=True)
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
     sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed)
@@ -284,6 +298,7 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
         if saving or (stop is not None and stop.signum is not None):
             written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
                                       extra={"git_commit": code, "dataset_sha256": data_sha,
+                                             "dataset_history": history,
                                              "train_seconds": time.time() - t0,
                                              "train_seconds_total": earlier_s + time.time() - t0})
             if cfg.keep_every:

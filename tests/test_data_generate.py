@@ -69,6 +69,26 @@ def test_workers_give_identical_bytes(tmp_path):
     assert not np.array_equal(obs[0], np.load(va)['observations'][:40])
 
 
+def test_episodes_run_with_kernels_pinned_to_avx2(tmp_path, monkeypatch):
+    """NumPy's AVX-512 kernels and OpenBLAS's SkylakeX core round an ulp differently, which changes
+    MuJoCo episodes: every episode, with --workers 1 or 2, runs with NumPy's targets above AVX2 off
+    and OpenBLAS on Haswell, so an AVX-512 CPU writes the bytes an AVX2 one does (on an AVX2-only
+    CPU the same environment is set, and NumPy has nothing above AVX2 to switch off)."""
+    import json
+
+    monkeypatch.delenv('NPY_DISABLE_CPU_FEATURES', raising=False)
+    env = gen.reproducible_env(['sse4_2', 'avx', 'avx2', 'fma', 'avx512f'])
+    assert env['OPENBLAS_CORETYPE'] == 'Haswell' and env['MKL_CBWR'] == 'AVX2'
+    assert set(gen._numpy_targets_above_avx2()) <= set(env.get('NPY_DISABLE_CPU_FEATURES', '').split())
+    assert 'X86_V3' not in env.get('NPY_DISABLE_CPU_FEATURES', '')  # AVX2 itself stays on
+    assert gen.reproducible_env(['sse4_2', 'avx']) == {}
+    for workers in (1, 2):
+        train, _ = _run(tmp_path / f'w{workers}', episodes=2, val=1, workers=workers, max_steps=15)
+        meta = json.loads(train.with_suffix('.json').read_text())
+        assert meta['numpy_targets_above_avx2'] == []
+        assert meta['pinned_env'] == gen.reproducible_env()
+
+
 def test_episode_seed_depends_only_on_seed_split_index(tmp_path):
     spec = gen.parse_dataset_name('cube-single-noisy')
     env = gen._make_env(spec, 25)

@@ -166,9 +166,10 @@ def test_a_snapshot_resumes_exactly_like_its_run(dataset, tmp_path):
     assert logged(kept) == logged(run) and len(logged(run)) == 1 + 5
 
 
-def test_resume_refuses_another_dataset_file_by_its_content(dataset, tmp_path):
+def test_resume_refuses_another_dataset_file_by_its_content(dataset, tmp_path, capsys):
     """A resume checks the data's sha256 against the one the checkpoint records: an identical copy
-    elsewhere is accepted, a file with one action changed is refused before any step."""
+    elsewhere is accepted, a file with one action changed is refused before any step, unless
+    --accept-data-change says so, which every later checkpoint records (dataset_history)."""
     import numpy as np
     out = tmp_path / "run"
     assert train_cli(_args(dataset, out, 20, extra=["--set", "save_every=10"])) == 0
@@ -192,6 +193,30 @@ def test_resume_refuses_another_dataset_file_by_its_content(dataset, tmp_path):
     assert train_cli(["train", "--out", str(out), "--resume", "--steps", "30",
                       "--dataset", str(copy_dir / src.name)]) == 0
     assert (out / "checkpoints" / "latest").read_text() == "step_00000030"
+    old_sha = meta["dataset_sha256"]
+    hist = json.loads((out / "checkpoints" / "step_00000030" / "train_state.json").read_text())["metadata"]
+    assert hist["dataset_history"] == [{"sha256": old_sha, "from_step": 0}]
+
+    # --accept-data-change goes on with the changed file and says so in every later checkpoint
+    new_sha = hashlib.sha256(changed.read_bytes()).hexdigest()
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "40", "--accept-data-change",
+                      "--set", "save_every=5", "--dataset", str(changed)]) == 0
+    for step in (35, 40):
+        m = json.loads((out / "checkpoints" / f"step_{step:08d}" / "train_state.json").read_text())["metadata"]
+        assert m["dataset_sha256"] == new_sha
+        assert m["dataset_history"] == [{"sha256": old_sha, "from_step": 0}, {"sha256": new_sha, "from_step": 30}]
+    # and a later plain resume on that file keeps the history, without another entry
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "45", "--dataset", str(changed)]) == 0
+    m = json.loads((out / "checkpoints" / "step_00000045" / "train_state.json").read_text())["metadata"]
+    assert [h["from_step"] for h in m["dataset_history"]] == [0, 30]
+    # a file of another size is refused even with the flag (the sampler's state is for 1M rows)
+    cut = np.flatnonzero(arrays["terminals"])[-2] + 1          # one episode fewer
+    np.savez(changed, **{k: v[:cut] for k, v in arrays.items()})
+    capsys.readouterr()
+    assert train_cli(["train", "--out", str(out), "--resume", "--steps", "50", "--accept-data-change",
+                      "--dataset", str(changed)]) == 2
+    assert "size" in capsys.readouterr().err
+    assert (out / "checkpoints" / "latest").read_text() == "step_00000045"
 
 
 @pytest.mark.parametrize("agent", ["fql", "reform", "ifql", "dsrl", "qam", "qam-e"])

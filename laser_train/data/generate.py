@@ -58,6 +58,60 @@ _SINGLE_THREAD_ENV = {
 }
 
 EPISODE_STEPS = 1001  # OGBench's max_episode_steps for the manipulation datasets.
+
+
+# The same command should write the same bytes on any x86 CPU with AVX2, but NumPy and its BLAS
+# pick their kernels by the CPU they find, and an ulp in a contact-rich MuJoCo episode becomes a
+# different episode. Measured 2026-12-19 on an AVX-512 EPYC (the AVX2-only EPYCs of 2026-12-17/18
+# had written identical 1M cube-single-play files, sha256 b4d629b4...): with NumPy's AVX-512
+# kernels (dispatch targets X86_V4, AVX512_ICL, AVX512_SPR in NumPy 2) switched off, the first 3
+# episodes already change (by up to 4.7e-10), so those kernels are one source; OpenBLAS's SkylakeX
+# core (OGBench's differential-IK controller calls matmul, solve and pinv every step) changed
+# nothing there. Both are pinned to their AVX2 choices (Haswell is the core OpenBLAS runs on AVX2
+# Intel and AMD CPUs alike), yet that file (fd9d290a...) still differs from the AVX2 one (b4d629b4...):
+# a second source remains, not found (MuJoCo's own code paths or libm are the candidates left).
+# The pins are read when a library loads, so they take effect only in a fresh process: the spawned
+# workers, or one spawned worker for --workers 1.
+def _numpy_targets_above_avx2() -> list[str]:
+    """NumPy's dispatch targets above AVX2 that this build has (the names NPY_DISABLE_CPU_FEATURES
+    takes; disabling one the CPU lacks is a no-op)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__
+    except ImportError:  # pragma: no cover - NumPy 1.x
+        from numpy.core._multiarray_umath import __cpu_dispatch__
+    return [t for t in __cpu_dispatch__ if t == 'X86_V4' or t.startswith('AVX512')]
+
+
+def numpy_active_targets() -> list[str]:
+    """The dispatch targets above AVX2 that this process's NumPy is using (empty when pinned)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # pragma: no cover - NumPy 1.x
+        from numpy.core._multiarray_umath import __cpu_features__
+    return [t for t in _numpy_targets_above_avx2() if __cpu_features__.get(t)]
+
+
+def reproducible_env(simd: list[str] | None = None) -> dict:
+    """Environment under which a new process computes episodes as an AVX2 CPU does: NumPy's
+    kernels above AVX2 off, OpenBLAS on its Haswell core (MKL, if NumPy uses it, on its AVX2
+    path). Nothing to pin on a CPU without AVX2 (MuJoCo's wheels need AVX; none was seen here)."""
+    simd = machine_description()['simd'] if simd is None else simd
+    if 'avx2' not in simd:
+        return {}
+    off = sorted(set(os.environ.get('NPY_DISABLE_CPU_FEATURES', '').split()) | set(_numpy_targets_above_avx2()))
+    env = {'OPENBLAS_CORETYPE': 'Haswell', 'MKL_CBWR': 'AVX2'}
+    if off:
+        env['NPY_DISABLE_CPU_FEATURES'] = ' '.join(off)
+    return env
+
+
+def _this_process_is_pinned() -> bool:
+    """Whether episodes computed in this process match a pinned worker's (an AVX2-only CPU, or a
+    process started under reproducible_env())."""
+    simd = machine_description()['simd']
+    return not numpy_active_targets() and ('avx512f' not in simd or os.environ.get('OPENBLAS_CORETYPE') == 'Haswell')
+
+
 PLAN_NOISE = 0.1
 PLAN_NOISE_SMOOTHING = 0.5
 MARKOV_MIN_NORM = 0.4
@@ -303,7 +357,7 @@ def _worker_block(block: tuple[str, int, int]) -> tuple[str, int, list[dict], li
         arrays, st = generate_episode(_WORKER['spec'], _WORKER['seed'], split, i, env=_WORKER['env'],
                                       max_steps=_WORKER['max_steps'])
         eps.append(arrays)
-        stats.append(st)
+        stats.append({**st, 'numpy_targets': numpy_active_targets()})
     return split, start, eps, stats
 
 
@@ -336,7 +390,8 @@ def _blocks(split: str, n: int, block_size: int) -> list[tuple[str, int, int]]:
 def _iter_episodes(spec, seed, counts: dict[str, int], workers: int, max_steps: int, block_size: int):
     """Yield (split, index, arrays, stats) in split then episode order."""
     blocks = [b for split in ('train', 'val') for b in _blocks(split, counts[split], block_size)]
-    if workers <= 1:
+    # in this process only if it already runs the AVX2 kernels; else in one spawned worker
+    if workers <= 1 and _this_process_is_pinned():
         _worker_init(spec, seed, max_steps, subprocess=False)
         try:
             for block in blocks:
@@ -346,10 +401,11 @@ def _iter_episodes(spec, seed, counts: dict[str, int], workers: int, max_steps: 
         finally:
             _WORKER.clear()
         return
-    # spawn: fresh interpreters that start with the single-thread environment variables (a
-    # forkserver started earlier by other code would keep its own environment).
+    # spawn: fresh interpreters that start with the single-thread environment variables and the
+    # kernels pinned to AVX2 (a forkserver started earlier by other code would keep its own
+    # environment; a forked child would keep this process's loaded NumPy and BLAS).
     ctx = mp.get_context('spawn')
-    with _env_vars(_SINGLE_THREAD_ENV):
+    with _env_vars({**_SINGLE_THREAD_ENV, **reproducible_env()}):
         pool = ctx.Pool(processes=workers, initializer=_worker_init, initargs=(spec, seed, max_steps))
     try:
         for split, start, eps, stats in pool.imap(_worker_block, blocks, chunksize=1):
@@ -434,7 +490,7 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
     from tqdm import tqdm
 
     collected: dict[str, list[dict]] = {'train': [], 'val': []}
-    stats = {'rejected': 0, 'tasks_done': 0, 'episode_seconds': []}
+    stats = {'rejected': 0, 'tasks_done': 0, 'episode_seconds': [], 'numpy_targets': set()}
     t0 = time.perf_counter()
     with tqdm(total=total, desc=spec.file_stem, unit='ep', disable=not progress, file=sys.stderr) as bar:
         for split, index, arrays, st in _iter_episodes(spec, seed, counts, workers, max_steps, block_size):
@@ -443,6 +499,7 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
             stats['rejected'] += st['rejected']
             stats['tasks_done'] += st['tasks_done']
             stats['episode_seconds'].append(st['seconds'])
+            stats['numpy_targets'].update(st['numpy_targets'])
             bar.update(1)
     elapsed = time.perf_counter() - t0
 
@@ -468,6 +525,10 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
         'mean_episode_seconds': float(np.mean(stats['episode_seconds'])),
         'scene_rejections': stats['rejected'],
         'tasks_done': stats['tasks_done'],
+        # how episodes were pinned to AVX2 kernels, and NumPy's targets above AVX2 they still ran
+        # with (empty unless pinning failed)
+        'pinned_env': reproducible_env(),
+        'numpy_targets_above_avx2': sorted(stats['numpy_targets']),
     }
     return summary
 
@@ -476,10 +537,9 @@ _SIMD_FLAGS = ('sse4_2', 'avx', 'avx2', 'fma', 'avx512f', 'avx512_bf16', 'amx_bf
 
 
 def machine_description(cpuinfo: str | None = None) -> dict:
-    """The CPU a dataset was generated on: MuJoCo's arithmetic follows the instruction set it
-    runs with, so the same seeds and versions need not give the same bytes on another CPU (the
-    1M cube-single-play file of 2026-12-15 and that of 2026-12-17 differ; which of this and the
-    library versions made the difference was not recorded then)."""
+    """The CPU a dataset was generated on: NumPy's and OpenBLAS's kernels follow its instruction
+    sets (pinned to AVX2 ones, see reproducible_env; the 1M cube-single-play file of 2026-12-15,
+    made on an AMX Xeon before the pinning, differs from the AVX2 EPYCs' of 2026-12-17/18)."""
     import platform
 
     if cpuinfo is None:
