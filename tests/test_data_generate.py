@@ -177,8 +177,13 @@ def test_metadata_records_versions_machine_and_checksums(tmp_path):
     assert meta['command'][:3] == ['laser-data', 'generate', 'cube-single-play']
     assert set(meta['versions']) >= {'ogbench', 'mujoco', 'numpy'}
     assert meta['machine']['arch'] and isinstance(meta['machine']['simd'], list)
+    from laser_train.data.digest import file_digests
+
     for p in (train, val):
         assert meta['sha256'][p.name] == hashlib.sha256(p.read_bytes()).hexdigest()
+        # one digest per episode (1 each here), the ones laser-data digest computes
+        assert meta['episode_digests'][p.name] == file_digests(str(p))['episodes']
+        assert len(meta['episode_digests'][p.name]) == 1
     amd = gen.machine_description('model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx avx2 fma\n')
     assert amd['cpu'] == 'AMD EPYC' and amd['simd'] == ['sse4_2', 'avx', 'avx2', 'fma']
     intel = gen.machine_description('model name : Xeon\nflags : avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n')

@@ -3,6 +3,7 @@
     laser-data generate cube-single-play --episodes 1000 --seed 0 --out ~/.ogbench/data [--workers 2]
     laser-data generate reach-avoid --episodes 300 --seed 0 --out data     # the paper's 2-D example
     laser-data describe cube-single-play-singletask-task2-v0 [--dataset-path F | --dataset-dir D]
+    laser-data digest data/cube-single-play-v0.npz [--out digests.json] [--against digests.json]
 """
 
 from __future__ import annotations
@@ -38,7 +39,32 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument('env_name', help='e.g. cube-single-play-singletask-task2-v0')
     d.add_argument('--dataset-path', default=None)
     d.add_argument('--dataset-dir', default=None)
+
+    h = sub.add_parser('digest', help="per-episode content digests of a dataset file; where it parts from another's")
+    h.add_argument('path', help='an .npz dataset file')
+    h.add_argument('--out', default=None, help='write the digests to this .json (kept beside a run)')
+    h.add_argument('--against', default=None, help="a digest .json to compare with: the first episode that differs")
     return parser
+
+
+def _digest(args) -> int:
+    from laser_train.data.digest import DigestError, compare, file_digests, read_digests, write_digests
+
+    try:
+        theirs = read_digests(args.against, for_file=args.path) if args.against else None
+        ours = file_digests(args.path)
+        if args.out:
+            write_digests(ours, args.out)
+    except DigestError as e:
+        print(f'laser-data: {e}', file=sys.stderr)
+        return 2
+    out = {k: ours[k] for k in ('file', 'sha256', 'transitions')}
+    out['episodes'] = len(ours['episodes'])
+    if theirs is not None:
+        out['against'] = compare(ours, theirs)
+    print(json.dumps(out, sort_keys=True))
+    # like cmp(1): 1 when the contents differ, so a script can branch on it
+    return 0 if theirs is None or out['against']['same_content'] else 1
 
 
 def _generate_reach_avoid(args) -> int:
@@ -112,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv
     if args.command == 'generate':
         return _generate(args)
+    if args.command == 'digest':
+        return _digest(args)
     return _describe(args)
 
 

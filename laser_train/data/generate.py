@@ -556,19 +556,24 @@ def machine_description(cpuinfo: str | None = None) -> dict:
 
 def write_metadata(summary: dict, argv: list[str] | None = None) -> str:
     """Write ``<train file>.json`` beside the dataset: how it was made (command, library versions,
-    the machine's CPU) and the files' sha256."""
+    the machine's CPU), the files' sha256 and their per-episode digests (``digest.py``)."""
     import importlib.metadata as md
 
     versions = {}
     for pkg in ('ogbench', 'mujoco', 'numpy', 'gymnasium'):
         with contextlib.suppress(md.PackageNotFoundError):
             versions[pkg] = md.version(pkg)
+    from laser_train.data.digest import file_digests
+
+    files = {os.path.basename(p): file_digests(p) for p in (summary['train_path'], summary['val_path'])}
     meta = dict(summary)
     meta.update(
         command=argv,
         versions=versions,
         machine=machine_description(),
-        sha256={os.path.basename(p): _sha256(p) for p in (summary['train_path'], summary['val_path'])},
+        sha256={name: d['sha256'] for name, d in files.items()},
+        # where a regeneration on another CPU parts from this one: laser-data digest --against
+        episode_digests={name: d['episodes'] for name, d in files.items()},
     )
     path = summary['train_path'][: -len('.npz')] + '.json'
     tmp = path + '.tmp'
