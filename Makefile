@@ -9,11 +9,12 @@ STAMP := $(VENV)/.installed
 # torch first, pinned: the local CPU build (an unpinned torch pulls a multi-GB CUDA build); then
 # the project with real ROS 2 Jazzy rclpy and the message packages from the package index
 # (extra `ros`): every node runs on rclpy by default.
-$(STAMP): pyproject.toml
+# constraints.txt pins the libraries a regenerated dataset depends on (same bytes next month).
+$(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test,ros]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[test,ros]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -175,7 +175,7 @@ def test_metadata_records_versions_machine_and_checksums(tmp_path):
     train, val = _run(tmp_path, episodes=1, val=1, max_steps=20)
     meta = json.loads(train.with_suffix('.json').read_text())
     assert meta['command'][:3] == ['laser-data', 'generate', 'cube-single-play']
-    assert set(meta['versions']) >= {'ogbench', 'mujoco', 'numpy'}
+    assert set(meta['versions']) >= {'ogbench', 'mujoco', 'numpy', 'scipy', 'dm_control', 'gymnasium'}
     assert meta['machine']['arch'] and isinstance(meta['machine']['simd'], list)
     from laser_train.data.digest import file_digests
 
@@ -188,3 +188,15 @@ def test_metadata_records_versions_machine_and_checksums(tmp_path):
     assert amd['cpu'] == 'AMD EPYC' and amd['simd'] == ['sse4_2', 'avx', 'avx2', 'fma']
     intel = gen.machine_description('model name : Xeon\nflags : avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n')
     assert intel['simd'] == ['avx2', 'avx512f', 'avx512_bf16', 'amx_bf16']
+
+
+def test_installed_libraries_are_the_pinned_ones():
+    """`make setup` installs with -c constraints.txt: the libraries inside an episode are the
+    versions that made the kept data file; another version can change its bytes."""
+    import importlib.metadata as md
+    import pathlib
+
+    lines = (pathlib.Path(__file__).parents[1] / 'constraints.txt').read_text().splitlines()
+    pins = dict(ln.split('==') for ln in lines if ln and not ln.startswith('#'))
+    assert {'mujoco', 'numpy', 'scipy', 'dm_control', 'ogbench'} <= set(pins)
+    assert {name: md.version(name) for name in pins} == pins

@@ -560,7 +560,8 @@ def write_metadata(summary: dict, argv: list[str] | None = None) -> str:
     import importlib.metadata as md
 
     versions = {}
-    for pkg in ('ogbench', 'mujoco', 'numpy', 'gymnasium'):
+    # every library that runs inside an episode (constraints.txt pins them)
+    for pkg in ('ogbench', 'mujoco', 'numpy', 'scipy', 'dm_control', 'gymnasium'):
         with contextlib.suppress(md.PackageNotFoundError):
             versions[pkg] = md.version(pkg)
     from laser_train.data.digest import file_digests
