@@ -59,10 +59,18 @@ def episode_digests(arrays: dict[str, np.ndarray]) -> list[str]:
     return digests
 
 
+def file_sha256(path: str) -> str:
+    """The whole file's sha256 (torch-free, unlike ``laser_train.policy.sha256_file``: data
+    generation and its workers never import torch)."""
+    h = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for chunk in iter(lambda: f.read(1 << 20), b''):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def file_digests(path: str) -> dict:
     """``{'file', 'sha256', 'keys', 'transitions', 'episodes': [...]}`` of an ``.npz`` dataset."""
-    from laser_train.data.generate import _sha256
-
     try:
         with np.load(path, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
@@ -70,7 +78,7 @@ def file_digests(path: str) -> dict:
         raise DigestError(f'{path}: cannot be read as an .npz dataset ({e})') from None
     return {
         'file': os.path.basename(path),
-        'sha256': _sha256(path),
+        'sha256': file_sha256(path),
         'keys': sorted(arrays),
         'transitions': int(len(arrays.get('terminals', []))),
         'episodes': episode_digests(arrays),
