@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from .config import AGENTS, PRESETS, VARIANTS, Config, make_config, parse_override
 
@@ -68,8 +69,15 @@ def _diagnose(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from .plots import plot_run
-    print(plot_run(args.run_dir))
+    from .plots import plot_learning_curves, plot_run
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "train_metrics.csv").is_file():
+        print(f"laser-train plot: {run_dir} is not a run directory (no train_metrics.csv)", file=sys.stderr)
+        return 2
+    print(plot_run(run_dir))
+    # the learning curve a policy folder carries (success, mean Q, projected latents), for a run
+    # that is not packaged yet
+    print(plot_learning_curves({run_dir.name: run_dir}, run_dir / "learning_curve.png"))
     return 0
 
 
@@ -127,7 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also branch the policy's candidate chunks at its rollouts' states: does Q rank "
                         "them as their returns do? (~20 s per episode)")
     d.set_defaults(func=_diagnose)
-    pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png")
+    pl = sub.add_parser("plot", help="write RUN_DIR/training_curves.png (losses, success) and "
+                                         "RUN_DIR/learning_curve.png (success, mean Q, projected latents)")
     pl.add_argument("run_dir")
     pl.set_defaults(func=_plot)
     x = sub.add_parser("export", help="export a policy's acting path to ONNX (checked against torch)")

@@ -8,6 +8,10 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
+
+# steps as "150k": full numbers run into each other on a 4-inch axis
+_STEPS = FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0")
 
 
 def _read(path: Path) -> dict[str, list[float]]:
@@ -35,6 +39,7 @@ def plot_run(run_dir: str | Path) -> Path:
         ax.plot(tr["step"], tr[k])
         ax.set_title(k)
         ax.set_xlabel("step")
+        ax.xaxis.set_major_formatter(_STEPS)
         if k in ("loss/critic", "loss/decoder", "loss/base") and min(tr[k]) > 0:
             ax.set_yscale("log")
     if ev:
@@ -43,6 +48,7 @@ def plot_run(run_dir: str | Path) -> Path:
         ax.set_ylim(-0.05, 1.05)
         ax.set_title("eval success rate")
         ax.set_xlabel("step")
+        ax.xaxis.set_major_formatter(_STEPS)
     fig.tight_layout()
     out = run_dir / "training_curves.png"
     fig.savefig(out, dpi=100)
@@ -84,6 +90,7 @@ def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, title: st
     axes[2].set_title("acting latents projected onto the ball")
     for ax in axes:
         ax.set_xlabel("gradient step")
+        ax.xaxis.set_major_formatter(_STEPS)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper left")
     if title:

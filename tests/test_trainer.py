@@ -35,6 +35,10 @@ def test_train_writes_logs_checkpoints_and_plot(dataset, tmp_path):
     rows = (out / "train_metrics.csv").read_text().splitlines()
     assert rows[0].startswith("step,it_per_s") and len(rows) == 1 + 4
     assert (out / "training_curves.png").stat().st_size > 1000
+    # `laser-train plot` adds the policy folder's learning curve (success, mean Q, projected latents)
+    assert train_cli(["plot", str(out)]) == 0
+    assert (out / "learning_curve.png").stat().st_size > 1000
+    assert train_cli(["plot", str(tmp_path / "not-a-run")]) == 2
     # a second run into the same directory without --resume refuses instead of overwriting
     assert train_cli(_args(dataset, out, 40)) == 2
 
