@@ -92,7 +92,8 @@ def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, title: st
         ax.set_xlabel("gradient step")
         ax.xaxis.set_major_formatter(_STEPS)
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper left")
+    if axes[0].get_legend_handles_labels()[0]:  # a run with no evaluation yet has no success line
+        axes[0].legend(loc="upper left")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
