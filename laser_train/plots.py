@@ -39,7 +39,6 @@ def plot_run(run_dir: str | Path) -> Path:
         ax.plot(tr["step"], tr[k])
         ax.set_title(k)
         ax.set_xlabel("step")
-        ax.xaxis.set_major_formatter(_STEPS)
         if k in ("loss/critic", "loss/decoder", "loss/base") and min(tr[k]) > 0:
             ax.set_yscale("log")
     if ev:
@@ -48,6 +47,7 @@ def plot_run(run_dir: str | Path) -> Path:
         ax.set_ylim(-0.05, 1.05)
         ax.set_title("eval success rate")
         ax.set_xlabel("step")
+    for ax in axes[0]:
         ax.xaxis.set_major_formatter(_STEPS)
     fig.tight_layout()
     out = run_dir / "training_curves.png"
