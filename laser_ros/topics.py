@@ -31,7 +31,11 @@ CAMERA = "/sim/camera/image/compressed"
 
 TOPICS: dict[str, Topic] = {
     OBSERVATION: Topic("sensor_msgs/msg/JointState", QoSProfile(depth=10)),
-    ACTION_CHUNK: Topic("trajectory_msgs/msg/JointTrajectory", QoSProfile(depth=10)),
+    # transient-local, so a recorder that discovers a (re)started policy node later than the
+    # bridge does still gets the chunks sent in between; the bridge reads it volatile
+    # (BRIDGE_CHUNK_QOS): it acts only on chunks that answer its own observations
+    ACTION_CHUNK: Topic("trajectory_msgs/msg/JointTrajectory",
+                        QoSProfile(depth=100, durability=TRANSIENT_LOCAL)),
     STEP: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100)),
     EFFECTOR: Topic("geometry_msgs/msg/PointStamped", QoSProfile(depth=100)),
     EPISODE: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100, durability=TRANSIENT_LOCAL)),
@@ -40,6 +44,10 @@ TOPICS: dict[str, Topic] = {
     # only with the bridge's camera:=true; reliable, so a recorded video has no gaps
     CAMERA: Topic("sensor_msgs/msg/CompressedImage", QoSProfile(depth=10), optional=True),
 }
+
+# the bridge's reader of ACTION_CHUNK: volatile, so no chunk sent before it matched (a
+# running policy node's history, answers to another bridge's observations) reaches it
+BRIDGE_CHUNK_QOS = QoSProfile(depth=10)
 
 TOPIC_TYPES: dict[str, str] = {name: t.type_name for name, t in TOPICS.items()}
 OPTIONAL_TOPICS: frozenset[str] = frozenset(name for name, t in TOPICS.items() if t.optional)

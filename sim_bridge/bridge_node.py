@@ -177,7 +177,8 @@ class BridgeNode:
                            if self.sim.camera is not None else None)
         self.frames = 0
         self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
-                                                  params['action_topic'], self.on_chunk, q[topics.ACTION_CHUNK])
+                                                  params['action_topic'], self.on_chunk,
+                                                  topics.BRIDGE_CHUNK_QOS)
         self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
                                                  params['diagnostics_topic'], self.on_diagnostics,
                                                  q[topics.DIAGNOSTICS])

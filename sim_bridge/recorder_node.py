@@ -4,7 +4,7 @@
 
 Raw subscriptions (the CDR bytes exactly as received) on every topic of docs/TOPICS.md (or the
 ``topics`` parameter), each with the contract's QoS (best-effort for ``/clock``,
-transient-local for ``/sim/episode``), written by ``sim_bridge.bag.BagWriter``: MCAP profile
+transient-local for ``/sim/episode`` and ``/laser/action_chunk``), written by ``sim_bridge.bag.BagWriter``: MCAP profile
 ros2, ``cdr`` messages, ``ros2msg`` schemas, channel metadata ``offered_qos_profiles`` (the
 matched publishers' QoS) and ``topic_type_hash``, ``metadata.yaml`` version 9. ``log_time`` is
 the receive time (ns since the epoch), ``publish_time`` the message's ``header.stamp`` (sim
@@ -21,6 +21,13 @@ Disk full (or any failed write): the recorder stops at once, with the bag closed
 indexed holding every message before the one that did not fit (or, where the disk cannot
 reserve space ahead, cut back to its last complete chunk: ``laser-bag recover``), one line
 ``error: ...`` on stderr (what is in the bag and what was not recorded) and exit status 1.
+
+Transient-local history. ``/sim/episode``'s is kept: a late recorder still has the summaries
+of episodes it did not see. ``/laser/action_chunk`` is transient-local so that the chunks a
+(re)started policy node sends before this recorder discovers it (the bridge may match it
+first) are delivered on match, not lost; of that history, the chunks published before the
+recording started (source timestamp earlier) are dropped: they answer observations this bag
+does not have.
 
 stdout: ``RECORDING <bag dir>`` once subscribed, ``BAG <bag dir> <messages>`` once closed.
 """
@@ -45,6 +52,7 @@ from laser_ros.comm import (
     offered_qos_profiles_yaml,
 )
 from laser_ros.policy_node import declare_parameters
+from laser_ros import topics
 from laser_ros.topics import TOPICS
 from sim_bridge.bag import BagWriteError
 
@@ -53,6 +61,8 @@ CONTRACT: dict[str, tuple[str, str, str, int]] = {
     name: (t.type_name, t.qos.reliability, t.qos.durability, t.qos.depth) for name, t in TOPICS.items()}
 # the recorder's readers keep more than the writers: a burst must not overflow them
 READER_DEPTH = 1000
+# transient-local topics whose history from before the recording started is part of it
+HISTORY_BEFORE_START = frozenset({topics.EPISODE})
 
 PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'bag': ('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
@@ -136,20 +146,30 @@ class Recorder:
         self.error: Exception | None = None   # the write failure that stopped the recording
         self.subs: dict[str, Any] = {}
         self.channels: dict[str, int] = {}
+        # samples of transient-local history published before this (ns since the epoch) are
+        # not part of the recording, except on HISTORY_BEFORE_START topics
+        self.start_ns = time.time_ns()
+        self.skipped_history: dict[str, int] = {}
         for topic, (typ, rel, dur, depth) in self.topics.items():
             qos = QoSProfile(depth=max(depth, 100 if rel == BEST_EFFORT else READER_DEPTH),
                              reliability=rel, durability=dur)
-            if dur == TRANSIENT_LOCAL:
+            if dur == TRANSIENT_LOCAL and topic in HISTORY_BEFORE_START:
                 qos = QoSProfile(depth=max(depth, 100), reliability=rel, durability=dur)
-            self.subs[topic] = node.create_subscription(typ, topic, self._callback(topic, typ),
-                                                        qos, raw=True)
+            skip_before = (self.start_ns if dur == TRANSIENT_LOCAL
+                           and topic not in HISTORY_BEFORE_START else None)
+            self.subs[topic] = node.create_subscription(
+                typ, topic, self._callback(topic, typ, skip_before), qos, raw=True)
 
-    def _callback(self, topic: str, typ: str):
+    def _callback(self, topic: str, typ: str, skip_before: int | None):
         stamp_of = _stamp_reader(typ)
         writer = self.writer
         state: dict[str, Any] = {'cid': None}
+        skipped = self.skipped_history
 
         def on_raw(data: bytes, info: Any) -> None:
+            if skip_before is not None and 0 < info.source_ns < skip_before:
+                skipped[topic] = skipped.get(topic, 0) + 1   # history from before the recording
+                return
             try:  # (after a failure, every write raises it again and counts one refused)
                 cid = state['cid']
                 if cid is None:
@@ -218,6 +238,10 @@ def main(argv: list[str] | None = None) -> int:
             node.get_logger().info(
                 f'bag {rec.path} closed: {rec.writer.message_count} messages ('
                 + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())) + ')')
+            if rec.skipped_history:
+                node.get_logger().info(
+                    'not recorded, published before the recording started (transient-local '
+                    'history): ' + ', '.join(f'{t} {n}' for t, n in sorted(rec.skipped_history.items())))
             print(f'BAG {rec.path} {rec.writer.message_count}', flush=True)
         node.shutdown()
     if rec is not None and rec.error is not None:

@@ -152,6 +152,14 @@ class RclpyPublisher(PublisherBase):
         self.node._rnode.destroy_publisher(self._pub)
 
 
+def _source_ns(info: Any) -> int:
+    """The publisher's source timestamp from rclpy's message info dict (0 if it has none)."""
+    try:
+        return int(info.get('source_timestamp') or 0)
+    except (AttributeError, TypeError, ValueError):
+        return 0
+
+
 class RclpySubscription(SubscriptionBase):
     def __init__(self, node: 'RclpyNode', type_name: str, qos: QoSProfile, raw: bool,
                  guard: CallbackGuard) -> None:
@@ -303,7 +311,7 @@ class RclpyNode(Node):
                 wrapper.received += 1
                 self._ran += 1
                 wrapper._sequence(info)
-                guard.call(callback, bytes(data), MessageInfo(time.time_ns(), 0))
+                guard.call(callback, bytes(data), MessageInfo(time.time_ns(), _source_ns(info)))
         else:
             def on_msg(msg: Any, info: Any) -> None:
                 wrapper.received += 1

@@ -365,3 +365,38 @@ def test_whole_run_sigkilled_recover_keeps_every_episode_finished_before_the_las
     assert all(e['agrees_with_steps'] for e in rep['episodes'])
     print(f'KILL everything: {len(printed)} episodes printed, {len(safe)} finished > '
           f'{1.1 * flush_s + 1.0:.2f} s before the kill, {len(got)} in the recovered bag')
+
+
+# ---------------------------------------------------------------------------- recorder discovery
+
+
+def test_recorder_keeps_chunks_sent_before_it_discovered_the_publisher_not_those_before_it_started(
+        run, tmp_path):
+    """A (re)started policy node answers a waiting bridge at once; the recorder may discover it
+    later than the bridge (seen once under load: a restarted node's chunks missing from the bag).
+    /laser/action_chunk is transient-local, so the chunks sent before the match still reach the
+    recorder; those published before the recording started are not part of it."""
+    rec1 = run.start('recorder1', RECORDER_MODULE, {'bag': str(tmp_path / 'bag1'),
+                                                    'topics': ['/laser/action_chunk']})
+    run.until(lambda: any(ln.startswith('RECORDING') for ln in rec1.stdout_lines), 60, 'recorder1')
+    burst = Child('burst', [sys.executable, str(REPO / 'tests' / 'faults' / 'chunk_burst.py'), '20', '100'],
+                  run.env, run.events, cwd=str(REPO))
+    run.children.append(burst)
+    # sent before any reader can have matched it (discovery takes a round trip at least)
+    run.until(lambda: 'PUBLISHED 20' in burst.stdout_lines, 60, 'the burst')
+    run.until(lambda: 'ACKED 1' in burst.stdout_lines, 60, 'recorder1 to match and take the burst')
+    rec2 = run.start('recorder2', RECORDER_MODULE, {'bag': str(tmp_path / 'bag2'),
+                                                    'topics': ['/laser/action_chunk']})
+    run.until(lambda: any(ln.startswith('RECORDING') for ln in rec2.stdout_lines), 60, 'recorder2')
+    # (discovery of a new participant took over 3 s on a loaded 2-core VM: wait for it)
+    run.until(lambda: 'ACKED 2' in burst.stdout_lines, 60, 'recorder2 to match and take the history')
+    time.sleep(0.5)   # acknowledged, then taken and handed to the recorder's callback
+    for c in (rec1, rec2, burst):
+        c.signal(signal.SIGINT)
+    assert all(run.wait_exit(c, 30) == 0 for c in (rec1, rec2, burst)), run.dump()
+    no_traceback(rec1, rec2, burst)
+    got = [int(m.header.stamp.sec) for t, _, m in read_bag(tmp_path / 'bag1') if t == '/laser/action_chunk']
+    assert got == list(range(100, 120)), got
+    assert not [t for t, _, _ in read_bag(tmp_path / 'bag2') if t == '/laser/action_chunk']
+    assert any('published before the recording started' in ln and '/laser/action_chunk 20' in ln
+               for ln in rec2.stderr_tail), '\n'.join(rec2.stderr_tail)
