@@ -45,6 +45,12 @@ TOPICS: dict[str, Topic] = {
     CAMERA: Topic("sensor_msgs/msg/CompressedImage", QoSProfile(depth=10), optional=True),
 }
 
+# transient-local topics whose history is state a late reader wants (the summaries of finished
+# episodes); the other transient-local topic (ACTION_CHUNK) is so only to ride out discovery
+# delays: a reader that starts late has no use for its history (the recorder drops it, the
+# Foxglove bridge reads it volatile)
+LATCHED_TOPICS: frozenset[str] = frozenset({EPISODE})
+
 # the bridge's reader of ACTION_CHUNK: volatile, so no chunk sent before it matched (a
 # running policy node's history, answers to another bridge's observations) reaches it
 BRIDGE_CHUNK_QOS = QoSProfile(depth=10)

@@ -35,9 +35,9 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-from laser_ros.comm import BEST_EFFORT, QoSProfile, create_node, msgdef
+from laser_ros.comm import BEST_EFFORT, VOLATILE, QoSProfile, create_node, msgdef
 from laser_ros.policy_node import declare_parameters
-from laser_ros.topics import OPTIONAL_TOPICS
+from laser_ros.topics import LATCHED_TOPICS, OPTIONAL_TOPICS
 from sim_bridge.recorder_node import parse_topics
 
 DEFAULT_PORT = 8765
@@ -103,6 +103,8 @@ class FoxgloveBridge:
         self.sent = 0
         self.subs: dict[str, Any] = {}
         for topic, (typ, rel, dur, depth) in self.topics.items():
+            if topic not in LATCHED_TOPICS:
+                dur = VOLATILE   # a live view: no replay of the chunks sent before it started
             qos = QoSProfile(depth=max(depth, 10 if rel == BEST_EFFORT else 100),
                              reliability=rel, durability=dur)
             sub = node.create_subscription(typ, topic, self._callback(topic, typ), qos, raw=True)

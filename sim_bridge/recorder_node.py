@@ -62,7 +62,7 @@ CONTRACT: dict[str, tuple[str, str, str, int]] = {
 # the recorder's readers keep more than the writers: a burst must not overflow them
 READER_DEPTH = 1000
 # transient-local topics whose history from before the recording started is part of it
-HISTORY_BEFORE_START = frozenset({topics.EPISODE})
+HISTORY_BEFORE_START = topics.LATCHED_TOPICS
 
 PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'bag': ('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
