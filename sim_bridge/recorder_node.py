@@ -52,8 +52,7 @@ from laser_ros.comm import (
     offered_qos_profiles_yaml,
 )
 from laser_ros.policy_node import declare_parameters
-from laser_ros import topics
-from laser_ros.topics import TOPICS
+from laser_ros.topics import LATCHED_TOPICS, TOPICS
 from sim_bridge.bag import BagWriteError
 
 # docs/TOPICS.md: topic -> (type, reliability, durability, depth)
@@ -61,8 +60,6 @@ CONTRACT: dict[str, tuple[str, str, str, int]] = {
     name: (t.type_name, t.qos.reliability, t.qos.durability, t.qos.depth) for name, t in TOPICS.items()}
 # the recorder's readers keep more than the writers: a burst must not overflow them
 READER_DEPTH = 1000
-# transient-local topics whose history from before the recording started is part of it
-HISTORY_BEFORE_START = topics.LATCHED_TOPICS
 
 PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'bag': ('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
@@ -147,16 +144,14 @@ class Recorder:
         self.subs: dict[str, Any] = {}
         self.channels: dict[str, int] = {}
         # samples of transient-local history published before this (ns since the epoch) are
-        # not part of the recording, except on HISTORY_BEFORE_START topics
+        # not part of the recording, except on LATCHED_TOPICS (/sim/episode's summaries)
         self.start_ns = time.time_ns()
         self.skipped_history: dict[str, int] = {}
         for topic, (typ, rel, dur, depth) in self.topics.items():
-            qos = QoSProfile(depth=max(depth, 100 if rel == BEST_EFFORT else READER_DEPTH),
+            latched = dur == TRANSIENT_LOCAL and topic in LATCHED_TOPICS
+            qos = QoSProfile(depth=max(depth, 100 if rel == BEST_EFFORT or latched else READER_DEPTH),
                              reliability=rel, durability=dur)
-            if dur == TRANSIENT_LOCAL and topic in HISTORY_BEFORE_START:
-                qos = QoSProfile(depth=max(depth, 100), reliability=rel, durability=dur)
-            skip_before = (self.start_ns if dur == TRANSIENT_LOCAL
-                           and topic not in HISTORY_BEFORE_START else None)
+            skip_before = self.start_ns if dur == TRANSIENT_LOCAL and not latched else None
             self.subs[topic] = node.create_subscription(
                 typ, topic, self._callback(topic, typ, skip_before), qos, raw=True)
 
