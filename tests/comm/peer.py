@@ -113,6 +113,10 @@ def mode_sub(a: argparse.Namespace) -> None:
         go.wait(30)  # not spinning: samples pile up in the reader's history
     else:
         say('READY')
+    if a.wait_pubs:
+        # the reader's own match (rmw's matched-publisher count), which a best-effort reader
+        # needs before any sample: the writer sees the match first (ROS_WIRE.md)
+        say('MATCHED' if sub.wait_for_publishers(a.wait_pubs, timeout_s=20) else 'NO_PUBLISHER')
     node.spin(timeout_s=a.timeout)
     say('STATS', json.dumps({'received': len(got), 'malformed': sub.malformed,
                              'callback_errors': sub.callback_errors,
@@ -128,7 +132,10 @@ def mode_pub(a: argparse.Namespace) -> None:
     say('TOPIC', pub.topic_name)
     if a.wait_subs and not pub.wait_for_subscribers(a.wait_subs, timeout_s=10):
         say('NO_SUBSCRIBER')
-    if a.wait_subs:
+    if a.go_on_stdin:
+        # the test says when: after the subscriber reported its own match (sub --wait-pubs)
+        stdin_flag().wait(30)
+    elif a.wait_subs:
         # let the subscriber side finish matching too: a publisher sees the match before the
         # subscriber does, and a best-effort reader misses what is sent in between (0.2 s lost
         # all 3 samples once in a CI run over rclpy/Fast DDS; ROS_WIRE.md: none lost after 1 s)
@@ -221,6 +228,8 @@ def main() -> None:
     ap.add_argument('--raise-on', default=None)
     ap.add_argument('--until', default=None, help='stop after this value')
     ap.add_argument('--wait-subs', type=int, default=0)
+    ap.add_argument('--wait-pubs', type=int, default=0, help='sub: report MATCHED once matched')
+    ap.add_argument('--go-on-stdin', action='store_true', help='pub: publish after a stdin line')
     ap.add_argument('--hold', action='store_true')
     ap.add_argument('extra', nargs='*')
     a = ap.parse_args(argv[1:])

@@ -88,12 +88,21 @@ def test_transient_local_late_joiner_gets_last_samples(peer, backend):
 def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
     topic = unique('be')
     sub = peer('sub', '--topic', topic, '--best-effort', '--count', '3', '--timeout', '30',
-               backend=backend)
+               '--wait-pubs', '1', backend=backend)
     sub.expect('READY')
-    pub = peer('pub', '--topic', topic, '--count', '3', '--wait-subs', '1', backend=backend)
-    assert pub.wait(40) == 0, pub.stderr
+    pub = peer('pub', '--topic', topic, '--count', '3', '--wait-subs', '1', '--go-on-stdin',
+               '--hold', backend=backend)
+    # Both ends matched before the first sample: a best-effort reader drops what a writer sends
+    # before the reader's side of the match (a fixed 1 s wait still lost samples under CI load).
+    # And the writer stays until the reader has them all: when a writer leaves, Fast DDS drops
+    # the samples its best-effort reader received but had not yet handed over (seen here under
+    # load: only "0" arrived of 3, with both ends matched, when the publisher exited at once).
+    sub.expect('MATCHED', 30)
+    pub.send('go')
+    pub.expect('PUBLISHED', 30)
     sub.expect('STATS', 40)
     assert sub.lines('MSG') == ['"0"', '"1"', '"2"']
+    assert pub.stop() == 0, pub.stderr
 
 
 def test_malformed_samples_and_raising_callback_are_logged_and_skipped(peer, backend):
