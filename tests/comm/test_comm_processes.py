@@ -93,7 +93,7 @@ def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
     pub = peer('pub', '--topic', topic, '--count', '3', '--wait-subs', '1', '--go-on-stdin',
                '--hold', backend=backend)
     # Both ends matched before the first sample: a best-effort reader drops what a writer sends
-    # before the reader's side of the match (a fixed 1 s wait still lost samples under CI load).
+    # before the reader's side of the match (the old fixed 1 s wait was a guess at that).
     # And the writer stays until the reader has them all: when a writer leaves, Fast DDS drops
     # the samples its best-effort reader received but had not yet handed over (seen here under
     # load: only "0" arrived of 3, with both ends matched, when the publisher exited at once).
