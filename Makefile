@@ -1,10 +1,11 @@
 # Two commands do everything on a fresh machine: `make demo` (main job) and `make test`.
+# make test: the fast loop (everything not marked slow); make test-all: every test; .ci/run: CI.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-slow test-dds clean
+.PHONY: setup demo test test-all test-slow test-dds lint clean
 
 # torch first, pinned: the local CPU build (an unpinned torch pulls a multi-GB CUDA build); then
 # the project with real ROS 2 Jazzy rclpy and the message packages from the package index
@@ -22,8 +23,12 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m sim_bridge.demo
 
+# The slowest tests are named at the end of each run, to keep the fast loop fast (docs/testing.md).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=10
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ''
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
@@ -32,6 +37,10 @@ test-slow: $(STAMP)
 # again with every node forced onto it.
 test-dds: $(STAMP)
 	LASER_ROS_BACKEND=dds LASER_ROS_BACKEND_UNDER_TEST=dds $(BIN)/python -m pytest -q tests/test_nodes.py tests/test_pipeline.py tests/comm
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 clean:
 	rm -rf $(VENV) .rosvenv runs data .pytest_cache

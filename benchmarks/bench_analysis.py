@@ -1,7 +1,7 @@
 """Benchmark: laser-analyze's streaming pass vs rosbags' AnyReader on a synthetic rollout bag.
 
 Builds a ~1M-message rollout bag with :class:`sim_bridge.bag.BagWriter` (the topic mix of
-docs/TOPICS.md: per env step /sim/step + /sim/effector + /clock, per chunk of h=5 steps one
+docs/topics.md: per env step /sim/step + /sim/effector + /clock, per chunk of h=5 steps one
 /laser/observation + /laser/action_chunk, /diagnostics and an unknown topic every 50 steps,
 one /sim/episode per episode), then times, each in a fresh process so that the peak RSS is
 its own:

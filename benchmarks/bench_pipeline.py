@@ -189,7 +189,7 @@ def main() -> int:
         'latency_per_chunk_batch1': latency(ckpt, a.n),
     }
     # rclpy: our exact-entity wait (default) and rclpy's stock SingleThreadedExecutor
-    # (laser_ros/comm/README.md, "Spinning on rclpy"); then the fallback DDS backend
+    # (docs/ros.md, "Spinning on rclpy"); then the fallback DDS backend
     configs = (('rclpy', 'rclpy', {}), ('rclpy_stock_executor', 'rclpy', {'LASER_RCLPY_EXECUTOR': 'stock'}),
                ('dds', 'dds', {}))
     # interleaved repeats: this VM's timings drift by +-10% from one run to the next, so a

@@ -47,7 +47,7 @@ def synthetic_batch(b: int, gamma: float = 0.995, seed: int = 0, device: str = "
 
 def build(preset: str, agent: str, variant: str = "adjoint", device: str = "cpu", **kw):
     cfg_kw = {k: kw.pop(k) for k in ("precision", "fused") if k in kw}
-    cfg = make_config(preset, agent=agent, variant=variant, env=ENV, horizon=H, rho=0.5, device=device,
+    cfg = make_config(preset, agent=agent, extraction=variant, env=ENV, horizon=H, rho=0.5, device=device,
                       **cfg_kw).resolved()
     return make_agent(cfg, OBS, ACT, **kw).to(device), cfg
 

@@ -1,4 +1,4 @@
-"""Fleet mode of ``laser_policy_node``: one node, one policy, N robots (docs/TOPICS.md, *Fleet*).
+"""Fleet mode of ``laser_policy_node``: one node, one policy, N robots (docs/topics.md, *Fleet*).
 
     laser_policy_node --ros-args -p robots:=4 -p seed:=0
     laser_policy_node --ros-args -p robot_namespaces:='[/arm_left, /arm_right]' -p seeds:='[7, 9]'
@@ -297,7 +297,7 @@ class FleetPolicyNode:
                                            robot_topic(ns, params['observation_topic']),
                                            lambda msg, i=i: self.on_observation(i, msg),
                                            TOPICS[topics.OBSERVATION].qos)
-            if hasattr(sub, 'max_sample_bytes'):  # as the single-robot node (issue 14)
+            if hasattr(sub, 'max_sample_bytes'):  # as the single-robot node: bounded memory
                 sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
             self.obs_subs.append(sub)
         node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
@@ -404,6 +404,51 @@ class FleetPolicyNode:
                                      values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
 
 
+def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
+    """What changes while a fleet runs: ``deterministic``; ``seed`` (each robot reseeded with
+    ``seeds[i]``, or ``seed + i`` when ``seeds`` is empty); ``~/reset`` (reseed, clear the
+    counters). A ``checkpoint`` set is refused: a hot swap serves one robot."""
+    fleet = fn.fleet
+
+    def reseed(seed: int) -> None:
+        fn.cfg = fn.cfg._replace(seeds=[int(s) for s in fn.p['seeds']]
+                                 or [int(seed) + i for i in range(len(fleet.robots))])
+        for srv, s in zip(fleet.robots, fn.cfg.seeds):
+            srv.generator.manual_seed(int(s))
+
+    def set_deterministic(value: bool) -> None:
+        fleet.deterministic = bool(value)
+        for srv in fleet.robots:
+            srv.deterministic = bool(value)
+        fn.p['deterministic'] = bool(value)
+        fn.publish_diagnostics()
+
+    def set_seed(value: int) -> None:
+        reseed(value)
+        fn.p['seed'] = int(value)
+        fn.publish_diagnostics()
+
+    def reset(request: Any, response: Any) -> Any:
+        reseed(fn.p['seed'])
+        for i, srv in enumerate(fleet.robots):
+            srv.rejected.clear()
+            srv.last_rejection, srv.answered, srv.projected = '', 0, 0.0
+            srv.latencies_s.clear()
+            fn.received[i] = fn.published[i] = 0
+        fn._at_report = [(0, 0)] * len(fleet.robots)
+        fleet.batches = fleet.batched_observations = fleet.largest_batch = 0
+        node.get_logger().info('~/reset: robots reseeded, counters cleared')
+        fn.publish_diagnostics()
+        response.success, response.message = True, 'robots reseeded; counters cleared'
+        return response
+
+    node.on_parameter_change('deterministic', set_deterministic)
+    node.on_parameter_change('seed', set_seed)
+    node.on_parameter_change('checkpoint', lambda value: 'fleet mode has no hot swap; restart '
+                             'the node with -p checkpoint:=...')
+    node.create_service('std_srvs/srv/Trigger', '~/reset', reset)
+
+
 def run_fleet(node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any], config: FleetConfig,
               path: str) -> None:
     """Serve the fleet of ``config`` with the single-robot node's ``server`` actor until shutdown."""
@@ -416,6 +461,7 @@ def run_fleet(node: Any, server: Any, meta: dict[str, Any], params: dict[str, An
                         deterministic=bool(params['deterministic']), device=params['device'])
     inference = f'{path} (batch 1); batching {config.batching}: {actor.description}'
     fn = FleetPolicyNode(node, fleet, meta, params, config, inference)
+    live_fleet_parameters(node, fn)
     spec = fleet.spec
     n = len(config.namespaces)
     node.get_logger().info(

@@ -1,4 +1,4 @@
-"""laser_policy_node: a trained LASER policy as a ROS 2 node (docs/TOPICS.md).
+"""laser_policy_node: a trained LASER policy as a ROS 2 node (docs/topics.md).
 
     laser_policy_node --ros-args -p checkpoint:=runs/laser/checkpoints/latest -p seed:=0
 
@@ -49,39 +49,146 @@ from laser_ros.topics import TOPICS
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / 'policies' / 'cube-single-play-task2')
 STATUS_NAME = 'laser_policy_node'
 
-# name -> (default, type, description): declared by the node, used by laser-rollout and the
-# launch file, and listed in the README's parameter table.
-PARAMETERS: dict[str, tuple[Any, Any, str]] = {
-    'checkpoint': (DEFAULT_CHECKPOINT, str, 'policy directory (policy.json + policy.safetensors), its policy.json, a training run directory or its checkpoints/latest'),
-    'device': ('cpu', str, 'torch device'),
+# name -> (default, type, description[, {read_only, min, max, choices}]): declared by the node
+# with these descriptors (`ros2 param describe`), listed by --help and in docs/ros.md's table
+# (generated: parameter_table_markdown), used by laser-rollout and the launch file. What is not
+# read_only changes while the node runs (live_parameters).
+RO: dict[str, Any] = {'read_only': True}
+PARAMETERS: dict[str, tuple[Any, ...]] = {
+    'checkpoint': (DEFAULT_CHECKPOINT, str, 'policy directory (policy.json + policy.safetensors), '
+                   'its policy.json, a training run directory or its checkpoints/latest; a set '
+                   'at run time loads and verifies the new folder, then swaps (same sizes only)'),
+    'device': ('cpu', str, 'torch device', RO),
     'deterministic': (False, bool, 'w = 0 instead of w ~ q_B (no sampling noise)'),
-    'seed': (0, int, 'seed of the sampling-noise generator (one draw per answered observation)'),
-    'threads': (1, int, 'torch intra-op threads (batch 1: more threads do not help)'),
-    'fast_path': (True, bool, 'use the traced act function (only if bit-identical to eager)'),
-    'runtime': ('torch', str, "'torch' (eager or traced, see fast_path) or 'onnx' (onnxruntime, onnx_file)"),
-    'onnx_file': ('', str, "runtime onnx: the laser-train export file ('' -> <policy dir>/policy.onnx)"),
-    'observation_topic': ('/laser/observation', str, 'input: sensor_msgs/JointState'),
-    'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory'),
-    'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray'),
-    'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
+    'seed': (0, int, 'seed of the sampling-noise generator (one draw per answered observation); '
+                     'a set at run time reseeds it', {'min': 0}),
+    'threads': (1, int, 'torch intra-op threads (batch 1: more threads do not help)',
+                {**RO, 'min': 1, 'max': 1024}),
+    'fast_path': (True, bool, 'use the traced act function (only if bit-identical to eager)', RO),
+    'runtime': ('torch', str, "'torch' (eager or traced, see fast_path) or 'onnx' (onnxruntime, "
+                'onnx_file)', {**RO, 'choices': ('torch', 'onnx')}),
+    'onnx_file': ('', str, "runtime onnx: the laser-train export file ('' -> <policy dir>/"
+                  'policy.onnx)', RO),
+    'observation_topic': ('/laser/observation', str, 'input: sensor_msgs/JointState', RO),
+    'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory', RO),
+    'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray', RO),
+    'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status',
+                             {**RO, 'min': 0.05, 'max': 3600.0}),
+    'managed': (False, bool, 'a lifecycle node: starts unconfigured; configure loads the policy, '
+                'activate serves (lifecycle_msgs ChangeState; rclpy backend)', RO),
     # fleet mode (laser_ros.fleet): 0 robots and no namespaces = the single robot above
     'robots': (0, int, 'fleet mode: serve N robots, robot i on /robot_<i>/<observation_topic> -> '
-                       '/robot_<i>/<action_topic> (0: one robot on observation_topic, action_topic)'),
-    'robot_namespaces': ([], 'string[]', 'fleet mode with these robot namespaces instead of /robot_<i> '
-                                         '(robots, if set, must equal their number)'),
-    'seeds': ([], 'int[]', "fleet mode: robot i's noise seed (empty: seed + i)"),
-    'batching': ('exact', str, "fleet mode: 'exact' (one forward pass per tick, every chunk bit-identical to "
-                               "a single-robot node's), 'fast' (batched matmuls: equal to float tolerance) "
-                               "or 'none' (one forward pass per observation)"),
-    'max_batch': (0, int, 'fleet mode: most observations in one forward pass (0: the number of robots)'),
-    'batch_window_s': (0.0, float, 'fleet mode: after the first observation of a tick wait this long for '
-                                   'more (0: take what has arrived, no added latency)'),
+                       '/robot_<i>/<action_topic> (0: one robot on observation_topic, '
+                       'action_topic)', {**RO, 'min': 0, 'max': 4096}),
+    'robot_namespaces': ([], 'string[]', 'fleet mode with these robot namespaces instead of '
+                         '/robot_<i> (robots, if set, must equal their number)', RO),
+    'seeds': ([], 'int[]', "fleet mode: robot i's noise seed (empty: seed + i)", RO),
+    'batching': ('exact', str, "fleet mode: 'exact' (one forward pass per tick, every chunk "
+                 "bit-identical to a single-robot node's), 'fast' (batched matmuls: equal to float "
+                 "tolerance) or 'none' (one forward pass per observation)",
+                 {**RO, 'choices': ('exact', 'fast', 'none')}),
+    'max_batch': (0, int, 'fleet mode: most observations in one forward pass (0: the number of '
+                  'robots)', {**RO, 'min': 0}),
+    'batch_window_s': (0.0, float, 'fleet mode: after the first observation of a tick wait this '
+                       'long for more (0: take what has arrived, no added latency)',
+                       {**RO, 'min': 0.0, 'max': 1.0}),
 }
 
 
-def declare_parameters(node: Any, table: dict[str, tuple[Any, Any, str]]) -> dict[str, Any]:
-    """Declare every parameter of ``table`` on ``node``; returns {name: value}."""
-    return {k: node.declare_parameter(k, d, t, desc) for k, (d, t, desc) in table.items()}
+def _extras(entry: tuple[Any, ...]) -> dict[str, Any]:
+    return dict(entry[3]) if len(entry) > 3 else {}
+
+
+def declare_parameters(node: Any, table: dict[str, tuple[Any, ...]]) -> dict[str, Any]:
+    """Declare every parameter of ``table`` (``name -> (default, type, description[, extras])``,
+    extras: ``read_only``, ``min``, ``max``, ``choices``) on ``node``; returns {name: value}."""
+    return {k: node.declare_parameter(k, e[0], e[1], e[2], **_extras(e)) for k, e in table.items()}
+
+
+def parameter_rows(table: dict[str, tuple[Any, ...]]) -> list[dict[str, str]]:
+    """Per parameter: name, type, default, range, changes ('live' / 'read-only'), description."""
+    from laser_ros.comm import params as P  # noqa: PLC0415
+    from laser_ros.comm.node import _Declared, range_text  # noqa: PLC0415
+
+    rows = []
+    for name, e in table.items():
+        x = _extras(e)
+        ptype = P.normalize_type(e[1])
+        d = _Declared(ptype, e[0], e[2], bool(x.get('read_only')), x.get('min'), x.get('max'),
+                      tuple(x['choices']) if 'choices' in x else None, e[0])
+        default = e[0]
+        text = ('true' if default else 'false') if isinstance(default, bool) else (
+            f"'{default}'" if isinstance(default, str) else repr(default))
+        if name == 'checkpoint':
+            text = "'<package>/policies/cube-single-play-task2'"   # not this machine's path
+        rows.append({'name': name, 'type': ptype, 'default': text, 'range': range_text(d),
+                     'changes': 'read-only' if d.read_only else 'live', 'description': e[2]})
+    return rows
+
+
+def parameter_help(prog: str, table: dict[str, tuple[Any, ...]]) -> str:
+    """The --help text: usage and every parameter with type, default, range, live/read-only."""
+    lines = [f'usage: {prog} [--help] [--ros-args -p NAME:=VALUE ... | --params-file FILE]', '',
+             'parameters (set with --ros-args -p NAME:=VALUE; "live": also with ros2 param set):']
+    for r in parameter_rows(table):
+        rng = f', {r["range"]}' if r['range'] else ''
+        lines.append(f'  {r["name"]} ({r["type"]}, default {r["default"]}{rng}, {r["changes"]})')
+        lines.append(f'      {r["description"]}')
+    return '\n'.join(lines)
+
+
+def parameter_table_markdown(table: dict[str, tuple[Any, ...]]) -> str:
+    """The parameter table of docs/ros.md, generated from the descriptors (so it cannot drift)."""
+    out = ['| parameter | type | default | range | changes | description |',
+           '|---|---|---|---|---|---|']
+    for r in parameter_rows(table):
+        desc = r['description'].replace('|', '\\|')
+        out.append(f"| `{r['name']}` | {r['type']} | `{r['default']}` | {r['range']} | "
+                   f"{r['changes']} | {desc} |")
+    return '\n'.join(out)
+
+
+def handle_command_line(argv: list[str], prog: str, table: dict[str, tuple[Any, ...]]) -> None:
+    """Node entry-point manners: ``--help``/``-h`` (outside --ros-args) prints the parameters
+    and exits 0 (``--help-markdown``: the docs table); ``-p x:=y`` or other arguments outside
+    ``--ros-args`` are ignored by ROS, so each gets a one-line warning on stderr."""
+    from laser_ros.comm import parse_ros_args  # noqa: PLC0415
+
+    rest = parse_ros_args(list(argv)).non_ros_args[1:]
+    if '--help-markdown' in rest:
+        print(parameter_table_markdown(table))
+        raise SystemExit(0)
+    if '--help' in rest or '-h' in rest:
+        print(parameter_help(prog, table))
+        raise SystemExit(0)
+    k = 0
+    while k < len(rest):
+        a = rest[k]
+        if a in ('-p', '--param', '-r', '--remap', '--params-file') and k + 1 < len(rest):
+            print(f"warning: '{a} {rest[k + 1]}' is outside --ros-args and is ignored; use "
+                  f'{prog} --ros-args {a} {rest[k + 1]}', file=sys.stderr, flush=True)
+            k += 2
+            continue
+        print(f"warning: argument {a!r} is ignored (parameters go after --ros-args; see "
+              f'{prog} --help)', file=sys.stderr, flush=True)
+        k += 1
+
+
+def check_topics(node: Any, params: dict[str, Any]) -> None:
+    """The three topic parameters are valid names and the observation topic is not the action
+    topic; else SystemExit with one line."""
+    from laser_ros.comm.names import NameError_  # noqa: PLC0415
+
+    resolved = {}
+    for key in ('observation_topic', 'action_topic', 'diagnostics_topic'):
+        try:
+            node.expand_topic_name(str(params[key]))
+            resolved[key] = node.resolve_topic_name(str(params[key]))
+        except (NameError_, ValueError) as e:
+            raise SystemExit(f'error: parameter {key}:={params[key]!r}: {one_line(e)}') from None
+    if resolved['observation_topic'] == resolved['action_topic']:
+        raise SystemExit(f"error: observation_topic and action_topic are both "
+                         f"{resolved['action_topic']!r}: the node would answer its own chunks")
 
 
 def stamp_ns(t: Any) -> int:
@@ -228,7 +335,7 @@ class OnNewSubscriber:
 
 
 class ChunkWriter:
-    """Action chunks as ``trajectory_msgs/JointTrajectory`` (docs/TOPICS.md): the answered
+    """Action chunks as ``trajectory_msgs/JointTrajectory`` (docs/topics.md): the answered
     observation's header, joint names ``a<i>``, point ``j`` at ``j * control_dt``."""
 
     def __init__(self, spec: Any) -> None:
@@ -275,31 +382,38 @@ def identity_values(meta: dict[str, Any], params: dict[str, Any], spec: Any,
 
 
 class PolicyNode:
-    def __init__(self, node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any],
-                 inference_path: str) -> None:
+    """The single-robot node: answers observations with the loaded policy while active.
+
+    Not managed (the default) it is configured and active from the start. Managed
+    (``managed:=true``) it starts unconfigured: ``configure`` loads and verifies the policy,
+    ``activate`` answers, ``deactivate`` stops answering (the bridge holds), ``cleanup`` frees
+    the model, ``shutdown`` ends the node. Live parameters (``deterministic``, ``seed``,
+    ``checkpoint``: a hot swap) and ``~/reset`` act between two observations.
+    """
+
+    def __init__(self, node: Any, params: dict[str, Any]) -> None:
+        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
+
         self.node = node
-        self.server = server
-        self.meta = meta
         self.p = params
-        self.inference_path = inference_path
         self.log = node.get_logger()
-        spec = server.spec
-        self.spec = spec
-        self.chunks = ChunkWriter(spec)
-        self.JointTrajectory = self.chunks.JointTrajectory
-        self.Header = self.chunks.Header
+        self.InputRejected = InputRejected
+        self.server: Any = None
+        self.meta: dict[str, Any] = {}
+        self.inference_path = ''
+        self.spec: Any = None
+        self.chunks: Any = None
+        self.active = False
+        self.generation = 0              # +1 per policy loaded (configure, hot swap)
+        self.since_stamp = ''            # stamp of the first observation this policy answered
+        self.last_change = ''            # the last live parameter change or reset
+        self.received = self.published = self.unanswered_inactive = 0
+        self._at_report = (0, 0, 0)      # rejected, wrong size, dropped at the last status
+        self.JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
+        self.Header = msg_type('std_msgs/msg/Header')
         self.DiagnosticArray = msg_type('diagnostic_msgs/msg/DiagnosticArray')
         self.DiagnosticStatus = msg_type('diagnostic_msgs/msg/DiagnosticStatus')
         self.KeyValue = msg_type('diagnostic_msgs/msg/KeyValue')
-        self.received = 0
-        self.published = 0
-        self._rejected_at_report = 0
-        self._wrong_size_at_report = 0
-        self._dropped_at_report = 0
-        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
-
-        self.InputRejected = InputRejected
-
         self.chunk_pub = node.create_publisher(self.JointTrajectory, params['action_topic'],
                                                TOPICS[topics.ACTION_CHUNK].qos)
         self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
@@ -307,15 +421,144 @@ class PolicyNode:
         self.obs_sub = node.create_subscription('sensor_msgs/msg/JointState',
                                                 params['observation_topic'], self.on_observation,
                                                 TOPICS[topics.OBSERVATION].qos)
-        if hasattr(self.obs_sub, 'max_sample_bytes'):
-            # a JointState of obs_dim positions is ~100 + 8 * obs_dim bytes; anything 64x larger than
-            # that bound is hostile and is dropped before decoding (bounded memory, issue 14)
-            self.obs_sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
-        node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
+        node.create_timer(float(params['diagnostics_period_s']), self.publish_diagnostics)
         node.create_timer(0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics))
+        self._live('deterministic', self.set_deterministic)
+        self._live('seed', self.set_seed)
+        self._live('checkpoint', self.swap_checkpoint)
+        if node.create_service('std_srvs/srv/Trigger', '~/reset', self.reset) is None:
+            self.log.info('~/reset: no services on this backend')
+        for transition in node.LIFECYCLE_TRANSITIONS:
+            node.on_transition(transition, getattr(self, f'on_{transition}'))
+
+    # -- loading -----------------------------------------------------------------------------
+    def install(self, server: Any, meta: dict[str, Any], path: str) -> None:
+        """Serve with ``server`` from now on (between two observations)."""
+        self.server, self.meta, self.inference_path, self.spec = server, meta, path, server.spec
+        self.chunks = ChunkWriter(server.spec)
+        self.generation += 1
+        self.since_stamp = ''
+        if hasattr(self.obs_sub, 'max_sample_bytes'):
+            # a JointState of obs_dim positions is ~100 + 8 * obs_dim bytes; anything 64x larger
+            # than that bound is hostile and is dropped before decoding (bounded memory)
+            self.obs_sub.max_sample_bytes = 64 * (4096 + 24 * server.spec.obs_dim)
+
+    def load(self) -> str | None:
+        """Load and verify ``checkpoint`` and serve it; None, or the one-line reason it failed."""
+        try:
+            self.install(*load_server(self.p))
+        except Exception as e:  # noqa: BLE001  (CheckpointError, OSError, an unknown device...)
+            return load_error_text(self.p['checkpoint'], e)
+        return None
+
+    def describe(self) -> str:
+        spec, meta = self.spec, self.meta
+        return (f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
+                f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
+                f'sha256 {str(meta["weights_sha256"])[:12]}; {self.inference_path}; seed '
+                f'{self.p["seed"]}, {"deterministic" if self.p["deterministic"] else "stochastic"}'
+                f') from {meta["directory"]}')
+
+    # -- lifecycle transitions (managed:=true) -----------------------------------------------
+    def on_configure(self) -> str | None:
+        reason = self.load()
+        if reason is None:
+            self.log.info(f'configured: {self.describe()}')
+        return reason
+
+    def on_activate(self) -> str | None:
+        self.active = True
+        self.log.info(f'active: answering {self.obs_sub.topic_name} on {self.chunk_pub.topic_name}')
+        self.publish_diagnostics()
+        return None
+
+    def on_deactivate(self) -> str | None:
+        self.active = False
+        self.publish_diagnostics()
+        return None
+
+    def on_cleanup(self) -> str | None:
+        self.active = False
+        self.server = self.chunks = self.spec = None
+        self.meta, self.inference_path = {}, ''
+        import gc  # noqa: PLC0415
+
+        gc.collect()   # the model's tensors go now, not at some later collection
+        self.publish_diagnostics()
+        return None
+
+    def on_shutdown(self) -> str | None:
+        self.active = False
+        return None
+
+    # -- live parameters and ~/reset ---------------------------------------------------------
+    def _live(self, name: str, apply: Any) -> None:
+        def on_change(value: Any) -> str | None:
+            reason = apply(value)
+            if reason is None:
+                self.p[name] = value
+                self.last_change = one_line(f'{name} := {value!r}', 200)
+                self.publish_diagnostics()
+            return reason
+
+        self.node.on_parameter_change(name, on_change)
+
+    def set_deterministic(self, value: bool) -> str | None:
+        if self.server is not None:
+            self.server.deterministic = bool(value)
+        return None
+
+    def set_seed(self, value: int) -> str | None:
+        if self.server is not None:
+            self.server.generator.manual_seed(int(value))
+        return None
+
+    def swap_checkpoint(self, value: str) -> str | None:
+        """Load and verify ``value`` beside the running policy (which keeps answering meanwhile),
+        then switch between two observations if its sizes match; else the reason it is refused."""
+        if self.server is None:
+            return None   # unconfigured: configure loads it
+        loaded = load_beside(self.node, {**self.p, 'checkpoint': value})
+        if isinstance(loaded, str):
+            return f'{loaded}; the running policy keeps serving'
+        server, meta, path = loaded
+        mismatch = size_mismatch(self.spec, server.spec)
+        if mismatch:
+            return f'{value}: {mismatch}; the running policy keeps serving'
+        carry_state(self.server, server)
+        old = str(self.meta.get('weights_sha256', ''))[:12]
+        self.install(server, meta, path)
+        self.log.info(f'hot swap: sha256 {old} -> {str(meta["weights_sha256"])[:12]} '
+                      f'(policy {self.generation}); {self.describe()}')
+        return None
+
+    def reset(self, request: Any, response: Any) -> Any:
+        """``~/reset`` (std_srvs/Trigger): reseed the noise generator, clear the counters."""
+        seed = int(self.p['seed'])
+        if self.server is not None:
+            srv = self.server
+            srv.generator.manual_seed(seed)
+            srv.rejected.clear()
+            srv.last_rejection, srv.answered, srv.projected = '', 0, 0.0
+            srv.latencies_s.clear()
+        gaps = getattr(self.obs_sub, 'gaps', None)
+        if gaps is not None:
+            gaps.lost = 0
+        self.received = self.published = self.unanswered_inactive = 0
+        self._at_report = (0, 0, 0)
+        self.last_change = f'reset (seed {seed})'
+        self.log.info(f'~/reset: reseeded with seed {seed}, counters cleared')
+        self.publish_diagnostics()
+        response.success = True
+        response.message = f'reseeded with seed {seed}; counters cleared'
+        return response
 
     # -- observations -> chunks ------------------------------------------------------------
     def on_observation(self, msg: Any) -> None:
+        if self.server is None or not self.active:
+            self.unanswered_inactive += 1
+            self.log.warning(f'{self.state()}: observation not answered', throttle_duration_sec=5.0)
+            return
         self.received += 1
         try:
             chunk = self.server.answer(msg.position)
@@ -325,29 +568,50 @@ class PolicyNode:
             return
         self.chunk_pub.publish(self.chunks.message(msg.header, chunk))
         self.published += 1
+        if not self.since_stamp:
+            self.since_stamp = str(stamp_ns(msg.header.stamp))
 
     # -- diagnostics -------------------------------------------------------------------------
+    def state(self) -> str:
+        return 'active' if self.active and self.server is not None else (
+            'inactive' if self.server is not None else 'unconfigured')
+
     def values(self) -> dict[str, str]:
+        v = {'lifecycle_state': self.state(), 'managed': str(int(self.node.managed)),
+             'policy_generation': str(self.generation),
+             # chunks answering observations stamped from here on come from this policy
+             'policy_since_stamp_ns': self.since_stamp,
+             'last_parameter_change': self.last_change,
+             'unanswered_inactive': str(self.unanswered_inactive)}
+        if self.server is None:
+            return {**v, 'checkpoint': str(self.p['checkpoint']), 'seed': str(self.p['seed']),
+                    'deterministic': str(int(bool(self.p['deterministic'])))}
         return {**identity_values(self.meta, self.p, self.spec, self.inference_path),
-                **answer_values(self.server, self.obs_sub, self.chunk_pub, self.received, self.published)}
+                **answer_values(self.server, self.obs_sub, self.chunk_pub, self.received,
+                                self.published), **v}
+
+    def status(self, v: dict[str, str]) -> tuple[int, str]:
+        if self.server is None or not self.active:
+            return 0, f'{self.state()}: not answering observations'
+        rejected, wrong = int(v['rejected_inputs']), int(v['rejected_wrong_size'])
+        dropped = v['dropped_observations']
+        if wrong > self._at_report[1]:
+            return 2, (f'observations of the wrong size: the checkpoint expects '
+                       f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
+        if rejected > self._at_report[0]:
+            return 1, f'rejected inputs: {v["last_reject_reason"]}'
+        if dropped.isdigit() and int(dropped) > self._at_report[2]:
+            return 1, (f'{dropped} observations dropped unread so far (sent faster than '
+                       f'answered: the keep-last queue overwrote them)')
+        return 0, f'ok: {v["agent"]} policy for {v["env"]} ({self.inference_path})'
 
     def publish_diagnostics(self) -> None:
         v = self.values()
-        rejected = int(v['rejected_inputs'])
-        wrong = int(v['rejected_wrong_size'])
-        if wrong > self._wrong_size_at_report:
-            level, message = 2, (f'observations of the wrong size: the checkpoint expects '
-                                 f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
-        elif rejected > self._rejected_at_report:
-            level, message = 1, f'rejected inputs: {v["last_reject_reason"]}'
-        elif v['dropped_observations'].isdigit() and int(v['dropped_observations']) > self._dropped_at_report:
-            level, message = 1, (f'{v["dropped_observations"]} observations dropped unread so far (sent '
-                                 f'faster than answered: the keep-last queue overwrote them)')
-        else:
-            level, message = 0, f'ok: {v["agent"]} policy for {v["env"]} ({self.inference_path})'
-        self._rejected_at_report, self._wrong_size_at_report = rejected, wrong
-        if v['dropped_observations'].isdigit():
-            self._dropped_at_report = int(v['dropped_observations'])
+        level, message = self.status(v)
+        if self.server is not None:
+            dropped = v['dropped_observations']
+            self._at_report = (int(v['rejected_inputs']), int(v['rejected_wrong_size']),
+                               int(dropped) if dropped.isdigit() else self._at_report[2])
         st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=message,
                                    hardware_id=self.node.fully_qualified_name,
                                    values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
@@ -355,19 +619,90 @@ class PolicyNode:
                                                    status=[st]))
 
 
+def size_mismatch(old: Any, new: Any) -> str:
+    """'' when a policy of spec ``new`` can replace one of spec ``old`` for the same robot."""
+    diffs = [f'{k} {getattr(new, k)} (running: {getattr(old, k)})'
+             for k in ('obs_dim', 'action_dim', 'horizon', 'control_dt')
+             if getattr(old, k) != getattr(new, k)]
+    return ('sizes differ: ' + ', '.join(diffs)) if diffs else ''
+
+
+def carry_state(old: Any, new: Any) -> None:
+    """A swapped-in PolicyServer continues the old one's noise stream and counters: the draws
+    stay one per answered observation, in arrival order, across the swap."""
+    new.generator.set_state(old.generator.get_state())
+    new.rejected, new.last_rejection = old.rejected, old.last_rejection
+    new.latencies_s, new.answered, new.projected = old.latencies_s, old.answered, old.projected
+
+
+def load_beside(node: Any, params: dict[str, Any]) -> tuple[Any, dict[str, Any], str] | str:
+    """``load_server(params)`` in a worker thread while ``node`` keeps running its subscription
+    callbacks (the running policy answers meanwhile); the result, or the one-line reason."""
+    import threading  # noqa: PLC0415
+
+    result: dict[str, Any] = {}
+
+    def work() -> None:
+        try:
+            result['ok'] = load_server(params)
+        except Exception as e:  # noqa: BLE001  (reported as the refusal's reason)
+            result['error'] = load_error_text(params['checkpoint'], e)
+
+    t = threading.Thread(target=work, name='checkpoint-load', daemon=True)
+    t.start()
+    while t.is_alive():
+        if node.pump_subscriptions(0.01) == 0:
+            t.join(0.005)
+    return result['ok'] if 'ok' in result else result['error']
+
+
+def load_error_text(checkpoint: Any, e: BaseException) -> str:
+    """The one line a failed load of ``checkpoint`` is reported with."""
+    from laser_train.policy import CheckpointError  # noqa: PLC0415
+
+    if isinstance(e, (CheckpointError, DeviceError)):
+        return one_line(e)
+    return f'cannot load {checkpoint}: {one_line(f"{type(e).__name__}: {e}")}'
+
+
+class DeviceError(ValueError):
+    """A ``device`` torch cannot use here (one line; not blamed on the checkpoint)."""
+
+
+def check_device(device: str) -> None:
+    """Raise DeviceError when ``device`` is not a torch device this machine has."""
+    import torch  # noqa: PLC0415
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as e:
+        raise DeviceError(f'device {device!r} is not a torch device ({one_line(e, 120)})') from None
+    if dev.type == 'cuda':
+        if not torch.cuda.is_available():
+            raise DeviceError(f'device {device!r} is not available here (torch.cuda.is_available()'
+                              ' is False); use device:=cpu')
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DeviceError(f'device {device!r}: this machine has {torch.cuda.device_count()} '
+                              'CUDA device(s)')
+    elif dev.type == 'mps' and not torch.backends.mps.is_available():
+        raise DeviceError(f'device {device!r} is not available here; use device:=cpu')
+
+
 def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
-    """(PolicyServer, metadata, inference path); raises CheckpointError (one line)."""
+    """(PolicyServer, metadata, inference path); raises CheckpointError or DeviceError (one
+    line)."""
     import torch  # noqa: PLC0415
 
     from laser_ros.policy_server import PolicyServer  # noqa: PLC0415
     from laser_train.policy import CheckpointError, load_policy, resolve_policy_dir, weights_digest  # noqa: PLC0415
 
+    if params['runtime'] not in ('torch', 'onnx'):
+        raise CheckpointError(f"runtime must be 'torch' or 'onnx', got {params['runtime']!r}")
+    check_device(params['device'])
     torch.set_num_threads(max(1, int(params['threads'])))
     policy, meta = load_policy(params['checkpoint'], device=params['device'])
     directory = resolve_policy_dir(params['checkpoint'])
     meta = {**meta, 'weights_sha256': weights_digest(directory), 'directory': str(directory)}
-    if params['runtime'] not in ('torch', 'onnx'):
-        raise CheckpointError(f"runtime must be 'torch' or 'onnx', got {params['runtime']!r}")
     if params['runtime'] == 'onnx':
         from laser_train.onnx_policy import OnnxChunkPolicy  # noqa: PLC0415
         onnx_file = params['onnx_file'] or str(directory / 'policy.onnx')
@@ -383,45 +718,56 @@ def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
     return server, meta, ('traced' if actor is not None else f'eager ({why})')
 
 
+def run_single(node: Any, params: dict[str, Any]) -> None:
+    """The single-robot node until shutdown (configured and active at once unless managed)."""
+    pn = PolicyNode(node, params)
+    if not node.managed:
+        reason = pn.load()
+        if reason is not None:
+            raise SystemExit(f'error: {reason}')
+        pn.active = True
+        node.get_logger().info(f'{pn.describe()}: answering {pn.obs_sub.topic_name} on '
+                               f'{pn.chunk_pub.topic_name}')
+    else:
+        node.get_logger().info('managed: unconfigured; configure loads '
+                               f'{params["checkpoint"]} (lifecycle_msgs ChangeState on '
+                               f'{node.fully_qualified_name}/change_state)')
+    print('READY', flush=True)
+    node.spin()
+    lat = pn.server.latency_stats_ms() if pn.server is not None else {}
+    node.get_logger().info(f'answered {pn.published} of {pn.received} observations'
+                           + (f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms"
+                              if lat else ''))
+
+
 def main(argv: list[str] | None = None) -> int:
-    node = create_node('laser_policy_node', argv=sys.argv if argv is None else argv)
+    from laser_ros.comm import parameter_override  # noqa: PLC0415
+
+    argv = sys.argv if argv is None else argv
+    handle_command_line(argv, 'laser_policy_node', PARAMETERS)
+    managed = parameter_override('laser_policy_node', argv, 'managed', False) is True
+    node = create_node('laser_policy_node', argv=argv, managed=managed)
     try:
         params = declare_parameters(node, PARAMETERS)
         node.check_parameters()  # a typo in -p fails now, not after loading the model
+        check_topics(node, params)
         from laser_ros import fleet  # noqa: PLC0415
-        from laser_train.policy import CheckpointError  # noqa: PLC0415
 
-        config = None
-        if fleet.is_fleet(params):
-            try:
-                config = fleet.fleet_config(params)
-            except ValueError as e:
-                raise SystemExit(f'error: {one_line(e)}') from None
+        if not fleet.is_fleet(params):
+            run_single(node, params)
+            return 0
+        if managed:
+            raise SystemExit('error: managed:=true serves one robot; fleet mode (robots, '
+                             'robot_namespaces) is not a lifecycle node')
+        try:
+            config = fleet.fleet_config(params)
+        except ValueError as e:
+            raise SystemExit(f'error: {one_line(e)}') from None
         try:
             server, meta, path = load_server(params)
-        except CheckpointError as e:
-            raise SystemExit(f'error: {one_line(e)}') from None
-        except (OSError, RuntimeError, ValueError) as e:  # e.g. an unknown torch device
-            raise SystemExit(f'error: cannot load {params["checkpoint"]}: '
-                             f'{one_line(f"{type(e).__name__}: {e}")}') from None
-        if config is not None:
-            fleet.run_fleet(node, server, meta, params, config, path)
-            return 0
-        pn = PolicyNode(node, server, meta, params, path)
-        spec = server.spec
-        node.get_logger().info(
-            f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
-            f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
-            f'sha256 {str(meta["weights_sha256"])[:12]}; {path}; seed {params["seed"]}, '
-            f'{"deterministic" if params["deterministic"] else "stochastic"}) from '
-            f'{meta["directory"]}: answering {pn.obs_sub.topic_name} on '
-            f'{pn.chunk_pub.topic_name}')
-        print('READY', flush=True)
-        node.spin()
-        lat = pn.server.latency_stats_ms()
-        node.get_logger().info(f'answered {pn.published} of {pn.received} observations'
-                               + (f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms"
-                                  if lat else ''))
+        except Exception as e:  # noqa: BLE001  (one line, whatever failed)
+            raise SystemExit(f'error: {load_error_text(params["checkpoint"], e)}') from None
+        fleet.run_fleet(node, server, meta, params, config, path)
     finally:
         node.shutdown()
     return 0

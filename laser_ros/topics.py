@@ -1,4 +1,4 @@
-"""The topic contract of a run (docs/TOPICS.md), defined once: default name -> (type, QoS).
+"""The topic contract of a run (docs/topics.md), defined once: default name -> (type, QoS).
 
 The bridge, the policy node, the recorder, the bag writer's default ``offered_qos_profiles``
 and the analysis all read it from here. Topic names are node parameters (and remappable);

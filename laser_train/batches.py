@@ -17,7 +17,7 @@ transition index ``t`` drawn uniformly over all transitions and a chunk length `
       discounts[b] = gamma^n * masks[t+n-1]
       horizon_steps[b] = n
 
-  so the critic target (ALGORITHM.md, critic; the paper's eq. 2 with chunking, eq. 48) is
+  so the critic target (docs/algorithm.md, critic; the paper's eq. 2 with chunking, eq. 48) is
 
       y = R_t^(n) + discounts * (mean_k Q'_k(s', a') - rho * std_k Q'_k(s', a')),
 
@@ -30,6 +30,17 @@ The one deliberate detail: a chunk truncated by the episode's end bootstraps wit
 the bootstrap is kept). With ``h = 1`` this is the ordinary transition
 ``(s_t, a_t, r_t, s_{t+1}, gamma * masks_t)``.
 
+``targets = 'whole-chunk'`` builds the batches as the authors' released code does (their
+``sample_sequence``) instead:
+
+* the return runs over every step of the chunk inside the episode, past a success
+  (``rewards[b] = sum_{j<m} gamma^j r_{t+j}``, ``m = min(h, e_ep - t + 1)``);
+* ``masks`` is the minimum over those ``m`` steps and the bootstrap factor is always the full
+  chunk's, ``discounts[b] = gamma^h * min_j masks[t+j]``;
+* a chunk that crosses its episode's end (``m < h``) gets ``weight[b] = 0`` and ``valid[b] = 0`` at
+  every position: it counts in neither the critic's TD loss nor the decoder's flow-matching loss
+  (``weight`` is 1 for every chunk with ``targets = 'to-success'``, whose truncation is exact).
+
 Sampling is vectorised (per-index episode end and stop index precomputed once), and the RNG is
 ``np.random.Generator(PCG64(seed))``; :meth:`ChunkSampler.get_state` / :meth:`set_state` make a
 resumed run draw exactly the same batches.
@@ -40,7 +51,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ['ChunkSampler', 'chunk_stop_indices']
+__all__ = ['ChunkSampler', 'TARGETS', 'chunk_stop_indices']
+
+TARGETS = ('to-success', 'whole-chunk')
 
 _REQUIRED = ('observations', 'actions', 'next_observations', 'rewards', 'masks', 'terminals')
 
@@ -62,7 +75,7 @@ def chunk_stop_indices(terminals: np.ndarray, masks: np.ndarray) -> tuple[np.nda
 class ChunkSampler:
     """Uniform sampler of length-``horizon`` action chunks with ``n``-step returns (see module doc)."""
 
-    def __init__(self, dataset: dict, horizon: int, gamma: float, seed: int):
+    def __init__(self, dataset: dict, horizon: int, gamma: float, seed: int, targets: str = "to-success"):
         missing = [k for k in _REQUIRED if k not in dataset]
         if missing:
             raise KeyError(f'ChunkSampler: dataset lacks {", ".join(missing)} (use a single-task OGBench dataset)')
@@ -70,6 +83,9 @@ class ChunkSampler:
             raise ValueError(f'horizon must be >= 1, got {horizon}')
         if not 0.0 < float(gamma) <= 1.0:
             raise ValueError(f'gamma must be in (0, 1], got {gamma}')
+        if targets not in TARGETS:
+            raise ValueError(f'targets must be one of {TARGETS}, got {targets!r}')
+        self.targets = targets
         self.horizon = int(horizon)
         self.gamma = float(gamma)
         self.seed = int(seed)
@@ -94,7 +110,8 @@ class ChunkSampler:
         idx = np.arange(self.size)
         # actions / valid: up to the episode's end; return / bootstrap: up to end or success
         self._n_act = np.minimum(h, ep_end - idx + 1).astype(np.int64)
-        self._n = np.minimum(h, stop - idx + 1).astype(np.int64)
+        whole = targets == "whole-chunk"
+        self._n = self._n_act if whole else np.minimum(h, stop - idx + 1).astype(np.int64)
         self._gamma_pow = self.gamma ** np.arange(h + 1, dtype=np.float64)
         self._offsets = np.arange(h, dtype=np.int64)
         self.rng = np.random.Generator(np.random.PCG64(self.seed))
@@ -124,11 +141,19 @@ class ChunkSampler:
         counted = j < n[:, None]
         rewards = (self._rewards[ret_idx] * self._gamma_pow[None, :-1] * counted).sum(axis=1)
         last = t + n - 1
-        discounts = self._gamma_pow[n] * self._masks[last]
+        if self.targets == "whole-chunk":
+            mask = np.where(counted, self._masks[ret_idx], 1.0).min(axis=1)
+            discounts = self._gamma_pow[self.horizon] * mask
+            weight = (n == self.horizon).astype(np.float32)
+            valid = np.broadcast_to(weight[:, None], valid.shape)
+        else:
+            discounts = self._gamma_pow[n] * self._masks[last]
+            weight = np.ones(len(t), dtype=np.float32)
         return {
             'observations': self._obs[t],
             'actions': actions,
             'valid': valid.astype(np.float32),
+            'weight': weight,
             'rewards': rewards.astype(np.float32),
             'next_observations': self._next_obs[last],
             'discounts': discounts.astype(np.float32),

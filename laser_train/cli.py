@@ -12,6 +12,7 @@
     laser-train table sweeps/s --paper                   # Table 5 from a sweep
     laser-train package runs/laser --out laser_ros/policies/NAME   # final checkpoint -> a policy folder
     laser-train snapshot runs/laser --out kept/laser     # latest checkpoint + logs, resumable elsewhere
+    laser-train compare authors:0=runs/a0 paper-text:0=runs/p0 --csv ab.csv --png ab.png
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from .config import AGENTS, PRESETS, VARIANTS, Config, make_config, parse_override
+from .config import AGENTS, EXTRACTIONS, PRESETS, VARIANTS, Config, make_config, parse_override
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -28,7 +29,7 @@ def _train(args: argparse.Namespace) -> int:
     from .trainer import TrainingStopped, train
 
     overrides = dict(parse_override(Config, s) for s in args.set)
-    named = {"agent": args.agent, "variant": args.variant, "env": args.env, "dataset": args.dataset,
+    named = {"agent": args.agent, "variant": args.variant, "extraction": args.extraction, "env": args.env, "dataset": args.dataset,
              "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_every": args.eval_every,
              "seed": args.seed, "out": args.out}
     named = {k: v for k, v in named.items() if v is not None}
@@ -48,12 +49,15 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate
+    from .evaluate import env_for_policy, evaluate
     from .policy import load_policy
 
     policy, meta = load_policy(args.checkpoint)
     env = args.env or policy.spec.env
-    res = evaluate(env, policy, args.episodes, seed=args.seed, deterministic=args.deterministic)
+    if not env:
+        raise ValueError(f"{args.checkpoint}: policy.json records no env: pass --env")
+    res = evaluate(env, policy, args.episodes, seed=args.seed, deterministic=args.deterministic,
+                   env=env_for_policy(env, policy.spec))
     out = {"env": env, "checkpoint": str(args.checkpoint), "agent": meta.get("agent"), "step": meta.get("step"),
            **{k: res[k] for k in ("episodes", "success_rate", "return_mean", "length_mean", "failure_modes")}}
     if args.per_episode:
@@ -65,6 +69,12 @@ def _eval(args: argparse.Namespace) -> int:
 def _diagnose(args: argparse.Namespace) -> int:
     from .diagnose import diagnose
     print(json.dumps(diagnose(args.checkpoint, args.episodes, args.seed, args.ranking_episodes), indent=2))
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from .compare import compare
+    print(compare(args.runs, args.csv, args.png, args.title))
     return 0
 
 
@@ -104,7 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     t = sub.add_parser("train", help="train (or --resume) an agent")
     t.add_argument("--agent", choices=AGENTS)
-    t.add_argument("--variant", choices=VARIANTS, help="LASER policy extraction (ablations: bptt, no-entropy)")
+    t.add_argument("--variant", choices=VARIANTS,
+                   help="which LASER: 'paper-text' (the paper's text) or 'authors' (the authors' released code); "
+                        "sets the fields listed in docs/algorithm.md together, each one --set-able")
+    t.add_argument("--extraction", choices=EXTRACTIONS, help="LASER policy extraction (ablations: bptt, no-entropy)")
     t.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     t.add_argument("--env", help="OGBench singletask env, e.g. cube-single-play-singletask-task2-v0")
     t.add_argument("--dataset", help="dataset .npz (default: ~/.ogbench/data/<dataset>.npz)")
@@ -157,12 +170,18 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config field for every method, e.g. hidden_dims=64,64,64")
     f.set_defaults(func=_figure)
-    from . import sweep, table  # issue 15; neither imports Ray, torch or matplotlib here
+    from . import sweep, table  # neither imports Ray, torch or matplotlib here
     sweep.add_parser(sub)
     table.add_parser(sub)
     from . import package, snapshot
     package.add_parser(sub)
     snapshot.add_parser(sub)
+    c = sub.add_parser("compare", help="several runs' evaluation curves side by side: a CSV, a PNG, a summary table")
+    c.add_argument("runs", nargs="+", metavar="LABEL:SEED=RUN_DIR")
+    c.add_argument("--csv", type=Path, help="write one row per evaluation (variant,seed,step,success,mean_q)")
+    c.add_argument("--png", type=Path, help="write success and critic mean Q vs steps")
+    c.add_argument("--title", default="")
+    c.set_defaults(func=_compare)
     return p
 
 

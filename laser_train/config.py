@@ -1,7 +1,7 @@
 """Typed training configuration, presets and the paper's per-task table.
 
 * ``paper`` preset = Table 1 (fixed common hyperparameters) + LASER's fixed ``1/alpha = 10``,
-  ``p(sigma0) = 0.999`` + 1M gradient steps.
+  ``p(sigma0) = 0.999`` + the authors' gradient-step budget for the task family (``PAPER_STEPS``).
 * ``cpu`` preset = the same algorithm sized for a 2-core CPU (smaller MLPs, fewer steps).
 * ``horizon`` (action chunk length ``h``) and ``rho`` (pessimism) come from Table 2 by task
   unless set explicitly.
@@ -40,7 +40,84 @@ TABLE3: dict[str, dict[str, float]] = {
 }
 
 AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam", "qam-e")
-VARIANTS = ("adjoint", "bptt", "no-entropy")
+EXTRACTIONS = ("adjoint", "bptt", "no-entropy")   # LASER's policy extraction (the paper's ablations)
+
+# The two LASERs. ``paper-text`` computes what the paper's text and Algorithm 1 say; ``authors``
+# computes what the authors' released code (the one that produced the paper's tables) computes.
+# Each point where they differ is a field of its own (docs/algorithm.md, "Paper text and the
+# authors' code"); a variant sets them all, ``--set field=value`` ablates one.
+VARIANT_FIELDS: dict[str, dict[str, str]] = {
+    "paper-text": {"adjoint_scale": "alpha", "adjoint_critic": "online", "adjoint_at": "through-projection",
+                   "am_loss_scale": "mean", "grad_clip": "global", "nonfinite_grads": "abort",
+                   "chunk_targets": "to-success"},
+    "authors": {"adjoint_scale": "mean-norm", "adjoint_critic": "target", "adjoint_at": "projected",
+                "am_loss_scale": "sum", "grad_clip": "policy-vs-rest", "nonfinite_grads": "zero",
+                "chunk_targets": "whole-chunk"},
+}
+VARIANTS = tuple(VARIANT_FIELDS)
+DEFAULT_VARIANT = "paper-text"
+FIELD_CHOICES: dict[str, tuple[str, ...]] = {
+    "adjoint_scale": ("alpha", "mean-norm"),
+    "adjoint_critic": ("online", "target"),
+    "adjoint_at": ("through-projection", "projected"),
+    "am_loss_scale": ("mean", "sum"),
+    "grad_clip": ("global", "per_network", "policy-vs-rest"),
+    "nonfinite_grads": ("abort", "zero"),
+    "chunk_targets": ("to-success", "whole-chunk"),
+}
+
+# The authors' training budget by task family (their README), used by the ``paper`` preset.
+PAPER_STEPS: dict[str, int] = {
+    "antmaze-large-navigate": 5_000_000,
+    "antmaze-large-explore": 8_000_000,
+    "cube-single-noisy": 1_000_000,
+    "cube-single-play": 2_000_000,
+    "cube-double": 2_000_000,
+    "scene": 2_000_000,
+}
+
+
+def paper_steps(env_name: str) -> int:
+    """The authors' gradient-step budget for an OGBench singletask env (1M where they give none)."""
+    for prefix, steps in PAPER_STEPS.items():
+        if env_name.startswith(prefix):
+            return steps
+    return 1_000_000
+
+
+# What a saved config that lacks one of these fields ran with: the field did not exist yet, and the
+# code then did what this value does (today's default is the authors' code for the baselines).
+LEGACY_VALUES: dict[str, Any] = {
+    "chunk_targets": "to-success",
+    "reform_base": "gaussian", "reform_decoder": "flow", "reform_q_coef": 1.0, "reform_nonfinite": "keep",
+    "dsrl_latent_critic": True, "dsrl_entropy_per_dim": 1.0,
+    "ifql_value_target": "mean", "ifql_select": "mean",
+    "qam_reference": "current", "qam_adjoint_critic": "online", "qam_loss_scale": "mean", "qam_adjoint_clip": "off",
+    "qame_entropy_per_dim": 1.0, "sac_alpha_loss": "log_alpha",
+}
+
+
+def upgrade_config_dict(d: dict[str, Any]) -> dict[str, Any]:
+    """A saved config (a run's ``config.json``, a checkpoint's) in today's field names and meaning.
+    Configs written when ``variant`` named the policy extraction (``adjoint`` / ``bptt`` /
+    ``no-entropy``) ran the code that is now ``paper-text``; a field the config lacks gets the value
+    that reproduces what the code did before the field existed (``LEGACY_VALUES``)."""
+    d = dict(d)
+    if d.get("variant") in EXTRACTIONS:
+        d["extraction"], d["variant"] = d["variant"], "paper-text"
+    if "agent" in d:   # a whole saved config, not a partial override
+        for k, v in LEGACY_VALUES.items():
+            d.setdefault(k, v)
+    return d
+
+
+def choice_defaults(agent: str, variant: str) -> dict[str, str]:
+    """The paper-text / authors' code choices a config leaves unset: LASER's from its ``variant``;
+    the baselines' batches as the authors' code built them for Table 5 (``whole-chunk``), their
+    clipping and non-finite handling as before (one global norm; ReFORM has its own guard)."""
+    if agent == "laser":
+        return VARIANT_FIELDS[variant]
+    return {**VARIANT_FIELDS["paper-text"], "chunk_targets": "whole-chunk"}
 
 
 def table2(env_name: str) -> tuple[int, float]:
@@ -97,15 +174,16 @@ def precision_warning(precision: str, device: str = "cpu", cpuinfo: str | None =
 @dataclass
 class Config:
     # what to train
-    agent: str = "laser"                 # 'bc' | 'laser'
-    variant: str = "adjoint"             # LASER policy extraction: 'adjoint' | 'bptt' | 'no-entropy'
+    agent: str = "laser"                 # 'bc' | 'laser' | a baseline (AGENTS)
+    variant: str = DEFAULT_VARIANT       # 'paper-text' | 'authors': sets the VARIANT_FIELDS below
+    extraction: str = "adjoint"          # LASER policy extraction: 'adjoint' | 'bptt' | 'no-entropy'
     env: str = "cube-single-play-singletask-task2-v0"
     dataset: str = ""                    # path to the .npz; '' -> ~/.ogbench/data/<dataset>.npz
     preset: str = "cpu"
     seed: int = 0
     steps: int = 20_000
     device: str = "cpu"
-    # execution (issue 9): how fast, not what is computed
+    # execution: how fast, not what is computed
     precision: str = "auto"              # 'fp32' | 'bf16' (autocast matmuls, fp32 master weights) | 'auto'
     fused: bool = True                   # fused bias+GELU(+LayerNorm) kernels (laser_train.kernels)
     threads: int = 0                     # torch threads of one run; 0 -> every core
@@ -115,7 +193,7 @@ class Config:
     gamma: float = 0.995
     tau: float = 0.005                   # Polyak coefficient of the target critic
     max_grad_norm: float = 0.0           # 0 -> Table 1: 1 for QAM (and QAM-E), 10 for the others
-    grad_clip: str = "global"            # 'global' (one norm over all four losses) | 'per_network'
+    grad_clip: str = ""                  # 'global' (one norm) | 'per_network' | 'policy-vs-rest'; '' -> variant
     hidden_dims: tuple[int, ...] = (512, 512, 512, 512)
     num_critics: int = 8
     flow_steps: int = 10
@@ -126,11 +204,18 @@ class Config:
     inv_alpha: float = 10.0              # 1/alpha
     sigma0_p: float = 0.999              # P(|w| <= l) under q_B
     ball_radius: float = 0.0             # l; 0 -> sqrt(d)
-    # choices ALGORITHM.md marks configurable
+    # choices docs/algorithm.md marks configurable
     std_mode: str = "population"         # ensemble std in eq. 48: 'population' (1/K) | 'sum' (as printed)
     reward_clip: str = "norm"            # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
     reward_clip_quantile: float = 0.9
     base_ema: float = 0.0                # EMA rate of the base flow used in adjoint matching; 0 -> current net
+    # where the paper's text and the authors' code differ ('' -> set by `variant`; docs/algorithm.md)
+    adjoint_scale: str = ""              # terminal adjoint: 'alpha' (-grad/alpha) | 'mean-norm' (batch-mean norm 1/alpha)
+    adjoint_critic: str = ""             # critic differentiated for the terminal adjoint: 'online' | 'target'
+    adjoint_at: str = ""                 # 'through-projection' (grad of Q(dec(proj(w_N)))) | 'projected' (at proj(w_N))
+    am_loss_scale: str = ""              # adjoint-matching loss over the N steps: 'mean' (1/(2N) sum) | 'sum'
+    nonfinite_grads: str = ""            # a non-finite gradient: 'abort' the run | 'zero' that clip group's step
+    chunk_targets: str = ""              # 'to-success' (return stops at a success) | 'whole-chunk' (batches.py)
     # target policy smoothing (TD3; the paper's Fig. 2b on `no-entropy`): noise on a' in the TD target
     tps_noise: float = 0.0               # std of the Gaussian added to each action of a'; 0 -> off
     tps_clip: float = 0.5                # the noise is clipped to [-tps_clip, tps_clip] (TD3's 0.5)
@@ -139,14 +224,31 @@ class Config:
     iql_expectile: float = 0.9           # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)
     ifql_samples: int = 32               # IFQL: decoder samples per state for rejection sampling (eq. 55)
     dsrl_sigma_z: float = 0.0            # DSRL: bound of the squashed Gaussian latent policy (Table 3)
-    dsrl_target_entropy: float = 0.0     # DSRL: SAC's entropy target of the latent policy; 0 -> -d (SAC's default)
+    dsrl_target_entropy: float = 0.0     # DSRL: SAC entropy target of pi_L; 0 -> -dsrl_entropy_per_dim * d
     qam_tau: float = 0.0                 # QAM: inverse temperature of the tilt pi_beta exp(tau Q) (eq. 52, Table 3)
     qame_sigma_a: float = 0.0            # QAM-E: bound of the edit policy's change to each action (Table 3)
-    qame_target_entropy: float = 0.0     # QAM-E: SAC entropy target of the edit policy; 0 -> -d
+    qame_target_entropy: float = 0.0     # QAM-E: edit policy's entropy target; 0 -> -qame_entropy_per_dim * d
+    # the baselines as the authors' code runs them for Table 5 (defaults) or as the paper's text
+    # reads (the alternatives); one field per point where the two differ (docs/baselines.md)
+    reform_base: str = "ball"            # ReFORM latent-flow base: 'ball' U(B_l^d) (code) | 'gaussian' q_B (eq. 56)
+    reform_decoder: str = "one_step"     # ReFORM Q loss and acting: 'one_step' distilled decoder (code) | 'flow'
+    reform_q_coef: float = 0.1           # ReFORM: weight of -Q in the latent policy's loss (code 0.1; eq. 56: 1)
+    reform_nonfinite: str = "zero"       # ReFORM: non-finite gradients 'zero' (step goes on, code) | 'keep'
+    dsrl_latent_critic: bool = False     # DSRL: noise-aliasing Q^W(s, z) | False: actor through the decoder into Q^A
+    dsrl_entropy_per_dim: float = 0.5    # DSRL: dsrl_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
+    ifql_value_target: str = "pessimistic"  # IFQL: V's target 'pessimistic' mean - rho std (code) | 'mean'
+    ifql_select: str = "min"             # IFQL: rejection sampling's argmax of the ensemble 'min' (code) | 'mean'
+    qam_reference: str = "ema"           # QAM(-E) reference flow: 'ema' Polyak copy at tau (code) | 'current'
+    qam_adjoint_critic: str = "target"   # QAM(-E) terminal gradient: 'target' critic (code) | 'online'
+    qam_loss_scale: str = "sum"          # QAM(-E) adjoint loss over the N steps: 'sum' (code) | 'mean' (1/(2N))
+    qam_adjoint_clip: str = "norm"       # QAM(-E) terminal gradient: 'norm' p90 per-sample cap (code) | 'off'
+    qame_entropy_per_dim: float = 0.5    # QAM-E: qame_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
+    sac_alpha_loss: str = "alpha"        # DSRL, QAM-E temperature loss: 'alpha' alpha (H - H*) (code) | 'log_alpha'
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0                  # 0 -> only at the end
     eval_episodes: int = 10
+    eval_seed: int = -1                  # first evaluation episode's seed; -1 -> 10000 + 1000 * seed
     save_every: int = 0                  # 0 -> steps // 10
     keep_every: int = 0                  # >0: a checkpoint at a step not a multiple of this is removed once a
                                          # newer one is written (frequent resume points, few kept); 0 -> keep all
@@ -178,10 +280,26 @@ class Config:
             raise ValueError(f"unknown agent {c.agent!r}; choose from {', '.join(AGENTS)}")
         if c.variant not in VARIANTS:
             raise ValueError(f"unknown variant {c.variant!r}; choose from {', '.join(VARIANTS)}")
-        for name, allowed in (("grad_clip", ("global", "per_network")), ("std_mode", ("population", "sum")),
+        if c.extraction not in EXTRACTIONS:
+            raise ValueError(f"unknown extraction {c.extraction!r}; choose from {', '.join(EXTRACTIONS)}")
+        for name, value in choice_defaults(c.agent, c.variant).items():
+            if not getattr(c, name):
+                setattr(c, name, value)
+        if c.steps <= 0 and c.preset == "paper":
+            c.steps = paper_steps(c.env)
+        for name, allowed in (*FIELD_CHOICES.items(), ("std_mode", ("population", "sum")),
                               ("reward_clip", ("norm", "element", "off"))):
             if getattr(c, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
+        for name, allowed in (("reform_base", ("ball", "gaussian")), ("reform_decoder", ("one_step", "flow")),
+                              ("reform_nonfinite", ("zero", "keep")), ("ifql_select", ("min", "mean")),
+                              ("ifql_value_target", ("pessimistic", "mean")), ("qam_reference", ("ema", "current")),
+                              ("qam_adjoint_critic", ("target", "online")), ("qam_loss_scale", ("sum", "mean")),
+                              ("qam_adjoint_clip", ("norm", "off")), ("sac_alpha_loss", ("alpha", "log_alpha"))):
+            if getattr(c, name) not in allowed:   # the baselines' Table 5 switches (docs/baselines.md)
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
+        if not c.reform_q_coef > 0:
+            raise ValueError(f"reform_q_coef must be > 0, got {c.reform_q_coef}")
         if c.precision == "auto":
             c.precision = default_precision(c.device)
         if c.precision not in ("fp32", "bf16"):
@@ -208,7 +326,7 @@ class Config:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown config field(s): {', '.join(sorted(unknown))}")
-        d = dict(d)
+        d = upgrade_config_dict(d)
         if "hidden_dims" in d:
             d["hidden_dims"] = tuple(int(x) for x in d["hidden_dims"])
         return cls(**d)
@@ -216,7 +334,8 @@ class Config:
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Table 1 exactly, 1M steps as in the paper.
-    "paper": dict(hidden_dims=(512, 512, 512, 512), batch_size=256, steps=1_000_000,
+    # steps 0 -> the authors' budget for the task family (PAPER_STEPS).
+    "paper": dict(hidden_dims=(512, 512, 512, 512), batch_size=256, steps=0,
                   eval_every=100_000, eval_episodes=50, log_every=1000),
     # Same algorithm and hyperparameters, networks and run length sized for a 2-core CPU.
     "cpu": dict(hidden_dims=(256, 256, 256), batch_size=256, steps=20_000,

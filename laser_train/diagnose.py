@@ -1,4 +1,4 @@
-"""``laser-train diagnose``: is the critic right about the policy it trained? (issue 10, item 5)
+"""``laser-train diagnose``: is the critic right about the policy it trained?
 
 Rolls the checkpoint's policy out in its OGBench task (as ``evaluate`` does) and compares, at every
 chunk start ``t``, the critic ensemble's ``Qbar(s_t, a_t:t+h)`` (and the pessimistic
@@ -14,7 +14,7 @@ terminal-adjoint norms, and how the failed rollouts failed (``evaluate.failure_m
 untouched, pushed but never lifted, lifted but never near the target, or a near miss).
 
 For agents with a latent policy and a base flow (LASER), ``latent_radii`` says how far outside the
-ball the acting latents land (ALGORITHM.md: the projected fraction should stay near 0): the radii
+ball the acting latents land (docs/algorithm.md: the projected share should stay near 0): the radii
 ``|z| / l`` of the base flow's map of ``q_B`` and of ``mu_pol(w; s)`` at the rollouts' chunk-start
 states, next to the exact quantiles of the uniform ball (``P(|z|/l <= r) = r^d``). A fraction
 outside with every radius within a few percent of ``l`` is a small radial correction by ``proj``;

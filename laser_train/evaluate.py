@@ -6,7 +6,7 @@ the horizon (``truncated``). Success is ``info['success']`` at the last step.
 
 In the cube tasks each episode also records where the cube went (``CubeProgress``), so a
 failure can be told apart: never touched, pushed but never lifted, lifted but never brought near
-the target, or a near miss (``failure_modes``; issue 10, item 5).
+the target, or a near miss (``failure_modes``).
 """
 from __future__ import annotations
 
@@ -23,10 +23,36 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # never try to open a window for head
 
 def make_eval_env(env_name: str):
     """The OGBench single-task env ``env_name`` (no dataset is touched)."""
-    import ogbench
-    with warnings.catch_warnings():
+    with warnings.catch_warnings():  # gymnasium's float32-precision notes on OGBench's spaces
         warnings.simplefilter("ignore")
+        import ogbench
         return ogbench.make_env_and_datasets(env_name, env_only=True)
+
+
+def env_for_policy(env_name: str, spec):
+    """``make_eval_env(env_name)`` checked against the policy's ``spec``: a ValueError (one line)
+    for an env OGBench does not know or one whose observation/action sizes differ from the
+    policy's; a one-time warning when the sizes agree but the policy was trained on another env
+    (``policy.json`` records it: say task2 evaluated on task1)."""
+    from .policy import env_mismatch, warn_once
+
+    try:
+        env = make_eval_env(env_name)
+    except Exception as e:  # gymnasium/OGBench raise several kinds for a name they do not know
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"cannot make env {env_name!r}: {first}") from None
+    with warnings.catch_warnings():  # the spaces are built on first access: the same notes
+        warnings.simplefilter("ignore")
+        obs_dim = int(np.prod(env.observation_space.shape))
+        action_dim = int(np.prod(env.action_space.shape))
+    if (obs_dim, action_dim) != (spec.obs_dim, spec.action_dim):
+        raise ValueError(f"env {env_name!r} has obs_dim {obs_dim}, action_dim {action_dim}; the "
+                         f"policy (trained on {spec.env or 'an unrecorded env'}) needs obs_dim "
+                         f"{spec.obs_dim}, action_dim {spec.action_dim}")
+    msg = env_mismatch(spec.env, env_name)
+    if msg:
+        warn_once(msg)
+    return env
 
 
 def control_dt(env) -> float:
@@ -126,7 +152,7 @@ def run_episode(env, policy, seed: int, *, deterministic: bool = False,
                 generator: torch.Generator | None = None,
                 on_chunk: Callable[[torch.Tensor, torch.Tensor, int], None] | None = None,
                 on_step: Callable[[float, bool, bool, dict], None] | None = None) -> EpisodeResult:
-    """One episode, a chunk of ``h`` actions open loop per policy call (ALGORITHM.md, Acting).
+    """One episode, a chunk of ``h`` actions open loop per policy call (docs/algorithm.md, Acting).
 
     The diagnostics hook in here instead of copying the loop: ``on_chunk(obs, chunk, t)`` after
     each policy call (``obs`` (1, obs_dim), ``chunk`` (1, h, A), ``t`` steps taken so far; the

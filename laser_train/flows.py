@@ -1,4 +1,4 @@
-"""Latent-space geometry and flow integration (ALGORITHM.md, "Spaces and distributions").
+"""Latent-space geometry and flow integration (docs/algorithm.md, "Spaces and distributions").
 
 * ``q_L``: uniform on the ``d``-ball of radius ``l = sqrt(d)``.
 * ``q_B = N(0, sigma0^2 I)`` with ``sigma0 = l / sqrt(chi2_d.ppf(p))``, ``p = 0.999`` (Sec. F.3/F.5):

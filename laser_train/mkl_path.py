@@ -1,4 +1,4 @@
-"""MKL's vectorised code path on AMD processors, for training runs (issue 9).
+"""MKL's vectorised code path on AMD processors, for training runs.
 
 torch's CPU wheels do their fp32 matmuls in Intel MKL, and MKL chooses its kernels by the CPU's
 *vendor*: on an AMD processor it takes a slower generic path even where the CPU has AVX2 and FMA.

@@ -4,12 +4,12 @@
 * ``EnsembleMLP``: the K-member critic evaluated as one batched computation (weights stacked
   on a leading member axis, ``torch.baddbmm``), with LayerNorm after each activation.
 * ``VelocityField``: a flow's velocity ``v(x, t; s)`` with inputs concatenated ``[s, x, t]`` and
-  raw ``t`` (ALGORITHM.md, "Networks").
+  raw ``t`` (docs/algorithm.md, "The four networks").
 
 All weights are Xavier-uniform, all biases zero. This module holds no training code: the
 deployable policy (``laser_train.policy``) builds its networks from here too.
 
-Two execution paths, the same maths (issue 9):
+Two execution paths, the same maths:
 
 * eager (default, and always when acting): ATen ``Linear`` -> ``gelu(approximate='tanh')``;
 * fused (``laser_train.kernels.use(True)``, the trainer's default): matmul without bias, then one

@@ -1,4 +1,4 @@
-"""ONNX export of a policy's deterministic acting path (issue 15), for onnxruntime and non-Python robots.
+"""ONNX export of a policy's deterministic acting path, for onnxruntime and non-Python robots.
 
 The graph is ``ChunkPolicy.act_from_noise``: for LASER the latent ODE ``mu_pol(w; s)`` (10 Euler
 steps, eq. 10/47), the ball projection, the decoder ODE ``mu_dec(z; s)`` (eq. 47) and the clip to
@@ -48,7 +48,7 @@ class ActFromNoise(nn.Module):
 
 def noise_law(policy: ChunkPolicy) -> str:
     spec = policy.spec
-    if policy.latent_policy is not None:
+    if policy.latent_policy is not None and spec.base_prior != "ball":
         return f"normal(0, {spec.sigma0!r}^2 I_{spec.latent_dim})"
     if spec.acting == "squashed_gaussian" or spec.latent_prior == "gaussian":
         return f"normal(0, I_{spec.latent_dim})"

@@ -10,7 +10,7 @@ The folder holds what a deployment loads and what says where it came from, nothi
                                       cumulative training time, the evaluation curve
     SHA256SUMS                        every file above (``sha256sum -c``), checked on load
 
-The rule the issue fixes, "the final checkpoint of the declared run, not the best of many
+The shipping rule, "the final checkpoint of the declared run, not the best of many
 evaluations", is the default: the checkpoint ``checkpoints/latest`` names. The folder is
 assembled under a temporary name beside ``--out`` and renamed into place; an existing folder is
 never replaced unless ``--replace`` says so (then the swap is two renames: a kill leaves the old
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .config import PRESETS, Config, make_config
+from .config import PRESETS, Config, make_config, upgrade_config_dict
 from .stats import wilson_interval
 
 # torch-importing modules (checkpoint, policy, plots) are imported where used: `laser-train`'s
@@ -36,7 +36,7 @@ from .stats import wilson_interval
 # config fields the command line names directly (everything else is a --set); the execution
 # fields whose default depends on the machine are always written out
 _ALWAYS = {"precision", "threads"}
-_NAMED = {"agent": "--agent", "variant": "--variant", "env": "--env", "dataset": "--dataset", "steps": "--steps",
+_NAMED = {"agent": "--agent", "variant": "--variant", "extraction": "--extraction", "env": "--env", "dataset": "--dataset", "steps": "--steps",
           "eval_every": "--eval-every", "eval_episodes": "--eval-episodes", "seed": "--seed", "out": "--out"}
 
 
@@ -45,12 +45,14 @@ def train_command(config: dict[str, Any]) -> str:
     ``--set`` for every field that differs from the preset's default (fields the trainer fills in
     are left out). Execution fields a resume may change (threads, save_every, ...) are those of
     the last start, not necessarily the first."""
+    config = upgrade_config_dict(config)
     preset = config.get("preset", "cpu")
     base = make_config(preset if preset in PRESETS else "cpu").to_json()
-    resolved_defaults = Config.from_json({**base, "agent": config["agent"], "env": config["env"]}).resolved().to_json()
+    resolved_defaults = Config.from_json({**base, "agent": config["agent"], "env": config["env"],
+                                          "variant": config.get("variant", base["variant"])}).resolved().to_json()
     parts = ["laser-train train", f"--preset {preset}"]
     parts += [f"{flag} {shlex.quote(str(config[k]))}" for k, flag in _NAMED.items() if k in config and config[k] not in ("", None)
-              and (k != "variant" or config["agent"] == "laser")]
+              and (k not in ("variant", "extraction") or config["agent"] == "laser")]
     for k, v in config.items():
         if k in _NAMED or k == "preset" or (k not in _ALWAYS and (v == base.get(k) or v == resolved_defaults.get(k))):
             continue
@@ -106,7 +108,7 @@ def provenance(run_dir: Path, ckpt: Path, meta: dict[str, Any], data_sha: str | 
              f"`laser-train package` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} from the run's "
              "own files; the weights are byte for byte the checkpoint's.", "",
              "| | |", "| --- | --- |",
-             f"| agent | `{cfg.get('agent')}`" + (f", variant `{cfg.get('variant')}`" if cfg.get("agent") == "laser" else "")
+             f"| agent | `{cfg.get('agent')}`" + (f", variant `{cfg.get('variant')}` ({cfg.get('extraction', 'adjoint')})" if cfg.get("agent") == "laser" else "")
              + f", preset `{cfg.get('preset')}`: MLPs {'x'.join(str(h) for h in cfg.get('hidden_dims', []))}, "
              f"batch {cfg.get('batch_size')}, {cfg.get('num_critics')} critics, h = {cfg.get('horizon')}, "
              f"rho = {cfg.get('rho')}, 1/alpha = {cfg.get('inv_alpha')} |",

@@ -15,7 +15,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +39,55 @@ CHECKSUMS = "SHA256SUMS"   # ``sha256sum -c`` format: every file of a policy or 
 
 ACTING = ("flow", "one_step", "rejection", "squashed_gaussian")
 PRIORS = ("ball", "gaussian")
+# the agents that write policies (laser_train.config.AGENTS; not imported: no config at serve time)
+POLICY_AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam", "qam-e")
+# Every answer runs ``flow_steps`` Euler steps of each ODE, so its cost grows linearly with them;
+# training uses 10. 1000 (100x) is far beyond any trained policy and keeps one answer within the
+# bridge's action timeout on a CPU; more is a damaged or hand-edited file, refused with this bound.
+MAX_FLOW_STEPS = 1000
+# control_dt stamps time_from_start = j * control_dt (int32 seconds): positive and at most an hour
+MAX_CONTROL_DT = 3600.0
+_WARNED: set[str] = set()
+
+
+def warn_once(message: str) -> None:
+    """One line on stderr, the first time ``message`` comes up in this process."""
+    if message not in _WARNED:
+        _WARNED.add(message)
+        print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def env_mismatch(policy_env: str, env_name: str) -> str | None:
+    """The warning when a policy trained on ``policy_env`` is run on another env of the same
+    sizes (say task2 on task1): it runs, but its numbers are not the trained task's."""
+    if policy_env and env_name and policy_env != env_name:
+        return (f"the policy was trained on {policy_env}, it is run on {env_name} (same sizes): "
+                f"its success rate there is not the trained task's")
+    return None
+
+
+def _check_values(kw: dict[str, Any]) -> None:
+    """Ranges of the spec's values a served policy depends on (one-line CheckpointError)."""
+    for k, v in kw.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise CheckpointError(f"policy spec field {k!r} must be finite, got {v!r}")
+    if kw["agent"] not in POLICY_AGENTS:
+        raise CheckpointError(f"policy spec: unknown agent {kw['agent']!r} (one of "
+                              f"{', '.join(POLICY_AGENTS)})")
+    if not kw["ball_radius"] > 0:
+        raise CheckpointError(f"policy spec field 'ball_radius' (l) must be positive, got "
+                              f"{kw['ball_radius']!r}")
+    if kw["sigma0"] < 0:
+        raise CheckpointError(f"policy spec field 'sigma0' (std of q_B) must be >= 0, got "
+                              f"{kw['sigma0']!r}")
+    if kw["flow_steps"] > MAX_FLOW_STEPS:
+        raise CheckpointError(f"policy spec field 'flow_steps' is {kw['flow_steps']}, more than "
+                              f"{MAX_FLOW_STEPS}: every answer would run that many Euler steps per "
+                              f"ODE (training uses 10), too slow to answer in time")
+    dt = kw.get("control_dt", 0.05)
+    if not 0 < dt <= MAX_CONTROL_DT:
+        raise CheckpointError(f"policy spec field 'control_dt' must be in (0, {MAX_CONTROL_DT:g}] "
+                              f"seconds, got {dt!r}: it stamps the chunk's time_from_start")
 
 
 class CheckpointError(ValueError):
@@ -66,6 +117,8 @@ class PolicySpec:
     num_critics: int = 0       # 'rejection': members of the critic ensemble shipped in the policy file
     latent_scale: float = 0.0  # 'squashed_gaussian' (DSRL): z = sigma_z tanh(u), u ~ N(mu(s), sigma(s)^2)
     edit_scale: float = 0.0    # QAM-E: a = clip(a_flow + sigma_a tanh(u)), u ~ N(mu(s, a_flow), sigma^2); 0 -> no edit
+    base_prior: str = "gaussian"  # latent policy's base: 'gaussian' q_B = N(0, sigma0^2 I) | 'ball' U(B_l^d) (ReFORM)
+    rejection_q: str = "mean"  # 'rejection': the candidates' score, the ensemble's 'mean' | 'min' (IFQL's code)
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -93,6 +146,7 @@ class PolicySpec:
         for k in ("obs_dim", "action_dim", "horizon", "latent_dim", "flow_steps"):
             if kw[k] <= 0:
                 raise CheckpointError(f"policy spec field {k!r} must be positive, got {kw[k]}")
+        _check_values(kw)
         if kw.get("latent_map", "project") not in ("project", "tanh_squash", "reflect"):
             raise CheckpointError(f"policy spec: unknown latent_map {kw.get('latent_map')!r}")
         if kw.get("acting", "flow") not in ACTING or kw.get("latent_prior", "ball") not in PRIORS:
@@ -105,6 +159,9 @@ class PolicySpec:
         if kw.get("edit_scale", 0.0) < 0 or (kw.get("edit_scale", 0.0) > 0 and kw.get("acting", "flow") != "flow"):
             raise CheckpointError(f"policy spec: edit_scale must be >= 0 and only with acting 'flow', got "
                                   f"{kw.get('edit_scale')!r} with {kw.get('acting', 'flow')!r}")
+        if kw.get("base_prior", "gaussian") not in ("gaussian", "ball") or kw.get("rejection_q", "mean") not in ("mean", "min"):
+            raise CheckpointError(f"policy spec: base_prior must be 'gaussian' or 'ball' and rejection_q 'mean' or "
+                                  f"'min', got {kw.get('base_prior')!r}, {kw.get('rejection_q')!r}")
         if kw["latent_dim"] != kw["horizon"] * kw["action_dim"]:
             raise CheckpointError(f"policy spec: latent_dim {kw['latent_dim']} != horizon * action_dim "
                                   f"({kw['horizon']} * {kw['action_dim']})")
@@ -159,6 +216,8 @@ class ChunkPolicy(nn.Module):
             return torch.randn(n, 2 * d, generator=generator, device=device)
         if deterministic:
             return torch.zeros(n, d, device=device)   # (rejection: one candidate per state, z = 0)
+        if self.latent_policy is not None and spec.base_prior == "ball":   # ReFORM's code: w ~ U(B_l^d)
+            return sample_uniform_ball(n, d, spec.ball_radius, generator=generator, device=device)
         if self.latent_policy is not None:
             return spec.sigma0 * torch.randn(n, d, generator=generator, device=device)
         if spec.acting == "rejection":   # N candidates per state, flattened (n * N, d)
@@ -176,8 +235,9 @@ class ChunkPolicy(nn.Module):
 
     def act_from_noise(self, s: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The deterministic part of acting: flattened chunks ``(B, d)`` in [-1, 1] and the projected rows."""
-        if self.onestep is not None:
-            return self.onestep(s, w).clamp(-1.0, 1.0), torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
+        if self.onestep is not None:   # FQL: a = mu_w(s, w); ReFORM: a = mu_w(s, proj(mu_pol(w; s)))
+            z, outside = self.latent_from_noise(w, s)
+            return self.onestep(s, z).clamp(-1.0, 1.0), outside
         if self.critic is not None:
             return self.rejection_sample(s, w), torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
         if self.latent_actor is not None:
@@ -206,7 +266,8 @@ class ChunkPolicy(nn.Module):
         b, n_cand = s.shape[0], w.shape[0] // s.shape[0]
         s_rep = s.repeat_interleave(n_cand, 0)
         a = self.decode(w, s_rep).clamp(-1.0, 1.0)
-        q = self.critic(s_rep, a).mean(0).view(b, n_cand)
+        qs = self.critic(s_rep, a)
+        q = (qs.min(0).values if self.spec.rejection_q == "min" else qs.mean(0)).view(b, n_cand)
         best = q.argmax(-1)
         return a.view(b, n_cand, -1)[torch.arange(b, device=s.device), best]
 
@@ -327,7 +388,9 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
         raise CheckpointError(f"checkpoint not found: {directory}")
     if not spec_path.is_file() or not weights_path.is_file():
         raise CheckpointError(f"{directory} is not a policy checkpoint (needs {POLICY_SPEC} and {POLICY_WEIGHTS})")
-    verify_checksums(directory, required=(POLICY_SPEC, POLICY_WEIGHTS))   # legacy folders: weights_sha256 below
+    if not verify_checksums(directory, required=(POLICY_SPEC, POLICY_WEIGHTS)):
+        # a legacy folder: only the weights' sha256 in policy.json (below) is checked, if there
+        warn_once(f"{directory}: no {CHECKSUMS}: the policy files are unverified")
     try:
         doc = json.loads(spec_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

@@ -32,13 +32,13 @@ from .agents import make_agent
 from .batches import ChunkSampler
 from .checkpoint import (checkpoint_to_resume, latest_checkpoint, load_checkpoint, prune_checkpoints, read_train_spec,
                          save_checkpoint)
-from .config import Config, precision_warning
+from .config import Config, precision_warning, upgrade_config_dict
 from .data.load import load_task, resolve_dataset_path
 from .evaluate import control_dt, evaluate
 from .policy import CheckpointError, sha256_file
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
-RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "log_every", "save_every", "keep_every", "dataset",
+RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "eval_seed", "log_every", "save_every", "keep_every", "dataset",
                      "threads", "fused", "device"}  # execution details, not the maths
 
 
@@ -140,6 +140,7 @@ class CsvLog:
 def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None:
     # A checkpoint written before a field existed ran with that field's default (every field was added
     # with the default that keeps the old behaviour): fill it in and resolve, then compare.
+    saved = upgrade_config_dict(saved)
     missing = [k for k in cfg.to_json() if k not in saved]
     if missing:
         known = {f.name for f in dataclasses.fields(Config)}
@@ -226,7 +227,7 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
                   f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)", file=sys.stderr, flush=True)
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
-    sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed)
+    sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed, targets=cfg.chunk_targets)
     agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
 
     start, earlier_s = 0, 0.0
@@ -251,7 +252,8 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
 
     def log_eval(step: int) -> dict[str, Any]:
         policy = agent.policy if cfg.device == "cpu" else copy.deepcopy(agent.policy).cpu()
-        res = evaluate(cfg.env, policy, cfg.eval_episodes, seed=10_000 + cfg.seed * 1000, env=env)
+        first = cfg.eval_seed if cfg.eval_seed >= 0 else 10_000 + cfg.seed * 1000
+        res = evaluate(cfg.env, policy, cfg.eval_episodes, seed=first, env=env)
         row = {"step": step, "success_rate": res["success_rate"], "return_mean": res["return_mean"],
                "length_mean": res["length_mean"], "episodes": res["episodes"]}
         eval_log.write(row)
@@ -267,9 +269,17 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
     code = git_commit()   # the code this process runs, whatever the checkout moves to meanwhile
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
+    # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on the
+    # device between two log rows and logged as the fraction of those steps (`<event>_frac`)
+    events: dict[str, torch.Tensor] = {}
+    event_steps = 0
     for step in range(start + 1, cfg.steps + 1):
         batch = sampler.sample(cfg.batch_size, device=None if cfg.device == "cpu" else cfg.device)
         tensors = agent.update(batch)
+        for k, v in tensors.items():
+            if k.startswith(("clipped", "nonfinite")):
+                events[k] = events[k] + v if k in events else v.clone()
+        event_steps += 1
         bar.update(1)
         saving = step % cfg.save_every == 0 or step == cfg.steps
         logging = step % cfg.log_every == 0 or step == cfg.steps
@@ -277,12 +287,16 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
         # written; on a CPU every step is checked (it costs nothing there)
         if logging or saving or tensors and next(iter(tensors.values())).device.type == "cpu":
             metrics = {k: float(v) for k, v in tensors.items()}
-            if not all(math.isfinite(v) for v in metrics.values()):
+            # nonfinite_grads='zero': that group's step was skipped and counted, the run goes on
+            if cfg.nonfinite_grads != "zero" and not all(math.isfinite(v) for v in metrics.values()):
                 bad = next(k for k, v in metrics.items() if not math.isfinite(v))
                 raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact")
         if logging:
             rate = (step - start) / max(time.time() - t0, 1e-9)
-            train_log.write({"step": step, "it_per_s": rate, "wall_s": earlier_s + time.time() - t0, **metrics})
+            fractions = {f"{k}_frac": float(v) / event_steps for k, v in events.items()}
+            events, event_steps = {}, 0
+            train_log.write({"step": step, "it_per_s": rate, "wall_s": earlier_s + time.time() - t0, **metrics,
+                             **fractions})
             if tb:
                 for k, v in metrics.items():
                     tb.add_scalar(f"train/{k}", v, step)

@@ -1,5 +1,5 @@
 """sim_bridge_node: an OGBench single-task environment in MuJoCo, behind the topics of
-docs/TOPICS.md.
+docs/topics.md.
 
     sim_bridge_node --ros-args -p env:=cube-single-play-singletask-task2-v0 -p episodes:=10
 
@@ -47,7 +47,25 @@ as many readers. ``wait_timeout_s`` bounds the wait (exit status 2).
 
 After ``episodes`` episodes (0: run until stopped) the bridge publishes the last summary, waits
 for the readers' acknowledgements, prints ``SUMMARY {json}`` on stdout and exits 0. Each finished
-episode is also printed as ``EPISODE {json}``.
+episode is also printed as ``EPISODE {json}``. An episode that cannot reset ends the run: exit
+status 4, with its ``SUMMARY`` (``aborted``).
+
+Parameters (``sim_bridge_node --help`` lists them with types, defaults and ranges). Each is
+declared with its descriptor and checked at start-up: a non-finite or out-of-range number, an
+empty topic, the same topic for observations and chunks is one ``error:`` line, exit status 1,
+before any topic exists. All are read-only but ``action_timeout_s``, which a SetParameters
+changes at once (range-checked; /rosout and /diagnostics say so). ``-p`` outside ``--ros-args``
+is ignored by ROS: the bridge warns.
+
+Mixed sources. A second answer to an observation already answered (``duplicate_chunks``), more
+than one publisher of the chunk topic in the graph (``action_chunk_publishers``), or another
+bridge's status on /diagnostics for the same observation topic (``other_bridges``: each bridge
+reports a ``bridge_id``) is an ERROR line ``mixed sources: ...`` and a level-2 /diagnostics
+status with ``source_problem``. A chunk for an observation that timed out is ``late_chunks``;
+``stale_chunks`` counts every chunk dropped for its stamp.
+
+``~/reset_episode`` (``std_srvs/srv/Trigger``, rclpy backend): ends the running episode now (its
+summary has ``reset`` 1, not a success) and starts the next (or finishes after ``episodes``).
 """
 
 from __future__ import annotations
@@ -55,18 +73,20 @@ from __future__ import annotations
 import array
 import json
 import math
+import os
 import sys
 import time
+import uuid
 import warnings
 from collections import deque
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from laser_ros import topics
-from laser_ros.comm import create_node, msg_type
+from laser_ros.comm import ParameterError, create_node, msg_type, parse_ros_args
 from laser_ros.topics import TOPICS
-from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, declare_parameters, one_line, stamp_ns
+from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, one_line, stamp_ns
 
 # gymnasium's passive env checker warns about OGBench's float64 bounds at the first reset
 warnings.filterwarnings('ignore', message='.*precision lowered by casting.*')
@@ -75,37 +95,135 @@ DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
 STATUS_NAME = 'sim_bridge_node'
 EXIT_STARTUP = 2
 EXIT_TIMEOUTS = 3
+EXIT_SIMULATION = 4
+# answered / timed-out observation stamps remembered to tell a duplicate answer from a late one
+STAMP_MEMORY = 256
 
-PARAMETERS: dict[str, tuple[Any, Any, str]] = {
-    'env': (DEFAULT_ENV, str, 'OGBench single-task environment'),
-    'seed': (0, int, 'episode i resets with seed + i'),
-    'episodes': (0, int, 'exit after this many episodes (0: run until stopped)'),
-    'control_period_s': (0.0, float, '0: lockstep (apply a chunk as soon as it arrives); > 0: realtime, one action per period'),
-    'action_timeout_s': (10.0, float, 'no valid chunk this long after an observation: one hold action, a fresh observation'),
-    'max_consecutive_timeouts': (0, int, 'give up (exit 3) after this many timeouts in a row (0: never)'),
-    'max_chunk_points': (256, int, 'largest accepted chunk (until the policy identity gives h)'),
-    'wait_for_subscribers': (1, int, 'readers of the observation topic needed before the first observation'),
-    'wait_for_recorder': (False, bool, 'also wait for a reader on every other topic'),
-    'extra_readers': (0, int, 'readers besides the policy node and the recorder (laser-rollout --foxglove: '
-                              'the foxglove_bridge_node) that every topic and the action chunks need too'),
-    'policy_check': (True, bool, "wait for the policy node's identity on /diagnostics and check its sizes"),
-    'wait_timeout_s': (60.0, float, 'give up start-up after this long (0: wait forever)'),
-    'observation_topic': ('/laser/observation', str, 'output: sensor_msgs/JointState'),
-    'action_topic': ('/laser/action_chunk', str, 'input: trajectory_msgs/JointTrajectory'),
-    'step_topic': ('/sim/step', str, 'output: diagnostic_msgs/DiagnosticArray per step'),
-    'effector_topic': ('/sim/effector', str, 'output: geometry_msgs/PointStamped per step'),
-    'episode_topic': ('/sim/episode', str, 'output: diagnostic_msgs/DiagnosticArray per episode (transient-local)'),
-    'clock_topic': ('/clock', str, 'output: rosgraph_msgs/Clock (sim time)'),
-    'diagnostics_topic': ('/diagnostics', str, 'output (own status) and input (policy identity)'),
-    'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status'),
-    'camera': (False, bool, 'also publish rendered camera frames (sensor_msgs/CompressedImage)'),
-    'camera_width': (160, int, 'camera frame width in pixels'),
-    'camera_height': (120, int, 'camera frame height in pixels'),
-    'camera_fps': (10.0, float, 'frames per second of SIM time: one every round(1/(fps*dt)) steps, plus reset and last state'),
-    'camera_format': ('jpeg', str, 'frame encoding: jpeg or png'),
-    'camera_quality': (85, int, 'JPEG quality (1..100)'),
-    'camera_topic': (topics.CAMERA, str, 'output: sensor_msgs/CompressedImage (with camera:=true)'),
+class Param(NamedTuple):
+    """One parameter: its default, type, description, accepted range (inclusive; None: open)
+    and whether it may change at run time (``live``; else it is declared read-only)."""
+
+    default: Any
+    type: Any
+    description: str
+    min: float | None = None
+    max: float | None = None
+    live: bool = False
+    choices: tuple[Any, ...] | None = None
+
+
+INT64_MAX = 2 ** 63 - 1
+# the longest wait a run can mean (an hour, a day); a larger one is a typo, NaN/inf a bug
+MAX_SECONDS = 86_400.0
+
+PARAMETERS: dict[str, Param] = {
+    'env': Param(DEFAULT_ENV, str, 'OGBench single-task environment'),
+    'seed': Param(0, int, 'episode i resets with seed + i', 0, INT64_MAX),
+    'episodes': Param(0, int, 'exit after this many episodes (0: run until stopped)', 0, INT64_MAX),
+    'control_period_s': Param(0.0, float, '0: lockstep (apply a chunk as soon as it arrives); '
+                                          '> 0: realtime, one action per period', 0.0, 60.0),
+    'action_timeout_s': Param(10.0, float, 'no valid chunk this long after an observation: one '
+                                           'hold action, a fresh observation', 0.001, MAX_SECONDS,
+                              live=True),
+    'max_consecutive_timeouts': Param(0, int, 'give up (exit 3) after this many timeouts in a row '
+                                              '(0: never)', 0, INT64_MAX),
+    'max_chunk_points': Param(256, int, 'largest accepted chunk (until the policy identity '
+                                        'gives h)', 1, 65_536),
+    'wait_for_subscribers': Param(1, int, 'readers of the observation topic needed before the '
+                                          'first observation', 0, 1000),
+    'wait_for_recorder': Param(False, bool, 'also wait for a reader on every other topic'),
+    'extra_readers': Param(0, int, 'readers besides the policy node and the recorder '
+                                   '(laser-rollout --foxglove: the foxglove_bridge_node) that '
+                                   'every topic and the action chunks need too', 0, 1000),
+    'policy_check': Param(True, bool, "wait for the policy node's identity on /diagnostics and "
+                                      'check its sizes'),
+    'wait_timeout_s': Param(60.0, float, 'give up start-up after this long (0: wait forever)',
+                            0.0, MAX_SECONDS),
+    'observation_topic': Param('/laser/observation', str, 'output: sensor_msgs/JointState'),
+    'action_topic': Param('/laser/action_chunk', str, 'input: trajectory_msgs/JointTrajectory'),
+    'step_topic': Param('/sim/step', str, 'output: diagnostic_msgs/DiagnosticArray per step'),
+    'effector_topic': Param('/sim/effector', str, 'output: geometry_msgs/PointStamped per step'),
+    'episode_topic': Param('/sim/episode', str, 'output: diagnostic_msgs/DiagnosticArray per '
+                                                'episode (transient-local)'),
+    'clock_topic': Param('/clock', str, 'output: rosgraph_msgs/Clock (sim time)'),
+    'diagnostics_topic': Param('/diagnostics', str, 'output (own status) and input (policy '
+                                                    'identity)'),
+    'diagnostics_period_s': Param(1.0, float, 'period of the /diagnostics status', 0.05, 3600.0),
+    'camera': Param(False, bool, 'also publish rendered camera frames '
+                                 '(sensor_msgs/CompressedImage)'),
+    'camera_width': Param(160, int, 'camera frame width in pixels', 1, 8192),
+    'camera_height': Param(120, int, 'camera frame height in pixels', 1, 8192),
+    'camera_fps': Param(10.0, float, 'frames per second of SIM time: one every round(1/(fps*dt)) '
+                                     'steps, plus reset and last state', 0.001, 1000.0),
+    'camera_format': Param('jpeg', str, 'frame encoding: jpeg or png'),
+    'camera_quality': Param(85, int, 'JPEG quality (1..100)', 1, 100),
+    'camera_topic': Param(topics.CAMERA, str, 'output: sensor_msgs/CompressedImage (with '
+                                              'camera:=true)'),
 }
+TOPIC_PARAMETERS = tuple(k for k in PARAMETERS if k.endswith('_topic'))
+
+
+def range_text(p: Param) -> str:
+    """'>= 0', '0.001..86400', '' (no range)."""
+    if p.choices is not None:
+        return ' | '.join(map(str, p.choices))
+    if p.min is None and p.max is None:
+        return ''
+    fmt = (lambda x: f'{x:g}') if p.type is float else (lambda x: str(int(x)))
+    if p.max is None or (p.type is int and p.max == INT64_MAX):
+        return f'>= {fmt(p.min)}'
+    if p.min is None:
+        return f'<= {fmt(p.max)}'
+    return f'{fmt(p.min)}..{fmt(p.max)}'
+
+
+def declare_checked(node: Any, table: dict[str, Param]) -> dict[str, Any]:
+    """Declare every parameter of ``table`` with its descriptor (type, description, range,
+    read-only unless ``live``); the node refuses a non-finite or out-of-range value with
+    ParameterError (one line naming it, exit status 1) before anything starts. A topic
+    parameter must name a topic."""
+    out = {}
+    for name, p in table.items():
+        out[name] = node.declare_parameter(name, p.default, p.type, description=p.description,
+                                           read_only=not p.live, min=p.min, max=p.max,
+                                           choices=p.choices)
+        if name.endswith('_topic') and not str(out[name]).strip():
+            raise ParameterError(f"parameter '{name}' of node '{node.fully_qualified_name}' "
+                                 'must name a topic, got an empty string', name)
+    return out
+
+
+def type_name(t: Any) -> str:
+    return {bool: 'bool', int: 'int', float: 'double', str: 'string'}.get(t, str(t))
+
+
+def parameters_help(prog: str, doc: str, table: dict[str, Param]) -> str:
+    """``--help``: what the node does, then every parameter with its type, default, range and
+    whether it can change at run time."""
+    lines = [f'usage: {prog} [--ros-args -p NAME:=VALUE ... [--params-file FILE] [-r FROM:=TO]]',
+             '', doc.strip().split('\n\n')[0], '', 'parameters (NAME (TYPE, default, range, '
+             'read-only | live): description):']
+    for name, p in table.items():
+        rng = range_text(p)
+        lines.append(f'  {name} ({type_name(p.type)}, default {p.default!r}'
+                     + (f', {rng}' if rng else '') + (', live' if p.live else ', read-only')
+                     + f'): {p.description}')
+    return '\n'.join(lines) + '\n'
+
+
+def command_line_manners(prog: str, doc: str, table: dict[str, Param], argv: list[str]) -> bool:
+    """``--help``/``-h`` (outside ``--ros-args``): print the parameters, return True (exit 0).
+    A ``-p x:=y`` outside ``--ros-args`` would be silently ignored: warn (one line)."""
+    rest = parse_ros_args(list(argv)).non_ros_args[1:]
+    if '-h' in rest or '--help' in rest:
+        sys.stdout.write(parameters_help(prog, doc, table))
+        return True
+    for i, a in enumerate(rest):
+        if a in ('-p', '--param'):
+            given = ' '.join(rest[i:i + 2])
+            print(f"warning: '{given}' is outside --ros-args and ignored: use "
+                  f"{prog} --ros-args {given}", file=sys.stderr, flush=True)
+    return False
 
 
 def format_action(a: np.ndarray) -> str:
@@ -140,18 +258,14 @@ def camera_config(params: dict[str, Any]) -> Any:
 
 
 class BridgeNode:
-    def __init__(self, node: Any, params: dict[str, Any]) -> None:
-        from sim_bridge.simulation import Simulation  # noqa: PLC0415  (imports MuJoCo)
-
+    def __init__(self, node: Any, params: dict[str, Any], sim: Any) -> None:
+        """``params``: declared and checked (declare_checked); ``sim``: make_simulation's."""
         self.node = node
         self.p = params
         self.log = node.get_logger()
-        self.sim = Simulation(params['env'], seed=params['seed'], episodes=params['episodes'],
-                              camera=camera_config(params))
+        self.sim = sim
         self.lockstep = float(params['control_period_s']) <= 0
-        self.timeout_s = float(params['action_timeout_s'])
-        if self.timeout_s <= 0:
-            raise SystemExit('error: action_timeout_s must be > 0')
+        self.timeout_s = float(params['action_timeout_s'])   # live: on_timeout_change
         self.exit_code = 0
 
         T = msg_type
@@ -164,7 +278,7 @@ class BridgeNode:
         self.Clock = T('rosgraph_msgs/msg/Clock')
         self.CompressedImage = T('sensor_msgs/msg/CompressedImage')
 
-        q = {name: t.qos for name, t in TOPICS.items()}  # docs/TOPICS.md
+        q = {name: t.qos for name, t in TOPICS.items()}  # docs/topics.md
         self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], q[topics.OBSERVATION])
         self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], q[topics.STEP])
         self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], q[topics.EFFECTOR])
@@ -199,7 +313,16 @@ class BridgeNode:
         self.policy_steps = 0
         self.timeouts = 0
         self.consecutive_timeouts = 0
-        self.stale = 0
+        self.stale = 0                    # every chunk dropped for its stamp (the sum of:)
+        self.duplicates = 0               # ... for an observation already answered
+        self.late = 0                     # ... for one that timed out
+        self.answered: deque[int] = deque(maxlen=STAMP_MEMORY)
+        self.timed_out: deque[int] = deque(maxlen=STAMP_MEMORY)
+        # other sources on our topics (a second policy node, a second bridge): see sources_check
+        self.bridge_id = f'{node.fully_qualified_name} pid {os.getpid()} {uuid.uuid4().hex[:8]}'
+        self.other_bridges: dict[str, float] = {}
+        self.chunk_publishers = 0
+        self.source_problems: dict[str, str] = {}
         self.rejected = 0
         self.rejected_kinds: dict[str, int] = {}
         self.last_reject_reason = ''
@@ -213,14 +336,55 @@ class BridgeNode:
         node.create_timer(0.02, self.on_control)
         if not self.lockstep:
             node.create_timer(float(params['control_period_s']), self.on_tick)
-        node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
+        node.create_timer(float(params['diagnostics_period_s']), self.publish_diagnostics)
+        node.on_parameter_change('action_timeout_s', self.on_timeout_change)
+        self.reset_service = self._offer_reset_service()
+
+    # ---------------------------------------------------------------- live control
+    def on_timeout_change(self, value: float) -> str | None:
+        """``action_timeout_s`` set at run time (range and finiteness checked by the node):
+        the observation waiting now is held against the new value too (the node logs the
+        change on /rosout; /diagnostics carries it from this status on)."""
+        self.timeout_s = float(value)
+        self.publish_diagnostics()
+        return None
+
+    def _offer_reset_service(self) -> Any:
+        """``~/reset_episode`` (std_srvs/srv/Trigger), where the backend has services."""
+        try:
+            srv = self.node.create_service('std_srvs/srv/Trigger', '~/reset_episode',
+                                           self.on_reset_episode)
+        except ImportError as e:  # the message package is not installed: say what is missing
+            self.log.warning(f'~/reset_episode not offered: {one_line(e)}')
+            return None
+        if srv is None:
+            self.log.info('~/reset_episode not offered: this backend has no services')
+        return srv
+
+    def on_reset_episode(self, request: Any, response: Any) -> Any:
+        """End the running episode now (its summary says ``reset`` 1, not a success) and start
+        the next one (or finish, after ``episodes``); a chunk for the abandoned observation is
+        dropped as stale."""
+        sim = self.sim
+        if self.state != 'running' or sim.needs_reset or sim.summary is None:
+            response.success = False
+            response.message = f'no episode is running (bridge {self.state})'
+            return response
+        ep, length = sim.episode, sim.summary.length
+        sim.end_now()
+        self.queue, self.qi, self.cur_stamp = [], 0, -1
+        response.success = True
+        response.message = f'episode {ep} ended at step {length} (reset)'
+        self.log.info(f'~/reset_episode: {response.message}')
+        self.end_episode()
+        return response
 
     # ---------------------------------------------------------------- logging
     def fail(self, code: int, text: str) -> None:
         self.log.error(text)
         self.exit_code = code
         self.state = 'done'
-        # an aborted run still reports what it did (issue 14): the episodes finished so far, and why
+        # an aborted run still reports what it did: the episodes finished so far, and why
         print('SUMMARY', json.dumps({**self.run_summary(), 'aborted': True, 'exit_code': code,
                                      'error': one_line(text)}), flush=True)
         self.node.request_shutdown()
@@ -283,7 +447,9 @@ class BridgeNode:
             return
         ident, mine = None, None
         for st in msg.status:
-            if st.name == POLICY_STATUS:
+            if st.name == STATUS_NAME:
+                self.on_bridge_status({kv.key: kv.value for kv in st.values})
+            elif st.name == POLICY_STATUS:
                 ident = {kv.key: kv.value for kv in st.values}
             elif st.name.startswith(POLICY_STATUS + '/'):
                 # a fleet node (robots:=N) also reports each robot: ours is the one publishing our
@@ -295,6 +461,22 @@ class BridgeNode:
             if mine is not None:
                 ident['action_chunk_subscribers'] = mine.get('action_chunk_subscribers', '0')
             self._check_identity(ident)
+
+    def on_bridge_status(self, v: dict[str, str]) -> None:
+        """Another bridge's status: one on our observation topic means two simulations whose
+        observations the policy answers alike -- their stamps collide, the runs mix."""
+        other = v.get('bridge_id', '')
+        if not other or other == self.bridge_id:
+            return
+        if v.get('observation_topic') != self.obs_pub.topic_name:
+            return   # another robot of a fleet, on its own topics
+        if other not in self.other_bridges:
+            self.report_source('other_bridges',
+                               f'another sim_bridge_node ({other}) publishes observations on '
+                               f'{self.obs_pub.topic_name}: the policy answers both, their '
+                               'stamps collide and the runs mix; give each bridge its own '
+                               'topics (a namespace: laser_ros.fleet)')
+        self.other_bridges[other] = time.monotonic()
 
     def on_control(self) -> None:
         now = time.monotonic()
@@ -323,7 +505,13 @@ class BridgeNode:
 
     # ---------------------------------------------------------------- observations
     def start_episode(self) -> None:
-        self.sim.reset()
+        try:
+            self.sim.reset()
+        except Exception as e:  # noqa: BLE001  (a run that cannot go on must end, not hang)
+            self.fail(EXIT_SIMULATION, f'episode {self.sim.episode} (seed '
+                                       f'{self.sim.seed + self.sim.episode}) cannot reset: '
+                                       f'{one_line(f"{type(e).__name__}: {e}")}')
+            return
         self.publish_frame()
         self.publish_observation()
 
@@ -380,10 +568,7 @@ class BridgeNode:
     def on_chunk(self, msg: Any) -> None:
         stamp = stamp_ns(msg.header.stamp)
         if self.state != 'running' or stamp != self.cur_stamp:
-            self.stale += 1
-            self.log.warning(f'dropped a stale action chunk (stamp {stamp} ns, frame '
-                             f'{msg.header.frame_id!r}; waiting for {self.cur_stamp} ns)',
-                             throttle_duration_sec=1.0)
+            self.drop_stale(stamp, msg.header.frame_id)
             return
         try:
             actions = self.validate_chunk(msg)
@@ -391,6 +576,7 @@ class BridgeNode:
             self.reject(e)
             return
         self.cur_stamp = -1
+        self.answered.append(stamp)
         self.consecutive_timeouts = 0
         self.round_trips.append(time.monotonic() - self.cur_sent)
         self.queue, self.qi, self.chunk_stamp = actions, 0, stamp
@@ -399,6 +585,51 @@ class BridgeNode:
                 pass
             if self.state == 'running' and self.cur_stamp < 0:
                 self.after_chunk()
+
+    def drop_stale(self, stamp: int, frame: str) -> None:
+        """A chunk for another stamp: never applied, counted. One for an observation already
+        answered is a second answer: a second source of chunks (or a second bridge whose
+        observations share our stamps) -- reported as an ERROR, not as a stale chunk."""
+        self.stale += 1
+        if stamp in self.answered:
+            self.duplicates += 1
+            self.report_source('duplicates',
+                               f'{self.duplicates} observations answered twice (the last: '
+                               f'{stamp} ns, frame {frame!r}): a second publisher of '
+                               f'{self.chunk_sub.topic_name} answers them '
+                               f'({self.chunk_sub.get_publisher_count()} matched), or a '
+                               f'second bridge publishes on {self.obs_pub.topic_name}; the '
+                               'bridge applies whichever chunk arrives first')
+            return
+        if stamp in self.timed_out:
+            self.late += 1
+        self.log.warning(f'dropped a stale action chunk (stamp {stamp} ns, frame {frame!r}; '
+                         f'waiting for {self.cur_stamp} ns)', throttle_duration_sec=1.0)
+
+    def report_source(self, kind: str, text: str) -> None:
+        """A problem with who publishes on our topics (``kind``: duplicates, other_bridges,
+        graph): ERROR (throttled), /diagnostics level 2 with ``source_problem``. Evidence (a
+        second answer, another bridge) sticks; the graph count's lasts while the count does."""
+        text = one_line(text)
+        self.source_problems[kind] = text
+        self.log.error(f'mixed sources: {text}', throttle_duration_sec=5.0)
+
+    @property
+    def source_problem(self) -> str:
+        return one_line('; '.join(self.source_problems.values()), 900)
+
+    def sources_check(self) -> None:
+        """Graph query, at each diagnostics period: more than one publisher of our chunk topic
+        is an error (unless it is one node restarting: then the duplicates say so)."""
+        n = self.chunk_sub.get_publisher_count()
+        if n > 1 and n != self.chunk_publishers:
+            self.report_source('graph',
+                               f'{n} publishers of {self.chunk_sub.topic_name}: more than one '
+                               'policy node answers this bridge (a restarted node\'s '
+                               'predecessor can linger in the graph for a few seconds)')
+        elif n <= 1:
+            self.source_problems.pop('graph', None)
+        self.chunk_publishers = n
 
     def reject(self, e: 'ChunkRejected') -> None:
         """Count and log a bad chunk (Simulation.reject: the episode's rejected_actions)."""
@@ -413,7 +644,9 @@ class BridgeNode:
         """Apply the next action of the queue; False when the episode ended."""
         a = self.queue[self.qi]
         self.qi += 1
-        rec = self.sim.step(a, obs_stamp_ns=self.chunk_stamp, chunk_index=self.qi - 1)
+        rec = self.step_sim(a, obs_stamp_ns=self.chunk_stamp, chunk_index=self.qi - 1)
+        if rec is None:
+            return False
         self.policy_steps += 1
         self.publish_step(rec)
         if rec.done:
@@ -421,6 +654,17 @@ class BridgeNode:
             self.end_episode()
             return False
         return True
+
+    def step_sim(self, a: np.ndarray, **kw: Any) -> Any:
+        """Simulation.step, or None after ending the run (exit 4) when MuJoCo fails: a run
+        that cannot go on must end, not wait for a chunk that will never be asked for."""
+        try:
+            return self.sim.step(a, **kw)
+        except Exception as e:  # noqa: BLE001
+            self.queue, self.qi = [], 0
+            self.fail(EXIT_SIMULATION, f'episode {self.sim.episode}: the simulation step failed: '
+                                       f'{one_line(f"{type(e).__name__}: {e}")}')
+            return None
 
     def after_chunk(self) -> None:
         """The chunk is used up (episode still running): ask for the next one."""
@@ -444,12 +688,15 @@ class BridgeNode:
     def on_timeout(self) -> None:
         stamp = self.cur_stamp
         self.cur_stamp = -1
+        self.timed_out.append(stamp)
         self.timeouts += 1
         self.consecutive_timeouts += 1
         self.log.warning(f'no valid action chunk {self.timeout_s:g} s after observation {stamp} ns: '
                          'applying one hold action (zeros)', throttle_duration_sec=1.0)
-        rec = self.sim.step(np.zeros(self.sim.action_dim), obs_stamp_ns=stamp, chunk_index=0,
+        rec = self.step_sim(np.zeros(self.sim.action_dim), obs_stamp_ns=stamp, chunk_index=0,
                             source='timeout_hold')
+        if rec is None:
+            return
         self.publish_step(rec)
         limit = int(self.p['max_consecutive_timeouts'])
         if limit > 0 and self.consecutive_timeouts >= limit:
@@ -497,6 +744,8 @@ class BridgeNode:
                 # node killed mid-publish reaches the bridge but not the recorder; a recorder that
                 # matched the policy node late) -- sim_bridge.analysis checks it
                 KV(key='action', value=format_action(rec.action))]
+        # the state after the step (and the reset state at step 1): laser-data from-bags
+        vals += [KV(key=k, value=format_action(v)) for k, v in rec.state.items()]
         self.step_pub.publish(self.DiagnosticArray(
             header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
             status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)]))
@@ -542,6 +791,8 @@ class BridgeNode:
             **({'camera_frames': self.frames} if self.camera_pub is not None else {}),
             'observations': self.observations, 'timeouts': self.timeouts,
             'rejected_chunks': self.rejected, 'stale_chunks': self.stale,
+            'duplicate_chunks': self.duplicates, 'late_chunks': self.late,
+            'source_problem': self.source_problem,
             'run_s': busy, 'steps_per_s': (self.steps / busy) if busy > 0 else None,
             # the policy's share of the run: observation out -> chunk in (ROS both ways + inference)
             'round_trip_ms': self._percentiles(self.round_trips),
@@ -572,6 +823,7 @@ class BridgeNode:
 
     # ---------------------------------------------------------------- diagnostics
     def publish_diagnostics(self) -> None:
+        self.sources_check()
         sim = self.sim
         v = {'env': sim.env_name, 'seed': str(sim.seed),
              'mode': 'lockstep' if self.lockstep else 'realtime',
@@ -585,13 +837,20 @@ class BridgeNode:
              **{f'rejected_{k}': str(n) for k, n in sorted(self.rejected_kinds.items())},
              'last_reject_reason': self.last_reject_reason,
              'timeouts': str(self.timeouts), 'stale_chunks': str(self.stale),
+             'duplicate_chunks': str(self.duplicates), 'late_chunks': str(self.late),
+             'action_chunk_publishers': str(self.chunk_publishers),
+             'other_bridges': ', '.join(sorted(self.other_bridges)),
+             'source_problem': self.source_problem,
+             'bridge_id': self.bridge_id, 'observation_topic': self.obs_pub.topic_name,
+             'action_topic': self.chunk_sub.topic_name,
              'waiting_ticks': str(self.waiting_ticks)}
         if self.camera_pub is not None:
             v['camera_frames'] = str(self.frames)
         level = 1 if (self.rejected or self.timeouts) else 0
-        if self.exit_code:
+        if self.exit_code or self.source_problem:
             level = 2
         msg = (f'{len(sim.summaries)} episodes, {self.steps} steps'
+               + (f'; MIXED SOURCES: {self.source_problem}' if self.source_problem else '')
                + (f', {self.rejected} rejected chunks' if self.rejected else '')
                + (f', {self.timeouts} timeouts' if self.timeouts else ''))
         st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=msg,
@@ -601,29 +860,57 @@ class BridgeNode:
                                                    status=[st]))
 
 
-def main(argv: list[str] | None = None) -> int:
-    node = create_node('sim_bridge_node', argv=sys.argv if argv is None else argv)
-    try:
-        params = declare_parameters(node, PARAMETERS)
-        node.check_parameters()
-        from sim_bridge.camera import RenderError  # noqa: PLC0415
+def check_topics(params: dict[str, Any]) -> None:
+    """The observation and action topics must differ (the bridge would read its own
+    observations as chunks): ParameterError, one line."""
+    if params['observation_topic'].strip() == params['action_topic'].strip():
+        raise ParameterError(f"parameters 'observation_topic' and 'action_topic' are both "
+                             f"{params['action_topic']!r}: give each its own topic",
+                             'action_topic')
 
+
+def make_simulation(params: dict[str, Any]) -> Any:
+    """The Simulation of ``params`` (MuJoCo imported here); an env that cannot be made: exit 2
+    with one line naming it (RenderError: off-screen GL does not work here)."""
+    from sim_bridge.camera import RenderError  # noqa: PLC0415
+    from sim_bridge.simulation import Simulation  # noqa: PLC0415
+
+    try:
+        return Simulation(params['env'], seed=params['seed'], episodes=params['episodes'],
+                          camera=camera_config(params))
+    except RenderError as e:
+        raise SystemExit(f'error: {one_line(e, 600)}') from None
+    except Exception as e:  # noqa: BLE001  (unknown env name, MuJoCo failure: one line)
+        raise SystemExit(f'error: cannot make env {params["env"]!r}: '
+                         f'{one_line(f"{type(e).__name__}: {e}")}') from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv if argv is None else argv
+    if command_line_manners('sim_bridge_node', __doc__, PARAMETERS, argv):
+        return 0
+    node = create_node('sim_bridge_node', argv=argv)
+    try:
+        params = declare_checked(node, PARAMETERS)
+        node.check_parameters()
+        check_topics(params)
         try:
             camera_config(params)
         except ValueError as e:  # a bad camera_* value (with camera:=true)
             print(f'error: {one_line(e)}', file=sys.stderr, flush=True)
             return EXIT_STARTUP
         try:
-            bridge = BridgeNode(node, params)
-        except SystemExit:
-            raise
-        except RenderError as e:  # camera:=true, but off-screen GL does not work here: one line
-            print(f'error: {one_line(e, 600)}', file=sys.stderr, flush=True)
+            sim = make_simulation(params)
+        except SystemExit as e:
+            print(e.code, file=sys.stderr, flush=True)
             return EXIT_STARTUP
-        except Exception as e:  # noqa: BLE001  (unknown env name, MuJoCo failure: one line)
-            raise SystemExit(f'error: cannot make env {params["env"]!r}: '
+        try:
+            bridge = BridgeNode(node, params, sim)
+        except (SystemExit, KeyboardInterrupt):
+            raise
+        except Exception as e:  # noqa: BLE001  (a topic name rmw refuses: one line)
+            raise SystemExit(f'error: cannot set up the bridge\'s topics: '
                              f'{one_line(f"{type(e).__name__}: {e}")}') from None
-        sim = bridge.sim
         node.get_logger().info(f'{sim.env_name}: observations of {sim.obs_dim}, actions of '
                                f'{sim.action_dim}, dt {sim.dt:g} s; publishing '
                                f'{bridge.obs_pub.topic_name}, waiting for the policy node')

@@ -1,5 +1,5 @@
 """Camera frames of the simulation, free of any ROS API: off-screen MuJoCo rendering of the
-OGBench scene and JPEG/PNG encoding with Pillow (issue 16).
+OGBench scene and JPEG/PNG encoding with Pillow.
 
 The camera only reads the simulation state (``mujoco.Renderer.update_scene`` copies it into a
 scene; nothing is written back), so a rollout with the camera on has exactly the observations,

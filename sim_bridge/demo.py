@@ -59,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-camera", action="store_true",
                     help="no camera frames, no videos (faster: software rendering dominates the rollout)")
     args = ap.parse_args(argv)
+    if args.episodes < 1 or args.seed < 0:  # before a policy is trained for nothing
+        ap.error(f"--episodes must be >= 1 and --seed >= 0, got {args.episodes} and {args.seed}")
     root = Path.cwd()
 
     shipped = Path(DEFAULT_CHECKPOINT)

@@ -4,7 +4,7 @@
     laser-rollout --episodes 3 --control-period 0.05 --foxglove   # started as a fourth process
 
 Raw subscriptions (the CDR bytes exactly as received, as ``mcap_recorder`` takes them) on every
-topic of docs/TOPICS.md (or the ``topics`` parameter, same syntax as the recorder's), each with
+topic of docs/topics.md (or the ``topics`` parameter, same syntax as the recorder's), each with
 the contract's QoS; every sample is handed unchanged to a ``foxglove-sdk`` WebSocket server
 (PyPI ``foxglove-sdk``: ``pip install 'laser-ros[foxglove]'``). Each topic is one channel with
 message encoding ``cdr`` and a ``ros2msg`` schema named ``pkg/msg/Type`` whose text is the full
@@ -48,7 +48,7 @@ PARAMETERS: dict[str, tuple[Any, Any, str]] = {
     'host': ('127.0.0.1', str, 'address to bind: 127.0.0.1 (default) accepts clients on this machine '
                                'only; any other (0.0.0.0...) is your decision: no authentication, no TLS'),
     'port': (DEFAULT_PORT, int, 'TCP port of the WebSocket server (0: any free port)'),
-    'topics': ([], 'string[]', 'topics: "name" (a docs/TOPICS.md topic) or "name:pkg/msg/Type"; empty: all of TOPICS.md'),
+    'topics': ([], 'string[]', 'topics: "name" (a docs/topics.md topic) or "name:pkg/msg/Type"; empty: all of topics.md'),
     'server_name': ('laser-ros', str, 'server name shown in Foxglove'),
     'message_backlog': (1024, int, 'messages buffered per client before the oldest is dropped'),
 }

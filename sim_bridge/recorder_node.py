@@ -2,7 +2,7 @@
 
     mcap_recorder --ros-args -p bag:=bags/my_run
 
-Raw subscriptions (the CDR bytes exactly as received) on every topic of docs/TOPICS.md (or the
+Raw subscriptions (the CDR bytes exactly as received) on every topic of docs/topics.md (or the
 ``topics`` parameter), each with the contract's QoS (best-effort for ``/clock``,
 transient-local for ``/sim/episode`` and ``/laser/action_chunk``), written by ``sim_bridge.bag.BagWriter``: MCAP profile
 ros2, ``cdr`` messages, ``ros2msg`` schemas, channel metadata ``offered_qos_profiles`` (the
@@ -30,6 +30,10 @@ recording started (source timestamp earlier) are dropped: they answer observatio
 does not have.
 
 stdout: ``RECORDING <bag dir>`` once subscribed, ``BAG <bag dir> <messages>`` once closed.
+
+Parameters (``mcap_recorder --help``): all read-only (nothing can change while a bag is open: a
+SetParameters is refused); numbers checked for finiteness and range, ``compression`` against its
+choices and every topic's type before the bag directory is created: one ``error:`` line, exit 1.
 """
 
 from __future__ import annotations
@@ -49,27 +53,34 @@ from laser_ros.comm import (
     VOLATILE,
     QoSProfile,
     create_node,
+    msg_type,
     offered_qos_profiles_yaml,
 )
-from laser_ros.policy_node import declare_parameters
 from laser_ros.topics import LATCHED_TOPICS, TOPICS
 from sim_bridge.bag import BagWriteError
+from sim_bridge.bridge_node import Param, command_line_manners, declare_checked
 
-# docs/TOPICS.md: topic -> (type, reliability, durability, depth)
+# docs/topics.md: topic -> (type, reliability, durability, depth)
 CONTRACT: dict[str, tuple[str, str, str, int]] = {
     name: (t.type_name, t.qos.reliability, t.qos.durability, t.qos.depth) for name, t in TOPICS.items()}
 # the recorder's readers keep more than the writers: a burst must not overflow them
 READER_DEPTH = 1000
 
-PARAMETERS: dict[str, tuple[Any, Any, str]] = {
-    'bag': ('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
-    'bags_dir': ('bags', str, 'where the default bag directory goes'),
-    'topics': ([], 'string[]', 'topics: "name" (a docs/TOPICS.md topic) or "name:pkg/msg/Type"; empty: all of TOPICS.md'),
-    'chunk_size': (64 * 1024, int, 'MCAP chunk size in bytes (bounds the SIGKILL loss)'),
-    'flush_every_s': (0.25, float, 'write the open chunk out when its oldest message is this old'),
-    'flush_every_n': (1000, int, 'write the open chunk out at this many messages'),
-    'compression': ('none', str, 'chunk compression: none, zstd or lz4'),
-    'fsync': (False, bool, 'fsync after every periodic flush (power-loss safety, slower)'),
+# Nothing here can change while a bag is open: every parameter is read-only (a SetParameters
+# is refused); each number is checked at start-up, before the bag directory is created.
+PARAMETERS: dict[str, Param] = {
+    'bag': Param('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
+    'bags_dir': Param('bags', str, 'where the default bag directory goes'),
+    'topics': Param([], 'string[]', 'topics: "name" (a docs/topics.md topic) or '
+                                    '"name:pkg/msg/Type"; empty: all of topics.md'),
+    'chunk_size': Param(64 * 1024, int, 'MCAP chunk size in bytes (bounds the SIGKILL loss)',
+                        1, 1 << 30),
+    'flush_every_s': Param(0.25, float, 'write the open chunk out when its oldest message is '
+                                        'this old', 0.001, 3600.0),
+    'flush_every_n': Param(1000, int, 'write the open chunk out at this many messages',
+                           1, 10_000_000),
+    'compression': Param('none', str, 'chunk compression', choices=('none', 'zstd', 'lz4')),
+    'fsync': Param(False, bool, 'fsync after every periodic flush (power-loss safety, slower)'),
 }
 
 
@@ -116,8 +127,14 @@ def parse_topics(entries: list[str]) -> dict[str, tuple[str, str, str, int]]:
         elif name in CONTRACT:
             out[name] = CONTRACT[name]
         else:
-            raise SystemExit(f"error: topic {name!r} is not in docs/TOPICS.md: give its type "
+            raise SystemExit(f"error: topic {name!r} is not in docs/topics.md: give its type "
                              f"as '{name}:pkg/msg/Type'")
+    for name, (typ, *_rest) in out.items():
+        try:
+            msg_type(typ)
+        except Exception as e:  # noqa: BLE001  (unknown or uninstalled type: one line)
+            raise SystemExit(f'error: topic {name!r}: cannot record type {typ!r}: '
+                             f'{" ".join(str(e).split())}') from None
     return out
 
 
@@ -127,9 +144,9 @@ class Recorder:
 
         self.node = node
         self.log = node.get_logger()
+        self.topics = parse_topics(list(params['topics']))   # before the bag exists
         bag = params['bag'] or str(default_bag_dir(params['bags_dir']))
-        self.topics = parse_topics(list(params['topics']))
-        comp = params['compression'].strip().lower()
+        comp = params['compression']
         try:
             self.writer = BagWriter(bag, chunk_size=params['chunk_size'],
                                     flush_every_s=params['flush_every_s'],
@@ -183,7 +200,7 @@ class Recorder:
             offered = sub.offered_qos_profiles()
         except Exception:  # noqa: BLE001
             offered = []
-        qos_yaml = offered_qos_profiles_yaml(offered) if offered else None  # None: TOPICS.md's
+        qos_yaml = offered_qos_profiles_yaml(offered) if offered else None  # None: topics.md's
         cid = self.writer.add_topic(sub.topic_name, typ, qos_yaml)
         self.channels[topic] = cid
         return cid
@@ -196,8 +213,10 @@ class Recorder:
 
 
 def main(argv: list[str] | None = None) -> int:
-    node = create_node('mcap_recorder', argv=sys.argv if argv is None else argv,
-                       handle_signals=False)
+    argv = sys.argv if argv is None else argv
+    if command_line_manners('mcap_recorder', __doc__, PARAMETERS, argv):
+        return 0
+    node = create_node('mcap_recorder', argv=argv, handle_signals=False)
     stop: dict[str, Any] = {'signal': None, 'count': 0}
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -209,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(s, on_signal)
     rec = None
     try:
-        params = declare_parameters(node, PARAMETERS)
+        params = declare_checked(node, PARAMETERS)
         node.check_parameters()
         rec = Recorder(node, params)
         node.get_logger().info(f'recording {len(rec.topics)} topics into {rec.path}')

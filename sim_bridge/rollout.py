@@ -168,7 +168,7 @@ class Child:
 
 def robot_remaps(namespace: str) -> list[str]:
     """``--ros-args`` that put a node of one robot of a fleet (``laser_policy_node -p robots:=N``)
-    under ``namespace``: the node itself (``__ns``) and every per-robot topic of docs/TOPICS.md
+    under ``namespace``: the node itself (``__ns``) and every per-robot topic of docs/topics.md
     (observation, action chunk, steps, effector, episodes, clock, camera), by remapping; only
     ``/diagnostics`` stays shared. N bridges started with these run side by side."""
     from laser_ros import topics  # noqa: PLC0415
@@ -378,8 +378,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument('--analyze', action='store_true', help='run laser-analyze on the bag at the end')
     ap.add_argument('-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines")
     a = ap.parse_args(argv)
-    if a.episodes < 1:
-        ap.error('--episodes must be >= 1')
+    check_numbers(ap, a)
     if a.foxglove is not None:
         if not 0 <= a.foxglove <= 65535:
             ap.error(f'--foxglove: {a.foxglove} is not a TCP port (0..65535)')
@@ -395,6 +394,24 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         except ValueError as e:
             ap.error(str(e))
     return a
+
+
+def check_numbers(ap: argparse.ArgumentParser, a: argparse.Namespace) -> None:
+    """Refuse (argparse error, exit 2, before any process starts) what the bridge would refuse
+    or what could never end: a negative seed, NaN or negative times, a zero action timeout."""
+    import math  # noqa: PLC0415
+
+    if a.episodes < 1:
+        ap.error('--episodes must be >= 1')
+    if a.seed < 0:
+        ap.error(f'--seed must be >= 0 (episode i resets with seed + i), got {a.seed}')
+    if a.max_timeouts < 0:
+        ap.error(f'--max-timeouts must be >= 0 (0: never give up), got {a.max_timeouts}')
+    for flag, v, lo in (('--timeout', a.timeout, 0.0), ('--control-period', a.control_period, 0.0),
+                        ('--action-timeout', a.action_timeout, 0.001),
+                        ('--camera-fps', a.camera_fps, 0.001)):
+        if not math.isfinite(v) or v < lo:
+            ap.error(f'{flag} must be a finite number >= {lo:g}, got {v!r}')
 
 
 def camera_params(a: argparse.Namespace) -> dict[str, Any]:

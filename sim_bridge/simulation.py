@@ -14,7 +14,7 @@ without it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,6 +40,9 @@ class StepRecord:
     stamp_ns: int            # sim time after the step
     effector: np.ndarray     # world-frame effector position after the step
     action: np.ndarray       # the action applied, exactly as the environment got it (float32)
+    # the state after the step (observation, qpos, qvel) and, at an episode's first step, the
+    # reset state (prev_observation, prev_qpos, prev_qvel): what turns a bag into a dataset
+    state: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def done(self) -> bool:
@@ -60,20 +63,27 @@ class EpisodeSummary:
     end_stamp_ns: int = 0
     rejected_actions: int = 0
     timeouts: int = 0
+    reset: bool = False              # ended early by a reset request (Simulation.end_now)
 
     def as_strings(self) -> dict[str, str]:
         return {"episode": str(self.episode), "env": self.env, "task": self.task, "seed": str(self.seed),
                 "length": str(self.length), "return": repr(float(self.episode_return)),
                 "success": str(int(self.success)), "time_to_success": repr(float(self.time_to_success)),
                 "start_stamp_ns": str(self.start_stamp_ns), "end_stamp_ns": str(self.end_stamp_ns),
-                "rejected_actions": str(self.rejected_actions), "timeouts": str(self.timeouts)}
+                "rejected_actions": str(self.rejected_actions), "timeouts": str(self.timeouts),
+                "reset": str(int(self.reset))}
 
 
 class Simulation:
     def __init__(self, env_name: str, *, seed: int = 0, episodes: int = 0,
                  camera: CameraConfig | None = None):
         """``camera``: render frames too; RenderError (one line) when off-screen GL does not
-        work here -- checked now, before the first episode."""
+        work here -- checked now, before the first episode. A negative ``seed`` or
+        ``episodes``: ValueError (gymnasium would refuse every reset; -1 episodes never end)."""
+        if seed < 0:
+            raise ValueError(f"seed must be >= 0 (episode i resets with seed + i), got {seed}")
+        if episodes < 0:
+            raise ValueError(f"episodes must be >= 0 (0: run until stopped), got {episodes}")
         self.env_name = env_name
         if camera is None:
             self.env = make_eval_env(env_name)
@@ -143,10 +153,31 @@ class Simulation:
         if self.summary is not None:
             self.summary.rejected_actions += 1
 
+    def _state(self, prev_obs: np.ndarray, info: dict, first: bool) -> dict[str, np.ndarray]:
+        """OGBench's step info has ``qpos``/``qvel`` after the step and ``prev_qpos``/``prev_qvel``
+        before it (at the first step: the reset state, as nothing moves between reset and step)."""
+        if "qpos" not in info:  # an env without MuJoCo state in its info: nothing to add
+            return {}
+        out = {"observation": np.asarray(self.obs), "qpos": info["qpos"], "qvel": info["qvel"]}
+        if first:
+            out.update(prev_observation=np.asarray(prev_obs), prev_qpos=info["prev_qpos"],
+                       prev_qvel=info["prev_qvel"])
+        return out
+
+    def end_now(self) -> None:
+        """End the running episode before it terminates (a reset request): its summary is
+        closed as it stands, ``reset`` set, not a success."""
+        assert self.summary is not None and not self.needs_reset
+        s = self.summary
+        s.reset, s.success, s.end_stamp_ns = True, False, self.stamp_ns
+        self.summaries.append(s)
+        self.needs_reset = True
+
     def step(self, action: np.ndarray, *, obs_stamp_ns: int, chunk_index: int, source: str = "policy") -> StepRecord:
         """Apply one validated action; closes the episode summary when the episode ends."""
         assert self.summary is not None and not self.needs_reset
         applied = action.astype(np.float32)
+        prev_obs = self.obs
         self.obs, reward, terminated, truncated, info = self.env.step(applied)
         self.tick += 1
         s = self.summary
@@ -160,7 +191,7 @@ class Simulation:
         rec = StepRecord(self.episode, s.length, float(reward), success, bool(terminated), bool(truncated),
                          obs_stamp_ns, chunk_index, source, self.stamp_ns,
                          np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64),
-                         applied)
+                         applied, self._state(prev_obs, info, first=s.length == 1))
         self._capture(s.length, last=rec.done)
         if rec.done:
             s.success = success

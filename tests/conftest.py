@@ -5,7 +5,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 # The backend the user's commands get (auto: real rclpy where it is installed, as in .venv), kept
 # before tests/comm pins its in-process probes to one backend: rollout tests run on this one.
-os.environ.setdefault("LASER_ROS_BACKEND_UNDER_TEST", os.environ.get("LASER_ROS_BACKEND", "") or "auto")
+os.environ.setdefault(
+    "LASER_ROS_BACKEND_UNDER_TEST", os.environ.get("LASER_ROS_BACKEND", "") or "auto"
+)
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -16,3 +18,82 @@ torch.set_num_threads(1)
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+# --------------------------------------------------------------------------- kinds of test
+# Markers by module (docs/testing.md): `make test` runs what is not `slow`, `make test-all` all.
+KINDS_BY_MODULE = {
+    "ros": {
+        "test_comm_processes", "test_ros_graph", "test_nodes", "test_pipeline", "test_fleet",
+        "test_foxglove", "test_bag_crash", "test_process_kills", "test_observation_flood",
+        "test_soak", "test_bridge_inputs", "test_recorder_disk_full", "test_lifecycle",
+        "test_live_parameters", "test_policy_node_inputs", "test_recorder_inputs",
+        "test_two_sources", "test_drop_accounting",
+    },
+    "build": {"test_kernels", "test_mkl_path", "test_colcon_package"},
+    "ray": {"test_sweep"},
+    "train": {
+        "test_trainer", "test_training_faults", "test_package", "test_reach_avoid",
+        "test_laser_distributions", "test_evaluate", "test_laser_variants", "test_from_bags",
+    },
+    "sim": {
+        "test_simulation", "test_data_generate", "test_data_load", "test_camera", "test_evaluate",
+    },
+    "onnx": {"test_onnx_export"},
+}
+
+# The long tests of each area, left to `make test-all` so that `make test` stays a few minutes on
+# two cores; each area keeps faster tests of the same code in `make test` (named beside).
+SLOW_TESTS = {
+    # a fresh C++ build of the fused kernels (minutes); the kernels' maths: the other test_kernels
+    "test_kernels::test_a_stale_torch_build_lock_does_not_hang_the_next_load",
+    # subprocesses that import torch and train; the MKL switch logic: the other test_mkl_path
+    "test_mkl_path::test_matmuls_with_the_library_preloaded_compute_the_same_values",
+    "test_mkl_path::test_a_training_process_on_amd_runs_with_the_library_unless_opted_out",
+    # a second colcon build; the first is test_colcon_build_succeeds_without_fallbacks
+    "test_colcon_package::test_symlink_install_build",
+    "test_colcon_package::test_setup_sh_puts_the_install_tree_first_and_the_node_runs_from_it",
+    # a private Ray instance running real runs; the sweep's planning and tables stay fast
+    "test_sweep::test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs",
+    # trainer runs in subprocesses, every baseline, diagnose's rollouts; test_train_writes_...,
+    # test_a_snapshot_resumes_exactly_like_its_run and the resume refusals stay
+    "test_trainer::test_baselines_train_checkpoint_resume_and_evaluate",
+    "test_trainer::test_resume_after_sigkill_matches_uninterrupted_run",
+    "test_trainer::test_a_signal_stops_at_a_step_with_a_checkpoint_and_resume_is_exact",
+    "test_trainer::test_critic_ranking_branches_candidates_from_the_policys_states",
+    "test_trainer::test_diagnose_scores_the_very_rollouts_evaluate_runs",
+    # adjoint matching trained to convergence on toys; the discretisation: test_laser_math
+    "test_laser_distributions::test_adjoint_matching_matches_tilt_of_learned_base",
+    "test_laser_distributions::test_adjoint_matching_against_true_uniform_ball_tilt",
+    "test_laser_distributions::test_tilt_sharpens_as_alpha_falls",
+    # the reach-avoid training of six methods; its environment and dataset tests stay
+    "test_reach_avoid::test_figure_command_smoke",
+    # every agent exported; the LASER export and the ONNX node stay
+    "test_onnx_export::test_every_acting_kind_exports_and_matches_torch",
+    # more multi-process rollouts with kills; the policy-node kill and restart stays
+    "test_process_kills::test_bridge_sigkill_bag_keeps_every_finished_episode_new_bridge_is_answered_then_aborts_cleanly",
+    "test_process_kills::test_recorder_keeps_chunks_sent_before_it_discovered_the_publisher_not_those_before_it_started",
+    "test_pipeline::test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it",
+    "test_fleet::test_fleet_of_bridges_reproduces_each_robots_in_process_evaluation",
+    "test_foxglove::test_rollout_with_foxglove_serves_the_bag_bytes_live",
+    "test_camera::test_closed_loop_rollout_with_camera_makes_videos",
+    # two generator workers over full episodes; the layout and the seeding stay
+    "test_data_generate::test_workers_give_identical_bytes",
+}
+
+
+def _module_and_name(item: pytest.Item) -> tuple[str, str]:
+    """``tests/faults/test_soak.py::test_x[dds]`` -> ``("test_soak", "test_x")``."""
+    module = item.nodeid.split("::", 1)[0].rsplit("/", 1)[-1].removesuffix(".py")
+    return module, item.originalname if hasattr(item, "originalname") else item.name
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark every test with its kinds, and the long ones `slow`, by module and test name."""
+    for item in items:
+        module, name = _module_and_name(item)
+        for kind, modules in KINDS_BY_MODULE.items():
+            if module in modules:
+                item.add_marker(getattr(pytest.mark, kind))
+        if f"{module}::{name}" in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)

@@ -402,7 +402,7 @@ def test_unchunked_mcap_and_bad_file(bag, tmp_path, capsys):
 
 
 def test_empty_or_foreign_file_is_an_error_not_an_empty_report(tmp_path, capsys):
-    """Issue 14 (8): an empty file was reported as a bag with no episodes, exit 0."""
+    """A defect found by trying it: an empty file was reported as a bag with no episodes, exit 0."""
     from sim_bridge.analysis.cli import main as analyze_main
 
     empty = tmp_path / "empty.mcap"

@@ -32,7 +32,7 @@ def _hdr(ns, frame):
 
 
 def _messages(n=60):
-    """(topic, type, msg) covering every type of docs/TOPICS.md."""
+    """(topic, type, msg) covering every type of docs/topics.md."""
     e = np.zeros(0)
     out = []
     for i in range(n):

@@ -93,7 +93,7 @@ def test_sample_shapes_dtypes_and_uniformity():
     s = ChunkSampler(tiny_dataset(), horizon=3, gamma=GAMMA, seed=1)
     b = s.sample(256)
     assert set(b) == {'observations', 'actions', 'valid', 'rewards', 'next_observations', 'discounts',
-                      'horizon_steps'}
+                      'horizon_steps', 'weight'}
     assert all(isinstance(v, torch.Tensor) and v.dtype == torch.float32 for v in b.values())
     assert b['observations'].shape == (256, 2) and b['actions'].shape == (256, 3, 2)
     assert b['valid'].shape == (256, 3) and b['rewards'].shape == (256,)

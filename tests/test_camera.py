@@ -1,4 +1,4 @@
-"""Camera frames (issue 16): rendering leaves the rollout unchanged, frames decode, a broken
+"""Camera frames: rendering leaves the rollout unchanged, frames decode, a broken
 off-screen GL is one clear line at start-up, and laser-analyze --video makes one readable MP4
 per episode (or says in one line why not)."""
 

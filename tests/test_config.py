@@ -18,7 +18,14 @@ def test_paper_preset_is_table1():
     assert (c.lr, c.batch_size, c.gamma, c.tau, c.max_grad_norm) == (3e-4, 256, 0.995, 0.005, 10.0)
     assert c.hidden_dims == (512, 512, 512, 512) and c.num_critics == 8 and c.flow_steps == 10
     assert (c.inv_alpha, c.sigma0_p) == (10.0, 0.999)
-    assert c.steps == 1_000_000
+    # the authors' budget by task family (their README), not one 1M for every task
+    assert c.steps == 2_000_000
+    budget = {"cube-single-noisy-singletask-task1-v0": 1_000_000, "scene-play-singletask-task2-v0": 2_000_000,
+              "cube-double-play-singletask-task2-v0": 2_000_000, "antmaze-large-navigate-singletask-task1-v0": 5_000_000,
+              "antmaze-large-explore-singletask-task1-v0": 8_000_000}
+    for env, steps in budget.items():
+        assert make_config("paper", env=env).resolved().steps == steps, env
+    assert make_config("paper", steps=123).resolved().steps == 123   # an explicit budget wins
 
 
 def test_resolved_fills_table2_but_keeps_explicit():

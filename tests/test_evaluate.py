@@ -1,4 +1,4 @@
-"""laser_train.evaluate's failure breakdown: where the cube went in each episode (issue 10, item 5)."""
+"""laser_train.evaluate's failure breakdown: where the cube went in each episode."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Fleet mode of laser_policy_node (issue 15): one node process serves N robots, each on its own
+"""Fleet mode of laser_policy_node: one node process serves N robots, each on its own
 topics, the observations of a tick answered in one forward pass; every robot's chunks equal what a
 single-robot node with its seed sends (in-process reference; test_nodes.py shows that reference
 is the single-robot node's), whatever the other robots send, and a bad observation on one robot
@@ -206,9 +206,9 @@ def test_a_bad_fleet_is_refused_at_startup_with_one_line(harness, policy_dir):
         ({'robots': 2, 'robot_namespaces': ['/a', '/b', '/c']}, 'robots:=2 but robot_namespaces names 3 robots'),
         ({'robot_namespaces': ['/a', 'a']}, '/a given twice'),
         ({'robots': 3, 'seeds': [1, 2]}, 'seeds names 2 seeds for 3 robots'),
-        ({'robots': 2, 'batching': 'sometimes'}, 'batching must be one of exact, fast, none'),
+        ({'robots': 2, 'batching': 'sometimes'}, "'batching' of node '/laser_policy_node' must be one of 'exact', 'fast', 'none'"),
         ({'robot_namespaces': ['/a', '1x']}, 'robot_namespaces: invalid namespace'),
-        ({'robots': -1}, 'robots must be >= 0'),
+        ({'robots': -1}, "'robots' of node '/laser_policy_node' must be in [0, 4096]"),
     ]
     procs = [harness.start(f'fleet{k}', POLICY_MODULE, {'checkpoint': str(policy_dir), **params})
              for k, (params, _) in enumerate(cases)]

@@ -1,4 +1,4 @@
-"""Latent geometry and integration (ALGORITHM.md, "Spaces and distributions")."""
+"""Latent geometry and integration (docs/algorithm.md, "Spaces and distributions")."""
 from __future__ import annotations
 
 import math

@@ -1,4 +1,4 @@
-"""The live Foxglove view (issue 16): ``foxglove_bridge_node`` re-serves a run's topics over the
+"""The live Foxglove view: ``foxglove_bridge_node`` re-serves a run's topics over the
 Foxglove WebSocket protocol (foxglove-sdk), as ``cdr`` channels with the ``ros2msg`` schemas of
 our MCAP bags. A real WebSocket client on loopback reads serverInfo and advertise, subscribes,
 and decodes the binary messageData frames with rosbags to exactly what a plain rclpy publisher

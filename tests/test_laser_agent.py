@@ -1,4 +1,4 @@
-"""The LASER agent as the trainer uses it: defaults (Table 1 / ALGORITHM.md), one update on a
+"""The LASER agent as the trainer uses it: defaults (Table 1 / docs/algorithm.md), one update on a
 synthetic batch for every variant, the Polyak target, gradient routing, acting, state dict."""
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ OBS, ACT, H = 6, 2, 3   # d = 6
 
 
 def tiny(variant="adjoint", **cfg) -> LaserAgent:
-    c = make_config("cpu", agent="laser", variant=variant, env="cube-single-play-singletask-task2-v0",
+    c = make_config("cpu", agent="laser", extraction=variant, env="cube-single-play-singletask-task2-v0",
                     hidden_dims=(32, 32), num_critics=4, batch_size=16, **{"horizon": H, **cfg}).resolved()
     return make_agent(c, OBS, ACT)
 
@@ -179,7 +179,7 @@ def test_state_dict_holds_training_state_without_transient_buffers():
 
 def test_bptt_hutchinson_entropy_option_runs():
     torch.manual_seed(0)
-    c = make_config("cpu", agent="laser", variant="bptt", horizon=H, rho=0.5, hidden_dims=(32, 32), num_critics=4)
+    c = make_config("cpu", agent="laser", extraction="bptt", horizon=H, rho=0.5, hidden_dims=(32, 32), num_critics=4)
     agent = LaserAgent(c, OBS, ACT, entropy_estimator="hutchinson")
     assert all(math.isfinite(v) for v in agent.update(synthetic_batch()).values())
 

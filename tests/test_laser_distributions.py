@@ -1,4 +1,4 @@
-"""LASER's generative pieces at small scale (ALGORITHM.md, "Checks that must hold"):
+"""LASER's generative pieces at small scale (docs/algorithm.md, "Checks at small scale"):
 
 * the base flow pushes ``q_B = N(0, sigma0^2 I)`` onto the uniform ball (radial KS test, d = 2, 5);
 * the decoder reproduces a toy bimodal action distribution (modes and their weights);
@@ -24,7 +24,7 @@ from laser_train.flows import euler_integrate, project_to_ball, sample_uniform_b
 HIDDEN = (64, 64)
 
 
-# every statistical check runs in both precisions (issue 9: bf16 must pass the same bounds); the
+# every statistical check runs in both precisions (bf16 must pass the same bounds); the
 # losses are computed inside ``agent.compute()`` (bf16 autocast + fused kernels) as in training
 PRECISIONS = ("fp32", "bf16")
 
@@ -88,7 +88,7 @@ def test_base_flow_radial_cdf_is_uniform_ball(base_flows, d):
     far = float(z10.norm(dim=-1).max() / radius)
     print(f"\nbase flow d={d}: KS(10 steps) {ks10:.3f}  KS(100 steps) {ks100:.3f}  KS(q_B itself) {ks_gauss:.3f}  "
           f"outside {outside:.3f}  max |z|/l {far:.3f}")
-    # ALGORITHM.md's prototype: 0.18 (d=2) / 0.24 (d=5) with 10 steps, 0.07 with 100; q_B 0.57/0.77
+    # a prototype measured 0.18 (d=2) / 0.24 (d=5) with 10 steps, 0.07 with 100; q_B 0.57/0.77
     assert ks10 < 0.3
     assert ks100 < 0.15
     assert ks_gauss > 0.5
@@ -275,7 +275,7 @@ def test_tilt_sharpens_as_alpha_falls(am_figures):
 @pytest.mark.slow
 @pytest.mark.parametrize("alpha", ALPHAS)
 def test_adjoint_matching_from_scratch(base_flows, alpha):
-    """The agent's setting (v_pol from a random init), ALGORITHM.md's schedule (2.5k its, batch 512).
+    """The agent's setting (v_pol from a random init), a prototype's schedule (2.5k its, batch 512).
     Reports the figures; only E[Q] is asserted: at low alpha the minor mode is lost from scratch."""
     base = base_flows[2]
     agent = train_adjoint_matching(base, alpha, iters=2500, batch=512, lr=1e-3, from_base=False)

@@ -1,4 +1,4 @@
-"""LASER's discretisation, hand-checked (ALGORITHM.md, "Adjoint matching step" and "critic"):
+"""LASER's discretisation, hand-checked (docs/algorithm.md, "Adjoint matching step" and "critic"):
 memoryless schedule and SDE step, lean adjoint = exact adjoint of the discretised ODE on linear
 fields (closed form), terminal adjoint through the decoder w.r.t. ``w_N`` only, reward clipping,
 the regression loss and its normalisation, the pessimistic chunked TD target (both std modes),
@@ -21,7 +21,7 @@ GAMMA = 0.995
 
 def small_agent(variant="adjoint", obs_dim=3, action_dim=2, horizon=2, **cfg) -> LaserAgent:
     cfg = {"num_critics": 4, **cfg}
-    c = make_config("cpu", variant=variant, horizon=horizon, rho=0.5, hidden_dims=(32, 32), **cfg)
+    c = make_config("cpu", extraction=variant, horizon=horizon, rho=0.5, hidden_dims=(32, 32), **cfg)
     return LaserAgent(c, obs_dim, action_dim)
 
 

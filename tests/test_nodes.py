@@ -199,7 +199,7 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
     big = good.copy()
     big[5] = 1e39                                             # finite in float64, inf in float32
     obs_pub.publish(obs(4_000, big))                          # out of range: the input's fault
-    # 2M positions (16 MB): dropped by size before decoding (issue 14: RSS grew for good)
+    # 2M positions (16 MB): dropped by size before decoding (else RSS grows for good)
     obs_pub.publish(obs(5_000, np.zeros(2_000_000)))
     # a sample DDS delivers that does not decode: JointState whose frame_id is not UTF-8
     obs_pub.publish_raw(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\x03\x00\x00\x00\xff\xfe\x00\x00'
@@ -226,7 +226,7 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
 
     d = [x for x in diags if x and x['rejected_inputs'] == '6'][-1]
     assert (d['rejected_wrong_size'], d['rejected_non_finite'], d['rejected_malformed']) == ('1', '2', '1')
-    # beyond float32 is the input's fault, not the policy's (issue 14: it counted as bad_action)
+    # beyond float32 is the input's fault, not the policy's (not a bad_action)
     assert (d['rejected_out_of_range'], d['rejected_oversized'], d['rejected_bad_action']) == ('1', '1', '0')
     assert d['chunks_published'] == '1' and d['observations_received'] == '5'
     assert d['obs_dim'] == '28' and d['action_dim'] == '5' and d['horizon'] == '5'
@@ -279,7 +279,7 @@ def test_checkpoint_that_does_not_fit_the_environment_is_refused(harness, tmp_pa
     assert len(err) == 1 and '[ERROR]' in err[0], err
     assert 'observations of 30' in err[0] and 'observations of 28' in err[0] and str(wrong) in err[0]
     assert not [ln for ln in bridge.stdout_lines if ln.startswith('EPISODE')]
-    # an aborted run still prints its SUMMARY (issue 14): nothing done, and why it stopped
+    # an aborted run still prints its SUMMARY: nothing done, and why it stopped
     summary = [json.loads(ln.split(' ', 1)[1]) for ln in bridge.stdout_lines if ln.startswith('SUMMARY')]
     assert len(summary) == 1 and summary[0]['aborted'] and summary[0]['episodes'] == 0
     assert summary[0]['exit_code'] == 2 and 'observations of 30' in summary[0]['error']

@@ -1,4 +1,4 @@
-"""ONNX export (issue 15): every exportable acting kind matches torch to float tolerance, the file
+"""ONNX export: every exportable acting kind matches torch to float tolerance, the file
 names its weights, the ONNX runtime of the policy node draws the same noise as the torch one, and
 a wrong or foreign file is refused with one line."""
 from __future__ import annotations
@@ -18,7 +18,7 @@ TINY = dict(hidden_dims=(32, 32), num_critics=2, horizon=3, rho=0.5, flow_steps=
 
 def _policy_dir(tmp_path, agent: str, variant: str = "adjoint", seed: int = 0):
     torch.manual_seed(seed)
-    cfg = make_config("cpu", agent=agent, variant=variant, **TINY).resolved()
+    cfg = make_config("cpu", agent=agent, extraction=variant, **TINY).resolved()
     ag = make_agent(cfg, 5, 2)
     with torch.no_grad():   # random but not tiny weights: the ODEs move, projection happens
         for p in ag.policy.parameters():

@@ -52,7 +52,7 @@ def test_the_provenance_command_rebuilds_the_runs_config(run):
     saved = json.loads((run / "config.json").read_text())
     cmd = train_command(saved)
     args = build_parser().parse_args(shlex.split(cmd)[1:])
-    named = {k: getattr(args, k) for k in ("agent", "variant", "env", "dataset", "steps", "eval_episodes",
+    named = {k: getattr(args, k) for k in ("agent", "variant", "extraction", "env", "dataset", "steps", "eval_episodes",
                                            "eval_every", "seed", "out") if getattr(args, k) is not None}
     from laser_train.config import parse_override
     cfg = make_config(args.preset, **named, **dict(parse_override(Config, s) for s in args.set)).resolved()

@@ -96,7 +96,7 @@ def test_json_edited_after_writing_fails_its_checksum(saved):
                                                ("hidden_dims", [32, "x"], "'hidden_dims' must be"),
                                                ("latent_dim", 7, "latent_dim 7 != horizon")])
 def test_bad_spec_field_is_one_line_error(saved, field, value, words):
-    """Issue 14 (4): ``spec.obs_dim: "abc"`` gave a Python traceback."""
+    """``spec.obs_dim: "abc"`` is a one-line error, not a Python traceback."""
     _, path = saved
     doc = json.loads((path / "policy.json").read_text())
     doc["spec"][field] = value

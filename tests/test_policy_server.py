@@ -53,7 +53,7 @@ def test_non_finite_policy_output_never_returned():
     assert srv.rejected["bad_action"] == 1
 
 
-# ---------------------------------------------------------------------------- fleet (issue 15)
+# ---------------------------------------------------------------------------------- fleet
 
 def _fleet(pol, batching, seeds, largest=8):
     from laser_ros.fleet import build_fleet_actor
@@ -125,7 +125,7 @@ def test_every_acting_kind_batches_exactly_or_falls_back_to_one_pass_per_observa
     from laser_train.agents import make_agent
     from laser_train.config import make_config
 
-    cfg = make_config("cpu", agent=agent, variant=variant, hidden_dims=(32, 32), num_critics=2, horizon=3,
+    cfg = make_config("cpu", agent=agent, extraction=variant, hidden_dims=(32, 32), num_critics=2, horizon=3,
                       flow_steps=4, dsrl_sigma_z=1.0, fql_alpha=10.0).resolved()
     pol = make_agent(cfg, 5, 2).policy.eval()
     fleet, actor, singles = _fleet(pol, "exact", [0, 1, 2])

@@ -27,8 +27,20 @@ def test_edit_loss_rewards_q_and_temperature_tracks_the_target():
     edit, temp = edit_policy_losses(logp, q, log_beta, target_entropy=-1.0)
     assert edit.item() == pytest.approx(0.5 * -2.0 - 3.0)              # beta E[log pi] - E[Q]
     temp.backward()
-    # E[log pi] + H_target = -2 - 1 < 0: entropy above target, so beta must fall (gradient > 0)
+    # H - H_target = 2 + 1 > 0: entropy above target, so beta must fall (gradient > 0); the code's
+    # loss beta (H - H*) has the gradient beta * 3 in log beta, SAC's log beta (H - H*) 3
+    assert log_beta.grad.item() == pytest.approx(0.5 * 3.0)
+    log_beta.grad = None
+    edit_policy_losses(logp, q, log_beta, target_entropy=-1.0, form="log_alpha")[1].backward()
     assert log_beta.grad.item() == pytest.approx(3.0)
+
+
+def test_edit_target_entropy_is_minus_half_d_and_qam_switches_apply():
+    agent = small_agent("qam-e")
+    assert agent.target_entropy == -H * ACT / 2
+    assert agent.reference is agent.behaviour_target
+    assert small_agent("qam-e", qame_entropy_per_dim=1.0).target_entropy == -H * ACT
+    assert small_agent("qam-e", qame_target_entropy=-2.5).target_entropy == -2.5
 
 
 def test_update_moves_every_network_and_the_edit_stays_within_sigma_a():

@@ -1,4 +1,4 @@
-"""The reach-avoid example (issue 13): the environment's rules (Appendix E), its dataset, the
+"""The reach-avoid example: the environment's rules (Appendix E), its dataset, the
 ground-truth Q*, the entropy estimator of Figure 3, and the figure command at a tiny size."""
 from __future__ import annotations
 

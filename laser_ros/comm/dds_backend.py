@@ -1,6 +1,6 @@
 """DDS backend: ROS 2 wire-compatible nodes on Cyclone DDS (PyPI `cyclonedds`), no ROS needed.
 
-What makes it ROS 2 on the wire (see shared/notes/ROS_WIRE.md):
+What makes it ROS 2 on the wire (docs/ros.md, "Backends"):
 * topic `/a/b` is DDS topic `rt/a/b`; type `pkg/msg/T` is `pkg::msg::dds_::T_`;
 * samples are XCDR1 (DataRepresentation XCDR1 on every reader and writer), encoded and
   decoded by `laser_ros.msgs` (bytes equal rosbags' ROS2_JAZZY serialisation);

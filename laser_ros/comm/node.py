@@ -3,6 +3,7 @@ callback isolation, shutdown). Backends subclass `Node` and implement the `_b_*`
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -36,6 +37,50 @@ class _Declared(NamedTuple):
     type: str
     value: Any
     description: str
+    read_only: bool = False
+    min: Any = None        # inclusive bounds of an int/double (each element of an array)
+    max: Any = None
+    choices: tuple[Any, ...] | None = None   # the values a string/int may take
+    default: Any = None
+
+
+# rclpy's ParameterType.PARAMETER_INTEGER is an int64
+INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+
+# A live-change callback: ``callback(new_value)`` returns None once the change has taken effect,
+# or a one-line reason why it is refused (raising refuses with the exception's text).
+ChangeCallback = Callable[[Any], 'str | None']
+
+
+def value_problem(d: _Declared, value: Any) -> str | None:
+    """Why ``value`` is not allowed for the parameter ``d`` (None: it is): doubles finite,
+    ints within int64, numbers within [min, max], a string/int among ``choices``."""
+    if value is None:
+        return None
+    items = value if d.type.endswith('[]') else [value]
+    for x in items:
+        if d.type.startswith('double') and not math.isfinite(x):
+            return f'must be finite, got {x!r}'
+        if d.type.startswith('int') and not INT64_MIN <= x <= INT64_MAX:
+            return f'must fit in a 64-bit signed integer, got {x}'
+        if d.min is not None and x < d.min or d.max is not None and x > d.max:
+            lo = '-inf' if d.min is None else repr(d.min)
+            hi = 'inf' if d.max is None else repr(d.max)
+            return f'must be in [{lo}, {hi}], got {x!r}'
+        if d.choices is not None and x not in d.choices:
+            return f'must be one of {", ".join(map(repr, d.choices))}, got {x!r}'
+    return None
+
+
+def range_text(d: _Declared) -> str:
+    """The allowed values of a parameter as a short text (for --help and docs)."""
+    if d.choices is not None:
+        return ' | '.join(map(str, d.choices))
+    if d.min is None and d.max is None:
+        return 'finite' if d.type.startswith('double') else ''
+    lo = '-inf' if d.min is None else f'{d.min:g}' if isinstance(d.min, float) else str(d.min)
+    hi = 'inf' if d.max is None else f'{d.max:g}' if isinstance(d.max, float) else str(d.max)
+    return f'[{lo}, {hi}]'
 
 
 # ---------------------------------------------------------------------------------------
@@ -151,7 +196,10 @@ class SequenceGaps:
     matched) and after the last one. With several publishers on one topic it is an estimate: once
     each has its lane, no loss counts none, but a real loss may be taken for a new lane (and not
     counted) or counted in the wrong lane, and a publisher the graph does not list yet may look
-    like a loss of another.
+    like a loss of another. Read it as a lower bound then: on simulated streams of two
+    publishers (5,000 samples each, bursts overwritten) it counts every loss and never more
+    (``tests/faults/test_drop_accounting.py``); over DDS, losses before a publisher's first
+    received sample or while the graph lists it late are not counted.
     """
 
     def __init__(self, publishers: Callable[[], int] | None = None, max_lanes: int = 64) -> None:
@@ -233,6 +281,8 @@ class Node:
         self._overrides: dict[str, ParamOverride] = collect_overrides(
             self._args, self._name, self._fqn)
         self._declared: dict[str, _Declared] = {}
+        self._change_callbacks: dict[str, ChangeCallback] = {}
+        self._transition_callbacks: dict[str, Callable[[], Any]] = {}
         self._params_checked = False
         self._stop = threading.Event()
         self._closed = False
@@ -276,12 +326,20 @@ class Node:
     # ---- parameters
 
     def declare_parameter(self, name: str, default: Any = None, type: Any = None,
-                          description: str = '') -> Any:
+                          description: str = '', *, read_only: bool = False,
+                          min: Any = None, max: Any = None,
+                          choices: Any = None) -> Any:
         """Declare a parameter and return its value: the last override from
         `--params-file`/`-p` for this node, else `default`. `type` is bool, int, float, str,
         list[float]... or 'bool'/'int'/'double'/'string'/'double[]'...; inferred from
         `default` when omitted. An override of the wrong type raises ParameterError (one
-        line, naming the parameter and the expected type). ints are accepted for doubles."""
+        line, naming the parameter and the expected type). ints are accepted for doubles.
+
+        read_only: the value cannot change once the node runs (rclpy refuses a SetParameters
+        of it). min/max: inclusive bounds of an int or double (each element of an array);
+        choices: the values a string or int may take. Doubles must be finite, ints fit in
+        int64; a value that breaks any of this raises ParameterError (one line) here. On
+        rclpy all of it is in the ParameterDescriptor (`ros2 param describe`)."""
         if name in self._declared:
             raise ParameterError(f"parameter '{name}' of node '{self._fqn}' declared twice", name)
         try:
@@ -309,9 +367,68 @@ class Node:
                 raise ParameterError(
                     f"parameter '{name}' of node '{self._fqn}' expects {ptype}, got "
                     f'{P.describe_value(v)} from {ov.source}', name) from None
-        self._declared[name] = _Declared(ptype, value, description)
+        d = _Declared(ptype, value, description, bool(read_only), min, max,
+                      tuple(choices) if choices is not None else None, default)
+        problem = value_problem(d, value)
+        if problem is not None:
+            where = f' (from {ov.source})' if ov is not None else ' (its default)'
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' {problem}{where}",
+                                 name)
+        self._declared[name] = d
         self._b_declare_parameter(name, ptype, value, description)
         return value
+
+    def describe_parameter(self, name: str) -> _Declared:
+        """What was declared: type, value, description, read_only, min, max, choices, default."""
+        d = self._declared.get(name)
+        if d is None:
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' is not declared", name)
+        return d
+
+    def on_parameter_change(self, name: str, callback: ChangeCallback) -> None:
+        """Make the parameter `name` (declared, not read_only) changeable while the node runs:
+        on a SetParameters of it (rclpy backend: `ros2 param set`), once its type, range and
+        finiteness are checked, `callback(new_value)` runs in the node's thread (between two
+        callbacks) and returns None when the change has taken effect, or a one-line reason to
+        refuse it (SetParameters then answers successful=False with that reason and the value
+        stays). Without a callback a set of a non-read-only parameter is refused too: nothing
+        would apply it."""
+        d = self.describe_parameter(name)
+        if d.read_only:
+            raise ValueError(f"parameter '{name}' is read_only: it cannot change at run time")
+        self._change_callbacks[name] = callback
+
+    def apply_parameter_change(self, name: str, value: Any) -> str | None:
+        """Check and apply a run-time change of `name` (what a SetParameters does); returns
+        None when applied, else the one-line reason it is refused. Logs either."""
+        d = self._declared.get(name)
+        if d is None:
+            return f"parameter '{name}' is not declared"
+        if d.read_only:
+            return f"parameter '{name}' is read-only (it takes effect only at start-up)"
+        try:
+            v = P.coerce(value, d.type)
+        except TypeError:
+            return f"parameter '{name}' expects {d.type}, got {P.describe_value(value)}"
+        reason = value_problem(d, v)
+        if reason is not None:
+            return f"parameter '{name}' {reason}"
+        callback = self._change_callbacks.get(name)
+        if callback is None:
+            return f"parameter '{name}' has no live effect; restart the node with -p {name}:=..."
+        if v == d.value:
+            return None
+        try:
+            reason = callback(v)
+        except Exception as e:  # noqa: BLE001  (a refusal, not a crash)
+            reason = f'{type(e).__name__}: {e}'
+        if reason:
+            text = ' '.join(str(reason).split())
+            self.get_logger().warning(f"parameter '{name}' := {v!r} refused: {text}")
+            return text
+        self._declared[name] = self._declared[name]._replace(value=v)
+        self.get_logger().info(f"parameter '{name}' changed: {d.value!r} -> {v!r}")
+        return None
 
     def get_parameter(self, name: str) -> Any:
         """The value of a declared parameter."""
@@ -354,6 +471,52 @@ class Node:
             raise ParameterError(f"unknown parameter '{name}' for node '{self._fqn}' (from "
                                  f'{ov.source}); declared: {known}', name)
 
+    # ---- lifecycle (managed nodes: `create_node(..., managed=True)`, rclpy backend)
+
+    LIFECYCLE_TRANSITIONS = ('configure', 'activate', 'deactivate', 'cleanup', 'shutdown')
+
+    @property
+    def managed(self) -> bool:
+        """Whether this is a lifecycle node (lifecycle_msgs ChangeState/GetState services)."""
+        return False
+
+    def lifecycle_state(self) -> str:
+        """The lifecycle state's label ('unconfigured', 'inactive', 'active', 'finalized');
+        'active' for a node that is not managed."""
+        return 'active'
+
+    def on_transition(self, transition: str, callback: Callable[[], 'str | None']) -> None:
+        """Run `callback()` on a lifecycle transition ('configure', 'activate', 'deactivate',
+        'cleanup', 'shutdown'); it returns None on success or a one-line reason for failing
+        (the transition then fails and the state stays). After a successful 'shutdown' spin()
+        returns."""
+        if transition not in self.LIFECYCLE_TRANSITIONS:
+            raise ValueError(f'unknown transition {transition!r}; use one of '
+                             f'{", ".join(self.LIFECYCLE_TRANSITIONS)}')
+        self._transition_callbacks[transition] = callback
+
+    def _run_transition(self, transition: str) -> bool:
+        """The backend calls this for each transition; False: it failed (logged, one line)."""
+        callback = self._transition_callbacks.get(transition)
+        reason = None
+        if callback is not None:
+            try:
+                reason = callback()
+            except Exception as e:  # noqa: BLE001  (a failed transition, not a dead node)
+                reason = f'{type(e).__name__}: {e}{_where(e)}'
+        if reason:
+            self.get_logger().error(f'{transition} failed: {" ".join(str(reason).split())}')
+            return False
+        self.get_logger().info(f'lifecycle: {transition} done')
+        if transition == 'shutdown':
+            self.request_shutdown()
+        return True
+
+    def pump_subscriptions(self, timeout_s: float = 0.01) -> int:
+        """From inside a callback that must wait (e.g. a parameter change loading a model):
+        run the subscription callbacks that are ready, nothing else; returns how many ran."""
+        return 0
+
     # ---- entities
 
     def create_publisher(self, msg_type: Any, topic: str, qos: QoSProfile | int | None = None) -> Any:
@@ -367,6 +530,13 @@ class Node:
         `data` is the CDR sample with its 4-byte header, as rosbag2 stores it."""
         return self._b_create_subscription(msg_type, topic, self.resolve_topic_name(topic),
                                            callback, as_qos(qos), raw)
+
+    def create_service(self, srv_type: str, name: str,
+                       callback: Callable[[Any, Any], Any]) -> Any:
+        """A service server `callback(request, response) -> response` ('pkg/srv/Type', e.g.
+        'std_srvs/srv/Trigger'; `~/x` is private to the node). rclpy backend only: the DDS
+        backend has no services and returns None (the caller says what is missing)."""
+        return self._b_create_service(srv_type, name, callback)
 
     def create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
         """Call `callback()` every `period_s` seconds (wall clock) while spinning."""
@@ -477,6 +647,10 @@ class Node:
 
     def _b_create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
         raise NotImplementedError
+
+    def _b_create_service(self, srv_type: str, name: str,
+                          callback: Callable[[Any, Any], Any]) -> Any:
+        return None
 
     def _b_spin_once(self, timeout_s: float) -> int:
         raise NotImplementedError

@@ -96,7 +96,7 @@ QOS_DEFAULT = QoSProfile(depth=10)
 QOS_SENSOR_DATA = QoSProfile(depth=5, reliability=BEST_EFFORT)
 """best-effort, volatile, keep-last 5 (rclpy's qos_profile_sensor_data)."""
 QOS_CLOCK = QoSProfile(depth=1, reliability=BEST_EFFORT)
-"""best-effort, keep-last 1: /clock (docs/TOPICS.md)."""
+"""best-effort, keep-last 1: /clock (docs/topics.md)."""
 
 
 def latched(depth: int = 1) -> QoSProfile:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import atexit
 import importlib
+import math
 import os
 import time
 from typing import Any, Callable
@@ -25,7 +26,16 @@ from laser_ros.msgs import normalize_type_name
 
 from . import params as P
 from .args import ArgumentError
-from .node import CallbackGuard, MessageInfo, Node, PublisherBase, SequenceGaps, SubscriptionBase
+from .node import (
+    INT64_MAX,
+    INT64_MIN,
+    CallbackGuard,
+    MessageInfo,
+    Node,
+    PublisherBase,
+    SequenceGaps,
+    SubscriptionBase,
+)
 from .qos import BEST_EFFORT, KEEP_ALL, RELIABLE, TRANSIENT_LOCAL, VOLATILE, QoSProfile
 
 _STATE: dict[str, Any] = {'probed': None}
@@ -116,6 +126,36 @@ def _rcl_param_type(ptype: str) -> Any:
         P.BOOL_ARRAY: Parameter.Type.BOOL_ARRAY, P.INT_ARRAY: Parameter.Type.INTEGER_ARRAY,
         P.DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY, P.STRING_ARRAY: Parameter.Type.STRING_ARRAY,
     }[ptype]
+
+
+def _lifecycle_entity(node: 'RclpyNode') -> Any:
+    """An rclpy ManagedEntity whose transitions run the node's `on_transition` callbacks."""
+    from rclpy.lifecycle import ManagedEntity, TransitionCallbackReturn  # noqa: PLC0415
+
+    def run(transition: str) -> Any:
+        ok = node._run_transition(transition)
+        return TransitionCallbackReturn.SUCCESS if ok else TransitionCallbackReturn.FAILURE
+
+    class Entity(ManagedEntity):
+        def on_configure(self, state: Any) -> Any:
+            return run('configure')
+
+        def on_activate(self, state: Any) -> Any:
+            return run('activate')
+
+        def on_deactivate(self, state: Any) -> Any:
+            return run('deactivate')
+
+        def on_cleanup(self, state: Any) -> Any:
+            return run('cleanup')
+
+        def on_shutdown(self, state: Any) -> Any:
+            return run('shutdown')
+
+        def on_error(self, state: Any) -> Any:
+            return TransitionCallbackReturn.SUCCESS   # back to unconfigured
+
+    return Entity()
 
 
 class RclpyPublisher(PublisherBase):
@@ -216,7 +256,8 @@ class RclpyNode(Node):
     backend = 'rclpy'
 
     def __init__(self, default_name: str, argv: list[str] | None = None,
-                 namespace: str | None = None, handle_signals: bool = True) -> None:
+                 namespace: str | None = None, handle_signals: bool = True,
+                 managed: bool = False) -> None:
         super().__init__(default_name, argv, namespace, handle_signals)
         ok, reason = probe()
         if not ok:
@@ -224,6 +265,9 @@ class RclpyNode(Node):
         from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
         from rclpy.node import Node as RNode  # noqa: PLC0415
 
+        self._managed = bool(managed)
+        if managed:
+            from rclpy.lifecycle import LifecycleNode as RNode  # noqa: PLC0415
         try:
             self._rnode = RNode(
                 default_name,
@@ -240,6 +284,11 @@ class RclpyNode(Node):
         self._name = self._rnode.get_name()
         self._namespace = self._rnode.get_namespace()
         self._fqn = self._rnode.get_fully_qualified_name()
+        self._internal_set = False
+        self._rnode.add_on_set_parameters_callback(self._on_set_parameters)
+        if managed:
+            self._rnode.add_managed_entity(_lifecycle_entity(self))
+        self._pump_ws: Any = None
         self._executor = SingleThreadedExecutor(context=self._rnode.context)
         self._executor.add_node(self._rnode)
         self._wake_gc = self._rnode.create_guard_condition(lambda: None)
@@ -261,6 +310,48 @@ class RclpyNode(Node):
     def get_logger(self) -> Any:
         return self._rnode.get_logger()
 
+    # ---- lifecycle
+
+    @property
+    def managed(self) -> bool:
+        return self._managed
+
+    def lifecycle_state(self) -> str:
+        if not self._managed:
+            return 'active'
+        return str(self._rnode._state_machine.current_state[1])
+
+    def pump_subscriptions(self, timeout_s: float = 0.01) -> int:
+        """Wait on the subscriptions alone and run the ready ones (not the executor: this is
+        called from inside one of its callbacks, e.g. a SetParameters that loads a model)."""
+        from rclpy.impl.implementation_singleton import (  # noqa: PLC0415
+            rclpy_implementation as _rclpy,
+        )
+
+        subs = list(self._rnode.subscriptions)
+        if not subs:
+            time.sleep(timeout_s)
+            return 0
+        if self._pump_ws is None or self._pump_ws[0] != tuple(map(id, subs)):
+            self._pump_ws = (tuple(map(id, subs)),
+                             _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self._rnode.context.handle))
+        ws = self._pump_ws[1]
+        ws.clear_entities()
+        for e in subs:
+            ws.add_subscription(e.handle)
+        ws.wait(int(timeout_s * 1e9))
+        ready = ws.get_ready_entities('subscription')
+        before = self._ran
+        for sub in subs:
+            if sub.handle.pointer in ready:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is not None:
+                    if sub._callback_type is sub.CallbackType.MessageOnly:
+                        sub.callback(taken[0])
+                    else:
+                        sub.callback(*taken)
+        return self._ran - before
+
     def resolve_topic_name(self, topic: str) -> str:
         try:
             return self._rnode.resolve_topic_name(topic)
@@ -269,24 +360,75 @@ class RclpyNode(Node):
 
     # ---- parameters: value decided by node.py, mirrored into rclpy
 
+    def _descriptor(self, name: str) -> Any:
+        """The rcl_interfaces ParameterDescriptor of a declared parameter (type, description,
+        read_only, range; choices in additional_constraints)."""
+        from rcl_interfaces.msg import (  # noqa: PLC0415
+            FloatingPointRange,
+            IntegerRange,
+            ParameterDescriptor,
+        )
+
+        d = self.describe_parameter(name)
+        desc = ParameterDescriptor(name=name, type=_rcl_param_type(d.type).value,
+                                   description=d.description, read_only=d.read_only)
+        if d.choices is not None:
+            desc.additional_constraints = 'one of: ' + ', '.join(map(str, d.choices))
+        if d.min is not None or d.max is not None:
+            if d.type in (P.INT, P.INT_ARRAY):
+                desc.integer_range = [IntegerRange(
+                    from_value=int(d.min) if d.min is not None else INT64_MIN,
+                    to_value=int(d.max) if d.max is not None else INT64_MAX, step=0)]
+            elif d.type in (P.DOUBLE, P.DOUBLE_ARRAY):
+                desc.floating_point_range = [FloatingPointRange(
+                    from_value=float(d.min) if d.min is not None else -math.inf,
+                    to_value=float(d.max) if d.max is not None else math.inf, step=0.0)]
+        return desc
+
     def _b_declare_parameter(self, name: str, ptype: str, value: Any, description: str) -> None:
-        from rcl_interfaces.msg import ParameterDescriptor  # noqa: PLC0415
+        from rclpy.parameter import Parameter  # noqa: PLC0415
 
         rtype = _rcl_param_type(ptype)
-        desc = ParameterDescriptor(name=name, type=rtype.value, description=description)
-        # declared typed-but-unset, then set: also works for empty arrays
-        self._rnode.declare_parameter(name, rtype, desc, ignore_override=True)
-        if value is not None:
+        desc = self._descriptor(name)
+        # declared with its value, or, for an empty array (whose type rclpy cannot infer) typed
+        # but unset and then set (bypassing the read-only check: this is the declaration)
+        typed_unset = value is None or (isinstance(value, list) and not value)
+        self._internal_set = True
+        try:
+            self._rnode.declare_parameter(name, rtype if typed_unset else value, desc,
+                                          ignore_override=True)
+        finally:
+            self._internal_set = False
+        if typed_unset and value is not None:
             self._b_set_parameter(name, ptype, value)
 
     def _b_set_parameter(self, name: str, ptype: str, value: Any) -> None:
         from rclpy.parameter import Parameter  # noqa: PLC0415
 
-        results = self._rnode.set_parameters([Parameter(name, _rcl_param_type(ptype), value)])
-        for r in results:
-            if not r.successful:
-                raise P.ParameterError(f"parameter '{name}' of node '{self._fqn}': rclpy "
-                                       f'refused {value!r}: {r.reason}', name)
+        param = Parameter(name, _rcl_param_type(ptype), value)
+        self._internal_set = True
+        try:
+            # the node's own set: with the descriptor given, rclpy skips the read-only check
+            r = self._rnode._set_parameters_atomically_common(
+                [param], {name: self._descriptor(name)})
+        finally:
+            self._internal_set = False
+        if not r.successful:
+            raise P.ParameterError(f"parameter '{name}' of node '{self._fqn}': rclpy "
+                                   f'refused {value!r}: {r.reason}', name)
+
+    def _on_set_parameters(self, params: list[Any]) -> Any:
+        """rclpy's on-set callback: a SetParameters from outside goes through the shared checks
+        and the node's change callbacks (read-only, type and range rclpy has checked already)."""
+        from rcl_interfaces.msg import SetParametersResult  # noqa: PLC0415
+
+        if self._internal_set:
+            return SetParametersResult(successful=True)
+        for p in params:
+            reason = self.apply_parameter_change(p.name, p.value)
+            if reason is not None:
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
 
     # ---- entities
 
@@ -337,6 +479,24 @@ class RclpyNode(Node):
             pass
         return timer
 
+    def _b_create_service(self, srv_type: str, name: str,
+                          callback: Callable[[Any, Any], Any]) -> Any:
+        pkg, sub, base = srv_type.strip('/').split('/')
+        try:
+            cls = getattr(importlib.import_module(f'{pkg}.{sub}'), base)
+        except (ImportError, AttributeError):
+            raise ImportError(f'{srv_type} not found: install ros-jazzy-{pkg.replace("_", "-")}'
+                              ) from None
+        guard = CallbackGuard(self, f'service {name} [{srv_type}]')
+
+        def on_request(request: Any, response: Any) -> Any:
+            self._ran += 1
+            out: list[Any] = [response]
+            guard.call(lambda: out.__setitem__(0, callback(request, response)))
+            return out[0]
+
+        return self._rnode.create_service(cls, name, on_request)
+
     # ---- executor
 
     def _b_wake(self) -> None:
@@ -382,7 +542,7 @@ class RclpyNode(Node):
         generator on every call (a context manager per entity, a timeout ``Timer``, a ``Task`` per
         callback), and waits on every QoS-event handler each time: measured here 212 us per
         ``spin_once(0)`` of an idle bridge-sized node (170 us of it in rmw's wait and the event
-        handlers), the largest share of a closed-loop step's ROS overhead (issue 11). Here the
+        handlers), the largest share of a closed-loop step's ROS overhead. Here the
         wait sets are built once per set of entities; subscriptions, timers, clients, services
         and guard conditions are waited on every time, the QoS events every ``EVENT_POLL_S``;
         ready subscriptions are taken and their callbacks called directly, and anything else that

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .. import kernels
-from ..config import Config, default_precision
+from ..config import Config, choice_defaults, default_precision
 from ..flows import ball_radius, base_sigma0
 from ..policy import ChunkPolicy, PolicySpec
 
@@ -29,6 +29,9 @@ class Agent(nn.Module):
         super().__init__()
         if cfg.max_grad_norm <= 0:   # an unresolved config (tests, notebooks): Table 1's value
             cfg = dataclasses.replace(cfg, max_grad_norm=1.0 if cfg.agent in ("qam", "qam-e") else 10.0)
+        unset = {k: v for k, v in choice_defaults(cfg.agent, cfg.variant).items() if not getattr(cfg, k)}
+        if unset:                    # likewise: the variant's choices
+            cfg = dataclasses.replace(cfg, **unset)
         self.cfg = cfg
         h = cfg.horizon
         d = h * action_dim
@@ -65,22 +68,49 @@ class Agent(nn.Module):
         # fused: one multi-tensor kernel for the whole step (CPU and CUDA), same update as the loop
         self.optimizer = torch.optim.Adam(groups, lr=self.cfg.lr, fused=True)
 
-    def optimize(self, losses: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """One Adam step on the sum of ``losses`` with gradient-norm clipping (Table 1: 10).
+    # the networks ``grad_clip = 'policy-vs-rest'`` clips apart from the others (the authors' code
+    # clips LASER's latent policy alone and the critic, decoder and base flow together)
+    separately_clipped: tuple[str, ...] = ("latent_policy",)
 
-        ``global`` clips one norm over all networks, as the JAX reference codebases do with one
-        optimiser over all parameters; ``per_network`` clips each network's norm separately.
-        """
+    def clip_groups(self) -> dict[str, list[torch.nn.Parameter]]:
+        """The parameter groups whose gradient norm is clipped (and, with ``nonfinite_grads='zero'``,
+        zeroed) as one: ``global`` one group, ``per_network`` one per network, ``policy-vs-rest`` the
+        ``separately_clipped`` networks alone and all the others together."""
+        nets = {g["name"]: g["params"] for g in self.optimizer.param_groups}
+        mode = self.cfg.grad_clip or "global"
+        if mode == "global":
+            return {"all": [p for ps in nets.values() for p in ps]}
+        if mode == "per_network":
+            return nets
+        alone = {n: ps for n, ps in nets.items() if n in self.separately_clipped}
+        rest = [p for n, ps in nets.items() if n not in self.separately_clipped for p in ps]
+        return {**alone, **({"rest": rest} if rest else {})}
+
+    def optimize(self, losses: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One Adam step on the sum of ``losses`` with gradient-norm clipping (Table 1: 10) per
+        ``clip_groups()``. Metrics per group: ``grad_norm/<g>`` (before clipping), ``clipped/<g>``
+        (1 when the clip acted) and, with ``nonfinite_grads='zero'``, ``nonfinite/<g>`` (1 when the
+        group's gradient had a NaN/inf and was zeroed for this step; the step goes on)."""
         self.optimizer.zero_grad(set_to_none=True)
         sum(losses.values()).backward()
         metrics: dict[str, torch.Tensor] = {}
-        if self.cfg.grad_clip == "global":
-            params = [p for g in self.optimizer.param_groups for p in g["params"]]
-            metrics["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm, foreach=True)
-        else:
-            for g in self.optimizer.param_groups:
-                metrics[f"grad_norm/{g['name']}"] = torch.nn.utils.clip_grad_norm_(g["params"], self.cfg.max_grad_norm,
-                                                                                   foreach=True)
+        zero_bad = self.cfg.nonfinite_grads == "zero"
+        for name, params in self.clip_groups().items():
+            grads = [p.grad for p in params if p.grad is not None]
+            if not grads:
+                continue
+            suffix = "" if name == "all" else f"/{name}"
+            norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm, foreach=True)
+            if zero_bad:
+                # the norm is non-finite exactly when some entry is: zero the whole group (no sync)
+                bad = ~torch.isfinite(norm)
+                torch._foreach_mul_(grads, (~bad).to(grads[0].dtype))
+                for g in grads:
+                    g.nan_to_num_(0.0, 0.0, 0.0)
+                metrics[f"nonfinite{suffix}"] = bad.float()
+                norm = torch.where(bad, torch.zeros_like(norm), norm)
+            metrics[f"grad_norm{suffix}"] = norm
+            metrics[f"clipped{suffix}"] = (norm > self.cfg.max_grad_norm).float()
         self.optimizer.step()
         metrics.update({f"loss/{k}": v.detach() for k, v in losses.items()})
         return metrics
@@ -108,4 +138,5 @@ class Agent(nn.Module):
 
     # -- bookkeeping --------------------------------------------------------------------------------
     def policy_metadata(self) -> dict[str, Any]:
-        return {"agent": self.name, "variant": getattr(self, "variant", ""), "config": self.cfg.to_json()}
+        return {"agent": self.name, "variant": self.cfg.variant if self.name == "laser" else "",
+                "extraction": getattr(self, "extraction", ""), "config": self.cfg.to_json()}

@@ -29,7 +29,9 @@ def chunked_td_loss(critic: nn.Module, target_critic: nn.Module, batch: dict[str
                     a_next: torch.Tensor, rho: float, std_mode: str = "population") -> tuple[torch.Tensor, dict]:
     """``mean_{k,b} (Q_k(s, a) - y)^2`` with ``y`` the pessimistic chunked target at ``(s', a')``;
     ``a_next`` is the flattened next chunk (no gradient). Mean over members and batch (the JAX
-    agents' ``.mean()``); no ``valid`` weighting: ``discounts`` already truncates at episode ends."""
+    agents' ``.mean()``) of the squared errors times the batch's ``weight`` (0 for a chunk that
+    crosses an episode end with ``chunk_targets = 'whole-chunk'``, 1 otherwise: with
+    ``to-success``, ``discounts`` already truncates such a chunk exactly)."""
     s, s_next = batch["observations"], batch["next_observations"]
     with torch.no_grad():
         next_q = target_critic(s_next, a_next.reshape(s.shape[0], -1))
@@ -38,4 +40,7 @@ def chunked_td_loss(critic: nn.Module, target_critic: nn.Module, batch: dict[str
     info = {"q_mean": q.detach().mean(), "q_std": ensemble_std(q.detach(), std_mode).mean(),
             "target_q_mean": target.mean(), "next_q_mean": next_q.mean(),
             "next_q_std": ensemble_std(next_q, std_mode).mean()}
-    return (q - target).pow(2).mean(), info
+    sq = (q - target).pow(2)
+    if "weight" in batch:
+        sq = sq * batch["weight"]
+    return sq.mean(), info

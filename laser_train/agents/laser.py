@@ -1,4 +1,4 @@
-"""LASER: Latent Space Adjoint Matching (paper Sec. 3, Alg. 1, App. D; ALGORITHM.md is the contract).
+"""LASER: Latent Space Adjoint Matching (paper Sec. 3, Alg. 1, App. D; docs/algorithm.md).
 
 Four networks, trained together every step on the same batch with one Adam step
 (``Agent.optimize``, global gradient-norm clipping):
@@ -27,10 +27,28 @@ Shared work in one adjoint-matching update (``LaserAgent.update``):
 Module-level functions are the pieces with equation numbers; they take networks/callables so the
 tests can drive each in isolation (analytic fields and Q's).
 
-Choices ALGORITHM.md leaves open, fixed here:
+Two LASERs (``Config.variant``; docs/algorithm.md, "Paper text and the authors' code"):
+``paper-text`` computes what the paper's text and Algorithm 1 say, ``authors`` what the authors'
+released code computes. They differ at seven points, each a config field of its own:
 
-* critic loss = mean over members and batch (the JAX agents' ``.mean()``); no ``valid`` weighting:
-  the batch's ``discounts = gamma^n * mask`` already truncates a chunk at an episode end;
+====================  ===============================  =========================================
+field                 ``paper-text``                   ``authors``
+====================  ===============================  =========================================
+``adjoint_scale``     ``g_N = -(1/alpha) grad``        clipped ``grad`` over its batch-mean norm,
+                                                       times ``1/alpha`` (mean norm = ``1/alpha``)
+``adjoint_critic``    online ensemble mean             target ensemble mean
+``adjoint_at``        grad of ``Q(dec(proj(w_N)))``    grad of ``Q(dec(z))`` at ``z = proj(w_N)``
+``am_loss_scale``     ``(1/(2N)) sum_i``               ``sum_i``
+``grad_clip``         one global norm                  latent policy alone; the rest together
+``nonfinite_grads``   the run stops                    that group's step is zeroed, counted
+``chunk_targets``     return stops at a success        whole chunk; chunks across an episode end
+                                                       weigh 0 (``batches.py``)
+====================  ===============================  =========================================
+
+Choices the paper leaves open, fixed here:
+
+* critic loss = mean over members and batch (the JAX agents' ``.mean()``) of the squared errors
+  times the batch's ``weight`` (``batches.py``);
 * every policy loss is stopped at the critic and the decoder (adjoint matching differentiates w.r.t.
   ``w_N`` only; ``bptt`` / ``no-entropy`` use parameter-detached copies), so the one summed backward
   of ``Agent.optimize`` gives each network only its own loss's gradient;
@@ -84,7 +102,7 @@ def base_flow_matching_loss(v_base: nn.Module, n: int, d: int, radius: float, si
 def am_schedule(steps: int, sigma0: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Times ``t_i = i/N`` and the memoryless noise ``sigma_i = sigma0 sqrt(2 (1 - t_i + dt) / (t_i + dt))``.
 
-    Eq. 49 has ``sigma_t = sigma0 sqrt(2 (1-t)/t)``; ALGORITHM.md fixes the discretisation: the
+    Eq. 49 has ``sigma_t = sigma0 sqrt(2 (1-t)/t)``; discretised (docs/algorithm.md): the
     ``1/t`` is taken at ``t_i + dt`` (no singularity at ``t_0 = 0``) and ``1 - t`` at ``1 - t_i + dt``
     (so ``sigma_{N-1} > 0`` and the loss weight ``2/sigma_i`` stays finite), as in the QAM code.
     """
@@ -95,7 +113,7 @@ def am_schedule(steps: int, sigma0: float, device=None) -> tuple[torch.Tensor, t
 
 def memoryless_sde_step(w: torch.Tensor, v: torch.Tensor, t: float, sigma: float, dt: float,
                         noise: torch.Tensor) -> torch.Tensor:
-    """One Euler-Maruyama step of eq. 16 as discretised by eq. 49 (ALGORITHM.md):
+    """One Euler-Maruyama step of eq. 16 as discretised by eq. 49 (docs/algorithm.md):
     ``w + dt (2 v - w/(t + dt)) + sqrt(dt) sigma n``."""
     return w + dt * (2 * v - w / (t + dt)) + math.sqrt(dt) * sigma * noise
 
@@ -118,7 +136,7 @@ def lean_adjoint(v_base: Velocity, ws: torch.Tensor, g_final: torch.Tensor, ts: 
                  dt: float) -> torch.Tensor:
     """Eq. 19 integrated backwards by eq. 50: ``g_i = g_{i+1} + dt * VJP(b_i, g_{i+1})`` at ``w_i``,
     ``b_i(w) = 2 v_base(w, t_i + dt) - w / (t_i + dt)`` (1/t and the network's time at the right end
-    of the step, ALGORITHM.md). ``ws`` is ``(N, B, d)`` = ``w_0..w_{N-1}``; returns ``g_0..g_{N-1}``.
+    of the step, docs/algorithm.md). ``ws`` is ``(N, B, d)`` = ``w_0..w_{N-1}``; returns ``g_0..g_{N-1}``.
 
     First derivatives only, no parameter gradients. The ``-w/(t+dt)`` part has the analytic VJP
     ``-g/(t+dt)``; only ``v_base`` goes through autograd. A recursion: one VJP per step is the least
@@ -138,16 +156,24 @@ def lean_adjoint(v_base: Velocity, ws: torch.Tensor, g_final: torch.Tensor, ts: 
 
 
 def adjoint_matching_loss(v_pol_all: torch.Tensor, v_base_all: torch.Tensor, gs: torch.Tensor,
-                          sigmas: torch.Tensor) -> torch.Tensor:
+                          sigmas: torch.Tensor, scale: str = "mean") -> torch.Tensor:
     """Eq. 20 with eq. 18, Alg. 1 l.25: ``mean_batch (1/(2N)) sum_i |(2/sigma_i)(v_pol - v*_i)|^2``,
     ``v*_i = v_base(w_i, t_i) - sigma_i^2 g_i / 2``, computed as ``(2/sigma_i)(v_pol - v_base) + sigma_i g_i``.
+    ``scale = 'sum'``: ``mean_batch sum_i |...|^2`` (the authors' code; ``2N`` times larger).
 
     All arguments are ``(N, B, d)`` (``sigmas`` is ``(N,)``); only ``v_pol_all`` carries gradients.
     """
     n = gs.shape[0]
     sig = sigmas.view(n, 1, 1)
     resid = (2 / sig) * (v_pol_all - v_base_all.detach()) + sig * gs.detach()
-    return resid.pow(2).sum(-1).sum(0).mean() / (2 * n)
+    total = resid.pow(2).sum(-1).sum(0).mean()
+    return total if scale == "sum" else total / (2 * n)
+
+
+def normalise_adjoint(g: torch.Tensor, inv_alpha: float) -> torch.Tensor:
+    """``adjoint_scale = 'mean-norm'`` (the authors' code): ``g / max(mean_b |g_b|, 1e-6) * (1/alpha)``,
+    so the batch-mean norm of the terminal adjoint is ``1/alpha`` whatever the critic's scale."""
+    return g * (inv_alpha / g.norm(dim=-1).mean().clamp_min(1e-6))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -217,11 +243,11 @@ class LaserAgent(Agent):
         # bptt only: how eq. 12's volume change is computed (flow_with_entropy); not a Config field
         self.entropy_estimator = kw.pop("entropy_estimator", "trace")
         super().__init__(cfg, obs_dim, action_dim, latent_policy=True,
-                         latent_map="tanh_squash" if cfg.variant == "no-entropy" else "project", **kw)
-        self.variant = cfg.variant
+                         latent_map="tanh_squash" if cfg.extraction == "no-entropy" else "project", **kw)
+        self.extraction = cfg.extraction
         # bptt differentiates a divergence (create_graph): the fused kernels' exact double-backward
         # fallback recomputes every layer in ATen and measured far slower than plain ATen there
-        self.fused_ok = cfg.variant != "bptt"
+        self.fused_ok = cfg.extraction != "bptt"
         d = self.spec.latent_dim
         self.alpha = 1.0 / cfg.inv_alpha
         self.base = VelocityField(d, 0, cfg.hidden_dims)                       # v_base(w, t)
@@ -297,23 +323,40 @@ class LaserAgent(Agent):
             z = z + dt * v_pol(z, t, s_next)
         return torch.stack(ws), w_final, z
 
-    def latent_q(self, w: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The latent-space Q (eq. 7): ``Qbar(s, clip(mu_dec(proj(w); s)))``, ``Qbar`` the mean of the
-        online ensemble; and which ``w`` needed projection."""
-        z, outside = self.policy.to_ball(w)
-        return self.critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0), outside
+    def latent_q(self, w: torch.Tensor, s: torch.Tensor, project: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """The latent-space Q (eq. 7): ``Qbar(s, clip(mu_dec(proj(w); s)))``, ``Qbar`` the ensemble mean
+        of the online critic (``adjoint_critic = 'online'``) or of the target critic (``'target'``);
+        and which ``w`` needed projection. ``project=False``: ``w`` is already in the ball."""
+        critic = self.target_critic if self.cfg.adjoint_critic == "target" else self.critic
+        z, outside = self.policy.to_ball(w) if project else (w, torch.zeros(w.shape[0], dtype=torch.bool, device=w.device))
+        return critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0), outside
 
     def terminal_adjoint(self, w_final: torch.Tensor, s: torch.Tensor,
                          latent_q: Callable | None = None) -> tuple[torch.Tensor, dict]:
         """Alg. 1 l.22: ``g_N = -(1/alpha) grad_w Qbar(s, clip(mu_dec(proj(w_N); s)))`` w.r.t. ``w_N``
         only (through the decoder's 10 steps, no parameter gradients), then reward clipping.
+
+        ``adjoint_at = 'projected'``: the gradient is taken at ``z = proj(w_N)`` (the authors' forward
+        path projects its last step), not through the projection, so outside the ball its radial part
+        is kept. ``adjoint_scale = 'mean-norm'``: the clipped gradient over its batch-mean norm, times
+        ``1/alpha`` (``normalise_adjoint``). Reward clipping is scale-free, so it commutes with both.
         ``latent_q(w, s) -> (q (B,), outside (B,))`` replaces the decoder + critic (tests: analytic Q)."""
+        at_projection = self.cfg.adjoint_at == "projected"
         with torch.enable_grad():
-            w = w_final.detach().requires_grad_(True)
-            q, outside = (latent_q or self.latent_q)(w, s)
+            if at_projection:
+                z, outside = self.policy.to_ball(w_final.detach())
+                w = z.detach().requires_grad_(True)
+                q = latent_q(w, s)[0] if latent_q else self.latent_q(w, s, project=False)[0]
+            else:
+                w = w_final.detach().requires_grad_(True)
+                q, outside = (latent_q or self.latent_q)(w, s)
             grad, = torch.autograd.grad(q.sum(), w)
         g = -grad / self.alpha
-        g_clipped = clip_terminal_adjoint(g, self.cfg.reward_clip, self.cfg.reward_clip_quantile)
+        if self.cfg.adjoint_scale == "mean-norm":
+            g_clipped = normalise_adjoint(clip_terminal_adjoint(-grad, self.cfg.reward_clip,
+                                                                self.cfg.reward_clip_quantile), self.cfg.inv_alpha)
+        else:
+            g_clipped = clip_terminal_adjoint(g, self.cfg.reward_clip, self.cfg.reward_clip_quantile)
         info = {"adjoint_norm": g.norm(dim=-1).mean(), "adjoint_norm_clipped": g_clipped.norm(dim=-1).mean(),
                 "policy_q": q.detach().mean(), "projected_fraction_am": outside.float().mean()}
         return g_clipped, info
@@ -332,7 +375,7 @@ class LaserAgent(Agent):
         v_pol = self.policy.latent_policy(x, t, s.repeat(n, 1)).view(n, b, d)
         with torch.no_grad():
             v_base = self.am_base(x, t).view(n, b, d)
-        return adjoint_matching_loss(v_pol, v_base, gs, self.am_sigma), info
+        return adjoint_matching_loss(v_pol, v_base, gs, self.am_sigma, self.cfg.am_loss_scale), info
 
     def reparameterised_policy_loss(self, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """``bptt``: eq. 11, ``-E[Qbar(s, clip(mu_dec(proj(mu_pol(w; s)))))] - alpha H`` with H by eq. 12;
@@ -342,7 +385,7 @@ class LaserAgent(Agent):
         v_pol = self.policy.latent_policy
         velocity = lambda x, t: v_pol(x, t, s)
         info = {}
-        if self.variant == "bptt":
+        if self.extraction == "bptt":
             z, ent = flow_with_entropy(velocity, w, self.spec.flow_steps, self.spec.sigma0, self.entropy_estimator)
         else:
             z = euler_integrate(velocity, w, self.spec.flow_steps)
@@ -351,7 +394,7 @@ class LaserAgent(Agent):
         a = euler_integrate(lambda x, t: dec(x, t, s), zb, self.spec.flow_steps).clamp(-1.0, 1.0)
         q = critic(s, a).mean(0)
         info.update(policy_q=q.detach().mean(), projected_fraction_policy=outside.float().mean())
-        if self.variant == "bptt":
+        if self.extraction == "bptt":
             info["entropy"] = ent.detach().mean()
             return -(q + self.alpha * ent).mean(), info
         return -q.mean(), info
@@ -379,7 +422,7 @@ class LaserAgent(Agent):
         s, s_next = batch["observations"], batch["next_observations"]
         b = s.shape[0]
         with self.compute():
-            if self.variant == "adjoint":
+            if self.extraction == "adjoint":
                 # one rollout pass for both: the critic's next latent at s' (ODE) and the AM paths at s (SDE)
                 ws, w_final, w_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
                                                         self.sample_base(b, s.device))

@@ -9,8 +9,13 @@ Everything of ``qam.py`` (behaviour flow, critic, adjoint matching of the action
    ``u ~ N(mu_omega(s, a), sigma_omega(s, a)^2)``, ``a`` the fine-tuned flow's chunk (no gradient
    into the flow). Its loss is SAC's: ``E[beta log pi_omega(e | s, a) - Qbar(s, a_E)]`` with the
    critic frozen;
-5. its temperature ``beta``: ``-log beta (log pi_omega + target_entropy)``, target ``-d`` by default
-   (``qame_target_entropy``).
+5. its temperature ``beta``: ``beta (H - H*)`` with ``H = -E[log pi_omega]`` (the code's form,
+   ``sac_alpha_loss = 'alpha'``; SAC's ``log beta (H - H*)`` is ``'log_alpha'``), target
+   ``H* = -d/2`` as in the code (``qame_entropy_per_dim = 0.5``; ``qame_target_entropy`` sets it
+   explicitly).
+
+QAM's Table 5 switches (``qam.py``: EMA reference flow, target critic for the terminal gradient,
+its p90 cap, loss summed over steps) apply here unchanged.
 
 Where the paper and the QAM code differ: the paper says only "a squashed Gaussian policy that only
 outputs values in ``[-sigma_a, sigma_a]``"; the QAM code (its ``edit_actor``) is the above: the
@@ -27,17 +32,17 @@ from __future__ import annotations
 
 import torch
 
-from .dsrl import Temperature, squashed_gaussian_log_prob
+from .dsrl import Temperature, squashed_gaussian_log_prob, target_entropy, temperature_loss
 from .laser import _frozen
 from .qam import QAMAgent
 
 
-def edit_policy_losses(logp: torch.Tensor, q: torch.Tensor, log_beta: torch.Tensor,
-                       target_entropy: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """SAC on the edit: ``E[beta log pi - Qbar]`` (beta frozen) and ``-log beta (log pi + H_target)``
-    (log pi frozen)."""
+def edit_policy_losses(logp: torch.Tensor, q: torch.Tensor, log_beta: torch.Tensor, target_entropy: float,
+                       form: str = "alpha") -> tuple[torch.Tensor, torch.Tensor]:
+    """SAC on the edit: ``E[beta log pi - Qbar]`` (beta frozen) and the temperature loss
+    ``beta (H - H*)`` (``form = 'alpha'``) or ``log beta (H - H*)`` (``'log_alpha'``), log pi frozen."""
     beta = log_beta.exp()
-    return (beta.detach() * logp - q).mean(), -(log_beta * (logp.detach() + target_entropy)).mean()
+    return (beta.detach() * logp - q).mean(), temperature_loss(log_beta, logp, target_entropy, form)
 
 
 class QAMEAgent(QAMAgent):
@@ -49,7 +54,7 @@ class QAMEAgent(QAMAgent):
         super().__init__(cfg, obs_dim, action_dim, edit_scale=float(cfg.qame_sigma_a), **kw)
         d = self.spec.latent_dim
         self.sigma_a = float(cfg.qame_sigma_a)
-        self.target_entropy = cfg.qame_target_entropy if cfg.qame_target_entropy != 0 else -float(d)
+        self.target_entropy = target_entropy(cfg.qame_target_entropy, cfg.qame_entropy_per_dim, d)
         self.edit_temperature = Temperature()
         self.make_optimizer()   # again: QAM's optimiser did not know the edit policy and its temperature
 
@@ -68,7 +73,8 @@ class QAMEAgent(QAMAgent):
         logp = squashed_gaussian_log_prob(u, mu, log_std, 1.0)
         a_edit = (a + self.sigma_a * torch.tanh(u)).clamp(-1.0, 1.0)
         q = _frozen(self.critic)(s, a_edit).mean(0)
-        edit_loss, temp_loss = edit_policy_losses(logp, q, self.edit_temperature.log_alpha, self.target_entropy)
+        edit_loss, temp_loss = edit_policy_losses(logp, q, self.edit_temperature.log_alpha, self.target_entropy,
+                                                  self.cfg.sac_alpha_loss)
         return edit_loss, temp_loss, {"edit_q": q.detach().mean(), "edit_entropy": -logp.detach().mean(),
                                       "edit_beta": self.edit_temperature.log_alpha.detach().exp(),
                                       "edit_size": (a_edit - a).detach().abs().mean()}

@@ -4,6 +4,8 @@
     laser-data generate reach-avoid --episodes 300 --seed 0 --out data     # the paper's 2-D example
     laser-data describe cube-single-play-singletask-task2-v0 [--dataset-path F | --dataset-dir D]
     laser-data digest data/cube-single-play-v0.npz [--out digests.json] [--against digests.json]
+    laser-data from-bags bags/run1 [bags/run2 ...] --out data/recorded.npz [--val 0.1] [--env E]
+    laser-data merge data/cube-single-play-v0.npz data/recorded.npz --env E --out data/mix.npz
 """
 
 from __future__ import annotations
@@ -44,7 +46,55 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument('path', help='an .npz dataset file')
     h.add_argument('--out', default=None, help='write the digests to this .json (kept beside a run)')
     h.add_argument('--against', default=None, help="a digest .json to compare with: the first episode that differs")
+    b = sub.add_parser('from-bags', help='complete episodes of rollout bags -> an OGBench-layout dataset')
+    b.add_argument('bags', nargs='+', help='rosbag2 directories or .mcap files (laser-rollout --out)')
+    b.add_argument('--out', required=True, help='dataset .npz to write (with FILE.json beside it)')
+    b.add_argument('--env', default=None, help="single-task env (default: the first bag's)")
+    b.add_argument('--val', type=float, default=0.0, metavar='FRACTION',
+                   help='the last round(FRACTION * episodes) episodes (>= 1) go to FILE-val.npz')
+
+    m = sub.add_parser('merge', help='concatenate the episodes of datasets '
+                                     '(proportions in FILE.json)')
+    m.add_argument('inputs', nargs='+', help='.npz datasets (their -val.npz files are merged too)')
+    m.add_argument('--env', required=True, help='single-task env the inputs are checked against')
+    m.add_argument('--out', required=True, help='dataset .npz to write (with FILE.json beside it)')
+    m.add_argument('--repeat', type=int, nargs='+', default=None, metavar='N',
+                   help="times each input's episodes are included (one per input; default 1 each)")
     return parser
+
+
+def _from_bags(args) -> int:
+    from laser_train.data.from_bags import FromBagsError, convert
+
+    def log(line: str) -> None:
+        print(f'laser-data: {line}', file=sys.stderr, flush=True)
+
+    try:
+        s = convert(args.bags, os.path.expanduser(args.out), env_name=args.env, val=args.val,
+                    argv=['laser-data', *args.argv], log=log)
+    except FromBagsError as e:
+        print(f'laser-data: {e}', file=sys.stderr)
+        return 2
+    keys = ('env', 'train_path', 'val_path', 'train_episodes', 'val_episodes', 'transitions_train',
+            'transitions_val', 'successful_episodes', 'hold_actions', 'episodes_skipped',
+            'bags_refused', 'reward_check', 'metadata_path')
+    print(json.dumps({k: s[k] for k in keys}, sort_keys=True))
+    return 0
+
+
+def _merge(args) -> int:
+    from laser_train.data.load import DatasetError
+    from laser_train.data.merge import MergeError, merge_files
+
+    try:
+        s = merge_files(args.inputs, os.path.expanduser(args.out), env_name=args.env,
+                        repeats=args.repeat, argv=['laser-data', *args.argv])
+    except (MergeError, DatasetError) as e:
+        print(f'laser-data: {e}', file=sys.stderr)
+        return 2
+    print(json.dumps({k: s[k] for k in ('train_path', 'val_path', 'sources', 'metadata_path')},
+                     sort_keys=True))
+    return 0
 
 
 def _digest(args) -> int:
@@ -140,6 +190,10 @@ def main(argv: list[str] | None = None) -> int:
         return _generate(args)
     if args.command == 'digest':
         return _digest(args)
+    if args.command == 'from-bags':
+        return _from_bags(args)
+    if args.command == 'merge':
+        return _merge(args)
     return _describe(args)
 
 

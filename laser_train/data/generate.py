@@ -1,7 +1,7 @@
 """Regenerate OGBench manipulation datasets with OGBench's own scripted oracles.
 
 The procedure is OGBench's (``data_gen_scripts/generate_manipspace.py`` in the public repository);
-the contract this module follows is ``/work/shared/notes/OGBENCH.md``:
+the contract this module follows is ``docs/datasets.md``:
 
 * env ``gymnasium.make('<env>-v0', terminate_at_goal=False, mode='data_collection',
   max_episode_steps=1001)``; every episode runs to the time limit, so it stores 1001 steps

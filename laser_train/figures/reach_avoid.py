@@ -56,8 +56,8 @@ GAMMA = 0.99
 
 METHODS: dict[str, dict[str, Any]] = {
     "LASER": {"agent": "laser"},
-    "no entropy": {"agent": "laser", "variant": "no-entropy"},
-    "no entropy + TPS": {"agent": "laser", "variant": "no-entropy", "tps_noise": 0.2},
+    "no entropy": {"agent": "laser", "extraction": "no-entropy"},
+    "no entropy + TPS": {"agent": "laser", "extraction": "no-entropy", "tps_noise": 0.2},
     "no support (QAM, tau=100)": {"agent": "qam", "qam_tau": 100.0},
     "DSRL": {"agent": "dsrl", "dsrl_sigma_z": 1.0},
     "ReFORM": {"agent": "reform"},
@@ -118,7 +118,7 @@ def train_method(job: dict[str, Any]) -> dict[str, Any]:
     cfg = base_config(steps, seed, **{**METHODS[name], **job.get("overrides", {})})
     torch.manual_seed(seed)
     data = dict(np.load(job["dataset"]))
-    sampler = ChunkSampler(data, cfg.horizon, cfg.gamma, seed=seed)
+    sampler = ChunkSampler(data, cfg.horizon, cfg.gamma, seed=seed, targets=cfg.chunk_targets)
     agent = make_agent(cfg, 2, 2)
     for _ in range(steps):
         metrics = agent.update(sampler.sample(cfg.batch_size))

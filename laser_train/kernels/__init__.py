@@ -1,4 +1,4 @@
-"""Fused CPU kernels for training (issue 9): bias + tanh-GELU forward/backward in one pass.
+"""Fused CPU kernels for training speed: bias + tanh-GELU forward/backward in one pass.
 
 ATen runs ``x + b``, ``gelu(approximate='tanh')``, ``gelu_backward`` and the bias-gradient sum as
 separate passes over memory, and its tanh-GELU kernel is slow on this CPU (measured by

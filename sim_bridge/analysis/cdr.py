@@ -45,6 +45,8 @@ _DOUBLES_CACHE: dict[tuple[str, int], struct.Struct] = {}
 
 def _fmt(buf, start: int):
     # encapsulation: 00 00 = CDR_BE, 00 01 = CDR_LE (and 00 03 PL_CDR_LE etc. not used by ROS)
+    if buf[start] != 0 or buf[start + 1] > 3:
+        raise CdrError("not a CDR message (encapsulation header)")
     kind = buf[start + 1]
     if kind & 1:
         return _LE, "<"
@@ -69,6 +71,13 @@ def _string(buf, o: int, base: int, u32) -> tuple[str, int]:
         return "", o
     s = bytes(buf[o:o + n - 1]).decode("utf-8", "replace")
     return s, o + n
+
+
+def _within(o: int, end: int | None, what: str) -> None:
+    """The fields read so far end inside the message (the buffer is the whole chunk: reading
+    past ``end`` reads the next message, no error would say so)."""
+    if end is not None and o > end:
+        raise CdrError(f"{what} runs past the end of the message")
 
 
 def _header(buf, o: int, base: int, f) -> tuple[int, str, int]:
@@ -113,7 +122,8 @@ def decode_header(buf, start: int = 0, end: int | None = None) -> tuple[int, str
     """``(stamp_ns, frame_id)`` of any message that starts with ``std_msgs/Header``."""
     f, _ = _fmt(buf, start)
     base = start + 4
-    stamp, frame, _ = _header(buf, base, base, f)
+    stamp, frame, o = _header(buf, base, base, f)
+    _within(o, end, "header")
     return stamp, frame
 
 
@@ -124,6 +134,7 @@ def decode_joint_state(buf, start: int = 0, end: int | None = None):
     stamp, frame, o = _header(buf, base, base, f)
     _names, o = _string_seq(buf, o, base, f["I"])
     pos, o = _float64_seq(buf, o, base, f, e)
+    _within(o, end, "JointState")
     return stamp, frame, pos
 
 
@@ -147,6 +158,7 @@ def decode_joint_trajectory(buf, start: int = 0, end: int | None = None):
         o += (-(o - base)) & 3
         o += 8  # time_from_start (int32 sec, uint32 nanosec)
         points.append(pos)
+    _within(o, end, "JointTrajectory")
     return stamp, frame, len(names), points
 
 
@@ -190,6 +202,7 @@ def decode_diagnostic_array(buf, start: int = 0, end: int | None = None):
             values[k] = buf[o:o + ln - 1].decode("utf-8", "replace") if ln else ""
             o += ln
         out.append((level, strs[0], strs[1], strs[2], values))
+    _within(o, end, "DiagnosticArray")
     return sec * 1_000_000_000 + nsec, out
 
 
@@ -199,6 +212,7 @@ def decode_point_stamped(buf, start: int = 0, end: int | None = None):
     base = start + 4
     stamp, frame, o = _header(buf, base, base, f)
     o += (-(o - base)) & 7
+    _within(o + 24, end, "PointStamped")
     return stamp, frame, f["ddd"](buf, o)
 
 

@@ -6,8 +6,11 @@ a comparison table (and ``compare.png``).  Warnings (truncated bag, missing topi
 summaries that disagree with the per-step data, ...) go to stderr, and into the JSON.
 
 BAG: a rosbag2 directory (ours or ``ros2 bag record -s mcap``; metadata.yaml optional) or a
-``.mcap`` file.  Exit status: 0, or 2 when a bag cannot be read at all (or, with ``--video``,
-has no camera frames, or a video to write already exists).
+``.mcap`` file.  Exit status: 0; 2 when a bag cannot be read at all, holds no rollout topics
+(a foreign MCAP) or none of their messages decode (or, with ``--video``, has no camera frames,
+or a video to write already exists); 3 when a bag mixes sources (two bridges or two policy
+nodes on the same topics, see :mod:`sim_bridge.analysis.sources`): the report is printed, then
+one error line per such bag.
 
 ``--video DIR``: one MP4 per episode (``DIR/episode_NNN.mp4``; several bags: ``DIR/<label>/``)
 from the camera frames of a ``laser-rollout --camera`` bag, captioned with episode, step,
@@ -18,7 +21,10 @@ success and return so far (see :mod:`sim_bridge.analysis.video`).
     schema, bags: [report, ...], comparison: [row per bag], warnings: ["label: ...", ...]
 
     report: bag, label, files, complete, truncated, recovered_messages, bytes{total, read},
-      metadata_yaml, messages_by_topic, topics_missing, topics_ignored,
+      damaged_chunks[{file, chunks, offset, end, error, messages_lost}], metadata_yaml,
+      decoded_messages, mixed_sources: [line, ...], sources{observation_stamps{zero, repeated,
+      conflicting}, action_chunk_stamps{repeated, conflicting}, steps_repeated,
+      summaries_conflicting}, messages_by_topic, topics_missing, topics_ignored,
       episodes: [{episode, env, task, seed, length, return, success, time_to_success,
                   start_stamp_ns, end_stamp_ns, rejected_actions, timeouts, source,
                   recomputed{length, return, success, time_to_success, timeout_hold_steps},
@@ -50,8 +56,8 @@ NaN (e.g. time_to_success of a failed episode) is written as null.  Conventions:
 time_to_success (recomputed) = number of steps up to and including the first step with
 success=1; latency = recorder receive time of /laser/action_chunk minus that of the
 /laser/observation with the same header.stamp; /diagnostics keys containing "latency" are
-reported under policy_reported, keys containing reject/drop/invalid/timeout/error/skip/late/nan
-under rejections (last value: counters are cumulative).
+reported under policy_reported, keys containing reject/drop/invalid/timeout/error/skip/late/nan/
+stale/duplicate under rejections (last value: counters are cumulative).
 """
 
 from __future__ import annotations
@@ -60,7 +66,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .core import BagAnalyzer
+from .core import CONTRACT_TOPICS, BagAnalyzer
 from .report import comparison_text, text_report, to_json, write_csv
 
 
@@ -105,9 +111,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"laser-analyze: error: {bag}: {exc}", file=sys.stderr)
             return 2
         if sum(rep["messages_by_topic"].values()) == 0:
-            # an empty or unreadable file is not an empty rollout: say so and fail (issue 14)
+            # an empty or unreadable file is not an empty rollout: say so and fail
             print(f"laser-analyze: error: {bag}: no messages could be read (empty, not an MCAP file, "
                   f"or truncated before its first chunk)", file=sys.stderr)
+            return 2
+        if not rep["decoded_messages"]:
+            print(f"laser-analyze: error: {bag}: {_not_a_rollout(rep)}", file=sys.stderr)
             return 2
         if not args.quiet:
             for w in rep["warnings"]:
@@ -174,7 +183,25 @@ def main(argv: list[str] | None = None) -> int:
         if args.csv:
             out.append("csv: " + ", ".join(reports[0].get("csv", [])))
         sys.stdout.write("\n\n".join(out) + "\n")
-    return 0
+    mixed = [r for r in reports if r["mixed_sources"]]
+    for r in mixed:  # after the report (it shows what was mixed), one line per bag
+        print(f"laser-analyze: error: {r['bag']}: mixed sources, not one rollout: "
+              f"{r['mixed_sources'][0]}" + (f" (and {len(r['mixed_sources']) - 1} more signs)"
+                                            if len(r["mixed_sources"]) > 1 else ""),
+              file=sys.stderr)
+    return 3 if mixed else 0
+
+
+def _not_a_rollout(rep: dict) -> str:
+    """Why a bag with messages has nothing to analyse (one line)."""
+    topics = rep["messages_by_topic"]
+    rollout = [t for t in topics if t in CONTRACT_TOPICS]
+    if not rollout:
+        shown = ", ".join(sorted(topics)[:5]) + (", ..." if len(topics) > 5 else "")
+        return (f"no LASER rollout topics (docs/topics.md) in it; it holds {shown}: "
+                f"not a rollout bag")
+    return (f"none of the {sum(topics[t] for t in rollout)} messages on the rollout topics "
+            f"({', '.join(sorted(rollout))}) decode as their contract types")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,17 +15,18 @@ from typing import Any
 
 import numpy as np
 
-from sim_bridge.bag import resolve_bag_files
+from sim_bridge.bag import missing_bag_files, resolve_bag_files
 
 from . import cdr
 from laser_ros.topics import CAMERA, OPTIONAL_TOPICS, TOPIC_TYPES
 
 from .mcapstream import ChannelInfo, McapStream, ScanResult
+from .sources import SourceCheck
 from .stats import summarize, wilson_interval
 
 SCHEMA_VERSION = "laser-analyze/1"
 
-# docs/TOPICS.md
+# docs/topics.md
 CONTRACT_TOPICS = dict(TOPIC_TYPES)
 # what each missing topic costs the analysis
 _MISSING_EFFECT = {
@@ -42,7 +43,8 @@ _SAT_EPS = 1e-9
 _PENDING_MAX = 4096
 _USAGE_WINDOW = 512
 _JOIN_WINDOW = 1024
-_COUNTER_WORDS = ("reject", "drop", "invalid", "timeout", "error", "skip", "late", "nan")
+_COUNTER_WORDS = ("reject", "drop", "invalid", "timeout", "error", "skip", "late", "nan",
+                  "stale", "duplicate")
 
 
 def _norm_type(name: str) -> str:
@@ -167,6 +169,8 @@ class BagAnalyzer:
         self.topic_types: dict[str, str] = {}
         self.files: list[Path] = []
         self.meta: dict | None = None
+        self.sources = SourceCheck()  # one rollout, or two bridges / policy nodes mixed?
+        self.handled_topics: set[str] = set()  # topics decoded (not only counted)
 
     # ------------------------------------------------------------------ dispatch
     def _on_channel(self, ch: ChannelInfo):
@@ -189,6 +193,8 @@ class BagAnalyzer:
             "/sim/episode": self._h_episode,
             "/diagnostics": self._h_diag,
         }.get(topic)  # /clock, the camera: counted only (frames: analysis.video)
+        if fn is not None:
+            self.handled_topics.add(topic)
         return fn
 
     def _select(self, ep: int | None) -> None:
@@ -199,6 +205,7 @@ class BagAnalyzer:
     def _h_obs(self, buf, s, e, log):
         stamp, frame = cdr.decode_header(buf, s, e)
         self.n_obs += 1
+        self.sources.observation(stamp, buf[s:e])
         if self.sel_episode is None:
             self._select(_episode_of_frame(frame))
         t = self._pending_chunks.pop(stamp, None)
@@ -220,6 +227,7 @@ class BagAnalyzer:
     def _h_chunk(self, buf, s, e, log):
         stamp, frame, nj, points = cdr.decode_joint_trajectory(buf, s, e)
         self.n_chunks += 1
+        self.sources.chunk(stamp, buf[s:e])
         t = self._pending_obs.pop(stamp, None)
         if t is not None:
             self._latency(stamp, log - t)
@@ -308,6 +316,7 @@ class BagAnalyzer:
                 return
             vals = statuses[0][4]
         ep = int(vals["episode"])
+        self.sources.step(ep, _inum(vals.get("step")))
         reward = float(vals.get("reward", "nan"))
         succ = vals.get("success", "0") in ("1", "1.0", "true", "True")
         obs_stamp = int(vals.get("obs_stamp_ns", "-1"))
@@ -462,6 +471,7 @@ class BagAnalyzer:
                 ep = _inum(v.get("episode"))
                 if ep is None:
                     continue
+                self.sources.summary(ep, repr(sorted(v.items())).encode())
                 self.summaries[ep] = {
                     "episode": ep,
                     "env": v.get("env", ""),
@@ -482,7 +492,8 @@ class BagAnalyzer:
     def _h_diag(self, buf, s, e, log):
         stamp, statuses = cdr.decode_diagnostic_array(buf, s, e)
         self.n_diag += 1
-        for level, name, message, _hw, vals in statuses:
+        for level, name, message, hw, vals in statuses:
+            self.sources.status(name, hw, vals)
             d = self.diag.get(name)
             if d is None:
                 d = self.diag[name] = {"reports": 0, "levels": Counter(), "last": {},
@@ -512,6 +523,9 @@ class BagAnalyzer:
         if bag_dir is not None and meta is None:
             self.warnings.append(f"{self.bag}: no (readable) metadata.yaml; reading "
                                  f"{', '.join(f.name for f in files)}")
+        for name in missing_bag_files(bag_dir, meta):
+            self.warnings.append(f"metadata.yaml lists {name}, which is not in the bag directory: "
+                                 f"its messages are missing from this analysis")
         for path in files:
             st = McapStream(path, self._on_channel)
             st.on_decode_error = lambda ch, exc: self.decode_errors.update([ch.topic])
@@ -521,6 +535,8 @@ class BagAnalyzer:
                 ch = st.channels.get(cid)
                 if ch is not None:
                     self.topic_counts[ch.topic] = self.topic_counts.get(ch.topic, 0) + n
+            for d in res.damaged:
+                self.warnings.append(f"{d}; the episodes of the intact chunks are reported")
             if res.truncated:
                 expect = ""
                 if meta and meta.get("message_count"):
@@ -547,6 +563,11 @@ class BagAnalyzer:
         ignored = sorted(t for t in self.topic_counts if t not in CONTRACT_TOPICS)
         for t, n in sorted(self.decode_errors.items()):
             W.append(f"{n} messages on {t} could not be decoded")
+        mixed = self.sources.mixed()
+        W += [f"MIXED SOURCES: {m}" for m in mixed]
+        W += self.sources.stamp_warnings()
+        decoded = sum(self.topic_counts.get(t, 0) - self.decode_errors.get(t, 0)
+                      for t in self.handled_topics)
 
         episodes, incomplete = self._episode_table()
         succ_n = sum(1 for e in episodes if e["success"])
@@ -584,10 +605,14 @@ class BagAnalyzer:
             "files": [str(f) for f in self.files],
             "complete": all(s.complete for s in self.scans),
             "truncated": any(s.truncated for s in self.scans),
+            "damaged_chunks": [d.to_dict() for s in self.scans for d in s.damaged],
             "recovered_messages": sum(s.messages for s in self.scans),
             "bytes": {"total": sum(s.bytes_total for s in self.scans),
                       "read": sum(s.bytes_ok for s in self.scans)},
             "metadata_yaml": self.meta is not None,
+            "decoded_messages": decoded,
+            "mixed_sources": mixed,
+            "sources": self.sources.to_dict(),
             "messages_by_topic": dict(sorted(self.topic_counts.items())),
             "topics_missing": missing,
             "topics_ignored": ignored,

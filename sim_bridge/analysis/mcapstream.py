@@ -2,7 +2,8 @@
 
 One pass over the records in file order, one chunk in memory at a time, no index needed:
 it reads complete bags, bags without a footer (a killed recorder) and bags cut at any byte.
-It stops at the first incomplete or corrupt record and says so in :class:`ScanResult`.
+It stops at the end of the last complete record and says so in :class:`ScanResult`; a
+damaged chunk (a flipped byte) is skipped and named there, and every intact chunk is read.
 
 Messages are handed to per-channel callbacks ``fn(buf, start, end, log_time_ns)`` with
 ``buf[start:end]`` the serialized message (no copy), which is what makes it faster than
@@ -16,6 +17,8 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+
+from sim_bridge.bag import DamagedChunk, FrameScan, iter_frames, read_index
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -72,6 +75,8 @@ class ScanResult:
     profile: str = ""
     library: str = ""
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    damaged: list[DamagedChunk] = field(default_factory=list)  # skipped, the rest was read
+    index_error: str = ""  # why the summary index was not used ("" when it was)
 
 
 class _Truncated(Exception):
@@ -203,64 +208,55 @@ class McapStream:
         res.messages += n
 
     def scan(self) -> ScanResult:
+        """One pass in file order; a damaged chunk is skipped and named in ``damaged`` (see
+        :func:`sim_bridge.bag.iter_frames`), every intact chunk is read.  With an intact summary
+        its schemas and channels are read first: the messages of intact chunks then decode even
+        when the chunk that defined their channel is the damaged one."""
         res = ScanResult(self.path)
-        res.bytes_total = self.path.stat().st_size
-        with open(self.path, "rb", buffering=0) as f:
-            read = f.read
-            magic = read(8)
-            if len(magic) == 8 and magic != MAGIC:
-                raise ValueError("not an MCAP file (bad magic)")
-            try:
-                if len(magic) < 8:
-                    raise _Truncated("file shorter than the MCAP magic")
-                pos = 8
-                res.bytes_ok = pos
-                while True:
-                    head = read(9)
-                    if len(head) < 9:
-                        if head == b"" and res.complete:
-                            break
-                        raise _Truncated("end of file inside a record header" if head
-                                         else "end of file before the footer")
-                    op, length = _REC.unpack(head)
-                    if length > (1 << 40):
-                        raise ValueError(f"implausible record length {length}")
-                    if op == OP_FOOTER:
-                        body = read(length)
-                        tail = read(8)
-                        if len(body) < length or tail != MAGIC:
-                            raise _Truncated("incomplete footer")
-                        res.complete = True
-                        pos += 9 + length + 8
-                        res.bytes_ok = pos
-                        break
-                    body = read(length)
-                    if len(body) < length:
-                        raise _Truncated(f"end of file inside a record (opcode 0x{op:02x})")
-                    if op == OP_CHUNK:
-                        self._chunk(body, res)
-                        res.chunks += 1
-                    elif op == OP_MESSAGE:
-                        self._records(head + body, 0, 9 + length, res)
-                    elif op == OP_CHANNEL:
-                        self._channel(body, 0, length)
-                    elif op == OP_SCHEMA:
-                        self._schema(body, 0, length)
-                    elif op == OP_HEADER:
-                        res.profile, o = _str(body, 0)
-                        res.library, _ = _str(body, o)
-                    elif op == OP_METADATA:
-                        name, o = _str(body, 0)
-                        res.metadata[name], _ = _map(body, o)
-                    pos += 9 + length
-                    res.bytes_ok = pos
-            except (_Truncated, struct.error, zlib.error, ValueError, EOFError) as exc:
-                res.truncated = True
-                res.error = str(exc) or type(exc).__name__
-            except Exception as exc:  # decompression errors of zstd/lz4 and the like
-                res.truncated = True
-                res.error = f"{type(exc).__name__}: {exc}"
+        fs = FrameScan(self.path)
+        res.bytes_total = fs.bytes_total = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            magic = f.read(8)
+        if len(magic) == 8 and magic != MAGIC:
+            raise ValueError("not an MCAP file (bad magic)")
+        if len(magic) < 8:
+            res.truncated, res.error = True, "file shorter than the MCAP magic"
+            return res
+        fs.index, res.index_error = read_index(self.path)
+        if fs.index is not None:
+            for op, body in fs.index.records:
+                self._top(op, body, res)
+        with open(self.path, "rb") as f:
+            for pos, op, body in iter_frames(f, fs):
+                try:
+                    self._top(op, body, res)
+                except Exception as exc:  # CRC, decompression, a record past its chunk, ...
+                    fs.damage(pos, pos + 9 + len(body), str(exc) or type(exc).__name__)
+                    continue
+                if op == OP_CHUNK:
+                    fs.chunks += 1
+        res.complete, res.truncated, res.error = fs.complete, fs.truncated, fs.error
+        res.bytes_ok, res.damaged = fs.bytes_ok, fs.damaged
         return res
+
+    def _top(self, op: int, body: bytes, res: ScanResult) -> None:
+        """One top-level record."""
+        length = len(body)
+        if op == OP_CHUNK:
+            self._chunk(body, res)
+            res.chunks += 1
+        elif op == OP_MESSAGE:
+            self._records(_REC.pack(op, length) + body, 0, 9 + length, res)
+        elif op == OP_CHANNEL:
+            self._channel(body, 0, length)
+        elif op == OP_SCHEMA:
+            self._schema(body, 0, length)
+        elif op == OP_HEADER:
+            res.profile, o = _str(body, 0)
+            res.library, _ = _str(body, o)
+        elif op == OP_METADATA:
+            name, o = _str(body, 0)
+            res.metadata[name], _ = _map(body, o)
 
     def _chunk(self, body: bytes, res: ScanResult) -> None:
         _start, _end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)

@@ -76,6 +76,11 @@ def text_report(r: dict[str, Any]) -> str:
     L: list[str] = []
     state = "complete" if r["complete"] else (
         f"TRUNCATED, read up to the last complete chunk ({r['recovered_messages']} messages)")
+    dmg = r.get("damaged_chunks") or []
+    if dmg:
+        state += ("; DAMAGED: skipped " + ", ".join(
+            f"{d['file']} chunk {', '.join(map(str, d['chunks'])) or '?'} ({d['error']})"
+            for d in dmg) + "; every intact chunk read")
     L.append(f"== {r['label']}  ({r['bag']})")
     L.append(f"   {sum(r['messages_by_topic'].values())} messages, {state}")
     L.append("")

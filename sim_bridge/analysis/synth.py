@@ -2,7 +2,7 @@
 
 :func:`write_rollout_bag` plays bridge, policy node and recorder: it writes, with
 :class:`sim_bridge.bag.BagWriter` and CDR bytes from ``rosbags``' ROS2_JAZZY typestore,
-exactly the topics of docs/TOPICS.md for a list of episodes, and returns the values an
+exactly the topics of docs/topics.md for a list of episodes, and returns the values an
 analysis must find (episode table, latencies, action statistics, chunk usage, rejections),
 computed here independently of the analysis code.
 
@@ -15,9 +15,9 @@ while it waits.
 
 ``camera``: also the bridge's camera frames (``/sim/camera/image/compressed``, synthetic JPEG or
 PNG images), one at each reset, one every ``every`` steps and one at the end of each episode,
-as the bridge renders them; a reset then advances sim time by
-one tick, as the bridge's does, so every frame's stamp is unique. Without it the bag has no
-camera channel, like a rollout without ``--camera``.
+as the bridge renders them. Without it the bag has no camera channel, like a rollout without
+``--camera``. Either way a reset advances sim time by one tick, as the bridge's does: every
+stamp is unique and none is 0.
 """
 
 from __future__ import annotations
@@ -238,9 +238,10 @@ def write_rollout_bag(
         ep_timeouts = 0
         effector = rng.normal(0, 0.1, 3)
         first_chunk = True
-        if with_camera:  # the bridge's reset advances sim time (stamps stay unique), then renders
-            gstep += 1
-            start_stamp = gstep * dt_ns
+        # the bridge's reset advances sim time (stamps stay unique, none is 0), then renders
+        gstep += 1
+        start_stamp = gstep * dt_ns
+        if with_camera:
             put_frame(ei, 0, 0.0, False, log)
             log += 1000
         while step_in_ep < n_steps:

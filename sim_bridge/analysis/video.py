@@ -1,4 +1,4 @@
-"""``laser-analyze BAG --video DIR``: one MP4 per episode from the bag's camera frames (issue 16).
+"""``laser-analyze BAG --video DIR``: one MP4 per episode from the bag's camera frames.
 
 Frames are the bridge's ``/sim/camera/image/compressed`` messages (``laser-rollout --camera``),
 in ``header.stamp`` (sim time) order. Each frame belongs to the episode of the state it shows:

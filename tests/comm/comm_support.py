@@ -33,7 +33,7 @@ os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(Path(__file__).with_name('fas
 
 # The interpreter for rclpy-backend processes: this one (on a ROS 2 Jazzy host, where pytest
 # runs in the ROS environment), or LASER_ROS_RCLPY_PYTHON, e.g. a throwaway venv with PyPI's
-# `ros-jazzy-rclpy[fastrtps]` wheels (see laser_ros/comm/README.md).
+# `ros-jazzy-rclpy[fastrtps]` wheels (see docs/ros.md).
 RCLPY_PYTHON = os.environ.get('LASER_ROS_RCLPY_PYTHON') or sys.executable
 
 

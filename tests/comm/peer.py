@@ -115,7 +115,7 @@ def mode_sub(a: argparse.Namespace) -> None:
         say('READY')
     if a.wait_pubs:
         # the reader's own match (rmw's matched-publisher count), which a best-effort reader
-        # needs before any sample: the writer sees the match first (ROS_WIRE.md)
+        # needs before any sample: the writer sees the match first
         say('MATCHED' if sub.wait_for_publishers(a.wait_pubs, timeout_s=20) else 'NO_PUBLISHER')
     node.spin(timeout_s=a.timeout)
     say('STATS', json.dumps({'received': len(got), 'malformed': sub.malformed,
@@ -138,7 +138,7 @@ def mode_pub(a: argparse.Namespace) -> None:
     elif a.wait_subs:
         # let the subscriber side finish matching too: a publisher sees the match before the
         # subscriber does, and a best-effort reader misses what is sent in between (0.2 s lost
-        # all 3 samples once in a CI run over rclpy/Fast DDS; ROS_WIRE.md: none lost after 1 s)
+        # all 3 samples once in a CI run over rclpy/Fast DDS; none lost after 1 s)
         time.sleep(1.0)
     for i in range(a.count):
         pub.publish(make_msg(a.type, i))

@@ -1,5 +1,5 @@
 """Our nodes seen by a plain rclpy process, as `ros2 node list`, `ros2 param get/set` and
-`ros2 topic echo /rosout` would see them (issue 11). The observer is a separate process using
+`ros2 topic echo /rosout` would see them. The observer is a separate process using
 only rclpy's public API, started after our node, with the test's discovery settings
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: nothing leaves the machine)."""
 
@@ -99,7 +99,7 @@ INCOMPATIBLE_SUBSCRIBER = textwrap.dedent('''
 
 def test_incompatible_qos_reaches_our_node_as_a_qos_event(spawn):
     """rclpy's default QoS-event handlers still fire on our node under the exact-entity wait
-    (laser_ros/comm/README.md, "Spinning on rclpy"), which waits on events every EVENT_POLL_S
+    (docs/ros.md, "Spinning on rclpy"), which waits on events every EVENT_POLL_S
     and hands ready ones to rclpy's executor."""
     require_rclpy()
     ns = '/' + unique('qos')

@@ -1,4 +1,4 @@
-"""A flood of observations (issue 14): a publisher sends 5,000 observations to a
+"""A flood of observations: a publisher sends 5,000 observations to a
 ``laser_policy_node`` process as fast as it can, far faster than the node answers. The reliable
 keep-last 10 queues overwrite most of them before the node takes them; every one is accounted for
 on /diagnostics, memory stays bounded, and the node answers in lockstep again afterwards.
@@ -71,7 +71,7 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
                                             'diagnostics_period_s': 0.2})
     node = h.node()
     JointState = msg_type('sensor_msgs/msg/JointState')
-    # the bridge's QoS (docs/TOPICS.md): reliable, volatile, keep-last 10
+    # the bridge's QoS (docs/topics.md): reliable, volatile, keep-last 10
     obs_pub = node.create_publisher(JointState, '/laser/observation', TOPICS[topics.OBSERVATION].qos)
     answered: set[int] = set()
     diag: dict[str, Any] = {'last': None}

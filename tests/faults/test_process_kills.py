@@ -1,4 +1,4 @@
-"""SIGKILL of each node process mid-rollout, then recovery (issue 14). The recorder's own SIGKILL
+"""SIGKILL of each node process mid-rollout, then recovery. The recorder's own SIGKILL
 is tests/test_pipeline.py::test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it.
 
 Every node runs as its own process on the backend a user gets (``LASER_ROS_BACKEND_UNDER_TEST``:

@@ -1,4 +1,4 @@
-"""The recorder on a disk that fills up (issue 14), on a real small file system: a 2 MiB tmpfs
+"""The recorder on a disk that fills up, on a real small file system: a 2 MiB tmpfs
 (mounted here when the tests run as root; skipped with the reason elsewhere) and a file-size
 limit (RLIMIT_FSIZE: write(2) fails with EFBIG, a real kernel failure, no mount needed).
 

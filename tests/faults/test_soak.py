@@ -1,4 +1,4 @@
-"""Soak (issue 14): laser_policy_node as a separate process on a private loopback domain answers
+"""Soak: laser_policy_node as a separate process on a private loopback domain answers
 N observations in lockstep (default 20,000; LASER_SOAK_N=100000 for the long run) with bounded
 memory, while 1% wrong-size observations interleaved among them get no answer and are counted on
 /diagnostics (rejected_wrong_size).

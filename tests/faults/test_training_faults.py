@@ -1,4 +1,4 @@
-"""Faults of the training side (issue 14): each test reproduces a defect found by trying it.
+"""Faults of the training side: each test reproduces a defect found by trying it.
 
 1. ``--resume`` with a dangling ``checkpoints/latest`` or no checkpoint silently started a new run;
 2. bytes flipped inside ``train_state.safetensors`` resumed into a diverging run;

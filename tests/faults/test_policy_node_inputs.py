@@ -1,0 +1,62 @@
+"""Bad start-up parameters of ``laser_policy_node`` end it with one ``error:`` line naming the
+parameter (exit status 1, nothing served), never a traceback: topics that are empty, not names,
+or the same for observations and actions; a non-finite period; a seed beyond int64; a device this
+machine does not have (blamed on the device, not on the checkpoint's files)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim_bridge.rollout import loopback_env, private_domain_id
+
+pytestmark = pytest.mark.ros
+
+REPO = Path(__file__).resolve().parents[2]
+
+CASES = {
+    'empty observation topic': (['observation_topic:='], 'observation_topic', 'empty'),
+    'observation topic with a space': (["observation_topic:=a b"], 'observation_topic',
+                                       'invalid topic name'),
+    'observation topic = action topic': (['observation_topic:=/laser/action_chunk'],
+                                         'action_topic', 'answer its own chunks'),
+    'infinite diagnostics period': (['diagnostics_period_s:=.inf'], 'diagnostics_period_s',
+                                    'finite'),
+    'seed beyond int64': (['seed:=18446744073709551616'], 'seed', '64-bit'),
+    'negative seed': (['seed:=-1'], 'seed', 'must be in [0, inf]'),
+    'unknown runtime': (['runtime:=tensorrt'], 'runtime', "one of 'torch', 'onnx'"),
+}
+
+
+def _run(args: list[str]) -> subprocess.CompletedProcess:
+    env = loopback_env(private_domain_id(os.getpid() + 31))
+    cmd = [sys.executable, '-m', 'laser_ros.policy_node', '--ros-args']
+    for a in args:
+        cmd += ['-p', a]
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
+
+
+@pytest.mark.parametrize('case', sorted(CASES))
+def test_bad_parameter_is_one_line(case):
+    args, name, text = CASES[case]
+    r = _run(args)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith('[INFO]')]
+    assert r.returncode == 1 and 'READY' not in r.stdout, (r.returncode, r.stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith('error: '), lines
+    assert name in lines[0] and text in lines[0], lines[0]
+
+
+def test_unavailable_device_is_blamed_on_the_device():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip('this machine has CUDA: device:=cuda is valid here')
+    r = _run(['device:=cuda'])
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith('[INFO]')]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr[-2000:]
+    assert "device 'cuda' is not available" in lines[0], lines[0]
+    assert 'safetensors' not in lines[0]

@@ -1,0 +1,104 @@
+"""Two sources on one bridge's topics: two policy nodes answering it, or two bridges publishing
+observations on the same topic.
+
+Found by probing: with two policy nodes (different seeds) the bridge applied a timing-dependent mix
+of both and only logged a throttled "dropped a stale action chunk"; two bridges on the same topics
+went unnoticed (their stamps collide). Now the bridge tells a second answer to an observation it
+already took from a stale one, queries the graph for the chunk topic's publishers, and reads the
+other bridges' status on /diagnostics: each is an ERROR line (``mixed sources: ...``) and a
+level-2 /diagnostics status with ``source_problem``, ``duplicate_chunks``,
+``action_chunk_publishers`` and ``other_bridges``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from test_nodes import ENV_NAME, FakePolicy, ns  # noqa: E402, F401  (harness: the fixture)
+from test_nodes import harness  # noqa: F401
+
+from sim_bridge.rollout import BRIDGE_MODULE
+
+
+def _bridge(h, **extra):  # noqa: ANN001, ANN202
+    return h.start('bridge', BRIDGE_MODULE, {
+        'env': ENV_NAME, 'episodes': 2, 'seed': 1, 'policy_check': False,
+        'action_timeout_s': 5.0, 'diagnostics_period_s': 0.2, 'wait_timeout_s': 60.0, **extra})
+
+
+def _answer_all(fakes, answered: set, actions) -> None:  # noqa: ANN001
+    """Every fake answers every observation message it has not answered yet."""
+    for fake, a in zip(fakes, actions):
+        for i, o in enumerate(fake.obs):
+            if (id(fake), i) not in answered:
+                answered.add((id(fake), i))
+                fake.send(ns(o.header.stamp), a)
+
+
+def test_two_policy_nodes_answering_one_bridge_are_reported(harness):  # noqa: F811
+    h = harness
+    bridge = _bridge(h)
+    first, second = FakePolicy(h), FakePolicy(h)
+    first.next_obs(0, 60)
+    answered: set = set()
+    actions = (np.zeros((5, 5)), np.full((5, 5), 0.1))
+
+    def mixed():  # noqa: ANN202
+        _answer_all((first, second), answered, actions)
+        d = [x for x in first.diags if x]
+        return d and d[-1]['source_problem'] and int(d[-1]['duplicate_chunks']) >= 1 and d[-1]
+
+    d = h.until(mixed, 60, 'the bridge to report two sources of chunks')
+    assert d['_level'] == 2 and 'MIXED SOURCES' in d['_message']
+    assert 'answered twice' in d['source_problem'] or 'publishers of' in d['source_problem']
+    h.until(lambda: _answer_all((first, second), answered, actions) or
+            [x for x in first.diags if x and x['action_chunk_publishers'] == '2'], 30,
+            'the graph count of chunk publishers')
+    errors = [ln for ln in bridge.stderr_tail if '[ERROR]' in ln and 'mixed sources' in ln]
+    assert errors, h.dump()
+    assert 'Traceback' not in '\n'.join(bridge.stderr_tail)
+
+
+def test_two_bridges_on_the_same_topics_are_reported(harness):  # noqa: F811
+    h = harness
+    a, b = _bridge(h), _bridge(h, seed=7)
+    fake = FakePolicy(h)
+    answered: set = set()
+
+    def both_report():  # noqa: ANN202
+        _answer_all((fake,), answered, (np.zeros((5, 5)),))
+        ids = {}
+        for x in fake.diags:
+            if x and x.get('other_bridges'):
+                ids[x['bridge_id']] = x
+        return len(ids) == 2 and ids
+
+    ids = h.until(both_report, 90, 'both bridges to report the other')
+    for me, d in ids.items():
+        others = d['other_bridges'].split(', ')
+        assert me not in others and len(others) == 1 and others[0] in ids, ids
+        assert d['_level'] == 2 and 'another sim_bridge_node' in d['source_problem']
+    for c in (a, b):
+        assert any('[ERROR]' in ln and 'another sim_bridge_node' in ln for ln in c.stderr_tail), \
+            h.dump()
+
+
+def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
+    """The ordinary case stays quiet: one answer per observation, no source problem, a late
+    chunk for a timed-out observation counted as late (stale), not as a second source."""
+    h = harness
+    bridge = _bridge(h, episodes=1, action_timeout_s=0.5)
+    fake = FakePolicy(h)
+    o0 = fake.next_obs(0, 60)
+    fake.next_obs(1, 30)      # o0 unanswered: held after 0.5 s, a fresh observation
+    fake.send(ns(o0.header.stamp), np.zeros((5, 5)))   # late
+    answered = {(id(fake), 0)}
+    zeros = (np.zeros((5, 5)),)
+    h.until(lambda: _answer_all((fake,), answered, zeros) or bridge.poll() is not None, 90,
+            'the bridge to finish')
+    assert h.wait_exit(bridge, 15) == 0, h.dump()
+    d = [x for x in fake.diags if x][-1]
+    assert d['source_problem'] == '' and d['duplicate_chunks'] == '0' and d['other_bridges'] == ''
+    assert d['late_chunks'] == '1' and d['stale_chunks'] == '1'
+    assert d['action_chunk_publishers'] == '1'
+    assert not [ln for ln in bridge.stderr_tail if '[ERROR]' in ln]
