@@ -47,7 +47,7 @@ def main() -> None:
     ap.add_argument('--repeats', type=int, default=200)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     from laser_train.onnx_policy import OnnxChunkPolicy, export_onnx
     from laser_train.policy import load_policy, weights_digest
 

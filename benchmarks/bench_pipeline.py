@@ -57,8 +57,8 @@ def pct(xs: list[float]) -> dict[str, float]:
 
 
 def latency(ckpt: Path, n: int) -> dict:
-    from laser_ros.policy_node import build_traced_policy
-    from laser_ros.policy_server import PolicyServer
+    from laser_train.acting import build_traced_policy
+    from laser_train.acting import PolicyServer
     from laser_train.policy import load_policy
 
     pol, _ = load_policy(ckpt)
@@ -99,7 +99,7 @@ def benchmark_policy(checkpoint: str | None) -> tuple[Path, str]:
 
 
 def in_process(ckpt: Path, episodes: int, seed: int) -> dict:
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     from laser_train.evaluate import make_eval_env, run_episode
     from laser_train.policy import load_policy
 

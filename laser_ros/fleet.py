@@ -32,21 +32,24 @@ A batch of one always takes the single-robot node's own path (traced at batch 1)
 ``fast_path`` the batched function is traced once (dynamic batch size) and checked like the rest;
 ``runtime:=onnx`` runs a batch as one onnxruntime session run, checked the same way (bit for bit
 with ``exact``: it was, for the exports tried here), else one run per observation.
+
+The acting itself (``FleetServer``, ``build_fleet_actor``) is ``laser_train.acting``'s; this module
+is the node around it and imports no torch.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 from laser_ros import topics
 from laser_ros.comm.names import NameError_, normalize_namespace
-from laser_ros.policy_node import STATUS_NAME, ChunkWriter, OnNewSubscriber, answer_values, identity_values, one_line
+from laser_ros.policy_messages import (STATUS_NAME, ChunkWriter, OnNewSubscriber, answer_values,
+                                       identity_values, one_line)
 from laser_ros.topics import TOPICS
 
-BATCHING = ('exact', 'fast', 'none')
-FAST_ATOL = 1e-4   # as the ONNX export's parity check
+BATCHING = ('exact', 'fast', 'none')   # laser_train.acting.build_fleet_actor's modes
 
 
 class FleetConfig(NamedTuple):
@@ -100,163 +103,6 @@ def robot_topic(namespace: str, topic: str) -> str:
     return namespace.rstrip('/') + '/' + topic.lstrip('/')
 
 
-# ---------------------------------------------------------------------------- batched acting
-
-
-# ATen's baddbmm runs one MKL addmm per batch item (the kernel F.linear runs at batch 1) only
-# when an item's product has at least this many multiply-adds; smaller ones take a naive loop
-ATEN_SMALL_BMM = 400
-
-
-def _rowwise_copy(policy: Any) -> tuple[Any, bool]:
-    """A copy of ``policy`` (sharing its weights) whose ``Linear`` layers compute each row of a
-    batch as its own batch-1 product, and whether every layer does it in one op (traceable).
-
-    A layer of ``K * N >= ATEN_SMALL_BMM`` weights is one ``baddbmm`` over the batch with the
-    weight expanded (stride 0): one ``addmm`` per row, as ``F.linear`` at batch 1; a smaller one
-    is ``F.linear`` row by row (its few multiply-adds cost less than the ops)."""
-    import copy  # noqa: PLC0415
-
-    import torch  # noqa: PLC0415
-    import torch.nn.functional as F  # noqa: PLC0415
-
-    class RowwiseLinear(torch.nn.Module):
-        def __init__(self, lin: torch.nn.Linear) -> None:
-            super().__init__()
-            self.weight, self.bias = lin.weight, lin.bias
-            self.small = lin.in_features * lin.out_features < ATEN_SMALL_BMM
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            if self.small:
-                return torch.cat([F.linear(x[i:i + 1], self.weight, self.bias) for i in range(x.shape[0])])
-            b, (n, k) = x.shape[0], self.weight.shape
-            bias = self.bias if self.bias is not None else x.new_zeros(n)
-            return torch.baddbmm(bias.expand(b, 1, n), x.unsqueeze(1),
-                                 self.weight.t().expand(b, k, n)).squeeze(1)
-
-    # the copy's modules, not its tensors: weights stay shared with the node's policy
-    memo = {id(t): t for t in [*policy.parameters(), *policy.buffers()]}
-    twin = copy.deepcopy(policy, memo)
-    one_op = True
-    for m in list(twin.modules()):
-        for name, child in list(m.named_children()):
-            if isinstance(child, torch.nn.Linear):
-                setattr(m, name, RowwiseLinear(child))
-                one_op = one_op and not getattr(m, name).small
-    return twin.eval(), one_op
-
-
-def _traced(fn_module: Any, obs: Any, w: Any) -> Any:
-    """``torch.jit.trace`` of ``fn_module(obs, w)``; the batch size stays dynamic (checked after)."""
-    import warnings  # noqa: PLC0415
-
-    import torch  # noqa: PLC0415
-
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter('ignore')
-        return torch.jit.trace(fn_module, (obs, w), check_trace=False)
-
-
-class FleetActor:
-    """``actor(obs (B, obs_dim), w) -> (chunks (B, h * A), projected (B,))`` for a batch: a batch
-    of one through the single-robot node's actor, larger ones through ``batched`` (or row by row
-    through the single actor when there is none)."""
-
-    def __init__(self, single: Any, batched: Callable[[Any, Any], Any] | None, description: str) -> None:
-        self.single = single
-        self.batched = batched
-        self.description = description
-
-    def __call__(self, obs: Any, w: Any) -> tuple[Any, Any]:
-        import torch  # noqa: PLC0415
-
-        with torch.no_grad():
-            b = obs.shape[0]
-            if b == 1:
-                return self.single.act_from_noise(obs, w)
-            if self.batched is not None:
-                return self.batched(obs, w)
-            k = w.shape[0] // b   # noise rows per observation (IFQL: N candidates)
-            rows = [self.single.act_from_noise(obs[i:i + 1], w[i * k:(i + 1) * k]) for i in range(b)]
-            return torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
-
-
-def _check(fn: Callable[[Any, Any], Any], single: Any, policy: Any, sizes: list[int], exact: bool,
-           warmup: int = 3) -> tuple[bool, float]:
-    """Whether ``fn`` equals batch-1 acting row for row at each batch size of ``sizes`` (bit for
-    bit, or to FAST_ATOL), and the largest difference seen."""
-    import torch  # noqa: PLC0415
-
-    spec = policy.spec
-    dev = next(policy.parameters()).device
-    gen = torch.Generator(device=dev).manual_seed(54321)
-    worst = 0.0
-    with torch.no_grad():
-        for j, b in enumerate(sizes * 2):   # the second round runs after the JIT's profiling runs
-            scale = 3.0 * (j % 3)
-            obs = scale * torch.randn(b, spec.obs_dim, generator=gen, device=dev)
-            w = (1.0 + scale) * policy.draw_noise(b, False, gen, dev)
-            for _ in range(warmup if j == 0 else 1):
-                got_a, got_out = fn(obs, w)
-            ref_a, ref_out = FleetActor(single, None, '')(obs, w)
-            if got_a.shape != ref_a.shape or not torch.equal(got_out.bool(), ref_out.bool()):
-                return False, float('inf')
-            err = float((got_a.float() - ref_a.float()).abs().max())
-            worst = max(worst, err)
-            if (exact and not torch.equal(got_a, ref_a)) or err > FAST_ATOL:
-                return False, worst
-    return True, worst
-
-
-def build_fleet_actor(single: Any, batching: str, *, largest: int, fast_path: bool = True,
-                      onnx: bool = False) -> FleetActor:
-    """The fleet's actor for ``single`` (the single-robot node's: traced, eager or onnx), checked
-    at start-up against batch-1 acting at batch sizes up to ``largest``; falls back to one forward
-    pass per observation, which is exact by construction."""
-    import torch  # noqa: PLC0415
-
-    policy = getattr(single, 'eager', single)   # the ChunkPolicy behind a traced or onnx actor
-    if batching == 'none' or largest < 2:
-        return FleetActor(single, None, 'one forward pass per observation')
-    sizes = sorted({b for b in (2, 3, 5, 8, 13, 32, largest) if b <= largest})
-
-    class _Core(torch.nn.Module):
-        def __init__(self, pol: Any) -> None:
-            super().__init__()
-            self.pol = pol
-
-        def forward(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            return self.pol.act_from_noise(obs, w)
-
-    candidates: list[tuple[str, Callable[[], Callable[[Any, Any], Any]]]] = []
-    if onnx:   # one session run for the batch (B is dynamic in the export), checked like the rest
-        candidates.append(('onnxruntime, batched', lambda: single.act_from_noise))
-    else:
-        twin, one_op = _rowwise_copy(policy) if batching == 'exact' else (policy, True)
-        what = 'row-exact batched' if batching == 'exact' else 'batched matmuls'
-        dev = next(policy.parameters()).device
-        if fast_path and one_op:   # a trace would unroll a row loop at the traced batch size
-            def traced() -> Callable[[Any, Any], Any]:
-                g = torch.Generator(device=dev).manual_seed(1)
-                o = torch.randn(2, policy.spec.obs_dim, generator=g, device=dev)
-                return _traced(_Core(twin).eval(), o, policy.draw_noise(2, False, g, dev))
-            candidates.append((f'{what}, traced', traced))
-        candidates.append((f'{what}, eager', lambda: twin.act_from_noise))
-    why = []
-    for name, make in candidates:
-        try:
-            fn = make()
-            ok, err = _check(fn, single, policy, sizes, exact=(batching == 'exact'))
-        except Exception as e:  # noqa: BLE001  (batching is an optimisation: never fatal)
-            why.append(f'{name}: {one_line(f"{type(e).__name__}: {e}", 120)}')
-            continue
-        if ok:
-            detail = 'bit-identical' if batching == 'exact' else f'max abs error {err:.1e}'
-            return FleetActor(single, fn, f'{name} ({detail} at B = {", ".join(map(str, sizes))})')
-        why.append(f'{name}: differs from batch-1 acting' + ('' if err == float('inf') else f' by {err:.1e}'))
-    return FleetActor(single, None, f'one forward pass per observation ({"; ".join(why)})')
-
-
 # ---------------------------------------------------------------------------- the node
 
 
@@ -264,7 +110,7 @@ class FleetPolicyNode:
     def __init__(self, node: Any, fleet: Any, meta: dict[str, Any], params: dict[str, Any],
                  config: FleetConfig, inference_path: str) -> None:
         from laser_ros.comm import msg_type  # noqa: PLC0415
-        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
+        from laser_train.acting import InputRejected  # noqa: PLC0415
 
         self.node = node
         self.fleet = fleet
@@ -452,7 +298,7 @@ def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
 def run_fleet(node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any], config: FleetConfig,
               path: str) -> None:
     """Serve the fleet of ``config`` with the single-robot node's ``server`` actor until shutdown."""
-    from laser_ros.policy_server import FleetServer  # noqa: PLC0415
+    from laser_train.acting import FleetServer, build_fleet_actor  # noqa: PLC0415
 
     single = server.policy
     actor = build_fleet_actor(single, config.batching, largest=config.max_batch,

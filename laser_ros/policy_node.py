@@ -6,7 +6,7 @@ Subscribes ``/laser/observation`` (sensor_msgs/JointState: ``position`` = observ
 and answers each observation with one ``/laser/action_chunk`` (trajectory_msgs/JointTrajectory:
 ``h`` points of ``A`` actions, in [-1, 1], finite) whose ``header`` (stamp and frame_id) is the
 observation's: the stamp says which observation a chunk answers. The chunk is the deployable
-policy's (latent flow policy, then flow decoder, then clip; ``laser_ros.policy_server``). Its
+policy's (latent flow policy, then flow decoder, then clip; ``laser_train.acting``). Its
 sampling noise comes from ``torch.Generator().manual_seed(seed)``, drawn once per answered
 observation in arrival order, exactly as ``laser_train.evaluate.evaluate(..., seed=seed)`` draws
 it: a lockstep rollout over DDS reproduces an in-process evaluation bit for bit.
@@ -25,7 +25,8 @@ A missing, corrupt or mismatched checkpoint stops start-up with a one-line ``err
 (exit status 1), before anything is published.
 
 Faster path (``fast_path``, default on): the deterministic part of acting (latent ODE, ball
-projection, decoder ODE, clip) is traced once with ``torch.jit.trace`` at batch 1; the noise is
+projection, decoder ODE, clip) is traced once with ``torch.jit.trace`` at batch 1
+(``laser_train.acting.build_traced_policy``: the node itself imports no torch); the noise is
 still drawn eagerly from the same generator in the same order. The traced function is checked
 bit for bit against the eager policy at start-up; if it differs it is not used.
 
@@ -44,10 +45,11 @@ from typing import Any
 
 from laser_ros import topics
 from laser_ros.comm import create_node, msg_type
+from laser_ros.policy_messages import (STATUS_NAME, ChunkWriter, OnNewSubscriber, answer_values,
+                                       identity_values, one_line, stamp_ns)
 from laser_ros.topics import TOPICS
 
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / 'policies' / 'cube-single-play-task2')
-STATUS_NAME = 'laser_policy_node'
 
 # name -> (default, type, description[, {read_only, min, max, choices}]): declared by the node
 # with these descriptors (`ros2 param describe`), listed by --help and in docs/ros.md's table
@@ -191,196 +193,6 @@ def check_topics(node: Any, params: dict[str, Any]) -> None:
                          f"{resolved['action_topic']!r}: the node would answer its own chunks")
 
 
-def stamp_ns(t: Any) -> int:
-    """builtin_interfaces/Time -> int ns."""
-    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
-
-
-def _count_or_na(n: int | None) -> str:
-    return 'n/a' if n is None else str(int(n))
-
-
-def one_line(text: str, limit: int = 300) -> str:
-    text = ' '.join(str(text).split())
-    return text if len(text) <= limit else text[:limit - 3] + '...'
-
-
-# ---------------------------------------------------------------------------- fast path
-
-
-def build_traced_policy(policy: Any, *, checks: int = 4, warmup: int = 3) -> tuple[Any, str]:
-    """A drop-in for ``policy`` (a ChunkPolicy) whose ``act`` at batch 1 runs a traced function,
-    or ``(None, reason)`` when tracing fails or the traced outputs differ from eager ones."""
-    import torch  # noqa: PLC0415
-
-    class _Core(torch.nn.Module):
-        def __init__(self, pol: Any) -> None:
-            super().__init__()
-            self.pol = pol
-
-        def forward(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            return self.pol.act_from_noise(obs, w)   # every acting kind: flow, one-step
-
-    class TracedChunkPolicy(torch.nn.Module):
-        """``act(obs, deterministic, generator)`` with ChunkPolicy's exact noise draws; batch 1
-        goes through the traced core, anything else through the eager policy."""
-
-        def __init__(self, pol: Any, traced: Any, w_shape: Any) -> None:
-            super().__init__()
-            self.eager = pol
-            self.traced = traced
-            self.spec = pol.spec
-            self.w_shape = w_shape
-
-        def _latent_noise(self, obs: torch.Tensor, deterministic: bool,
-                          generator: torch.Generator | None) -> torch.Tensor:
-            # exactly ChunkPolicy.act's draws
-            return self.eager.draw_noise(obs.shape[0], deterministic, generator, obs.device)
-
-        @torch.no_grad()
-        def act_from_noise(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            """The deterministic part, as ChunkPolicy's: traced at batch 1, else eager."""
-            if obs.shape[0] != 1 or w.shape != self.w_shape:
-                return self.eager.act_from_noise(obs, w)
-            return self.traced(obs, w)
-
-        @torch.no_grad()
-        def act(self, obs: torch.Tensor, deterministic: bool = False,
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-            if obs.shape[0] != 1:
-                return self.eager.act(obs, deterministic, generator)
-            w = self._latent_noise(obs, deterministic, generator)
-            if w.shape != self.w_shape:  # traced for one shape of noise (e.g. rejection's N candidates)
-                a, outside = self.eager.act_from_noise(obs, w)
-                return a.view(1, self.spec.horizon, self.spec.action_dim), \
-                    {'projected_fraction': outside.float().mean().item()}
-            a, outside = self.traced(obs, w)
-            return a.view(1, self.spec.horizon, self.spec.action_dim), \
-                {'projected_fraction': outside.float().mean().item()}
-
-    spec = policy.spec
-    policy = policy.eval()
-    core = _Core(policy).eval()
-    dev = next(policy.parameters()).device
-    gen = torch.Generator(device=dev).manual_seed(12345)
-    obs0 = torch.randn(1, spec.obs_dim, generator=gen, device=dev)
-    w0 = torch.randn(policy.draw_noise(1, False, gen, dev).shape, generator=gen, device=dev)
-    try:
-        import warnings  # noqa: PLC0415
-
-        with warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter('ignore')
-            traced = torch.jit.trace(core, (obs0, w0), check_trace=False)
-            for _ in range(warmup):  # the profiling executor optimises after the first runs
-                traced(obs0, w0)
-            for i in range(checks):
-                scale = 3.0 * i
-                o = scale * torch.randn(1, spec.obs_dim, generator=gen, device=dev)
-                w = (1.0 + scale) * torch.randn(w0.shape, generator=gen, device=dev)
-                ref_a, ref_out = core(o, w)
-                got_a, got_out = traced(o, w)
-                if not (torch.equal(ref_a, got_a) and torch.equal(ref_out, got_out)):
-                    return None, 'traced outputs differ from eager ones'
-    except Exception as e:  # noqa: BLE001  (tracing is an optimisation: never fatal)
-        return None, f'tracing failed: {one_line(f"{type(e).__name__}: {e}", 160)}'
-    return TracedChunkPolicy(policy, traced, w0.shape), 'traced'
-
-
-def answer_values(srv: Any, sub: Any, chunk_pub: Any, received: int, published: int) -> dict[str, str]:
-    """The /diagnostics counters of one robot's observation -> chunk path (``srv`` a
-    PolicyServer, ``sub`` its observation subscription, ``chunk_pub`` its chunk publisher): shared
-    by the single-robot status and each fleet robot's."""
-    rej = srv.rejected
-    malformed = int(getattr(sub, 'malformed', 0))
-    oversized = int(getattr(sub, 'oversized', 0))
-    lat = srv.latency_stats_ms()
-    v = {
-        'observations_received': str(received),
-        'chunks_published': str(published),
-        # published to us but never taken (overwritten in the keep-last queue under a flood,
-        # or undecodable): from the publisher's sequence numbers (rclpy backend; 'n/a' where
-        # the transport has none); observations_received + this = what the publisher sent
-        'dropped_observations': _count_or_na(getattr(sub, 'lost', None)),
-        'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized),
-        'rejected_wrong_size': str(rej.get('wrong_size', 0)),
-        'rejected_non_finite': str(rej.get('non_finite', 0)),
-        'rejected_out_of_range': str(rej.get('out_of_range', 0)),
-        'rejected_malformed': str(malformed),
-        'rejected_oversized': str(oversized),
-        # the policy's own fault (never an input's): a chunk it produced and the node withheld
-        'rejected_bad_action': str(rej.get('bad_action', 0)),
-        'last_reject_reason': one_line(srv.last_rejection or str(getattr(sub, 'last_drop_reason', ''))),
-        'action_chunk_subscribers': str(chunk_pub.get_subscription_count()),
-    }
-    for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):   # arrival at the node -> chunk ready
-        v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
-    return v
-
-
-# ---------------------------------------------------------------------------- the node
-
-
-class OnNewSubscriber:
-    """A timer callback that calls ``publish`` as soon as ``publisher`` gains a subscriber (the
-    bridge, a recorder): they get the node's identity at once, not one diagnostics period later."""
-
-    def __init__(self, publisher: Any, publish: Any) -> None:
-        self.publisher, self.publish, self.count = publisher, publish, -1
-
-    def __call__(self) -> None:
-        n = self.publisher.get_subscription_count()
-        if n > self.count:
-            self.publish()
-        self.count = n
-
-
-class ChunkWriter:
-    """Action chunks as ``trajectory_msgs/JointTrajectory`` (docs/topics.md): the answered
-    observation's header, joint names ``a<i>``, point ``j`` at ``j * control_dt``."""
-
-    def __init__(self, spec: Any) -> None:
-        self.JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
-        self.Point = msg_type('trajectory_msgs/msg/JointTrajectoryPoint')
-        self.Duration = msg_type('builtin_interfaces/msg/Duration')
-        self.Header = msg_type('std_msgs/msg/Header')
-        self.Time = msg_type('builtin_interfaces/msg/Time')
-        self.joint_names = [f'a{i}' for i in range(spec.action_dim)]
-        dt_ns = int(round(float(spec.control_dt) * 1e9))
-        self.times = [(j * dt_ns // 1_000_000_000, j * dt_ns % 1_000_000_000)
-                      for j in range(spec.horizon)]
-
-    def message(self, header: Any, chunk: Any) -> Any:
-        out = self.JointTrajectory()
-        out.header = self.Header(stamp=self.Time(sec=header.stamp.sec, nanosec=header.stamp.nanosec),
-                                 frame_id=header.frame_id)
-        out.joint_names = list(self.joint_names)
-        Point, Duration = self.Point, self.Duration
-        out.points = [Point(positions=row.tolist(), time_from_start=Duration(sec=s, nanosec=ns))
-                      for row, (s, ns) in zip(chunk, self.times)]
-        return out
-
-
-def identity_values(meta: dict[str, Any], params: dict[str, Any], spec: Any,
-                    inference_path: str) -> dict[str, str]:
-    """The model identity of the /diagnostics status (the bridge checks the sizes)."""
-    return {
-        'checkpoint': str(meta.get('directory', params['checkpoint'])),
-        'weights_sha256': str(meta.get('weights_sha256', '')),
-        'agent': str(meta.get('agent', spec.agent)),
-        'variant': str(meta.get('variant', '')),
-        'env': str(meta.get('env', spec.env)),
-        'step': str(meta.get('step', '')),
-        'obs_dim': str(spec.obs_dim),
-        'action_dim': str(spec.action_dim),
-        'horizon': str(spec.horizon),
-        'control_dt': repr(float(spec.control_dt)),
-        'deterministic': str(int(bool(params['deterministic']))),
-        'seed': str(params['seed']),
-        'device': str(params['device']),
-        'inference_path': inference_path,
-    }
-
-
 class PolicyNode:
     """The single-robot node: answers observations with the loaded policy while active.
 
@@ -392,7 +204,7 @@ class PolicyNode:
     """
 
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
-        from laser_ros.policy_server import InputRejected  # noqa: PLC0415
+        from laser_train.acting import InputRejected  # noqa: PLC0415
 
         self.node = node
         self.p = params
@@ -525,6 +337,8 @@ class PolicyNode:
         mismatch = size_mismatch(self.spec, server.spec)
         if mismatch:
             return f'{value}: {mismatch}; the running policy keeps serving'
+        from laser_train.acting import carry_state  # noqa: PLC0415
+
         carry_state(self.server, server)
         old = str(self.meta.get('weights_sha256', ''))[:12]
         self.install(server, meta, path)
@@ -627,14 +441,6 @@ def size_mismatch(old: Any, new: Any) -> str:
     return ('sizes differ: ' + ', '.join(diffs)) if diffs else ''
 
 
-def carry_state(old: Any, new: Any) -> None:
-    """A swapped-in PolicyServer continues the old one's noise stream and counters: the draws
-    stay one per answered observation, in arrival order, across the swap."""
-    new.generator.set_state(old.generator.get_state())
-    new.rejected, new.last_rejection = old.rejected, old.last_rejection
-    new.latencies_s, new.answered, new.projected = old.latencies_s, old.answered, old.projected
-
-
 def load_beside(node: Any, params: dict[str, Any]) -> tuple[Any, dict[str, Any], str] | str:
     """``load_server(params)`` in a worker thread while ``node`` keeps running its subscription
     callbacks (the running policy answers meanwhile); the result, or the one-line reason."""
@@ -656,66 +462,24 @@ def load_beside(node: Any, params: dict[str, Any]) -> tuple[Any, dict[str, Any],
     return result['ok'] if 'ok' in result else result['error']
 
 
-def load_error_text(checkpoint: Any, e: BaseException) -> str:
-    """The one line a failed load of ``checkpoint`` is reported with."""
-    from laser_train.policy import CheckpointError  # noqa: PLC0415
-
-    if isinstance(e, (CheckpointError, DeviceError)):
-        return one_line(e)
-    return f'cannot load {checkpoint}: {one_line(f"{type(e).__name__}: {e}")}'
-
-
-class DeviceError(ValueError):
-    """A ``device`` torch cannot use here (one line; not blamed on the checkpoint)."""
-
-
-def check_device(device: str) -> None:
-    """Raise DeviceError when ``device`` is not a torch device this machine has."""
-    import torch  # noqa: PLC0415
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError) as e:
-        raise DeviceError(f'device {device!r} is not a torch device ({one_line(e, 120)})') from None
-    if dev.type == 'cuda':
-        if not torch.cuda.is_available():
-            raise DeviceError(f'device {device!r} is not available here (torch.cuda.is_available()'
-                              ' is False); use device:=cpu')
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise DeviceError(f'device {device!r}: this machine has {torch.cuda.device_count()} '
-                              'CUDA device(s)')
-    elif dev.type == 'mps' and not torch.backends.mps.is_available():
-        raise DeviceError(f'device {device!r} is not available here; use device:=cpu')
-
 
 def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
-    """(PolicyServer, metadata, inference path); raises CheckpointError or DeviceError (one
+    """(PolicyServer, metadata, inference path) for the node's parameters
+    (``laser_train.acting.load_policy_server``); raises CheckpointError or DeviceError (one
     line)."""
-    import torch  # noqa: PLC0415
+    from laser_train.acting import load_policy_server  # noqa: PLC0415  (torch: only to act)
 
-    from laser_ros.policy_server import PolicyServer  # noqa: PLC0415
-    from laser_train.policy import CheckpointError, load_policy, resolve_policy_dir, weights_digest  # noqa: PLC0415
+    return load_policy_server(params['checkpoint'], device=params['device'],
+                              threads=int(params['threads']), runtime=params['runtime'],
+                              onnx_file=params['onnx_file'], fast_path=bool(params['fast_path']),
+                              deterministic=bool(params['deterministic']), seed=int(params['seed']))
 
-    if params['runtime'] not in ('torch', 'onnx'):
-        raise CheckpointError(f"runtime must be 'torch' or 'onnx', got {params['runtime']!r}")
-    check_device(params['device'])
-    torch.set_num_threads(max(1, int(params['threads'])))
-    policy, meta = load_policy(params['checkpoint'], device=params['device'])
-    directory = resolve_policy_dir(params['checkpoint'])
-    meta = {**meta, 'weights_sha256': weights_digest(directory), 'directory': str(directory)}
-    if params['runtime'] == 'onnx':
-        from laser_train.onnx_policy import OnnxChunkPolicy  # noqa: PLC0415
-        onnx_file = params['onnx_file'] or str(directory / 'policy.onnx')
-        actor = OnnxChunkPolicy(onnx_file, policy, meta['weights_sha256'], threads=max(1, int(params['threads'])))
-        meta['onnx_file'] = onnx_file
-        server = PolicyServer(actor, deterministic=bool(params['deterministic']), seed=int(params['seed']),
-                              device=params['device'])
-        return server, meta, 'onnx'
-    actor, why = (build_traced_policy(policy) if params['fast_path'] else (None, 'fast_path off'))
-    server = PolicyServer(actor if actor is not None else policy,
-                          deterministic=bool(params['deterministic']), seed=int(params['seed']),
-                          device=params['device'])
-    return server, meta, ('traced' if actor is not None else f'eager ({why})')
+
+def load_error_text(checkpoint: Any, e: BaseException) -> str:
+    """The one line a failed load of ``checkpoint`` is reported with."""
+    from laser_train.acting import load_error_text as text  # noqa: PLC0415
+
+    return text(checkpoint, e)
 
 
 def run_single(node: Any, params: dict[str, Any]) -> None:

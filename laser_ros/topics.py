@@ -4,8 +4,8 @@ The bridge, the policy node, the recorder, the bag writer's default ``offered_qo
 and the analysis all read it from here. Topic names are node parameters (and remappable);
 these are the defaults and the names the analysis looks for in a bag.
 
-An ``optional`` topic is published only when a node is asked to (the bridge's camera, issue
-16): a bag without it is complete, and the analysis does not warn that it is missing.
+An ``optional`` topic is published only when a node is asked to (the bridge's camera): a bag
+without it is complete, and the analysis does not warn that it is missing.
 """
 from __future__ import annotations
 

@@ -388,9 +388,9 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
         raise CheckpointError(f"checkpoint not found: {directory}")
     if not spec_path.is_file() or not weights_path.is_file():
         raise CheckpointError(f"{directory} is not a policy checkpoint (needs {POLICY_SPEC} and {POLICY_WEIGHTS})")
-    if not verify_checksums(directory, required=(POLICY_SPEC, POLICY_WEIGHTS)):
-        # a legacy folder: only the weights' sha256 in policy.json (below) is checked, if there
-        warn_once(f"{directory}: no {CHECKSUMS}: the policy files are unverified")
+    # a legacy folder has no SHA256SUMS: only the weights' sha256 in policy.json (below) is checked,
+    # if there; said once the folder has loaded, so a folder that fails says one line, its error
+    verified = verify_checksums(directory, required=(POLICY_SPEC, POLICY_WEIGHTS))
     try:
         doc = json.loads(spec_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -417,6 +417,8 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
     for name, t in tensors.items():
         if not torch.isfinite(t).all():
             raise CheckpointError(f"{weights_path}: non-finite values in {name}")
+    if not verified:
+        warn_once(f"{directory}: no {CHECKSUMS}: the policy files are unverified")
     policy.to(device).eval()
     return policy, doc.get("metadata", {})
 

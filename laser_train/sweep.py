@@ -312,10 +312,9 @@ def _start_ray(address: str | None, workers: int):
     return ray, True
 
 
-def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path, *, preset: str = "cpu",
-          steps: int | None = None, sets: list[str] = (), address: str | None = None, workers: int = 0,
-          stream=None) -> dict[str, Any]:
-    """Run the grid (see module docstring); returns the final sweep.json document."""
+def _checked_arguments(agents: list[str], preset: str, steps: int | None, sets: list[str],
+                       workers: int) -> tuple[dict[str, Any], int]:
+    """The ``--set`` overrides and the step budget; ValueError (one line) before anything starts."""
     for a in agents:
         if a not in AGENTS:
             raise ValueError(f"unknown agent {a!r}; choose from {', '.join(AGENTS)}")
@@ -331,13 +330,13 @@ def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path,
     steps = steps if steps is not None else int(PRESETS[preset].get("steps", Config.steps))
     if steps <= 0:
         raise ValueError(f"--steps must be positive, got {steps}")
-    root = Path(out).resolve()
-    datasets = resolve_datasets(envs, overrides.get("dataset") or None)
-    root.mkdir(parents=True, exist_ok=True)
-    sets = [s for s in sets if s.split("=", 1)[0] != "dataset"]
+    return overrides, steps
 
-    keys = grid(agents, envs, seeds)
-    old = _read_json(root / SWEEP_FILE) or {}
+
+def _plan_runs(root: Path, keys: list, old: dict[str, Any], steps: int, preset: str, sets: list[str],
+               datasets: dict[str, str]) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """(every run's record in sweep.json, the tasks to train): a finished run is skipped, the
+    others are pending; a record an earlier, killed invocation left running is 'interrupted'."""
     runs: dict[str, dict[str, Any]] = {k: v for k, v in old.get("runs", {}).items() if isinstance(v, dict)}
     for r in runs.values():  # an earlier invocation that was killed outright left these
         if r.get("status") in ("pending", "running"):
@@ -354,6 +353,61 @@ def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path,
                          "steps": None, "episodes": None}
         tasks[key.rel] = {"agent": key.agent, "env": key.env, "seed": key.seed, "preset": preset, "steps": steps,
                           "set": list(sets), "dataset": datasets[key.env], "out": str(run_dir), "action": action}
+    return runs, tasks
+
+
+def _finished_event(rel: str, result: dict[str, Any], runs: dict[str, dict[str, Any]],
+                    progress: Progress) -> str:
+    """Record a worker's ``result`` for run ``rel``; the progress line that says so."""
+    runs[rel].update(result, finished_unix=time.time())
+    if result["status"] != "done":
+        return f"FAILED {rel}: {result['error']} (log: {rel}/{LOG_FILE})"
+    progress.walls.append(result["wall_s"])
+    rate = result.get("success_rate")
+    return (f"done {rel}: success {rate:.2f}" if rate is not None else f"done {rel}") + \
+        f" ({_fmt_duration(result['wall_s'])})"
+
+
+def _dispatch(ray, remote, tasks: dict[str, dict[str, Any]], runs: dict[str, dict[str, Any]],
+              limit: int, progress: Progress, grid_runs, save) -> None:
+    """Train every task on at most ``limit`` workers at once, recording each as it finishes."""
+    queue = list(tasks)
+    in_flight: dict[Any, str] = {}
+    progress.show(grid_runs(), f"{len(tasks)} to train on {limit} worker(s)")
+    while queue or in_flight:
+        while queue and len(in_flight) < limit:
+            rel = queue.pop(0)
+            in_flight[remote.remote(tasks[rel])] = rel
+            runs[rel].update(status="running", started_unix=time.time())
+            progress.show(grid_runs(), f"start {rel} ({tasks[rel]['action']})")
+        save()
+        ready: list = []
+        while not ready:  # a timeout, so that Ctrl-C is handled while waiting
+            ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=1.0)
+        for ref in ready:
+            rel = in_flight.pop(ref)
+            try:
+                result = ray.get(ref)
+            except Exception as e:  # noqa: BLE001 - the worker died (segfault, out of memory, node lost)
+                result = {"status": "failed", "error": f"worker lost: {one_line(e, 300)}",
+                          "wall_s": time.time() - runs[rel]["started_unix"]}
+            progress.show(grid_runs(), _finished_event(rel, result, runs, progress))
+        save()
+
+
+def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path, *, preset: str = "cpu",
+          steps: int | None = None, sets: list[str] = (), address: str | None = None, workers: int = 0,
+          stream=None) -> dict[str, Any]:
+    """Run the grid (see module docstring); returns the final sweep.json document."""
+    overrides, steps = _checked_arguments(agents, preset, steps, sets, workers)
+    root = Path(out).resolve()
+    datasets = resolve_datasets(envs, overrides.get("dataset") or None)
+    root.mkdir(parents=True, exist_ok=True)
+    sets = [s for s in sets if s.split("=", 1)[0] != "dataset"]
+
+    keys = grid(agents, envs, seeds)
+    old = _read_json(root / SWEEP_FILE) or {}
+    runs, tasks = _plan_runs(root, keys, old, steps, preset, sets, datasets)
     from .data.load import split_task_name
     doc: dict[str, Any] = {
         "format": FORMAT,
@@ -389,36 +443,7 @@ def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path,
         progress.workers = limit
         gpu = str(overrides.get("device", "cpu")).startswith("cuda")
         remote = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0, max_retries=0, max_calls=1)(run_one)
-        queue = list(tasks)
-        in_flight: dict[Any, str] = {}
-        progress.show(grid_runs(), f"{len(tasks)} to train on {limit} worker(s)")
-        while queue or in_flight:
-            while queue and len(in_flight) < limit:
-                rel = queue.pop(0)
-                in_flight[remote.remote(tasks[rel])] = rel
-                runs[rel].update(status="running", started_unix=time.time())
-                progress.show(grid_runs(), f"start {rel} ({tasks[rel]['action']})")
-            save()
-            ready: list = []
-            while not ready:  # a timeout, so that Ctrl-C is handled while waiting
-                ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=1.0)
-            for ref in ready:
-                rel = in_flight.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except Exception as e:  # noqa: BLE001 - the worker died (segfault, out of memory, node lost)
-                    result = {"status": "failed", "error": f"worker lost: {one_line(e, 300)}",
-                              "wall_s": time.time() - runs[rel]["started_unix"]}
-                runs[rel].update(result, finished_unix=time.time())
-                if result["status"] == "done":
-                    progress.walls.append(result["wall_s"])
-                    rate = result.get("success_rate")
-                    event = (f"done {rel}: success {rate:.2f}" if rate is not None else f"done {rel}") + \
-                            f" ({_fmt_duration(result['wall_s'])})"
-                else:
-                    event = f"FAILED {rel}: {result['error']} (log: {rel}/{LOG_FILE})"
-                progress.show(grid_runs(), event)
-            save()
+        _dispatch(ray, remote, tasks, runs, limit, progress, grid_runs, save)
     except KeyboardInterrupt:
         for r in runs.values():
             if r.get("status") == "running":

@@ -190,9 +190,8 @@ def default_threads() -> int:
     return int(env) if env.isdigit() and int(env) > 0 else (os.cpu_count() or 1)
 
 
-def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
-           stop: _StopRequest | None = None, accept_data_change: bool = False) -> dict[str, Any]:
-    run_dir = Path(cfg.out)
+def _announce(cfg: Config, threads: int) -> None:
+    """The run's first stderr line: device, threads, precision, fused kernels, MKL path."""
     from . import kernels
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
     from . import mkl_path
@@ -202,65 +201,144 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
     warn = precision_warning(cfg.precision, cfg.device)
     if warn:
         print(f"[{cfg.agent}] {warn}", file=sys.stderr, flush=True)
+
+
+def _dataset_history(cfg: Config, ckpt: Path | None, spec: dict[str, Any] | None, data_sha: str,
+                     accept_data_change: bool) -> list[dict[str, Any]]:
+    """Which dataset files the run trained on, from which step: one entry unless a resume accepted
+    a change (``accept_data_change``); a resume on another file without it is a CheckpointError."""
+    history = [{"sha256": data_sha, "from_step": 0}]
+    if spec is None:
+        return history
+    meta = spec.get("metadata", {})
+    trained_on = meta.get("dataset_sha256")
+    if trained_on:
+        history = meta.get("dataset_history") or [{"sha256": trained_on, "from_step": 0}]
+    if trained_on and trained_on != data_sha:
+        if not accept_data_change:
+            raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
+                                  f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
+                                  "with the same `laser-data generate` command and seed on a CPU like the one "
+                                  "that made it gives it), or pass --accept-data-change to go on with this one")
+        step = int(spec.get("step", 0))
+        history = [*history, {"sha256": data_sha, "from_step": step}]
+        print(f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step {step}; "
+              f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)", file=sys.stderr, flush=True)
+    return history
+
+
+def _resume_state(cfg: Config, ckpt: Path | None, spec: dict[str, Any] | None, agent: Any,
+                  sampler: ChunkSampler) -> tuple[int, float]:
+    """Load ``ckpt`` into ``agent`` and ``sampler``: (its step, the training seconds before it);
+    (0, 0.0) for a new run."""
+    if ckpt is None:
+        return 0, 0.0
+    _check_resume_config(spec["config"], cfg, ckpt)
+    doc = load_checkpoint(ckpt, agent)
+    sampler.set_state(doc["sampler_state"])
+    # training time of the earlier sittings; a checkpoint from before train_seconds_total existed
+    # has only its own sitting's train_seconds (exact for a run never resumed before)
+    meta = doc.get("metadata", {})
+    return int(doc["step"]), float(meta.get("train_seconds_total", meta.get("train_seconds", 0.0)))
+
+
+class _RunLogs:
+    """The run's ``train_metrics.csv``, ``eval_metrics.csv`` and TensorBoard events; a resumed run
+    keeps their rows up to its step ``start`` and appends from there."""
+
+    def __init__(self, run_dir: Path, start: int, resumed: bool):
+        keep = start if resumed else None
+        self.train = CsvLog(run_dir / "train_metrics.csv", keep_until_step=keep)
+        self.eval = CsvLog(run_dir / "eval_metrics.csv", keep_until_step=keep)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1 if resumed else None)
+        except ImportError:  # tensorboard is a declared dependency; stay usable without it
+            self.tb = None
+
+    def scalars(self, prefix: str, values: dict[str, float], step: int) -> None:
+        if self.tb:
+            for k, v in values.items():
+                self.tb.add_scalar(f"{prefix}/{k}", v, step)
+
+    def close(self) -> None:
+        if self.tb:
+            self.tb.close()
+
+
+def _evaluate_and_log(cfg: Config, agent: Any, env: Any, logs: _RunLogs,
+                      step: int) -> dict[str, Any]:
+    """Evaluate the current policy (its own seeds, never the training RNG's) and log the row."""
+    policy = agent.policy if cfg.device == "cpu" else copy.deepcopy(agent.policy).cpu()
+    first = cfg.eval_seed if cfg.eval_seed >= 0 else 10_000 + cfg.seed * 1000
+    res = evaluate(cfg.env, policy, cfg.eval_episodes, seed=first, env=env)
+    row = {"step": step, "success_rate": res["success_rate"], "return_mean": res["return_mean"],
+           "length_mean": res["length_mean"], "episodes": res["episodes"]}
+    logs.eval.write(row)
+    logs.scalars("eval", {k: row[k] for k in ("success_rate", "return_mean", "length_mean")}, step)
+    return res
+
+
+def _checked_metrics(cfg: Config, step: int, tensors: dict[str, torch.Tensor]) -> dict[str, float]:
+    """The step's metrics as floats; a non-finite one stops the run (FloatingPointError) unless
+    ``nonfinite_grads='zero'`` (that group's step was skipped and counted, the run goes on)."""
+    metrics = {k: float(v) for k, v in tensors.items()}
+    if cfg.nonfinite_grads != "zero" and not all(math.isfinite(v) for v in metrics.values()):
+        bad = next(k for k, v in metrics.items() if not math.isfinite(v))
+        raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint "
+                                 "kept intact")
+    return metrics
+
+
+def _log_train_row(logs: _RunLogs, bar: Any, row: dict[str, float],
+                   metrics: dict[str, float]) -> dict[str, str]:
+    """One row of ``train_metrics.csv`` (and TensorBoard); returns the losses the progress bar
+    shows."""
+    logs.train.write(row)
+    logs.scalars("train", metrics, int(row["step"]))
+    losses = {k.split("/", 1)[1]: f"{v:.3g}" for k, v in metrics.items() if k.startswith("loss/")}
+    bar.set_postfix(losses, refresh=False)
+    return losses
+
+
+def _finish(cfg: Config, run_dir: Path, agent: Any, env: Any, logs: _RunLogs,
+            metrics: dict[str, float], train_started: float, earlier_s: float) -> dict[str, Any]:
+    """The final evaluation, ``eval.json``, the training-curve plots; returns the summary
+    (``train_wall_s``: the earlier sittings' ``earlier_s`` + this one's, since ``train_started``,
+    final evaluation included)."""
+    result = (_evaluate_and_log(cfg, agent, env, logs, cfg.steps) if cfg.eval_episodes > 0
+              else {"episodes": 0})
+    result.update(steps=cfg.steps, train_wall_s=earlier_s + time.time() - train_started,
+                  final_metrics=metrics,
+                  checkpoint=str(latest_checkpoint(run_dir)))
+    (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
+    logs.close()
+    try:
+        from .plots import plot_run
+        plot_run(run_dir)
+    except Exception as e:  # noqa: BLE001  (a plot must never cost a finished run)
+        print(f"warning: training-curve plot failed: {e}", file=sys.stderr)
+    return result
+
+
+def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
+           stop: _StopRequest | None = None, accept_data_change: bool = False) -> dict[str, Any]:
+    run_dir = Path(cfg.out)
+    _announce(cfg, threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     # the data a run trains on is part of the run: a resume on another file (a regenerated one that
     # came out different, another task's) would silently train a different run
     data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
     spec = read_train_spec(ckpt) if ckpt is not None else None   # verified once, used twice below
-    # which files the run trained on, from which step: one entry unless a resume accepted a change
-    history = [{"sha256": data_sha, "from_step": 0}]
-    if spec is not None:
-        meta = spec.get("metadata", {})
-        trained_on = meta.get("dataset_sha256")
-        if trained_on:
-            history = meta.get("dataset_history") or [{"sha256": trained_on, "from_step": 0}]
-        if trained_on and trained_on != data_sha:
-            if not accept_data_change:
-                raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
-                                      f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
-                                      "with the same `laser-data generate` command and seed on a CPU like the one "
-                                      "that made it gives it), or pass --accept-data-change to go on with this one")
-            step = int(spec.get("step", 0))
-            history = [*history, {"sha256": data_sha, "from_step": step}]
-            print(f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step {step}; "
-                  f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)", file=sys.stderr, flush=True)
+    history = _dataset_history(cfg, ckpt, spec, data_sha, accept_data_change)
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
     sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed, targets=cfg.chunk_targets)
     agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
-
-    start, earlier_s = 0, 0.0
-    if ckpt is not None:
-        _check_resume_config(spec["config"], cfg, ckpt)
-        doc = load_checkpoint(ckpt, agent)
-        sampler.set_state(doc["sampler_state"])
-        start = int(doc["step"])
-        # training time of the earlier sittings; a checkpoint from before train_seconds_total existed
-        # has only its own sitting's train_seconds (exact for a run never resumed before)
-        meta = doc.get("metadata", {})
-        earlier_s = float(meta.get("train_seconds_total", meta.get("train_seconds", 0.0)))
+    start, earlier_s = _resume_state(cfg, ckpt, spec, agent, sampler)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
-
-    train_log = CsvLog(run_dir / "train_metrics.csv", keep_until_step=start if ckpt else None)
-    eval_log = CsvLog(run_dir / "eval_metrics.csv", keep_until_step=start if ckpt else None)
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-        tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1 if ckpt else None)
-    except ImportError:  # tensorboard is a declared dependency; stay usable without it
-        tb = None
-
-    def log_eval(step: int) -> dict[str, Any]:
-        policy = agent.policy if cfg.device == "cpu" else copy.deepcopy(agent.policy).cpu()
-        first = cfg.eval_seed if cfg.eval_seed >= 0 else 10_000 + cfg.seed * 1000
-        res = evaluate(cfg.env, policy, cfg.eval_episodes, seed=first, env=env)
-        row = {"step": step, "success_rate": res["success_rate"], "return_mean": res["return_mean"],
-               "length_mean": res["length_mean"], "episodes": res["episodes"]}
-        eval_log.write(row)
-        if tb:
-            for k in ("success_rate", "return_mean", "length_mean"):
-                tb.add_scalar(f"eval/{k}", row[k], step)
-        return res
+    logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
 
     show = sys.stderr.isatty() if progress is None else progress
     bar = tqdm(total=cfg.steps, initial=start, disable=not show, dynamic_ncols=True, unit="it",
@@ -286,28 +364,20 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
         # metrics stay tensors (no device sync) except where they are logged or a checkpoint is
         # written; on a CPU every step is checked (it costs nothing there)
         if logging or saving or tensors and next(iter(tensors.values())).device.type == "cpu":
-            metrics = {k: float(v) for k, v in tensors.items()}
-            # nonfinite_grads='zero': that group's step was skipped and counted, the run goes on
-            if cfg.nonfinite_grads != "zero" and not all(math.isfinite(v) for v in metrics.values()):
-                bad = next(k for k, v in metrics.items() if not math.isfinite(v))
-                raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact")
+            metrics = _checked_metrics(cfg, step, tensors)
         if logging:
             rate = (step - start) / max(time.time() - t0, 1e-9)
             fractions = {f"{k}_frac": float(v) / event_steps for k, v in events.items()}
             events, event_steps = {}, 0
-            train_log.write({"step": step, "it_per_s": rate, "wall_s": earlier_s + time.time() - t0, **metrics,
-                             **fractions})
-            if tb:
-                for k, v in metrics.items():
-                    tb.add_scalar(f"train/{k}", v, step)
-            losses = {k.split("/", 1)[1]: f"{v:.3g}" for k, v in metrics.items() if k.startswith("loss/")}
-            bar.set_postfix(losses, refresh=False)
+            row = {"step": step, "it_per_s": rate, "wall_s": earlier_s + time.time() - t0,
+                   **metrics, **fractions}
+            losses = _log_train_row(logs, bar, row, metrics)
             if not show and time.time() - last_print > 30:
                 print(f"[{cfg.agent}] step {step}/{cfg.steps} {rate:.1f} it/s " +
                       " ".join(f"{k}={v}" for k, v in losses.items()), flush=True)
                 last_print = time.time()
         if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
-            res = log_eval(step)
+            res = _evaluate_and_log(cfg, agent, env, logs, step)
             bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
         if saving or (stop is not None and stop.signum is not None):
             written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
@@ -319,20 +389,7 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
                 prune_checkpoints(run_dir, cfg.keep_every, newest=step)
             if stop is not None and stop.signum is not None:
                 bar.close()
-                if tb:
-                    tb.close()
+                logs.close()
                 raise TrainingStopped(stop.signum, step, written)
     bar.close()
-
-    result = log_eval(cfg.steps) if cfg.eval_episodes > 0 else {"episodes": 0}
-    result.update(steps=cfg.steps, train_wall_s=earlier_s + time.time() - t0, final_metrics=metrics,
-                  checkpoint=str(latest_checkpoint(run_dir)))
-    (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
-    if tb:
-        tb.close()
-    try:
-        from .plots import plot_run
-        plot_run(run_dir)
-    except Exception as e:  # a plot must never cost a finished run
-        print(f"warning: training-curve plot failed: {e}", file=sys.stderr)
-    return result
+    return _finish(cfg, run_dir, agent, env, logs, metrics, t0, earlier_s)

@@ -64,7 +64,7 @@ def test_policy_file_acts_through_the_squashed_latent(tmp_path):
     mu, log_std = pol.latent_actor(obs)
     z = 0.5 * torch.tanh(mu + log_std.exp() * eps)
     assert torch.allclose(a.view(3, -1), pol.decode(z, obs).clamp(-1, 1), atol=1e-6)
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
 

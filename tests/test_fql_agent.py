@@ -81,7 +81,7 @@ def test_policy_file_acts_one_step_and_loads_for_the_node(tmp_path):
     assert torch.allclose(a1, ref, atol=1e-6) and a1.abs().max() <= 1.0
     a0, _ = pol.act(obs, deterministic=True)
     assert torch.allclose(a0, agent.policy.onestep(obs, torch.zeros(3, H * ACT)).clamp(-1, 1).view(3, H, ACT))
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
     g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)

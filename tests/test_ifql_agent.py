@@ -60,7 +60,7 @@ def test_rejection_sampling_picks_the_critics_best_candidate_and_serves_traced(t
         best = cand.view(2, 8, -1)[i, q[i].argmax()]
         assert torch.allclose(a[i].reshape(-1), best)
         assert q[i].max() >= q[i].mean()
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
     g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)

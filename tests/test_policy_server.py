@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from laser_ros.policy_server import InputRejected, PolicyServer
+from laser_train.acting import InputRejected, PolicyServer
 from laser_train.flows import base_sigma0
 from laser_train.policy import ChunkPolicy, PolicySpec
 
@@ -56,9 +56,9 @@ def test_non_finite_policy_output_never_returned():
 # ---------------------------------------------------------------------------------- fleet
 
 def _fleet(pol, batching, seeds, largest=8):
-    from laser_ros.fleet import build_fleet_actor
-    from laser_ros.policy_node import build_traced_policy
-    from laser_ros.policy_server import FleetServer
+    from laser_train.acting import build_fleet_actor
+    from laser_train.acting import build_traced_policy
+    from laser_train.acting import FleetServer
 
     traced, _ = build_traced_policy(pol)
     single = traced if traced is not None else pol

@@ -74,7 +74,7 @@ def test_policy_file_acts_with_the_edit_and_serves_the_node(tmp_path):
     base0 = agent.policy.decode(torch.zeros(3, H * ACT), obs).clamp(-1, 1)
     mu0, _ = agent.policy.edit_actor(torch.cat([obs, base0], -1))
     assert torch.allclose(a0.view(3, -1), (base0 + 0.3 * torch.tanh(mu0)).clamp(-1, 1), atol=1e-6)
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
     g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)

@@ -59,7 +59,7 @@ def test_policy_file_acts_with_the_reflected_flow_and_the_one_step_decoder(tmp_p
     z, _ = pol.to_ball(z)
     assert torch.allclose(a.view(4, -1), pol.onestep(obs, z).clamp(-1, 1), atol=1e-6)
     assert not torch.allclose(a.view(4, -1), pol.decode(z, obs).clamp(-1, 1), atol=1e-3)
-    from laser_ros.policy_node import build_traced_policy
+    from laser_train.acting import build_traced_policy
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
     g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)

@@ -330,6 +330,9 @@ class DdsNode(Node):
             qos=_entity_qos(QoSProfile(depth=1, durability=TRANSIENT_LOCAL), DISCOVERY_TYPE))
         self._publish_graph()
 
+    def message_class(self, type_name: Any) -> type:
+        return msgs.get_class(type_name)
+
     def get_logger(self) -> Logger:
         return self._logger
 

@@ -552,11 +552,13 @@ class Node:
 
     def now_msg(self) -> Any:
         """now_ns() as a builtin_interfaces/msg/Time of this backend."""
-        from . import msg_type  # noqa: PLC0415
-
         t = self.now_ns()
-        return msg_type('builtin_interfaces/msg/Time')(sec=t // 1_000_000_000,
-                                                       nanosec=t % 1_000_000_000)
+        return self.message_class('builtin_interfaces/msg/Time')(sec=t // 1_000_000_000,
+                                                                 nanosec=t % 1_000_000_000)
+
+    def message_class(self, type_name: Any) -> type:
+        """The class of 'pkg/msg/Type' on this node's backend (as ``laser_ros.comm.msg_type``)."""
+        raise NotImplementedError
 
     def get_logger(self) -> Any:
         raise NotImplementedError

@@ -307,6 +307,9 @@ class RclpyNode(Node):
             except Exception:  # noqa: BLE001
                 pass
 
+    def message_class(self, type_name: Any) -> type:
+        return msg_class(type_name)
+
     def get_logger(self) -> Any:
         return self._rnode.get_logger()
 

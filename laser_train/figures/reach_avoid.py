@@ -232,13 +232,8 @@ def _arena(ax, data_obs: np.ndarray | None = None) -> None:
     ax.set_xlim(-1, 1); ax.set_ylim(-1, 1); ax.set_aspect("equal"); ax.set_xticks([]); ax.set_yticks([])
 
 
-def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.ndarray) -> dict[str, str]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    files = {}
-    sub = data_obs[np.random.default_rng(0).permutation(len(data_obs))[:4000]]
-
+def _fig1_rollouts(plt, out: Path, runs: list[dict], sub: np.ndarray) -> str:
+    """Figure 1: each run's rollouts over the dataset states ``sub``; the PNG's path."""
     fig, axes = plt.subplots(2, 3, figsize=(12, 8))
     for ax in axes.flat[len(runs):]:
         ax.axis("off")
@@ -252,8 +247,13 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
                      f"off-support {sm['off_support_fraction']:.0%}", fontsize=9)
     fig.suptitle("Figure 1: reach-avoid rollouts (grey: dataset states; green: reached the goal, red: did not)")
     fig.tight_layout()
-    files["fig1"] = str(out / "fig1_rollouts.png"); fig.savefig(files["fig1"], dpi=110); plt.close(fig)
+    path = str(out / "fig1_rollouts.png"); fig.savefig(path, dpi=110); plt.close(fig)
+    return path
 
+
+def _fig2_q_landscape(plt, out: Path, runs: list[dict]) -> tuple[str, np.ndarray]:
+    """Figure 2: ``Q(s, a)`` over actions at the probe state, ground truth ``Q*`` and each run's;
+    the PNG's path and the ``Q*`` grid."""
     q_star = OptimalQ(GAMMA)
     g = torch.linspace(-1, 1, 61)
     grid = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
@@ -274,8 +274,12 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
     fig.suptitle(f"Figure 2: learned Q(s, a) over actions at the probe state s = {LAYOUT.probe} "
                  "(lighter = higher), policy samples in white", fontsize=9)
     fig.tight_layout()
-    files["fig2"] = str(out / "fig2_q_landscape.png"); fig.savefig(files["fig2"], dpi=110); plt.close(fig)
+    path = str(out / "fig2_q_landscape.png"); fig.savefig(path, dpi=110); plt.close(fig)
+    return path, qs
 
+
+def _fig3_pareto(plt, out: Path, bandits: list[dict]) -> str:
+    """Figure 3: entropy vs ``E[Q*]`` of the bandits, one point per ``alpha``; the PNG's path."""
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
     for kind, label, marker in (("laser", "flow latent + adjoint matching (LASER)", "o"),
                                 ("dsrl", "squashed Gaussian latent (DSRL)", "s")):
@@ -288,8 +292,12 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
     ax.set_ylabel("E[Q*(s, a)] at the probe state")
     ax.set_title("Figure 3: entropy vs Q operating points (labels: alpha)", fontsize=9)
     ax.legend(fontsize=7); fig.tight_layout()
-    files["fig3"] = str(out / "fig3_pareto.png"); fig.savefig(files["fig3"], dpi=110); plt.close(fig)
+    path = str(out / "fig3_pareto.png"); fig.savefig(path, dpi=110); plt.close(fig)
+    return path
 
+
+def _fig7_latents(plt, out: Path, bandits: list[dict], qs: np.ndarray) -> str:
+    """Figure 7: latent samples and actions of ReFORM vs LASER over ``Q*``; the PNG's path."""
     import matplotlib.patches as mpatches
     fig, axes = plt.subplots(2, 2, figsize=(7.5, 7.0))
     pick = {b["kind"]: b for b in bandits if b["kind"] == "reform" or (b["kind"] == "laser" and b["alpha"] == FIG7_ALPHA)}
@@ -311,7 +319,21 @@ def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.
     fig.suptitle("Figure 7: latent samples of ReFORM vs LASER (bandit at the probe state, ground-truth Q*)",
                  fontsize=9)
     fig.tight_layout()
-    files["fig7"] = str(out / "fig7_reform_latents.png"); fig.savefig(files["fig7"], dpi=110); plt.close(fig)
+    path = str(out / "fig7_reform_latents.png"); fig.savefig(path, dpi=110); plt.close(fig)
+    return path
+
+
+def draw_figures(out: Path, runs: list[dict], bandits: list[dict], data_obs: np.ndarray) -> dict[str, str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    files = {}
+    sub = data_obs[np.random.default_rng(0).permutation(len(data_obs))[:4000]]
+
+    files["fig1"] = _fig1_rollouts(plt, out, runs, sub)
+    files["fig2"], qs = _fig2_q_landscape(plt, out, runs)
+    files["fig3"] = _fig3_pareto(plt, out, bandits)
+    files["fig7"] = _fig7_latents(plt, out, bandits, qs)
     return files
 
 
