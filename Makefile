@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml constraints.txt
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m sim_bridge.demo
+	$(BIN)/python -m sim_bridge.tools.demo
 
 # The slowest tests are named at the end of each run, to keep the fast loop fast (docs/testing.md).
 test: $(STAMP)

@@ -69,7 +69,7 @@ print(json.dumps({"seconds": dt, "messages": n,
 def build(bag_dir: Path, n_messages: int, seed: int = 0) -> dict:
     import numpy as np
 
-    from sim_bridge.analysis.synth import Encoder, write_rollout_bag
+    from synth_bags import Encoder, write_rollout_bag
 
     rng = np.random.default_rng(seed)
     per_step = 3 + 2 / 5 + 2 / 50  # step/effector/clock, obs+chunk per h=5, diag+unknown

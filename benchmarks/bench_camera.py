@@ -1,6 +1,6 @@
 """Benchmark: what the bridge's camera costs -- Simulation steps/s with the camera off and on.
 
-The ROS-free :class:`sim_bridge.simulation.Simulation` (the bridge's core) runs the same
+The ROS-free :class:`sim_bridge.bridge.simulation.Simulation` (the bridge's core) runs the same
 fixed action sequence, in one process, with the camera off and on at 160x120 and 320x240
 (``--fps`` frames per second of sim time, default 10: a frame every 2 steps of 0.05 s), the
 configurations interleaved ``--repeats`` times (the median is reported, so a burst of load
@@ -72,8 +72,8 @@ def main() -> int:
 
     import numpy as np
 
-    from sim_bridge.camera import CameraConfig, encode
-    from sim_bridge.simulation import Simulation
+    from sim_bridge.bridge.camera import CameraConfig, encode
+    from sim_bridge.bridge.simulation import Simulation
 
     actions = np.random.default_rng(0).uniform(-1, 1, size=(a.steps, 5))
     sims = {}

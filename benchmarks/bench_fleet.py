@@ -25,7 +25,7 @@ processes; ``batch`` the fleet node's mean observations per forward pass (its /d
     .venv/bin/python benchmarks/bench_fleet.py                       # shipped policy, N = 1 4 16 64
     .venv/bin/python benchmarks/bench_fleet.py --robots 1 4 --seconds 5 --max-single 4
 
-Loopback only, one private ROS_DOMAIN_ID (sim_bridge.rollout.loopback_env); every node and the
+Loopback only, one private ROS_DOMAIN_ID (sim_bridge.tools.rollout.loopback_env); every node and the
 driver on the same backend (default: auto, i.e. rclpy where it runs).
 """
 
@@ -163,7 +163,7 @@ class Driver:
 
 
 def run_config(kind: str, n: int, ckpt: Path, env: dict[str, str], a: argparse.Namespace) -> dict:
-    from sim_bridge.rollout import POLICY_MODULE, Child, node_command
+    from sim_bridge.tools.rollout import POLICY_MODULE, Child, node_command
 
     events: queue.Queue = queue.Queue()
     children: list[Child] = []
@@ -229,7 +229,7 @@ def main() -> int:
     ap.add_argument('--start-timeout', type=float, default=300.0)
     ap.add_argument('--domain-id', type=int, default=None)
     a = ap.parse_args()
-    from sim_bridge.rollout import loopback_env, private_domain_id
+    from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
     from bench_pipeline import benchmark_policy
     ckpt, which = benchmark_policy(a.checkpoint)

@@ -13,7 +13,7 @@
     .venv/bin/python benchmarks/bench_pipeline.py                 # shipped policy, or a cpu-preset-sized one
     .venv/bin/python benchmarks/bench_pipeline.py --checkpoint runs/laser/checkpoints/latest --episodes 5
 
-Loopback only, private ROS_DOMAIN_ID (sim_bridge.rollout.loopback_env).
+Loopback only, private ROS_DOMAIN_ID (sim_bridge.tools.rollout.loopback_env).
 """
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, ba
              extra_env: dict[str, str] | None = None) -> dict:
     """The closed loop as separate node processes; ``backend`` (rclpy | dds) sets LASER_ROS_BACKEND
     for every node ('' = default); ``extra_env`` is added to every node's environment."""
-    from sim_bridge.rollout import (
+    from sim_bridge.tools.rollout import (
         BRIDGE_MODULE,
         POLICY_MODULE,
         RECORDER_MODULE,
@@ -170,7 +170,7 @@ def main() -> int:
                          'configuration); the medians and the median of the per-repeat ratios are reported')
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from sim_bridge.rollout import private_domain_id
+    from sim_bridge.tools.rollout import private_domain_id
 
     ckpt, which = benchmark_policy(a.checkpoint)
     from laser_train.policy import load_policy

@@ -16,7 +16,7 @@ from sim_bridge.analysis import analyze_bag, wilson_interval
 from sim_bridge.analysis.cli import main
 from sim_bridge.analysis.mcapstream import McapStream
 from sim_bridge.analysis.report import clean
-from sim_bridge.analysis.synth import Encoder, typestore, write_rollout_bag
+from synth_bags import Encoder, typestore, write_rollout_bag
 
 EPISODES = [
     {"length": 30, "success_at": 17, "task": "task1", "seed": 11},

@@ -16,7 +16,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader as Rosbag2Reader
 from rosbags.typesys import Stores, get_typestore
 
-from sim_bridge import bag as bagmod
+from sim_bridge.bag import cli as bag_cli
 from sim_bridge.bag import BagWriter, bag_info, default_qos_yaml, qos_profile_yaml, recover
 
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -250,19 +250,19 @@ def test_recover_lone_mcap_and_cli(tmp_path, capsys):
     src = tmp_path / "run" / "run_0.mcap"
     lone = tmp_path / "lone.mcap"
     lone.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
-    assert bagmod.main(["info", str(lone)]) == 0
+    assert bag_cli.main(["info", str(lone)]) == 0
     out = capsys.readouterr().out
     assert "TRUNCATED" in out
-    assert bagmod.main(["recover", str(lone), "--out", str(tmp_path / "fixed"), "--json"]) == 0
+    assert bag_cli.main(["recover", str(lone), "--out", str(tmp_path / "fixed"), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert 0 < rep["total"] < len(msgs) and rep["complete"] is False
     info = bag_info(tmp_path / "fixed")
     assert info["complete"] and info["message_count"] == rep["total"]
-    assert bagmod.main(["info", str(tmp_path / "fixed"), "--json"]) == 0
+    assert bag_cli.main(["info", str(tmp_path / "fixed"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["message_count"] == rep["total"]
-    assert bagmod.main(["recover", str(tmp_path / "missing")]) == 2
+    assert bag_cli.main(["recover", str(tmp_path / "missing")]) == 2
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
-    assert bagmod.main(["info", str(tmp_path / "junk.mcap")]) == 2
+    assert bag_cli.main(["info", str(tmp_path / "junk.mcap")]) == 2
     # a writer that died before its first chunk leaves a recognisable, recoverable bag
     w = BagWriter(tmp_path / "early")
     w.add_topic("/clock", "rosgraph_msgs/msg/Clock")

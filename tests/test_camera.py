@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sim_bridge.camera import CameraConfig, RenderError
-from sim_bridge.simulation import Simulation
+from sim_bridge.bridge.camera import CameraConfig, RenderError
+from sim_bridge.bridge.simulation import Simulation
 
 ENV = "cube-single-play-singletask-task2-v0"
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -137,11 +137,11 @@ def test_render_failure_is_one_line_and_only_with_the_camera(monkeypatch):
 
 
 def _bridge(env: dict, *params: str) -> subprocess.CompletedProcess:
-    from sim_bridge.rollout import loopback_env, private_domain_id
+    from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
     e = loopback_env(private_domain_id(os.getpid() + 31), base=dict(os.environ, **env))
     e["LASER_ROS_BACKEND"] = os.environ.get("LASER_ROS_BACKEND_UNDER_TEST", "auto")
-    cmd = [sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args",
+    cmd = [sys.executable, "-m", "sim_bridge.bridge.bridge_node", "--ros-args",
            "-p", "wait_timeout_s:=1.0", *[x for p in params for x in ("-p", p)]]
     return subprocess.run(cmd, env=e, cwd=REPO, capture_output=True, text=True, timeout=120)
 
@@ -173,7 +173,7 @@ EPISODES = [{"length": 9, "success_at": 7}, {"length": 6}, {"length": 5, "timeou
 
 @pytest.fixture(scope="module")
 def camera_bag(tmp_path_factory):
-    from sim_bridge.analysis.synth import write_rollout_bag
+    from synth_bags import write_rollout_bag
 
     d = tmp_path_factory.mktemp("camera_bag")
     truth = write_rollout_bag(d / "bag", EPISODES, h=3, diag_every=4,
@@ -228,7 +228,7 @@ def test_captions_follow_the_steps(camera_bag):
 
 def test_analysis_counts_frames_and_a_camera_less_bag_misses_nothing(camera_bag, tmp_path):
     from sim_bridge.analysis import analyze_bag
-    from sim_bridge.analysis.synth import write_rollout_bag
+    from synth_bags import write_rollout_bag
 
     rep, _ = analyze_bag(camera_bag["bag"])
     assert rep["camera"]["frames"] == len(camera_bag["frames"]) and rep["topics_missing"] == []
@@ -239,7 +239,7 @@ def test_analysis_counts_frames_and_a_camera_less_bag_misses_nothing(camera_bag,
 
 
 def test_no_frames_is_one_line_and_exit_2(tmp_path):
-    from sim_bridge.analysis.synth import write_rollout_bag
+    from synth_bags import write_rollout_bag
 
     plain = write_rollout_bag(tmp_path / "plain", EPISODES[:1], h=3, diag_every=4)
     r = _analyze(plain["bag"], "--video", str(tmp_path / "v"), "-q")
@@ -266,12 +266,12 @@ def test_closed_loop_rollout_with_camera_makes_videos(tmp_path):
     """laser-rollout --camera (real bridge, policy node, recorder), then laser-analyze --video."""
     from test_nodes import write_policy
 
-    from sim_bridge.rollout import private_domain_id
+    from sim_bridge.tools.rollout import private_domain_id
 
     pol = write_policy(tmp_path / "policy")
     bag = tmp_path / "bag"
     env = dict(os.environ, LASER_ROS_BACKEND=os.environ["LASER_ROS_BACKEND_UNDER_TEST"])
-    r = subprocess.run([sys.executable, "-m", "sim_bridge.rollout", "--checkpoint", str(pol),
+    r = subprocess.run([sys.executable, "-m", "sim_bridge.tools.rollout", "--checkpoint", str(pol),
                         "--episodes", "1", "--out", str(bag), "--timeout", "300", "--camera",
                         "--camera-width", "64", "--camera-height", "48", "--camera-fps", "2",
                         "--domain-id", str(private_domain_id(os.getpid() + 41))],

@@ -172,7 +172,7 @@ def test_setup_sh_puts_the_install_tree_first_and_the_node_runs_from_it(build, t
         assert Path(f).is_relative_to(site), (f, site)
     assert str(prefix) in info['ament'].split(os.pathsep)
 
-    from sim_bridge.rollout import loopback_env, private_domain_id
+    from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
     node_env = loopback_env(private_domain_id(os.getpid() + 4099), base=env)
     r = _sourced(build['install'], [str(prefix / 'lib' / PKG / 'laser_policy_node'), '--ros-args',

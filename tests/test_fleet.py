@@ -16,7 +16,7 @@ import torch
 from test_nodes import ENV_NAME, diag_values, harness, ns, policy_dir, time_msg  # noqa: F401
 
 from laser_ros.comm import QoSProfile, msg_type
-from sim_bridge.rollout import BRIDGE_MODULE, POLICY_MODULE, Child, node_command, robot_remaps
+from sim_bridge.tools.rollout import BRIDGE_MODULE, POLICY_MODULE, Child, node_command, robot_remaps
 
 
 def reference(policy_dir, seed: int, observations) -> list[np.ndarray]:  # noqa: ANN001

@@ -1,4 +1,4 @@
-"""The live Foxglove view: ``foxglove_bridge_node`` re-serves a run's topics over the
+"""The live Foxglove view: ``laser_live_view`` re-serves a run's topics over the
 Foxglove WebSocket protocol (foxglove-sdk), as ``cdr`` channels with the ``ros2msg`` schemas of
 our MCAP bags. A real WebSocket client on loopback reads serverInfo and advertise, subscribes,
 and decodes the binary messageData frames with rosbags to exactly what a plain rclpy publisher
@@ -22,9 +22,9 @@ from typing import Any
 
 import pytest
 
-from sim_bridge.rollout import (
+from sim_bridge.tools.rollout import (
     BRIDGE_MODULE,
-    FOXGLOVE_MODULE,
+    LIVE_VIEW_MODULE,
     FOXGLOVE_PORT,
     RECORDER_MODULE,
     loopback_env,
@@ -202,8 +202,9 @@ finally:
 
 
 def test_rollout_starts_the_foxglove_node_only_with_the_flag():
-    from sim_bridge import bridge_node, foxglove_node
-    from sim_bridge.rollout import _parse, plan
+    from sim_bridge.bridge import bridge_node
+    from sim_bridge.tools import live_view_node
+    from sim_bridge.tools.rollout import _parse, plan
 
     def cmds(*argv: str) -> dict[str, list[str]]:
         return plan(_parse(['--episodes', '2', *argv]), 'ckpt', 'env-v0', '/tmp/bag')
@@ -213,7 +214,7 @@ def test_rollout_starts_the_foxglove_node_only_with_the_flag():
 
     plain = cmds()
     assert list(plain) == ['recorder', 'policy', 'bridge']
-    assert not any(FOXGLOVE_MODULE in c for c in plain.values())
+    assert not any(LIVE_VIEW_MODULE in c for c in plain.values())
     assert params(plain['bridge'])['wait_for_subscribers'] == '2'
     assert 'extra_readers' not in params(plain['bridge'])
     assert plain['recorder'][:3] == [sys.executable, '-m', RECORDER_MODULE]
@@ -222,10 +223,10 @@ def test_rollout_starts_the_foxglove_node_only_with_the_flag():
                        (['--foxglove', '9000', '--seed', '3'], 9000)):
         c = cmds(*argv)
         assert list(c) == ['recorder', 'foxglove', 'policy', 'bridge'], argv
-        assert c['foxglove'][:3] == [sys.executable, '-m', FOXGLOVE_MODULE]
+        assert c['foxglove'][:3] == [sys.executable, '-m', LIVE_VIEW_MODULE]
         fp = params(c['foxglove'])
         assert fp == {'host': '127.0.0.1', 'port': str(port)}
-        assert set(fp) <= set(foxglove_node.PARAMETERS)
+        assert set(fp) <= set(live_view_node.PARAMETERS)
         bp = params(c['bridge'])
         assert c['bridge'][:3] == [sys.executable, '-m', BRIDGE_MODULE]
         # the bridge waits for the viewer too: it cannot stand in for the recorder
@@ -237,7 +238,10 @@ def test_rollout_starts_the_foxglove_node_only_with_the_flag():
     import tomllib
 
     proj = tomllib.loads((REPO / 'pyproject.toml').read_text())['project']
-    assert proj['scripts']['foxglove_bridge_node'] == 'sim_bridge.foxglove_node:main'
+    assert proj["scripts"]["laser_live_view"] == "sim_bridge.tools.live_view_node:main"
+    # the former name, for one release: a notice, then the same node
+    assert proj["scripts"]["foxglove_bridge_node"] == \
+        "sim_bridge.tools.live_view_node:deprecated_main"
     extras = proj['optional-dependencies']
     assert any(d.startswith('foxglove-sdk') for d in extras['foxglove'])
     assert any(d.startswith('foxglove-sdk') for d in extras['test'])
@@ -247,7 +251,7 @@ def test_channel_schemas_are_the_bag_schemas():
     """Per topic: encoding cdr, schema ros2msg named pkg/msg/Type, text = rosbags'
     generate_msgdef (what sim_bridge.bag writes into MCAP)."""
     from laser_ros.topics import TOPICS
-    from sim_bridge.foxglove_node import schema_for
+    from sim_bridge.tools.live_view_node import schema_for
 
     ts = typestore()
     for t in {t.type_name for t in TOPICS.values()}:
@@ -264,12 +268,36 @@ def test_bad_port_or_busy_port_stops_startup_with_one_line():
         s.bind(('127.0.0.1', 0))
         s.listen(1)
         busy = s.getsockname()[1]
-        r = subprocess.run(node_command(FOXGLOVE_MODULE, {'port': busy}), env=env, cwd=REPO,
+        r = subprocess.run(node_command(LIVE_VIEW_MODULE, {'port': busy}), env=env, cwd=REPO,
                            capture_output=True, text=True, timeout=60)
     assert r.returncode == 1, r.stdout + r.stderr
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith('error:')]
     assert len(errors) == 1 and f'127.0.0.1:{busy}' in errors[0], r.stderr
     assert 'Traceback' not in r.stderr and 'FOXGLOVE' not in r.stdout
+
+
+def test_former_name_prints_one_notice_then_runs_the_same_node():
+    """``foxglove_bridge_node`` (the console script's former name) says once on stderr that it is
+    deprecated, then is the live-view node itself: here its one-line refusal of a busy port."""
+    import socket
+
+    env = child_env(8)
+    code = ('import sys; from sim_bridge.tools.live_view_node import deprecated_main; '
+            'sys.exit(deprecated_main())')
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        s.listen(1)
+        busy = s.getsockname()[1]
+        cmd = node_command(LIVE_VIEW_MODULE, {'port': busy})
+        cmd[1:3] = ['-c', code]
+        r = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1, r.stdout + r.stderr
+    lines = r.stderr.splitlines()
+    notices = [ln for ln in lines if 'deprecated' in ln]
+    assert len(notices) == 1 and lines[0] == notices[0], r.stderr
+    assert 'foxglove_bridge_node' in notices[0] and 'laser_live_view' in notices[0]
+    errors = [ln for ln in lines if ln.startswith('error:')]
+    assert len(errors) == 1 and f'127.0.0.1:{busy}' in errors[0], r.stderr
 
 
 # ------------------------------------------------------------------------------ live
@@ -282,7 +310,7 @@ def test_live_topics_reach_a_websocket_client_as_ros2_cdr():
 
     env = child_env(11)
     env['LASER_ROS_BACKEND'] = os.environ.get('LASER_ROS_BACKEND_UNDER_TEST', 'auto')
-    node = popen(node_command(FOXGLOVE_MODULE, {'port': 0, 'server_name': 'laser-test'}), env)
+    node = popen(node_command(LIVE_VIEW_MODULE, {'port': 0, 'server_name': 'laser-test'}), env)
     pub = None
     client = None
     try:
@@ -355,7 +383,7 @@ def test_rollout_with_foxglove_serves_the_bag_bytes_live(tmp_path):
     bag = tmp_path / 'bag'
     env = child_env(23)
     env['LASER_ROS_BACKEND'] = os.environ.get('LASER_ROS_BACKEND_UNDER_TEST', 'auto')
-    ro = popen([sys.executable, '-m', 'sim_bridge.rollout', '--checkpoint', str(policy),
+    ro = popen([sys.executable, '-m', 'sim_bridge.tools.rollout', '--checkpoint', str(policy),
                 '--episodes', '1', '--control-period', '0.02', '--out', str(bag),
                 '--foxglove', '0', '--timeout', '150',
                 '--domain-id', env['ROS_DOMAIN_ID']], env)

@@ -20,9 +20,9 @@ import pytest
 
 from laser_ros.topics import TOPIC_TYPES
 from laser_train.data.cli import main as data_main
-from sim_bridge.analysis.synth import Encoder
+from synth_bags import Encoder
 from sim_bridge.bag import BagWriter
-from sim_bridge.bridge_node import format_action
+from sim_bridge.bridge.bridge_node import format_action
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = 'cube-single-play-singletask-task2-v0'
@@ -48,7 +48,7 @@ def sim_bag(path: Path, episodes: int = 2, *, seed: int = 3, env: str = ENV, max
     does) after ``max_steps``; ``cut_last``: the last episode stops mid-way with no summary (a
     killed bridge). Returns the ground truth: per episode the observations, actions, holds and
     the bridge's rewards/successes."""
-    from sim_bridge.simulation import Simulation
+    from sim_bridge.bridge.simulation import Simulation
 
     sim = Simulation(env, seed=seed, episodes=episodes)
     rng = np.random.default_rng(seed)
@@ -245,11 +245,11 @@ def test_round_trip_of_a_real_rollout_of_the_shipped_policy(tmp_path, capsys):
     observation), the observations the policy node was sent included, and OGBench's
     reward/mask are the bridge's /sim/step reward and success."""
     from laser_train.data.load import load_task
-    from sim_bridge.rollout import private_domain_id
+    from sim_bridge.tools.rollout import private_domain_id
 
     bag = tmp_path / 'bag'
     env = dict(os.environ, LASER_ROS_BACKEND=os.environ.get('LASER_ROS_BACKEND_UNDER_TEST', 'auto'))
-    r = subprocess.run([sys.executable, '-m', 'sim_bridge.rollout', '--checkpoint', str(SHIPPED),
+    r = subprocess.run([sys.executable, '-m', 'sim_bridge.tools.rollout', '--checkpoint', str(SHIPPED),
                         '--episodes', '2', '--seed', '0', '--out', str(bag), '--timeout', '240',
                         '--domain-id', str(private_domain_id(os.getpid() + 29))],
                        capture_output=True, text=True, cwd=REPO, env=env, timeout=300)

@@ -239,8 +239,10 @@ def test_the_critic_loss_ignores_weight_zero_chunks():
     assert masked.item() < full.item()
 
 
-def test_authors_update_runs_and_reports_its_clip_groups():
-    a = agent(obs_dim=2, horizon=2, variant="authors")
+@pytest.mark.parametrize("extraction", ["adjoint", "bptt", "no-entropy"])
+def test_authors_update_runs_and_reports_its_clip_groups(extraction):
+    """The paper's ablations run on the authors' variant too (its batches, clipping, guard)."""
+    a = agent(obs_dim=2, horizon=2, variant="authors", extraction=extraction)
     sampler = ChunkSampler(episodes(), 2, GAMMA, seed=0, targets=a.cfg.chunk_targets)
     m = a.update(sampler.sample(16))
     assert {"clipped/latent_policy", "clipped/rest", "nonfinite/latent_policy", "nonfinite/rest"} <= set(m)

@@ -51,7 +51,7 @@ class Client:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: PLC0415
 
         from laser_ros.comm import rclpy_backend  # noqa: PLC0415
-        from sim_bridge.rollout import (  # noqa: PLC0415
+        from sim_bridge.tools.rollout import (  # noqa: PLC0415
             POLICY_MODULE,
             Child,
             loopback_env,

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from laser_ros.comm import QoSProfile, create_node, latched, msg_type
-from sim_bridge.rollout import (
+from sim_bridge.tools.rollout import (
     BRIDGE_MODULE,
     POLICY_MODULE,
     Child,

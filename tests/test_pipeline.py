@@ -21,9 +21,9 @@ import yaml
 from test_nodes import ENV_NAME, REPO, harness, policy_dir, time_msg  # noqa: F401
 
 from laser_ros.comm import QoSProfile, msg_type
-from sim_bridge.rollout import RECORDER_MODULE, private_domain_id
+from sim_bridge.tools.rollout import RECORDER_MODULE, private_domain_id
 
-ROLLOUT = [sys.executable, '-m', 'sim_bridge.rollout']
+ROLLOUT = [sys.executable, '-m', 'sim_bridge.tools.rollout']
 
 
 def stamp(m) -> int:  # noqa: ANN001
@@ -295,7 +295,7 @@ def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, 
 
 
 def test_rollout_without_a_policy_names_the_training_command(tmp_path, monkeypatch, capsys):
-    import sim_bridge.rollout as ro
+    import sim_bridge.tools.rollout as ro
 
     monkeypatch.setattr(ro, 'DEFAULT_CHECKPOINT', str(tmp_path / 'none'))
     assert ro.main(['--episodes', '1']) == 2
@@ -333,8 +333,8 @@ def _stub_launch_modules() -> dict[str, types.ModuleType]:
 
 def test_launch_file_compiles_and_starts_the_three_nodes_with_declared_parameters(monkeypatch):
     from laser_ros.policy_node import PARAMETERS as POLICY
-    from sim_bridge.bridge_node import PARAMETERS as BRIDGE
-    from sim_bridge.recorder_node import PARAMETERS as RECORDER
+    from sim_bridge.bridge.bridge_node import PARAMETERS as BRIDGE
+    from sim_bridge.bag.recorder_node import PARAMETERS as RECORDER
 
     path = REPO / 'laser_ros' / 'launch' / 'laser_rollout.launch.py'
     py_compile.compile(str(path), doraise=True)

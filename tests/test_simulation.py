@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.simulation import ActionRejected, Simulation
+from sim_bridge.bridge.simulation import ActionRejected, Simulation
 
 ENV = "cube-single-play-singletask-task2-v0"
 

@@ -88,6 +88,48 @@ def msg_class(type_name: Any) -> type:
                           ) from None
 
 
+# The private rclpy internals RclpyNode._wait_exact relies on (rclpy 7.1, ROS 2 Jazzy); a node
+# on an rclpy that lacks any of them spins with the stock executor instead (one warning line).
+WAITSET_METHODS = ('clear_entities', 'add_subscription', 'add_timer', 'add_guard_condition',
+                   'add_client', 'add_service', 'wait', 'get_ready_entities')
+SUBSCRIPTION_ATTRIBUTES = ('_callback_type', 'msg_type', 'raw', 'callback', 'handle')
+WAITABLE_METHODS = ('get_num_entities', 'add_to_wait_set', 'is_ready')
+NODE_ENTITY_LISTS = ('subscriptions', 'timers', 'clients', 'services', 'guards', 'waitables')
+
+
+def exact_wait_missing(rnode: Any, executor: Any) -> list[str]:
+    """The internals of the exact-entity wait that this rclpy, ``rnode`` (an rclpy Node) or
+    ``executor`` (its SingleThreadedExecutor) lack; [] when every one is there."""
+    try:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
+        from rclpy.subscription import Subscription  # noqa: PLC0415
+    except ImportError as e:
+        return [f'rclpy.impl.implementation_singleton ({e})']
+    missing = [f'Node.{a}' for a in NODE_ENTITY_LISTS if not hasattr(rnode, a)]
+    try:   # six entity counts and the context, as _wait_plan builds them
+        ws = _rclpy.WaitSet(0, 0, 0, 0, 0, 0, rnode.context.handle)
+        missing += [f'WaitSet.{m}' for m in WAITSET_METHODS if not hasattr(ws, m)]
+    except Exception as e:  # noqa: BLE001  (any failure: the wait set is not the one we know)
+        missing.append(f'WaitSet(6 counts, context) ({type(e).__name__})')
+    for name in ('_guard', '_sigint_gc'):
+        gc = getattr(executor, name, None)
+        if not (hasattr(gc, 'trigger') and hasattr(getattr(gc, 'handle', None), 'pointer')):
+            missing.append(f'SingleThreadedExecutor.{name}')
+    if not hasattr(getattr(Subscription, 'CallbackType', None), 'MessageOnly'):
+        missing.append('Subscription.CallbackType.MessageOnly')
+    return missing
+
+
+def entities_missing(subscriptions: list[Any], waitables: list[Any]) -> list[str]:
+    """What the exact-entity wait needs of each subscription and waitable that one lacks."""
+    missing = {f'Subscription.{a}' for s in subscriptions for a in SUBSCRIPTION_ATTRIBUTES
+               if not hasattr(s, a)}
+    missing |= {'Subscription.handle.take_message' for s in subscriptions
+                if not hasattr(getattr(s, 'handle', None), 'take_message')}
+    missing |= {f'Waitable.{m}' for w in waitables for m in WAITABLE_METHODS if not hasattr(w, m)}
+    return sorted(missing)
+
+
 def to_rclpy_qos(qos: QoSProfile) -> Any:
     from rclpy.qos import (  # noqa: PLC0415
         DurabilityPolicy,
@@ -295,6 +337,8 @@ class RclpyNode(Node):
         self._exec_guard = CallbackGuard(self, 'executor')
         self._ran = 0
         self._exact_wait = os.environ.get('LASER_RCLPY_EXECUTOR', 'exact') != 'stock'
+        if self._exact_wait:
+            self._use_stock_executor_if_missing(exact_wait_missing(self._rnode, self._executor))
         self._plan: tuple[Any, ...] | None = None   # _wait_plan's cache
         self._events_polled = 0.0
         level = self._initial_log_level()
@@ -514,6 +558,14 @@ class RclpyNode(Node):
     # each per wait; a `ros2 param` answer or a QoS warning 0.1 s later is still prompt.
     EVENT_POLL_S = 0.1
 
+    def _use_stock_executor_if_missing(self, missing: list[str]) -> None:
+        """Spin with the stock executor from now on when the exact wait's internals are missing."""
+        if missing:
+            self._exact_wait = False
+            self._rnode.get_logger().warning(
+                f'this rclpy lacks what the exact-entity wait uses ({", ".join(missing)}); '
+                'spinning with the stock SingleThreadedExecutor')
+
     def _wait_plan(self) -> tuple[Any, ...]:
         """The node's entities, and per entity set (their identities) the two wait sets:
         ``fast`` (subscriptions, timers, clients, services, guard conditions) and ``full``
@@ -528,6 +580,12 @@ class RclpyNode(Node):
         waitables = list(n.waitables)
         key = tuple(map(id, (*subs, *timers, *clients, *services, *guards, *waitables)))
         if self._plan is not None and self._plan[0] == key:
+            return self._plan
+        missing = entities_missing(subs, waitables)
+        if missing:   # checked once per set of entities
+            self._use_stock_executor_if_missing(missing)
+            self._plan = (key, False, subs, timers, clients, services, guards, waitables,
+                          None, None)
             return self._plan
         nums = [w.get_num_entities() for w in waitables]
         modeled = not any(k.num_subscriptions or k.num_timers or k.num_clients or k.num_services
@@ -556,8 +614,8 @@ class RclpyNode(Node):
         (_, modeled, subs, timers, clients, services, guards, waitables, fast,
          full) = self._wait_plan()
         ex = self._executor
-        if not modeled:
-            ex.spin_once(timeout_sec=timeout_s)   # a waitable we do not model: the stock path
+        if not modeled:   # a waitable we do not model, or internals missing: the stock path
+            ex.spin_once(timeout_sec=timeout_s)
             return
         now = time.monotonic()
         slow = bool(waitables or services or clients)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from sim_bridge.bag import missing_bag_files, resolve_bag_files
+from sim_bridge.bag.reader import missing_bag_files, resolve_bag_files
 
 from . import cdr
 from laser_ros.topics import CAMERA, OPTIONAL_TOPICS, TOPIC_TYPES
@@ -54,13 +54,6 @@ def _norm_type(name: str) -> str:
     return name
 
 
-def _num(v: str) -> float | None:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return None
-
-
 def _episode_of_frame(frame: str) -> int | None:
     head, sep, _ = frame.partition(":")
     if not sep:
@@ -71,16 +64,12 @@ def _episode_of_frame(frame: str) -> int | None:
         return None
 
 
-def _fnum(v, default=float("nan")) -> float:
+def _number(v: Any, default: Any = None, *, as_int: bool = False) -> Any:
+    """A value of a DiagnosticArray status (a decimal string) as a float, or with ``as_int`` as
+    an int through float ("3.0" -> 3); ``default`` when it is missing or not a number."""
     try:
-        return float(v)
-    except (TypeError, ValueError):
-        return default
-
-
-def _inum(v, default: int | None = None) -> int | None:
-    try:
-        return int(float(v))
+        x = float(v)
+        return int(x) if as_int else x
     except (TypeError, ValueError):
         return default
 
@@ -316,7 +305,7 @@ class BagAnalyzer:
                 return
             vals = statuses[0][4]
         ep = int(vals["episode"])
-        self.sources.step(ep, _inum(vals.get("step")))
+        self.sources.step(ep, _number(vals.get("step"), as_int=True))
         reward = float(vals.get("reward", "nan"))
         succ = vals.get("success", "0") in ("1", "1.0", "true", "True")
         obs_stamp = int(vals.get("obs_stamp_ns", "-1"))
@@ -349,8 +338,8 @@ class BagAnalyzer:
             rec[5] += 1
             self.hold_steps += 1
         if ep == self.sel_episode:
-            self.sel_steps.append((rec[0], obs_stamp, _inum(vals.get("chunk_index"), 0), src,
-                                   reward, stamp))
+            j = _number(vals.get("chunk_index"), 0, as_int=True)
+            self.sel_steps.append((rec[0], obs_stamp, j, src, reward, stamp))
         # effector join (effector stamps equal step stamps)
         pend = self._eff_pending.pop(stamp, None)
         if pend is not None:
@@ -383,7 +372,7 @@ class BagAnalyzer:
         if obs_stamp is None:
             return
         points = self._chunk_f32.get(obs_stamp)
-        j = _inum(chunk_index, -1)
+        j = _number(chunk_index, -1, as_int=True)
         if points is not None:
             self._compare_applied(points, j, a)
             return
@@ -468,7 +457,7 @@ class BagAnalyzer:
         for st in statuses:
             if st[1] == "sim_bridge/episode" or len(statuses) == 1:
                 v = st[4]
-                ep = _inum(v.get("episode"))
+                ep = _number(v.get("episode"), as_int=True)
                 if ep is None:
                     continue
                 self.sources.summary(ep, repr(sorted(v.items())).encode())
@@ -476,15 +465,15 @@ class BagAnalyzer:
                     "episode": ep,
                     "env": v.get("env", ""),
                     "task": v.get("task", ""),
-                    "seed": _inum(v.get("seed")),
-                    "length": _inum(v.get("length")),
-                    "return": _fnum(v.get("return")),
-                    "success": _inum(v.get("success"), 0),
-                    "time_to_success": _fnum(v.get("time_to_success")),
-                    "start_stamp_ns": _inum(v.get("start_stamp_ns")),
-                    "end_stamp_ns": _inum(v.get("end_stamp_ns")),
-                    "rejected_actions": _inum(v.get("rejected_actions"), 0),
-                    "timeouts": _inum(v.get("timeouts"), 0),
+                    "seed": _number(v.get("seed"), as_int=True),
+                    "length": _number(v.get("length"), as_int=True),
+                    "return": _number(v.get("return"), math.nan),
+                    "success": _number(v.get("success"), 0, as_int=True),
+                    "time_to_success": _number(v.get("time_to_success"), math.nan),
+                    "start_stamp_ns": _number(v.get("start_stamp_ns"), as_int=True),
+                    "end_stamp_ns": _number(v.get("end_stamp_ns"), as_int=True),
+                    "rejected_actions": _number(v.get("rejected_actions"), 0, as_int=True),
+                    "timeouts": _number(v.get("timeouts"), 0, as_int=True),
                 }
                 if self.sel_episode is None:
                     self._select(ep)
@@ -504,7 +493,7 @@ class BagAnalyzer:
             d["last_message"] = message
             for k, v in vals.items():
                 if "latency" in k.lower():
-                    x = _num(v)
+                    x = _number(v)
                     if x is None or math.isnan(x):
                         continue
                     agg = d["numeric"].get(k)
@@ -592,7 +581,7 @@ class BagAnalyzer:
             for k, (n, s, mn, mx) in d["numeric"].items():
                 policy_reported[f"{name}/{k}"] = {
                     "count": n, "mean": s / n, "min": mn, "max": mx,
-                    "last": _num(d["last"].get(k)),
+                    "last": _number(d["last"].get(k)),
                 }
 
         actions = self._action_stats()
@@ -794,7 +783,7 @@ class BagAnalyzer:
                 if "latency" in kl:
                     continue
                 if any(w in kl for w in _COUNTER_WORDS):
-                    x = _num(v)
+                    x = _number(v)
                     if x is not None:
                         counters.setdefault(name, {})[k] = x
                     elif "reason" in kl or isinstance(v, str):

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from sim_bridge.bag import DamagedChunk, FrameScan, iter_frames, read_index
+from sim_bridge.bag.reader import DamagedChunk, FrameScan, iter_frames, read_index
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -209,7 +209,7 @@ class McapStream:
 
     def scan(self) -> ScanResult:
         """One pass in file order; a damaged chunk is skipped and named in ``damaged`` (see
-        :func:`sim_bridge.bag.iter_frames`), every intact chunk is read.  With an intact summary
+        :func:`sim_bridge.bag.reader.iter_frames`), every intact chunk is read.  With an intact summary
         its schemas and channels are read first: the messages of intact chunks then decode even
         when the chunk that defined their channel is the damaged one."""
         res = ScanResult(self.path)

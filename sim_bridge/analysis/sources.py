@@ -25,7 +25,7 @@ import zlib
 from typing import Any
 
 # the identity keys of the policy node's and the bridge's status (laser_ros.policy_node,
-# sim_bridge.bridge_node)
+# sim_bridge.bridge.bridge_node)
 _IDENTITY_KEYS = ("checkpoint", "weights_sha256", "sha256", "agent", "variant", "env", "seed",
                   "bridge_id", "deterministic", "step", "mode")
 

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from laser_ros.topics import CAMERA, EPISODE, STEP, TOPIC_TYPES
-from sim_bridge.bag import resolve_bag_files
+from sim_bridge.bag.reader import resolve_bag_files
 
 from . import cdr
 from .core import _norm_type

@@ -13,7 +13,7 @@ import yaml
 from mcap.reader import make_reader
 
 from sim_bridge.analysis.cli import main as analyze_main
-from sim_bridge.analysis.synth import Encoder, write_rollout_bag
+from synth_bags import Encoder, write_rollout_bag
 from sim_bridge.bag import BagWriter, bag_info
 
 EPISODES = [{"length": 12, "success_at": 9, "seed": 1}, {"length": 10, "success_at": None},

@@ -14,8 +14,9 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from sim_bridge.analysis.cdr import decode_diagnostic_array
 from sim_bridge.analysis.cli import main as analyze_main
-from sim_bridge.analysis.synth import write_rollout_bag
-from sim_bridge.bag import bag_info, main as bag_main, recover
+from synth_bags import write_rollout_bag
+from sim_bridge.bag import bag_info, recover
+from sim_bridge.bag.cli import main as bag_main
 
 EPISODES = [{"length": 20 + 3 * i, "success_at": (12 + i) if i % 2 else None,
              "task": "task1", "seed": 100 + i} for i in range(8)]

@@ -27,8 +27,8 @@ import pytest
 from test_nodes import ENV_NAME, REPO, Harness, not_info  # noqa: E402
 
 from faults.backend_child import rclpy_usable, run_on_backend
-from sim_bridge import rollout
-from sim_bridge.rollout import BRIDGE_MODULE, Child, loopback_env, node_command
+from sim_bridge.tools import rollout
+from sim_bridge.tools.rollout import BRIDGE_MODULE, Child, loopback_env, node_command
 
 _DOMAIN = iter(range(1, 1000))
 
@@ -90,7 +90,7 @@ def test_help_prints_every_parameter_with_type_default_and_range():
     assert r.returncode == 0, r.stderr
     out = r.stdout
     assert 'READY' not in out
-    from sim_bridge.bridge_node import PARAMETERS
+    from sim_bridge.bridge.bridge_node import PARAMETERS
 
     for name in PARAMETERS:
         assert name in out, name
@@ -243,7 +243,7 @@ def test_action_timeout_is_live_and_read_only_parameters_are_refused():
 
 
 def test_simulation_refuses_a_negative_seed_or_episode_count():
-    from sim_bridge.simulation import Simulation
+    from sim_bridge.bridge.simulation import Simulation
 
     for kw in ({'seed': -1}, {'episodes': -1}):
         with pytest.raises(ValueError, match=next(iter(kw))):

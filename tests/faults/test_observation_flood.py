@@ -65,7 +65,7 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
     from laser_ros import topics
     from laser_ros.comm import QoSProfile, msg_type
     from laser_ros.topics import TOPICS
-    from sim_bridge.rollout import POLICY_MODULE
+    from sim_bridge.tools.rollout import POLICY_MODULE
 
     pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(policy_dir), 'seed': 3,
                                             'diagnostics_period_s': 0.2})

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.rollout import loopback_env, private_domain_id
+from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
 pytestmark = pytest.mark.ros
 

@@ -39,7 +39,7 @@ import pytest
 from test_nodes import ENV_NAME, REPO, Harness, write_policy  # noqa: E402
 from test_pipeline import read_bag  # noqa: E402
 
-from sim_bridge.rollout import (
+from sim_bridge.tools.rollout import (
     BRIDGE_MODULE,
     POLICY_MODULE,
     RECORDER_MODULE,

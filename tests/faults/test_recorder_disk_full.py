@@ -4,7 +4,7 @@ limit (RLIMIT_FSIZE: write(2) fails with EFBIG, a real kernel failure, no mount 
 
 Found by trying it: the recorder logged one error a second while every write failed, then died
 in close() with a traceback (exit 1), leaving a footer-less MCAP ending in a half-written chunk
-that rosbags refuses. Now (sim_bridge/bag.py, "Disk full"): the writer reserves the blocks of the
+that rosbags refuses. Now (sim_bridge/bag/, "Disk full"): the writer reserves the blocks of the
 open chunk and of a close ahead (fallocate KEEP_SIZE), so a full disk closes the bag complete and
 indexed with every message before the one that did not fit; where a write fails anyway (the
 file-size limit) the file is cut back to its last complete chunk, which `laser-bag recover`
@@ -25,7 +25,7 @@ from test_nodes import REPO, Harness, time_msg  # noqa: E402
 from test_pipeline import read_bag  # noqa: E402
 
 from laser_ros.comm import QoSProfile, msg_type
-from sim_bridge.rollout import RECORDER_MODULE, Child, node_command
+from sim_bridge.tools.rollout import RECORDER_MODULE, Child, node_command
 
 FS_BYTES = 2 * 1024 * 1024
 

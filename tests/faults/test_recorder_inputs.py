@@ -25,7 +25,7 @@ from test_nodes import REPO, Harness, not_info  # noqa: E402
 
 from faults.backend_child import rclpy_usable, run_on_backend
 from faults.test_bridge_inputs import describe_parameters, set_parameter
-from sim_bridge.rollout import RECORDER_MODULE, Child, loopback_env, node_command
+from sim_bridge.tools.rollout import RECORDER_MODULE, Child, loopback_env, node_command
 
 _DOMAIN = iter(range(1, 1000))
 
@@ -65,7 +65,7 @@ def test_recorder_help_prints_every_parameter():
     r = subprocess.run([sys.executable, '-m', RECORDER_MODULE, '--help'], capture_output=True,
                        text=True, cwd=REPO, env=loopback_env(next(_DOMAIN)), timeout=60)
     assert r.returncode == 0, r.stderr
-    from sim_bridge.recorder_node import PARAMETERS
+    from sim_bridge.bag.recorder_node import PARAMETERS
 
     for name in PARAMETERS:
         assert f'  {name} (' in r.stdout, name
@@ -98,7 +98,7 @@ def read_only_scenario(bag: str) -> dict[str, Any]:
             'set_compression': set_parameter(node, '/mcap_recorder', 'compression', 'zstd'),
             'set_flush': set_parameter(node, '/mcap_recorder', 'flush_every_s', 1.0),
         }
-        from sim_bridge.recorder_node import PARAMETERS
+        from sim_bridge.bag.recorder_node import PARAMETERS
 
         out['describe'] = describe_parameters(node, '/mcap_recorder', list(PARAMETERS))
         cli = node.create_client(GetParameters, '/mcap_recorder/get_parameters')

@@ -29,7 +29,7 @@ from test_nodes import Harness, diag_values, ns, time_msg, write_policy  # noqa:
 
 from faults.backend_child import rclpy_usable, run_on_backend
 from laser_ros.comm import QoSProfile, msg_type
-from sim_bridge.rollout import POLICY_MODULE, private_domain_id
+from sim_bridge.tools.rollout import POLICY_MODULE, private_domain_id
 
 N = int(os.environ.get('LASER_SOAK_N', '20000'))
 WARMUP = 1000          # valid observations answered before the first RSS sample

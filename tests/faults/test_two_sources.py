@@ -17,7 +17,7 @@ import numpy as np
 from test_nodes import ENV_NAME, FakePolicy, ns  # noqa: E402, F401  (harness: the fixture)
 from test_nodes import harness  # noqa: F401
 
-from sim_bridge.rollout import BRIDGE_MODULE
+from sim_bridge.tools.rollout import BRIDGE_MODULE
 
 
 def _bridge(h, **extra):  # noqa: ANN001, ANN202

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint = train_on_the_spot(root)
         _say(f"policy: trained on the spot, {checkpoint}")
 
-    from sim_bridge.rollout import main as rollout_main
+    from sim_bridge.tools.rollout import main as rollout_main
     bag = Path(args.out) if args.out else root / "bags" / time.strftime("demo_%Y%m%d-%H%M%S")
     camera = not args.no_camera
     _say(f"rollout: {args.episodes} episodes over ROS 2 (three node processes), recording to {bag}"

@@ -18,7 +18,7 @@ recorder, so the bag is still finalised) and the failed one's last stderr lines 
 ``/sim/camera/image/compressed``; ``laser-analyze BAG --video DIR`` turns them into one MP4 per
 episode); off by default, since software rendering costs far more than the simulation.
 
-``--foxglove [PORT]`` also starts ``foxglove_bridge_node`` (sim_bridge/foxglove_node.py; needs
+``--foxglove [PORT]`` also starts ``laser_live_view`` (sim_bridge/tools/live_view_node.py; needs
 ``pip install 'laser-ros[foxglove]'``): a live view of the run's topics in Foxglove over the
 Foxglove WebSocket protocol on ws://127.0.0.1:PORT (default 8765; 0: any free port; loopback
 only, like the rest of the run). The bridge waits for its subscriptions as for the recorder's
@@ -51,9 +51,9 @@ from typing import Any, Iterable
 from laser_ros.policy_node import DEFAULT_CHECKPOINT
 
 POLICY_MODULE = 'laser_ros.policy_node'
-BRIDGE_MODULE = 'sim_bridge.bridge_node'
-RECORDER_MODULE = 'sim_bridge.recorder_node'
-FOXGLOVE_MODULE = 'sim_bridge.foxglove_node'
+BRIDGE_MODULE = 'sim_bridge.bridge.bridge_node'
+RECORDER_MODULE = 'sim_bridge.bag.recorder_node'
+LIVE_VIEW_MODULE = 'sim_bridge.tools.live_view_node'
 FOXGLOVE_PORT = 8765
 DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
 TRAIN_HINT = ('laser-train train --agent laser --env cube-single-play-singletask-task2-v0 '
@@ -387,7 +387,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         if importlib.util.find_spec('foxglove') is None:
             ap.error("--foxglove needs the foxglove-sdk package: pip install 'laser-ros[foxglove]'")
     if a.camera:
-        from sim_bridge.camera import CameraConfig  # noqa: PLC0415
+        from sim_bridge.bridge.camera import CameraConfig  # noqa: PLC0415
 
         try:
             CameraConfig(width=a.camera_width, height=a.camera_height, fps=a.camera_fps)
@@ -428,7 +428,7 @@ def plan(a: argparse.Namespace, ckpt: str | Path, env_name: str, bag: str | Path
     ``--foxglove``)."""
     cmds = {'recorder': node_command(RECORDER_MODULE, {'bag': str(bag)})}
     if a.foxglove is not None:
-        cmds['foxglove'] = node_command(FOXGLOVE_MODULE, {'host': '127.0.0.1', 'port': a.foxglove})
+        cmds['foxglove'] = node_command(LIVE_VIEW_MODULE, {'host': '127.0.0.1', 'port': a.foxglove})
     cmds['policy'] = node_command(POLICY_MODULE, policy_params(
         str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device))
     cmds['bridge'] = node_command(BRIDGE_MODULE, bridge_params(
@@ -451,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
                   f'policy.json)', file=sys.stderr)
         return 2
     env_name = a.env or spec.get('env') or DEFAULT_ENV
-    from sim_bridge.recorder_node import default_bag_dir  # noqa: PLC0415
+    from sim_bridge.bag.recorder_node import default_bag_dir  # noqa: PLC0415
 
     bag = Path(a.out) if a.out else default_bag_dir('bags')
     if bag.exists() and any(bag.glob('*.mcap')):

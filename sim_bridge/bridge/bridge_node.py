@@ -40,7 +40,7 @@ row.
 
 Start-up: the first observation goes out only once ``wait_for_subscribers`` readers have
 matched ``/laser/observation`` (and, with ``wait_for_recorder``, every other topic has a reader;
-``extra_readers`` more on each, for a live viewer such as ``foxglove_bridge_node``),
+``extra_readers`` more on each, for a live viewer such as ``laser_live_view``),
 and -- with ``policy_check`` -- once the policy node's ``/diagnostics`` identity arrived, its
 sizes match the environment (else: one-line error, exit status 2) and its action chunks reach
 as many readers. ``wait_timeout_s`` bounds the wait (exit status 2).
@@ -79,14 +79,17 @@ import time
 import uuid
 import warnings
 from collections import deque
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from laser_ros import topics
-from laser_ros.comm import ParameterError, create_node, msg_type, parse_ros_args
+from laser_ros.comm import ParameterError, create_node, msg_type
 from laser_ros.topics import TOPICS
 from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, one_line, stamp_ns
+from sim_bridge.node_params import (
+    INT64_MAX, MAX_SECONDS, Param, command_line_manners, declare_checked,
+)
 
 # gymnasium's passive env checker warns about OGBench's float64 bounds at the first reset
 warnings.filterwarnings('ignore', message='.*precision lowered by casting.*')
@@ -98,23 +101,6 @@ EXIT_TIMEOUTS = 3
 EXIT_SIMULATION = 4
 # answered / timed-out observation stamps remembered to tell a duplicate answer from a late one
 STAMP_MEMORY = 256
-
-class Param(NamedTuple):
-    """One parameter: its default, type, description, accepted range (inclusive; None: open)
-    and whether it may change at run time (``live``; else it is declared read-only)."""
-
-    default: Any
-    type: Any
-    description: str
-    min: float | None = None
-    max: float | None = None
-    live: bool = False
-    choices: tuple[Any, ...] | None = None
-
-
-INT64_MAX = 2 ** 63 - 1
-# the longest wait a run can mean (an hour, a day); a larger one is a typo, NaN/inf a bug
-MAX_SECONDS = 86_400.0
 
 PARAMETERS: dict[str, Param] = {
     'env': Param(DEFAULT_ENV, str, 'OGBench single-task environment'),
@@ -133,7 +119,7 @@ PARAMETERS: dict[str, Param] = {
                                           'first observation', 0, 1000),
     'wait_for_recorder': Param(False, bool, 'also wait for a reader on every other topic'),
     'extra_readers': Param(0, int, 'readers besides the policy node and the recorder '
-                                   '(laser-rollout --foxglove: the foxglove_bridge_node) that '
+                                   '(laser-rollout --foxglove: the laser_live_view node) that '
                                    'every topic and the action chunks need too', 0, 1000),
     'policy_check': Param(True, bool, "wait for the policy node's identity on /diagnostics and "
                                       'check its sizes'),
@@ -163,69 +149,6 @@ PARAMETERS: dict[str, Param] = {
 TOPIC_PARAMETERS = tuple(k for k in PARAMETERS if k.endswith('_topic'))
 
 
-def range_text(p: Param) -> str:
-    """'>= 0', '0.001..86400', '' (no range)."""
-    if p.choices is not None:
-        return ' | '.join(map(str, p.choices))
-    if p.min is None and p.max is None:
-        return ''
-    fmt = (lambda x: f'{x:g}') if p.type is float else (lambda x: str(int(x)))
-    if p.max is None or (p.type is int and p.max == INT64_MAX):
-        return f'>= {fmt(p.min)}'
-    if p.min is None:
-        return f'<= {fmt(p.max)}'
-    return f'{fmt(p.min)}..{fmt(p.max)}'
-
-
-def declare_checked(node: Any, table: dict[str, Param]) -> dict[str, Any]:
-    """Declare every parameter of ``table`` with its descriptor (type, description, range,
-    read-only unless ``live``); the node refuses a non-finite or out-of-range value with
-    ParameterError (one line naming it, exit status 1) before anything starts. A topic
-    parameter must name a topic."""
-    out = {}
-    for name, p in table.items():
-        out[name] = node.declare_parameter(name, p.default, p.type, description=p.description,
-                                           read_only=not p.live, min=p.min, max=p.max,
-                                           choices=p.choices)
-        if name.endswith('_topic') and not str(out[name]).strip():
-            raise ParameterError(f"parameter '{name}' of node '{node.fully_qualified_name}' "
-                                 'must name a topic, got an empty string', name)
-    return out
-
-
-def type_name(t: Any) -> str:
-    return {bool: 'bool', int: 'int', float: 'double', str: 'string'}.get(t, str(t))
-
-
-def parameters_help(prog: str, doc: str, table: dict[str, Param]) -> str:
-    """``--help``: what the node does, then every parameter with its type, default, range and
-    whether it can change at run time."""
-    lines = [f'usage: {prog} [--ros-args -p NAME:=VALUE ... [--params-file FILE] [-r FROM:=TO]]',
-             '', doc.strip().split('\n\n')[0], '', 'parameters (NAME (TYPE, default, range, '
-             'read-only | live): description):']
-    for name, p in table.items():
-        rng = range_text(p)
-        lines.append(f'  {name} ({type_name(p.type)}, default {p.default!r}'
-                     + (f', {rng}' if rng else '') + (', live' if p.live else ', read-only')
-                     + f'): {p.description}')
-    return '\n'.join(lines) + '\n'
-
-
-def command_line_manners(prog: str, doc: str, table: dict[str, Param], argv: list[str]) -> bool:
-    """``--help``/``-h`` (outside ``--ros-args``): print the parameters, return True (exit 0).
-    A ``-p x:=y`` outside ``--ros-args`` would be silently ignored: warn (one line)."""
-    rest = parse_ros_args(list(argv)).non_ros_args[1:]
-    if '-h' in rest or '--help' in rest:
-        sys.stdout.write(parameters_help(prog, doc, table))
-        return True
-    for i, a in enumerate(rest):
-        if a in ('-p', '--param'):
-            given = ' '.join(rest[i:i + 2])
-            print(f"warning: '{given}' is outside --ros-args and ignored: use "
-                  f"{prog} --ros-args {given}", file=sys.stderr, flush=True)
-    return False
-
-
 def format_action(a: np.ndarray) -> str:
     """``/sim/step``'s ``action`` value: comma-separated, each value's shortest round-trip repr
     (float32 values, exact in float64): ``[float(x) for x in text.split(',')]`` gives back the
@@ -249,7 +172,7 @@ def camera_config(params: dict[str, Any]) -> Any:
     """The CameraConfig of ``camera:=true`` (ValueError: one line), or None."""
     if not params['camera']:
         return None
-    from sim_bridge.camera import CameraConfig  # noqa: PLC0415
+    from sim_bridge.bridge.camera import CameraConfig  # noqa: PLC0415
 
     return CameraConfig(width=int(params['camera_width']), height=int(params['camera_height']),
                         fps=float(params['camera_fps']),
@@ -544,7 +467,7 @@ class BridgeNode:
     # ---------------------------------------------------------------- chunks
     def validate_chunk(self, msg: Any) -> list[np.ndarray]:
         """The chunk's actions, or ChunkRejected(kind, one-line reason)."""
-        from sim_bridge.simulation import ActionRejected  # noqa: PLC0415
+        from sim_bridge.bridge.simulation import ActionRejected  # noqa: PLC0415
 
         pts = msg.points
         n = len(pts)
@@ -872,8 +795,8 @@ def check_topics(params: dict[str, Any]) -> None:
 def make_simulation(params: dict[str, Any]) -> Any:
     """The Simulation of ``params`` (MuJoCo imported here); an env that cannot be made: exit 2
     with one line naming it (RenderError: off-screen GL does not work here)."""
-    from sim_bridge.camera import RenderError  # noqa: PLC0415
-    from sim_bridge.simulation import Simulation  # noqa: PLC0415
+    from sim_bridge.bridge.camera import RenderError  # noqa: PLC0415
+    from sim_bridge.bridge.simulation import Simulation  # noqa: PLC0415
 
     try:
         return Simulation(params['env'], seed=params['seed'], episodes=params['episodes'],

@@ -1,6 +1,6 @@
-"""foxglove_bridge_node: a live view of a run in Foxglove, over the Foxglove WebSocket protocol.
+"""laser_live_view: a live view of a run in Foxglove, over the Foxglove WebSocket protocol.
 
-    foxglove_bridge_node --ros-args -p port:=8765          # beside a running rollout
+    laser_live_view --ros-args -p port:=8765               # beside a running rollout
     laser-rollout --episodes 3 --control-period 0.05 --foxglove   # started as a fourth process
 
 Raw subscriptions (the CDR bytes exactly as received, as ``mcap_recorder`` takes them) on every
@@ -28,6 +28,10 @@ run publishes is readable by whoever reaches the port. ``port`` 0 takes any free
 
 stdout: ``FOXGLOVE ws://<host>:<port>`` once listening and subscribed. SIGINT/SIGTERM stop the
 server; exit status 0 (1: bad parameters, the port in use, foxglove-sdk missing).
+
+This is not the upstream ROS package ``foxglove_bridge`` (C++, ``ros2 run foxglove_bridge
+foxglove_bridge``); it is our own node on the same protocol. Its former console script
+``foxglove_bridge_node`` still starts it, with a one-line notice (:func:`deprecated_main`).
 """
 
 from __future__ import annotations
@@ -38,8 +42,10 @@ from typing import Any
 from laser_ros.comm import BEST_EFFORT, VOLATILE, QoSProfile, create_node, msgdef
 from laser_ros.policy_node import declare_parameters
 from laser_ros.topics import LATCHED_TOPICS, OPTIONAL_TOPICS
-from sim_bridge.recorder_node import parse_topics
+from sim_bridge.bag.recorder_node import parse_topics
 
+NODE_NAME = 'laser_live_view'
+OLD_NAME = 'foxglove_bridge_node'  # the console script's name until this release
 DEFAULT_PORT = 8765
 LOOPBACK_HOSTS = ('127.0.0.1', 'localhost', '::1')
 INSTALL_HINT = "pip install 'laser-ros[foxglove]' (or: pip install foxglove-sdk)"
@@ -59,7 +65,7 @@ def import_foxglove() -> Any:
     try:
         import foxglove  # noqa: PLC0415
     except ImportError as e:
-        raise SystemExit(f'error: foxglove_bridge_node needs the foxglove-sdk package '
+        raise SystemExit(f'error: laser_live_view needs the foxglove-sdk package '
                          f'({type(e).__name__}: {e}); {INSTALL_HINT}') from None
     return foxglove
 
@@ -69,7 +75,7 @@ def schema_for(type_name: str) -> tuple[str, str, bytes]:
     return type_name, 'ros2msg', msgdef(type_name).encode()
 
 
-class FoxgloveBridge:
+class LiveView:
     """Raw subscriptions -> foxglove-sdk channels on a WebSocket server of its own context."""
 
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
@@ -136,12 +142,12 @@ class FoxgloveBridge:
 
 
 def main(argv: list[str] | None = None) -> int:
-    node = create_node('foxglove_bridge_node', argv=sys.argv if argv is None else argv)
+    node = create_node(NODE_NAME, argv=sys.argv if argv is None else argv)
     fx = None
     try:
         params = declare_parameters(node, PARAMETERS)
         node.check_parameters()
-        fx = FoxgloveBridge(node, params)
+        fx = LiveView(node, params)
         node.get_logger().info(
             f'serving {len(fx.topics)} topics on {fx.url} (Foxglove: Open connection > Foxglove '
             f'WebSocket > {fx.url})')
@@ -155,6 +161,14 @@ def main(argv: list[str] | None = None) -> int:
                 f'clients')
         node.shutdown()
     return 0
+
+
+def deprecated_main(argv: list[str] | None = None) -> int:
+    """``foxglove_bridge_node``, the former name (kept for one release): a one-line notice on
+    stderr, then :func:`main` with the same arguments."""
+    print(f'{OLD_NAME} is deprecated and will be removed in the next release: use {NODE_NAME} '
+          '(the same node)', file=sys.stderr, flush=True)
+    return main(argv)
 
 
 if __name__ == '__main__':

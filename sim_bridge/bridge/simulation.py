@@ -5,7 +5,7 @@ over DDS and an in-process evaluation of the same checkpoint and seeds see the s
 Sim time is a tick counter that advances at every reset and every step (``t = tick * dt``): it is
 monotonic over the whole run, so an observation's stamp identifies it uniquely.
 
-With a ``camera`` (:class:`sim_bridge.camera.CameraConfig`) the simulation also renders the
+With a ``camera`` (:class:`sim_bridge.bridge.camera.CameraConfig`) the simulation also renders the
 scene at every reset, every ``camera.interval`` steps and at the end of every episode;
 :meth:`Simulation.take_frame` hands the encoded frame (stamped with the sim time of the state
 rendered) to the bridge. Rendering only reads the state: the rollout is the same with and
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from laser_train.evaluate import control_dt, make_eval_env
-from sim_bridge.camera import Camera, CameraConfig, Frame, make_camera_env, probe_gl
+from sim_bridge.bridge.camera import Camera, CameraConfig, Frame, make_camera_env, probe_gl
 
 
 class ActionRejected(ValueError):

@@ -4,7 +4,7 @@
 
 Raw subscriptions (the CDR bytes exactly as received) on every topic of docs/topics.md (or the
 ``topics`` parameter), each with the contract's QoS (best-effort for ``/clock``,
-transient-local for ``/sim/episode`` and ``/laser/action_chunk``), written by ``sim_bridge.bag.BagWriter``: MCAP profile
+transient-local for ``/sim/episode`` and ``/laser/action_chunk``), written by ``sim_bridge.bag.writer.BagWriter``: MCAP profile
 ros2, ``cdr`` messages, ``ros2msg`` schemas, channel metadata ``offered_qos_profiles`` (the
 matched publishers' QoS) and ``topic_type_hash``, ``metadata.yaml`` version 9. ``log_time`` is
 the receive time (ns since the epoch), ``publish_time`` the message's ``header.stamp`` (sim
@@ -15,7 +15,7 @@ delivered, and finalises the bag (summary, footer, metadata.yaml, fsync); exit s
 second signal closes it at once. SIGKILL (or a crash) loses at most the open chunk: fewer
 than ``flush_every_n`` messages, together fewer than ``chunk_size`` bytes, all received in the
 last ``1.1 * flush_every_s`` seconds (defaults: 1000 messages, 64 KiB, 0.25 s -> 0.275 s);
-``laser-bag recover BAG`` rewrites what survived into a valid indexed bag (see sim_bridge/bag.py).
+``laser-bag recover BAG`` rewrites what survived into a valid indexed bag (see sim_bridge/bag/).
 
 Disk full (or any failed write): the recorder stops at once, with the bag closed complete and
 indexed holding every message before the one that did not fit (or, where the disk cannot
@@ -57,8 +57,8 @@ from laser_ros.comm import (
     offered_qos_profiles_yaml,
 )
 from laser_ros.topics import LATCHED_TOPICS, TOPICS
-from sim_bridge.bag import BagWriteError
-from sim_bridge.bridge_node import Param, command_line_manners, declare_checked
+from sim_bridge.bag.writer import BagWriteError
+from sim_bridge.node_params import Param, command_line_manners, declare_checked
 
 # docs/topics.md: topic -> (type, reliability, durability, depth)
 CONTRACT: dict[str, tuple[str, str, str, int]] = {
@@ -140,7 +140,7 @@ def parse_topics(entries: list[str]) -> dict[str, tuple[str, str, str, int]]:
 
 class Recorder:
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
-        from sim_bridge.bag import BagWriter  # noqa: PLC0415
+        from sim_bridge.bag.writer import BagWriter  # noqa: PLC0415
 
         self.node = node
         self.log = node.get_logger()

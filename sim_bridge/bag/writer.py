@@ -1,4 +1,4 @@
-"""Crash-safe rosbag2 (MCAP storage) writer, recovery and a small ``laser-bag`` CLI.
+"""Crash-safe rosbag2 (MCAP storage) writer.
 
 The recorder node hands :class:`BagWriter` the raw CDR bytes it receives from DDS; the
 writer produces a rosbag2 directory that ``ros2 bag info/play``, ``rosbags`` and the MCAP
@@ -63,88 +63,25 @@ the main thread is deferred until that ``write()`` has finished.
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import errno
-import io
-import json
 import os
 import signal
-import struct
-import sys
 import threading
 import time
-import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable
 
 import yaml
-from mcap.records import Channel, Footer, Header, Message, Schema
-from mcap.stream_reader import ReadDataStream
 from mcap.writer import CompressionType, Writer
 
-__all__ = [
-    "BagWriteError",
-    "BagWriter",
-    "RecoveryReport",
-    "recover",
-    "bag_info",
-    "qos_profile_yaml",
-    "default_qos_yaml",
-    "resolve_bag_files",
-    "missing_bag_files",
-    "DamagedChunk",
-    "read_index",
-    "main",
-]
+from sim_bridge.bag.format import (
+    MCAP_PROFILE, ROS_DISTRO, ROSBAG2_VERSION, default_qos_yaml, normalise_type, type_hash,
+    typestore,
+)
 
-ROS_DISTRO = "jazzy"
-ROSBAG2_VERSION = 9
-MCAP_PROFILE = "ros2"
-_MAGIC = b"\x89MCAP0\r\n"
-
-def qos_profile_yaml(
-    *,
-    reliability: str = "reliable",
-    durability: str = "volatile",
-    history: str = "keep_last",
-    depth: int = 10,
-) -> str:
-    """One offered QoS profile as the YAML list rosbag2 (Jazzy, metadata v9) stores."""
-    from laser_ros.comm.qos import QoSProfile, offered_qos_profiles_yaml
-
-    return offered_qos_profiles_yaml([QoSProfile(depth=int(depth), reliability=reliability,
-                                                 durability=durability, history=history)])
-
-
-def default_qos_yaml(topic: str) -> str:
-    """The offered QoS of ``topic`` according to docs/topics.md (reliable keep-last 10 else)."""
-    from laser_ros.topics import TOPICS
-
-    from laser_ros.comm.qos import QoSProfile, offered_qos_profiles_yaml
-
-    t = TOPICS.get(topic)
-    return offered_qos_profiles_yaml([t.qos if t is not None else QoSProfile()])
-
-
-_TYPESTORE = None
-
-
-def _typestore():
-    global _TYPESTORE
-    if _TYPESTORE is None:
-        from rosbags.typesys import Stores, get_typestore
-
-        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
-    return _TYPESTORE
-
-
-def _type_hash(type_name: str) -> str:
-    try:
-        return _typestore().hash_rihs01(type_name)
-    except Exception:  # unknown type or a rosbags without hashing: leave it empty
-        return ""
+__all__ = ["BagWriteError", "BagWriter"]
 
 
 class BagWriteError(OSError):
@@ -353,17 +290,7 @@ class BagWriter:
         self.fsync_on_flush = bool(fsync)
         self.custom_data = dict(custom_data or {})
 
-        self.path.mkdir(parents=True, exist_ok=True)
-        self.mcap_name = f"{self.path.name}_0.mcap"
-        self.mcap_path = self.path / self.mcap_name
-        self.metadata_path = self.path / "metadata.yaml"
-        existing = [p for p in self.path.iterdir()
-                    if p.suffix == ".mcap" or p.name == "metadata.yaml"]
-        if existing:
-            if not overwrite:
-                raise FileExistsError(f"{self.path} already holds a bag ({existing[0].name})")
-            for p in existing:
-                p.unlink()
+        self._claim_directory(overwrite)
 
         self._lock = threading.RLock()
         self._file = _UnbufferedFile(self.mcap_path)
@@ -413,6 +340,21 @@ class BagWriter:
             )
             self._flusher.start()
 
+    def _claim_directory(self, overwrite: bool) -> None:
+        """Create the bag directory and name its files; a bag already there is an error, or with
+        ``overwrite`` removed (its .mcap files and metadata.yaml, nothing else)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.mcap_name = f"{self.path.name}_0.mcap"
+        self.mcap_path = self.path / self.mcap_name
+        self.metadata_path = self.path / "metadata.yaml"
+        existing = [p for p in self.path.iterdir()
+                    if p.suffix == ".mcap" or p.name == "metadata.yaml"]
+        if existing:
+            if not overwrite:
+                raise FileExistsError(f"{self.path} already holds a bag ({existing[0].name})")
+            for p in existing:
+                p.unlink()
+
     # ------------------------------------------------------------------ topics
     def add_topic(self, topic: str, type_name: str, qos_profiles_yaml: str | None = None) -> int:
         """Register ``topic`` of ROS type ``type_name`` (``pkg/msg/Type``); returns the channel id.
@@ -422,7 +364,7 @@ class BagWriter:
         profiles); ``None`` uses the docs/topics.md QoS of the topic.  Adding a topic again
         with the same type returns the existing id.
         """
-        type_name = _normalise_type(type_name)
+        type_name = normalise_type(type_name)
         with self._lock:
             self._check_open()
             old = self._topics.get(topic)
@@ -432,9 +374,9 @@ class BagWriter:
                         f"{topic} was added as {old.type_name}, cannot add it as {type_name}"
                     )
                 return old.channel_id
-            msgdef, _ = _typestore().generate_msgdef(type_name, ros_version=2)
+            msgdef, _ = typestore().generate_msgdef(type_name, ros_version=2)
             qos = qos_profiles_yaml if qos_profiles_yaml is not None else default_qos_yaml(topic)
-            thash = _type_hash(type_name)
+            thash = type_hash(type_name)
             meta = {"offered_qos_profiles": qos}
             if thash:
                 meta["topic_type_hash"] = thash
@@ -824,627 +766,3 @@ class BagWriter:
             cb(signum)
         if getattr(self, "_signal_exit", True):
             raise SystemExit(128 + int(signum))
-
-
-def _normalise_type(type_name: str) -> str:
-    parts = type_name.split("/")
-    if len(parts) == 2:  # pkg/Type -> pkg/msg/Type
-        return f"{parts[0]}/msg/{parts[1]}"
-    return type_name
-
-
-# ====================================================================== reading helpers
-def resolve_bag_files(bag: str | os.PathLike) -> tuple[Path | None, list[Path], dict | None]:
-    """Resolve a bag argument: a rosbag2 directory (with or without metadata.yaml) or a
-    ``.mcap`` file.  Returns ``(bag_dir or None, mcap files in order, metadata or None)``."""
-    p = Path(bag)
-    if p.is_dir():
-        meta = None
-        mp = p / "metadata.yaml"
-        if mp.exists():
-            try:
-                meta = (yaml.safe_load(mp.read_text()) or {}).get("rosbag2_bagfile_information")
-            except (yaml.YAMLError, OSError, AttributeError):
-                meta = None
-        files: list[Path] = []
-        if meta and meta.get("relative_file_paths"):
-            files = [p / f for f in meta["relative_file_paths"] if (p / f).exists()]
-        if not files:
-            files = sorted(p.glob("*.mcap"), key=_split_index)
-        if not files:
-            raise FileNotFoundError(f"{p}: no .mcap file in the bag directory")
-        return p, files, meta
-    if p.is_file():
-        return None, [p], None
-    raise FileNotFoundError(f"{p}: no such bag directory or .mcap file")
-
-
-def missing_bag_files(bag_dir: Path | None, meta: dict | None) -> list[str]:
-    """The files ``metadata.yaml`` lists that are not in ``bag_dir`` (their messages are lost)."""
-    if bag_dir is None or not meta:
-        return []
-    return [str(f) for f in meta.get("relative_file_paths") or [] if not (bag_dir / f).exists()]
-
-
-def _split_index(p: Path):
-    stem = p.stem
-    tail = stem.rsplit("_", 1)[-1]
-    return (stem.rsplit("_", 1)[0], int(tail) if tail.isdigit() else -1, stem)
-
-
-# ====================================================================== damage-tolerant framing
-# A flipped byte must cost only the chunk it is in.  A chunk whose content fails its CRC (or
-# does not decompress) is skipped with its length; a record header that is itself damaged (a
-# length past the end, a reserved opcode, not the chunk the index puts there) is skipped up to
-# the next chunk start: the summary's chunk index says where that is when the summary is intact,
-# otherwise a byte scan finds the next record that parses as a complete chunk with a valid CRC.
-_CHUNK_HEAD = struct.Struct("<QQQI")
-_FOOTER_LEN = 1 + 8 + 20 + 8  # opcode, length, summary_start/summary_offset_start/crc, magic
-_OP_CHUNK, _OP_FOOTER, _OP_MESSAGE_INDEX = 0x06, 0x02, 0x07
-_MAX_RECORD = 1 << 40
-
-
-@dataclass
-class DamagedChunk:
-    """A region of an MCAP file that was skipped: one damaged chunk (or several, when a damaged
-    record header hid where the next one starts)."""
-
-    file: str
-    chunks: list[int]  # 1-based numbers of the chunks in it (file order); [] if none is known
-    offset: int
-    end: int  # first byte read again after it
-    error: str
-    messages: int | None = None  # lost, per the message index (None: not known)
-
-    def __str__(self) -> str:
-        what = (f"chunk {', '.join(map(str, self.chunks))}" if self.chunks
-                else "a damaged record")
-        lost = "" if self.messages is None else f", {self.messages} messages lost"
-        return (f"{self.file}: {what} (bytes {self.offset}-{self.end}) damaged ({self.error}): "
-                f"skipped{lost}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"file": self.file, "chunks": self.chunks, "offset": self.offset,
-                "end": self.end, "error": self.error, "messages_lost": self.messages}
-
-
-@dataclass
-class McapIndex:
-    """The summary section of an MCAP file, when its footer and summary CRC are intact."""
-
-    summary_start: int
-    records: list[tuple[int, bytes]]  # (opcode, body) of its schema and channel records
-    chunks: list[tuple[int, int, int | None]]  # (offset, record length, messages) in file order
-
-    def chunk_number(self, offset: int) -> int | None:
-        for i, (o, _n, _m) in enumerate(self.chunks):
-            if o == offset:
-                return i + 1
-        return None
-
-
-def _records_of(buf: bytes) -> Iterator[tuple[int, bytes]]:
-    off = 0
-    while off + 9 <= len(buf):
-        op, length = struct.unpack_from("<BQ", buf, off)
-        body = buf[off + 9:off + 9 + length]
-        if len(body) < length:
-            raise ValueError("summary record runs past the summary")
-        yield op, body
-        off += 9 + length
-
-
-def _index_messages(f, offsets: dict[int, int], size: int) -> int | None:
-    """Messages of one chunk according to its message index records (16 bytes an entry)."""
-    total = 0
-    for off in offsets.values():
-        if off + 15 > size:
-            return None
-        f.seek(off)
-        head = f.read(15)
-        op, _length, _cid, nbytes = struct.unpack("<BQHI", head)
-        if op != _OP_MESSAGE_INDEX:
-            return None
-        total += nbytes // 16
-    return total
-
-
-def read_index(path: Path) -> tuple[McapIndex | None, str]:
-    """The summary of ``path`` and a diagnosis: ``(index, "")``, or ``(None, why not)`` ("no
-    footer", "summary CRC mismatch", ...)."""
-    from mcap.records import ChunkIndex
-    from mcap.stream_reader import ReadDataStream
-
-    size = path.stat().st_size
-    if size < 8 + _FOOTER_LEN:
-        return None, "no footer"
-    with open(path, "rb") as f:
-        f.seek(size - _FOOTER_LEN)
-        tail = f.read(_FOOTER_LEN)
-        op, length, start, _offs, crc = struct.unpack_from("<BQQQI", tail, 0)
-        if tail[-8:] != _MAGIC or op != _OP_FOOTER or length != 20:
-            return None, "no footer"
-        if start == 0:
-            return None, "footer without a summary"
-        if not 8 <= start <= size - _FOOTER_LEN:
-            return None, "footer damaged (summary offset outside the file)"
-        f.seek(start)
-        summary = f.read(size - _FOOTER_LEN - start)
-        if crc and zlib.crc32(tail[:-12], zlib.crc32(summary)) != crc:
-            return None, "summary CRC mismatch"
-        idx = McapIndex(start, [], [])
-        try:
-            for rop, body in _records_of(summary):
-                if rop in (0x03, 0x04):
-                    idx.records.append((rop, body))
-                elif rop == 0x08:
-                    ci = ChunkIndex.read(ReadDataStream(io.BytesIO(body)))
-                    n = _index_messages(f, ci.message_index_offsets, size)
-                    idx.chunks.append((ci.chunk_start_offset, ci.chunk_length, n))
-        except (ValueError, struct.error, EOFError) as exc:
-            return None, f"summary unreadable ({exc})"
-    idx.chunks.sort()
-    return idx, ""
-
-
-def chunk_payload(body, *, validate_crc: bool = True) -> bytes:
-    """The records of a chunk record's ``body``, decompressed and CRC-checked (ValueError when
-    the chunk is damaged)."""
-    if len(body) < 32:
-        raise ValueError("chunk record too short")
-    _start, _end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
-    (n,) = struct.unpack_from("<I", body, 28)
-    if 32 + n + 8 > len(body):
-        raise ValueError("chunk header damaged")
-    comp = bytes(body[32:32 + n]).decode("ascii", "replace")
-    (rlen,) = struct.unpack_from("<Q", body, 32 + n)
-    o = 40 + n
-    if o + rlen != len(body):
-        raise ValueError("chunk lengths do not add up")
-    try:
-        data = _decompress(comp, memoryview(body)[o:], usize)
-    except ValueError:
-        raise
-    except Exception as exc:  # zstd/lz4 errors on damaged bytes
-        raise ValueError(f"chunk does not decompress ({type(exc).__name__})") from exc
-    if len(data) != usize:
-        raise ValueError("chunk decompressed to the wrong size")
-    if validate_crc and crc and zlib.crc32(data) != crc:
-        raise ValueError("chunk CRC mismatch")
-    return bytes(data)
-
-
-def _decompress(compression: str, data, size: int):
-    if compression == "":
-        return data
-    if compression == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame
-
-        return lz4.frame.decompress(bytes(data))
-    raise ValueError(f"unsupported chunk compression {compression!r}")
-
-
-def _is_chunk(body) -> bool:
-    try:
-        chunk_payload(body)
-    except (ValueError, struct.error):
-        return False
-    return True
-
-
-def _find_chunk(f, start: int, size: int, block: int = 1 << 20) -> int | None:
-    """Offset of the first record at or after ``start`` that parses as a complete chunk with a
-    valid CRC (the byte scan used when there is no intact index)."""
-    pos = start
-    while pos < size:
-        f.seek(pos)
-        buf = f.read(block + 9)
-        i = buf.find(b"\x06")
-        while 0 <= i < min(block, len(buf)):
-            cand = pos + i
-            f.seek(cand)
-            head = f.read(9)
-            if len(head) == 9:
-                (length,) = struct.unpack_from("<Q", head, 1)
-                if 32 <= length <= size - cand - 9:
-                    try:
-                        chunk_payload(f.read(length))
-                        return cand
-                    except (ValueError, struct.error):
-                        pass
-            i = buf.find(b"\x06", i + 1)
-        pos += block
-    return None
-
-
-def _bad_header(op: int, length: int, pos: int, size: int, index: McapIndex | None,
-                expect: dict[int, int]) -> str:
-    """Why the record header at ``pos`` cannot be trusted ("" when it can)."""
-    if pos in expect and (op != _OP_CHUNK or length + 9 != expect[pos]):
-        return "chunk record header damaged"
-    if op == 0x00 or 0x10 <= op < 0x80 or length > _MAX_RECORD:
-        return f"record header damaged (opcode 0x{op:02x}, length {length})"
-    if index is not None and pos + 9 + length > size:
-        return "record length runs past the end of the file"
-    return ""
-
-
-@dataclass
-class FrameScan:
-    """How a damage-tolerant pass over one MCAP file went."""
-
-    path: Path
-    index: McapIndex | None = None
-    index_error: str = ""  # why there is no index ("no footer", "summary CRC mismatch")
-    complete: bool = False  # footer and closing magic read
-    truncated: bool = False  # the file ends inside a record or before its footer
-    error: str = ""
-    bytes_total: int = 0
-    bytes_ok: int = 0  # end of the last record read (the file size when complete)
-    chunks: int = 0  # chunks read intact
-    damaged: list[DamagedChunk] = field(default_factory=list)
-
-    def damage(self, offset: int, end: int, error: str) -> None:
-        """Record a skipped region (a chunk whose content is bad, or a damaged header)."""
-        if self.index is not None:
-            nums = [i + 1 for i, (o, _n, _m) in enumerate(self.index.chunks) if offset <= o < end]
-            lost = [m for i, (o, _n, m) in enumerate(self.index.chunks) if offset <= o < end]
-            n = None if any(m is None for m in lost) else sum(lost)
-        else:
-            nums, n = [self.chunks + len(self.damaged) + 1], None
-        self.damaged.append(DamagedChunk(self.path.name, nums, offset, end, error, n))
-
-
-def iter_frames(f, scan: FrameScan) -> Iterator[tuple[int, int, bytes]]:
-    """Top-level records ``(offset, opcode, body)`` of the open MCAP file ``f``, skipping damaged
-    record headers (see above); the caller checks each chunk's content and reports a bad one with
-    ``scan.damage``.  Stops at the footer or at the end of a truncated file."""
-    size = scan.bytes_total
-    index = scan.index
-    expect = {o: n for o, n, _m in index.chunks} if index is not None else {}
-    pos = 8
-    scan.bytes_ok = pos
-    while True:
-        f.seek(pos)
-        head = f.read(9)
-        if len(head) < 9:
-            scan.truncated = True
-            scan.error = "end of file inside a record header" if head else "no footer"
-            return
-        op, length = struct.unpack("<BQ", head)
-        bad = _bad_header(op, length, pos, size, index, expect)
-        nxt = None
-        if not bad and pos + 9 + length > size:
-            # no index: a cut file, unless a complete chunk follows (then the length is damaged)
-            nxt = _find_chunk(f, pos + 1, size)
-            if nxt is None:
-                scan.truncated = True
-                scan.error = f"end of file inside a record (opcode 0x{op:02x})"
-                return
-            bad = "record length runs past the end of the file"
-        if bad:
-            if index is not None:
-                nxt = min((o for o in expect if o > pos), default=None)
-            elif nxt is None:
-                nxt = _find_chunk(f, pos + 1, size)
-            end = nxt if nxt is not None else (index.summary_start if index else size)
-            scan.damage(pos, end, bad)
-            if nxt is None:
-                if index is None:
-                    scan.truncated = True
-                    scan.error = bad
-                    return
-                pos = index.summary_start
-            else:
-                pos = nxt
-            continue
-        body = f.read(length)
-        if op >= 0x80 and _is_chunk(body):  # a user opcode: ours never writes one
-            scan.damage(pos, pos + 9 + length, f"chunk opcode damaged (0x{op:02x})")
-        elif op == _OP_FOOTER:
-            if f.read(8) != _MAGIC:
-                scan.truncated = True
-                scan.error = "incomplete footer"
-                return
-            scan.complete = True
-            scan.bytes_ok = size
-            yield pos, op, body
-            return
-        else:
-            yield pos, op, body
-        pos += 9 + length
-        scan.bytes_ok = pos
-
-
-_RECORD_TYPES = {0x01: Header, 0x02: Footer, 0x03: Schema, 0x04: Channel}
-
-
-def _record(op: int, body: bytes):
-    """The mcap record object of a top-level or chunk record (None for the kinds not needed)."""
-    if op == 0x05:
-        return Message.read(ReadDataStream(io.BytesIO(body)), len(body))
-    cls = _RECORD_TYPES.get(op)
-    return cls.read(ReadDataStream(io.BytesIO(body))) if cls is not None else None
-
-
-def iter_stream_records(path: Path, scan: FrameScan) -> Iterator[Any]:
-    """Yield the header, schema, channel, message and footer records of ``path`` as mcap record
-    objects, in file order, skipping damaged chunks (each named in ``scan.damaged``, see
-    :func:`iter_frames`).  With an intact summary its schemas and channels come first, so the
-    messages of an intact chunk decode even when the chunk that defined their channel is lost."""
-    scan.bytes_total = path.stat().st_size
-    with open(path, "rb") as f:
-        head = f.read(8)
-    if len(head) == 8 and head != _MAGIC:
-        raise ValueError(f"{path}: not an MCAP file (bad magic)")
-    if len(head) < 8:
-        scan.truncated, scan.error = True, "file shorter than the MCAP magic"
-        return
-    scan.index, scan.index_error = read_index(path)
-    if scan.index is not None:
-        for op, body in scan.index.records:
-            yield _record(op, body)
-    with open(path, "rb") as f:
-        for pos, op, body in iter_frames(f, scan):
-            try:
-                if op == _OP_CHUNK:
-                    recs = [_record(o, b) for o, b in _records_of(chunk_payload(body))]
-                    scan.chunks += 1
-                else:
-                    recs = [_record(op, body)]
-            except (ValueError, struct.error, EOFError, UnicodeError) as exc:
-                scan.damage(pos, pos + 9 + len(body), str(exc) or type(exc).__name__)
-                continue
-            for rec in recs:
-                if rec is not None:
-                    yield rec
-
-
-StreamScan = FrameScan  # the name the tools used before damaged chunks were skipped
-
-
-# ====================================================================== recovery
-@dataclass
-class RecoveryReport:
-    source: str
-    out_dir: str
-    files: list[str] = field(default_factory=list)
-    complete: bool = True  # every input file had its footer
-    messages: dict[str, int] = field(default_factory=dict)  # recovered per topic
-    expected: dict[str, int] | None = None  # per topic from the source metadata.yaml (if any)
-    bytes_total: int = 0
-    bytes_recovered: int = 0
-    errors: list[str] = field(default_factory=list)
-    damaged: list[DamagedChunk] = field(default_factory=list)  # skipped; the rest is kept
-
-    @property
-    def total(self) -> int:
-        return sum(self.messages.values())
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "source": self.source, "out_dir": self.out_dir, "files": self.files,
-            "complete": self.complete, "messages": self.messages, "total": self.total,
-            "expected": self.expected, "bytes_total": self.bytes_total,
-            "bytes_recovered": self.bytes_recovered, "errors": self.errors,
-            "damaged_chunks": [d.to_dict() for d in self.damaged],
-        }
-
-    def __str__(self) -> str:
-        lines = [
-            f"recovered {self.total} messages from {self.source} into {self.out_dir}"
-            + ("" if self.complete else " (source was truncated)")
-            + (f" ({len(self.damaged)} damaged region(s) skipped)" if self.damaged else ""),
-            f"  bytes: {self.bytes_recovered} of {self.bytes_total} read as complete records",
-        ]
-        for t, n in sorted(self.messages.items()):
-            lines.append(f"  {t}: {n}")
-        for d in self.damaged:
-            lines.append(f"  skipped: {d}")
-        for e in self.errors:
-            lines.append(f"  stopped at: {e}")
-        return "\n".join(lines)
-
-
-def recover(
-    bag_dir_or_mcap: str | os.PathLike,
-    out_dir: str | os.PathLike | None = None,
-    *,
-    overwrite: bool = False,
-    compression: str | None = None,
-) -> RecoveryReport:
-    """Rewrite every complete message of a (possibly footer-less or damaged) bag into a new
-    valid bag.
-
-    Reads each MCAP file in file order (CRC-checked, :func:`iter_stream_records`) up to its last
-    complete record, skipping each damaged chunk (named in ``report.damaged``), re-registers the same schemas and channels (topic, schema name/encoding/data,
-    channel metadata) and copies every message (log/publish time, sequence, bytes) into a
-    new bag at ``out_dir`` (default: ``<bag>_recovered`` beside the input), indexed and with
-    a footer and ``metadata.yaml``.  Returns a :class:`RecoveryReport`.
-    """
-    src = Path(bag_dir_or_mcap)
-    bag_dir, files, meta = resolve_bag_files(src)
-    if out_dir is None:
-        base = bag_dir if bag_dir is not None else src.with_suffix("")
-        out_dir = base.with_name(base.name + "_recovered")
-    out = Path(out_dir)
-    report = RecoveryReport(source=str(src), out_dir=str(out), files=[str(f) for f in files])
-    if meta:
-        report.expected = {
-            t["topic_metadata"]["name"]: int(t.get("message_count", 0))
-            for t in meta.get("topics_with_message_count", []) or []
-        }
-    custom = dict((meta or {}).get("custom_data") or {})
-    custom.setdefault("recovered_from", str(src))
-    w = BagWriter(out, overwrite=overwrite, compression=compression, custom_data=custom,
-                  background_flush=False, flush_every_s=3600.0, flush_every_n=1 << 30)
-    try:
-        chan_key_to_id: dict[tuple, int] = {}
-        for path in files:
-            schemas: dict[int, Schema] = {}
-            chan_map: dict[int, int] = {}
-            orphans: dict[int, int] = {}
-            scan = FrameScan(path)
-            for rec in iter_stream_records(path, scan):
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    sch = schemas.get(rec.schema_id)
-                    sname = sch.name if sch else ""
-                    key = (rec.topic, sname, sch.encoding if sch else "",
-                           bytes(sch.data) if sch else b"", rec.message_encoding,
-                           tuple(sorted(rec.metadata.items())))
-                    if key not in chan_key_to_id:
-                        with w._lock:
-                            cid = w._add_channel_raw(
-                                rec.topic, sname, sch.encoding if sch else "",
-                                bytes(sch.data) if sch else b"", rec.metadata,
-                                rec.message_encoding,
-                            )
-                            qos = rec.metadata.get("offered_qos_profiles", "")
-                            thash = rec.metadata.get("topic_type_hash") or (
-                                _type_hash(sname) if sname else "")
-                            w._register(rec.topic, sname, cid, qos, thash)
-                        chan_key_to_id[key] = cid
-                    chan_map[rec.id] = chan_key_to_id[key]
-                elif isinstance(rec, Message):
-                    cid = chan_map.get(rec.channel_id)
-                    if cid is None:  # its channel record was lost (a damaged chunk, no index)
-                        orphans[rec.channel_id] = orphans.get(rec.channel_id, 0) + 1
-                        continue
-                    w.write(cid, rec.data, rec.log_time, rec.publish_time, sequence=rec.sequence)
-            report.bytes_total += scan.bytes_total
-            report.bytes_recovered += scan.bytes_ok - sum(d.end - d.offset for d in scan.damaged)
-            report.damaged += scan.damaged
-            report.errors += [f"{path.name}: {n} messages on channel {c}, whose definition is lost "
-                              f"(not kept)" for c, n in sorted(orphans.items())]
-            if not scan.complete:
-                report.complete = False
-                report.errors.append(f"{path.name} @ byte {scan.bytes_ok}: {scan.error or 'no footer'}")
-        report.messages = {t: n for t, n in w.counts.items()}
-    except BaseException:
-        w.close()
-        raise
-    w.close()
-    return report
-
-
-# ====================================================================== info
-def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
-    """Summary of a bag; works on a truncated one too (streaming count)."""
-    bag_dir, files, meta = resolve_bag_files(bag)
-    out: dict[str, Any] = {
-        "bag": str(bag), "files": [str(f) for f in files], "has_metadata_yaml": meta is not None,
-        "complete": True, "topics": {}, "message_count": 0, "start_ns": None, "end_ns": None,
-        "errors": [], "damaged_chunks": [], "index": [],
-    }
-    topics: dict[str, dict[str, Any]] = out["topics"]
-    tmin = tmax = None
-    for path in files:
-        schemas: dict[int, Schema] = {}
-        chans: dict[int, Channel] = {}
-        scan = FrameScan(path)
-        for rec in iter_stream_records(path, scan):
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                chans[rec.id] = rec
-                s = schemas.get(rec.schema_id)
-                topics.setdefault(rec.topic, {"type": s.name if s else "", "count": 0,
-                                              "qos": rec.metadata.get("offered_qos_profiles", "")})
-            elif isinstance(rec, Message):
-                ch = chans.get(rec.channel_id)
-                if ch is None:
-                    continue
-                topics[ch.topic]["count"] += 1
-                out["message_count"] += 1
-                tmin = rec.log_time if tmin is None else min(tmin, rec.log_time)
-                tmax = rec.log_time if tmax is None else max(tmax, rec.log_time)
-        out["damaged_chunks"] += [d.to_dict() for d in scan.damaged]
-        out["errors"] += [str(d) for d in scan.damaged]
-        out["index"].append("intact" if scan.index is not None else scan.index_error)
-        if not scan.complete:
-            out["complete"] = False
-            out["errors"].append(
-                f"{path.name}: truncated at byte {scan.bytes_ok} of {scan.bytes_total} "
-                f"({scan.error or 'no footer'})")
-    out["errors"] += [f"metadata.yaml lists {name}, which is not in the bag directory"
-                      for name in missing_bag_files(bag_dir, meta)]
-    out["start_ns"], out["end_ns"] = tmin, tmax
-    out["duration_s"] = (tmax - tmin) / 1e9 if tmin is not None else 0.0
-    if meta:
-        out["metadata_message_count"] = meta.get("message_count")
-        out["ros_distro"] = meta.get("ros_distro")
-    return out
-
-
-def _state(info: dict[str, Any]) -> str:
-    """One-line diagnosis: complete, DAMAGED (which chunks; footer and index or not), or
-    TRUNCATED (no footer)."""
-    dmg = info.get("damaged_chunks") or []
-    if dmg:
-        nums = ", ".join(f"{d['file']} chunk {c}" for d in dmg for c in d["chunks"]) or "records"
-        tail = ("footer and index intact" if info["complete"] and all(
-            i == "intact" for i in info.get("index", [])) else
-            "footer intact, index not" if info["complete"] else "no footer")
-        return (f"DAMAGED ({len(dmg)} damaged region(s) skipped: {nums}; {tail}; every intact "
-                f"chunk read; `laser-bag recover` keeps them)")
-    if info["complete"]:
-        return "complete"
-    return "TRUNCATED (no footer; run `laser-bag recover`)"
-
-
-def _print_info(info: dict[str, Any]) -> None:
-    print(f"bag:        {info['bag']}")
-    for f in info["files"]:
-        print(f"file:       {f}")
-    print(f"state:      {_state(info)}")
-    print(f"metadata:   {'metadata.yaml present' if info['has_metadata_yaml'] else 'no metadata.yaml'}")
-    print(f"duration:   {info['duration_s']:.3f} s")
-    print(f"messages:   {info['message_count']}")
-    w = max([len(t) for t in info["topics"]] + [5])
-    for t, d in sorted(info["topics"].items()):
-        print(f"  {t:<{w}}  {d['count']:>9}  {d['type']}")
-    for e in info["errors"]:
-        print(f"warning: {e}")
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="laser-bag", description="rosbag2 MCAP bag tools")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p_info = sub.add_parser("info", help="topics, counts, duration; works on truncated bags")
-    p_info.add_argument("bag")
-    p_info.add_argument("--json", action="store_true", help="one JSON document on stdout")
-    p_rec = sub.add_parser("recover", help="rewrite a truncated bag into a valid indexed bag")
-    p_rec.add_argument("bag")
-    p_rec.add_argument("--out", default=None, help="output bag directory (default BAG_recovered)")
-    p_rec.add_argument("--overwrite", action="store_true")
-    p_rec.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
-    try:
-        if args.cmd == "info":
-            info = bag_info(args.bag)
-            if args.json:
-                json.dump(info, sys.stdout, indent=2)
-                print()
-            else:
-                _print_info(info)
-            return 0
-        rep = recover(args.bag, args.out, overwrite=args.overwrite)
-        if args.json:
-            json.dump(rep.to_dict(), sys.stdout, indent=2)
-            print()
-        else:
-            print(rep)
-        return 0
-    except (OSError, ValueError) as exc:  # a missing bag, an existing --out, a full disk, ...
-        print(f"laser-bag: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
