@@ -29,6 +29,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))  # synth_bags: the synthetic rollout bags of the tests
 
 _HWM = r"""
 def hwm_mb():

@@ -3,8 +3,6 @@ split into named helpers).
 
 A function's length is counted with ``ast`` from its ``def`` line to its last line (docstring and
 comments included, decorators not); nested functions and methods are checked on their own too.
-``sim_bridge`` still has a few longer ones, listed by name in SIM_BRIDGE_EXCEPTIONS: a new long
-function there fails the test as anywhere else; take a name out once its function is split.
 """
 from __future__ import annotations
 
@@ -14,16 +12,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 MAX_LINES = 80
 CHECKED = ("laser_train", "laser_ros", "sim_bridge")
-# qualified names (Class.method) of the sim_bridge functions over MAX_LINES today
-SIM_BRIDGE_EXCEPTIONS = {
-    "main",                      # analysis CLI, rollout CLI
-    "BagAnalyzer.report",
-    "text_report",
-    "write_rollout_bag",         # the synthetic-bag test fixture
-    "BagWriter.__init__",
-    "recover",
-    "BridgeNode.__init__",
-}
 
 
 def long_functions(source: str, limit: int = MAX_LINES) -> list[tuple[str, int, int]]:
@@ -63,14 +51,7 @@ def test_the_counter_sees_methods_nested_functions_and_docstrings():
     assert ("C.m.inner", 84, 2) in long_functions(src, limit=1)
 
 
-def test_no_function_over_the_limit_in_laser_train_and_laser_ros():
-    over = _over_limit("laser_train") + _over_limit("laser_ros")
+def test_no_function_over_the_limit_in_the_packages():
+    over = [row for package in CHECKED for row in _over_limit(package)]
     assert not over, f"functions over {MAX_LINES} lines (split them into named helpers): " + \
         ", ".join(f"{path}::{name} ({n})" for path, name, n in over)
-
-
-def test_sim_bridge_has_no_long_function_beyond_the_known_ones():
-    new = [(path, name, n) for path, name, n in _over_limit("sim_bridge")
-           if name not in SIM_BRIDGE_EXCEPTIONS]
-    assert not new, f"functions over {MAX_LINES} lines: " + \
-        ", ".join(f"{path}::{name} ({n})" for path, name, n in new)

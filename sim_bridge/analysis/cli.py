@@ -83,7 +83,7 @@ def _labels(bags: list[str]) -> list[str]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="laser-analyze",
         description="Analyse LASER rollout bags (MCAP replay): episodes, success rate, "
@@ -99,8 +99,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episode", type=int, default=None,
                     help="episode for the action/effector traces (default: the first)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no warnings on stderr")
-    args = ap.parse_args(argv)
+    return ap
 
+
+def _analyze_all(args: argparse.Namespace) -> tuple[list[dict], list[BagAnalyzer]] | None:
+    """One report (and its analyzer) per bag, warnings on stderr; None, after a one-line error,
+    when a bag cannot be analysed."""
     labels = _labels(args.bags)
     reports, analyzers = [], []
     for bag, lab in zip(args.bags, labels):
@@ -109,20 +113,46 @@ def main(argv: list[str] | None = None) -> int:
             rep = an.run()
         except (FileNotFoundError, ValueError, OSError) as exc:
             print(f"laser-analyze: error: {bag}: {exc}", file=sys.stderr)
-            return 2
+            return None
         if sum(rep["messages_by_topic"].values()) == 0:
             # an empty or unreadable file is not an empty rollout: say so and fail
             print(f"laser-analyze: error: {bag}: no messages could be read (empty, not an MCAP file, "
                   f"or truncated before its first chunk)", file=sys.stderr)
-            return 2
+            return None
         if not rep["decoded_messages"]:
             print(f"laser-analyze: error: {bag}: {_not_a_rollout(rep)}", file=sys.stderr)
-            return 2
+            return None
         if not args.quiet:
             for w in rep["warnings"]:
                 print(f"warning: {lab}: {w}", file=sys.stderr)
         reports.append(rep)
         analyzers.append(an)
+    return reports, analyzers
+
+
+def _print_text(args: argparse.Namespace, reports: list[dict], video_plans: list) -> None:
+    """The text reports (and the comparison of several bags), then what was written where."""
+    out = [text_report(r) for r in reports]
+    if len(reports) > 1:
+        out.append(comparison_text(reports))
+    if args.plots:
+        out.append("plots: " + ", ".join(sorted({p for r in reports
+                                                  for p in r.get("plots", [])})))
+    if args.video:
+        out.append("videos: " + ", ".join(
+            f"{v['path']} ({v['frames']} frames)" for r in reports for v in r.get("videos", []))
+            + f" at {video_plans[0].fps:g} fps")
+    if args.csv:
+        out.append("csv: " + ", ".join(reports[0].get("csv", [])))
+    sys.stdout.write("\n\n".join(out) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    analysed = _analyze_all(args)
+    if analysed is None:
+        return 2
+    reports, analyzers = analysed
 
     video_plans = []
     if args.video:
@@ -170,19 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         sys.stdout.write(to_json(reports) + "\n")
     else:
-        out = [text_report(r) for r in reports]
-        if len(reports) > 1:
-            out.append(comparison_text(reports))
-        if args.plots:
-            out.append("plots: " + ", ".join(sorted({p for r in reports
-                                                      for p in r.get("plots", [])})))
-        if args.video:
-            out.append("videos: " + ", ".join(
-                f"{v['path']} ({v['frames']} frames)" for r in reports for v in r.get("videos", []))
-                + f" at {video_plans[0].fps:g} fps")
-        if args.csv:
-            out.append("csv: " + ", ".join(reports[0].get("csv", [])))
-        sys.stdout.write("\n\n".join(out) + "\n")
+        _print_text(args, reports, video_plans)
     mixed = [r for r in reports if r["mixed_sources"]]
     for r in mixed:  # after the report (it shows what was mixed), one line per bag
         print(f"laser-analyze: error: {r['bag']}: mixed sources, not one rollout: "

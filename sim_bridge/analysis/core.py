@@ -74,6 +74,28 @@ def _number(v: Any, default: Any = None, *, as_int: bool = False) -> Any:
         return default
 
 
+def _success_stats(episodes: list[dict]) -> dict[str, Any]:
+    """Success rate with its Wilson 95% interval, overall and per task."""
+    succ_n = sum(1 for e in episodes if e["success"])
+    lo, hi = wilson_interval(succ_n, len(episodes))
+    by_task: dict[str, dict[str, Any]] = {}
+    for e in episodes:
+        d = by_task.setdefault(str(e["task"]), {"episodes": 0, "successes": 0})
+        d["episodes"] += 1
+        d["successes"] += int(bool(e["success"]))
+    for d in by_task.values():
+        d["rate"] = d["successes"] / d["episodes"]
+        d["ci95"] = list(wilson_interval(d["successes"], d["episodes"]))
+    return {
+        "episodes": len(episodes),
+        "successes": succ_n,
+        "rate": (succ_n / len(episodes)) if episodes else None,
+        "ci95": [lo, hi],
+        "ci_method": "wilson",
+        "by_task": dict(sorted(by_task.items())),
+    }
+
+
 class BagAnalyzer:
     """Analyse one bag (rosbag2 directory, or a lone ``.mcap`` file).
 
@@ -540,50 +562,14 @@ class BagAnalyzer:
 
     # ------------------------------------------------------------------ report
     def report(self) -> dict[str, Any]:
-        W = self.warnings
-        present = {t for t, n in self.topic_counts.items() if n > 0}
-        # an optional topic (the camera) is missing only if it is there with the wrong type
-        missing = [t for t in CONTRACT_TOPICS if t in self.type_mismatch
-                   or (t not in present and t not in OPTIONAL_TOPICS)]
-        for t in missing:
-            why = (f" (type {self.type_mismatch[t]}, expected {CONTRACT_TOPICS[t]})"
-                   if t in self.type_mismatch else "")
-            W.append(f"topic {t} missing from the bag{why}: {_MISSING_EFFECT[t]}")
-        ignored = sorted(t for t in self.topic_counts if t not in CONTRACT_TOPICS)
-        for t, n in sorted(self.decode_errors.items()):
-            W.append(f"{n} messages on {t} could not be decoded")
-        mixed = self.sources.mixed()
-        W += [f"MIXED SOURCES: {m}" for m in mixed]
-        W += self.sources.stamp_warnings()
+        missing, ignored, mixed = self._topic_warnings()
         decoded = sum(self.topic_counts.get(t, 0) - self.decode_errors.get(t, 0)
                       for t in self.handled_topics)
-
         episodes, incomplete = self._episode_table()
-        succ_n = sum(1 for e in episodes if e["success"])
-        lo, hi = wilson_interval(succ_n, len(episodes))
-        by_task: dict[str, dict[str, Any]] = {}
-        for e in episodes:
-            d = by_task.setdefault(str(e["task"]), {"episodes": 0, "successes": 0})
-            d["episodes"] += 1
-            d["successes"] += int(bool(e["success"]))
-        for d in by_task.values():
-            d["rate"] = d["successes"] / d["episodes"]
-            d["ci95"] = list(wilson_interval(d["successes"], d["episodes"]))
         rets = [e["return"] for e in episodes]
         tts = [e["time_to_success"] for e in episodes if e["success"]
                and not math.isnan(e["time_to_success"])]
-
-        lat_ms = np.asarray(self.lat_ns, dtype=np.float64) / 1e6
-        unanswered = self.unanswered + len(self._pending_obs)
-        unmatched = self.unmatched_chunks + len(self._pending_chunks)
-        policy_reported: dict[str, Any] = {}
-        for name, d in self.diag.items():
-            for k, (n, s, mn, mx) in d["numeric"].items():
-                policy_reported[f"{name}/{k}"] = {
-                    "count": n, "mean": s / n, "min": mn, "max": mx,
-                    "last": _number(d["last"].get(k)),
-                }
-
+        latency = self._latency_stats()
         actions = self._action_stats()
         usage = self._usage_stats()
         rejections = self._rejections(episodes)
@@ -608,38 +594,15 @@ class BagAnalyzer:
             "episodes": episodes,
             "incomplete_episodes": incomplete,
             "stale_summaries": list(self.stale_summaries),
-            "success": {
-                "episodes": len(episodes),
-                "successes": succ_n,
-                "rate": (succ_n / len(episodes)) if episodes else None,
-                "ci95": [lo, hi],
-                "ci_method": "wilson",
-                "by_task": dict(sorted(by_task.items())),
-            },
+            "success": _success_stats(episodes),
             "returns": summarize(rets),
             "time_to_success": summarize(tts),
-            "latency": {
-                "observation_to_action_ms": summarize(lat_ms.tolist()),
-                "observations": self.n_obs,
-                "action_chunks": self.n_chunks,
-                "matched": int(lat_ms.size),
-                "unanswered_observations": unanswered,
-                "unmatched_action_chunks": unmatched,
-                "policy_reported": policy_reported,
-            },
+            "latency": latency,
             "actions": actions,
             "chunk_usage": usage,
             "applied_actions": self._applied_stats(),
             "rejections": rejections,
-            "diagnostics": {
-                name: {
-                    "reports": d["reports"],
-                    "levels": {_LEVELS.get(k, str(k)): v for k, v in sorted(d["levels"].items())},
-                    "last_message": d["last_message"],
-                    "last_values": dict(d["last"]),
-                }
-                for name, d in sorted(self.diag.items())
-            },
+            "diagnostics": self._diagnostics_summary(),
             "effector": {
                 "messages": self.n_effector,
                 "episodes_with_effector": len(self.eff_by_episode),
@@ -647,9 +610,61 @@ class BagAnalyzer:
             "camera": {"frames": 0 if CAMERA in self.type_mismatch
                        else self.topic_counts.get(CAMERA, 0)},
             "trace_episode": sel,
-            "warnings": list(W),
+            "warnings": list(self.warnings),
         }
         return report
+
+    def _topic_warnings(self) -> tuple[list[str], list[str], list[str]]:
+        """Warn of missing or mistyped contract topics, undecodable messages and mixed sources;
+        returns (missing topics, ignored topics, mixed-source signs)."""
+        W = self.warnings
+        present = {t for t, n in self.topic_counts.items() if n > 0}
+        # an optional topic (the camera) is missing only if it is there with the wrong type
+        missing = [t for t in CONTRACT_TOPICS if t in self.type_mismatch
+                   or (t not in present and t not in OPTIONAL_TOPICS)]
+        for t in missing:
+            why = (f" (type {self.type_mismatch[t]}, expected {CONTRACT_TOPICS[t]})"
+                   if t in self.type_mismatch else "")
+            W.append(f"topic {t} missing from the bag{why}: {_MISSING_EFFECT[t]}")
+        ignored = sorted(t for t in self.topic_counts if t not in CONTRACT_TOPICS)
+        for t, n in sorted(self.decode_errors.items()):
+            W.append(f"{n} messages on {t} could not be decoded")
+        mixed = self.sources.mixed()
+        W += [f"MIXED SOURCES: {m}" for m in mixed]
+        W += self.sources.stamp_warnings()
+        return missing, ignored, mixed
+
+    def _latency_stats(self) -> dict[str, Any]:
+        """Observation -> chunk latency from the bag's stamps, and what the nodes reported."""
+        lat_ms = np.asarray(self.lat_ns, dtype=np.float64) / 1e6
+        policy_reported: dict[str, Any] = {}
+        for name, d in self.diag.items():
+            for k, (n, s, mn, mx) in d["numeric"].items():
+                policy_reported[f"{name}/{k}"] = {
+                    "count": n, "mean": s / n, "min": mn, "max": mx,
+                    "last": _number(d["last"].get(k)),
+                }
+        return {
+            "observation_to_action_ms": summarize(lat_ms.tolist()),
+            "observations": self.n_obs,
+            "action_chunks": self.n_chunks,
+            "matched": int(lat_ms.size),
+            "unanswered_observations": self.unanswered + len(self._pending_obs),
+            "unmatched_action_chunks": self.unmatched_chunks + len(self._pending_chunks),
+            "policy_reported": policy_reported,
+        }
+
+    def _diagnostics_summary(self) -> dict[str, Any]:
+        """Per /diagnostics status name: reports, levels, the last message and values."""
+        return {
+            name: {
+                "reports": d["reports"],
+                "levels": {_LEVELS.get(k, str(k)): v for k, v in sorted(d["levels"].items())},
+                "last_message": d["last_message"],
+                "last_values": dict(d["last"]),
+            }
+            for name, d in sorted(self.diag.items())
+        }
 
     def _episode_table(self) -> tuple[list[dict], list[dict]]:
         W = self.warnings

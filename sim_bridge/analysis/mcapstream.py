@@ -209,8 +209,8 @@ class McapStream:
 
     def scan(self) -> ScanResult:
         """One pass in file order; a damaged chunk is skipped and named in ``damaged`` (see
-        :func:`sim_bridge.bag.reader.iter_frames`), every intact chunk is read.  With an intact summary
-        its schemas and channels are read first: the messages of intact chunks then decode even
+        :func:`sim_bridge.bag.reader.iter_frames`), every intact chunk is read.  With an intact
+        summary its schemas and channels are read first: the messages of intact chunks then decode even
         when the chunk that defined their channel is the damaged one."""
         res = ScanResult(self.path)
         fs = FrameScan(self.path)

@@ -72,7 +72,8 @@ def _table(rows: list[list[str]], header: list[str], right: Iterable[int] = ()) 
     return [line(header), line(["-" * x for x in w])] + [line(r) for r in rows]
 
 
-def text_report(r: dict[str, Any]) -> str:
+def _header_lines(r: dict[str, Any]) -> list[str]:
+    """The bag, its message count and state (complete, truncated, damaged)."""
     L: list[str] = []
     state = "complete" if r["complete"] else (
         f"TRUNCATED, read up to the last complete chunk ({r['recovered_messages']} messages)")
@@ -84,6 +85,12 @@ def text_report(r: dict[str, Any]) -> str:
     L.append(f"== {r['label']}  ({r['bag']})")
     L.append(f"   {sum(r['messages_by_topic'].values())} messages, {state}")
     L.append("")
+    return L
+
+
+def _episode_lines(r: dict[str, Any]) -> list[str]:
+    """The episode table, success rate (Wilson CI), return, time to success."""
+    L: list[str] = []
     rows = []
     for e in r["episodes"]:
         rows.append([
@@ -121,7 +128,12 @@ def text_report(r: dict[str, Any]) -> str:
     if tts["count"]:
         L.append(f"time to succ.  mean {_f(tts['mean'], '{:.1f}')}  p50 {_f(tts['p50'], '{:.1f}')}"
                  f"  max {_f(tts['max'], '{:g}')} steps")
+    return L
 
+
+def _latency_lines(r: dict[str, Any]) -> list[str]:
+    """Observation -> chunk latency and the latencies the nodes reported."""
+    L: list[str] = []
     lat = r["latency"]
     d = lat["observation_to_action_ms"]
     L.append("")
@@ -139,7 +151,12 @@ def text_report(r: dict[str, Any]) -> str:
     for k, v in lat["policy_reported"].items():
         L.append(f"  reported {k}: last {_f(v['last'], '{:.3g}')} (mean {_f(v['mean'], '{:.3g}')},"
                  f" min {_f(v['min'], '{:.3g}')}, max {_f(v['max'], '{:.3g}')}, {v['count']} reports)")
+    return L
 
+
+def _action_lines(r: dict[str, Any]) -> list[str]:
+    """Action statistics per dimension, chunk usage, the applied actions."""
+    L: list[str] = []
     a = r["actions"]
     L.append("")
     hz = a["horizon"]
@@ -169,7 +186,12 @@ def text_report(r: dict[str, Any]) -> str:
                  f"{_f(ap['max_abs'], '{:.3f}')}, bad {ap['bad']}; equal to their chunk's point "
                  f"{ap['equal_to_chunk']}, different {ap['differs_from_chunk']}, chunk not in the bag "
                  f"{ap['chunk_not_in_bag']}")
+    return L
 
+
+def _rejection_lines(r: dict[str, Any]) -> list[str]:
+    """Rejections, the model identity, camera frames, missing topics."""
+    L: list[str] = []
     rj = r["rejections"]
     L.append("")
     L.append(f"rejected/dropped  episodes: rejected_actions {rj['episode_rejected_actions']}, "
@@ -193,6 +215,13 @@ def text_report(r: dict[str, Any]) -> str:
         L.append(f"camera         {frames} frames (laser-analyze --video DIR: one MP4 per episode)")
     L.append("topics         missing: " + (", ".join(r["topics_missing"]) or "none")
              + "; ignored: " + (", ".join(r["topics_ignored"]) or "none"))
+    return L
+
+
+def text_report(r: dict[str, Any]) -> str:
+    """The text report of one bag (laser-analyze without --json)."""
+    L = [*_header_lines(r), *_episode_lines(r), *_latency_lines(r), *_action_lines(r),
+         *_rejection_lines(r)]
     return "\n".join(L)
 
 

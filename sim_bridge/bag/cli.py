@@ -1,4 +1,5 @@
-"""``laser-bag``: ``info`` (topics, counts, duration, damage; works on a cut bag) and ``recover``."""
+"""``laser-bag``: ``info`` (topics, counts, duration, damage; works on a cut bag) and
+``recover``."""
 
 from __future__ import annotations
 

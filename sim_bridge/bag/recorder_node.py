@@ -4,11 +4,12 @@
 
 Raw subscriptions (the CDR bytes exactly as received) on every topic of docs/topics.md (or the
 ``topics`` parameter), each with the contract's QoS (best-effort for ``/clock``,
-transient-local for ``/sim/episode`` and ``/laser/action_chunk``), written by ``sim_bridge.bag.writer.BagWriter``: MCAP profile
-ros2, ``cdr`` messages, ``ros2msg`` schemas, channel metadata ``offered_qos_profiles`` (the
-matched publishers' QoS) and ``topic_type_hash``, ``metadata.yaml`` version 9. ``log_time`` is
-the receive time (ns since the epoch), ``publish_time`` the message's ``header.stamp`` (sim
-time; ``/clock``: its time) or the receive time for types without one.
+transient-local for ``/sim/episode`` and ``/laser/action_chunk``), written by
+``sim_bridge.bag.writer.BagWriter``: MCAP profile ros2, ``cdr`` messages, ``ros2msg`` schemas,
+channel metadata ``offered_qos_profiles`` (the matched publishers' QoS) and ``topic_type_hash``,
+``metadata.yaml`` version 9. ``log_time`` is the receive time (ns since the epoch),
+``publish_time`` the message's ``header.stamp`` (sim time; ``/clock``: its time) or the receive
+time for types without one.
 
 Stopping. SIGINT/SIGTERM: the recorder stops taking new work, drains what DDS already
 delivered, and finalises the bag (summary, footer, metadata.yaml, fsync); exit status 0. A

@@ -91,9 +91,10 @@ def recover(
 
     Reads each MCAP file in file order (CRC-checked, :func:`iter_stream_records`) up to its last
     complete record, skipping each damaged chunk (named in ``report.damaged``), re-registers
-    the same schemas and channels (topic, schema name/encoding/data, channel metadata) and copies every message (log/publish time, sequence, bytes) into a
-    new bag at ``out_dir`` (default: ``<bag>_recovered`` beside the input), indexed and with
-    a footer and ``metadata.yaml``.  Returns a :class:`RecoveryReport`.
+    the same schemas and channels (topic, schema name/encoding/data, channel metadata) and
+    copies every message (log/publish time, sequence, bytes) into a new bag at ``out_dir``
+    (default: ``<bag>_recovered`` beside the input), indexed and with a footer and
+    ``metadata.yaml``.  Returns a :class:`RecoveryReport`.
     """
     src = Path(bag_dir_or_mcap)
     bag_dir, files, meta = resolve_bag_files(src)

@@ -31,7 +31,8 @@ whose write() returned less than** ``1.1 * flush_every_s`` **seconds before the 
 the time the flusher may wait for the lock: one write or one chunk write), **plus the one
 message whose write() was in progress.**  Defaults: 64 KiB, 1000 messages, 0.5 s.
 Everything older is a sequence of complete chunks that a streaming reader recovers
-(:func:`recover`).  Losing power is a different matter: the page cache is then lost too;
+(:func:`sim_bridge.bag.recover.recover`).  Losing power is a different matter: the page cache
+is then lost too;
 ``fsync=True`` fsyncs the file after every periodic flush, and ``close()`` always fsyncs the
 MCAP file, ``metadata.yaml`` and the directory.  ``tests/test_bag_crash.py`` measures the
 bound with a real writer process killed by ``os.kill(pid, SIGKILL)``.

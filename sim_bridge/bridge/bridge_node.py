@@ -191,34 +191,7 @@ class BridgeNode:
         self.timeout_s = float(params['action_timeout_s'])   # live: on_timeout_change
         self.exit_code = 0
 
-        T = msg_type
-        self.Time, self.Header = T('builtin_interfaces/msg/Time'), T('std_msgs/msg/Header')
-        self.JointState = T('sensor_msgs/msg/JointState')
-        self.DiagnosticArray = T('diagnostic_msgs/msg/DiagnosticArray')
-        self.DiagnosticStatus = T('diagnostic_msgs/msg/DiagnosticStatus')
-        self.KeyValue = T('diagnostic_msgs/msg/KeyValue')
-        self.PointStamped, self.Point = T('geometry_msgs/msg/PointStamped'), T('geometry_msgs/msg/Point')
-        self.Clock = T('rosgraph_msgs/msg/Clock')
-        self.CompressedImage = T('sensor_msgs/msg/CompressedImage')
-
-        q = {name: t.qos for name, t in TOPICS.items()}  # docs/topics.md
-        self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], q[topics.OBSERVATION])
-        self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], q[topics.STEP])
-        self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], q[topics.EFFECTOR])
-        self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE])
-        self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], q[topics.CLOCK])
-        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS])
-        # no camera, no camera topic: a recording without it has no camera channel at all
-        self.camera_pub = (node.create_publisher(self.CompressedImage, params['camera_topic'],
-                                                 q[topics.CAMERA])
-                           if self.sim.camera is not None else None)
-        self.frames = 0
-        self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
-                                                  params['action_topic'], self.on_chunk,
-                                                  topics.BRIDGE_CHUNK_QOS)
-        self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
-                                                 params['diagnostics_topic'], self.on_diagnostics,
-                                                 q[topics.DIAGNOSTICS])
+        self._open_topics()
 
         # run state
         self.state = 'starting'           # -> 'settling' -> 'running' -> 'done'
@@ -262,6 +235,39 @@ class BridgeNode:
         node.create_timer(float(params['diagnostics_period_s']), self.publish_diagnostics)
         node.on_parameter_change('action_timeout_s', self.on_timeout_change)
         self.reset_service = self._offer_reset_service()
+
+    def _open_topics(self) -> None:
+        """The message types, publishers and subscriptions of docs/topics.md, each with its
+        contract QoS (the camera topic only with a camera)."""
+        node, params = self.node, self.p
+        T = msg_type
+        self.Time, self.Header = T('builtin_interfaces/msg/Time'), T('std_msgs/msg/Header')
+        self.JointState = T('sensor_msgs/msg/JointState')
+        self.DiagnosticArray = T('diagnostic_msgs/msg/DiagnosticArray')
+        self.DiagnosticStatus = T('diagnostic_msgs/msg/DiagnosticStatus')
+        self.KeyValue = T('diagnostic_msgs/msg/KeyValue')
+        self.PointStamped, self.Point = T('geometry_msgs/msg/PointStamped'), T('geometry_msgs/msg/Point')
+        self.Clock = T('rosgraph_msgs/msg/Clock')
+        self.CompressedImage = T('sensor_msgs/msg/CompressedImage')
+
+        q = {name: t.qos for name, t in TOPICS.items()}  # docs/topics.md
+        self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], q[topics.OBSERVATION])
+        self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], q[topics.STEP])
+        self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], q[topics.EFFECTOR])
+        self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE])
+        self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], q[topics.CLOCK])
+        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS])
+        # no camera, no camera topic: a recording without it has no camera channel at all
+        self.camera_pub = (node.create_publisher(self.CompressedImage, params['camera_topic'],
+                                                 q[topics.CAMERA])
+                           if self.sim.camera is not None else None)
+        self.frames = 0
+        self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
+                                                  params['action_topic'], self.on_chunk,
+                                                  topics.BRIDGE_CHUNK_QOS)
+        self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
+                                                 params['diagnostics_topic'], self.on_diagnostics,
+                                                 q[topics.DIAGNOSTICS])
 
     # ---------------------------------------------------------------- live control
     def on_timeout_change(self, value: float) -> str | None:

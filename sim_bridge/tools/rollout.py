@@ -438,6 +438,59 @@ def plan(a: argparse.Namespace, ckpt: str | Path, env_name: str, bag: str | Path
     return cmds
 
 
+def _supervise(run: Rollout, cmds: dict[str, list[str]], others: tuple[str, ...],
+               order: tuple[str, ...], a: argparse.Namespace, stop_flag: threading.Event) -> int:
+    """Start the run's processes, wait for the bridge to finish (or a failure, the timeout, an
+    interrupt) and stop the others; the run's exit status."""
+    rc = 0
+    for name, cmd in cmds.items():
+        run.start(name, cmd)
+    how = run.wait_for('bridge', others=others, timeout=a.timeout, stop_flag=stop_flag)
+    if how == 'exited':
+        brc = run.children['bridge'].poll()
+        if brc != 0:
+            run.report_failure('bridge', f'exited with status {brc}')
+            rc = 1
+        rcs = run.stop(others)
+        for n, r in rcs.items():
+            if r != 0 and not any(f[0] == n for f in run.failed):
+                run.report_failure(n, f'exited with status {r} when stopped')
+                rc = 1
+    elif how == 'failed':
+        dead = [n for n in others if run.children[n].poll() is not None]
+        run.pump(0.2)
+        for n in dead:
+            run.report_failure(n, f'exited with status {run.children[n].poll()} before the '
+                                  'bridge finished')
+        run.stop(order)
+        rc = 1
+    elif how == 'timeout':
+        run.say('rollout', f'FAILED: timed out after {a.timeout:g} s; stopping the run')
+        run.stop(order)
+        rc = 1
+    else:
+        run.say('rollout', 'interrupted: stopping the run')
+        run.stop(order)
+        rc = 130
+    return rc
+
+
+def _say_summary(run: Rollout) -> None:
+    """The bag and the bridge's SUMMARY, one line each."""
+    s = run.summary
+    if run.bag:
+        n = f' ({run.bag_messages} messages)' if run.bag_messages is not None else ''
+        run.say('rollout', f'bag: {run.bag}{n}')
+    if s and s['episodes']:
+        run.say('rollout', f"{s['env']}: {s['episodes']} episodes, seed {s['seed']}: success rate "
+                           f"{s['success_rate']:.3f} ({s['successes']}/{s['episodes']}), mean return "
+                           f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
+                           f"steps in {s['run_s']:.2f} s ({(s['steps_per_s'] or 0):.0f} steps/s), "
+                           f"{s['timeouts']} timeouts, {s['rejected_chunks']} rejected chunks, "
+                           f"{s['stale_chunks']} stale chunks"
+                           + (f", {s['camera_frames']} camera frames" if 'camera_frames' in s else ''))
+
+
 def main(argv: list[str] | None = None) -> int:
     a = _parse(argv)
     ckpt = a.checkpoint or DEFAULT_CHECKPOINT
@@ -476,50 +529,12 @@ def main(argv: list[str] | None = None) -> int:
     order = ('bridge',) + others  # stop order: the recorder last
     rc = 0
     try:
-        for name, cmd in cmds.items():
-            run.start(name, cmd)
-        how = run.wait_for('bridge', others=others, timeout=a.timeout, stop_flag=stop_flag)
-        if how == 'exited':
-            brc = run.children['bridge'].poll()
-            if brc != 0:
-                run.report_failure('bridge', f'exited with status {brc}')
-                rc = 1
-            rcs = run.stop(others)
-            for n, r in rcs.items():
-                if r != 0 and not any(f[0] == n for f in run.failed):
-                    run.report_failure(n, f'exited with status {r} when stopped')
-                    rc = 1
-        elif how == 'failed':
-            dead = [n for n in others if run.children[n].poll() is not None]
-            run.pump(0.2)
-            for n in dead:
-                run.report_failure(n, f'exited with status {run.children[n].poll()} before the bridge finished')
-            run.stop(order)
-            rc = 1
-        elif how == 'timeout':
-            run.say('rollout', f'FAILED: timed out after {a.timeout:g} s; stopping the run')
-            run.stop(order)
-            rc = 1
-        else:
-            run.say('rollout', 'interrupted: stopping the run')
-            run.stop(order)
-            rc = 130
+        rc = _supervise(run, cmds, others, order, a, stop_flag)
     finally:
         run.kill_all()
         for s, h in old.items():
             signal.signal(s, h)
-    s = run.summary
-    if run.bag:
-        n = f' ({run.bag_messages} messages)' if run.bag_messages is not None else ''
-        run.say('rollout', f'bag: {run.bag}{n}')
-    if s and s['episodes']:
-        run.say('rollout', f"{s['env']}: {s['episodes']} episodes, seed {s['seed']}: success rate "
-                           f"{s['success_rate']:.3f} ({s['successes']}/{s['episodes']}), mean return "
-                           f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
-                           f"steps in {s['run_s']:.2f} s ({(s['steps_per_s'] or 0):.0f} steps/s), "
-                           f"{s['timeouts']} timeouts, {s['rejected_chunks']} rejected chunks, "
-                           f"{s['stale_chunks']} stale chunks"
-                           + (f", {s['camera_frames']} camera frames" if 'camera_frames' in s else ''))
+    _say_summary(run)
     if a.analyze and run.bag and rc == 0:
         from sim_bridge.analysis.cli import main as analyze  # noqa: PLC0415
 
