@@ -18,6 +18,7 @@ Two adjustments, both for colcon only:
   where it exists), so the wheel's metadata is unchanged (``Requires-Python: >=3.10``, no
   ``Dynamic:`` field).
 """
+
 import os
 
 from setuptools import setup
@@ -34,8 +35,11 @@ _PYPROJECT = os.path.join(_SOURCE, 'pyproject.toml')
 
 class _Distribution(Distribution):
     def parse_config_files(self, filenames=None, ignore_option_errors=False):  # noqa: D102
-        if (filenames is None and not os.path.exists('pyproject.toml')
-                and os.path.exists(_PYPROJECT)):  # colcon --symlink-install: see above
+        if (
+            filenames is None
+            and not os.path.exists('pyproject.toml')
+            and os.path.exists(_PYPROJECT)
+        ):  # colcon --symlink-install: see above
             # read from the source directory: pyproject.toml's relative paths are the source's
             # (colcon mirrors each of them here as a symlink)
             filenames = [os.path.abspath(f) for f in self.find_config_files()] + [_PYPROJECT]

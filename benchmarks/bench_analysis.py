@@ -38,7 +38,9 @@ def hwm_mb():
             return int(line.split()[1]) / 1024
 """
 
-_OURS = _HWM + r"""
+_OURS = (
+    _HWM
+    + r"""
 import json, sys, time
 from sim_bridge.analysis import analyze_bag
 t0 = time.perf_counter()
@@ -48,8 +50,11 @@ print(json.dumps({"seconds": dt, "messages": sum(r["messages_by_topic"].values()
                   "episodes": len(r["episodes"]),
                   "peak_rss_mb": hwm_mb()}))
 """
+)
 
-_ROSBAGS = _HWM + r"""
+_ROSBAGS = (
+    _HWM
+    + r"""
 import json, sys, time
 from pathlib import Path
 from rosbags.highlevel import AnyReader
@@ -65,6 +70,7 @@ dt = time.perf_counter() - t0
 print(json.dumps({"seconds": dt, "messages": n,
                   "peak_rss_mb": hwm_mb()}))
 """
+)
 
 
 def build(bag_dir: Path, n_messages: int, seed: int = 0) -> dict:
@@ -79,23 +85,43 @@ def build(bag_dir: Path, n_messages: int, seed: int = 0) -> dict:
     while total < steps:
         length = int(rng.integers(200, 501))
         succ = int(rng.integers(50, length)) if rng.random() < 0.6 else None
-        episodes.append({"length": length, "success_at": succ, "task": f"task{len(episodes) % 5 + 1}",
-                         "timeout_steps": 2 if rng.random() < 0.05 else 0,
-                         "rejected_actions": int(rng.random() < 0.1)})
+        episodes.append(
+            {
+                "length": length,
+                "success_at": succ,
+                "task": f"task{len(episodes) % 5 + 1}",
+                "timeout_steps": 2 if rng.random() < 0.05 else 0,
+                "rejected_actions": int(rng.random() < 0.1),
+            }
+        )
         total += succ or length
     t0 = time.perf_counter()
-    truth = write_rollout_bag(bag_dir, episodes, h=5, action_dim=5, obs_dim=28, seed=seed,
-                              diag_every=50, encoder=Encoder())
+    truth = write_rollout_bag(
+        bag_dir,
+        episodes,
+        h=5,
+        action_dim=5,
+        obs_dim=28,
+        seed=seed,
+        diag_every=50,
+        encoder=Encoder(),
+    )
     dt = time.perf_counter() - t0
     size = sum(p.stat().st_size for p in bag_dir.iterdir())
-    return {"messages": truth["message_count"], "episodes": len(episodes), "seconds": dt,
-            "messages_per_s": truth["message_count"] / dt, "bytes": size}
+    return {
+        "messages": truth["message_count"],
+        "episodes": len(episodes),
+        "seconds": dt,
+        "messages_per_s": truth["message_count"] / dt,
+        "bytes": size,
+    }
 
 
 def run(code: str, bag: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    out = subprocess.run([sys.executable, "-c", code, str(bag)], capture_output=True, text=True,
-                         env=env, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(bag)], capture_output=True, text=True, env=env, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -116,9 +142,14 @@ def main() -> None:
     res = {
         "bag": built,
         "analysis": {**ours, "messages_per_s": ours["messages"] / ours["seconds"]},
-        "rosbags_anyreader_deserialize": {**ref, "messages_per_s": ref["messages"] / ref["seconds"]},
+        "rosbags_anyreader_deserialize": {
+            **ref,
+            "messages_per_s": ref["messages"] / ref["seconds"],
+        },
     }
-    res["speedup"] = res["analysis"]["messages_per_s"] / res["rosbags_anyreader_deserialize"]["messages_per_s"]
+    res["speedup"] = (
+        res["analysis"]["messages_per_s"] / res["rosbags_anyreader_deserialize"]["messages_per_s"]
+    )
     assert ours["messages"] == ref["messages"], "the two readers saw different message counts"
     print(json.dumps(res, indent=2))
 

@@ -38,7 +38,9 @@ def gl_renderer() -> str:
         import mujoco
         from OpenGL import GL
 
-        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
+        m = mujoco.MjModel.from_xml_string(
+            "<mujoco><worldbody><geom size='1'/></worldbody></mujoco>"
+        )
         r = mujoco.Renderer(m, 8, 8)
         name = GL.glGetString(GL.GL_RENDERER).decode()
         r.close()
@@ -92,9 +94,13 @@ def main() -> int:
     base = statistics.median(times[None])
     for size in SIZES:
         med = statistics.median(times[size])
-        row = {"camera": "off" if size is None else f"{size[0]}x{size[1]}",
-               "steps_per_s": a.steps / med, "seconds": med, "frames": frames[size],
-               "slowdown": med / base}
+        row = {
+            "camera": "off" if size is None else f"{size[0]}x{size[1]}",
+            "steps_per_s": a.steps / med,
+            "seconds": med,
+            "frames": frames[size],
+            "slowdown": med / base,
+        }
         if size is not None:
             sim = sims[size]
             t = time.perf_counter()
@@ -103,16 +109,32 @@ def main() -> int:
             t = time.perf_counter()
             data = encode(img, "jpeg", 85)
             t_enc = time.perf_counter() - t
-            row.update({"render_ms": 1e3 * t_render, "jpeg_encode_ms": 1e3 * t_enc,
-                        "jpeg_bytes": len(data),
-                        "ms_per_frame": 1e3 * (med - base) / max(1, frames[size])})
+            row.update(
+                {
+                    "render_ms": 1e3 * t_render,
+                    "jpeg_encode_ms": 1e3 * t_enc,
+                    "jpeg_bytes": len(data),
+                    "ms_per_frame": 1e3 * (med - base) / max(1, frames[size]),
+                }
+            )
         rows.append(row)
-    print(json.dumps({"env": ENV, "steps": a.steps, "repeats": a.repeats, "camera_fps": a.fps,
-                      "frame_every_steps": sims[SIZES[1]].camera.interval,
-                      "gl_renderer": gl_renderer(), "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
-                      "cpu": platform.processor() or platform.machine(),
-                      "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-                      "results": rows}, indent=2))
+    print(
+        json.dumps(
+            {
+                "env": ENV,
+                "steps": a.steps,
+                "repeats": a.repeats,
+                "camera_fps": a.fps,
+                "frame_every_steps": sims[SIZES[1]].camera.interval,
+                "gl_renderer": gl_renderer(),
+                "MUJOCO_GL": os.environ.get("MUJOCO_GL"),
+                "cpu": platform.processor() or platform.machine(),
+                "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                "results": rows,
+            },
+            indent=2,
+        )
+    )
     return 0
 
 

@@ -44,20 +44,29 @@ def main(argv: list[str] | None = None) -> dict:
         for w in args.workers:
             out = os.path.join(tmp, f'w{w}')
             t0 = time.perf_counter()
-            s = generate_dataset(args.name, episodes=args.episodes, seed=args.seed, out_dir=out, workers=w,
-                                 val_episodes=1, progress=False)
+            s = generate_dataset(
+                args.name,
+                episodes=args.episodes,
+                seed=args.seed,
+                out_dir=out,
+                workers=w,
+                val_episodes=1,
+                progress=False,
+            )
             wall = time.perf_counter() - t0
             episodes = s['train_episodes'] + s['val_episodes']
             transitions = episodes * (s['steps_per_episode'] - 1)
             digests.add((_digest(s['train_path']), _digest(s['val_path'])))
-            results.append({
-                'workers': w,
-                'episodes': episodes,
-                'transitions': transitions,
-                'wall_s': round(wall, 3),
-                'transitions_per_s': round(transitions / wall, 1),
-                'episode_s': round(s['mean_episode_seconds'], 3),
-            })
+            results.append(
+                {
+                    'workers': w,
+                    'episodes': episodes,
+                    'transitions': transitions,
+                    'wall_s': round(wall, 3),
+                    'transitions_per_s': round(transitions / wall, 1),
+                    'episode_s': round(s['mean_episode_seconds'], 3),
+                }
+            )
     report = {
         'benchmark': 'datagen',
         'dataset': args.name,
@@ -66,7 +75,9 @@ def main(argv: list[str] | None = None) -> dict:
         'load_avg_1m_at_end': round(os.getloadavg()[0], 2),
         'python': platform.python_version(),
         'runs': results,
-        'speedup': round(results[-1]['transitions_per_s'] / results[0]['transitions_per_s'], 2) if len(results) > 1 else None,
+        'speedup': round(results[-1]['transitions_per_s'] / results[0]['transitions_per_s'], 2)
+        if len(results) > 1
+        else None,
         'identical_files': len(digests) == 1,
     }
     print(json.dumps(report, indent=2))

@@ -73,21 +73,36 @@ class Driver:
         from laser_ros.comm import QoSProfile, create_node, msg_type
 
         self.n = n
-        self.node = node = create_node(f'bench_driver_{os.getpid()}', argv=['bench'], handle_signals=False)
+        self.node = node = create_node(
+            f'bench_driver_{os.getpid()}', argv=['bench'], handle_signals=False
+        )
         self.JointState = msg_type('sensor_msgs/msg/JointState')
         self.Time = msg_type('builtin_interfaces/msg/Time')
         rng = np.random.default_rng(seed)
         self.pool = [[rng.normal(size=obs_dim).tolist() for _ in range(64)] for _ in range(n)]
-        self.pubs = [node.create_publisher(self.JointState, f'/robot_{i}/laser/observation', QoSProfile(depth=10))
-                     for i in range(n)]
-        self.subs = [node.create_subscription('trajectory_msgs/msg/JointTrajectory',
-                                              f'/robot_{i}/laser/action_chunk',
-                                              lambda m, i=i: self.on_chunk(i, m), QoSProfile(depth=10))
-                     for i in range(n)]
-        self.diags: dict[str, dict[str, str]] = {}   # hardware_id -> laser_policy_node status values
-        node.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/diagnostics', self.on_diag,
-                                 QoSProfile(depth=100))
-        self.k = [0] * n            # the outstanding observation's number, per robot
+        self.pubs = [
+            node.create_publisher(
+                self.JointState, f'/robot_{i}/laser/observation', QoSProfile(depth=10)
+            )
+            for i in range(n)
+        ]
+        self.subs = [
+            node.create_subscription(
+                'trajectory_msgs/msg/JointTrajectory',
+                f'/robot_{i}/laser/action_chunk',
+                lambda m, i=i: self.on_chunk(i, m),
+                QoSProfile(depth=10),
+            )
+            for i in range(n)
+        ]
+        self.diags: dict[str, dict[str, str]] = {}  # hardware_id -> laser_policy_node status values
+        node.create_subscription(
+            'diagnostic_msgs/msg/DiagnosticArray',
+            '/diagnostics',
+            self.on_diag,
+            QoSProfile(depth=100),
+        )
+        self.k = [0] * n  # the outstanding observation's number, per robot
         self.sent_at = [0.0] * n
         self.running = False
         self.measuring = False
@@ -112,7 +127,7 @@ class Driver:
     def on_chunk(self, i: int, m: Any) -> None:
         k = int(m.header.stamp.sec) * 1_000_000 + int(m.header.stamp.nanosec) // 1000
         if k != self.k[i]:
-            return   # a late answer to a re-sent observation
+            return  # a late answer to a re-sent observation
         if self.measuring:
             self.latencies.append(time.perf_counter() - self.sent_at[i])
             self.answers += 1
@@ -124,8 +139,11 @@ class Driver:
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.node.spin_once(0.05)
-            if (all(p.get_subscription_count() >= 1 for p in self.pubs)
-                    and all(s.get_publisher_count() >= 1 for s in self.subs) and nodes_reached(self.diags)):
+            if (
+                all(p.get_subscription_count() >= 1 for p in self.pubs)
+                and all(s.get_publisher_count() >= 1 for s in self.subs)
+                and nodes_reached(self.diags)
+            ):
                 return True
         return False
 
@@ -146,7 +164,7 @@ class Driver:
             if now >= t_end:
                 break
             self.node.spin_once(0.01)
-            for i in range(self.n):   # a lost answer must not stop that robot's loop
+            for i in range(self.n):  # a lost answer must not stop that robot's loop
                 if now - self.sent_at[i] > 2.0:
                     self.resent += 1
                     self.send(i)
@@ -169,15 +187,22 @@ def run_config(kind: str, n: int, ckpt: Path, env: dict[str, str], a: argparse.N
     children: list[Child] = []
     base = {'checkpoint': str(ckpt), 'diagnostics_period_s': 0.5}
     if kind.startswith('fleet'):
-        cmd = node_command(POLICY_MODULE, {**base, 'robots': n, 'seed': 0,
-                                           'batching': kind.split()[1]})
+        cmd = node_command(
+            POLICY_MODULE, {**base, 'robots': n, 'seed': 0, 'batching': kind.split()[1]}
+        )
         children.append(Child('fleet', cmd, env, events))
     else:
         for i in range(n):
-            cmd = node_command(POLICY_MODULE, {**base, 'seed': i,
-                                               'observation_topic': f'/robot_{i}/laser/observation',
-                                               'action_topic': f'/robot_{i}/laser/action_chunk'},
-                               ['-r', f'__node:=policy_{i}'])
+            cmd = node_command(
+                POLICY_MODULE,
+                {
+                    **base,
+                    'seed': i,
+                    'observation_topic': f'/robot_{i}/laser/observation',
+                    'action_topic': f'/robot_{i}/laser/action_chunk',
+                },
+                ['-r', f'__node:=policy_{i}'],
+            )
             children.append(Child(f'policy_{i}', cmd, env, events))
     driver = Driver(n, a.obs_dim)
     t_start = time.monotonic()
@@ -190,22 +215,29 @@ def run_config(kind: str, n: int, ckpt: Path, env: dict[str, str], a: argparse.N
 
         if not driver.wait_matched(reached, a.start_timeout):
             dead = [c for c in children if c.poll() is not None]
-            tail = (list(dead[0].stderr_tail)[-3:] if dead else [])
+            tail = list(dead[0].stderr_tail)[-3:] if dead else []
             raise RuntimeError(f'{kind} N={n}: not wired up after {a.start_timeout:g} s; {tail}')
         startup_s = time.monotonic() - t_start
         driver.settle(0.5)
         rss = sum(rss_mib(c.pid) for c in children)
         wall, cpu = driver.run(a.warmup, a.seconds, [c.pid for c in children])
-        driver.settle(0.6)   # one more /diagnostics period
+        driver.settle(0.6)  # one more /diagnostics period
         lat = np.asarray(driver.latencies) * 1e3
-        row = {'config': kind if kind.startswith('fleet') else f'single x {n}', 'robots': n,
-               'processes': len(children), 'observations_per_s': round(driver.answers / wall, 1),
-               'answers': driver.answers, 'seconds': round(wall, 2),
-               'p50_ms': round(float(np.percentile(lat, 50)), 3) if lat.size else None,
-               'p99_ms': round(float(np.percentile(lat, 99)), 3) if lat.size else None,
-               'node_cpu_per_s': round(cpu / wall, 2),
-               'observations_per_cpu_s': round(driver.answers / cpu, 1) if cpu > 0 else None,
-               'resent': driver.resent, 'node_rss_mib': round(rss, 1), 'startup_s': round(startup_s, 1)}
+        row = {
+            'config': kind if kind.startswith('fleet') else f'single x {n}',
+            'robots': n,
+            'processes': len(children),
+            'observations_per_s': round(driver.answers / wall, 1),
+            'answers': driver.answers,
+            'seconds': round(wall, 2),
+            'p50_ms': round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+            'p99_ms': round(float(np.percentile(lat, 99)), 3) if lat.size else None,
+            'node_cpu_per_s': round(cpu / wall, 2),
+            'observations_per_cpu_s': round(driver.answers / cpu, 1) if cpu > 0 else None,
+            'resent': driver.resent,
+            'node_rss_mib': round(rss, 1),
+            'startup_s': round(startup_s, 1),
+        }
         if kind.startswith('fleet') and driver.diags:
             d = next(iter(driver.diags.values()))
             row['batch_mean'] = round(float(d.get('batch_size_mean', 'nan')), 2)
@@ -219,11 +251,19 @@ def run_config(kind: str, n: int, ckpt: Path, env: dict[str, str], a: argparse.N
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    ap.add_argument('--checkpoint', default=None, help='policy (default: shipped, else a cpu-preset-sized one)')
+    ap.add_argument(
+        '--checkpoint', default=None, help='policy (default: shipped, else a cpu-preset-sized one)'
+    )
     ap.add_argument('--robots', type=int, nargs='+', default=[1, 4, 16, 64])
-    ap.add_argument('--configs', nargs='+', default=['fleet exact', 'fleet fast', 'single'],
-                    help="any of 'fleet exact', 'fleet fast', 'fleet none', 'single'")
-    ap.add_argument('--max-single', type=int, default=16, help='largest N run as N single-robot nodes')
+    ap.add_argument(
+        '--configs',
+        nargs='+',
+        default=['fleet exact', 'fleet fast', 'single'],
+        help="any of 'fleet exact', 'fleet fast', 'fleet none', 'single'",
+    )
+    ap.add_argument(
+        '--max-single', type=int, default=16, help='largest N run as N single-robot nodes'
+    )
     ap.add_argument('--seconds', type=float, default=8.0, help='measured seconds per configuration')
     ap.add_argument('--warmup', type=float, default=2.0)
     ap.add_argument('--start-timeout', type=float, default=300.0)
@@ -232,45 +272,73 @@ def main() -> int:
     from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
     from bench_pipeline import benchmark_policy
+
     ckpt, which = benchmark_policy(a.checkpoint)
-    spec = json.loads((ckpt / 'policy.json').read_text())['spec'] if (ckpt / 'policy.json').exists() else {}
+    spec = (
+        json.loads((ckpt / 'policy.json').read_text())['spec']
+        if (ckpt / 'policy.json').exists()
+        else {}
+    )
     a.obs_dim = int(spec.get('obs_dim', 28))
     env = loopback_env(a.domain_id if a.domain_id is not None else private_domain_id())
     # the driver is an in-process node: the same domain, loopback configuration and backend
     for k in ('ROS_DOMAIN_ID', 'CYCLONEDDS_URI', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
         os.environ[k] = env[k]
     from laser_ros.comm import backend_name
+
     env['LASER_ROS_BACKEND'] = backend_name()
     res: dict[str, Any] = {
         'benchmark': 'bench_fleet',
-        'machine': {'platform': platform.platform(), 'python': platform.python_version(),
-                    'cpus': os.cpu_count(), 'load_avg_1m': round(os.getloadavg()[0], 2),
-                    'backend': backend_name()},
-        'policy': {'checkpoint': str(ckpt), 'which': which, 'obs_dim': a.obs_dim,
-                   'hidden_dims': spec.get('hidden_dims'), 'horizon': spec.get('horizon')},
+        'machine': {
+            'platform': platform.platform(),
+            'python': platform.python_version(),
+            'cpus': os.cpu_count(),
+            'load_avg_1m': round(os.getloadavg()[0], 2),
+            'backend': backend_name(),
+        },
+        'policy': {
+            'checkpoint': str(ckpt),
+            'which': which,
+            'obs_dim': a.obs_dim,
+            'hidden_dims': spec.get('hidden_dims'),
+            'horizon': spec.get('horizon'),
+        },
         'driver': 'synthetic observations from this process, closed loop per robot',
-        'rows': [], 'not_run': [],
+        'rows': [],
+        'not_run': [],
     }
-    print(f"bench_fleet: {which} policy, backend {backend_name()}, {os.cpu_count()} CPUs, "
-          f"load {res['machine']['load_avg_1m']}; {a.warmup:g} s warm-up + {a.seconds:g} s per row",
-          flush=True)
-    header = (f"{'config':<14}{'N':>4}{'procs':>6}{'obs/s':>9}{'p50 ms':>9}{'p99 ms':>9}"
-              f"{'batch':>7}{'CPU/s':>7}{'obs/CPU-s':>10}{'RSS MiB':>9}{'start s':>8}{'resent':>7}")
+    print(
+        f"bench_fleet: {which} policy, backend {backend_name()}, {os.cpu_count()} CPUs, "
+        f"load {res['machine']['load_avg_1m']}; {a.warmup:g} s warm-up + {a.seconds:g} s per row",
+        flush=True,
+    )
+    header = (
+        f"{'config':<14}{'N':>4}{'procs':>6}{'obs/s':>9}{'p50 ms':>9}{'p99 ms':>9}"
+        f"{'batch':>7}{'CPU/s':>7}{'obs/CPU-s':>10}{'RSS MiB':>9}{'start s':>8}{'resent':>7}"
+    )
     print(header, flush=True)
     for n in a.robots:
         for kind in a.configs:
             if kind == 'single' and n > a.max_single:
-                why = (f'single x {n}: not run (--max-single {a.max_single}: {n} processes of ~300 MiB and '
-                       f'seconds of start-up CPU each on this machine)')
+                why = (
+                    f'single x {n}: not run (--max-single {a.max_single}: {n} processes of ~300 MiB and '
+                    f'seconds of start-up CPU each on this machine)'
+                )
                 res['not_run'].append(why)
-                print(f'{"single x " + str(n):<14}{n:>4}  not run (> --max-single {a.max_single})', flush=True)
+                print(
+                    f'{"single x " + str(n):<14}{n:>4}  not run (> --max-single {a.max_single})',
+                    flush=True,
+                )
                 continue
             row = run_config(kind, n, ckpt, env, a)
             res['rows'].append(row)
-            print(f"{row['config']:<14}{n:>4}{row['processes']:>6}{row['observations_per_s']:>9.1f}"
-                  f"{row['p50_ms']:>9.2f}{row['p99_ms']:>9.2f}{row.get('batch_mean', float('nan')):>7.2f}"
-                  f"{row['node_cpu_per_s']:>7.2f}{row['observations_per_cpu_s'] or float('nan'):>10.1f}"
-                  f"{row['node_rss_mib']:>9.0f}{row['startup_s']:>8.1f}{row['resent']:>7}", flush=True)
+            print(
+                f"{row['config']:<14}{n:>4}{row['processes']:>6}{row['observations_per_s']:>9.1f}"
+                f"{row['p50_ms']:>9.2f}{row['p99_ms']:>9.2f}{row.get('batch_mean', float('nan')):>7.2f}"
+                f"{row['node_cpu_per_s']:>7.2f}{row['observations_per_cpu_s'] or float('nan'):>10.1f}"
+                f"{row['node_rss_mib']:>9.0f}{row['startup_s']:>8.1f}{row['resent']:>7}",
+                flush=True,
+            )
     print(json.dumps(res, indent=2))
     return 0
 

@@ -50,8 +50,13 @@ def ping(n: int, warmup: int, backend: str) -> dict:
     env = dict(os.environ, LASER_ROS_BACKEND=backend)
     env.setdefault('ROS_DOMAIN_ID', str(random.randint(100, 200)))
     os.environ.update(LASER_ROS_BACKEND=backend, ROS_DOMAIN_ID=env['ROS_DOMAIN_ID'])
-    child = subprocess.Popen([sys.executable, __file__, '--role', 'pong', '-n', str(n + warmup)],
-                             env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    child = subprocess.Popen(
+        [sys.executable, __file__, '--role', 'pong', '-n', str(n + warmup)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
     try:
         assert child.stdout is not None
         if child.stdout.readline().strip() != 'READY':
@@ -62,8 +67,9 @@ def ping(n: int, warmup: int, backend: str) -> dict:
         node = create_node('bench_ping', argv=['bench_ping'])
         pub = node.create_publisher(F, '/bench/ping', QoSProfile(depth=QOS_DEPTH))
         got = [0]
-        node.create_subscription(F, '/bench/pong', lambda m: got.__setitem__(0, got[0] + 1),
-                                 QoSProfile(depth=QOS_DEPTH))
+        node.create_subscription(
+            F, '/bench/pong', lambda m: got.__setitem__(0, got[0] + 1), QoSProfile(depth=QOS_DEPTH)
+        )
         if not pub.wait_for_subscribers(1, 20):
             raise RuntimeError('no subscriber on /bench/ping')
         time.sleep(0.5)  # let both sides finish matching
@@ -94,17 +100,25 @@ def ping(n: int, warmup: int, backend: str) -> dict:
 
     try:
         from importlib.metadata import version
+
         cdds = version('cyclonedds')
     except Exception:  # noqa: BLE001
         cdds = '?'
     return {
         'benchmark': 'round trip, 2 processes, std_msgs/Float32MultiArray (40 float32)',
-        'backend': name, 'messages': len(rtts), 'warmup': warmup,
+        'backend': name,
+        'messages': len(rtts),
+        'warmup': warmup,
         'qos': f'reliable, volatile, keep-last {QOS_DEPTH}',
-        'p50_us': pct(0.50), 'p99_us': pct(0.99), 'max_us': round(rtts[-1] / 1000, 1),
-        'mean_us': round(sum(rtts) / len(rtts) / 1000, 1), 'min_us': round(rtts[0] / 1000, 1),
-        'python': platform.python_version(), 'cyclonedds': cdds,
-        'cpus': os.cpu_count(), 'machine': platform.machine(),
+        'p50_us': pct(0.50),
+        'p99_us': pct(0.99),
+        'max_us': round(rtts[-1] / 1000, 1),
+        'mean_us': round(sum(rtts) / len(rtts) / 1000, 1),
+        'min_us': round(rtts[0] / 1000, 1),
+        'python': platform.python_version(),
+        'cyclonedds': cdds,
+        'cpus': os.cpu_count(),
+        'machine': platform.machine(),
     }
 
 

@@ -47,16 +47,33 @@ def ours() -> dict[str, tuple]:
     makers = {
         'sensor_msgs/msg/JointState': lambda: JS(header=header(), position=obs.tolist()),
         'trajectory_msgs/msg/JointTrajectory': lambda: JT(
-            header=header(), joint_names=[f'a{i}' for i in range(ACTION_DIM)],
-            points=[Pt(positions=chunk[j * ACTION_DIM:(j + 1) * ACTION_DIM].tolist(),
-                       time_from_start=Duration(sec=0, nanosec=50_000_000 * j))
-                    for j in range(HORIZON)]),
-        'diagnostic_msgs/msg/DiagnosticArray': lambda: DA(header=header(), status=[DS(
-            level=b'\x00', name='step', message='', hardware_id='sim',
-            values=[KV(key=f'k{i}', value=repr(0.1 * i)) for i in range(STEP_VALUES)])]),
+            header=header(),
+            joint_names=[f'a{i}' for i in range(ACTION_DIM)],
+            points=[
+                Pt(
+                    positions=chunk[j * ACTION_DIM : (j + 1) * ACTION_DIM].tolist(),
+                    time_from_start=Duration(sec=0, nanosec=50_000_000 * j),
+                )
+                for j in range(HORIZON)
+            ],
+        ),
+        'diagnostic_msgs/msg/DiagnosticArray': lambda: DA(
+            header=header(),
+            status=[
+                DS(
+                    level=b'\x00',
+                    name='step',
+                    message='',
+                    hardware_id='sim',
+                    values=[KV(key=f'k{i}', value=repr(0.1 * i)) for i in range(STEP_VALUES)],
+                )
+            ],
+        ),
     }
-    return {n: (make, lambda m, n=n: msgs.serialize(m, n), lambda b, n=n: msgs.deserialize(b, n))
-            for n, make in makers.items()}
+    return {
+        n: (make, lambda m, n=n: msgs.serialize(m, n), lambda b, n=n: msgs.deserialize(b, n))
+        for n, make in makers.items()
+    }
 
 
 def rosbags_codec() -> dict[str, tuple]:
@@ -76,21 +93,48 @@ def rosbags_codec() -> dict[str, tuple]:
         return Header(stamp=Time(sec=12, nanosec=345), frame_id='')
 
     makers = {
-        'sensor_msgs/msg/JointState': lambda: JS(header=header(), name=[],
-                                                 position=np.asarray(obs.tolist()),
-                                                 velocity=empty, effort=empty),
+        'sensor_msgs/msg/JointState': lambda: JS(
+            header=header(),
+            name=[],
+            position=np.asarray(obs.tolist()),
+            velocity=empty,
+            effort=empty,
+        ),
         'trajectory_msgs/msg/JointTrajectory': lambda: JT(
-            header=header(), joint_names=[f'a{i}' for i in range(ACTION_DIM)],
-            points=[Pt(positions=np.asarray(chunk[j * ACTION_DIM:(j + 1) * ACTION_DIM].tolist()),
-                       velocities=empty, accelerations=empty, effort=empty,
-                       time_from_start=Duration(sec=0, nanosec=50_000_000 * j))
-                    for j in range(HORIZON)]),
-        'diagnostic_msgs/msg/DiagnosticArray': lambda: DA(header=header(), status=[DS(
-            level=0, name='step', message='', hardware_id='sim',
-            values=[KV(key=f'k{i}', value=repr(0.1 * i)) for i in range(STEP_VALUES)])]),
+            header=header(),
+            joint_names=[f'a{i}' for i in range(ACTION_DIM)],
+            points=[
+                Pt(
+                    positions=np.asarray(chunk[j * ACTION_DIM : (j + 1) * ACTION_DIM].tolist()),
+                    velocities=empty,
+                    accelerations=empty,
+                    effort=empty,
+                    time_from_start=Duration(sec=0, nanosec=50_000_000 * j),
+                )
+                for j in range(HORIZON)
+            ],
+        ),
+        'diagnostic_msgs/msg/DiagnosticArray': lambda: DA(
+            header=header(),
+            status=[
+                DS(
+                    level=0,
+                    name='step',
+                    message='',
+                    hardware_id='sim',
+                    values=[KV(key=f'k{i}', value=repr(0.1 * i)) for i in range(STEP_VALUES)],
+                )
+            ],
+        ),
     }
-    return {n: (make, lambda m, n=n: bytes(ts.serialize_cdr(m, n)),
-                lambda b, n=n: ts.deserialize_cdr(b, n)) for n, make in makers.items()}
+    return {
+        n: (
+            make,
+            lambda m, n=n: bytes(ts.serialize_cdr(m, n)),
+            lambda b, n=n: ts.deserialize_cdr(b, n),
+        )
+        for n, make in makers.items()
+    }
 
 
 def per_call_us(fn, arg, n: int) -> float:
@@ -103,8 +147,10 @@ def per_call_us(fn, arg, n: int) -> float:
 def measure(codec: tuple, n: int) -> dict[str, float]:
     make, ser, de = codec
     data = ser(make())
-    return {'build_serialize_us': per_call_us(lambda _: ser(make()), None, n),
-            'deserialize_us': per_call_us(de, data, n)}
+    return {
+        'build_serialize_us': per_call_us(lambda _: ser(make()), None, n),
+        'deserialize_us': per_call_us(de, data, n),
+    }
 
 
 def main() -> int:
@@ -113,7 +159,7 @@ def main() -> int:
     ap.add_argument('--n', type=int, default=2000, help='calls per measurement')
     a = ap.parse_args()
     a_codecs, b_codecs = ours(), rosbags_codec()
-    for name in a_codecs:   # same bytes on the wire, else the comparison means nothing
+    for name in a_codecs:  # same bytes on the wire, else the comparison means nothing
         ma, mb = a_codecs[name], b_codecs[name]
         if ma[1](ma[0]()) != mb[1](mb[0]()):
             raise SystemExit(f'error: {name}: the two codecs write different CDR bytes')
@@ -122,13 +168,24 @@ def main() -> int:
         for name in a_codecs:
             pair = [('laser_ros.msgs', a_codecs[name]), ('rosbags', b_codecs[name])]
             if r % 2:
-                pair.reverse()   # neither codec always runs first
+                pair.reverse()  # neither codec always runs first
             got = {label: measure(codec, a.n) for label, codec in pair}
-            rows[name].append({**{f'{k}_{label}': v for label, d in got.items() for k, v in d.items()},
-                               **{f'{k}_rosbags_over_ours': got['rosbags'][k] / got['laser_ros.msgs'][k]
-                                  for k in got['rosbags']}})
-    out = {'benchmark': 'bench_msg_codec', 'rounds': a.rounds, 'calls_per_measurement': a.n,
-           'load_avg_1m': round(os.getloadavg()[0], 2), 'messages': {}}
+            rows[name].append(
+                {
+                    **{f'{k}_{label}': v for label, d in got.items() for k, v in d.items()},
+                    **{
+                        f'{k}_rosbags_over_ours': got['rosbags'][k] / got['laser_ros.msgs'][k]
+                        for k in got['rosbags']
+                    },
+                }
+            )
+    out = {
+        'benchmark': 'bench_msg_codec',
+        'rounds': a.rounds,
+        'calls_per_measurement': a.n,
+        'load_avg_1m': round(os.getloadavg()[0], 2),
+        'messages': {},
+    }
     for name, rs in rows.items():
         out['messages'][name] = {k: round(float(np.median([x[k] for x in rs])), 3) for k in rs[0]}
     print(json.dumps(out, indent=2))

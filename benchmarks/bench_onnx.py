@@ -9,6 +9,7 @@ Each row is the act path alone (noise drawn by the torch policy, as the node doe
 ``OnnxChunkPolicy.act`` (onnxruntime CPU provider, one intra-op thread). p50 / p99 in ms, measured
 after 20 warm-up calls; the three paths are first checked to agree (traced: bit for bit; onnx: 1e-4).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,7 +39,10 @@ def timed(fn, repeats: int) -> dict:
         fn()
         ts.append(time.perf_counter() - t0)
     ms = 1e3 * np.asarray(ts)
-    return {'p50_ms': round(float(np.percentile(ms, 50)), 3), 'p99_ms': round(float(np.percentile(ms, 99)), 3)}
+    return {
+        'p50_ms': round(float(np.percentile(ms, 50)), 3),
+        'p99_ms': round(float(np.percentile(ms, 99)), 3),
+    }
 
 
 def main() -> None:
@@ -62,17 +66,36 @@ def main() -> None:
         for b in (1, 16):
             obs = torch.randn(b, policy.spec.obs_dim, generator=torch.Generator().manual_seed(b))
             gen = torch.Generator().manual_seed(0)
-            row = {'eager': timed(lambda: policy.act(obs, False, gen), args.repeats),
-                   'onnxruntime': timed(lambda: runner.act(obs, False, gen), args.repeats)}
+            row = {
+                'eager': timed(lambda: policy.act(obs, False, gen), args.repeats),
+                'onnxruntime': timed(lambda: runner.act(obs, False, gen), args.repeats),
+            }
             if b == 1 and traced is not None:
                 row['traced'] = timed(lambda: traced.act(obs, False, gen), args.repeats)
-            row['eager_over_onnx_p50'] = round(row['eager']['p50_ms'] / row['onnxruntime']['p50_ms'], 2)
+            row['eager_over_onnx_p50'] = round(
+                row['eager']['p50_ms'] / row['onnxruntime']['p50_ms'], 2
+            )
             rows[f'batch_{b}'] = row
-    print(json.dumps({'policy': args.policy, 'spec': {k: getattr(policy.spec, k) for k in
-                                                     ('agent', 'obs_dim', 'latent_dim', 'hidden_dims', 'flow_steps')},
-                      'export_s': round(export_s, 1), 'onnx_max_abs_error': report['max_abs_error'],
-                      'traced': why, 'torch': torch.__version__, 'cpu': platform.processor() or platform.machine(),
-                      'threads': 1, 'latency': rows}, indent=2, default=str))
+    print(
+        json.dumps(
+            {
+                'policy': args.policy,
+                'spec': {
+                    k: getattr(policy.spec, k)
+                    for k in ('agent', 'obs_dim', 'latent_dim', 'hidden_dims', 'flow_steps')
+                },
+                'export_s': round(export_s, 1),
+                'onnx_max_abs_error': report['max_abs_error'],
+                'traced': why,
+                'torch': torch.__version__,
+                'cpu': platform.processor() or platform.machine(),
+                'threads': 1,
+                'latency': rows,
+            },
+            indent=2,
+            default=str,
+        )
+    )
 
 
 if __name__ == '__main__':

@@ -42,18 +42,37 @@ def make_policy(directory: Path) -> Path:
     from laser_train.policy import ChunkPolicy, PolicySpec, write_policy_files
 
     d = 5 * 5
-    spec = PolicySpec('laser', 28, 5, 5, d, d ** 0.5, base_sigma0(d, d ** 0.5), 10, (256, 256, 256),
-                      True, env=ENV, control_dt=0.05)
+    spec = PolicySpec(
+        'laser',
+        28,
+        5,
+        5,
+        d,
+        d**0.5,
+        base_sigma0(d, d**0.5),
+        10,
+        (256, 256, 256),
+        True,
+        env=ENV,
+        control_dt=0.05,
+    )
     torch.manual_seed(0)
-    write_policy_files(directory, ChunkPolicy(spec), {'agent': 'laser', 'env': ENV, 'step': 0,
-                                                      'note': 'benchmark policy, random weights'})
+    write_policy_files(
+        directory,
+        ChunkPolicy(spec),
+        {'agent': 'laser', 'env': ENV, 'step': 0, 'note': 'benchmark policy, random weights'},
+    )
     return directory
 
 
 def pct(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs) * 1e3
-    return {'p50_ms': round(float(np.percentile(a, 50)), 4), 'p99_ms': round(float(np.percentile(a, 99)), 4),
-            'mean_ms': round(float(a.mean()), 4), 'n': int(a.size)}
+    return {
+        'p50_ms': round(float(np.percentile(a, 50)), 4),
+        'p99_ms': round(float(np.percentile(a, 99)), 4),
+        'mean_ms': round(float(a.mean()), 4),
+        'n': int(a.size),
+    }
 
 
 def latency(ckpt: Path, n: int) -> dict:
@@ -80,7 +99,9 @@ def latency(ckpt: Path, n: int) -> dict:
             ts.append(time.perf_counter() - t)
         out[name] = pct(ts)
         chunks[name] = cs
-    out['identical_outputs'] = all(np.array_equal(a, b) for a, b in zip(chunks['eager'], chunks['traced']))
+    out['identical_outputs'] = all(
+        np.array_equal(a, b) for a, b in zip(chunks['eager'], chunks['traced'])
+    )
     out['speedup_p50'] = round(out['eager']['p50_ms'] / out['traced']['p50_ms'], 2)
     return out
 
@@ -94,8 +115,10 @@ def benchmark_policy(checkpoint: str | None) -> tuple[Path, str]:
         return Path(checkpoint), checkpoint
     if (Path(DEFAULT_CHECKPOINT) / 'policy.json').exists():
         return Path(DEFAULT_CHECKPOINT), 'shipped'
-    return (make_policy(Path(tempfile.mkdtemp(prefix='bench_policy_')) / 'p'),
-            'cpu-preset-sized random policy (hidden 256x3)')
+    return (
+        make_policy(Path(tempfile.mkdtemp(prefix='bench_policy_')) / 'p'),
+        'cpu-preset-sized random policy (hidden 256x3)',
+    )
 
 
 def in_process(ckpt: Path, episodes: int, seed: int) -> dict:
@@ -116,8 +139,15 @@ def in_process(ckpt: Path, episodes: int, seed: int) -> dict:
     return out
 
 
-def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, backend: str = '',
-             extra_env: dict[str, str] | None = None) -> dict:
+def over_dds(
+    ckpt: Path,
+    episodes: int,
+    seed: int,
+    record: bool,
+    domain: int,
+    backend: str = '',
+    extra_env: dict[str, str] | None = None,
+) -> dict:
     """The closed loop as separate node processes; ``backend`` (rclpy | dds) sets LASER_ROS_BACKEND
     for every node ('' = default); ``extra_env`` is added to every node's environment."""
     from sim_bridge.tools.rollout import (
@@ -142,32 +172,52 @@ def over_dds(ckpt: Path, episodes: int, seed: int, record: bool, domain: int, ba
         if record:
             run.start('recorder', node_command(RECORDER_MODULE, {'bag': str(tmp / 'bag')}))
         run.start('policy', node_command(POLICY_MODULE, policy_params(str(ckpt), seed=seed)))
-        run.start('bridge', node_command(BRIDGE_MODULE, bridge_params(ENV, episodes, seed=seed, recorder=record)))
+        run.start(
+            'bridge',
+            node_command(BRIDGE_MODULE, bridge_params(ENV, episodes, seed=seed, recorder=record)),
+        )
         how = run.wait_for('bridge', others=names[1:], timeout=600)
         run.stop(names[1:])
     finally:
         run.kill_all()
     s = run.summary
     if how != 'exited' or s is None:
-        raise RuntimeError(f'DDS run failed ({how}): ' + ' | '.join(
-            list(c.stderr_tail)[-1] if c.stderr_tail else c.name for c in run.children.values()))
+        raise RuntimeError(
+            f'DDS run failed ({how}): '
+            + ' | '.join(
+                list(c.stderr_tail)[-1] if c.stderr_tail else c.name for c in run.children.values()
+            )
+        )
     chunks = s['observations']
-    return {'steps': s['steps'], 'seconds': round(s['run_s'], 3), 'steps_per_s': round(s['steps_per_s'], 1),
-            'chunks': chunks, 'ms_per_chunk_round_trip': round(1e3 * s['run_s'] / chunks, 3),
-            'success_rate': s['success_rate'], 'timeouts': s['timeouts'],
-            'round_trip_ms': s.get('round_trip_ms'), 'bag_messages': run.bag_messages}
+    return {
+        'steps': s['steps'],
+        'seconds': round(s['run_s'], 3),
+        'steps_per_s': round(s['steps_per_s'], 1),
+        'chunks': chunks,
+        'ms_per_chunk_round_trip': round(1e3 * s['run_s'] / chunks, 3),
+        'success_rate': s['success_rate'],
+        'timeouts': s['timeouts'],
+        'round_trip_ms': s.get('round_trip_ms'),
+        'bag_messages': run.bag_messages,
+    }
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    ap.add_argument('--checkpoint', default=None, help='policy (default: shipped, else a cpu-preset-sized one)')
+    ap.add_argument(
+        '--checkpoint', default=None, help='policy (default: shipped, else a cpu-preset-sized one)'
+    )
     ap.add_argument('--episodes', type=int, default=5)
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('-n', type=int, default=1000, help='latency samples per path')
     ap.add_argument('--domain-id', type=int, default=None)
-    ap.add_argument('--repeats', type=int, default=1,
-                    help='closed loops run this many times, interleaved (in-process, then each ROS '
-                         'configuration); the medians and the median of the per-repeat ratios are reported')
+    ap.add_argument(
+        '--repeats',
+        type=int,
+        default=1,
+        help='closed loops run this many times, interleaved (in-process, then each ROS '
+        'configuration); the medians and the median of the per-repeat ratios are reported',
+    )
     a = ap.parse_args()
     torch.set_num_threads(1)
     from sim_bridge.tools.rollout import private_domain_id
@@ -179,19 +229,35 @@ def main() -> int:
     domain = a.domain_id if a.domain_id is not None else private_domain_id()
     res = {
         'benchmark': 'bench_pipeline',
-        'machine': {'platform': platform.platform(), 'python': platform.python_version(),
-                    'torch': torch.__version__, 'cpus': os.cpu_count(), 'torch_threads': 1,
-                    'load_avg_1m': round(os.getloadavg()[0], 2)},
-        'policy': {'checkpoint': str(ckpt), 'which': which, 'obs_dim': spec.obs_dim,
-                   'action_dim': spec.action_dim, 'horizon': spec.horizon,
-                   'hidden_dims': list(spec.hidden_dims), 'flow_steps': spec.flow_steps},
-        'env': ENV, 'episodes': a.episodes, 'seed': a.seed,
+        'machine': {
+            'platform': platform.platform(),
+            'python': platform.python_version(),
+            'torch': torch.__version__,
+            'cpus': os.cpu_count(),
+            'torch_threads': 1,
+            'load_avg_1m': round(os.getloadavg()[0], 2),
+        },
+        'policy': {
+            'checkpoint': str(ckpt),
+            'which': which,
+            'obs_dim': spec.obs_dim,
+            'action_dim': spec.action_dim,
+            'horizon': spec.horizon,
+            'hidden_dims': list(spec.hidden_dims),
+            'flow_steps': spec.flow_steps,
+        },
+        'env': ENV,
+        'episodes': a.episodes,
+        'seed': a.seed,
         'latency_per_chunk_batch1': latency(ckpt, a.n),
     }
     # rclpy: our exact-entity wait (default) and rclpy's stock SingleThreadedExecutor
     # (docs/ros.md, "Spinning on rclpy"); then the fallback DDS backend
-    configs = (('rclpy', 'rclpy', {}), ('rclpy_stock_executor', 'rclpy', {'LASER_RCLPY_EXECUTOR': 'stock'}),
-               ('dds', 'dds', {}))
+    configs = (
+        ('rclpy', 'rclpy', {}),
+        ('rclpy_stock_executor', 'rclpy', {'LASER_RCLPY_EXECUTOR': 'stock'}),
+        ('dds', 'dds', {}),
+    )
     # interleaved repeats: this VM's timings drift by +-10% from one run to the next, so a
     # ratio is taken within each repeat (in-process and ROS runs back to back) and the median kept
     reps = []
@@ -209,12 +275,21 @@ def main() -> int:
     res['closed_loop_repeats'] = {
         'repeats': len(reps),
         'in_process_traced_steps_per_s': [r['in_process']['traced']['steps_per_s'] for r in reps],
-        **{name: {'steps_per_s': [r[name]['steps_per_s'] for r in reps],
-                  'of_in_process_traced': [r[name]['of_in_process_traced'] for r in reps],
-                  'median_of_in_process_traced': med([r[name]['of_in_process_traced'] for r in reps]),
-                  'round_trip_p50_ms': [(r[name].get('round_trip_ms') or {}).get('p50') for r in reps]}
-           for name, _, _ in configs}}
-    res['closed_loop_with_recorder_rclpy'] = over_dds(ckpt, a.episodes, a.seed, True, domain, 'rclpy')
+        **{
+            name: {
+                'steps_per_s': [r[name]['steps_per_s'] for r in reps],
+                'of_in_process_traced': [r[name]['of_in_process_traced'] for r in reps],
+                'median_of_in_process_traced': med([r[name]['of_in_process_traced'] for r in reps]),
+                'round_trip_p50_ms': [
+                    (r[name].get('round_trip_ms') or {}).get('p50') for r in reps
+                ],
+            }
+            for name, _, _ in configs
+        },
+    }
+    res['closed_loop_with_recorder_rclpy'] = over_dds(
+        ckpt, a.episodes, a.seed, True, domain, 'rclpy'
+    )
     print(json.dumps(res, indent=2))
     return 0
 

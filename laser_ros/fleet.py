@@ -45,11 +45,17 @@ from typing import Any, NamedTuple
 
 from laser_ros import topics
 from laser_ros.comm.names import NameError_, normalize_namespace
-from laser_ros.policy_messages import (STATUS_NAME, ChunkWriter, OnNewSubscriber, answer_values,
-                                       identity_values, one_line)
+from laser_ros.policy_messages import (
+    STATUS_NAME,
+    ChunkWriter,
+    OnNewSubscriber,
+    answer_values,
+    identity_values,
+    one_line,
+)
 from laser_ros.topics import TOPICS
 
-BATCHING = ('exact', 'fast', 'none')   # laser_train.acting.build_fleet_actor's modes
+BATCHING = ('exact', 'fast', 'none')  # laser_train.acting.build_fleet_actor's modes
 
 
 class FleetConfig(NamedTuple):
@@ -77,18 +83,24 @@ def fleet_config(params: dict[str, Any]) -> FleetConfig:
         except NameError_ as e:
             raise ValueError(f'robot_namespaces: {e}') from None
         if '/' in namespaces:
-            raise ValueError("robot_namespaces: '/' is not a robot namespace (use robots:=0 for one robot)")
+            raise ValueError(
+                "robot_namespaces: '/' is not a robot namespace (use robots:=0 for one robot)"
+            )
         dup = sorted({x for x in namespaces if namespaces.count(x) > 1})
         if dup:
             raise ValueError(f'robot_namespaces: {", ".join(dup)} given twice')
     else:
         namespaces = [f'/robot_{i}' for i in range(n)]
-    seeds = [int(s) for s in params['seeds']] or [int(params['seed']) + i for i in range(len(namespaces))]
+    seeds = [int(s) for s in params['seeds']] or [
+        int(params['seed']) + i for i in range(len(namespaces))
+    ]
     if len(seeds) != len(namespaces):
         raise ValueError(f'seeds names {len(seeds)} seeds for {len(namespaces)} robots')
     batching = str(params['batching']).strip().lower()
     if batching not in BATCHING:
-        raise ValueError(f"batching must be one of {', '.join(BATCHING)}, got {params['batching']!r}")
+        raise ValueError(
+            f"batching must be one of {', '.join(BATCHING)}, got {params['batching']!r}"
+        )
     max_batch = int(params['max_batch'])
     if max_batch < 0:
         raise ValueError(f'max_batch must be >= 0, got {max_batch}')
@@ -107,8 +119,15 @@ def robot_topic(namespace: str, topic: str) -> str:
 
 
 class FleetPolicyNode:
-    def __init__(self, node: Any, fleet: Any, meta: dict[str, Any], params: dict[str, Any],
-                 config: FleetConfig, inference_path: str) -> None:
+    def __init__(
+        self,
+        node: Any,
+        fleet: Any,
+        meta: dict[str, Any],
+        params: dict[str, Any],
+        config: FleetConfig,
+        inference_path: str,
+    ) -> None:
         from laser_ros.comm import msg_type  # noqa: PLC0415
         from laser_train.acting import InputRejected  # noqa: PLC0415
 
@@ -129,25 +148,36 @@ class FleetPolicyNode:
         n = len(config.namespaces)
         self.received = [0] * n
         self.published = [0] * n
-        self._at_report = [(0, 0)] * n   # (rejected, wrong size) per robot at the last status
+        self._at_report = [(0, 0)] * n  # (rejected, wrong size) per robot at the last status
         self.queue: deque[tuple[int, Any, float]] = deque()
 
-        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
-                                              TOPICS[topics.DIAGNOSTICS].qos)
+        self.diag_pub = node.create_publisher(
+            self.DiagnosticArray, params['diagnostics_topic'], TOPICS[topics.DIAGNOSTICS].qos
+        )
         self.chunk_pubs, self.obs_subs = [], []
         for i, ns in enumerate(config.namespaces):
-            self.chunk_pubs.append(node.create_publisher(
-                self.chunks.JointTrajectory, robot_topic(ns, params['action_topic']),
-                TOPICS[topics.ACTION_CHUNK].qos))
-            sub = node.create_subscription('sensor_msgs/msg/JointState',
-                                           robot_topic(ns, params['observation_topic']),
-                                           lambda msg, i=i: self.on_observation(i, msg),
-                                           TOPICS[topics.OBSERVATION].qos)
+            self.chunk_pubs.append(
+                node.create_publisher(
+                    self.chunks.JointTrajectory,
+                    robot_topic(ns, params['action_topic']),
+                    TOPICS[topics.ACTION_CHUNK].qos,
+                )
+            )
+            sub = node.create_subscription(
+                'sensor_msgs/msg/JointState',
+                robot_topic(ns, params['observation_topic']),
+                lambda msg, i=i: self.on_observation(i, msg),
+                TOPICS[topics.OBSERVATION].qos,
+            )
             if hasattr(sub, 'max_sample_bytes'):  # as the single-robot node: bounded memory
                 sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
             self.obs_subs.append(sub)
-        node.create_timer(max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics)
-        node.create_timer(0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics))  # identity at once
+        node.create_timer(
+            max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics
+        )
+        node.create_timer(
+            0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics)
+        )  # identity at once
 
     # -- observations -> chunks ------------------------------------------------------------
     def on_observation(self, i: int, msg: Any) -> None:
@@ -167,7 +197,7 @@ class FleetPolicyNode:
             while len(self.queue) < cfg.max_batch and node.ok():
                 left = deadline - time.perf_counter()
                 if node.spin_once(max(0.0, left)) == 0 and left <= 0:
-                    break   # nothing else is ready: the tick is complete
+                    break  # nothing else is ready: the tick is complete
             self.flush()
 
     def flush(self) -> None:
@@ -177,20 +207,30 @@ class FleetPolicyNode:
         results = self.fleet.answer_batch([(i, msg.position, t) for i, msg, t in items])
         for (i, msg, _), r in zip(items, results):
             if isinstance(r, self.InputRejected):
-                self.log.warning(f'{self.cfg.namespaces[i]}: rejected observation: {one_line(r)}; '
-                                 'no action published', throttle_duration_sec=1.0)
+                self.log.warning(
+                    f'{self.cfg.namespaces[i]}: rejected observation: {one_line(r)}; '
+                    'no action published',
+                    throttle_duration_sec=1.0,
+                )
                 continue
             self.chunk_pubs[i].publish(self.chunks.message(msg.header, r))
             self.published[i] += 1
 
     # -- diagnostics -------------------------------------------------------------------------
     def robot_values(self, i: int) -> dict[str, str]:
-        return {'namespace': self.cfg.namespaces[i],
-                'observation_topic': self.obs_subs[i].topic_name,
-                'action_topic': self.chunk_pubs[i].topic_name,
-                'seed': str(self.cfg.seeds[i]),
-                **answer_values(self.fleet.robots[i], self.obs_subs[i], self.chunk_pubs[i],
-                                self.received[i], self.published[i])}
+        return {
+            'namespace': self.cfg.namespaces[i],
+            'observation_topic': self.obs_subs[i].topic_name,
+            'action_topic': self.chunk_pubs[i].topic_name,
+            'seed': str(self.cfg.seeds[i]),
+            **answer_values(
+                self.fleet.robots[i],
+                self.obs_subs[i],
+                self.chunk_pubs[i],
+                self.received[i],
+                self.published[i],
+            ),
+        }
 
     def values(self, robots: list[dict[str, str]]) -> dict[str, str]:
         f = self.fleet
@@ -208,14 +248,35 @@ class FleetPolicyNode:
             'batches': str(f.batches),
             'batch_size_mean': repr(f.batched_observations / f.batches) if f.batches else 'nan',
             'batch_size_max': str(f.largest_batch),
-            **{k: total(k) for k in ('observations_received', 'chunks_published', 'rejected_inputs',
-                                     'rejected_wrong_size', 'rejected_non_finite', 'rejected_out_of_range',
-                                     'rejected_malformed', 'rejected_oversized', 'rejected_bad_action')},
-            'dropped_observations': str(sum(map(int, dropped))) if all(x.isdigit() for x in dropped) else 'n/a',
-            'last_reject_reason': next((f'{r["namespace"]}: {r["last_reject_reason"]}' for r in robots
-                                        if r['last_reject_reason']), ''),
+            **{
+                k: total(k)
+                for k in (
+                    'observations_received',
+                    'chunks_published',
+                    'rejected_inputs',
+                    'rejected_wrong_size',
+                    'rejected_non_finite',
+                    'rejected_out_of_range',
+                    'rejected_malformed',
+                    'rejected_oversized',
+                    'rejected_bad_action',
+                )
+            },
+            'dropped_observations': str(sum(map(int, dropped)))
+            if all(x.isdigit() for x in dropped)
+            else 'n/a',
+            'last_reject_reason': next(
+                (
+                    f'{r["namespace"]}: {r["last_reject_reason"]}'
+                    for r in robots
+                    if r['last_reject_reason']
+                ),
+                '',
+            ),
             # the bridge waits until its chunks reach its readers: the fewest any robot has
-            'action_chunk_subscribers': str(min(int(r['action_chunk_subscribers']) for r in robots)),
+            'action_chunk_subscribers': str(
+                min(int(r['action_chunk_subscribers']) for r in robots)
+            ),
         }
         for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):
             v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
@@ -227,8 +288,13 @@ class FleetPolicyNode:
         for i, v in enumerate(robots):
             rejected, wrong = int(v['rejected_inputs']), int(v['rejected_wrong_size'])
             if wrong > self._at_report[i][1]:
-                level, message = 2, (f'observations of the wrong size: the checkpoint expects '
-                                     f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
+                level, message = (
+                    2,
+                    (
+                        f'observations of the wrong size: the checkpoint expects '
+                        f'{self.spec.obs_dim} values ({v["last_reject_reason"]})'
+                    ),
+                )
             elif rejected > self._at_report[i][0]:
                 level, message = 1, f'rejected inputs: {v["last_reject_reason"]}'
             else:
@@ -238,16 +304,24 @@ class FleetPolicyNode:
             statuses.append(self._status(f'{STATUS_NAME}{v["namespace"]}', level, message, v))
         v = self.values(robots)
         level, message, ns = max(levels, key=lambda x: x[0])
-        message = (f'{ns}: {message}' if level else
-                   f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots ({self.inference_path})')
+        message = (
+            f'{ns}: {message}'
+            if level
+            else f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots ({self.inference_path})'
+        )
         statuses.insert(0, self._status(STATUS_NAME, level, message, v))
-        self.diag_pub.publish(self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()),
-                                                   status=statuses))
+        self.diag_pub.publish(
+            self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()), status=statuses)
+        )
 
     def _status(self, name: str, level: int, message: str, v: dict[str, str]) -> Any:
-        return self.DiagnosticStatus(level=bytes([level]), name=name, message=message,
-                                     hardware_id=self.node.fully_qualified_name,
-                                     values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
+        return self.DiagnosticStatus(
+            level=bytes([level]),
+            name=name,
+            message=message,
+            hardware_id=self.node.fully_qualified_name,
+            values=[self.KeyValue(key=k, value=x) for k, x in v.items()],
+        )
 
 
 def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
@@ -257,8 +331,10 @@ def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
     fleet = fn.fleet
 
     def reseed(seed: int) -> None:
-        fn.cfg = fn.cfg._replace(seeds=[int(s) for s in fn.p['seeds']]
-                                 or [int(seed) + i for i in range(len(fleet.robots))])
+        fn.cfg = fn.cfg._replace(
+            seeds=[int(s) for s in fn.p['seeds']]
+            or [int(seed) + i for i in range(len(fleet.robots))]
+        )
         for srv, s in zip(fleet.robots, fn.cfg.seeds):
             srv.generator.manual_seed(int(s))
 
@@ -290,21 +366,39 @@ def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
 
     node.on_parameter_change('deterministic', set_deterministic)
     node.on_parameter_change('seed', set_seed)
-    node.on_parameter_change('checkpoint', lambda value: 'fleet mode has no hot swap; restart '
-                             'the node with -p checkpoint:=...')
+    node.on_parameter_change(
+        'checkpoint',
+        lambda value: 'fleet mode has no hot swap; restart the node with -p checkpoint:=...',
+    )
     node.create_service('std_srvs/srv/Trigger', '~/reset', reset)
 
 
-def run_fleet(node: Any, server: Any, meta: dict[str, Any], params: dict[str, Any], config: FleetConfig,
-              path: str) -> None:
+def run_fleet(
+    node: Any,
+    server: Any,
+    meta: dict[str, Any],
+    params: dict[str, Any],
+    config: FleetConfig,
+    path: str,
+) -> None:
     """Serve the fleet of ``config`` with the single-robot node's ``server`` actor until shutdown."""
     from laser_train.acting import FleetServer, build_fleet_actor  # noqa: PLC0415
 
     single = server.policy
-    actor = build_fleet_actor(single, config.batching, largest=config.max_batch,
-                              fast_path=bool(params['fast_path']), onnx=(path == 'onnx'))
-    fleet = FleetServer(getattr(single, 'eager', single), actor, seeds=config.seeds,
-                        deterministic=bool(params['deterministic']), device=params['device'])
+    actor = build_fleet_actor(
+        single,
+        config.batching,
+        largest=config.max_batch,
+        fast_path=bool(params['fast_path']),
+        onnx=(path == 'onnx'),
+    )
+    fleet = FleetServer(
+        getattr(single, 'eager', single),
+        actor,
+        seeds=config.seeds,
+        deterministic=bool(params['deterministic']),
+        device=params['device'],
+    )
     inference = f'{path} (batch 1); batching {config.batching}: {actor.description}'
     fn = FleetPolicyNode(node, fleet, meta, params, config, inference)
     live_fleet_parameters(node, fn)
@@ -318,10 +412,13 @@ def run_fleet(node: Any, server: Any, meta: dict[str, Any], params: dict[str, An
         f'{"deterministic" if params["deterministic"] else "stochastic"}) from {meta["directory"]}: '
         f'a fleet of {n} robots, answering {fn.obs_subs[0].topic_name} on {fn.chunk_pubs[0].topic_name}'
         + (f' ... {fn.obs_subs[-1].topic_name} on {fn.chunk_pubs[-1].topic_name}' if n > 1 else '')
-        + f'; up to {config.max_batch} observations per forward pass')
+        + f'; up to {config.max_batch} observations per forward pass'
+    )
     print('READY', flush=True)
     fn.spin()
     f = fleet
-    node.get_logger().info(f'answered {sum(fn.published)} of {sum(fn.received)} observations from '
-                           f'{n} robots in {f.batches} forward passes'
-                           + (f' (mean batch {f.batched_observations / f.batches:.2f})' if f.batches else ''))
+    node.get_logger().info(
+        f'answered {sum(fn.published)} of {sum(fn.received)} observations from '
+        f'{n} robots in {f.batches} forward passes'
+        + (f' (mean batch {f.batched_observations / f.batches:.2f})' if f.batches else '')
+    )

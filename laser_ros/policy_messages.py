@@ -28,11 +28,12 @@ def _count_or_na(n: int | None) -> str:
 def one_line(text: str, limit: int = 300) -> str:
     """``text`` on one line of at most ``limit`` characters (log lines, diagnostics values)."""
     text = ' '.join(str(text).split())
-    return text if len(text) <= limit else text[:limit - 3] + '...'
+    return text if len(text) <= limit else text[: limit - 3] + '...'
 
 
-def answer_values(srv: Any, sub: Any, chunk_pub: Any, received: int,
-                  published: int) -> dict[str, str]:
+def answer_values(
+    srv: Any, sub: Any, chunk_pub: Any, received: int, published: int
+) -> dict[str, str]:
     """The /diagnostics counters of one robot's observation -> chunk path (``srv`` a
     PolicyServer, ``sub`` its observation subscription, ``chunk_pub`` its chunk publisher): shared
     by the single-robot status and each fleet robot's."""
@@ -47,8 +48,9 @@ def answer_values(srv: Any, sub: Any, chunk_pub: Any, received: int,
         # or undecodable): from the publisher's sequence numbers (rclpy backend; 'n/a' where
         # the transport has none); observations_received + this = what the publisher sent
         'dropped_observations': _count_or_na(getattr(sub, 'lost', None)),
-        'rejected_inputs': str(sum(v for k, v in rej.items() if k != 'bad_action')
-                               + malformed + oversized),
+        'rejected_inputs': str(
+            sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized
+        ),
         'rejected_wrong_size': str(rej.get('wrong_size', 0)),
         'rejected_non_finite': str(rej.get('non_finite', 0)),
         'rejected_out_of_range': str(rej.get('out_of_range', 0)),
@@ -56,11 +58,12 @@ def answer_values(srv: Any, sub: Any, chunk_pub: Any, received: int,
         'rejected_oversized': str(oversized),
         # the policy's own fault (never an input's): a chunk it produced and the node withheld
         'rejected_bad_action': str(rej.get('bad_action', 0)),
-        'last_reject_reason': one_line(srv.last_rejection
-                                       or str(getattr(sub, 'last_drop_reason', ''))),
+        'last_reject_reason': one_line(
+            srv.last_rejection or str(getattr(sub, 'last_drop_reason', ''))
+        ),
         'action_chunk_subscribers': str(chunk_pub.get_subscription_count()),
     }
-    for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):   # arrival at the node -> chunk ready
+    for k in ('p50_ms', 'p99_ms', 'max_ms', 'mean_ms'):  # arrival at the node -> chunk ready
         v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
     return v
 
@@ -91,8 +94,9 @@ class ChunkWriter:
         self.Time = msg_type('builtin_interfaces/msg/Time')
         self.joint_names = [f'a{i}' for i in range(spec.action_dim)]
         dt_ns = int(round(float(spec.control_dt) * 1e9))
-        self.times = [(j * dt_ns // 1_000_000_000, j * dt_ns % 1_000_000_000)
-                      for j in range(spec.horizon)]
+        self.times = [
+            (j * dt_ns // 1_000_000_000, j * dt_ns % 1_000_000_000) for j in range(spec.horizon)
+        ]
 
     def message(self, header: Any, chunk: Any) -> Any:
         out = self.JointTrajectory()
@@ -100,13 +104,16 @@ class ChunkWriter:
         out.header = self.Header(stamp=stamp, frame_id=header.frame_id)
         out.joint_names = list(self.joint_names)
         Point, Duration = self.Point, self.Duration
-        out.points = [Point(positions=row.tolist(), time_from_start=Duration(sec=s, nanosec=ns))
-                      for row, (s, ns) in zip(chunk, self.times)]
+        out.points = [
+            Point(positions=row.tolist(), time_from_start=Duration(sec=s, nanosec=ns))
+            for row, (s, ns) in zip(chunk, self.times)
+        ]
         return out
 
 
-def identity_values(meta: dict[str, Any], params: dict[str, Any], spec: Any,
-                    inference_path: str) -> dict[str, str]:
+def identity_values(
+    meta: dict[str, Any], params: dict[str, Any], spec: Any, inference_path: str
+) -> dict[str, str]:
     """The model identity of the /diagnostics status (the bridge checks the sizes)."""
     return {
         'checkpoint': str(meta.get('directory', params['checkpoint'])),
@@ -124,4 +131,3 @@ def identity_values(meta: dict[str, Any], params: dict[str, Any], spec: Any,
         'device': str(params['device']),
         'inference_path': inference_path,
     }
-

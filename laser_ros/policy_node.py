@@ -45,8 +45,15 @@ from typing import Any
 
 from laser_ros import topics
 from laser_ros.comm import create_node, msg_type
-from laser_ros.policy_messages import (STATUS_NAME, ChunkWriter, OnNewSubscriber, answer_values,
-                                       identity_values, one_line, stamp_ns)
+from laser_ros.policy_messages import (
+    STATUS_NAME,
+    ChunkWriter,
+    OnNewSubscriber,
+    answer_values,
+    identity_values,
+    one_line,
+    stamp_ns,
+)
 from laser_ros.topics import TOPICS
 
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / 'policies' / 'cube-single-play-task2')
@@ -57,43 +64,95 @@ DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / 'policies' / 'cube-si
 # read_only changes while the node runs (live_parameters).
 RO: dict[str, Any] = {'read_only': True}
 PARAMETERS: dict[str, tuple[Any, ...]] = {
-    'checkpoint': (DEFAULT_CHECKPOINT, str, 'policy directory (policy.json + policy.safetensors), '
-                   'its policy.json, a training run directory or its checkpoints/latest; a set '
-                   'at run time loads and verifies the new folder, then swaps (same sizes only)'),
+    'checkpoint': (
+        DEFAULT_CHECKPOINT,
+        str,
+        'policy directory (policy.json + policy.safetensors), '
+        'its policy.json, a training run directory or its checkpoints/latest; a set '
+        'at run time loads and verifies the new folder, then swaps (same sizes only)',
+    ),
     'device': ('cpu', str, 'torch device', RO),
     'deterministic': (False, bool, 'w = 0 instead of w ~ q_B (no sampling noise)'),
-    'seed': (0, int, 'seed of the sampling-noise generator (one draw per answered observation); '
-                     'a set at run time reseeds it', {'min': 0}),
-    'threads': (1, int, 'torch intra-op threads (batch 1: more threads do not help)',
-                {**RO, 'min': 1, 'max': 1024}),
+    'seed': (
+        0,
+        int,
+        'seed of the sampling-noise generator (one draw per answered observation); '
+        'a set at run time reseeds it',
+        {'min': 0},
+    ),
+    'threads': (
+        1,
+        int,
+        'torch intra-op threads (batch 1: more threads do not help)',
+        {**RO, 'min': 1, 'max': 1024},
+    ),
     'fast_path': (True, bool, 'use the traced act function (only if bit-identical to eager)', RO),
-    'runtime': ('torch', str, "'torch' (eager or traced, see fast_path) or 'onnx' (onnxruntime, "
-                'onnx_file)', {**RO, 'choices': ('torch', 'onnx')}),
-    'onnx_file': ('', str, "runtime onnx: the laser-train export file ('' -> <policy dir>/"
-                  'policy.onnx)', RO),
+    'runtime': (
+        'torch',
+        str,
+        "'torch' (eager or traced, see fast_path) or 'onnx' (onnxruntime, onnx_file)",
+        {**RO, 'choices': ('torch', 'onnx')},
+    ),
+    'onnx_file': (
+        '',
+        str,
+        "runtime onnx: the laser-train export file ('' -> <policy dir>/policy.onnx)",
+        RO,
+    ),
     'observation_topic': ('/laser/observation', str, 'input: sensor_msgs/JointState', RO),
     'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory', RO),
     'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray', RO),
-    'diagnostics_period_s': (1.0, float, 'period of the /diagnostics status',
-                             {**RO, 'min': 0.05, 'max': 3600.0}),
-    'managed': (False, bool, 'a lifecycle node: starts unconfigured; configure loads the policy, '
-                'activate serves (lifecycle_msgs ChangeState; rclpy backend)', RO),
+    'diagnostics_period_s': (
+        1.0,
+        float,
+        'period of the /diagnostics status',
+        {**RO, 'min': 0.05, 'max': 3600.0},
+    ),
+    'managed': (
+        False,
+        bool,
+        'a lifecycle node: starts unconfigured; configure loads the policy, '
+        'activate serves (lifecycle_msgs ChangeState; rclpy backend)',
+        RO,
+    ),
     # fleet mode (laser_ros.fleet): 0 robots and no namespaces = the single robot above
-    'robots': (0, int, 'fleet mode: serve N robots, robot i on /robot_<i>/<observation_topic> -> '
-                       '/robot_<i>/<action_topic> (0: one robot on observation_topic, '
-                       'action_topic)', {**RO, 'min': 0, 'max': 4096}),
-    'robot_namespaces': ([], 'string[]', 'fleet mode with these robot namespaces instead of '
-                         '/robot_<i> (robots, if set, must equal their number)', RO),
+    'robots': (
+        0,
+        int,
+        'fleet mode: serve N robots, robot i on /robot_<i>/<observation_topic> -> '
+        '/robot_<i>/<action_topic> (0: one robot on observation_topic, '
+        'action_topic)',
+        {**RO, 'min': 0, 'max': 4096},
+    ),
+    'robot_namespaces': (
+        [],
+        'string[]',
+        'fleet mode with these robot namespaces instead of '
+        '/robot_<i> (robots, if set, must equal their number)',
+        RO,
+    ),
     'seeds': ([], 'int[]', "fleet mode: robot i's noise seed (empty: seed + i)", RO),
-    'batching': ('exact', str, "fleet mode: 'exact' (one forward pass per tick, every chunk "
-                 "bit-identical to a single-robot node's), 'fast' (batched matmuls: equal to float "
-                 "tolerance) or 'none' (one forward pass per observation)",
-                 {**RO, 'choices': ('exact', 'fast', 'none')}),
-    'max_batch': (0, int, 'fleet mode: most observations in one forward pass (0: the number of '
-                  'robots)', {**RO, 'min': 0}),
-    'batch_window_s': (0.0, float, 'fleet mode: after the first observation of a tick wait this '
-                       'long for more (0: take what has arrived, no added latency)',
-                       {**RO, 'min': 0.0, 'max': 1.0}),
+    'batching': (
+        'exact',
+        str,
+        "fleet mode: 'exact' (one forward pass per tick, every chunk "
+        "bit-identical to a single-robot node's), 'fast' (batched matmuls: equal to float "
+        "tolerance) or 'none' (one forward pass per observation)",
+        {**RO, 'choices': ('exact', 'fast', 'none')},
+    ),
+    'max_batch': (
+        0,
+        int,
+        'fleet mode: most observations in one forward pass (0: the number of robots)',
+        {**RO, 'min': 0},
+    ),
+    'batch_window_s': (
+        0.0,
+        float,
+        'fleet mode: after the first observation of a tick wait this '
+        'long for more (0: take what has arrived, no added latency)',
+        {**RO, 'min': 0.0, 'max': 1.0},
+    ),
 }
 
 
@@ -116,22 +175,44 @@ def parameter_rows(table: dict[str, tuple[Any, ...]]) -> list[dict[str, str]]:
     for name, e in table.items():
         x = _extras(e)
         ptype = P.normalize_type(e[1])
-        d = _Declared(ptype, e[0], e[2], bool(x.get('read_only')), x.get('min'), x.get('max'),
-                      tuple(x['choices']) if 'choices' in x else None, e[0])
+        d = _Declared(
+            ptype,
+            e[0],
+            e[2],
+            bool(x.get('read_only')),
+            x.get('min'),
+            x.get('max'),
+            tuple(x['choices']) if 'choices' in x else None,
+            e[0],
+        )
         default = e[0]
-        text = ('true' if default else 'false') if isinstance(default, bool) else (
-            f"'{default}'" if isinstance(default, str) else repr(default))
+        text = (
+            ('true' if default else 'false')
+            if isinstance(default, bool)
+            else (f"'{default}'" if isinstance(default, str) else repr(default))
+        )
         if name == 'checkpoint':
-            text = "'<package>/policies/cube-single-play-task2'"   # not this machine's path
-        rows.append({'name': name, 'type': ptype, 'default': text, 'range': range_text(d),
-                     'changes': 'read-only' if d.read_only else 'live', 'description': e[2]})
+            text = "'<package>/policies/cube-single-play-task2'"  # not this machine's path
+        rows.append(
+            {
+                'name': name,
+                'type': ptype,
+                'default': text,
+                'range': range_text(d),
+                'changes': 'read-only' if d.read_only else 'live',
+                'description': e[2],
+            }
+        )
     return rows
 
 
 def parameter_help(prog: str, table: dict[str, tuple[Any, ...]]) -> str:
     """The --help text: usage and every parameter with type, default, range, live/read-only."""
-    lines = [f'usage: {prog} [--help] [--ros-args -p NAME:=VALUE ... | --params-file FILE]', '',
-             'parameters (set with --ros-args -p NAME:=VALUE; "live": also with ros2 param set):']
+    lines = [
+        f'usage: {prog} [--help] [--ros-args -p NAME:=VALUE ... | --params-file FILE]',
+        '',
+        'parameters (set with --ros-args -p NAME:=VALUE; "live": also with ros2 param set):',
+    ]
     for r in parameter_rows(table):
         rng = f', {r["range"]}' if r['range'] else ''
         lines.append(f'  {r["name"]} ({r["type"]}, default {r["default"]}{rng}, {r["changes"]})')
@@ -141,12 +222,16 @@ def parameter_help(prog: str, table: dict[str, tuple[Any, ...]]) -> str:
 
 def parameter_table_markdown(table: dict[str, tuple[Any, ...]]) -> str:
     """The parameter table of docs/ros.md, generated from the descriptors (so it cannot drift)."""
-    out = ['| parameter | type | default | range | changes | description |',
-           '|---|---|---|---|---|---|']
+    out = [
+        '| parameter | type | default | range | changes | description |',
+        '|---|---|---|---|---|---|',
+    ]
     for r in parameter_rows(table):
         desc = r['description'].replace('|', '\\|')
-        out.append(f"| `{r['name']}` | {r['type']} | `{r['default']}` | {r['range']} | "
-                   f"{r['changes']} | {desc} |")
+        out.append(
+            f"| `{r['name']}` | {r['type']} | `{r['default']}` | {r['range']} | "
+            f"{r['changes']} | {desc} |"
+        )
     return '\n'.join(out)
 
 
@@ -167,12 +252,20 @@ def handle_command_line(argv: list[str], prog: str, table: dict[str, tuple[Any, 
     while k < len(rest):
         a = rest[k]
         if a in ('-p', '--param', '-r', '--remap', '--params-file') and k + 1 < len(rest):
-            print(f"warning: '{a} {rest[k + 1]}' is outside --ros-args and is ignored; use "
-                  f'{prog} --ros-args {a} {rest[k + 1]}', file=sys.stderr, flush=True)
+            print(
+                f"warning: '{a} {rest[k + 1]}' is outside --ros-args and is ignored; use "
+                f'{prog} --ros-args {a} {rest[k + 1]}',
+                file=sys.stderr,
+                flush=True,
+            )
             k += 2
             continue
-        print(f"warning: argument {a!r} is ignored (parameters go after --ros-args; see "
-              f'{prog} --help)', file=sys.stderr, flush=True)
+        print(
+            f"warning: argument {a!r} is ignored (parameters go after --ros-args; see "
+            f'{prog} --help)',
+            file=sys.stderr,
+            flush=True,
+        )
         k += 1
 
 
@@ -189,8 +282,10 @@ def check_topics(node: Any, params: dict[str, Any]) -> None:
         except (NameError_, ValueError) as e:
             raise SystemExit(f'error: parameter {key}:={params[key]!r}: {one_line(e)}') from None
     if resolved['observation_topic'] == resolved['action_topic']:
-        raise SystemExit(f"error: observation_topic and action_topic are both "
-                         f"{resolved['action_topic']!r}: the node would answer its own chunks")
+        raise SystemExit(
+            f"error: observation_topic and action_topic are both "
+            f"{resolved['action_topic']!r}: the node would answer its own chunks"
+        )
 
 
 class PolicyNode:
@@ -216,23 +311,28 @@ class PolicyNode:
         self.spec: Any = None
         self.chunks: Any = None
         self.active = False
-        self.generation = 0              # +1 per policy loaded (configure, hot swap)
-        self.since_stamp = ''            # stamp of the first observation this policy answered
-        self.last_change = ''            # the last live parameter change or reset
+        self.generation = 0  # +1 per policy loaded (configure, hot swap)
+        self.since_stamp = ''  # stamp of the first observation this policy answered
+        self.last_change = ''  # the last live parameter change or reset
         self.received = self.published = self.unanswered_inactive = 0
-        self._at_report = (0, 0, 0)      # rejected, wrong size, dropped at the last status
+        self._at_report = (0, 0, 0)  # rejected, wrong size, dropped at the last status
         self.JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
         self.Header = msg_type('std_msgs/msg/Header')
         self.DiagnosticArray = msg_type('diagnostic_msgs/msg/DiagnosticArray')
         self.DiagnosticStatus = msg_type('diagnostic_msgs/msg/DiagnosticStatus')
         self.KeyValue = msg_type('diagnostic_msgs/msg/KeyValue')
-        self.chunk_pub = node.create_publisher(self.JointTrajectory, params['action_topic'],
-                                               TOPICS[topics.ACTION_CHUNK].qos)
-        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'],
-                                              TOPICS[topics.DIAGNOSTICS].qos)
-        self.obs_sub = node.create_subscription('sensor_msgs/msg/JointState',
-                                                params['observation_topic'], self.on_observation,
-                                                TOPICS[topics.OBSERVATION].qos)
+        self.chunk_pub = node.create_publisher(
+            self.JointTrajectory, params['action_topic'], TOPICS[topics.ACTION_CHUNK].qos
+        )
+        self.diag_pub = node.create_publisher(
+            self.DiagnosticArray, params['diagnostics_topic'], TOPICS[topics.DIAGNOSTICS].qos
+        )
+        self.obs_sub = node.create_subscription(
+            'sensor_msgs/msg/JointState',
+            params['observation_topic'],
+            self.on_observation,
+            TOPICS[topics.OBSERVATION].qos,
+        )
         node.create_timer(float(params['diagnostics_period_s']), self.publish_diagnostics)
         node.create_timer(0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics))
         self._live('deterministic', self.set_deterministic)
@@ -265,11 +365,13 @@ class PolicyNode:
 
     def describe(self) -> str:
         spec, meta = self.spec, self.meta
-        return (f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
-                f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
-                f'sha256 {str(meta["weights_sha256"])[:12]}; {self.inference_path}; seed '
-                f'{self.p["seed"]}, {"deterministic" if self.p["deterministic"] else "stochastic"}'
-                f') from {meta["directory"]}')
+        return (
+            f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
+            f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
+            f'sha256 {str(meta["weights_sha256"])[:12]}; {self.inference_path}; seed '
+            f'{self.p["seed"]}, {"deterministic" if self.p["deterministic"] else "stochastic"}'
+            f') from {meta["directory"]}'
+        )
 
     # -- lifecycle transitions (managed:=true) -----------------------------------------------
     def on_configure(self) -> str | None:
@@ -295,7 +397,7 @@ class PolicyNode:
         self.meta, self.inference_path = {}, ''
         import gc  # noqa: PLC0415
 
-        gc.collect()   # the model's tensors go now, not at some later collection
+        gc.collect()  # the model's tensors go now, not at some later collection
         self.publish_diagnostics()
         return None
 
@@ -329,7 +431,7 @@ class PolicyNode:
         """Load and verify ``value`` beside the running policy (which keeps answering meanwhile),
         then switch between two observations if its sizes match; else the reason it is refused."""
         if self.server is None:
-            return None   # unconfigured: configure loads it
+            return None  # unconfigured: configure loads it
         loaded = load_beside(self.node, {**self.p, 'checkpoint': value})
         if isinstance(loaded, str):
             return f'{loaded}; the running policy keeps serving'
@@ -342,8 +444,10 @@ class PolicyNode:
         carry_state(self.server, server)
         old = str(self.meta.get('weights_sha256', ''))[:12]
         self.install(server, meta, path)
-        self.log.info(f'hot swap: sha256 {old} -> {str(meta["weights_sha256"])[:12]} '
-                      f'(policy {self.generation}); {self.describe()}')
+        self.log.info(
+            f'hot swap: sha256 {old} -> {str(meta["weights_sha256"])[:12]} '
+            f'(policy {self.generation}); {self.describe()}'
+        )
         return None
 
     def reset(self, request: Any, response: Any) -> Any:
@@ -377,8 +481,10 @@ class PolicyNode:
         try:
             chunk = self.server.answer(msg.position)
         except self.InputRejected as e:
-            self.log.warning(f'rejected observation: {one_line(e)}; no action published',
-                             throttle_duration_sec=1.0)
+            self.log.warning(
+                f'rejected observation: {one_line(e)}; no action published',
+                throttle_duration_sec=1.0,
+            )
             return
         self.chunk_pub.publish(self.chunks.message(msg.header, chunk))
         self.published += 1
@@ -387,22 +493,36 @@ class PolicyNode:
 
     # -- diagnostics -------------------------------------------------------------------------
     def state(self) -> str:
-        return 'active' if self.active and self.server is not None else (
-            'inactive' if self.server is not None else 'unconfigured')
+        return (
+            'active'
+            if self.active and self.server is not None
+            else ('inactive' if self.server is not None else 'unconfigured')
+        )
 
     def values(self) -> dict[str, str]:
-        v = {'lifecycle_state': self.state(), 'managed': str(int(self.node.managed)),
-             'policy_generation': str(self.generation),
-             # chunks answering observations stamped from here on come from this policy
-             'policy_since_stamp_ns': self.since_stamp,
-             'last_parameter_change': self.last_change,
-             'unanswered_inactive': str(self.unanswered_inactive)}
+        v = {
+            'lifecycle_state': self.state(),
+            'managed': str(int(self.node.managed)),
+            'policy_generation': str(self.generation),
+            # chunks answering observations stamped from here on come from this policy
+            'policy_since_stamp_ns': self.since_stamp,
+            'last_parameter_change': self.last_change,
+            'unanswered_inactive': str(self.unanswered_inactive),
+        }
         if self.server is None:
-            return {**v, 'checkpoint': str(self.p['checkpoint']), 'seed': str(self.p['seed']),
-                    'deterministic': str(int(bool(self.p['deterministic'])))}
-        return {**identity_values(self.meta, self.p, self.spec, self.inference_path),
-                **answer_values(self.server, self.obs_sub, self.chunk_pub, self.received,
-                                self.published), **v}
+            return {
+                **v,
+                'checkpoint': str(self.p['checkpoint']),
+                'seed': str(self.p['seed']),
+                'deterministic': str(int(bool(self.p['deterministic']))),
+            }
+        return {
+            **identity_values(self.meta, self.p, self.spec, self.inference_path),
+            **answer_values(
+                self.server, self.obs_sub, self.chunk_pub, self.received, self.published
+            ),
+            **v,
+        }
 
     def status(self, v: dict[str, str]) -> tuple[int, str]:
         if self.server is None or not self.active:
@@ -410,13 +530,17 @@ class PolicyNode:
         rejected, wrong = int(v['rejected_inputs']), int(v['rejected_wrong_size'])
         dropped = v['dropped_observations']
         if wrong > self._at_report[1]:
-            return 2, (f'observations of the wrong size: the checkpoint expects '
-                       f'{self.spec.obs_dim} values ({v["last_reject_reason"]})')
+            return 2, (
+                f'observations of the wrong size: the checkpoint expects '
+                f'{self.spec.obs_dim} values ({v["last_reject_reason"]})'
+            )
         if rejected > self._at_report[0]:
             return 1, f'rejected inputs: {v["last_reject_reason"]}'
         if dropped.isdigit() and int(dropped) > self._at_report[2]:
-            return 1, (f'{dropped} observations dropped unread so far (sent faster than '
-                       f'answered: the keep-last queue overwrote them)')
+            return 1, (
+                f'{dropped} observations dropped unread so far (sent faster than '
+                f'answered: the keep-last queue overwrote them)'
+            )
         return 0, f'ok: {v["agent"]} policy for {v["env"]} ({self.inference_path})'
 
     def publish_diagnostics(self) -> None:
@@ -424,20 +548,30 @@ class PolicyNode:
         level, message = self.status(v)
         if self.server is not None:
             dropped = v['dropped_observations']
-            self._at_report = (int(v['rejected_inputs']), int(v['rejected_wrong_size']),
-                               int(dropped) if dropped.isdigit() else self._at_report[2])
-        st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=message,
-                                   hardware_id=self.node.fully_qualified_name,
-                                   values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
-        self.diag_pub.publish(self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()),
-                                                   status=[st]))
+            self._at_report = (
+                int(v['rejected_inputs']),
+                int(v['rejected_wrong_size']),
+                int(dropped) if dropped.isdigit() else self._at_report[2],
+            )
+        st = self.DiagnosticStatus(
+            level=bytes([level]),
+            name=STATUS_NAME,
+            message=message,
+            hardware_id=self.node.fully_qualified_name,
+            values=[self.KeyValue(key=k, value=x) for k, x in v.items()],
+        )
+        self.diag_pub.publish(
+            self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()), status=[st])
+        )
 
 
 def size_mismatch(old: Any, new: Any) -> str:
     """'' when a policy of spec ``new`` can replace one of spec ``old`` for the same robot."""
-    diffs = [f'{k} {getattr(new, k)} (running: {getattr(old, k)})'
-             for k in ('obs_dim', 'action_dim', 'horizon', 'control_dt')
-             if getattr(old, k) != getattr(new, k)]
+    diffs = [
+        f'{k} {getattr(new, k)} (running: {getattr(old, k)})'
+        for k in ('obs_dim', 'action_dim', 'horizon', 'control_dt')
+        if getattr(old, k) != getattr(new, k)
+    ]
     return ('sizes differ: ' + ', '.join(diffs)) if diffs else ''
 
 
@@ -462,17 +596,22 @@ def load_beside(node: Any, params: dict[str, Any]) -> tuple[Any, dict[str, Any],
     return result['ok'] if 'ok' in result else result['error']
 
 
-
 def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
     """(PolicyServer, metadata, inference path) for the node's parameters
     (``laser_train.acting.load_policy_server``); raises CheckpointError or DeviceError (one
     line)."""
     from laser_train.acting import load_policy_server  # noqa: PLC0415  (torch: only to act)
 
-    return load_policy_server(params['checkpoint'], device=params['device'],
-                              threads=int(params['threads']), runtime=params['runtime'],
-                              onnx_file=params['onnx_file'], fast_path=bool(params['fast_path']),
-                              deterministic=bool(params['deterministic']), seed=int(params['seed']))
+    return load_policy_server(
+        params['checkpoint'],
+        device=params['device'],
+        threads=int(params['threads']),
+        runtime=params['runtime'],
+        onnx_file=params['onnx_file'],
+        fast_path=bool(params['fast_path']),
+        deterministic=bool(params['deterministic']),
+        seed=int(params['seed']),
+    )
 
 
 def load_error_text(checkpoint: Any, e: BaseException) -> str:
@@ -490,18 +629,22 @@ def run_single(node: Any, params: dict[str, Any]) -> None:
         if reason is not None:
             raise SystemExit(f'error: {reason}')
         pn.active = True
-        node.get_logger().info(f'{pn.describe()}: answering {pn.obs_sub.topic_name} on '
-                               f'{pn.chunk_pub.topic_name}')
+        node.get_logger().info(
+            f'{pn.describe()}: answering {pn.obs_sub.topic_name} on {pn.chunk_pub.topic_name}'
+        )
     else:
-        node.get_logger().info('managed: unconfigured; configure loads '
-                               f'{params["checkpoint"]} (lifecycle_msgs ChangeState on '
-                               f'{node.fully_qualified_name}/change_state)')
+        node.get_logger().info(
+            'managed: unconfigured; configure loads '
+            f'{params["checkpoint"]} (lifecycle_msgs ChangeState on '
+            f'{node.fully_qualified_name}/change_state)'
+        )
     print('READY', flush=True)
     node.spin()
     lat = pn.server.latency_stats_ms() if pn.server is not None else {}
-    node.get_logger().info(f'answered {pn.published} of {pn.received} observations'
-                           + (f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms"
-                              if lat else ''))
+    node.get_logger().info(
+        f'answered {pn.published} of {pn.received} observations'
+        + (f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms" if lat else '')
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -521,8 +664,10 @@ def main(argv: list[str] | None = None) -> int:
             run_single(node, params)
             return 0
         if managed:
-            raise SystemExit('error: managed:=true serves one robot; fleet mode (robots, '
-                             'robot_namespaces) is not a lifecycle node')
+            raise SystemExit(
+                'error: managed:=true serves one robot; fleet mode (robots, '
+                'robot_namespaces) is not a lifecycle node'
+            )
         try:
             config = fleet.fleet_config(params)
         except ValueError as e:

@@ -7,6 +7,7 @@ these are the defaults and the names the analysis looks for in a bag.
 An ``optional`` topic is published only when a node is asked to (the bridge's camera): a bag
 without it is complete, and the analysis does not warn that it is missing.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -34,11 +35,14 @@ TOPICS: dict[str, Topic] = {
     # transient-local, so a recorder that discovers a (re)started policy node later than the
     # bridge does still gets the chunks sent in between; the bridge reads it volatile
     # (BRIDGE_CHUNK_QOS): it acts only on chunks that answer its own observations
-    ACTION_CHUNK: Topic("trajectory_msgs/msg/JointTrajectory",
-                        QoSProfile(depth=100, durability=TRANSIENT_LOCAL)),
+    ACTION_CHUNK: Topic(
+        "trajectory_msgs/msg/JointTrajectory", QoSProfile(depth=100, durability=TRANSIENT_LOCAL)
+    ),
     STEP: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100)),
     EFFECTOR: Topic("geometry_msgs/msg/PointStamped", QoSProfile(depth=100)),
-    EPISODE: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100, durability=TRANSIENT_LOCAL)),
+    EPISODE: Topic(
+        "diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=100, durability=TRANSIENT_LOCAL)
+    ),
     CLOCK: Topic("rosgraph_msgs/msg/Clock", QoSProfile(depth=1, reliability=BEST_EFFORT)),
     DIAGNOSTICS: Topic("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(depth=10)),
     # only with the bridge's camera:=true; reliable, so a recorded video has no gaps

@@ -13,6 +13,7 @@ The node layer (``laser_ros``) imports no torch; every torch step of serving a p
   matmuls (``fast``) or one pass per observation (``none``), checked at start-up;
 * ``load_policy_server``: a policy directory -> a checked server on the eager, traced or ONNX path.
 """
+
 from __future__ import annotations
 
 import copy
@@ -28,7 +29,7 @@ import torch.nn.functional as F
 
 from .policy import ChunkPolicy, CheckpointError, load_policy, resolve_policy_dir, weights_digest
 
-FAST_ATOL = 1e-4   # as the ONNX export's parity check
+FAST_ATOL = 1e-4  # as the ONNX export's parity check
 # ATen's baddbmm runs one MKL addmm per batch item (the kernel F.linear runs at batch 1) only
 # when an item's product has at least this many multiply-adds; smaller ones take a naive loop
 ATEN_SMALL_BMM = 400
@@ -37,7 +38,7 @@ ATEN_SMALL_BMM = 400
 def one_line(text: Any, limit: int = 300) -> str:
     """``text`` on one line of at most ``limit`` characters."""
     text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # ---------------------------------------------------------------------------- one robot
@@ -48,8 +49,15 @@ class InputRejected(ValueError):
 
 
 class PolicyServer:
-    def __init__(self, policy: ChunkPolicy, *, deterministic: bool = False, seed: int = 0,
-                 device: str = "cpu", latency_window: int = 1000):
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        *,
+        deterministic: bool = False,
+        seed: int = 0,
+        device: str = "cpu",
+        latency_window: int = 1000,
+    ):
         self.policy = policy.to(device).eval()
         self.spec = policy.spec
         self.device = device
@@ -71,8 +79,10 @@ class PolicyServer:
         InputRejected."""
         obs = np.asarray(observation, dtype=np.float64).reshape(-1)
         if obs.shape[0] != self.spec.obs_dim:
-            raise self._reject("wrong_size", f"observation has {obs.shape[0]} values, the policy "
-                                             f"expects {self.spec.obs_dim}")
+            raise self._reject(
+                "wrong_size",
+                f"observation has {obs.shape[0]} values, the policy expects {self.spec.obs_dim}",
+            )
         if not np.isfinite(obs).all():
             bad = int(np.flatnonzero(~np.isfinite(obs))[0])
             raise self._reject("non_finite", f"observation value {bad} is {obs[bad]}")
@@ -80,8 +90,9 @@ class PolicyServer:
         big = np.abs(obs) > np.finfo(np.float32).max
         if big.any():
             bad = int(np.flatnonzero(big)[0])
-            raise self._reject("out_of_range", f"observation value {bad} is {obs[bad]:g}, beyond "
-                                               "float32's range")
+            raise self._reject(
+                "out_of_range", f"observation value {bad} is {obs[bad]:g}, beyond float32's range"
+            )
         return torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
 
     def check(self, out: np.ndarray) -> np.ndarray:
@@ -90,8 +101,9 @@ class PolicyServer:
         # The policy clips, but a deployed node checks again: a non-finite weight path must never
         # reach the robot.
         if not np.isfinite(out).all() or np.abs(out).max() > 1.0:
-            raise self._reject("bad_action", "policy produced a non-finite or out-of-range action; "
-                                             "not published")
+            raise self._reject(
+                "bad_action", "policy produced a non-finite or out-of-range action; not published"
+            )
         return out
 
     def record(self, t0: float, projected_fraction: float) -> None:
@@ -118,8 +130,12 @@ def _latency_stats_ms(latencies_s) -> dict[str, float]:
     if not latencies_s:
         return {}
     lat = np.asarray(latencies_s) * 1e3
-    return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-            "max_ms": float(lat.max()), "mean_ms": float(lat.mean())}
+    return {
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "max_ms": float(lat.max()),
+        "mean_ms": float(lat.mean()),
+    }
 
 
 def carry_state(old: PolicyServer, new: PolicyServer) -> None:
@@ -141,7 +157,7 @@ class _ActCore(torch.nn.Module):
         self.pol = pol
 
     def forward(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.pol.act_from_noise(obs, w)   # every acting kind: flow, one-step
+        return self.pol.act_from_noise(obs, w)  # every acting kind: flow, one-step
 
 
 class TracedChunkPolicy(torch.nn.Module):
@@ -155,36 +171,45 @@ class TracedChunkPolicy(torch.nn.Module):
         self.spec = pol.spec
         self.w_shape = w_shape
 
-    def _latent_noise(self, obs: torch.Tensor, deterministic: bool,
-                      generator: torch.Generator | None) -> torch.Tensor:
+    def _latent_noise(
+        self, obs: torch.Tensor, deterministic: bool, generator: torch.Generator | None
+    ) -> torch.Tensor:
         # exactly ChunkPolicy.act's draws
         return self.eager.draw_noise(obs.shape[0], deterministic, generator, obs.device)
 
     @torch.no_grad()
-    def act_from_noise(self, obs: torch.Tensor,
-                       w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def act_from_noise(
+        self, obs: torch.Tensor, w: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The deterministic part, as ChunkPolicy's: traced at batch 1, else eager."""
         if obs.shape[0] != 1 or w.shape != self.w_shape:
             return self.eager.act_from_noise(obs, w)
         return self.traced(obs, w)
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, deterministic: bool = False,
-            generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    def act(
+        self,
+        obs: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         if obs.shape[0] != 1:
             return self.eager.act(obs, deterministic, generator)
         w = self._latent_noise(obs, deterministic, generator)
         if w.shape != self.w_shape:  # traced for one shape of noise (e.g. rejection's N candidates)
             a, outside = self.eager.act_from_noise(obs, w)
-            return a.view(1, self.spec.horizon, self.spec.action_dim), \
-                {"projected_fraction": outside.float().mean().item()}
+            return a.view(1, self.spec.horizon, self.spec.action_dim), {
+                "projected_fraction": outside.float().mean().item()
+            }
         a, outside = self.traced(obs, w)
-        return a.view(1, self.spec.horizon, self.spec.action_dim), \
-            {"projected_fraction": outside.float().mean().item()}
+        return a.view(1, self.spec.horizon, self.spec.action_dim), {
+            "projected_fraction": outside.float().mean().item()
+        }
 
 
-def _trace_matches_eager(core: Any, traced: Any, obs_dim: int, w_shape: Any, gen: torch.Generator,
-                         dev: Any, checks: int) -> bool:
+def _trace_matches_eager(
+    core: Any, traced: Any, obs_dim: int, w_shape: Any, gen: torch.Generator, dev: Any, checks: int
+) -> bool:
     """Whether ``traced`` equals ``core`` bit for bit on ``checks`` random (obs, w) of growing
     scale."""
     for i in range(checks):
@@ -234,12 +259,14 @@ class RowwiseLinear(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.small:
-            return torch.cat([F.linear(x[i:i + 1], self.weight, self.bias)
-                              for i in range(x.shape[0])])
+            return torch.cat(
+                [F.linear(x[i : i + 1], self.weight, self.bias) for i in range(x.shape[0])]
+            )
         b, (n, k) = x.shape[0], self.weight.shape
         bias = self.bias if self.bias is not None else x.new_zeros(n)
-        return torch.baddbmm(bias.expand(b, 1, n), x.unsqueeze(1),
-                             self.weight.t().expand(b, k, n)).squeeze(1)
+        return torch.baddbmm(
+            bias.expand(b, 1, n), x.unsqueeze(1), self.weight.t().expand(b, k, n)
+        ).squeeze(1)
 
 
 def rowwise_copy(policy: Any) -> tuple[Any, bool]:
@@ -274,8 +301,9 @@ class FleetActor:
     of one through the single-robot node's actor, larger ones through ``batched`` (or row by row
     through the single actor when there is none)."""
 
-    def __init__(self, single: Any, batched: Callable[[Any, Any], Any] | None,
-                 description: str) -> None:
+    def __init__(
+        self, single: Any, batched: Callable[[Any, Any], Any] | None, description: str
+    ) -> None:
         self.single = single
         self.batched = batched
         self.description = description
@@ -287,14 +315,21 @@ class FleetActor:
                 return self.single.act_from_noise(obs, w)
             if self.batched is not None:
                 return self.batched(obs, w)
-            k = w.shape[0] // b   # noise rows per observation (IFQL: N candidates)
-            rows = [self.single.act_from_noise(obs[i:i + 1], w[i * k:(i + 1) * k])
-                    for i in range(b)]
+            k = w.shape[0] // b  # noise rows per observation (IFQL: N candidates)
+            rows = [
+                self.single.act_from_noise(obs[i : i + 1], w[i * k : (i + 1) * k]) for i in range(b)
+            ]
             return torch.cat([r[0] for r in rows]), torch.cat([r[1] for r in rows])
 
 
-def check_batched(fn: Callable[[Any, Any], Any], single: Any, policy: Any, sizes: list[int],
-                  exact: bool, warmup: int = 3) -> tuple[bool, float]:
+def check_batched(
+    fn: Callable[[Any, Any], Any],
+    single: Any,
+    policy: Any,
+    sizes: list[int],
+    exact: bool,
+    warmup: int = 3,
+) -> tuple[bool, float]:
     """Whether ``fn`` equals batch-1 acting row for row at each batch size of ``sizes`` (bit for
     bit, or to FAST_ATOL), and the largest difference seen."""
     spec = policy.spec
@@ -302,7 +337,7 @@ def check_batched(fn: Callable[[Any, Any], Any], single: Any, policy: Any, sizes
     gen = torch.Generator(device=dev).manual_seed(54321)
     worst = 0.0
     with torch.no_grad():
-        for j, b in enumerate(sizes * 2):   # the second round runs after the JIT's profiling runs
+        for j, b in enumerate(sizes * 2):  # the second round runs after the JIT's profiling runs
             scale = 3.0 * (j % 3)
             obs = scale * torch.randn(b, spec.obs_dim, generator=gen, device=dev)
             w = (1.0 + scale) * policy.draw_noise(b, False, gen, dev)
@@ -318,31 +353,35 @@ def check_batched(fn: Callable[[Any, Any], Any], single: Any, policy: Any, sizes
     return True, worst
 
 
-def _batched_candidates(single: Any, policy: Any, batching: str, fast_path: bool,
-                        onnx: bool) -> list[tuple[str, Callable[[], Callable[[Any, Any], Any]]]]:
+def _batched_candidates(
+    single: Any, policy: Any, batching: str, fast_path: bool, onnx: bool
+) -> list[tuple[str, Callable[[], Callable[[Any, Any], Any]]]]:
     """The batched functions to try, best first, each as (name, a maker of the function)."""
-    if onnx:   # one session run for the batch (B is dynamic in the export), checked like the rest
+    if onnx:  # one session run for the batch (B is dynamic in the export), checked like the rest
         return [("onnxruntime, batched", lambda: single.act_from_noise)]
     candidates: list[tuple[str, Callable[[], Callable[[Any, Any], Any]]]] = []
     twin, one_op = rowwise_copy(policy) if batching == "exact" else (policy, True)
     what = "row-exact batched" if batching == "exact" else "batched matmuls"
     dev = next(policy.parameters()).device
-    if fast_path and one_op:   # a trace would unroll a row loop at the traced batch size
+    if fast_path and one_op:  # a trace would unroll a row loop at the traced batch size
+
         def traced() -> Callable[[Any, Any], Any]:
             g = torch.Generator(device=dev).manual_seed(1)
             o = torch.randn(2, policy.spec.obs_dim, generator=g, device=dev)
             return _traced(_ActCore(twin).eval(), o, policy.draw_noise(2, False, g, dev))
+
         candidates.append((f"{what}, traced", traced))
     candidates.append((f"{what}, eager", lambda: twin.act_from_noise))
     return candidates
 
 
-def build_fleet_actor(single: Any, batching: str, *, largest: int, fast_path: bool = True,
-                      onnx: bool = False) -> FleetActor:
+def build_fleet_actor(
+    single: Any, batching: str, *, largest: int, fast_path: bool = True, onnx: bool = False
+) -> FleetActor:
     """The fleet's actor for ``single`` (the single-robot node's: traced, eager or onnx), checked
     at start-up against batch-1 acting at batch sizes up to ``largest``; falls back to one forward
     pass per observation, which is exact by construction."""
-    policy = getattr(single, "eager", single)   # the ChunkPolicy behind a traced or onnx actor
+    policy = getattr(single, "eager", single)  # the ChunkPolicy behind a traced or onnx actor
     if batching == "none" or largest < 2:
         return FleetActor(single, None, "one forward pass per observation")
     sizes = sorted({b for b in (2, 3, 5, 8, 13, 32, largest) if b <= largest})
@@ -357,8 +396,10 @@ def build_fleet_actor(single: Any, batching: str, *, largest: int, fast_path: bo
         if ok:
             detail = "bit-identical" if batching == "exact" else f"max abs error {err:.1e}"
             return FleetActor(single, fn, f'{name} ({detail} at B = {", ".join(map(str, sizes))})')
-        why.append(f"{name}: differs from batch-1 acting"
-                   + ("" if err == float("inf") else f" by {err:.1e}"))
+        why.append(
+            f"{name}: differs from batch-1 acting"
+            + ("" if err == float("inf") else f" by {err:.1e}")
+        )
     return FleetActor(single, None, f'one forward pass per observation ({"; ".join(why)})')
 
 
@@ -374,10 +415,26 @@ class FleetServer:
     rejected observation draws no noise and does not enter the batch.
     """
 
-    def __init__(self, policy: ChunkPolicy, actor, *, seeds: list[int], deterministic: bool = False,
-                 device: str = "cpu", latency_window: int = 1000):
-        self.robots = [PolicyServer(policy, deterministic=deterministic, seed=int(s), device=device,
-                                    latency_window=latency_window) for s in seeds]
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        actor,
+        *,
+        seeds: list[int],
+        deterministic: bool = False,
+        device: str = "cpu",
+        latency_window: int = 1000,
+    ):
+        self.robots = [
+            PolicyServer(
+                policy,
+                deterministic=deterministic,
+                seed=int(s),
+                device=device,
+                latency_window=latency_window,
+            )
+            for s in seeds
+        ]
         self.policy = self.robots[0].policy if self.robots else policy
         self.spec = policy.spec
         self.actor = actor
@@ -387,8 +444,9 @@ class FleetServer:
         self.batched_observations = 0
         self.largest_batch = 0
 
-    def answer_batch(self, items: list[tuple[int, object, float]]
-                     ) -> list[np.ndarray | InputRejected]:
+    def answer_batch(
+        self, items: list[tuple[int, object, float]]
+    ) -> list[np.ndarray | InputRejected]:
         """``[(robot, observation, t_received)]`` -> per item its chunk ``(h, A)`` or the
         InputRejected that refused it (latency: ``t_received`` to the checked chunk)."""
         out: list[np.ndarray | InputRejected | None] = [None] * len(items)
@@ -440,11 +498,14 @@ def check_device(device: str) -> None:
         raise DeviceError(f"device {device!r} is not a torch device ({one_line(e, 120)})") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise DeviceError(f"device {device!r} is not available here (torch.cuda.is_available()"
-                              " is False); use device:=cpu")
+            raise DeviceError(
+                f"device {device!r} is not available here (torch.cuda.is_available()"
+                " is False); use device:=cpu"
+            )
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise DeviceError(f"device {device!r}: this machine has {torch.cuda.device_count()} "
-                              "CUDA device(s)")
+            raise DeviceError(
+                f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+            )
     elif dev.type == "mps" and not torch.backends.mps.is_available():
         raise DeviceError(f"device {device!r} is not available here; use device:=cpu")
 
@@ -456,10 +517,17 @@ def load_error_text(checkpoint: Any, e: BaseException) -> str:
     return f'cannot load {checkpoint}: {one_line(f"{type(e).__name__}: {e}")}'
 
 
-def load_policy_server(checkpoint: str | Path, *, device: str = "cpu", threads: int = 1,
-                       runtime: str = "torch", onnx_file: str = "", fast_path: bool = True,
-                       deterministic: bool = False, seed: int = 0
-                       ) -> tuple[PolicyServer, dict[str, Any], str]:
+def load_policy_server(
+    checkpoint: str | Path,
+    *,
+    device: str = "cpu",
+    threads: int = 1,
+    runtime: str = "torch",
+    onnx_file: str = "",
+    fast_path: bool = True,
+    deterministic: bool = False,
+    seed: int = 0,
+) -> tuple[PolicyServer, dict[str, Any], str]:
     """(PolicyServer, metadata, inference path: 'onnx', 'traced' or 'eager (why)') for the policy
     at ``checkpoint``; raises CheckpointError or DeviceError (one line)."""
     if runtime not in ("torch", "onnx"):
@@ -471,13 +539,19 @@ def load_policy_server(checkpoint: str | Path, *, device: str = "cpu", threads: 
     meta = {**meta, "weights_sha256": weights_digest(directory), "directory": str(directory)}
     if runtime == "onnx":
         from .onnx_policy import OnnxChunkPolicy  # noqa: PLC0415  (onnxruntime only when asked)
+
         onnx_file = onnx_file or str(directory / "policy.onnx")
-        actor = OnnxChunkPolicy(onnx_file, policy, meta["weights_sha256"],
-                                threads=max(1, int(threads)))
+        actor = OnnxChunkPolicy(
+            onnx_file, policy, meta["weights_sha256"], threads=max(1, int(threads))
+        )
         meta["onnx_file"] = onnx_file
         server = PolicyServer(actor, deterministic=deterministic, seed=seed, device=device)
         return server, meta, "onnx"
     traced, why = build_traced_policy(policy) if fast_path else (None, "fast_path off")
-    server = PolicyServer(traced if traced is not None else policy, deterministic=deterministic,
-                          seed=seed, device=device)
+    server = PolicyServer(
+        traced if traced is not None else policy,
+        deterministic=deterministic,
+        seed=seed,
+        device=device,
+    )
     return server, meta, ("traced" if traced is not None else f"eager ({why})")

@@ -75,10 +75,14 @@ def chunk_stop_indices(terminals: np.ndarray, masks: np.ndarray) -> tuple[np.nda
 class ChunkSampler:
     """Uniform sampler of length-``horizon`` action chunks with ``n``-step returns (see module doc)."""
 
-    def __init__(self, dataset: dict, horizon: int, gamma: float, seed: int, targets: str = "to-success"):
+    def __init__(
+        self, dataset: dict, horizon: int, gamma: float, seed: int, targets: str = "to-success"
+    ):
         missing = [k for k in _REQUIRED if k not in dataset]
         if missing:
-            raise KeyError(f'ChunkSampler: dataset lacks {", ".join(missing)} (use a single-task OGBench dataset)')
+            raise KeyError(
+                f'ChunkSampler: dataset lacks {", ".join(missing)} (use a single-task OGBench dataset)'
+            )
         if int(horizon) < 1:
             raise ValueError(f'horizon must be >= 1, got {horizon}')
         if not 0.0 < float(gamma) <= 1.0:
@@ -96,7 +100,9 @@ class ChunkSampler:
             raise ValueError('ChunkSampler: empty dataset')
         for k in _REQUIRED:
             if len(dataset[k]) != self.size:
-                raise ValueError(f'ChunkSampler: {k} has {len(dataset[k])} rows, observations has {self.size}')
+                raise ValueError(
+                    f'ChunkSampler: {k} has {len(dataset[k])} rows, observations has {self.size}'
+                )
         self._obs = np.ascontiguousarray(obs, dtype=np.float32)
         self._next_obs = np.ascontiguousarray(dataset['next_observations'], dtype=np.float32)
         actions = np.asarray(dataset['actions'], dtype=np.float32)
@@ -160,7 +166,9 @@ class ChunkSampler:
             'horizon_steps': n.astype(np.float32),
         }
 
-    def sample(self, batch_size: int, device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+    def sample(
+        self, batch_size: int, device: torch.device | str | None = None
+    ) -> dict[str, torch.Tensor]:
         """A batch of ``batch_size`` chunks as float32 torch tensors (shapes in the module doc)."""
         batch = self.gather(self.sample_indices(batch_size))
         out = {k: torch.from_numpy(v) for k, v in batch.items()}
@@ -186,10 +194,14 @@ class ChunkSampler:
     def set_state(self, state: dict) -> None:
         """Restore :meth:`get_state`'s output (refuses a state taken on another dataset size/horizon)."""
         if state.get('bit_generator', 'PCG64') != 'PCG64':
-            raise ValueError(f"ChunkSampler.set_state: expected a PCG64 state, got {state.get('bit_generator')}")
+            raise ValueError(
+                f"ChunkSampler.set_state: expected a PCG64 state, got {state.get('bit_generator')}"
+            )
         for key, mine in (('size', self.size), ('horizon', self.horizon)):
             if key in state and int(state[key]) != mine:
-                raise ValueError(f'ChunkSampler.set_state: state is for {key}={state[key]}, this sampler has {mine}')
+                raise ValueError(
+                    f'ChunkSampler.set_state: state is for {key}={state[key]}, this sampler has {mine}'
+                )
         self.rng.bit_generator.state = {
             'bit_generator': 'PCG64',
             'state': {'state': int(state['state']), 'inc': int(state['inc'])},

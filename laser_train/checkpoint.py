@@ -12,6 +12,7 @@ A checkpoint directory is assembled under a temporary name and renamed into plac
 run killed at any instant leaves either the previous or the new checkpoint, never half of one.
 No pickle anywhere: tensors go to safetensors, everything else to JSON.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,8 +27,16 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from .policy import (CHECKSUMS, CheckpointError, load_policy, sha256_file, verify_checksums, write_checksums,
-                     write_policy_files, _atomic_write_bytes)
+from .policy import (
+    CHECKSUMS,
+    CheckpointError,
+    load_policy,
+    sha256_file,
+    verify_checksums,
+    write_checksums,
+    write_policy_files,
+    _atomic_write_bytes,
+)
 
 TRAIN_FORMAT = "laser-train-state/1"
 TRAIN_WEIGHTS = "train_state.safetensors"
@@ -37,16 +46,30 @@ POLICY_PREFIX = "policy."
 
 def git_commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
-                             text=True, timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).parent,
-                               capture_output=True, text=True, timeout=5).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
+        return (
+            out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else "unknown"
+        )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
 
-def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def _flatten_optimizer(
+    opt: torch.optim.Optimizer,
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     sd = opt.state_dict()
     tensors: dict[str, torch.Tensor] = {}
     scalars: dict[str, dict[str, Any]] = {}
@@ -69,29 +92,57 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, Any])
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
-def save_checkpoint(run_dir: str | Path, step: int, agent, *, sampler_state: dict, extra: dict[str, Any]) -> Path:
+def save_checkpoint(
+    run_dir: str | Path, step: int, agent, *, sampler_state: dict, extra: dict[str, Any]
+) -> Path:
     """Write checkpoint ``step`` of ``agent`` under ``run_dir/checkpoints`` atomically; returns its path."""
     ckpt_root = Path(run_dir) / "checkpoints"
     ckpt_root.mkdir(parents=True, exist_ok=True)
     final = ckpt_root / f"step_{step:08d}"
     tmp = Path(tempfile.mkdtemp(dir=ckpt_root, prefix=f".tmp_step_{step:08d}_"))
     try:
-        meta = {"env": agent.cfg.env, "dataset": agent.cfg.dataset, "step": step, "git_commit": git_commit(),
-                "created_unix": time.time(), **agent.policy_metadata(), **extra}
+        meta = {
+            "env": agent.cfg.env,
+            "dataset": agent.cfg.dataset,
+            "step": step,
+            "git_commit": git_commit(),
+            "created_unix": time.time(),
+            **agent.policy_metadata(),
+            **extra,
+        }
         write_policy_files(tmp, agent.policy, meta)
-        tensors = {k: v.detach().cpu().contiguous() for k, v in agent.state_dict().items()
-                   if not k.startswith(POLICY_PREFIX)}
+        tensors = {
+            k: v.detach().cpu().contiguous()
+            for k, v in agent.state_dict().items()
+            if not k.startswith(POLICY_PREFIX)
+        }
         opt_tensors, opt_meta = _flatten_optimizer(agent.optimizer)
         tensors.update(opt_tensors)
         tensors["rng.torch"] = torch.get_rng_state()
-        bad = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+        bad = next(
+            (
+                k
+                for k, v in tensors.items()
+                if v.is_floating_point() and not torch.isfinite(v).all()
+            ),
+            None,
+        )
         if bad is not None:
-            raise FloatingPointError(f"step {step}: non-finite values in {bad}; checkpoint not written")
+            raise FloatingPointError(
+                f"step {step}: non-finite values in {bad}; checkpoint not written"
+            )
         save_file(tensors, str(tmp / TRAIN_WEIGHTS))
-        doc = {"format": TRAIN_FORMAT, "step": step, "config": agent.cfg.to_json(), "sampler_state": sampler_state,
-               "optimizer": opt_meta, "metadata": meta, "weights_sha256": sha256_file(tmp / TRAIN_WEIGHTS)}
+        doc = {
+            "format": TRAIN_FORMAT,
+            "step": step,
+            "config": agent.cfg.to_json(),
+            "sampler_state": sampler_state,
+            "optimizer": opt_meta,
+            "metadata": meta,
+            "weights_sha256": sha256_file(tmp / TRAIN_WEIGHTS),
+        }
         (tmp / TRAIN_SPEC).write_text(json.dumps(doc, indent=2, sort_keys=True))
-        write_checksums(tmp)   # every file: policy and training state, weights and JSON
+        write_checksums(tmp)  # every file: policy and training state, weights and JSON
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
@@ -134,9 +185,13 @@ def checkpoint_to_resume(run_dir: str | Path) -> Path:
     run_dir = Path(run_dir)
     pointer = run_dir / "checkpoints" / "latest"
     if not run_dir.is_dir():
-        raise CheckpointError(f"--resume: run directory {run_dir} does not exist (start a run without --resume)")
+        raise CheckpointError(
+            f"--resume: run directory {run_dir} does not exist (start a run without --resume)"
+        )
     if not pointer.is_file():
-        raise CheckpointError(f"--resume: {pointer} does not exist: {run_dir} has no checkpoint to resume")
+        raise CheckpointError(
+            f"--resume: {pointer} does not exist: {run_dir} has no checkpoint to resume"
+        )
     name = pointer.read_text(errors="replace").strip()
     path = pointer.parent / name
     if not name or not path.is_dir():
@@ -148,14 +203,18 @@ def read_train_spec(ckpt: str | Path) -> dict[str, Any]:
     ckpt = Path(ckpt)
     spec_path = ckpt / TRAIN_SPEC
     if not spec_path.is_file() or not (ckpt / TRAIN_WEIGHTS).is_file():
-        raise CheckpointError(f"{ckpt} has no training state ({TRAIN_SPEC}, {TRAIN_WEIGHTS}); it cannot be resumed")
+        raise CheckpointError(
+            f"{ckpt} has no training state ({TRAIN_SPEC}, {TRAIN_WEIGHTS}); it cannot be resumed"
+        )
     verify_checksums(ckpt, required=(TRAIN_SPEC, TRAIN_WEIGHTS))
     try:
         doc = json.loads(spec_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise CheckpointError(f"{spec_path}: corrupt JSON") from None
     if doc.get("format") != TRAIN_FORMAT:
-        raise CheckpointError(f"{spec_path}: unknown format {doc.get('format')!r}, expected {TRAIN_FORMAT!r}")
+        raise CheckpointError(
+            f"{spec_path}: unknown format {doc.get('format')!r}, expected {TRAIN_FORMAT!r}"
+        )
     return doc
 
 
@@ -164,17 +223,28 @@ def load_checkpoint(ckpt: str | Path, agent) -> dict[str, Any]:
     ckpt = Path(ckpt)
     doc = read_train_spec(ckpt)
     if doc.get("weights_sha256") and sha256_file(ckpt / TRAIN_WEIGHTS) != doc["weights_sha256"]:
-        raise CheckpointError(f"{ckpt / TRAIN_WEIGHTS}: sha256 mismatch (truncated or modified file)")
+        raise CheckpointError(
+            f"{ckpt / TRAIN_WEIGHTS}: sha256 mismatch (truncated or modified file)"
+        )
     if not (ckpt / CHECKSUMS).is_file() and not doc.get("weights_sha256"):
-        raise CheckpointError(f"{ckpt}: no checksums ({CHECKSUMS}); its training state cannot be verified")
+        raise CheckpointError(
+            f"{ckpt}: no checksums ({CHECKSUMS}); its training state cannot be verified"
+        )
     policy, _ = load_policy(ckpt)
     if policy.spec != agent.spec:
-        raise CheckpointError(f"{ckpt}: policy spec does not match this run's (checkpoint {policy.spec}, run {agent.spec})")
+        raise CheckpointError(
+            f"{ckpt}: policy spec does not match this run's (checkpoint {policy.spec}, run {agent.spec})"
+        )
     try:
         tensors = load_file(str(ckpt / TRAIN_WEIGHTS))
     except Exception as e:
-        raise CheckpointError(f"{ckpt / TRAIN_WEIGHTS}: unreadable safetensors ({str(e).splitlines()[0]})") from None
-    bad = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+        raise CheckpointError(
+            f"{ckpt / TRAIN_WEIGHTS}: unreadable safetensors ({str(e).splitlines()[0]})"
+        ) from None
+    bad = next(
+        (k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()),
+        None,
+    )
     if bad is not None:
         raise CheckpointError(f"{ckpt / TRAIN_WEIGHTS}: non-finite values in {bad}")
     rng = tensors.pop("rng.torch", None)
@@ -185,7 +255,9 @@ def load_checkpoint(ckpt: str | Path, agent) -> dict[str, Any]:
         agent.load_state_dict(model, strict=True)
         agent.optimizer.load_state_dict(_unflatten_optimizer(opt_tensors, doc["optimizer"]))
     except (RuntimeError, KeyError, ValueError) as e:
-        raise CheckpointError(f"{ckpt}: training state does not match this agent ({str(e).splitlines()[0]})") from None
+        raise CheckpointError(
+            f"{ckpt}: training state does not match this agent ({str(e).splitlines()[0]})"
+        ) from None
     if rng is not None:
         torch.set_rng_state(rng)
     return doc

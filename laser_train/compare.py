@@ -8,6 +8,7 @@ snapshot or a transcribed curve) and may have ``train_metrics.csv``, from which 
 mean Q at the evaluation's step (``q_mean``), the fraction of steps each clip group clipped
 (``clipped*_frac``) and the non-finite gradient groups (``nonfinite*_frac``) are read.
 """
+
 from __future__ import annotations
 
 import csv
@@ -23,8 +24,10 @@ class Curve:
     label: str
     seed: int
     run: Path
-    rows: list[dict] = field(default_factory=list)       # step, success, mean_q
-    events: dict[str, float] = field(default_factory=dict)  # <event>_frac -> fraction of logged steps
+    rows: list[dict] = field(default_factory=list)  # step, success, mean_q
+    events: dict[str, float] = field(
+        default_factory=dict
+    )  # <event>_frac -> fraction of logged steps
 
 
 def parse_spec(text: str) -> tuple[str, int, Path]:
@@ -34,7 +37,9 @@ def parse_spec(text: str) -> tuple[str, int, Path]:
         label, seed = name.rsplit(":", 1)
         return label, int(seed), Path(run)
     except ValueError:
-        raise ValueError(f"{text!r}: expected LABEL:SEED=RUN_DIR, e.g. authors:0=runs/laser-authors-s0") from None
+        raise ValueError(
+            f"{text!r}: expected LABEL:SEED=RUN_DIR, e.g. authors:0=runs/laser-authors-s0"
+        ) from None
 
 
 def _float(x: str) -> float:
@@ -61,12 +66,19 @@ def read_curve(label: str, seed: int, run: Path) -> Curve:
                 for k, v in row.items():
                     if k.endswith("_frac") and v not in ("", None):
                         sums[k] = sums.get(k, 0.0) + _float(v)
-    curve = Curve(label, seed, run, events={k: v / n_rows for k, v in sums.items()} if n_rows else {})
+    curve = Curve(
+        label, seed, run, events={k: v / n_rows for k, v in sums.items()} if n_rows else {}
+    )
     with open(evals, newline="") as f:
         for row in csv.DictReader(f):
             step = int(float(row["step"]))
-            curve.rows.append({"step": step, "success": _float(row["success_rate"]),
-                               "mean_q": q_at.get(step, math.nan)})
+            curve.rows.append(
+                {
+                    "step": step,
+                    "success": _float(row["success_rate"]),
+                    "mean_q": q_at.get(step, math.nan),
+                }
+            )
     return curve
 
 
@@ -92,31 +104,47 @@ def swing(curve: Curve, last: int = 5) -> float:
 
 def summary(curves: list[Curve]) -> str:
     """A Markdown table: per run, the last step, success at each 10k, swing, clip and non-finite."""
-    lines = ["| run | last step | success by 10k | swing (std, last 5) | clipped (fraction of steps) | non-finite |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| run | last step | success by 10k | swing (std, last 5) | clipped (fraction of steps) | non-finite |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for c in curves:
         by10k = " ".join(f"{r['success']:.2f}" for r in c.rows if r["step"] % 10_000 == 0)
-        clipped = ", ".join(f"{k.removeprefix('clipped').strip('/').removesuffix('_frac') or 'all'} "
-                            f"{v:.3f}" for k, v in sorted(c.events.items()) if k.startswith("clipped"))
+        clipped = ", ".join(
+            f"{k.removeprefix('clipped').strip('/').removesuffix('_frac') or 'all'} {v:.3f}"
+            for k, v in sorted(c.events.items())
+            if k.startswith("clipped")
+        )
         bad = sum(v for k, v in c.events.items() if k.startswith("nonfinite"))
         last = c.rows[-1]["step"] if c.rows else 0
-        lines.append(f"| {c.label} s{c.seed} | {last:,} | {by10k} | {swing(c):.3f} | {clipped or 'n/a'} | "
-                     f"{'n/a' if not any(k.startswith('nonfinite') for k in c.events) else f'{bad:.4f}'} |")
+        lines.append(
+            f"| {c.label} s{c.seed} | {last:,} | {by10k} | {swing(c):.3f} | {clipped or 'n/a'} | "
+            f"{'n/a' if not any(k.startswith('nonfinite') for k in c.events) else f'{bad:.4f}'} |"
+        )
     return "\n".join(lines)
 
 
 def plot(curves: list[Curve], path: Path, title: str = "") -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (ax_s, ax_q) = plt.subplots(1, 2, figsize=(12, 4.2))
     for c in curves:
         steps = [r["step"] / 1000 for r in c.rows]
-        ax_s.plot(steps, [r["success"] for r in c.rows], marker="o", ms=3, label=f"{c.label} s{c.seed}")
+        ax_s.plot(
+            steps, [r["success"] for r in c.rows], marker="o", ms=3, label=f"{c.label} s{c.seed}"
+        )
         qs = [(r["step"] / 1000, r["mean_q"]) for r in c.rows if not math.isnan(r["mean_q"])]
         if qs:
             ax_q.plot(*zip(*qs), marker="o", ms=3, label=f"{c.label} s{c.seed}")
-    ax_s.set(xlabel="gradient steps (k)", ylabel="success (50 episodes)", ylim=(-0.02, 1.02), title=title or "success")
+    ax_s.set(
+        xlabel="gradient steps (k)",
+        ylabel="success (50 episodes)",
+        ylim=(-0.02, 1.02),
+        title=title or "success",
+    )
     ax_q.set(xlabel="gradient steps (k)", ylabel="critic mean Q (batch)", title="critic mean Q")
     for ax in (ax_s, ax_q):
         ax.grid(alpha=0.3)

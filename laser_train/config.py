@@ -8,6 +8,7 @@
 
 Every field can be overridden from the command line (``laser-train train --set key=value``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,30 +30,90 @@ TABLE2: dict[str, tuple[int, float]] = {
 
 # Table 3 (unique hyperparameters of the baselines), by dataset prefix; QAM-E's column is (tau, sigma_a)
 TABLE3: dict[str, dict[str, float]] = {
-    "antmaze-large-navigate": {"fql_alpha": 3.0, "dsrl_sigma_z": 1.25, "qam_tau": 10.0, "qame_tau": 1.0, "qame_sigma_a": 0.1},
-    "antmaze-large-explore": {"fql_alpha": 0.3, "dsrl_sigma_z": 1.25, "qam_tau": 10.0, "qame_tau": 1.0, "qame_sigma_a": 0.1},
-    "cube-single-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
-    "cube-single-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.5, "qam_tau": 1.0, "qame_tau": 3.0, "qame_sigma_a": 0.5},
-    "cube-double-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
-    "cube-double-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 1.5, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
-    "scene-play": {"fql_alpha": 300.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
-    "scene-noisy": {"fql_alpha": 30.0, "dsrl_sigma_z": 0.75, "qam_tau": 1.0, "qame_tau": 1.0, "qame_sigma_a": 0.01},
+    "antmaze-large-navigate": {
+        "fql_alpha": 3.0,
+        "dsrl_sigma_z": 1.25,
+        "qam_tau": 10.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.1,
+    },
+    "antmaze-large-explore": {
+        "fql_alpha": 0.3,
+        "dsrl_sigma_z": 1.25,
+        "qam_tau": 10.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.1,
+    },
+    "cube-single-play": {
+        "fql_alpha": 300.0,
+        "dsrl_sigma_z": 0.5,
+        "qam_tau": 1.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.01,
+    },
+    "cube-single-noisy": {
+        "fql_alpha": 30.0,
+        "dsrl_sigma_z": 0.5,
+        "qam_tau": 1.0,
+        "qame_tau": 3.0,
+        "qame_sigma_a": 0.5,
+    },
+    "cube-double-play": {
+        "fql_alpha": 300.0,
+        "dsrl_sigma_z": 1.5,
+        "qam_tau": 1.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.01,
+    },
+    "cube-double-noisy": {
+        "fql_alpha": 30.0,
+        "dsrl_sigma_z": 1.5,
+        "qam_tau": 1.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.01,
+    },
+    "scene-play": {
+        "fql_alpha": 300.0,
+        "dsrl_sigma_z": 0.75,
+        "qam_tau": 1.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.01,
+    },
+    "scene-noisy": {
+        "fql_alpha": 30.0,
+        "dsrl_sigma_z": 0.75,
+        "qam_tau": 1.0,
+        "qame_tau": 1.0,
+        "qame_sigma_a": 0.01,
+    },
 }
 
 AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam", "qam-e")
-EXTRACTIONS = ("adjoint", "bptt", "no-entropy")   # LASER's policy extraction (the paper's ablations)
+EXTRACTIONS = ("adjoint", "bptt", "no-entropy")  # LASER's policy extraction (the paper's ablations)
 
 # The two LASERs. ``paper-text`` computes what the paper's text and Algorithm 1 say; ``authors``
 # computes what the authors' released code (the one that produced the paper's tables) computes.
 # Each point where they differ is a field of its own (docs/algorithm.md, "Paper text and the
 # authors' code"); a variant sets them all, ``--set field=value`` ablates one.
 VARIANT_FIELDS: dict[str, dict[str, str]] = {
-    "paper-text": {"adjoint_scale": "alpha", "adjoint_critic": "online", "adjoint_at": "through-projection",
-                   "am_loss_scale": "mean", "grad_clip": "global", "nonfinite_grads": "abort",
-                   "chunk_targets": "to-success"},
-    "authors": {"adjoint_scale": "mean-norm", "adjoint_critic": "target", "adjoint_at": "projected",
-                "am_loss_scale": "sum", "grad_clip": "policy-vs-rest", "nonfinite_grads": "zero",
-                "chunk_targets": "whole-chunk"},
+    "paper-text": {
+        "adjoint_scale": "alpha",
+        "adjoint_critic": "online",
+        "adjoint_at": "through-projection",
+        "am_loss_scale": "mean",
+        "grad_clip": "global",
+        "nonfinite_grads": "abort",
+        "chunk_targets": "to-success",
+    },
+    "authors": {
+        "adjoint_scale": "mean-norm",
+        "adjoint_critic": "target",
+        "adjoint_at": "projected",
+        "am_loss_scale": "sum",
+        "grad_clip": "policy-vs-rest",
+        "nonfinite_grads": "zero",
+        "chunk_targets": "whole-chunk",
+    },
 }
 VARIANTS = tuple(VARIANT_FIELDS)
 DEFAULT_VARIANT = "paper-text"
@@ -89,11 +150,20 @@ def paper_steps(env_name: str) -> int:
 # code then did what this value does (today's default is the authors' code for the baselines).
 LEGACY_VALUES: dict[str, Any] = {
     "chunk_targets": "to-success",
-    "reform_base": "gaussian", "reform_decoder": "flow", "reform_q_coef": 1.0, "reform_nonfinite": "keep",
-    "dsrl_latent_critic": True, "dsrl_entropy_per_dim": 1.0,
-    "ifql_value_target": "mean", "ifql_select": "mean",
-    "qam_reference": "current", "qam_adjoint_critic": "online", "qam_loss_scale": "mean", "qam_adjoint_clip": "off",
-    "qame_entropy_per_dim": 1.0, "sac_alpha_loss": "log_alpha",
+    "reform_base": "gaussian",
+    "reform_decoder": "flow",
+    "reform_q_coef": 1.0,
+    "reform_nonfinite": "keep",
+    "dsrl_latent_critic": True,
+    "dsrl_entropy_per_dim": 1.0,
+    "ifql_value_target": "mean",
+    "ifql_select": "mean",
+    "qam_reference": "current",
+    "qam_adjoint_critic": "online",
+    "qam_loss_scale": "mean",
+    "qam_adjoint_clip": "off",
+    "qame_entropy_per_dim": 1.0,
+    "sac_alpha_loss": "log_alpha",
 }
 
 
@@ -105,7 +175,7 @@ def upgrade_config_dict(d: dict[str, Any]) -> dict[str, Any]:
     d = dict(d)
     if d.get("variant") in EXTRACTIONS:
         d["extraction"], d["variant"] = d["variant"], "paper-text"
-    if "agent" in d:   # a whole saved config, not a partial override
+    if "agent" in d:  # a whole saved config, not a partial override
         for k, v in LEGACY_VALUES.items():
             d.setdefault(k, v)
     return d
@@ -157,43 +227,52 @@ def default_precision(device: str = "cpu") -> str:
     capability >= 8), else ``fp32``. The fp32-vs-bf16 comparison behind this default is in the README."""
     if device.startswith("cuda"):
         import torch
-        return "bf16" if torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 8 else "fp32"
+
+        return (
+            "bf16"
+            if torch.cuda.is_available() and torch.cuda.get_device_capability()[0] >= 8
+            else "fp32"
+        )
     return "bf16" if cpu_has_bf16_units() else "fp32"
 
 
-def precision_warning(precision: str, device: str = "cpu", cpuinfo: str | None = None) -> str | None:
+def precision_warning(
+    precision: str, device: str = "cpu", cpuinfo: str | None = None
+) -> str | None:
     """One line when ``bf16`` is asked for on a CPU without bf16 matrix units: oneDNN then emulates
     the bf16 matmuls, measured 20-27x slower than fp32 for LASER on a 2-core AVX2-only EPYC
     (README, Performance). The maths is the same; only the speed suffers, so it is not an error."""
     if precision != "bf16" or not device.startswith("cpu") or cpu_has_bf16_units(cpuinfo):
         return None
-    return ("warning: precision bf16 on a CPU without bf16 matrix units (no amx_bf16 or avx512_bf16 in "
-            "/proc/cpuinfo): matmuls are emulated, ~20x slower than fp32 here; --set precision=auto picks fp32")
+    return (
+        "warning: precision bf16 on a CPU without bf16 matrix units (no amx_bf16 or avx512_bf16 in "
+        "/proc/cpuinfo): matmuls are emulated, ~20x slower than fp32 here; --set precision=auto picks fp32"
+    )
 
 
 @dataclass
 class Config:
     # what to train
-    agent: str = "laser"                 # 'bc' | 'laser' | a baseline (AGENTS)
-    variant: str = DEFAULT_VARIANT       # 'paper-text' | 'authors': sets the VARIANT_FIELDS below
-    extraction: str = "adjoint"          # LASER policy extraction: 'adjoint' | 'bptt' | 'no-entropy'
+    agent: str = "laser"  # 'bc' | 'laser' | a baseline (AGENTS)
+    variant: str = DEFAULT_VARIANT  # 'paper-text' | 'authors': sets the VARIANT_FIELDS below
+    extraction: str = "adjoint"  # LASER policy extraction: 'adjoint' | 'bptt' | 'no-entropy'
     env: str = "cube-single-play-singletask-task2-v0"
-    dataset: str = ""                    # path to the .npz; '' -> ~/.ogbench/data/<dataset>.npz
+    dataset: str = ""  # path to the .npz; '' -> ~/.ogbench/data/<dataset>.npz
     preset: str = "cpu"
     seed: int = 0
     steps: int = 20_000
     device: str = "cpu"
     # execution: how fast, not what is computed
-    precision: str = "auto"              # 'fp32' | 'bf16' (autocast matmuls, fp32 master weights) | 'auto'
-    fused: bool = True                   # fused bias+GELU(+LayerNorm) kernels (laser_train.kernels)
-    threads: int = 0                     # torch threads of one run; 0 -> every core
+    precision: str = "auto"  # 'fp32' | 'bf16' (autocast matmuls, fp32 master weights) | 'auto'
+    fused: bool = True  # fused bias+GELU(+LayerNorm) kernels (laser_train.kernels)
+    threads: int = 0  # torch threads of one run; 0 -> every core
     # Table 1
     lr: float = 3e-4
     batch_size: int = 256
     gamma: float = 0.995
-    tau: float = 0.005                   # Polyak coefficient of the target critic
-    max_grad_norm: float = 0.0           # 0 -> Table 1: 1 for QAM (and QAM-E), 10 for the others
-    grad_clip: str = ""                  # 'global' (one norm) | 'per_network' | 'policy-vs-rest'; '' -> variant
+    tau: float = 0.005  # Polyak coefficient of the target critic
+    max_grad_norm: float = 0.0  # 0 -> Table 1: 1 for QAM (and QAM-E), 10 for the others
+    grad_clip: str = ""  # 'global' (one norm) | 'per_network' | 'policy-vs-rest'; '' -> variant
     hidden_dims: tuple[int, ...] = (512, 512, 512, 512)
     num_critics: int = 8
     flow_steps: int = 10
@@ -201,57 +280,101 @@ class Config:
     horizon: int = 0
     rho: float = -1.0
     # LASER's two fixed hyperparameters (Sec. F.3)
-    inv_alpha: float = 10.0              # 1/alpha
-    sigma0_p: float = 0.999              # P(|w| <= l) under q_B
-    ball_radius: float = 0.0             # l; 0 -> sqrt(d)
+    inv_alpha: float = 10.0  # 1/alpha
+    sigma0_p: float = 0.999  # P(|w| <= l) under q_B
+    ball_radius: float = 0.0  # l; 0 -> sqrt(d)
     # choices docs/algorithm.md marks configurable
-    std_mode: str = "population"         # ensemble std in eq. 48: 'population' (1/K) | 'sum' (as printed)
-    reward_clip: str = "norm"            # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
+    std_mode: str = "population"  # ensemble std in eq. 48: 'population' (1/K) | 'sum' (as printed)
+    reward_clip: str = (
+        "norm"  # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
+    )
     reward_clip_quantile: float = 0.9
-    base_ema: float = 0.0                # EMA rate of the base flow used in adjoint matching; 0 -> current net
+    base_ema: float = 0.0  # EMA rate of the base flow used in adjoint matching; 0 -> current net
     # where the paper's text and the authors' code differ ('' -> set by `variant`; docs/algorithm.md)
-    adjoint_scale: str = ""              # terminal adjoint: 'alpha' (-grad/alpha) | 'mean-norm' (batch-mean norm 1/alpha)
-    adjoint_critic: str = ""             # critic differentiated for the terminal adjoint: 'online' | 'target'
-    adjoint_at: str = ""                 # 'through-projection' (grad of Q(dec(proj(w_N)))) | 'projected' (at proj(w_N))
-    am_loss_scale: str = ""              # adjoint-matching loss over the N steps: 'mean' (1/(2N) sum) | 'sum'
-    nonfinite_grads: str = ""            # a non-finite gradient: 'abort' the run | 'zero' that clip group's step
-    chunk_targets: str = ""              # 'to-success' (return stops at a success) | 'whole-chunk' (batches.py)
+    adjoint_scale: str = (
+        ""  # terminal adjoint: 'alpha' (-grad/alpha) | 'mean-norm' (batch-mean norm 1/alpha)
+    )
+    adjoint_critic: str = ""  # critic differentiated for the terminal adjoint: 'online' | 'target'
+    adjoint_at: str = (
+        ""  # 'through-projection' (grad of Q(dec(proj(w_N)))) | 'projected' (at proj(w_N))
+    )
+    am_loss_scale: str = ""  # adjoint-matching loss over the N steps: 'mean' (1/(2N) sum) | 'sum'
+    nonfinite_grads: str = (
+        ""  # a non-finite gradient: 'abort' the run | 'zero' that clip group's step
+    )
+    chunk_targets: str = ""  # 'to-success' (return stops at a success) | 'whole-chunk' (batches.py)
     # target policy smoothing (TD3; the paper's Fig. 2b on `no-entropy`): noise on a' in the TD target
-    tps_noise: float = 0.0               # std of the Gaussian added to each action of a'; 0 -> off
-    tps_clip: float = 0.5                # the noise is clipped to [-tps_clip, tps_clip] (TD3's 0.5)
+    tps_noise: float = 0.0  # std of the Gaussian added to each action of a'; 0 -> off
+    tps_clip: float = 0.5  # the noise is clipped to [-tps_clip, tps_clip] (TD3's 0.5)
     # baselines (Table 3; 0 -> looked up by task)
-    fql_alpha: float = 0.0               # FQL: weight of the distillation term (eq. 51)
-    iql_expectile: float = 0.9           # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)
-    ifql_samples: int = 32               # IFQL: decoder samples per state for rejection sampling (eq. 55)
-    dsrl_sigma_z: float = 0.0            # DSRL: bound of the squashed Gaussian latent policy (Table 3)
-    dsrl_target_entropy: float = 0.0     # DSRL: SAC entropy target of pi_L; 0 -> -dsrl_entropy_per_dim * d
-    qam_tau: float = 0.0                 # QAM: inverse temperature of the tilt pi_beta exp(tau Q) (eq. 52, Table 3)
-    qame_sigma_a: float = 0.0            # QAM-E: bound of the edit policy's change to each action (Table 3)
-    qame_target_entropy: float = 0.0     # QAM-E: edit policy's entropy target; 0 -> -qame_entropy_per_dim * d
+    fql_alpha: float = 0.0  # FQL: weight of the distillation term (eq. 51)
+    iql_expectile: float = (
+        0.9  # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)
+    )
+    ifql_samples: int = 32  # IFQL: decoder samples per state for rejection sampling (eq. 55)
+    dsrl_sigma_z: float = 0.0  # DSRL: bound of the squashed Gaussian latent policy (Table 3)
+    dsrl_target_entropy: float = (
+        0.0  # DSRL: SAC entropy target of pi_L; 0 -> -dsrl_entropy_per_dim * d
+    )
+    qam_tau: float = (
+        0.0  # QAM: inverse temperature of the tilt pi_beta exp(tau Q) (eq. 52, Table 3)
+    )
+    qame_sigma_a: float = 0.0  # QAM-E: bound of the edit policy's change to each action (Table 3)
+    qame_target_entropy: float = (
+        0.0  # QAM-E: edit policy's entropy target; 0 -> -qame_entropy_per_dim * d
+    )
     # the baselines as the authors' code runs them for Table 5 (defaults) or as the paper's text
     # reads (the alternatives); one field per point where the two differ (docs/baselines.md)
-    reform_base: str = "ball"            # ReFORM latent-flow base: 'ball' U(B_l^d) (code) | 'gaussian' q_B (eq. 56)
-    reform_decoder: str = "one_step"     # ReFORM Q loss and acting: 'one_step' distilled decoder (code) | 'flow'
-    reform_q_coef: float = 0.1           # ReFORM: weight of -Q in the latent policy's loss (code 0.1; eq. 56: 1)
-    reform_nonfinite: str = "zero"       # ReFORM: non-finite gradients 'zero' (step goes on, code) | 'keep'
-    dsrl_latent_critic: bool = False     # DSRL: noise-aliasing Q^W(s, z) | False: actor through the decoder into Q^A
-    dsrl_entropy_per_dim: float = 0.5    # DSRL: dsrl_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
-    ifql_value_target: str = "pessimistic"  # IFQL: V's target 'pessimistic' mean - rho std (code) | 'mean'
-    ifql_select: str = "min"             # IFQL: rejection sampling's argmax of the ensemble 'min' (code) | 'mean'
-    qam_reference: str = "ema"           # QAM(-E) reference flow: 'ema' Polyak copy at tau (code) | 'current'
-    qam_adjoint_critic: str = "target"   # QAM(-E) terminal gradient: 'target' critic (code) | 'online'
-    qam_loss_scale: str = "sum"          # QAM(-E) adjoint loss over the N steps: 'sum' (code) | 'mean' (1/(2N))
-    qam_adjoint_clip: str = "norm"       # QAM(-E) terminal gradient: 'norm' p90 per-sample cap (code) | 'off'
-    qame_entropy_per_dim: float = 0.5    # QAM-E: qame_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
-    sac_alpha_loss: str = "alpha"        # DSRL, QAM-E temperature loss: 'alpha' alpha (H - H*) (code) | 'log_alpha'
+    reform_base: str = (
+        "ball"  # ReFORM latent-flow base: 'ball' U(B_l^d) (code) | 'gaussian' q_B (eq. 56)
+    )
+    reform_decoder: str = (
+        "one_step"  # ReFORM Q loss and acting: 'one_step' distilled decoder (code) | 'flow'
+    )
+    reform_q_coef: float = (
+        0.1  # ReFORM: weight of -Q in the latent policy's loss (code 0.1; eq. 56: 1)
+    )
+    reform_nonfinite: str = (
+        "zero"  # ReFORM: non-finite gradients 'zero' (step goes on, code) | 'keep'
+    )
+    dsrl_latent_critic: bool = (
+        False  # DSRL: noise-aliasing Q^W(s, z) | False: actor through the decoder into Q^A
+    )
+    dsrl_entropy_per_dim: float = (
+        0.5  # DSRL: dsrl_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
+    )
+    ifql_value_target: str = (
+        "pessimistic"  # IFQL: V's target 'pessimistic' mean - rho std (code) | 'mean'
+    )
+    ifql_select: str = (
+        "min"  # IFQL: rejection sampling's argmax of the ensemble 'min' (code) | 'mean'
+    )
+    qam_reference: str = (
+        "ema"  # QAM(-E) reference flow: 'ema' Polyak copy at tau (code) | 'current'
+    )
+    qam_adjoint_critic: str = (
+        "target"  # QAM(-E) terminal gradient: 'target' critic (code) | 'online'
+    )
+    qam_loss_scale: str = (
+        "sum"  # QAM(-E) adjoint loss over the N steps: 'sum' (code) | 'mean' (1/(2N))
+    )
+    qam_adjoint_clip: str = (
+        "norm"  # QAM(-E) terminal gradient: 'norm' p90 per-sample cap (code) | 'off'
+    )
+    qame_entropy_per_dim: float = (
+        0.5  # QAM-E: qame_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
+    )
+    sac_alpha_loss: str = (
+        "alpha"  # DSRL, QAM-E temperature loss: 'alpha' alpha (H - H*) (code) | 'log_alpha'
+    )
     # bookkeeping
     log_every: int = 100
-    eval_every: int = 0                  # 0 -> only at the end
+    eval_every: int = 0  # 0 -> only at the end
     eval_episodes: int = 10
-    eval_seed: int = -1                  # first evaluation episode's seed; -1 -> 10000 + 1000 * seed
-    save_every: int = 0                  # 0 -> steps // 10
-    keep_every: int = 0                  # >0: a checkpoint at a step not a multiple of this is removed once a
-                                         # newer one is written (frequent resume points, few kept); 0 -> keep all
+    eval_seed: int = -1  # first evaluation episode's seed; -1 -> 10000 + 1000 * seed
+    save_every: int = 0  # 0 -> steps // 10
+    keep_every: int = 0  # >0: a checkpoint at a step not a multiple of this is removed once a
+    # newer one is written (frequent resume points, few kept); 0 -> keep all
     out: str = "runs/default"
 
     def resolved(self) -> "Config":
@@ -269,7 +392,7 @@ class Config:
             c.max_grad_norm = 1.0 if c.agent in ("qam", "qam-e") else 10.0
         if c.agent == "qam" and c.qam_tau <= 0:
             c.qam_tau = table3(c.env, "qam_tau")
-        if c.agent == "qam-e":   # Table 3's QAM-E column: its own (tau, sigma_a)
+        if c.agent == "qam-e":  # Table 3's QAM-E column: its own (tau, sigma_a)
             if c.qam_tau <= 0:
                 c.qam_tau = table3(c.env, "qame_tau")
             if c.qame_sigma_a <= 0:
@@ -281,22 +404,36 @@ class Config:
         if c.variant not in VARIANTS:
             raise ValueError(f"unknown variant {c.variant!r}; choose from {', '.join(VARIANTS)}")
         if c.extraction not in EXTRACTIONS:
-            raise ValueError(f"unknown extraction {c.extraction!r}; choose from {', '.join(EXTRACTIONS)}")
+            raise ValueError(
+                f"unknown extraction {c.extraction!r}; choose from {', '.join(EXTRACTIONS)}"
+            )
         for name, value in choice_defaults(c.agent, c.variant).items():
             if not getattr(c, name):
                 setattr(c, name, value)
         if c.steps <= 0 and c.preset == "paper":
             c.steps = paper_steps(c.env)
-        for name, allowed in (*FIELD_CHOICES.items(), ("std_mode", ("population", "sum")),
-                              ("reward_clip", ("norm", "element", "off"))):
+        for name, allowed in (
+            *FIELD_CHOICES.items(),
+            ("std_mode", ("population", "sum")),
+            ("reward_clip", ("norm", "element", "off")),
+        ):
             if getattr(c, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
-        for name, allowed in (("reform_base", ("ball", "gaussian")), ("reform_decoder", ("one_step", "flow")),
-                              ("reform_nonfinite", ("zero", "keep")), ("ifql_select", ("min", "mean")),
-                              ("ifql_value_target", ("pessimistic", "mean")), ("qam_reference", ("ema", "current")),
-                              ("qam_adjoint_critic", ("target", "online")), ("qam_loss_scale", ("sum", "mean")),
-                              ("qam_adjoint_clip", ("norm", "off")), ("sac_alpha_loss", ("alpha", "log_alpha"))):
-            if getattr(c, name) not in allowed:   # the baselines' Table 5 switches (docs/baselines.md)
+        for name, allowed in (
+            ("reform_base", ("ball", "gaussian")),
+            ("reform_decoder", ("one_step", "flow")),
+            ("reform_nonfinite", ("zero", "keep")),
+            ("ifql_select", ("min", "mean")),
+            ("ifql_value_target", ("pessimistic", "mean")),
+            ("qam_reference", ("ema", "current")),
+            ("qam_adjoint_critic", ("target", "online")),
+            ("qam_loss_scale", ("sum", "mean")),
+            ("qam_adjoint_clip", ("norm", "off")),
+            ("sac_alpha_loss", ("alpha", "log_alpha")),
+        ):
+            if (
+                getattr(c, name) not in allowed
+            ):  # the baselines' Table 5 switches (docs/baselines.md)
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
         if not c.reform_q_coef > 0:
             raise ValueError(f"reform_q_coef must be > 0, got {c.reform_q_coef}")
@@ -308,7 +445,9 @@ class Config:
             if getattr(c, name) <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(c, name)}")
         if c.keep_every < 0:
-            raise ValueError(f"keep_every must be >= 0 (0 = keep every checkpoint), got {c.keep_every}")
+            raise ValueError(
+                f"keep_every must be >= 0 (0 = keep every checkpoint), got {c.keep_every}"
+            )
         if c.threads < 0:
             raise ValueError(f"threads must be >= 0 (0 = every core), got {c.threads}")
         if c.save_every <= 0:
@@ -335,11 +474,23 @@ class Config:
 PRESETS: dict[str, dict[str, Any]] = {
     # Table 1 exactly, 1M steps as in the paper.
     # steps 0 -> the authors' budget for the task family (PAPER_STEPS).
-    "paper": dict(hidden_dims=(512, 512, 512, 512), batch_size=256, steps=0,
-                  eval_every=100_000, eval_episodes=50, log_every=1000),
+    "paper": dict(
+        hidden_dims=(512, 512, 512, 512),
+        batch_size=256,
+        steps=0,
+        eval_every=100_000,
+        eval_episodes=50,
+        log_every=1000,
+    ),
     # Same algorithm and hyperparameters, networks and run length sized for a 2-core CPU.
-    "cpu": dict(hidden_dims=(256, 256, 256), batch_size=256, steps=20_000,
-                eval_every=0, eval_episodes=10, log_every=100),
+    "cpu": dict(
+        hidden_dims=(256, 256, 256),
+        batch_size=256,
+        steps=20_000,
+        eval_every=0,
+        eval_episodes=10,
+        log_every=100,
+    ),
 }
 
 
@@ -367,5 +518,7 @@ def parse_override(cfg_cls: type, text: str) -> tuple[str, Any]:
         else:  # tuple[int, ...]
             val = tuple(int(x) for x in json.loads(raw if raw.startswith("[") else f"[{raw}]"))
     except (ValueError, json.JSONDecodeError):
-        raise ValueError(f"config field {key!r} expects {getattr(typ, '__name__', typ)}, got {raw!r}") from None
+        raise ValueError(
+            f"config field {key!r} expects {getattr(typ, '__name__', typ)}, got {raw!r}"
+        ) from None
     return key, val

@@ -25,6 +25,7 @@ un-tilted prior), from the tilt ``pi* ∝ p_base exp(Q/alpha)`` (eq. 13, self-no
 weights over the base samples) and the best of those base samples. A policy at or above the tilt's
 Q extracts what its critic knows; a policy short of it points at the adjoint-matching step.
 """
+
 from __future__ import annotations
 
 import csv
@@ -48,25 +49,31 @@ def load_agent(path: str | Path):
     doc = read_train_spec(ckpt)
     cfg = Config.from_json(doc["config"]).resolved()
     spec = json.loads((ckpt / "policy.json").read_text())["spec"]
-    agent = make_agent(cfg, spec["obs_dim"], spec["action_dim"], control_dt=spec.get("control_dt", 0.05))
+    agent = make_agent(
+        cfg, spec["obs_dim"], spec["action_dim"], control_dt=spec.get("control_dt", 0.05)
+    )
     load_checkpoint(ckpt, agent)
     return agent.eval(), ckpt, doc
 
 
 @torch.no_grad()
-def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300,
-                          states_out: list | None = None) -> dict:
+def critic_vs_monte_carlo(
+    agent, episodes: int, seed: int, tail: int = 300, states_out: list | None = None
+) -> dict:
     """See the module docstring; ``states_out`` (a list) collects every chunk-start state."""
     env = make_eval_env(agent.cfg.env)
     gamma, rho = agent.cfg.gamma, agent.cfg.rho
     gen = torch.Generator().manual_seed(seed)
     q_mean, q_pess, mc, succ, cube_eps = [], [], [], [], []
-    q_trunc, mc_trunc = [], []   # chunk starts of truncated (failed) rollouts, and their partial returns
+    q_trunc, mc_trunc = (
+        [],
+        [],
+    )  # chunk starts of truncated (failed) rollouts, and their partial returns
     for ep in range(episodes):
         starts, rewards, ends = [], [], []
 
         def score_chunk(s, chunk, t):
-            q = agent.critic(s, chunk.reshape(1, -1))[:, 0]            # (K,)
+            q = agent.critic(s, chunk.reshape(1, -1))[:, 0]  # (K,)
             if states_out is not None:
                 states_out.append(s.reshape(1, -1).clone())
             starts.append((t, float(q.mean()), float(q.mean() - rho * q.std(unbiased=False))))
@@ -75,7 +82,9 @@ def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300,
             rewards.append(r)
             ends.append(terminated)
 
-        res = run_episode(env, agent.policy, seed + ep, generator=gen, on_chunk=score_chunk, on_step=keep_reward)
+        res = run_episode(
+            env, agent.policy, seed + ep, generator=gen, on_chunk=score_chunk, on_step=keep_reward
+        )
         terminated = ends[-1]
         succ.append(res.success)
         cube_eps.append(asdict(res))
@@ -92,18 +101,28 @@ def critic_vs_monte_carlo(agent, episodes: int, seed: int, tail: int = 300,
             q_pess.append(qp)
     q_mean, q_pess, mc, q_trunc, mc_trunc = map(np.asarray, (q_mean, q_pess, mc, q_trunc, mc_trunc))
     mean = lambda x: float(x.mean()) if len(x) else float("nan")
-    out = {"episodes": episodes, "success_rate": float(np.mean(succ)), "chunk_starts": int(len(mc)),
-           "q_mean": mean(q_mean), "q_pessimistic": mean(q_pess), "mc_return": mean(mc),
-           "bias_q_minus_mc": mean(q_mean - mc), "abs_error": mean(np.abs(q_mean - mc)),
-           "correlation": float(np.corrcoef(q_mean, mc)[0, 1]) if len(mc) > 2 else float("nan"),
-           "failure_modes": failure_modes(cube_eps)}
+    out = {
+        "episodes": episodes,
+        "success_rate": float(np.mean(succ)),
+        "chunk_starts": int(len(mc)),
+        "q_mean": mean(q_mean),
+        "q_pessimistic": mean(q_pess),
+        "mc_return": mean(mc),
+        "bias_q_minus_mc": mean(q_mean - mc),
+        "abs_error": mean(np.abs(q_mean - mc)),
+        "correlation": float(np.corrcoef(q_mean, mc)[0, 1]) if len(mc) > 2 else float("nan"),
+        "failure_modes": failure_modes(cube_eps),
+    }
     if len(q_trunc):
         # With rewards <= 0 (OGBench's singletask rewards are in {-1, 0}) the return truncated at the
         # horizon bounds the true return from above, so Q above it is optimism the rollout disproves.
-        out["truncated_rollouts"] = {"chunk_starts": int(len(q_trunc)), "q_mean": mean(q_trunc),
-                                     "partial_return": mean(mc_trunc),
-                                     "fraction_q_above_partial_return": mean(q_trunc > mc_trunc),
-                                     "never_succeeding_return": float(-1.0 / (1.0 - gamma))}
+        out["truncated_rollouts"] = {
+            "chunk_starts": int(len(q_trunc)),
+            "q_mean": mean(q_trunc),
+            "partial_return": mean(mc_trunc),
+            "fraction_q_above_partial_return": mean(q_trunc > mc_trunc),
+            "never_succeeding_return": float(-1.0 / (1.0 - gamma)),
+        }
     return out
 
 
@@ -114,9 +133,11 @@ def radius_summary(z: torch.Tensor, radius: float) -> dict:
     """Of latents ``z`` (n, d): the fraction outside the ball of ``radius`` (what ``proj`` moves),
     the quantiles and the maximum of ``|z| / radius``."""
     r = (z.norm(dim=-1) / radius).double().cpu().numpy()
-    return {"outside": float((r > 1.0).mean()),
-            "r_over_l_quantiles": {str(q): float(np.quantile(r, q)) for q in RADIUS_QUANTILES},
-            "r_over_l_max": float(r.max())}
+    return {
+        "outside": float((r > 1.0).mean()),
+        "r_over_l_quantiles": {str(q): float(np.quantile(r, q)) for q in RADIUS_QUANTILES},
+        "r_over_l_max": float(r.max()),
+    }
 
 
 @torch.no_grad()
@@ -129,11 +150,17 @@ def latent_radii(agent, states: torch.Tensor, n_base: int = 4096, seed: int = 0)
     gen = torch.Generator().manual_seed(seed)
     w = spec.sigma0 * torch.randn(n_base, d, generator=gen)
     w_s = spec.sigma0 * torch.randn(states.shape[0], d, generator=gen)
-    return {"ball_radius": float(l),
-            "uniform_ball_r_over_l_quantiles": {str(q): float(q ** (1.0 / d)) for q in RADIUS_QUANTILES},
-            "base_flow": radius_summary(agent.base_ode(w), l),
-            "policy_at_rollout_states": {"states": int(states.shape[0]),
-                                         **radius_summary(agent.policy.latent_ode(w_s, states), l)}}
+    return {
+        "ball_radius": float(l),
+        "uniform_ball_r_over_l_quantiles": {
+            str(q): float(q ** (1.0 / d)) for q in RADIUS_QUANTILES
+        },
+        "base_flow": radius_summary(agent.base_ode(w), l),
+        "policy_at_rollout_states": {
+            "states": int(states.shape[0]),
+            **radius_summary(agent.policy.latent_ode(w_s, states), l),
+        },
+    }
 
 
 @torch.no_grad()
@@ -146,19 +173,24 @@ def policy_extraction(agent, states: torch.Tensor, samples: int = 32, seed: int 
     b, d = states.shape[0], spec.latent_dim
     gen = torch.Generator().manual_seed(seed)
     s = states.repeat_interleave(n, 0)
-    q_at = lambda z: agent.latent_q(z, s)[0].view(b, n)   # eq. 7, as the terminal adjoint sees it
+    q_at = lambda z: agent.latent_q(z, s)[0].view(b, n)  # eq. 7, as the terminal adjoint sees it
 
     q_base = q_at(agent.base_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen)))
     q_pol = q_at(agent.policy.latent_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen), s))
     w = torch.softmax(q_base / agent.alpha, dim=1)
     q_tilt = (w * q_base).sum(1)
-    return {"states": int(b), "samples_per_state": int(n),
-            "q_latent_policy": float(q_pol.mean()), "q_base_flow": float(q_base.mean()),
-            "q_tilt_target": float(q_tilt.mean()), "q_best_base_sample": float(q_base.max(1).values.mean()),
-            "tilt_effective_sample_size": float((1.0 / w.pow(2).sum(1)).mean()),
-            "fraction_states_policy_at_or_above_tilt": float((q_pol.mean(1) >= q_tilt).float().mean()),
-            "q_std_over_samples_policy": float(q_pol.std(1).mean()),
-            "q_std_over_samples_base": float(q_base.std(1).mean())}
+    return {
+        "states": int(b),
+        "samples_per_state": int(n),
+        "q_latent_policy": float(q_pol.mean()),
+        "q_base_flow": float(q_base.mean()),
+        "q_tilt_target": float(q_tilt.mean()),
+        "q_best_base_sample": float(q_base.max(1).values.mean()),
+        "tilt_effective_sample_size": float((1.0 / w.pow(2).sum(1)).mean()),
+        "fraction_states_policy_at_or_above_tilt": float((q_pol.mean(1) >= q_tilt).float().mean()),
+        "q_std_over_samples_policy": float(q_pol.std(1).mean()),
+        "q_std_over_samples_base": float(q_base.std(1).mean()),
+    }
 
 
 def log_summary(run_dir: Path, step: int, window: int = 1000) -> dict:
@@ -168,10 +200,21 @@ def log_summary(run_dir: Path, step: int, window: int = 1000) -> dict:
         return {}
     with open(path, newline="") as f:
         rows = [r for r in csv.DictReader(f) if step - window < int(float(r["step"])) <= step]
-    keys = ("projected_fraction", "loss/latent_policy", "adjoint_norm", "adjoint_norm_clipped", "q_mean", "policy_q",
-            "loss/critic", "loss/decoder")
-    return {k: float(np.mean([float(r[k]) for r in rows if r.get(k) not in (None, "")]))
-            for k in keys if rows and any(r.get(k) for r in rows)}
+    keys = (
+        "projected_fraction",
+        "loss/latent_policy",
+        "adjoint_norm",
+        "adjoint_norm_clipped",
+        "q_mean",
+        "policy_q",
+        "loss/critic",
+        "loss/decoder",
+    )
+    return {
+        k: float(np.mean([float(r[k]) for r in rows if r.get(k) not in (None, "")]))
+        for k in keys
+        if rows and any(r.get(k) for r in rows)
+    }
 
 
 class PhysicsSnapshot:
@@ -184,30 +227,38 @@ class PhysicsSnapshot:
 
     def __init__(self, env):
         import copy
+
         self.env = env.unwrapped
         if not all(hasattr(self.env, a) for a in ("_model", "_data")):
-            raise ValueError(f"{type(self.env).__name__} is not a MuJoCo env: cannot branch rollouts")
+            raise ValueError(
+                f"{type(self.env).__name__} is not a MuJoCo env: cannot branch rollouts"
+            )
         self.data = copy.copy(self.env._data)
 
     def restore(self) -> None:
         import mujoco
+
         mujoco.mj_copyData(self.env._data, self.env._model, self.data)
         if hasattr(self.env, "_success"):
-            self.env._success = False   # branches start from states that were not yet a success
+            self.env._success = False  # branches start from states that were not yet a success
 
 
-def _branch_return(env, agent, chunk: np.ndarray, steps: int, gamma: float, gen: torch.Generator) -> float:
+def _branch_return(
+    env, agent, chunk: np.ndarray, steps: int, gamma: float, gen: torch.Generator
+) -> float:
     """Discounted return of ``chunk`` then the policy, for at most ``steps`` steps of the raw env
     (``env.unwrapped``: the time limit is the caller's), stopping at termination (success)."""
     total, t, actions = 0.0, 0, list(chunk)
     while True:
         for a in actions:
             obs, r, terminated, _, _ = env.step(a)
-            total += gamma ** t * float(r)
+            total += gamma**t * float(r)
             t += 1
             if terminated or t >= steps:
                 return total
-        nxt, _ = agent.policy.act(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0), False, gen)
+        nxt, _ = agent.policy.act(
+            torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0), False, gen
+        )
         actions = list(nxt[0].numpy())
 
 
@@ -217,8 +268,9 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizon: int = 60,
-                   every: int = 2) -> dict:
+def critic_ranking(
+    agent, episodes: int, seed: int, candidates: int = 16, horizon: int = 60, every: int = 2
+) -> dict:
     """Does the critic rank the policy's own candidate chunks the way the environment does?
 
     What adjoint matching uses is the *difference* of Q between actions at one state (the tilt
@@ -241,7 +293,7 @@ def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizo
     def rank_candidates(s, _chunk, t):
         # the policy's own chunk is drawn (from ``gen``); the physics is still at its state
         nonlocal states
-        if (t // h) % every:      # t // h: this chunk's index in the episode
+        if (t // h) % every:  # t // h: this chunk's index in the episode
             return
         snap = PhysicsSnapshot(env)
         chunks, _ = agent.policy.act(s.expand(candidates, -1).contiguous(), False, cand_gen)
@@ -249,8 +301,16 @@ def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizo
         g = []
         for k in range(candidates):
             snap.restore()
-            g.append(_branch_return(raw, agent, chunks[k].numpy(), min(horizon, limit - t),
-                                    agent.cfg.gamma, cand_gen))
+            g.append(
+                _branch_return(
+                    raw,
+                    agent,
+                    chunks[k].numpy(),
+                    min(horizon, limit - t),
+                    agent.cfg.gamma,
+                    cand_gen,
+                )
+            )
         snap.restore()
         g = np.asarray(g)
         states += 1
@@ -264,17 +324,29 @@ def critic_ranking(agent, episodes: int, seed: int, candidates: int = 16, horizo
     for ep in range(episodes):
         run_episode(env, agent.policy, seed + ep, generator=gen, on_chunk=rank_candidates)
     mean = lambda x: float(np.mean(x)) if len(x) else float("nan")
-    return {"episodes": episodes, "candidates": candidates, "horizon": horizon, "states": states,
-            "states_where_returns_differ": len(corr), "spearman_q_vs_return": mean(corr),
-            "return_std_across_candidates": mean(spread),
-            "gain_of_argmax_q_over_mean": mean(gain), "miss_of_argmax_q_from_best": mean(miss)}
+    return {
+        "episodes": episodes,
+        "candidates": candidates,
+        "horizon": horizon,
+        "states": states,
+        "states_where_returns_differ": len(corr),
+        "spearman_q_vs_return": mean(corr),
+        "return_std_across_candidates": mean(spread),
+        "gain_of_argmax_q_over_mean": mean(gain),
+        "miss_of_argmax_q_from_best": mean(miss),
+    }
 
 
-def diagnose(path: str | Path, episodes: int = 10, seed: int = 20_000, ranking_episodes: int = 0) -> dict:
+def diagnose(
+    path: str | Path, episodes: int = 10, seed: int = 20_000, ranking_episodes: int = 0
+) -> dict:
     agent, ckpt, doc = load_agent(path)
     states: list[torch.Tensor] = []
-    out = {"checkpoint": str(ckpt), "step": int(doc["step"]),
-           "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed, states_out=states)}
+    out = {
+        "checkpoint": str(ckpt),
+        "step": int(doc["step"]),
+        "critic_vs_monte_carlo": critic_vs_monte_carlo(agent, episodes, seed, states_out=states),
+    }
     if hasattr(agent, "base_ode") and agent.spec.latent_map == "project" and states:
         visited = torch.cat(states)
         out["latent_radii"] = latent_radii(agent, visited, seed=seed)

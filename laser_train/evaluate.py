@@ -8,6 +8,7 @@ In the cube tasks each episode also records where the cube went (``CubeProgress`
 failure can be told apart: never touched, pushed but never lifted, lifted but never brought near
 the target, or a near miss (``failure_modes``).
 """
+
 from __future__ import annotations
 
 import os
@@ -26,6 +27,7 @@ def make_eval_env(env_name: str):
     with warnings.catch_warnings():  # gymnasium's float32-precision notes on OGBench's spaces
         warnings.simplefilter("ignore")
         import ogbench
+
         return ogbench.make_env_and_datasets(env_name, env_only=True)
 
 
@@ -46,9 +48,11 @@ def env_for_policy(env_name: str, spec):
         obs_dim = int(np.prod(env.observation_space.shape))
         action_dim = int(np.prod(env.action_space.shape))
     if (obs_dim, action_dim) != (spec.obs_dim, spec.action_dim):
-        raise ValueError(f"env {env_name!r} has obs_dim {obs_dim}, action_dim {action_dim}; the "
-                         f"policy (trained on {spec.env or 'an unrecorded env'}) needs obs_dim "
-                         f"{spec.obs_dim}, action_dim {spec.action_dim}")
+        raise ValueError(
+            f"env {env_name!r} has obs_dim {obs_dim}, action_dim {action_dim}; the "
+            f"policy (trained on {spec.env or 'an unrecorded env'}) needs obs_dim "
+            f"{spec.obs_dim}, action_dim {spec.action_dim}"
+        )
     msg = env_mismatch(spec.env, env_name)
     if msg:
         warn_once(msg)
@@ -66,11 +70,11 @@ class EpisodeResult:
     success: bool
     episode_return: float
     length: int
-    time_to_success: int | None   # steps until info['success'] first held
+    time_to_success: int | None  # steps until info['success'] first held
     # cube tasks only (``CubeProgress``), metres; None elsewhere
-    cube_moved: float | None = None             # largest distance of the cube from where it started
-    cube_lift: float | None = None              # largest height of the cube above where it started
-    min_target_distance: float | None = None    # closest the cube came to its target
+    cube_moved: float | None = None  # largest distance of the cube from where it started
+    cube_lift: float | None = None  # largest height of the cube above where it started
+    min_target_distance: float | None = None  # closest the cube came to its target
     final_target_distance: float | None = None  # where it ended
 
 
@@ -114,8 +118,12 @@ class CubeProgress:
     def fields(self) -> dict:
         if self.start is None:
             return {}
-        return {"cube_moved": self.moved, "cube_lift": self.lift, "min_target_distance": self.min_dist,
-                "final_target_distance": self.final}
+        return {
+            "cube_moved": self.moved,
+            "cube_lift": self.lift,
+            "min_target_distance": self.min_dist,
+            "final_target_distance": self.final,
+        }
 
 
 # thresholds of ``failure_modes`` (metres): "touched" = moved 1 cm, "lifted" = rose 1 cm (the cube's
@@ -148,10 +156,16 @@ def failure_modes(per_episode: list[dict]) -> dict[str, int]:
     return out
 
 
-def run_episode(env, policy, seed: int, *, deterministic: bool = False,
-                generator: torch.Generator | None = None,
-                on_chunk: Callable[[torch.Tensor, torch.Tensor, int], None] | None = None,
-                on_step: Callable[[float, bool, bool, dict], None] | None = None) -> EpisodeResult:
+def run_episode(
+    env,
+    policy,
+    seed: int,
+    *,
+    deterministic: bool = False,
+    generator: torch.Generator | None = None,
+    on_chunk: Callable[[torch.Tensor, torch.Tensor, int], None] | None = None,
+    on_step: Callable[[float, bool, bool, dict], None] | None = None,
+) -> EpisodeResult:
     """One episode, a chunk of ``h`` actions open loop per policy call (docs/algorithm.md, Acting).
 
     The diagnostics hook in here instead of copying the loop: ``on_chunk(obs, chunk, t)`` after
@@ -181,11 +195,14 @@ def run_episode(env, policy, seed: int, *, deterministic: bool = False,
             if terminated or truncated:
                 done = True
                 break
-    return EpisodeResult(seed, bool(info.get("success", False)), total, length, first_success, **cube.fields())
+    return EpisodeResult(
+        seed, bool(info.get("success", False)), total, length, first_success, **cube.fields()
+    )
 
 
-def evaluate(env_name: str, policy, episodes: int, *, seed: int = 0, deterministic: bool = False,
-             env=None) -> dict:
+def evaluate(
+    env_name: str, policy, episodes: int, *, seed: int = 0, deterministic: bool = False, env=None
+) -> dict:
     """Run ``episodes`` episodes with seeds ``seed .. seed+episodes-1``; success rate, return, length.
 
     The policy's sampling noise comes from its own generator (seeded with ``seed``), so evaluating
@@ -195,13 +212,18 @@ def evaluate(env_name: str, policy, episodes: int, *, seed: int = 0, determinist
     gen = torch.Generator().manual_seed(seed)
     was_training = policy.training
     policy.eval()
-    results = [run_episode(env, policy, seed + i, deterministic=deterministic, generator=gen) for i in range(episodes)]
+    results = [
+        run_episode(env, policy, seed + i, deterministic=deterministic, generator=gen)
+        for i in range(episodes)
+    ]
     policy.train(was_training)
     succ = np.array([r.success for r in results], dtype=float)
     return {
         "episodes": episodes,
         "success_rate": float(succ.mean()) if episodes else float("nan"),
-        "return_mean": float(np.mean([r.episode_return for r in results])) if episodes else float("nan"),
+        "return_mean": float(np.mean([r.episode_return for r in results]))
+        if episodes
+        else float("nan"),
         "length_mean": float(np.mean([r.length for r in results])) if episodes else float("nan"),
         "failure_modes": failure_modes([asdict(r) for r in results]),
         "per_episode": [asdict(r) for r in results],

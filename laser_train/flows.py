@@ -5,6 +5,7 @@
   the ball holds a fraction ``p`` of the base's mass.
 * Euler integration of a velocity field, eq. (47): ``z_{k+1} = z_k + dt * v(z_k, k dt; s)``.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,9 @@ def base_sigma0(d: int, radius: float, p: float = 0.999) -> float:
     return float(radius / math.sqrt(chi2.ppf(p, d)))
 
 
-def sample_uniform_ball(n: int, d: int, radius: float, *, generator: torch.Generator | None = None,
-                        device=None) -> torch.Tensor:
+def sample_uniform_ball(
+    n: int, d: int, radius: float, *, generator: torch.Generator | None = None, device=None
+) -> torch.Tensor:
     """``z ~ U(B_l^d)``: direction ``v/|v|`` with ``v ~ N(0, I)``, radius ``l * u^(1/d)``."""
     v = torch.randn(n, d, generator=generator, device=device)
     u = torch.rand(n, 1, generator=generator, device=device)
@@ -46,8 +48,9 @@ def tanh_radial_squash(z: torch.Tensor, radius: float) -> torch.Tensor:
     return z * (radius * torch.tanh(norm / radius) / norm)
 
 
-def euler_integrate(velocity: Callable[[torch.Tensor, float], torch.Tensor], x0: torch.Tensor,
-                    steps: int) -> torch.Tensor:
+def euler_integrate(
+    velocity: Callable[[torch.Tensor, float], torch.Tensor], x0: torch.Tensor, steps: int
+) -> torch.Tensor:
     """Eq. (47): ``steps`` Euler steps of ``dx/dt = velocity(x, t)`` from ``t = 0`` to ``1``."""
     x = x0
     dt = 1.0 / steps
@@ -56,8 +59,12 @@ def euler_integrate(velocity: Callable[[torch.Tensor, float], torch.Tensor], x0:
     return x
 
 
-def reflected_euler_integrate(velocity: Callable[[torch.Tensor, float], torch.Tensor], x0: torch.Tensor,
-                              steps: int, radius: float) -> torch.Tensor:
+def reflected_euler_integrate(
+    velocity: Callable[[torch.Tensor, float], torch.Tensor],
+    x0: torch.Tensor,
+    steps: int,
+    radius: float,
+) -> torch.Tensor:
     """ReFORM's modified Euler step, eq. (41): ``x_hat = x_k + dt v(x_k, k dt)``; where ``x_hat``
     leaves the ball, the step's component along the outward normal ``n = x_hat/|x_hat|`` is
     removed: ``x_{k+1} = x_hat - <dt v, n> n`` (else ``x_{k+1} = x_hat``). Differentiable

@@ -29,6 +29,7 @@ Where it applies, and why only there:
   ``~/.cache/laser_train/`` on first use; without a compiler the run goes on on MKL's default path
   with one warning. On an Intel CPU, or with a torch without MKL, nothing happens.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -41,8 +42,8 @@ from pathlib import Path
 
 SHIM_SOURCE = "int mkl_serv_intel_cpu_true(void) { return 1; }\n"
 SHIM_STEM = "laser_mkl_intel_path"
-OPT_OUT = "LASER_NO_MKL_SHIM"     # set (to anything but '' or '0') to keep MKL's default path
-_GUARD = "LASER_MKL_SHIM_TRIED"   # set before the re-exec: a process re-executes at most once
+OPT_OUT = "LASER_NO_MKL_SHIM"  # set (to anything but '' or '0') to keep MKL's default path
+_GUARD = "LASER_MKL_SHIM_TRIED"  # set before the re-exec: a process re-executes at most once
 
 
 def cpu_vendor(cpuinfo: str | None = None) -> str:
@@ -90,7 +91,9 @@ def build_shim(cache_dir: Path | None = None) -> Path:
     """Compile ``SHIM_SOURCE`` into a shared library (cached by the source's hash; written under a
     temporary name and renamed into place, so concurrent builds never see a half-written file).
     Raises ``OSError`` / ``subprocess.CalledProcessError`` where it cannot be built."""
-    cache_dir = Path(cache_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "laser_train")
+    cache_dir = Path(
+        cache_dir or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "laser_train"
+    )
     digest = hashlib.sha256(SHIM_SOURCE.encode()).hexdigest()[:12]
     out = cache_dir / f"{SHIM_STEM}-{digest}.so"
     if out.exists():
@@ -103,8 +106,13 @@ def build_shim(cache_dir: Path | None = None) -> Path:
         src = Path(tmp) / "shim.c"
         src.write_text(SHIM_SOURCE)
         lib = Path(tmp) / "shim.so"
-        subprocess.run([cc, "-shared", "-fPIC", "-O2", "-o", str(lib), str(src)], check=True,
-                       capture_output=True, text=True, timeout=60)
+        subprocess.run(
+            [cc, "-shared", "-fPIC", "-O2", "-o", str(lib), str(src)],
+            check=True,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         os.replace(lib, out)
     return out
 
@@ -128,15 +136,22 @@ def reexec_for_training(prog: str) -> None:
         lib = build_shim()
     except (OSError, subprocess.SubprocessError) as e:
         detail = (getattr(e, "stderr", "") or str(e)).strip().splitlines()
-        print(f"{prog}: warning: MKL's vectorised path for AMD CPUs unavailable "
-              f"({detail[-1] if detail else type(e).__name__}); training on MKL's default path",
-              file=sys.stderr, flush=True)
+        print(
+            f"{prog}: warning: MKL's vectorised path for AMD CPUs unavailable "
+            f"({detail[-1] if detail else type(e).__name__}); training on MKL's default path",
+            file=sys.stderr,
+            flush=True,
+        )
         return
     sys.stdout.flush()
     sys.stderr.flush()
-    argv = [sys.executable, *sys.orig_argv[1:]]   # orig_argv keeps `-m module` where that was used
+    argv = [sys.executable, *sys.orig_argv[1:]]  # orig_argv keeps `-m module` where that was used
     try:
         os.execve(sys.executable, argv, preload_env(lib, os.environ))
-    except OSError as e:   # exec refused (noexec mount, seccomp): carry on in this process
-        print(f"{prog}: warning: could not re-execute with MKL's vectorised path ({e.strerror or e}); "
-              f"training on MKL's default path", file=sys.stderr, flush=True)
+    except OSError as e:  # exec refused (noexec mount, seccomp): carry on in this process
+        print(
+            f"{prog}: warning: could not re-execute with MKL's vectorised path ({e.strerror or e}); "
+            f"training on MKL's default path",
+            file=sys.stderr,
+            flush=True,
+        )

@@ -21,6 +21,7 @@ returned as fp32, so every ODE state, loss and reduction stays fp32: a velocity 
 once (relative 2^-9, far below the flow-matching noise), the critic's Q (~ -100, where bf16's
 step is 0.5) is computed by an fp32 output layer from the bf16 features.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,16 +47,18 @@ def _widen(y: torch.Tensor) -> torch.Tensor:
     return y.float() if y.dtype in (torch.bfloat16, torch.float16) else y
 
 
-
-
 class MLP(nn.Module):
     """``in_dim -> hidden... -> out_dim`` with GELU(tanh) between layers."""
 
-    def __init__(self, in_dim: int, out_dim: int, hidden_dims: Sequence[int], layer_norm: bool = False):
+    def __init__(
+        self, in_dim: int, out_dim: int, hidden_dims: Sequence[int], layer_norm: bool = False
+    ):
         super().__init__()
         dims = [in_dim, *hidden_dims]
         self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
-        self.norms = nn.ModuleList(nn.LayerNorm(b, eps=1e-6) for b in dims[1:]) if layer_norm else None
+        self.norms = (
+            nn.ModuleList(nn.LayerNorm(b, eps=1e-6) for b in dims[1:]) if layer_norm else None
+        )
         self.out = nn.Linear(dims[-1], out_dim)
         for layer in [*self.hidden, self.out]:
             nn.init.xavier_uniform_(layer.weight)
@@ -82,8 +85,14 @@ class EnsembleMLP(nn.Module):
     LayerNorm affine parameters; one ``baddbmm`` per layer replaces a Python loop over members.
     """
 
-    def __init__(self, num_members: int, in_dim: int, out_dim: int, hidden_dims: Sequence[int],
-                 layer_norm: bool = True):
+    def __init__(
+        self,
+        num_members: int,
+        in_dim: int,
+        out_dim: int,
+        hidden_dims: Sequence[int],
+        layer_norm: bool = True,
+    ):
         super().__init__()
         self.num_members = num_members
         dims = [in_dim, *hidden_dims, out_dim]
@@ -97,8 +106,12 @@ class EnsembleMLP(nn.Module):
             self.biases.append(nn.Parameter(torch.zeros(num_members, 1, b)))
         self.layer_norm = layer_norm
         if layer_norm:
-            self.ln_weights = nn.ParameterList(nn.Parameter(torch.ones(num_members, 1, b)) for b in hidden_dims)
-            self.ln_biases = nn.ParameterList(nn.Parameter(torch.zeros(num_members, 1, b)) for b in hidden_dims)
+            self.ln_weights = nn.ParameterList(
+                nn.Parameter(torch.ones(num_members, 1, b)) for b in hidden_dims
+            )
+            self.ln_biases = nn.ParameterList(
+                nn.Parameter(torch.zeros(num_members, 1, b)) for b in hidden_dims
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() == 2:
@@ -107,8 +120,13 @@ class EnsembleMLP(nn.Module):
         fused = kernels.active()
         for i in range(n_layers - 1):
             if fused and self.layer_norm:
-                x = kernels.bias_gelu_ln(torch.bmm(x, self.weights[i]), self.biases[i].squeeze(1),
-                                         self.ln_weights[i].squeeze(1), self.ln_biases[i].squeeze(1), 1e-6)
+                x = kernels.bias_gelu_ln(
+                    torch.bmm(x, self.weights[i]),
+                    self.biases[i].squeeze(1),
+                    self.ln_weights[i].squeeze(1),
+                    self.ln_biases[i].squeeze(1),
+                    1e-6,
+                )
                 continue
             if fused:
                 x = kernels.bias_gelu(torch.bmm(x, self.weights[i]), self.biases[i].squeeze(1))
@@ -131,7 +149,9 @@ class VelocityField(nn.Module):
         self.cond_dim = cond_dim
         self.net = MLP(cond_dim + x_dim + 1, x_dim, hidden_dims, layer_norm=False)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor | float, s: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor | float, s: torch.Tensor | None = None
+    ) -> torch.Tensor:
         if not torch.is_tensor(t) or t.dim() == 0:
             t = torch.full((x.shape[0], 1), float(t), dtype=x.dtype, device=x.device)
         elif t.dim() == 1:
@@ -143,9 +163,13 @@ class VelocityField(nn.Module):
 class Critic(nn.Module):
     """``Q_k(s, a)`` for ``k = 1..K``; ``a`` is the flattened action chunk. Returns ``(K, B)``."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden_dims: Sequence[int], num_members: int = 8):
+    def __init__(
+        self, obs_dim: int, action_dim: int, hidden_dims: Sequence[int], num_members: int = 8
+    ):
         super().__init__()
-        self.ensemble = EnsembleMLP(num_members, obs_dim + action_dim, 1, hidden_dims, layer_norm=True)
+        self.ensemble = EnsembleMLP(
+            num_members, obs_dim + action_dim, 1, hidden_dims, layer_norm=True
+        )
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return self.ensemble(torch.cat([s, a], dim=-1)).squeeze(-1)

@@ -17,6 +17,7 @@ policy file's weights digest and the noise law, so a C++ robot can draw ``w`` it
 ``w = sigma0 * N(0, I_d)`` for a latent policy (``noise_law`` says which). IFQL's rejection sampling
 (``B * N`` candidate rows per ``B`` states) is not exported.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,7 +43,9 @@ class ActFromNoise(nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, observation: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, observation: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.policy.act_from_noise(observation, noise)
 
 
@@ -55,8 +58,14 @@ def noise_law(policy: ChunkPolicy) -> str:
     return f"uniform ball of radius {spec.ball_radius!r} in R^{spec.latent_dim}"
 
 
-def export_onnx(policy_path: str | Path, out: str | Path, *, check_batches: tuple[int, ...] = (1, 16),
-                atol: float = 1e-4, seed: int = 0) -> dict:
+def export_onnx(
+    policy_path: str | Path,
+    out: str | Path,
+    *,
+    check_batches: tuple[int, ...] = (1, 16),
+    atol: float = 1e-4,
+    seed: int = 0,
+) -> dict:
     """Export the policy at ``policy_path`` (run dir, checkpoint or policy dir) to ``out``; verify it with
     onnxruntime against the torch policy on random observations and noise; never replace ``out``."""
     out = Path(out)
@@ -64,7 +73,9 @@ def export_onnx(policy_path: str | Path, out: str | Path, *, check_batches: tupl
         raise FileExistsError(f"{out} already exists; choose another --onnx path")
     policy, meta = load_policy(policy_path)
     if policy.spec.acting == "rejection":
-        raise CheckpointError(f"{policy_path}: acting 'rejection' (IFQL) draws N candidates per state; not exportable")
+        raise CheckpointError(
+            f"{policy_path}: acting 'rejection' (IFQL) draws N candidates per state; not exportable"
+        )
     policy.eval()
     spec = policy.spec
     module = ActFromNoise(policy).eval()
@@ -75,18 +86,31 @@ def export_onnx(policy_path: str | Path, out: str | Path, *, check_batches: tupl
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".onnx")
     os.close(fd)
     try:
-        logging.getLogger("torch.onnx").setLevel(logging.ERROR)   # torchvision-not-installed chatter
+        logging.getLogger("torch.onnx").setLevel(logging.ERROR)  # torchvision-not-installed chatter
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
             batch = torch.export.Dim("batch", min=1, max=4096)
-            torch.onnx.export(module, (obs, noise), tmp, input_names=["observation", "noise"],
-                              output_names=["actions", "projected"], opset_version=OPSET, dynamo=True,
-                              dynamic_shapes=({0: batch}, {0: batch}), verbose=False)
+            torch.onnx.export(
+                module,
+                (obs, noise),
+                tmp,
+                input_names=["observation", "noise"],
+                output_names=["actions", "projected"],
+                opset_version=OPSET,
+                dynamo=True,
+                dynamic_shapes=({0: batch}, {0: batch}),
+                verbose=False,
+            )
         import onnx
+
         model = onnx.load(tmp)
-        props = {"laser.policy_spec": json.dumps(spec.to_json()), "laser.noise_law": noise_law(policy),
-                 "laser.weights_sha256": weights_digest(policy_path),
-                 "laser.source": str(policy_path), "laser.agent": str(meta.get("agent", spec.agent))}
+        props = {
+            "laser.policy_spec": json.dumps(spec.to_json()),
+            "laser.noise_law": noise_law(policy),
+            "laser.weights_sha256": weights_digest(policy_path),
+            "laser.source": str(policy_path),
+            "laser.agent": str(meta.get("agent", spec.agent)),
+        }
         for k, v in props.items():
             p = model.metadata_props.add()
             p.key, p.value = k, v
@@ -101,14 +125,21 @@ def export_onnx(policy_path: str | Path, out: str | Path, *, check_batches: tupl
 
 def onnx_session(path: str | Path, threads: int = 1):
     import onnxruntime as ort
+
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
-def check_onnx(path: str | Path, policy: ChunkPolicy, *, batches: tuple[int, ...] = (1, 16), atol: float = 1e-4,
-               seed: int = 1) -> dict:
+def check_onnx(
+    path: str | Path,
+    policy: ChunkPolicy,
+    *,
+    batches: tuple[int, ...] = (1, 16),
+    atol: float = 1e-4,
+    seed: int = 1,
+) -> dict:
     """Max |onnxruntime - torch| over random observations (N(0, 2^2)) and the policy's own noise;
     ``CheckpointError`` when it exceeds ``atol`` or the projection flags differ."""
     sess = onnx_session(path)
@@ -123,8 +154,10 @@ def check_onnx(path: str | Path, policy: ChunkPolicy, *, batches: tuple[int, ...
         err = float(np.abs(got_a - want_a.numpy()).max())
         worst = max(worst, err)
         if not err <= atol or not np.array_equal(got_p.astype(bool), want_p.numpy()):
-            raise CheckpointError(f"{path}: onnxruntime differs from torch at batch {b} (max abs {err:.2e} > {atol:g} "
-                                  f"or projection flags differ)")
+            raise CheckpointError(
+                f"{path}: onnxruntime differs from torch at batch {b} (max abs {err:.2e} > {atol:g} "
+                f"or projection flags differ)"
+            )
     return {"max_abs_error": worst, "checked_batches": list(batches)}
 
 
@@ -136,43 +169,74 @@ class OnnxChunkPolicy:
     Refuses (``CheckpointError``) an ONNX file exported from other weights than ``policy``'s
     (``laser.weights_sha256`` against ``expected_sha256``) or one that fails the parity check."""
 
-    def __init__(self, path: str | Path, policy: ChunkPolicy, expected_sha256: str, threads: int = 1,
-                 atol: float = 1e-4):
+    def __init__(
+        self,
+        path: str | Path,
+        policy: ChunkPolicy,
+        expected_sha256: str,
+        threads: int = 1,
+        atol: float = 1e-4,
+    ):
         path = Path(path)
         if not path.is_file():
-            raise CheckpointError(f"{path}: ONNX file not found (laser-train export POLICY --onnx {path})")
+            raise CheckpointError(
+                f"{path}: ONNX file not found (laser-train export POLICY --onnx {path})"
+            )
         try:
             self.session = onnx_session(path, threads)
         except Exception as e:  # onnxruntime raises its own types for a bad file
-            raise CheckpointError(f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})") from None
+            raise CheckpointError(
+                f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})"
+            ) from None
         props = self.session.get_modelmeta().custom_metadata_map
         got = props.get("laser.weights_sha256", "")
         if expected_sha256 and got != expected_sha256:
-            raise CheckpointError(f"{path}: exported from other weights (sha256 {got[:12] or 'none'}, "
-                                  f"policy {expected_sha256[:12]}); export this policy again")
+            raise CheckpointError(
+                f"{path}: exported from other weights (sha256 {got[:12] or 'none'}, "
+                f"policy {expected_sha256[:12]}); export this policy again"
+            )
         self.eager, self.spec = policy, policy.spec
         check_onnx(path, policy, batches=(1, 3), atol=atol)
 
     def to(self, device) -> "OnnxChunkPolicy":
         if torch.device(device).type != "cpu":
-            raise CheckpointError("runtime onnx runs on the CPU (onnxruntime's CPU provider); use device:=cpu")
+            raise CheckpointError(
+                "runtime onnx runs on the CPU (onnxruntime's CPU provider); use device:=cpu"
+            )
         return self
 
     def eval(self) -> "OnnxChunkPolicy":
         return self
 
     @torch.no_grad()
-    def act_from_noise(self, obs: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def act_from_noise(
+        self, obs: torch.Tensor, w: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``ChunkPolicy.act_from_noise`` on onnxruntime: chunks ``(B, h * A)`` and the projected rows."""
-        a, outside = self.session.run(None, {"observation": obs.cpu().numpy().astype(np.float32, copy=False),
-                                             "noise": w.cpu().numpy()})
+        a, outside = self.session.run(
+            None,
+            {
+                "observation": obs.cpu().numpy().astype(np.float32, copy=False),
+                "noise": w.cpu().numpy(),
+            },
+        )
         return torch.from_numpy(a), torch.from_numpy(np.asarray(outside))
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, deterministic: bool = False,
-            generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    def act(
+        self,
+        obs: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         w = self.eager.draw_noise(obs.shape[0], deterministic, generator, obs.device)
-        a, outside = self.session.run(None, {"observation": obs.cpu().numpy().astype(np.float32, copy=False),
-                                             "noise": w.cpu().numpy()})
-        return torch.from_numpy(a).view(obs.shape[0], self.spec.horizon, self.spec.action_dim), \
-            {"projected_fraction": float(outside.mean())}
+        a, outside = self.session.run(
+            None,
+            {
+                "observation": obs.cpu().numpy().astype(np.float32, copy=False),
+                "noise": w.cpu().numpy(),
+            },
+        )
+        return torch.from_numpy(a).view(obs.shape[0], self.spec.horizon, self.spec.action_dim), {
+            "projected_fraction": float(outside.mean())
+        }

@@ -1,4 +1,5 @@
 """Training-curve PNGs from a run directory's CSV logs (matplotlib, headless)."""
+
 from __future__ import annotations
 
 import csv
@@ -63,23 +64,39 @@ def _until(cols: dict[str, list[float]], step: int | None) -> dict[str, list[flo
     return {k: [v[i] for i in keep] for k, v in cols.items()}
 
 
-def plot_learning_curves(runs: dict[str, str | Path], out: str | Path, title: str = "",
-                         until_step: dict[str, int] | None = None) -> Path:
+def plot_learning_curves(
+    runs: dict[str, str | Path],
+    out: str | Path,
+    title: str = "",
+    until_step: dict[str, int] | None = None,
+) -> Path:
     """One figure for several runs (label -> run directory): evaluation success vs steps (with the
     95% Wilson interval of each evaluation), the critic's mean Q and the projected fraction of
     acting latents vs steps (where logged); ``until_step[label]`` cuts that run's curves there."""
     from .stats import wilson_interval
+
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
     for label, run_dir in runs.items():
         run_dir = Path(run_dir)
         cut = (until_step or {}).get(label)
-        tr, ev = _until(_read(run_dir / "train_metrics.csv"), cut), _until(_read(run_dir / "eval_metrics.csv"), cut)
+        tr, ev = (
+            _until(_read(run_dir / "train_metrics.csv"), cut),
+            _until(_read(run_dir / "eval_metrics.csv"), cut),
+        )
         if ev:
             n = [int(e) for e in ev.get("episodes", [0] * len(ev["step"]))]
-            lo_hi = [wilson_interval(round(r * k), k) if k else (r, r) for r, k in zip(ev["success_rate"], n)]
-            line, = axes[0].plot(ev["step"], ev["success_rate"], "o-", label=label)
-            axes[0].fill_between(ev["step"], [a for a, _ in lo_hi], [b for _, b in lo_hi], alpha=0.15,
-                                 color=line.get_color())
+            lo_hi = [
+                wilson_interval(round(r * k), k) if k else (r, r)
+                for r, k in zip(ev["success_rate"], n)
+            ]
+            (line,) = axes[0].plot(ev["step"], ev["success_rate"], "o-", label=label)
+            axes[0].fill_between(
+                ev["step"],
+                [a for a, _ in lo_hi],
+                [b for _, b in lo_hi],
+                alpha=0.15,
+                color=line.get_color(),
+            )
         if tr.get("q_mean"):
             axes[1].plot(tr["step"], tr["q_mean"], label=label)
         if tr.get("projected_fraction"):

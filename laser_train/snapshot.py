@@ -16,6 +16,7 @@ dataset file other than the one the run trained on (the sha256 the checkpoint re
 folder is assembled under a temporary name and renamed into place; an existing one is replaced
 only with ``--replace``, after the new one is complete.
 """
+
 from __future__ import annotations
 
 import json
@@ -37,10 +38,12 @@ def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> 
     if out.resolve() == run_dir.resolve():
         raise ValueError(f"--out {out} is the run itself")
     if out.exists() and not replace:
-        raise FileExistsError(f"{out} exists; pass --replace to replace it (the new snapshot is complete before the old goes)")
+        raise FileExistsError(
+            f"{out} exists; pass --replace to replace it (the new snapshot is complete before the old goes)"
+        )
     ckpt = checkpoint_to_resume(run_dir)
-    doc = read_train_spec(ckpt)     # verifies SHA256SUMS over the training state
-    load_policy(ckpt)               # and the policy files
+    doc = read_train_spec(ckpt)  # verifies SHA256SUMS over the training state
+    load_policy(ckpt)  # and the policy files
     step = int(doc["step"])
     meta = doc.get("metadata", {})
     if (run_dir / "config.json").is_file():
@@ -51,21 +54,32 @@ def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.new-"))
     try:
-        config["out"] = str(out)   # the path a resume of the snapshot writes to
+        config["out"] = str(out)  # the path a resume of the snapshot writes to
         (tmp / "config.json").write_text(json.dumps(config, indent=2))
         # the logs without rows past the step (a resume would drop them) or cut short
-        rows = {name: trim_log(run_dir / name, tmp / name, step)[1] if (run_dir / name).is_file() else 0
-                for name in LOGS}
+        rows = {
+            name: trim_log(run_dir / name, tmp / name, step)[1] if (run_dir / name).is_file() else 0
+            for name in LOGS
+        }
         (tmp / "checkpoints").mkdir()
         shutil.copytree(ckpt, tmp / "checkpoints" / ckpt.name)
         (tmp / "checkpoints" / "latest").write_text(ckpt.name)
-        info = {"step": step, "steps_declared": int(doc["config"].get("steps", 0)), "source_run": str(run_dir),
-                "checkpoint": ckpt.name, "git_commit": meta.get("git_commit"),
-                "dataset": doc["config"].get("dataset"), "dataset_sha256": meta.get("dataset_sha256"),
-                "train_seconds_total": meta.get("train_seconds_total"), "log_rows": rows,
-                "continue": f"laser-train train --out {out} --resume"}
+        info = {
+            "step": step,
+            "steps_declared": int(doc["config"].get("steps", 0)),
+            "source_run": str(run_dir),
+            "checkpoint": ckpt.name,
+            "git_commit": meta.get("git_commit"),
+            "dataset": doc["config"].get("dataset"),
+            "dataset_sha256": meta.get("dataset_sha256"),
+            "train_seconds_total": meta.get("train_seconds_total"),
+            "log_rows": rows,
+            "continue": f"laser-train train --out {out} --resume",
+        }
         (tmp / "SNAPSHOT.json").write_text(json.dumps(info, indent=2) + "\n")
-        read_train_spec(tmp / "checkpoints" / ckpt.name)   # the copy, checked as a resume will check it
+        read_train_spec(
+            tmp / "checkpoints" / ckpt.name
+        )  # the copy, checked as a resume will check it
         install_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -74,10 +88,17 @@ def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> 
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("snapshot", help="a run's latest checkpoint and logs -> a small folder that --resume continues")
+    p = sub.add_parser(
+        "snapshot",
+        help="a run's latest checkpoint and logs -> a small folder that --resume continues",
+    )
     p.add_argument("run_dir")
     p.add_argument("--out", required=True, help="the folder to write (itself a run directory)")
-    p.add_argument("--replace", action="store_true", help="replace an existing snapshot (after the new one is complete)")
+    p.add_argument(
+        "--replace",
+        action="store_true",
+        help="replace an existing snapshot (after the new one is complete)",
+    )
     p.set_defaults(func=_cli)
 
 

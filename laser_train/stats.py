@@ -1,4 +1,5 @@
 """Small statistics used in reports (training curves here, bag analysis in sim_bridge)."""
+
 from __future__ import annotations
 
 import math

@@ -37,6 +37,7 @@ Each ``(agent, env, seed)`` is one run of the ordinary trainer in ``SWEEP_DIR/<e
   ``failed``/``interrupted``), error, wall time, final success rate, steps. Runs of earlier
   invocations that are not in the current grid are kept.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -61,7 +62,14 @@ LOG_FILE = "train.log"
 # fields the sweep's own flags decide for every run; --set must not contradict them
 RESERVED = ("agent", "env", "seed", "out", "preset", "steps")
 # what the trainer writes into a run directory before its first checkpoint (removed before a fresh start)
-_LEFTOVERS = ("config.json", "train_metrics.csv", "eval_metrics.csv", "tb", "checkpoints", "training_curves.png")
+_LEFTOVERS = (
+    "config.json",
+    "train_metrics.csv",
+    "eval_metrics.csv",
+    "tb",
+    "checkpoints",
+    "training_curves.png",
+)
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,7 @@ def plan_action(run_dir: Path, steps: int) -> str:
 def resolve_datasets(envs: list[str], dataset: str | None) -> dict[str, str]:
     """``{env: absolute dataset path}``, resolved once per dataset file (DatasetError if missing)."""
     from .data.load import resolve_dataset_path, split_task_name
+
     by_file: dict[str, str] = {}
     out: dict[str, str] = {}
     for env in envs:
@@ -140,15 +149,24 @@ def one_line(e: BaseException, limit: int = 400) -> str:
 # One run (executed in a Ray worker process)
 # ---------------------------------------------------------------------------------------------
 
+
 def build_config(task: dict[str, Any]) -> tuple[Config, bool]:
     """The run's Config exactly as ``laser-train train`` builds it: preset + flags + ``--set`` for a
     fresh run; the checkpoint's saved config + flags + ``--set`` for a resumed one (the trainer then
     refuses any change to the algorithm). Returns ``(config, resume)``."""
     from .checkpoint import checkpoint_to_resume, read_train_spec
     from .config import make_config
+
     overrides = dict(parse_override(Config, s) for s in task["set"])
-    named = {"agent": task["agent"], "env": task["env"], "seed": task["seed"], "steps": task["steps"],
-             "dataset": task["dataset"], "out": task["out"], "threads": 1}
+    named = {
+        "agent": task["agent"],
+        "env": task["env"],
+        "seed": task["seed"],
+        "steps": task["steps"],
+        "dataset": task["dataset"],
+        "out": task["out"],
+        "threads": 1,
+    }
     named.update(overrides)  # an explicit --set threads=... wins
     if task["action"] == "resume":
         ckpt = checkpoint_to_resume(task["out"])
@@ -190,17 +208,33 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
             p = out / name
             shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
-    record: dict[str, Any] = {"status": "failed", "error": None, "success_rate": None, "steps": None, "episodes": None}
+    record: dict[str, Any] = {
+        "status": "failed",
+        "error": None,
+        "success_rate": None,
+        "steps": None,
+        "episodes": None,
+    }
     with _output_to(out / LOG_FILE) as log:
-        print(f"=== laser-train sweep: {task['action']} {task['agent']} {task['env']} seed {task['seed']} "
-              f"({time.strftime('%Y-%m-%d %H:%M:%S')})", flush=True)
+        print(
+            f"=== laser-train sweep: {task['action']} {task['agent']} {task['env']} seed {task['seed']} "
+            f"({time.strftime('%Y-%m-%d %H:%M:%S')})",
+            flush=True,
+        )
         try:
             from .trainer import train
+
             cfg, resume = build_config(task)
             result = train(cfg, resume=resume, progress=False)
             rate = result.get("success_rate")
-            record.update(status="done", steps=result.get("steps"), episodes=result.get("episodes"),
-                          success_rate=rate if isinstance(rate, (int, float)) and math.isfinite(rate) else None)
+            record.update(
+                status="done",
+                steps=result.get("steps"),
+                episodes=result.get("episodes"),
+                success_rate=rate
+                if isinstance(rate, (int, float)) and math.isfinite(rate)
+                else None,
+            )
         except Exception as e:  # noqa: BLE001 - every failure is reported, one line, and the sweep goes on
             traceback.print_exc(file=log)
             record["error"] = one_line(e)
@@ -211,6 +245,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # sweep.json
 # ---------------------------------------------------------------------------------------------
+
 
 def write_json_atomic(path: Path, doc: dict[str, Any]) -> None:
     """Write ``doc`` to ``path`` via a temporary file in the same directory and a rename: a reader
@@ -234,14 +269,20 @@ def _finished_record(run_dir: Path, previous: dict[str, Any] | None) -> dict[str
     ev = _read_json(run_dir / "eval.json") or {}
     rate = ev.get("success_rate")
     prev_wall = (previous or {}).get("wall_s")
-    return {"status": "skipped", "error": None, "steps": ev.get("steps"), "episodes": ev.get("episodes"),
-            "success_rate": rate if isinstance(rate, (int, float)) and math.isfinite(rate) else None,
-            "wall_s": prev_wall if prev_wall is not None else ev.get("train_wall_s")}
+    return {
+        "status": "skipped",
+        "error": None,
+        "steps": ev.get("steps"),
+        "episodes": ev.get("episodes"),
+        "success_rate": rate if isinstance(rate, (int, float)) and math.isfinite(rate) else None,
+        "wall_s": prev_wall if prev_wall is not None else ev.get("train_wall_s"),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
 # Progress
 # ---------------------------------------------------------------------------------------------
+
 
 def _fmt_duration(s: float) -> str:
     s = int(round(s))
@@ -266,8 +307,11 @@ class Progress:
         if not self.walls:
             return "?"
         mean = sum(self.walls) / len(self.walls)
-        left = pending * mean + sum(max(mean - (now - r["started_unix"]), 0.0)
-                                    for r in runs.values() if r["status"] == "running")
+        left = pending * mean + sum(
+            max(mean - (now - r["started_unix"]), 0.0)
+            for r in runs.values()
+            if r["status"] == "running"
+        )
         return _fmt_duration(left / self.workers)
 
     def line(self, runs: dict[str, dict], event: str = "") -> str:
@@ -275,9 +319,11 @@ class Progress:
         for r in runs.values():
             c[r["status"]] = c.get(r["status"], 0) + 1
         finished = c["done"] + c["skipped"] + c["failed"]
-        text = (f"[sweep] {finished}/{self.total} finished ({c['done']} done, {c['skipped']} skipped, "
-                f"{c['failed']} failed), {c['running']} running, {c['pending']} pending; "
-                f"ETA {self.eta(runs, time.time())}")
+        text = (
+            f"[sweep] {finished}/{self.total} finished ({c['done']} done, {c['skipped']} skipped, "
+            f"{c['failed']} failed), {c['running']} running, {c['pending']} pending; "
+            f"ETA {self.eta(runs, time.time())}"
+        )
         return text + (f" | {event}" if event else "")
 
     def show(self, runs: dict[str, dict], event: str = "") -> None:
@@ -287,6 +333,7 @@ class Progress:
 # ---------------------------------------------------------------------------------------------
 # The sweep
 # ---------------------------------------------------------------------------------------------
+
 
 def _start_ray(address: str | None, workers: int):
     """Connect to ``address``, or start a private local instance on the loopback interface with
@@ -300,20 +347,28 @@ def _start_ray(address: str | None, workers: int):
     try:
         import ray
     except ImportError:
-        raise ValueError("laser-train sweep needs Ray: pip install 'laser-ros[sweep]' (or pip install ray)") from None
+        raise ValueError(
+            "laser-train sweep needs Ray: pip install 'laser-ros[sweep]' (or pip install ray)"
+        ) from None
     if ray.is_initialized():
         return ray, False
     common = dict(include_dashboard=False, log_to_driver=False, logging_level="warning")
     if address is None:
-        ray.init(address="local", num_cpus=workers, object_store_memory=128 * 1024 ** 2,
-                 _node_ip_address="127.0.0.1", **common)
+        ray.init(
+            address="local",
+            num_cpus=workers,
+            object_store_memory=128 * 1024**2,
+            _node_ip_address="127.0.0.1",
+            **common,
+        )
     else:
         ray.init(address=address, **common)
     return ray, True
 
 
-def _checked_arguments(agents: list[str], preset: str, steps: int | None, sets: list[str],
-                       workers: int) -> tuple[dict[str, Any], int]:
+def _checked_arguments(
+    agents: list[str], preset: str, steps: int | None, sets: list[str], workers: int
+) -> tuple[dict[str, Any], int]:
     """The ``--set`` overrides and the step budget; ValueError (one line) before anything starts."""
     for a in agents:
         if a not in AGENTS:
@@ -323,8 +378,10 @@ def _checked_arguments(agents: list[str], preset: str, steps: int | None, sets: 
     overrides = dict(parse_override(Config, s) for s in sets)  # fail before anything starts
     bad = [k for k in overrides if k in RESERVED]
     if bad:
-        raise ValueError(f"--set {bad[0]}=...: the sweep sets {bad[0]} itself "
-                         f"(use --agents, --envs, --seeds, --preset, --steps, --out)")
+        raise ValueError(
+            f"--set {bad[0]}=...: the sweep sets {bad[0]} itself "
+            f"(use --agents, --envs, --seeds, --preset, --steps, --out)"
+        )
     if workers < 0:
         raise ValueError(f"--workers must be >= 0, got {workers}")
     steps = steps if steps is not None else int(PRESETS[preset].get("steps", Config.steps))
@@ -333,11 +390,20 @@ def _checked_arguments(agents: list[str], preset: str, steps: int | None, sets: 
     return overrides, steps
 
 
-def _plan_runs(root: Path, keys: list, old: dict[str, Any], steps: int, preset: str, sets: list[str],
-               datasets: dict[str, str]) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+def _plan_runs(
+    root: Path,
+    keys: list,
+    old: dict[str, Any],
+    steps: int,
+    preset: str,
+    sets: list[str],
+    datasets: dict[str, str],
+) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
     """(every run's record in sweep.json, the tasks to train): a finished run is skipped, the
     others are pending; a record an earlier, killed invocation left running is 'interrupted'."""
-    runs: dict[str, dict[str, Any]] = {k: v for k, v in old.get("runs", {}).items() if isinstance(v, dict)}
+    runs: dict[str, dict[str, Any]] = {
+        k: v for k, v in old.get("runs", {}).items() if isinstance(v, dict)
+    }
     for r in runs.values():  # an earlier invocation that was killed outright left these
         if r.get("status") in ("pending", "running"):
             r["status"] = "interrupted"
@@ -345,31 +411,63 @@ def _plan_runs(root: Path, keys: list, old: dict[str, Any], steps: int, preset: 
     for key in keys:
         run_dir = root / key.rel
         action = plan_action(run_dir, steps)
-        base = {"agent": key.agent, "env": key.env, "seed": key.seed, "run_dir": key.rel, "action": action}
+        base = {
+            "agent": key.agent,
+            "env": key.env,
+            "seed": key.seed,
+            "run_dir": key.rel,
+            "action": action,
+        }
         if action == "skip":
             runs[key.rel] = {**base, **_finished_record(run_dir, runs.get(key.rel))}
             continue
-        runs[key.rel] = {**base, "status": "pending", "error": None, "wall_s": None, "success_rate": None,
-                         "steps": None, "episodes": None}
-        tasks[key.rel] = {"agent": key.agent, "env": key.env, "seed": key.seed, "preset": preset, "steps": steps,
-                          "set": list(sets), "dataset": datasets[key.env], "out": str(run_dir), "action": action}
+        runs[key.rel] = {
+            **base,
+            "status": "pending",
+            "error": None,
+            "wall_s": None,
+            "success_rate": None,
+            "steps": None,
+            "episodes": None,
+        }
+        tasks[key.rel] = {
+            "agent": key.agent,
+            "env": key.env,
+            "seed": key.seed,
+            "preset": preset,
+            "steps": steps,
+            "set": list(sets),
+            "dataset": datasets[key.env],
+            "out": str(run_dir),
+            "action": action,
+        }
     return runs, tasks
 
 
-def _finished_event(rel: str, result: dict[str, Any], runs: dict[str, dict[str, Any]],
-                    progress: Progress) -> str:
+def _finished_event(
+    rel: str, result: dict[str, Any], runs: dict[str, dict[str, Any]], progress: Progress
+) -> str:
     """Record a worker's ``result`` for run ``rel``; the progress line that says so."""
     runs[rel].update(result, finished_unix=time.time())
     if result["status"] != "done":
         return f"FAILED {rel}: {result['error']} (log: {rel}/{LOG_FILE})"
     progress.walls.append(result["wall_s"])
     rate = result.get("success_rate")
-    return (f"done {rel}: success {rate:.2f}" if rate is not None else f"done {rel}") + \
-        f" ({_fmt_duration(result['wall_s'])})"
+    return (
+        f"done {rel}: success {rate:.2f}" if rate is not None else f"done {rel}"
+    ) + f" ({_fmt_duration(result['wall_s'])})"
 
 
-def _dispatch(ray, remote, tasks: dict[str, dict[str, Any]], runs: dict[str, dict[str, Any]],
-              limit: int, progress: Progress, grid_runs, save) -> None:
+def _dispatch(
+    ray,
+    remote,
+    tasks: dict[str, dict[str, Any]],
+    runs: dict[str, dict[str, Any]],
+    limit: int,
+    progress: Progress,
+    grid_runs,
+    save,
+) -> None:
     """Train every task on at most ``limit`` workers at once, recording each as it finishes."""
     queue = list(tasks)
     in_flight: dict[Any, str] = {}
@@ -389,15 +487,28 @@ def _dispatch(ray, remote, tasks: dict[str, dict[str, Any]], runs: dict[str, dic
             try:
                 result = ray.get(ref)
             except Exception as e:  # noqa: BLE001 - the worker died (segfault, out of memory, node lost)
-                result = {"status": "failed", "error": f"worker lost: {one_line(e, 300)}",
-                          "wall_s": time.time() - runs[rel]["started_unix"]}
+                result = {
+                    "status": "failed",
+                    "error": f"worker lost: {one_line(e, 300)}",
+                    "wall_s": time.time() - runs[rel]["started_unix"],
+                }
             progress.show(grid_runs(), _finished_event(rel, result, runs, progress))
         save()
 
 
-def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path, *, preset: str = "cpu",
-          steps: int | None = None, sets: list[str] = (), address: str | None = None, workers: int = 0,
-          stream=None) -> dict[str, Any]:
+def sweep(
+    agents: list[str],
+    envs: list[str],
+    seeds: list[int],
+    out: str | Path,
+    *,
+    preset: str = "cpu",
+    steps: int | None = None,
+    sets: list[str] = (),
+    address: str | None = None,
+    workers: int = 0,
+    stream=None,
+) -> dict[str, Any]:
     """Run the grid (see module docstring); returns the final sweep.json document."""
     overrides, steps = _checked_arguments(agents, preset, steps, sets, workers)
     root = Path(out).resolve()
@@ -409,18 +520,29 @@ def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path,
     old = _read_json(root / SWEEP_FILE) or {}
     runs, tasks = _plan_runs(root, keys, old, steps, preset, sets, datasets)
     from .data.load import split_task_name
+
     doc: dict[str, Any] = {
         "format": FORMAT,
-        "command": {"agents": agents, "envs": envs, "seeds": seeds, "preset": preset, "steps": steps,
-                    "set": list(sets), "address": address, "workers": workers},
+        "command": {
+            "agents": agents,
+            "envs": envs,
+            "seeds": seeds,
+            "preset": preset,
+            "steps": steps,
+            "set": list(sets),
+            "address": address,
+            "workers": workers,
+        },
         "datasets": {split_task_name(e)[0]: p for e, p in datasets.items()},
         "runs": runs,
     }
 
     def save() -> None:
         doc["updated_unix"] = time.time()
-        doc["summary"] = {s: sum(r.get("status") == s for r in runs.values())
-                          for s in ("done", "skipped", "failed", "running", "pending", "interrupted")}
+        doc["summary"] = {
+            s: sum(r.get("status") == s for r in runs.values())
+            for s in ("done", "skipped", "failed", "running", "pending", "interrupted")
+        }
         write_json_atomic(root / SWEEP_FILE, doc)
 
     in_grid = {k.rel for k in keys}
@@ -442,7 +564,9 @@ def sweep(agents: list[str], envs: list[str], seeds: list[int], out: str | Path,
             limit = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         progress.workers = limit
         gpu = str(overrides.get("device", "cpu")).startswith("cuda")
-        remote = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0, max_retries=0, max_calls=1)(run_one)
+        remote = ray.remote(num_cpus=1, num_gpus=1 if gpu else 0, max_retries=0, max_calls=1)(
+            run_one
+        )
         _dispatch(ray, remote, tasks, runs, limit, progress, grid_runs, save)
     except KeyboardInterrupt:
         for r in runs.values():
@@ -462,25 +586,46 @@ def _warn_if_not_loopback(ray, stream) -> None:
     except Exception:  # noqa: BLE001 - a check, never a failure
         return
     if not addrs <= {"127.0.0.1", "::1", "localhost"}:
-        print(f"[sweep] warning: the local Ray node listens on {', '.join(sorted(map(str, addrs)))}, "
-              f"not only on the loopback interface", file=stream or sys.stderr)
+        print(
+            f"[sweep] warning: the local Ray node listens on {', '.join(sorted(map(str, addrs)))}, "
+            f"not only on the loopback interface",
+            file=stream or sys.stderr,
+        )
 
 
 # ---------------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------------
 
+
 def _cmd(args: argparse.Namespace) -> int:
     from .table import write_curves, collect, render
+
     agents, envs = parse_list(args.agents, "agents"), parse_list(args.envs, "envs")
     seeds = parse_list(args.seeds, "seeds", int)
     try:
-        doc = sweep(agents, envs, seeds, args.out, preset=args.preset, steps=args.steps, sets=args.set,
-                    address=args.address, workers=args.workers)
+        doc = sweep(
+            agents,
+            envs,
+            seeds,
+            args.out,
+            preset=args.preset,
+            steps=args.steps,
+            sets=args.set,
+            address=args.address,
+            workers=args.workers,
+        )
     except KeyboardInterrupt:
-        print("laser-train: interrupted; rerun the same command to resume (finished runs are skipped)", file=sys.stderr)
+        print(
+            "laser-train: interrupted; rerun the same command to resume (finished runs are skipped)",
+            file=sys.stderr,
+        )
         return 130
-    failed = [doc["runs"][k.rel] for k in grid(agents, envs, seeds) if doc["runs"][k.rel]["status"] == "failed"]
+    failed = [
+        doc["runs"][k.rel]
+        for k in grid(agents, envs, seeds)
+        if doc["runs"][k.rel]["status"] == "failed"
+    ]
     with contextlib.suppress(ValueError):  # no evaluated run yet: nothing to tabulate
         cells = collect(args.out)
         for path in write_curves(args.out, cells):
@@ -494,18 +639,36 @@ def _cmd(args: argparse.Namespace) -> int:
 
 def add_parser(sub) -> None:
     """Register ``laser-train sweep`` on the CLI's subparsers."""
-    s = sub.add_parser("sweep", help="train agents x envs x seeds as Ray tasks (resumable), then tabulate",
-                       description=__doc__.replace("``", ""), formatter_class=argparse.RawDescriptionHelpFormatter)
+    s = sub.add_parser(
+        "sweep",
+        help="train agents x envs x seeds as Ray tasks (resumable), then tabulate",
+        description=__doc__.replace("``", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     s.add_argument("--agents", required=True, help=f"comma-separated, from {','.join(AGENTS)}")
     s.add_argument("--envs", required=True, help="comma-separated OGBench singletask envs")
     s.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default 0,1,2)")
     s.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     s.add_argument("--steps", type=int, help="gradient steps per run (default: the preset's)")
-    s.add_argument("--out", required=True, help="sweep directory: <out>/<env>/<agent>/seed<k>/, sweep.json")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config field for every run (as in train), e.g. eval_every=2000 or dataset=PATH")
-    s.add_argument("--address", help="an existing Ray cluster (ray://host:10001, host:6379 or auto); "
-                                     "default: a private local instance")
-    s.add_argument("--workers", type=int, default=0,
-                   help="runs at once (local: the CPUs Ray gets; default every core; cluster: default its CPUs)")
+    s.add_argument(
+        "--out", required=True, help="sweep directory: <out>/<env>/<agent>/seed<k>/, sweep.json"
+    )
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config field for every run (as in train), e.g. eval_every=2000 or dataset=PATH",
+    )
+    s.add_argument(
+        "--address",
+        help="an existing Ray cluster (ray://host:10001, host:6379 or auto); "
+        "default: a private local instance",
+    )
+    s.add_argument(
+        "--workers",
+        type=int,
+        default=0,
+        help="runs at once (local: the CPUs Ray gets; default every core; cluster: default its CPUs)",
+    )
     s.set_defaults(func=_cmd)

@@ -19,6 +19,7 @@ its 40 rows: ``PAPER_BOLD_OFF_RULE``). Our step budget is stated above the table
 It also writes ``SWEEP_DIR/curves_<env>.png`` per task: evaluation success vs gradient step, one
 line per agent, mean over seeds with a ±std band (set ``eval_every`` for more than the final point).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,16 @@ from .config import AGENTS
 
 PAPER_AGENTS = ("fql", "qam", "qam-e", "ifql", "dsrl", "reform", "laser")
 PAPER_STEPS, PAPER_SEEDS, PAPER_EPISODES = 1_000_000, 3, 50
-DISPLAY = {"bc": "BC", "laser": "LASER", "fql": "FQL", "reform": "ReFORM", "ifql": "IFQL", "dsrl": "DSRL",
-           "qam": "QAM", "qam-e": "QAM-E"}
+DISPLAY = {
+    "bc": "BC",
+    "laser": "LASER",
+    "fql": "FQL",
+    "reform": "ReFORM",
+    "ifql": "IFQL",
+    "dsrl": "DSRL",
+    "qam": "QAM",
+    "qam-e": "QAM-E",
+}
 BOLD_FRACTION = 0.95
 
 # Table 5 of the paper ("Full results on 40 OGBench tasks"), row by row as printed: success rate in %,
@@ -88,18 +97,18 @@ _TABLE5_ROWS: dict[str, str] = {
 # Cells whose printed bolding differs from the 95% rule applied to the printed (rounded) means:
 # (env, agent) -> printed bold.
 PAPER_BOLD_OFF_RULE: dict[tuple[str, str], bool] = {
-    ("antmaze-large-navigate-singletask-task2-v0", "laser"): True,   # 89 < 0.95 * 94
-    ("antmaze-large-navigate-singletask-task3-v0", "laser"): True,   # 92 < 0.95 * 97
-    ("cube-single-play-singletask-task1-v0", "dsrl"): False,         # 95 >= 0.95 * 100
-    ("cube-double-noisy-singletask-task1-v0", "laser"): True,        # 92 < 0.95 * 97
+    ("antmaze-large-navigate-singletask-task2-v0", "laser"): True,  # 89 < 0.95 * 94
+    ("antmaze-large-navigate-singletask-task3-v0", "laser"): True,  # 92 < 0.95 * 97
+    ("cube-single-play-singletask-task1-v0", "dsrl"): False,  # 95 >= 0.95 * 100
+    ("cube-double-noisy-singletask-task1-v0", "laser"): True,  # 92 < 0.95 * 97
 }
 
 
 @dataclass(frozen=True)
 class PaperCell:
-    mean: float   # %
-    std: float    # %
-    bold: bool    # as printed
+    mean: float  # %
+    std: float  # %
+    bold: bool  # as printed
 
 
 def singletask_name(task: str) -> str:
@@ -123,7 +132,9 @@ def _parse_row(text: str) -> dict[str, PaperCell]:
     return out
 
 
-PAPER_TABLE5: dict[str, dict[str, PaperCell]] = {singletask_name(t): _parse_row(r) for t, r in _TABLE5_ROWS.items()}
+PAPER_TABLE5: dict[str, dict[str, PaperCell]] = {
+    singletask_name(t): _parse_row(r) for t, r in _TABLE5_ROWS.items()
+}
 
 
 def bold_flags(means: dict[str, float]) -> dict[str, bool]:
@@ -138,16 +149,20 @@ def bold_flags(means: dict[str, float]) -> dict[str, bool]:
 # Reading a sweep directory
 # ---------------------------------------------------------------------------------------------
 
+
 @dataclass
 class Cell:
     """One (task, agent): the final success rate of each seed's run."""
+
     env: str
     agent: str
     seeds: list[int] = field(default_factory=list)
-    success: list[float] = field(default_factory=list)     # fractions in [0, 1]
+    success: list[float] = field(default_factory=list)  # fractions in [0, 1]
     steps: list[int] = field(default_factory=list)
     episodes: list[int] = field(default_factory=list)
-    partial: list[int] = field(default_factory=list)       # seeds read from eval_metrics.csv, not eval.json
+    partial: list[int] = field(
+        default_factory=list
+    )  # seeds read from eval_metrics.csv, not eval.json
     run_dirs: list[Path] = field(default_factory=list)
 
     @property
@@ -167,8 +182,8 @@ class Cell:
 @dataclass
 class Results:
     root: Path
-    cells: dict[str, dict[str, Cell]]          # env -> agent -> cell, in table order
-    missing: list[str]                         # run directories with no evaluation yet
+    cells: dict[str, dict[str, Cell]]  # env -> agent -> cell, in table order
+    missing: list[str]  # run directories with no evaluation yet
     failed: list[str] = field(default_factory=list)  # ... of which sweep.json says they failed
 
 
@@ -200,7 +215,12 @@ def run_result(run_dir: Path) -> tuple[float, int, int, bool] | None:
     except (OSError, ValueError):
         ev = None
     if isinstance(ev, dict) and _finite(ev.get("success_rate")):
-        return float(ev["success_rate"]), int(ev.get("steps") or 0), int(ev.get("episodes") or 0), False
+        return (
+            float(ev["success_rate"]),
+            int(ev.get("steps") or 0),
+            int(ev.get("episodes") or 0),
+            False,
+        )
     rows = read_eval_rows(run_dir)
     if rows:
         step, rate, episodes = rows[-1]
@@ -222,14 +242,19 @@ def collect(sweep_dir: str | Path) -> Results:
     missing: list[str] = []
     for env_dir in sorted(p for p in root.iterdir() if p.is_dir()):
         for agent_dir in sorted(p for p in env_dir.iterdir() if p.is_dir()):
-            seed_dirs = [(int(m.group(1)), p) for p in agent_dir.iterdir()
-                         if p.is_dir() and (m := re.fullmatch(r"seed(\d+)", p.name))]
+            seed_dirs = [
+                (int(m.group(1)), p)
+                for p in agent_dir.iterdir()
+                if p.is_dir() and (m := re.fullmatch(r"seed(\d+)", p.name))
+            ]
             for seed, run_dir in sorted(seed_dirs):
                 res = run_result(run_dir)
                 if res is None:
                     missing.append(str(run_dir.relative_to(root)))
                     continue
-                cell = cells.setdefault(env_dir.name, {}).setdefault(agent_dir.name, Cell(env_dir.name, agent_dir.name))
+                cell = cells.setdefault(env_dir.name, {}).setdefault(
+                    agent_dir.name, Cell(env_dir.name, agent_dir.name)
+                )
                 rate, step, episodes, partial = res
                 cell.seeds.append(seed)
                 cell.success.append(rate)
@@ -239,19 +264,27 @@ def collect(sweep_dir: str | Path) -> Results:
                 if partial:
                     cell.partial.append(seed)
     if not cells:
-        raise ValueError(f"{root}: no evaluated runs (expected {root}/<env>/<agent>/seed<k>/eval.json)")
-    ordered = {env: {a: cells[env][a] for a in _order(cells[env], AGENTS)} for env in _order(cells, list(PAPER_TABLE5))}
+        raise ValueError(
+            f"{root}: no evaluated runs (expected {root}/<env>/<agent>/seed<k>/eval.json)"
+        )
+    ordered = {
+        env: {a: cells[env][a] for a in _order(cells[env], AGENTS)}
+        for env in _order(cells, list(PAPER_TABLE5))
+    }
     try:
         runs = json.loads((root / "sweep.json").read_text()).get("runs", {})
     except (OSError, ValueError, AttributeError):
         runs = {}
-    failed = [m for m in missing if isinstance(runs.get(m), dict) and runs[m].get("status") == "failed"]
+    failed = [
+        m for m in missing if isinstance(runs.get(m), dict) and runs[m].get("status") == "failed"
+    ]
     return Results(root, ordered, [m for m in missing if m not in failed], failed)
 
 
 # ---------------------------------------------------------------------------------------------
 # Rendering
 # ---------------------------------------------------------------------------------------------
+
 
 def _span(values) -> str:
     lo, hi = min(values), max(values)
@@ -278,13 +311,17 @@ def _render_markdown(results: Results, paper: bool) -> str:
     steps = [s for c in all_cells for s in c.steps]
     seeds = [c.n for c in all_cells]
     episodes = [e for c in all_cells for e in c.episodes]
-    lines = ["Final success rate (%), mean ± std over seeds; **bold**: at or above 95% of the best mean of the row "
-             "(Table 5's rule; ours among our agents).",
-             "",
-             f"Ours: {_span(steps)} gradient steps, {_span(seeds)} seed(s) x {_span(episodes)} evaluation episodes."]
+    lines = [
+        "Final success rate (%), mean ± std over seeds; **bold**: at or above 95% of the best mean of the row "
+        "(Table 5's rule; ours among our agents).",
+        "",
+        f"Ours: {_span(steps)} gradient steps, {_span(seeds)} seed(s) x {_span(episodes)} evaluation episodes.",
+    ]
     if paper:
-        lines.append(f"Paper (Table 5): {PAPER_STEPS:,} gradient steps, {PAPER_SEEDS} seeds x {PAPER_EPISODES} "
-                     f"evaluation episodes; bold as printed there.")
+        lines.append(
+            f"Paper (Table 5): {PAPER_STEPS:,} gradient steps, {PAPER_SEEDS} seeds x {PAPER_EPISODES} "
+            f"evaluation episodes; bold as printed there."
+        )
     lines.append("")
     header = ["task", "seeds", "steps"]
     for a in agents:
@@ -296,7 +333,11 @@ def _render_markdown(results: Results, paper: bool) -> str:
     for env, row in results.cells.items():
         bold = bold_flags({a: c.mean for a, c in row.items()})
         n_max = max(c.n for c in row.values())
-        out = [short_name(env), _span([c.n for c in row.values()]), _span([s for c in row.values() for s in c.steps])]
+        out = [
+            short_name(env),
+            _span([c.n for c in row.values()]),
+            _span([s for c in row.values() for s in c.steps]),
+        ]
         for a in agents:
             c = row.get(a)
             if c is None:
@@ -312,12 +353,21 @@ def _render_markdown(results: Results, paper: bool) -> str:
             out.append(text)
             if a in in_paper:
                 p = PAPER_TABLE5.get(env, {}).get(a)
-                out.append("–" if p is None else (f"**{_pct(p.mean, p.std)}**" if p.bold else _pct(p.mean, p.std)))
+                out.append(
+                    "–"
+                    if p is None
+                    else (f"**{_pct(p.mean, p.std)}**" if p.bold else _pct(p.mean, p.std))
+                )
         lines.append("| " + " | ".join(out) + " |")
     if footnote:
-        lines += ["", "† some seeds have no final evaluation yet: the last row of their eval_metrics.csv."]
-    for runs, what in ((results.failed, "failed (errors in sweep.json)"),
-                       (results.missing, "without any evaluation yet")):
+        lines += [
+            "",
+            "† some seeds have no final evaluation yet: the last row of their eval_metrics.csv.",
+        ]
+    for runs, what in (
+        (results.failed, "failed (errors in sweep.json)"),
+        (results.missing, "without any evaluation yet"),
+    ):
         if runs:
             shown = ", ".join(runs[:5]) + (" ..." if len(runs) > 5 else "")
             lines += ["", f"{len(runs)} run(s) {what}: {shown}"]
@@ -327,21 +377,50 @@ def _render_markdown(results: Results, paper: bool) -> str:
 def _render_csv(results: Results, paper: bool) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    cols = ["task", "env", "agent", "seeds", "steps", "episodes", "success_pct_mean", "success_pct_std", "bold",
-            "partial_seeds"]
+    cols = [
+        "task",
+        "env",
+        "agent",
+        "seeds",
+        "steps",
+        "episodes",
+        "success_pct_mean",
+        "success_pct_std",
+        "bold",
+        "partial_seeds",
+    ]
     if paper:
-        cols += ["paper_pct_mean", "paper_pct_std", "paper_bold", "paper_steps", "paper_seeds", "paper_episodes"]
+        cols += [
+            "paper_pct_mean",
+            "paper_pct_std",
+            "paper_bold",
+            "paper_steps",
+            "paper_seeds",
+            "paper_episodes",
+        ]
     w.writerow(cols)
     for env, row in results.cells.items():
         bold = bold_flags({a: c.mean for a, c in row.items()})
         for a, c in row.items():
-            values = [short_name(env), env, a, c.n, ";".join(map(str, sorted(set(c.steps)))),
-                      ";".join(map(str, sorted(set(c.episodes)))), f"{100 * c.mean:.2f}", f"{100 * c.std:.2f}",
-                      int(bold[a]), ";".join(map(str, c.partial))]
+            values = [
+                short_name(env),
+                env,
+                a,
+                c.n,
+                ";".join(map(str, sorted(set(c.steps)))),
+                ";".join(map(str, sorted(set(c.episodes)))),
+                f"{100 * c.mean:.2f}",
+                f"{100 * c.std:.2f}",
+                int(bold[a]),
+                ";".join(map(str, c.partial)),
+            ]
             if paper:
                 p = PAPER_TABLE5.get(env, {}).get(a)
-                values += ["", "", "", "", "", ""] if p is None else [
-                    p.mean, p.std, int(p.bold), PAPER_STEPS, PAPER_SEEDS, PAPER_EPISODES]
+                values += (
+                    ["", "", "", "", "", ""]
+                    if p is None
+                    else [p.mean, p.std, int(p.bold), PAPER_STEPS, PAPER_SEEDS, PAPER_EPISODES]
+                )
             w.writerow(values)
     return buf.getvalue()
 
@@ -349,6 +428,7 @@ def _render_csv(results: Results, paper: bool) -> str:
 # ---------------------------------------------------------------------------------------------
 # Training curves
 # ---------------------------------------------------------------------------------------------
+
 
 def curve(cell: Cell) -> tuple[list[int], list[float], list[float], list[int]]:
     """``(steps, mean, std, n)`` of the evaluation success (fractions) over the cell's seeds, at every
@@ -359,13 +439,17 @@ def curve(cell: Cell) -> tuple[list[int], list[float], list[float], list[int]]:
             by_step.setdefault(step, []).append(rate)
     steps = sorted(by_step)
     means = [sum(by_step[s]) / len(by_step[s]) for s in steps]
-    stds = [math.sqrt(sum((x - m) ** 2 for x in by_step[s]) / len(by_step[s])) for s, m in zip(steps, means)]
+    stds = [
+        math.sqrt(sum((x - m) ** 2 for x in by_step[s]) / len(by_step[s]))
+        for s, m in zip(steps, means)
+    ]
     return steps, means, stds, [len(by_step[s]) for s in steps]
 
 
 def write_curves(sweep_dir: str | Path, results: Results | None = None) -> list[Path]:
     """``SWEEP_DIR/curves_<env>.png`` per task: success (%) vs step per agent, mean ± std over seeds."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -377,10 +461,20 @@ def write_curves(sweep_dir: str | Path, results: Results | None = None) -> list[
             steps, mean, std, _ = curve(cell)
             if not steps:
                 continue
-            line, = ax.plot(steps, [100 * m for m in mean], "o-", ms=3,
-                            label=f"{DISPLAY.get(agent, agent)} (n={cell.n})")
-            ax.fill_between(steps, [max(0.0, 100 * (m - s)) for m, s in zip(mean, std)],
-                            [min(100.0, 100 * (m + s)) for m, s in zip(mean, std)], color=line.get_color(), alpha=0.2)
+            (line,) = ax.plot(
+                steps,
+                [100 * m for m in mean],
+                "o-",
+                ms=3,
+                label=f"{DISPLAY.get(agent, agent)} (n={cell.n})",
+            )
+            ax.fill_between(
+                steps,
+                [max(0.0, 100 * (m - s)) for m, s in zip(mean, std)],
+                [min(100.0, 100 * (m + s)) for m, s in zip(mean, std)],
+                color=line.get_color(),
+                alpha=0.2,
+            )
         ax.set_ylim(-3, 103)
         ax.set_xlabel("gradient step")
         ax.set_ylabel("success rate (%)")
@@ -399,24 +493,37 @@ def write_curves(sweep_dir: str | Path, results: Results | None = None) -> list[
 # Command line
 # ---------------------------------------------------------------------------------------------
 
+
 def _cmd(args: argparse.Namespace) -> int:
     results = collect(args.sweep_dir)
     if not args.no_curves:
         for path in write_curves(args.sweep_dir, results):
             print(f"[table] wrote {path}", file=sys.stderr)
-    print(render(results, "csv" if args.csv else "markdown", paper=args.paper), end="" if args.csv else "\n")
+    print(
+        render(results, "csv" if args.csv else "markdown", paper=args.paper),
+        end="" if args.csv else "\n",
+    )
     return 0
 
 
 def add_parser(sub) -> None:
     """Register ``laser-train table`` on the CLI's subparsers."""
-    t = sub.add_parser("table", help="Table 5 from a sweep: success mean ± std over seeds, paper's numbers beside",
-                       description=__doc__.replace("``", ""), formatter_class=argparse.RawDescriptionHelpFormatter)
+    t = sub.add_parser(
+        "table",
+        help="Table 5 from a sweep: success mean ± std over seeds, paper's numbers beside",
+        description=__doc__.replace("``", ""),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     t.add_argument("sweep_dir", help="a laser-train sweep --out directory (<env>/<agent>/seed<k>/)")
     fmt = t.add_mutually_exclusive_group()
     fmt.add_argument("--markdown", action="store_true", help="markdown table (the default)")
     fmt.add_argument("--csv", action="store_true", help="CSV, one row per (task, agent)")
-    t.add_argument("--paper", action="store_true",
-                   help="the paper's Table 5 numbers beside ours (1M steps, 3 seeds x 50 episodes)")
-    t.add_argument("--no-curves", action="store_true", help="do not write SWEEP_DIR/curves_<env>.png")
+    t.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's Table 5 numbers beside ours (1M steps, 3 seeds x 50 episodes)",
+    )
+    t.add_argument(
+        "--no-curves", action="store_true", help="do not write SWEEP_DIR/curves_<env>.png"
+    )
     t.set_defaults(func=_cmd)

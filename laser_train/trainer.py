@@ -8,6 +8,7 @@ Stopping: with ``stop_on_signals`` (the CLI), SIGINT or SIGTERM finishes the ste
 evaluation under way), writes a checkpoint of that step and raises ``TrainingStopped``; ``--resume``
 continues from it exactly. A second signal stops at once (the previous checkpoint stays intact).
 """
+
 from __future__ import annotations
 
 import copy
@@ -30,16 +31,34 @@ from tqdm import tqdm
 
 from .agents import make_agent
 from .batches import ChunkSampler
-from .checkpoint import (checkpoint_to_resume, latest_checkpoint, load_checkpoint, prune_checkpoints, read_train_spec,
-                         save_checkpoint)
+from .checkpoint import (
+    checkpoint_to_resume,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    read_train_spec,
+    save_checkpoint,
+)
 from .config import Config, precision_warning, upgrade_config_dict
 from .data.load import load_task, resolve_dataset_path
 from .evaluate import control_dt, evaluate
 from .policy import CheckpointError, sha256_file
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
-RESUMABLE_CHANGES = {"steps", "out", "eval_every", "eval_episodes", "eval_seed", "log_every", "save_every", "keep_every", "dataset",
-                     "threads", "fused", "device"}  # execution details, not the maths
+RESUMABLE_CHANGES = {
+    "steps",
+    "out",
+    "eval_every",
+    "eval_episodes",
+    "eval_seed",
+    "log_every",
+    "save_every",
+    "keep_every",
+    "dataset",
+    "threads",
+    "fused",
+    "device",
+}  # execution details, not the maths
 
 
 class TrainingStopped(Exception):
@@ -47,8 +66,10 @@ class TrainingStopped(Exception):
 
     def __init__(self, signum: int, step: int, checkpoint: Path):
         self.signum, self.step, self.checkpoint = signum, step, checkpoint
-        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint {checkpoint} "
-                         f"written; continue with: laser-train train --out {checkpoint.parent.parent} --resume")
+        super().__init__(
+            f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint {checkpoint} "
+            f"written; continue with: laser-train train --out {checkpoint.parent.parent} --resume"
+        )
 
 
 class _StopRequest:
@@ -67,14 +88,18 @@ def _stop_signals(enabled: bool, agent_name: str) -> Iterator[_StopRequest]:
     previous = {s: signal.getsignal(s) for s in signums}
 
     def on_signal(signum, frame):
-        if request.signum is not None:   # asked twice: stop at once
+        if request.signum is not None:  # asked twice: stop at once
             for s, h in previous.items():
                 signal.signal(s, h)
             signal.raise_signal(signum)
             return
         request.signum = signum
-        print(f"[{agent_name}] {signal.Signals(signum).name}: stopping after this step with a checkpoint "
-              f"(send it again to stop at once, keeping the previous checkpoint)", file=sys.stderr, flush=True)
+        print(
+            f"[{agent_name}] {signal.Signals(signum).name}: stopping after this step with a checkpoint "
+            f"(send it again to stop at once, keeping the previous checkpoint)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     for s in signums:
         signal.signal(s, on_signal)
@@ -106,7 +131,7 @@ def complete_log_rows(path: Path, until_step: int) -> tuple[list[str] | None, li
         reader = csv.DictReader(f)
         rows = []
         for r in reader:
-            if None in r or None in r.values():   # too many fields / too few
+            if None in r or None in r.values():  # too many fields / too few
                 continue
             try:
                 step = int(float(r["step"]))
@@ -144,16 +169,28 @@ def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None
     missing = [k for k in cfg.to_json() if k not in saved]
     if missing:
         known = {f.name for f in dataclasses.fields(Config)}
-        saved = {**Config.from_json({k: v for k, v in saved.items() if k in known}).resolved().to_json(),
-                 **{k: v for k, v in saved.items() if k in known}}
-    diffs = [k for k, v in cfg.to_json().items() if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+        saved = {
+            **Config.from_json({k: v for k, v in saved.items() if k in known}).resolved().to_json(),
+            **{k: v for k, v in saved.items() if k in known},
+        }
+    diffs = [
+        k for k, v in cfg.to_json().items() if k not in RESUMABLE_CHANGES and saved.get(k) != v
+    ]
     if diffs:
         k = diffs[0]
-        raise CheckpointError(f"{ckpt}: cannot resume with a different {k} (checkpoint {saved.get(k)!r}, now {cfg.to_json()[k]!r})")
+        raise CheckpointError(
+            f"{ckpt}: cannot resume with a different {k} (checkpoint {saved.get(k)!r}, now {cfg.to_json()[k]!r})"
+        )
 
 
-def train(cfg: Config, *, resume: bool = False, progress: bool | None = None,
-          stop_on_signals: bool = False, accept_data_change: bool = False) -> dict[str, Any]:
+def train(
+    cfg: Config,
+    *,
+    resume: bool = False,
+    progress: bool | None = None,
+    stop_on_signals: bool = False,
+    accept_data_change: bool = False,
+) -> dict[str, Any]:
     """Train ``cfg.agent`` on ``cfg.env``'s dataset; returns the final evaluation summary.
 
     ``stop_on_signals``: SIGINT/SIGTERM stop the run at a step boundary with a checkpoint
@@ -164,14 +201,25 @@ def train(cfg: Config, *, resume: bool = False, progress: bool | None = None,
     cfg = cfg.resolved()
     run_dir = Path(cfg.out)
     if resume:
-        ckpt = checkpoint_to_resume(run_dir)   # a resume never starts a new run: no checkpoint is an error
+        ckpt = checkpoint_to_resume(
+            run_dir
+        )  # a resume never starts a new run: no checkpoint is an error
     else:
         ckpt = None
-        held = [p.name for p in (run_dir / "checkpoints", run_dir / "config.json", run_dir / "train_metrics.csv")
-                if p.exists()]
+        held = [
+            p.name
+            for p in (
+                run_dir / "checkpoints",
+                run_dir / "config.json",
+                run_dir / "train_metrics.csv",
+            )
+            if p.exists()
+        ]
         if held:
-            raise FileExistsError(f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to continue it "
-                                  f"or choose another --out")
+            raise FileExistsError(
+                f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to continue it "
+                f"or choose another --out"
+            )
     run_dir.mkdir(parents=True, exist_ok=True)
 
     threads = cfg.threads or default_threads()
@@ -193,18 +241,29 @@ def default_threads() -> int:
 def _announce(cfg: Config, threads: int) -> None:
     """The run's first stderr line: device, threads, precision, fused kernels, MKL path."""
     from . import kernels
+
     fused = cfg.fused and torch.device(cfg.device).type == "cpu" and kernels.available()
     from . import mkl_path
+
     mkl = mkl_path.describe() if torch.device(cfg.device).type == "cpu" else ""
-    print(f"[{cfg.agent}] device {cfg.device}, {threads} thread(s), precision {cfg.precision}, "
-          f"fused kernels {'on' if fused else 'off'}{', ' + mkl if mkl else ''}", file=sys.stderr, flush=True)
+    print(
+        f"[{cfg.agent}] device {cfg.device}, {threads} thread(s), precision {cfg.precision}, "
+        f"fused kernels {'on' if fused else 'off'}{', ' + mkl if mkl else ''}",
+        file=sys.stderr,
+        flush=True,
+    )
     warn = precision_warning(cfg.precision, cfg.device)
     if warn:
         print(f"[{cfg.agent}] {warn}", file=sys.stderr, flush=True)
 
 
-def _dataset_history(cfg: Config, ckpt: Path | None, spec: dict[str, Any] | None, data_sha: str,
-                     accept_data_change: bool) -> list[dict[str, Any]]:
+def _dataset_history(
+    cfg: Config,
+    ckpt: Path | None,
+    spec: dict[str, Any] | None,
+    data_sha: str,
+    accept_data_change: bool,
+) -> list[dict[str, Any]]:
     """Which dataset files the run trained on, from which step: one entry unless a resume accepted
     a change (``accept_data_change``); a resume on another file without it is a CheckpointError."""
     history = [{"sha256": data_sha, "from_step": 0}]
@@ -216,19 +275,26 @@ def _dataset_history(cfg: Config, ckpt: Path | None, spec: dict[str, Any] | None
         history = meta.get("dataset_history") or [{"sha256": trained_on, "from_step": 0}]
     if trained_on and trained_on != data_sha:
         if not accept_data_change:
-            raise CheckpointError(f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
-                                  f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
-                                  "with the same `laser-data generate` command and seed on a CPU like the one "
-                                  "that made it gives it), or pass --accept-data-change to go on with this one")
+            raise CheckpointError(
+                f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
+                f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
+                "with the same `laser-data generate` command and seed on a CPU like the one "
+                "that made it gives it), or pass --accept-data-change to go on with this one"
+            )
         step = int(spec.get("step", 0))
         history = [*history, {"sha256": data_sha, "from_step": step}]
-        print(f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step {step}; "
-              f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)", file=sys.stderr, flush=True)
+        print(
+            f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step {step}; "
+            f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)",
+            file=sys.stderr,
+            flush=True,
+        )
     return history
 
 
-def _resume_state(cfg: Config, ckpt: Path | None, spec: dict[str, Any] | None, agent: Any,
-                  sampler: ChunkSampler) -> tuple[int, float]:
+def _resume_state(
+    cfg: Config, ckpt: Path | None, spec: dict[str, Any] | None, agent: Any, sampler: ChunkSampler
+) -> tuple[int, float]:
     """Load ``ckpt`` into ``agent`` and ``sampler``: (its step, the training seconds before it);
     (0, 0.0) for a new run."""
     if ckpt is None:
@@ -252,6 +318,7 @@ class _RunLogs:
         self.eval = CsvLog(run_dir / "eval_metrics.csv", keep_until_step=keep)
         try:
             from torch.utils.tensorboard import SummaryWriter
+
             self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1 if resumed else None)
         except ImportError:  # tensorboard is a declared dependency; stay usable without it
             self.tb = None
@@ -266,14 +333,20 @@ class _RunLogs:
             self.tb.close()
 
 
-def _evaluate_and_log(cfg: Config, agent: Any, env: Any, logs: _RunLogs,
-                      step: int) -> dict[str, Any]:
+def _evaluate_and_log(
+    cfg: Config, agent: Any, env: Any, logs: _RunLogs, step: int
+) -> dict[str, Any]:
     """Evaluate the current policy (its own seeds, never the training RNG's) and log the row."""
     policy = agent.policy if cfg.device == "cpu" else copy.deepcopy(agent.policy).cpu()
     first = cfg.eval_seed if cfg.eval_seed >= 0 else 10_000 + cfg.seed * 1000
     res = evaluate(cfg.env, policy, cfg.eval_episodes, seed=first, env=env)
-    row = {"step": step, "success_rate": res["success_rate"], "return_mean": res["return_mean"],
-           "length_mean": res["length_mean"], "episodes": res["episodes"]}
+    row = {
+        "step": step,
+        "success_rate": res["success_rate"],
+        "return_mean": res["return_mean"],
+        "length_mean": res["length_mean"],
+        "episodes": res["episodes"],
+    }
     logs.eval.write(row)
     logs.scalars("eval", {k: row[k] for k in ("success_rate", "return_mean", "length_mean")}, step)
     return res
@@ -285,13 +358,15 @@ def _checked_metrics(cfg: Config, step: int, tensors: dict[str, torch.Tensor]) -
     metrics = {k: float(v) for k, v in tensors.items()}
     if cfg.nonfinite_grads != "zero" and not all(math.isfinite(v) for v in metrics.values()):
         bad = next(k for k, v in metrics.items() if not math.isfinite(v))
-        raise FloatingPointError(f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint "
-                                 "kept intact")
+        raise FloatingPointError(
+            f"step {step}: non-finite {bad} ({metrics[bad]}); last checkpoint kept intact"
+        )
     return metrics
 
 
-def _log_train_row(logs: _RunLogs, bar: Any, row: dict[str, float],
-                   metrics: dict[str, float]) -> dict[str, str]:
+def _log_train_row(
+    logs: _RunLogs, bar: Any, row: dict[str, float], metrics: dict[str, float]
+) -> dict[str, str]:
     """One row of ``train_metrics.csv`` (and TensorBoard); returns the losses the progress bar
     shows."""
     logs.train.write(row)
@@ -301,28 +376,49 @@ def _log_train_row(logs: _RunLogs, bar: Any, row: dict[str, float],
     return losses
 
 
-def _finish(cfg: Config, run_dir: Path, agent: Any, env: Any, logs: _RunLogs,
-            metrics: dict[str, float], train_started: float, earlier_s: float) -> dict[str, Any]:
+def _finish(
+    cfg: Config,
+    run_dir: Path,
+    agent: Any,
+    env: Any,
+    logs: _RunLogs,
+    metrics: dict[str, float],
+    train_started: float,
+    earlier_s: float,
+) -> dict[str, Any]:
     """The final evaluation, ``eval.json``, the training-curve plots; returns the summary
     (``train_wall_s``: the earlier sittings' ``earlier_s`` + this one's, since ``train_started``,
     final evaluation included)."""
-    result = (_evaluate_and_log(cfg, agent, env, logs, cfg.steps) if cfg.eval_episodes > 0
-              else {"episodes": 0})
-    result.update(steps=cfg.steps, train_wall_s=earlier_s + time.time() - train_started,
-                  final_metrics=metrics,
-                  checkpoint=str(latest_checkpoint(run_dir)))
+    result = (
+        _evaluate_and_log(cfg, agent, env, logs, cfg.steps)
+        if cfg.eval_episodes > 0
+        else {"episodes": 0}
+    )
+    result.update(
+        steps=cfg.steps,
+        train_wall_s=earlier_s + time.time() - train_started,
+        final_metrics=metrics,
+        checkpoint=str(latest_checkpoint(run_dir)),
+    )
     (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
     logs.close()
     try:
         from .plots import plot_run
+
         plot_run(run_dir)
     except Exception as e:  # noqa: BLE001  (a plot must never cost a finished run)
         print(f"warning: training-curve plot failed: {e}", file=sys.stderr)
     return result
 
 
-def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
-           stop: _StopRequest | None = None, accept_data_change: bool = False) -> dict[str, Any]:
+def _train(
+    cfg: Config,
+    ckpt: Path | None,
+    progress: bool | None,
+    threads: int,
+    stop: _StopRequest | None = None,
+    accept_data_change: bool = False,
+) -> dict[str, Any]:
     run_dir = Path(cfg.out)
     _announce(cfg, threads)
     torch.manual_seed(cfg.seed)
@@ -330,21 +426,30 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
     # the data a run trains on is part of the run: a resume on another file (a regenerated one that
     # came out different, another task's) would silently train a different run
     data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
-    spec = read_train_spec(ckpt) if ckpt is not None else None   # verified once, used twice below
+    spec = read_train_spec(ckpt) if ckpt is not None else None  # verified once, used twice below
     history = _dataset_history(cfg, ckpt, spec, data_sha, accept_data_change)
     env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
-    sampler = ChunkSampler(train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed, targets=cfg.chunk_targets)
+    sampler = ChunkSampler(
+        train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed, targets=cfg.chunk_targets
+    )
     agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
     start, earlier_s = _resume_state(cfg, ckpt, spec, agent, sampler)
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
     logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
 
     show = sys.stderr.isatty() if progress is None else progress
-    bar = tqdm(total=cfg.steps, initial=start, disable=not show, dynamic_ncols=True, unit="it",
-               desc=f"{cfg.agent}{'/' + cfg.variant if cfg.agent == 'laser' else ''}")
+    bar = tqdm(
+        total=cfg.steps,
+        initial=start,
+        disable=not show,
+        dynamic_ncols=True,
+        unit="it",
+        desc=f"{cfg.agent}{'/' + cfg.variant if cfg.agent == 'laser' else ''}",
+    )
     from .checkpoint import git_commit
-    code = git_commit()   # the code this process runs, whatever the checkout moves to meanwhile
+
+    code = git_commit()  # the code this process runs, whatever the checkout moves to meanwhile
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on the
@@ -369,22 +474,40 @@ def _train(cfg: Config, ckpt: Path | None, progress: bool | None, threads: int,
             rate = (step - start) / max(time.time() - t0, 1e-9)
             fractions = {f"{k}_frac": float(v) / event_steps for k, v in events.items()}
             events, event_steps = {}, 0
-            row = {"step": step, "it_per_s": rate, "wall_s": earlier_s + time.time() - t0,
-                   **metrics, **fractions}
+            row = {
+                "step": step,
+                "it_per_s": rate,
+                "wall_s": earlier_s + time.time() - t0,
+                **metrics,
+                **fractions,
+            }
             losses = _log_train_row(logs, bar, row, metrics)
             if not show and time.time() - last_print > 30:
-                print(f"[{cfg.agent}] step {step}/{cfg.steps} {rate:.1f} it/s " +
-                      " ".join(f"{k}={v}" for k, v in losses.items()), flush=True)
+                print(
+                    f"[{cfg.agent}] step {step}/{cfg.steps} {rate:.1f} it/s "
+                    + " ".join(f"{k}={v}" for k, v in losses.items()),
+                    flush=True,
+                )
                 last_print = time.time()
         if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
             res = _evaluate_and_log(cfg, agent, env, logs, step)
-            bar.write(f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}")
+            bar.write(
+                f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}"
+            )
         if saving or (stop is not None and stop.signum is not None):
-            written = save_checkpoint(run_dir, step, agent, sampler_state=sampler.get_state(),
-                                      extra={"git_commit": code, "dataset_sha256": data_sha,
-                                             "dataset_history": history,
-                                             "train_seconds": time.time() - t0,
-                                             "train_seconds_total": earlier_s + time.time() - t0})
+            written = save_checkpoint(
+                run_dir,
+                step,
+                agent,
+                sampler_state=sampler.get_state(),
+                extra={
+                    "git_commit": code,
+                    "dataset_sha256": data_sha,
+                    "dataset_history": history,
+                    "train_seconds": time.time() - t0,
+                    "train_seconds_total": earlier_s + time.time() - t0,
+                },
+            )
             if cfg.keep_every:
                 prune_checkpoints(run_dir, cfg.keep_every, newest=step)
             if stop is not None and stop.signum is not None:

@@ -22,7 +22,7 @@ class Param(NamedTuple):
     choices: tuple[Any, ...] | None = None
 
 
-INT64_MAX = 2 ** 63 - 1
+INT64_MAX = 2**63 - 1
 # the longest wait a run can mean (an hour, a day); a larger one is a typo, NaN/inf a bug
 MAX_SECONDS = 86_400.0
 
@@ -48,12 +48,22 @@ def declare_checked(node: Any, table: dict[str, Param]) -> dict[str, Any]:
     parameter must name a topic."""
     out = {}
     for name, p in table.items():
-        out[name] = node.declare_parameter(name, p.default, p.type, description=p.description,
-                                           read_only=not p.live, min=p.min, max=p.max,
-                                           choices=p.choices)
+        out[name] = node.declare_parameter(
+            name,
+            p.default,
+            p.type,
+            description=p.description,
+            read_only=not p.live,
+            min=p.min,
+            max=p.max,
+            choices=p.choices,
+        )
         if name.endswith('_topic') and not str(out[name]).strip():
-            raise ParameterError(f"parameter '{name}' of node '{node.fully_qualified_name}' "
-                                 'must name a topic, got an empty string', name)
+            raise ParameterError(
+                f"parameter '{name}' of node '{node.fully_qualified_name}' "
+                'must name a topic, got an empty string',
+                name,
+            )
     return out
 
 
@@ -64,14 +74,21 @@ def type_name(t: Any) -> str:
 def parameters_help(prog: str, doc: str, table: dict[str, Param]) -> str:
     """``--help``: what the node does, then every parameter with its type, default, range and
     whether it can change at run time."""
-    lines = [f'usage: {prog} [--ros-args -p NAME:=VALUE ... [--params-file FILE] [-r FROM:=TO]]',
-             '', doc.strip().split('\n\n')[0], '', 'parameters (NAME (TYPE, default, range, '
-             'read-only | live): description):']
+    lines = [
+        f'usage: {prog} [--ros-args -p NAME:=VALUE ... [--params-file FILE] [-r FROM:=TO]]',
+        '',
+        doc.strip().split('\n\n')[0],
+        '',
+        'parameters (NAME (TYPE, default, range, read-only | live): description):',
+    ]
     for name, p in table.items():
         rng = range_text(p)
-        lines.append(f'  {name} ({type_name(p.type)}, default {p.default!r}'
-                     + (f', {rng}' if rng else '') + (', live' if p.live else ', read-only')
-                     + f'): {p.description}')
+        lines.append(
+            f'  {name} ({type_name(p.type)}, default {p.default!r}'
+            + (f', {rng}' if rng else '')
+            + (', live' if p.live else ', read-only')
+            + f'): {p.description}'
+        )
     return '\n'.join(lines) + '\n'
 
 
@@ -84,7 +101,11 @@ def command_line_manners(prog: str, doc: str, table: dict[str, Param], argv: lis
         return True
     for i, a in enumerate(rest):
         if a in ('-p', '--param'):
-            given = ' '.join(rest[i:i + 2])
-            print(f"warning: '{given}' is outside --ros-args and ignored: use "
-                  f"{prog} --ros-args {given}", file=sys.stderr, flush=True)
+            given = ' '.join(rest[i : i + 2])
+            print(
+                f"warning: '{given}' is outside --ros-args and ignored: use "
+                f"{prog} --ros-args {given}",
+                file=sys.stderr,
+                flush=True,
+            )
     return False

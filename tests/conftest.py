@@ -1,4 +1,5 @@
 """Shared test fixtures: deterministic torch, headless MuJoCo, one thread per process."""
+
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -24,20 +25,43 @@ def _seed():
 # Markers by module (docs/testing.md): `make test` runs what is not `slow`, `make test-all` all.
 KINDS_BY_MODULE = {
     "ros": {
-        "test_comm_processes", "test_ros_graph", "test_nodes", "test_pipeline", "test_fleet",
-        "test_foxglove", "test_bag_crash", "test_process_kills", "test_observation_flood",
-        "test_soak", "test_bridge_inputs", "test_recorder_disk_full", "test_lifecycle",
-        "test_live_parameters", "test_policy_node_inputs", "test_recorder_inputs",
-        "test_two_sources", "test_drop_accounting",
+        "test_comm_processes",
+        "test_ros_graph",
+        "test_nodes",
+        "test_pipeline",
+        "test_fleet",
+        "test_foxglove",
+        "test_bag_crash",
+        "test_process_kills",
+        "test_observation_flood",
+        "test_soak",
+        "test_bridge_inputs",
+        "test_recorder_disk_full",
+        "test_lifecycle",
+        "test_live_parameters",
+        "test_policy_node_inputs",
+        "test_recorder_inputs",
+        "test_two_sources",
+        "test_drop_accounting",
     },
     "build": {"test_kernels", "test_mkl_path", "test_colcon_package"},
     "ray": {"test_sweep"},
     "train": {
-        "test_trainer", "test_training_faults", "test_package", "test_reach_avoid",
-        "test_laser_distributions", "test_evaluate", "test_laser_variants", "test_from_bags",
+        "test_trainer",
+        "test_training_faults",
+        "test_package",
+        "test_reach_avoid",
+        "test_laser_distributions",
+        "test_evaluate",
+        "test_laser_variants",
+        "test_from_bags",
     },
     "sim": {
-        "test_simulation", "test_data_generate", "test_data_load", "test_camera", "test_evaluate",
+        "test_simulation",
+        "test_data_generate",
+        "test_data_load",
+        "test_camera",
+        "test_evaluate",
     },
     "onnx": {"test_onnx_export"},
 }

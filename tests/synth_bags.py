@@ -76,35 +76,55 @@ class Encoder:
 
     def observation(self, stamp: int, frame: str, obs) -> bytes:
         e = self._empty
-        return self.ser(self.JointState(header=self.header(stamp, frame), name=[],
-                                        position=np.asarray(obs, dtype=np.float64),
-                                        velocity=e, effort=e))
+        return self.ser(
+            self.JointState(
+                header=self.header(stamp, frame),
+                name=[],
+                position=np.asarray(obs, dtype=np.float64),
+                velocity=e,
+                effort=e,
+            )
+        )
 
     def action_chunk(self, stamp: int, frame: str, actions: np.ndarray, dt_ns: int) -> bytes:
         e = self._empty
         pts = [
             self.JointTrajectoryPoint(
-                positions=np.asarray(a, dtype=np.float64), velocities=e, accelerations=e,
-                effort=e, time_from_start=self.Duration(sec=int(j * dt_ns // 10**9),
-                                                        nanosec=int(j * dt_ns % 10**9)))
+                positions=np.asarray(a, dtype=np.float64),
+                velocities=e,
+                accelerations=e,
+                effort=e,
+                time_from_start=self.Duration(
+                    sec=int(j * dt_ns // 10**9), nanosec=int(j * dt_ns % 10**9)
+                ),
+            )
             for j, a in enumerate(actions)
         ]
         names = [f"a{i}" for i in range(actions.shape[1])]
-        return self.ser(self.JointTrajectory(header=self.header(stamp, frame), joint_names=names,
-                                             points=pts))
+        return self.ser(
+            self.JointTrajectory(header=self.header(stamp, frame), joint_names=names, points=pts)
+        )
 
     def diag(self, stamp: int, statuses: Iterable[tuple[int, str, str, dict[str, Any]]]) -> bytes:
         st = [
-            self.DiagnosticStatus(level=int(level), name=name, message=message, hardware_id="",
-                                  values=[self.KeyValue(key=k, value=str(v)) for k, v in vals.items()])
+            self.DiagnosticStatus(
+                level=int(level),
+                name=name,
+                message=message,
+                hardware_id="",
+                values=[self.KeyValue(key=k, value=str(v)) for k, v in vals.items()],
+            )
             for level, name, message, vals in statuses
         ]
         return self.ser(self.DiagnosticArray(header=self.header(stamp, ""), status=st))
 
     def point(self, stamp: int, xyz) -> bytes:
-        return self.ser(self.PointStamped(header=self.header(stamp, "world"),
-                                          point=self.Point(x=float(xyz[0]), y=float(xyz[1]),
-                                                           z=float(xyz[2]))))
+        return self.ser(
+            self.PointStamped(
+                header=self.header(stamp, "world"),
+                point=self.Point(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
+            )
+        )
 
     def clock(self, stamp: int) -> bytes:
         return self.ser(self.Clock(clock=self.time(stamp)))
@@ -113,8 +133,13 @@ class Encoder:
         return self.ser(self.String(data=s))
 
     def image(self, stamp: int, fmt: str, data: bytes) -> bytes:
-        return self.ser(self.CompressedImage(header=self.header(stamp, "camera"), format=fmt,
-                                             data=np.frombuffer(data, dtype=np.uint8)))
+        return self.ser(
+            self.CompressedImage(
+                header=self.header(stamp, "camera"),
+                format=fmt,
+                data=np.frombuffer(data, dtype=np.uint8),
+            )
+        )
 
 
 def synthetic_frame(width: int, height: int, episode: int, step: int, fmt: str = "jpeg") -> bytes:
@@ -123,11 +148,16 @@ def synthetic_frame(width: int, height: int, episode: int, step: int, fmt: str =
     from sim_bridge.bridge.camera import encode
 
     y, x = np.mgrid[0:height, 0:width]
-    img = np.stack([(x * 255 // max(1, width - 1) + 9 * step) % 256,
-                    (y * 255 // max(1, height - 1)) % 256,
-                    np.full_like(x, (60 * episode) % 256)], axis=-1).astype(np.uint8)
+    img = np.stack(
+        [
+            (x * 255 // max(1, width - 1) + 9 * step) % 256,
+            (y * 255 // max(1, height - 1)) % 256,
+            np.full_like(x, (60 * episode) % 256),
+        ],
+        axis=-1,
+    ).astype(np.uint8)
     bx = (episode * 7) % max(1, width - width // 4)
-    img[: height // 4, bx: bx + width // 4] = 255
+    img[: height // 4, bx : bx + width // 4] = 255
     return encode(img, fmt)
 
 
@@ -178,8 +208,9 @@ class _SyntheticRollout:
     """Plays bridge, policy node and recorder into one bag: the sim clock (``gstep`` steps of
     ``dt_ns``), the log clock (``log``, ns) and the ground truth gathered so far."""
 
-    def __init__(self, w: BagWriter, enc: Encoder, rng: np.random.Generator, lay: _Layout,
-                 log: int):
+    def __init__(
+        self, w: BagWriter, enc: Encoder, rng: np.random.Generator, lay: _Layout, log: int
+    ):
         self.w, self.enc, self.rng, self.lay, self.log = w, enc, rng, lay, log
         self.gstep = 0  # global step: sim time = gstep * dt
         self.truth_eps: list[dict[str, Any]] = []
@@ -201,8 +232,9 @@ class _SyntheticRollout:
         if topic not in self.lay.omit:
             self.w.write(topic, data_fn(), t_log)
 
-    def put_frame(self, ei: int, step: int, ret: float, success: bool, t_log: int,
-                  last: bool = False) -> None:
+    def put_frame(
+        self, ei: int, step: int, ret: float, success: bool, t_log: int, last: bool = False
+    ) -> None:
         """The bridge's camera frame of the state at sim time ``gstep`` (after ``step`` steps;
         ``last``: the episode's final step, which always gets one)."""
         cam = self.lay.cam
@@ -211,16 +243,22 @@ class _SyntheticRollout:
         st = self.gstep * self.lay.dt_ns
         data = synthetic_frame(int(cam["width"]), int(cam["height"]), ei, step, cam["format"])
         self.put(CAMERA, lambda: self.enc.image(st, cam["format"], data), t_log)
-        self.frames.append({"stamp_ns": st, "episode": ei, "step": step, "return": ret,
-                            "success": success})
+        self.frames.append(
+            {"stamp_ns": st, "episode": ei, "step": step, "return": ret, "success": success}
+        )
 
     def episode(self, ei: int, spec: dict[str, Any]) -> None:
         """Reset, then observation -> chunk -> steps until the episode ends, then its summary."""
         succ_at = spec.get("success_at")
-        ep = _Episode(index=ei, n_steps=int(succ_at) if succ_at else int(spec["length"]),
-                      succ_at=succ_at, timeout_steps=int(spec.get("timeout_steps", 0)),
-                      task=str(spec.get("task", "task1")), seed=int(spec.get("seed", 1000 + ei)),
-                      rejected=int(spec.get("rejected_actions", 0)))
+        ep = _Episode(
+            index=ei,
+            n_steps=int(succ_at) if succ_at else int(spec["length"]),
+            succ_at=succ_at,
+            timeout_steps=int(spec.get("timeout_steps", 0)),
+            task=str(spec.get("task", "task1")),
+            seed=int(spec.get("seed", 1000 + ei)),
+            rejected=int(spec.get("rejected_actions", 0)),
+        )
         self.effector = self.rng.normal(0, 0.1, 3)
         # the bridge's reset advances sim time (stamps stay unique, none is 0), then renders
         self.gstep += 1
@@ -253,8 +291,11 @@ class _SyntheticRollout:
         self.log = max(self.log, chunk_log)
 
         def put_chunk(t: int) -> None:
-            self.put("/laser/action_chunk",
-                     lambda: enc.action_chunk(obs_stamp, frame, actions, lay.dt_ns), t)
+            self.put(
+                "/laser/action_chunk",
+                lambda: enc.action_chunk(obs_stamp, frame, actions, lay.dt_ns),
+                t,
+            )
 
         if not lay.chunks_after_first_step:
             put_chunk(self.log)
@@ -277,14 +318,22 @@ class _SyntheticRollout:
         self.log += self.lay.step_wall
         return succ, self.gstep * self.lay.dt_ns
 
-    def _step_values(self, ep: _Episode, succ: int, obs_stamp: int, chunk_index: int,
-                     source: str, action: str) -> dict[str, Any]:
+    def _step_values(
+        self, ep: _Episode, succ: int, obs_stamp: int, chunk_index: int, source: str, action: str
+    ) -> dict[str, Any]:
         """The values of one /sim/step status, as the bridge writes them."""
-        return {"episode": ep.index, "step": ep.step_in_ep, "reward": _fmt_float(ep.rewards[-1]),
-                "success": succ, "terminated": succ,
-                "truncated": int(ep.step_in_ep == ep.n_steps and not ep.succ_at),
-                "obs_stamp_ns": obs_stamp, "chunk_index": chunk_index, "action_source": source,
-                "action": action}
+        return {
+            "episode": ep.index,
+            "step": ep.step_in_ep,
+            "reward": _fmt_float(ep.rewards[-1]),
+            "success": succ,
+            "terminated": succ,
+            "truncated": int(ep.step_in_ep == ep.n_steps and not ep.succ_at),
+            "obs_stamp_ns": obs_stamp,
+            "chunk_index": chunk_index,
+            "action_source": source,
+            "action": action,
+        }
 
     def _write_step(self, ep: _Episode, st: int, vals: dict[str, Any], put_chunk=None) -> None:
         """/sim/step (then the chunk, when it is logged after its first step), /sim/effector,
@@ -295,8 +344,14 @@ class _SyntheticRollout:
             put_chunk(self.log + 5_000)
         self.put("/sim/effector", lambda: enc.point(st, self.effector), self.log + 10_000)
         self.put("/clock", lambda: enc.clock(st), self.log + 20_000)
-        self.put_frame(ep.index, ep.step_in_ep, sum(ep.rewards), ep.first_success is not None,
-                       self.log + 25_000, last=ep.step_in_ep == ep.n_steps)
+        self.put_frame(
+            ep.index,
+            ep.step_in_ep,
+            sum(ep.rewards),
+            ep.first_success is not None,
+            self.log + 25_000,
+            last=ep.step_in_ep == ep.n_steps,
+        )
 
     def _hold(self, ep: _Episode, obs_stamp: int, chunk_log: int) -> None:
         """``timeout_hold`` steps (zero action) until the late chunk arrives."""
@@ -304,8 +359,9 @@ class _SyntheticRollout:
         for _ in range(min(ep.timeout_steps, ep.n_steps - ep.step_in_ep)):
             succ, st = self._advance(ep)
             ep.timeouts += 1
-            vals = self._step_values(ep, succ, obs_stamp, 0, "timeout_hold",
-                                     self.lay.applied.get(self.gstep, hold))
+            vals = self._step_values(
+                ep, succ, obs_stamp, 0, "timeout_hold", self.lay.applied.get(self.gstep, hold)
+            )
             self._write_step(ep, st, vals)
             if ep.index == 0:
                 self.first_ep_effector.append(tuple(float(x) for x in self.effector))
@@ -327,10 +383,12 @@ class _SyntheticRollout:
             succ, st = self._advance(ep)
             # the bridge applies (and records) the chunk's point in float32
             point = ",".join(repr(float(x)) for x in actions[j].astype(np.float32))
-            vals = self._step_values(ep, succ, obs_stamp, j, "policy",
-                                     lay.applied.get(self.gstep, point))
-            self._write_step(ep, st, vals,
-                             put_chunk if lay.chunks_after_first_step and j == 0 else None)
+            vals = self._step_values(
+                ep, succ, obs_stamp, j, "policy", lay.applied.get(self.gstep, point)
+            )
+            self._write_step(
+                ep, st, vals, put_chunk if lay.chunks_after_first_step and j == 0 else None
+            )
             if ep.index == 0:
                 self.first_ep_actions.append(actions[j].copy())
                 self.first_ep_effector.append(tuple(float(x) for x in self.effector))
@@ -346,14 +404,29 @@ class _SyntheticRollout:
         if self.lay.unknown_topic:
             self.put(UNKNOWN_TOPIC[0], lambda: self.enc.string(f"hello {self.gstep}"), self.log)
         self.policy_rejects += 1 if self.diag_count % 3 == 0 else 0
-        pol = {"rejected_inputs": self.policy_rejects, "last_reject_reason": "obs_dim mismatch",
-               "latency_ms_mean": 7.5, "latency_ms_p95": 12.25,
-               "checkpoint": "runs/demo/ckpt_final.safetensors", "sha256": "ab" * 32,
-               "agent": "laser", "env": self.lay.env_name, "step": 100000}
-        bri = {"rejected_actions": self.rejected_total,
-               "timeouts": self.timeouts_total + ep.timeouts}
-        self.put("/diagnostics", lambda: self.enc.diag(self.gstep * self.lay.dt_ns, [
-            (0, "laser_policy_node", "ok", pol), (0, "sim_bridge_node", "ok", bri)]), self.log)
+        pol = {
+            "rejected_inputs": self.policy_rejects,
+            "last_reject_reason": "obs_dim mismatch",
+            "latency_ms_mean": 7.5,
+            "latency_ms_p95": 12.25,
+            "checkpoint": "runs/demo/ckpt_final.safetensors",
+            "sha256": "ab" * 32,
+            "agent": "laser",
+            "env": self.lay.env_name,
+            "step": 100000,
+        }
+        bri = {
+            "rejected_actions": self.rejected_total,
+            "timeouts": self.timeouts_total + ep.timeouts,
+        }
+        self.put(
+            "/diagnostics",
+            lambda: self.enc.diag(
+                self.gstep * self.lay.dt_ns,
+                [(0, "laser_policy_node", "ok", pol), (0, "sim_bridge_node", "ok", bri)],
+            ),
+            self.log,
+        )
         self.log += 1000
 
     def _finish(self, ep: _Episode, spec: dict[str, Any]) -> None:
@@ -367,24 +440,38 @@ class _SyntheticRollout:
         end_stamp = self.gstep * self.lay.dt_ns
         self.timeouts_total += ep.timeouts
         self.rejected_total += ep.rejected
-        row = {"episode": ep.index, "env": self.lay.env_name, "task": ep.task, "seed": ep.seed,
-               "length": ep.n_steps, "return": ret, "success": success, "time_to_success": tts,
-               "start_stamp_ns": ep.start_stamp, "end_stamp_ns": end_stamp,
-               "rejected_actions": ep.rejected, "timeouts": ep.timeouts}
+        row = {
+            "episode": ep.index,
+            "env": self.lay.env_name,
+            "task": ep.task,
+            "seed": ep.seed,
+            "length": ep.n_steps,
+            "return": ret,
+            "success": success,
+            "time_to_success": tts,
+            "start_stamp_ns": ep.start_stamp,
+            "end_stamp_ns": end_stamp,
+            "rejected_actions": ep.rejected,
+            "timeouts": ep.timeouts,
+        }
         self.truth_eps.append(dict(row))
         summ = dict(row)
         summ.update(spec.get("summary", {}))
         self.log += self.lay.step_wall
         vals = {k: (_fmt_float(v) if isinstance(v, float) else v) for k, v in summ.items()}
-        self.put("/sim/episode",
-                 lambda: self.enc.diag(end_stamp, [(0, "sim_bridge/episode", "", vals)]), self.log)
+        self.put(
+            "/sim/episode",
+            lambda: self.enc.diag(end_stamp, [(0, "sim_bridge/episode", "", vals)]),
+            self.log,
+        )
         self.log += 1000
 
     def truth(self, bag_dir: str | Path) -> dict[str, Any]:
         """What an analysis of the bag must find."""
         lay, w = self.lay, self.w
-        acts = (np.concatenate(self.all_actions) if self.all_actions
-                else np.zeros((0, lay.action_dim)))
+        acts = (
+            np.concatenate(self.all_actions) if self.all_actions else np.zeros((0, lay.action_dim))
+        )
         return {
             "bag": str(getattr(w, "path", bag_dir)),
             "episodes": self.truth_eps,
@@ -408,8 +495,7 @@ class _SyntheticRollout:
             "action_dim": lay.action_dim,
             "message_count": getattr(w, "message_count", None),
             "frames": self.frames,
-            "camera_fps": (1e9 / (int(lay.cam["every"]) * lay.dt_ns) if lay.with_camera
-                           else None),
+            "camera_fps": (1e9 / (int(lay.cam["every"]) * lay.dt_ns) if lay.with_camera else None),
         }
 
 
@@ -467,12 +553,23 @@ def write_rollout_bag(
             w.add_topic(t, ty)
     if unknown_topic:
         w.add_topic(*UNKNOWN_TOPIC)
-    lay = _Layout(h=h, action_dim=action_dim, obs_dim=obs_dim,
-                  dt_ns=int(round(control_dt * 1e9)), step_wall=int(step_wall_ms * 1e6),
-                  omit=omit, unknown_topic=unknown_topic, diag_every=diag_every,
-                  latency_ms=latency_ms, late_latency_ms=late_latency_ms, env_name=env_name,
-                  cam=cam, with_camera=with_camera, applied=applied_actions or {},
-                  chunks_after_first_step=chunks_after_first_step)
+    lay = _Layout(
+        h=h,
+        action_dim=action_dim,
+        obs_dim=obs_dim,
+        dt_ns=int(round(control_dt * 1e9)),
+        step_wall=int(step_wall_ms * 1e6),
+        omit=omit,
+        unknown_topic=unknown_topic,
+        diag_every=diag_every,
+        latency_ms=latency_ms,
+        late_latency_ms=late_latency_ms,
+        env_name=env_name,
+        cam=cam,
+        with_camera=with_camera,
+        applied=applied_actions or {},
+        chunks_after_first_step=chunks_after_first_step,
+    )
     run = _SyntheticRollout(w, enc, rng, lay, base_log_ns)
     for ei, spec in enumerate(episodes):
         run.episode(ei, spec)

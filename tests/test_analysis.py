@@ -35,8 +35,15 @@ def enc():
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory, enc):
     d = tmp_path_factory.mktemp("bags")
-    truth = write_rollout_bag(d / "run", EPISODES, h=4, action_dim=3, seed=5, encoder=enc,
-                              writer_kwargs={"chunk_size": 4096})
+    truth = write_rollout_bag(
+        d / "run",
+        EPISODES,
+        h=4,
+        action_dim=3,
+        seed=5,
+        encoder=enc,
+        writer_kwargs={"chunk_size": 4096},
+    )
     return d / "run", truth
 
 
@@ -96,15 +103,21 @@ def _check_report(r, truth):
     assert u["policy_steps"] == truth["policy_steps"]
     assert u["timeout_hold_steps"] == truth["timeout_steps"] == 3
     ap = r["applied_actions"]
-    assert ap["steps"] == truth["policy_steps"] + 3 and ap["steps_without_action"] == 0 and ap["bad"] == 0
+    assert (
+        ap["steps"] == truth["policy_steps"] + 3
+        and ap["steps_without_action"] == 0
+        and ap["bad"] == 0
+    )
     assert ap["max_abs"] == pytest.approx(1.0)  # the synthetic chunks saturate
     # every policy step applied its chunk's point (the late chunk of episode 2 is recorded too)
     assert ap["equal_to_chunk"] == truth["policy_steps"] and ap["differs_from_chunk"] == 0
     assert ap["chunk_not_in_bag"] == 0
     rj = r["rejections"]
     assert rj["episode_rejected_actions"] == 3 and rj["episode_timeouts"] == 3
-    assert rj["diagnostics_counters"]["laser_policy_node"]["rejected_inputs"] == \
-        truth["policy_rejected_inputs"]
+    assert (
+        rj["diagnostics_counters"]["laser_policy_node"]["rejected_inputs"]
+        == truth["policy_rejected_inputs"]
+    )
     assert r["topics_missing"] == [] and r["topics_ignored"] == ["/extra/chatter"]
     assert r["complete"] and not r["truncated"]
 
@@ -227,8 +240,7 @@ def test_truncated_copy_reads_with_warning(bag, tmp_path, capsys):
 
 def test_missing_effector_named(tmp_path, enc, capsys):
     write_rollout_bag(tmp_path / "noeff", EPISODES[:2], omit_topics=["/sim/effector"], encoder=enc)
-    doc, err = _json(capsys, [str(tmp_path / "noeff"), "--json",
-                              "--plots", str(tmp_path / "p")])
+    doc, err = _json(capsys, [str(tmp_path / "noeff"), "--json", "--plots", str(tmp_path / "p")])
     r = doc["bags"][0]
     assert r["topics_missing"] == ["/sim/effector"]
     assert "/sim/effector missing" in err
@@ -238,11 +250,17 @@ def test_missing_effector_named(tmp_path, enc, capsys):
 
 def test_compare_two_bags(tmp_path, enc, capsys):
     write_rollout_bag(tmp_path / "ckpt_a", EPISODES, seed=1, encoder=enc)
-    write_rollout_bag(tmp_path / "ckpt_b", [dict(e, success_at=None) for e in EPISODES[:3]],
-                      seed=2, encoder=enc, latency_ms=(40.0, 60.0))
+    write_rollout_bag(
+        tmp_path / "ckpt_b",
+        [dict(e, success_at=None) for e in EPISODES[:3]],
+        seed=2,
+        encoder=enc,
+        latency_ms=(40.0, 60.0),
+    )
     args = [str(tmp_path / "ckpt_a"), str(tmp_path / "ckpt_b")]
-    doc, _ = _json(capsys, args + ["--json", "--plots", str(tmp_path / "p"),
-                                   "--csv", str(tmp_path / "c")])
+    doc, _ = _json(
+        capsys, args + ["--json", "--plots", str(tmp_path / "p"), "--csv", str(tmp_path / "c")]
+    )
     comp = doc["comparison"]
     assert [c["label"] for c in comp] == ["ckpt_a", "ckpt_b"]
     assert comp[0]["success_rate"] == pytest.approx(0.6) and comp[1]["success_rate"] == 0.0
@@ -260,28 +278,48 @@ def test_compare_two_bags(tmp_path, enc, capsys):
 def test_bad_applied_action_is_counted_and_warned(tmp_path, enc, capsys):
     """A /sim/step recording a non-finite, out-of-range or unreadable applied action is a bad
     command the simulation got: counted, and named in a warning."""
-    write_rollout_bag(tmp_path / "badcmd", EPISODES[:2], encoder=enc,
-                      applied_actions={3: "nan,0.0,0.0", 4: "0.5,nan,0.0", 5: "0.0,1.5,0.0", 6: "0.0,0.0,-inf",
-                                       7: "0.1,zz", 8: "", 9: "-1.0,1.0,0.0"})
+    write_rollout_bag(
+        tmp_path / "badcmd",
+        EPISODES[:2],
+        encoder=enc,
+        applied_actions={
+            3: "nan,0.0,0.0",
+            4: "0.5,nan,0.0",
+            5: "0.0,1.5,0.0",
+            6: "0.0,0.0,-inf",
+            7: "0.1,zz",
+            8: "",
+            9: "-1.0,1.0,0.0",
+        },
+    )
     doc, err = _json(capsys, [str(tmp_path / "badcmd"), "--json"])
     ap = doc["bags"][0]["applied_actions"]
     assert ap["bad"] == 6 and ap["steps_without_action"] == 0 and ap["max_abs"] == 1.0
     assert "6 applied action(s) in /sim/step" in err
     # step 9 is a valid command but not its chunk's point; the bad ones are not compared
-    assert ap["differs_from_chunk"] == 1 and "1 policy step(s) in /sim/step applied an action that differs" in err
-    assert ap["equal_to_chunk"] + ap["differs_from_chunk"] + 6 == ap["steps"]   # no holds in EPISODES[:2]
+    assert (
+        ap["differs_from_chunk"] == 1
+        and "1 policy step(s) in /sim/step applied an action that differs" in err
+    )
+    assert (
+        ap["equal_to_chunk"] + ap["differs_from_chunk"] + 6 == ap["steps"]
+    )  # no holds in EPISODES[:2]
 
 
 def test_applied_actions_compared_when_the_chunk_is_logged_after_its_step(tmp_path, enc, capsys):
     """DDS may hand the recorder the bridge's step before the policy's chunk (seen on the DDS
     backend): those steps are compared once the chunk comes, not reported as chunks not in the bag."""
-    truth = write_rollout_bag(tmp_path / "late", EPISODES[:2], encoder=enc, chunks_after_first_step=True)
+    truth = write_rollout_bag(
+        tmp_path / "late", EPISODES[:2], encoder=enc, chunks_after_first_step=True
+    )
     doc, err = _json(capsys, [str(tmp_path / "late"), "--json"])
     ap = doc["bags"][0]["applied_actions"]
     assert ap["equal_to_chunk"] == truth["policy_steps"] > 0 and ap["chunk_not_in_bag"] == 0
     assert ap["differs_from_chunk"] == 0 and ap["bad"] == 0
     # the same bag without its chunks: every policy step's chunk is not in the bag (never "equal")
-    write_rollout_bag(tmp_path / "nochunks", EPISODES[:2], encoder=enc, omit_topics=["/laser/action_chunk"])
+    write_rollout_bag(
+        tmp_path / "nochunks", EPISODES[:2], encoder=enc, omit_topics=["/laser/action_chunk"]
+    )
     doc, _ = _json(capsys, [str(tmp_path / "nochunks"), "--json"])
     ap = doc["bags"][0]["applied_actions"]
     assert ap["chunk_not_in_bag"] == truth["policy_steps"] and ap["equal_to_chunk"] == 0
@@ -323,12 +361,21 @@ def test_bag_written_by_another_recorder(bag, tmp_path):
         w = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
         w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         with w:
-            conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in r.connections}
+            conns = {
+                c.id: w.add_connection(c.topic, c.msgtype, typestore=ts) for c in r.connections
+            }
             extra = w.add_connection("/rosout", "std_msgs/msg/String", typestore=ts)
             for c, t, raw in r.messages():
                 w.write(conns[c.id], t, raw)
-            w.write(extra, 1, bytes(ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="x"),
-                                                     "std_msgs/msg/String")))
+            w.write(
+                extra,
+                1,
+                bytes(
+                    ts.serialize_cdr(
+                        ts.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"
+                    )
+                ),
+            )
     rep, _ = analyze_bag(out)
     _check_report({**rep, "topics_ignored": ["/extra/chatter"]}, truth)
     assert rep["topics_ignored"] == ["/extra/chatter", "/rosout"]
@@ -363,9 +410,20 @@ def test_late_recorder_ignores_replayed_summaries(tmp_path, enc):
 
     w = BagWriter(tmp_path / "late")
     w.add_topic("/sim/episode", "diagnostic_msgs/msg/DiagnosticArray")
-    old = {"episode": 99, "env": "e", "task": "task1", "seed": 1, "length": 10, "return": -1.0,
-           "success": 1, "time_to_success": 5.0, "start_stamp_ns": 0, "end_stamp_ns": 1,
-           "rejected_actions": 0, "timeouts": 0}
+    old = {
+        "episode": 99,
+        "env": "e",
+        "task": "task1",
+        "seed": 1,
+        "length": 10,
+        "return": -1.0,
+        "success": 1,
+        "time_to_success": 5.0,
+        "start_stamp_ns": 0,
+        "end_stamp_ns": 1,
+        "rejected_actions": 0,
+        "timeouts": 0,
+    }
     w.write("/sim/episode", enc.diag(1, [(0, "sim_bridge/episode", "", old)]), 1)
     write_rollout_bag(None, EPISODES[:2], encoder=enc, writer=w, base_log_ns=10)
     w.close()

@@ -39,26 +39,53 @@ def _messages(n=60):
         st = i * 50_000_000
         k = i % 6
         if k == 0:
-            m = T["sensor_msgs/msg/JointState"](header=_hdr(st, f"0:{i}"), name=[],
-                                                position=np.arange(5.0) * i, velocity=e, effort=e)
+            m = T["sensor_msgs/msg/JointState"](
+                header=_hdr(st, f"0:{i}"),
+                name=[],
+                position=np.arange(5.0) * i,
+                velocity=e,
+                effort=e,
+            )
             out.append(("/laser/observation", "sensor_msgs/msg/JointState", m))
         elif k == 1:
             P = T["trajectory_msgs/msg/JointTrajectoryPoint"]
             D = T["builtin_interfaces/msg/Duration"]
-            pts = [P(positions=np.array([0.1 * j, -1.0, 1.0]), velocities=e, accelerations=e,
-                     effort=e, time_from_start=D(sec=0, nanosec=j * 50_000_000)) for j in range(4)]
-            m = T["trajectory_msgs/msg/JointTrajectory"](header=_hdr(st, f"0:{i}"),
-                                                         joint_names=["a0", "a1", "a2"], points=pts)
+            pts = [
+                P(
+                    positions=np.array([0.1 * j, -1.0, 1.0]),
+                    velocities=e,
+                    accelerations=e,
+                    effort=e,
+                    time_from_start=D(sec=0, nanosec=j * 50_000_000),
+                )
+                for j in range(4)
+            ]
+            m = T["trajectory_msgs/msg/JointTrajectory"](
+                header=_hdr(st, f"0:{i}"), joint_names=["a0", "a1", "a2"], points=pts
+            )
             out.append(("/laser/action_chunk", "trajectory_msgs/msg/JointTrajectory", m))
         elif k == 2:
             KV, S = T["diagnostic_msgs/msg/KeyValue"], T["diagnostic_msgs/msg/DiagnosticStatus"]
-            m = T["diagnostic_msgs/msg/DiagnosticArray"](header=_hdr(st, ""), status=[
-                S(level=0, name="sim_bridge/step", message="", hardware_id="",
-                  values=[KV(key="episode", value="0"), KV(key="reward", value=str(-0.5 * i))])])
+            m = T["diagnostic_msgs/msg/DiagnosticArray"](
+                header=_hdr(st, ""),
+                status=[
+                    S(
+                        level=0,
+                        name="sim_bridge/step",
+                        message="",
+                        hardware_id="",
+                        values=[
+                            KV(key="episode", value="0"),
+                            KV(key="reward", value=str(-0.5 * i)),
+                        ],
+                    )
+                ],
+            )
             out.append(("/sim/step", "diagnostic_msgs/msg/DiagnosticArray", m))
         elif k == 3:
             m = T["geometry_msgs/msg/PointStamped"](
-                header=_hdr(st, "world"), point=T["geometry_msgs/msg/Point"](x=i, y=-i, z=0.5))
+                header=_hdr(st, "world"), point=T["geometry_msgs/msg/Point"](x=i, y=-i, z=0.5)
+            )
             out.append(("/sim/effector", "geometry_msgs/msg/PointStamped", m))
         elif k == 4:
             m = T["rosgraph_msgs/msg/Clock"](clock=_time(st))
@@ -129,7 +156,7 @@ def test_roundtrip_mcap_readers(tmp_path):
         assert got[3][2:] == (1_003_000, 503)
         meta = {m.name: m.metadata for m in rd.iter_metadata()}
         assert yaml.safe_load(meta["rosbag2"]["serialized_metadata"])["message_count"] == len(msgs)
-        assert meta["rosbag2"]["ROS_DISTRO"] == "jazzy"   # as rosbag2 Jazzy writes the record
+        assert meta["rosbag2"]["ROS_DISTRO"] == "jazzy"  # as rosbag2 Jazzy writes the record
     # decoding with mcap's ROS 2 decoder (mcap-ros2-support)
     decoder = pytest.importorskip("mcap_ros2.decoder")
     with open(path, "rb") as f:
@@ -143,8 +170,9 @@ def test_roundtrip_mcap_readers(tmp_path):
         elif ty == "trajectory_msgs/msg/JointTrajectory":
             assert [list(p.positions) for p in d.points] == [list(p.positions) for p in m.points]
         elif ty == "diagnostic_msgs/msg/DiagnosticArray":
-            assert [(kv.key, kv.value) for kv in d.status[0].values] == \
-                   [(kv.key, kv.value) for kv in m.status[0].values]
+            assert [(kv.key, kv.value) for kv in d.status[0].values] == [
+                (kv.key, kv.value) for kv in m.status[0].values
+            ]
         elif ty == "geometry_msgs/msg/PointStamped":
             assert (d.point.x, d.point.y, d.point.z) == (m.point.x, m.point.y, m.point.z)
         elif ty == "rosgraph_msgs/msg/Clock":
@@ -160,14 +188,18 @@ def test_metadata_yaml_at_open_and_close(tmp_path):
     assert info["version"] == 9 and info["storage_identifier"] == "mcap"
     assert info["message_count"] == 0 and info["relative_file_paths"] == ["b_0.mcap"]
     w.add_topic("/sim/episode", "diagnostic_msgs/msg/DiagnosticArray")
-    info = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    info = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"
+    ]
     assert info["topics_with_message_count"][0]["topic_metadata"]["name"] == "/sim/episode"
     m = T["diagnostic_msgs/msg/DiagnosticArray"](header=_hdr(5, ""), status=[])
     for i in range(3):
         w.write("/sim/episode", _ser(m, "diagnostic_msgs/msg/DiagnosticArray"), 10 + i * 5)
     w.close()
     w.close()  # idempotent
-    info = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    info = yaml.safe_load((tmp_path / "b" / "metadata.yaml").read_text())[
+        "rosbag2_bagfile_information"
+    ]
     assert info["message_count"] == 3
     assert info["duration"] == {"nanoseconds": 10}
     assert info["starting_time"] == {"nanoseconds_since_epoch": 10}
@@ -175,11 +207,16 @@ def test_metadata_yaml_at_open_and_close(tmp_path):
     t = info["topics_with_message_count"][0]
     assert t["message_count"] == 3
     assert t["topic_metadata"]["type_description_hash"] == TS.hash_rihs01(
-        "diagnostic_msgs/msg/DiagnosticArray")
+        "diagnostic_msgs/msg/DiagnosticArray"
+    )
     q = t["topic_metadata"]["offered_qos_profiles"][0]
     assert q["durability"] == "transient_local" and q["depth"] == 100
-    assert info["files"][0] == {"path": "b_0.mcap", "starting_time": {"nanoseconds_since_epoch": 10},
-                                "duration": {"nanoseconds": 10}, "message_count": 3}
+    assert info["files"][0] == {
+        "path": "b_0.mcap",
+        "starting_time": {"nanoseconds_since_epoch": 10},
+        "duration": {"nanoseconds": 10},
+        "message_count": 3,
+    }
     assert not (tmp_path / "b" / "metadata.yaml.tmp").exists()
 
 

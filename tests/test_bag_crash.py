@@ -63,8 +63,21 @@ def _spawn(tmp_path, mode, chunk, every_n, every_s, period):
     mm = mmap.mmap(fd, 0)
     os.close(fd)
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path / "bag"), str(shm), mode,
-                          str(chunk), str(every_n), str(every_s), str(period)], env=env)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            CHILD,
+            str(tmp_path / "bag"),
+            str(shm),
+            mode,
+            str(chunk),
+            str(every_n),
+            str(every_s),
+            str(period),
+        ],
+        env=env,
+    )
     deadline = time.monotonic() + 60
     while struct.unpack_from("<q", mm, 8)[0] != -1:
         assert p.poll() is None, "writer died"
@@ -86,8 +99,9 @@ def _recovered_indices(bag_dir):
 
 
 def _msg_record_bytes():
-    data = bytes(TS.serialize_cdr(TS.types["std_msgs/msg/String"](data="0" * 72),
-                                  "std_msgs/msg/String"))
+    data = bytes(
+        TS.serialize_cdr(TS.types["std_msgs/msg/String"](data="0" * 72), "std_msgs/msg/String")
+    )
     return 31 + len(data)
 
 
@@ -113,8 +127,10 @@ def test_sigkill_loses_at_most_open_chunk_by_count_and_size(tmp_path, chunk, eve
     bound_bytes = chunk + _msg_record_bytes()
     assert lost <= bound_n
     assert lost * _msg_record_bytes() <= bound_bytes
-    print(f"SIGKILL (chunk={chunk}, flush_every_n={every_n}): written {written}, "
-          f"recovered {len(idx)}, lost {lost}")
+    print(
+        f"SIGKILL (chunk={chunk}, flush_every_n={every_n}): written {written}, "
+        f"recovered {len(idx)}, lost {lost}"
+    )
 
 
 def test_sigkill_time_bound(tmp_path):
@@ -137,8 +153,10 @@ def test_sigkill_time_bound(tmp_path):
     assert all(a <= every_s * 1.1 + slack for a in ages), ages
     # and the bound is not vacuous: something older than flush_every_s was on disk
     assert len(idx) > 0
-    print(f"SIGKILL time bound: written {written}, recovered {len(idx)}, lost {len(lost)}, "
-          f"oldest lost {max(ages, default=0.0):.3f} s (bound {every_s * 1.1:.2f} s)")
+    print(
+        f"SIGKILL time bound: written {written}, recovered {len(idx)}, lost {len(lost)}, "
+        f"oldest lost {max(ages, default=0.0):.3f} s (bound {every_s * 1.1:.2f} s)"
+    )
 
 
 def test_sigterm_with_close_on_signals_gives_complete_bag(tmp_path):

@@ -49,10 +49,28 @@ def test_stop_indices():
 def test_full_chunk():
     s = ChunkSampler(tiny_dataset(), horizon=3, gamma=GAMMA, seed=0)
     b = s.gather([0, 1])
-    check(b, 0, obs_t=0, acts=(0, 1, 2), valid=[1, 1, 1], reward=1 + 0.5 * 2 + 0.25 * 3, next_t=2,
-          discount=0.125, n=3)
-    check(b, 1, obs_t=1, acts=(1, 2, 3), valid=[1, 1, 1], reward=2 + 0.5 * 3 + 0.25 * 4, next_t=3,
-          discount=0.125, n=3)
+    check(
+        b,
+        0,
+        obs_t=0,
+        acts=(0, 1, 2),
+        valid=[1, 1, 1],
+        reward=1 + 0.5 * 2 + 0.25 * 3,
+        next_t=2,
+        discount=0.125,
+        n=3,
+    )
+    check(
+        b,
+        1,
+        obs_t=1,
+        acts=(1, 2, 3),
+        valid=[1, 1, 1],
+        reward=2 + 0.5 * 3 + 0.25 * 4,
+        next_t=3,
+        discount=0.125,
+        n=3,
+    )
 
 
 def test_episode_end_inside_chunk():
@@ -60,7 +78,17 @@ def test_episode_end_inside_chunk():
     b = s.gather([3, 4])
     # two steps left: reward truncated, bootstrap gamma^2 (not gamma^3) from the episode's last
     # next state, last action repeated with valid 0
-    check(b, 0, obs_t=3, acts=(3, 4, 4), valid=[1, 1, 0], reward=4 + 0.5 * 5, next_t=4, discount=0.25, n=2)
+    check(
+        b,
+        0,
+        obs_t=3,
+        acts=(3, 4, 4),
+        valid=[1, 1, 0],
+        reward=4 + 0.5 * 5,
+        next_t=4,
+        discount=0.25,
+        n=2,
+    )
     check(b, 1, obs_t=4, acts=(4, 4, 4), valid=[1, 0, 0], reward=5, next_t=4, discount=0.5, n=1)
 
 
@@ -68,9 +96,28 @@ def test_success_inside_chunk():
     s = ChunkSampler(tiny_dataset(), horizon=3, gamma=GAMMA, seed=0)
     b = s.gather([5, 6, 7, 8])
     # success at t=7: its reward is counted, nothing after; no bootstrap. Actions are not cut.
-    check(b, 0, obs_t=5, acts=(5, 6, 7), valid=[1, 1, 1], reward=10 + 0.5 * 20 + 0.25 * 30, next_t=7,
-          discount=0.0, n=3)
-    check(b, 1, obs_t=6, acts=(6, 7, 8), valid=[1, 1, 1], reward=20 + 0.5 * 30, next_t=7, discount=0.0, n=2)
+    check(
+        b,
+        0,
+        obs_t=5,
+        acts=(5, 6, 7),
+        valid=[1, 1, 1],
+        reward=10 + 0.5 * 20 + 0.25 * 30,
+        next_t=7,
+        discount=0.0,
+        n=3,
+    )
+    check(
+        b,
+        1,
+        obs_t=6,
+        acts=(6, 7, 8),
+        valid=[1, 1, 1],
+        reward=20 + 0.5 * 30,
+        next_t=7,
+        discount=0.0,
+        n=2,
+    )
     check(b, 2, obs_t=7, acts=(7, 8, 8), valid=[1, 1, 0], reward=30, next_t=7, discount=0.0, n=1)
     # after the success, inside the same episode: ordinary again
     check(b, 3, obs_t=8, acts=(8, 8, 8), valid=[1, 0, 0], reward=40, next_t=8, discount=0.5, n=1)
@@ -92,8 +139,16 @@ def test_h1_is_ordinary_transitions():
 def test_sample_shapes_dtypes_and_uniformity():
     s = ChunkSampler(tiny_dataset(), horizon=3, gamma=GAMMA, seed=1)
     b = s.sample(256)
-    assert set(b) == {'observations', 'actions', 'valid', 'rewards', 'next_observations', 'discounts',
-                      'horizon_steps', 'weight'}
+    assert set(b) == {
+        'observations',
+        'actions',
+        'valid',
+        'rewards',
+        'next_observations',
+        'discounts',
+        'horizon_steps',
+        'weight',
+    }
     assert all(isinstance(v, torch.Tensor) and v.dtype == torch.float32 for v in b.values())
     assert b['observations'].shape == (256, 2) and b['actions'].shape == (256, 3, 2)
     assert b['valid'].shape == (256, 3) and b['rewards'].shape == (256,)
@@ -112,7 +167,9 @@ def test_resume_state_gives_identical_batches():
     a.sample(5)
     state = json.loads(json.dumps(a.get_state()))
     expected = [a.sample(17) for _ in range(3)]
-    b = ChunkSampler(tiny_dataset(), horizon=3, gamma=GAMMA, seed=123)  # different seed, then restored
+    b = ChunkSampler(
+        tiny_dataset(), horizon=3, gamma=GAMMA, seed=123
+    )  # different seed, then restored
     b.set_state(state)
     for e in expected:
         got = b.sample(17)

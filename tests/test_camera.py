@@ -69,7 +69,8 @@ def test_frames_follow_sim_time_and_decode_to_the_requested_size(both):
     got = [f for f in frames if f is not None]
     # episode 0: reset + steps 2, 4, .., 16; episode 1: reset + steps 2, 4, .., 12
     assert [(f.episode, f.step) for f in got] == (
-        [(0, s) for s in range(0, 17, 2)] + [(1, s) for s in range(0, 14, 2)])
+        [(0, s) for s in range(0, 17, 2)] + [(1, s) for s in range(0, 14, 2)]
+    )
     stamps = [f.stamp_ns for f in got]
     assert stamps == sorted(set(stamps))
     assert stamps[1] - stamps[0] == 2 * round(sim.dt * 1e9)
@@ -105,10 +106,15 @@ def test_png_frames():
     assert f.format == "png" and img.format == "PNG" and img.size == (40, 30)
 
 
-@pytest.mark.parametrize("kw, needle", [({"width": 0}, "width and height"),
-                                        ({"fps": 0.0}, "camera_fps"),
-                                        ({"format": "gif"}, "jpeg, png"),
-                                        ({"quality": 101}, "camera_quality")])
+@pytest.mark.parametrize(
+    "kw, needle",
+    [
+        ({"width": 0}, "width and height"),
+        ({"fps": 0.0}, "camera_fps"),
+        ({"format": "gif"}, "jpeg, png"),
+        ({"quality": 101}, "camera_quality"),
+    ],
+)
 def test_bad_camera_config_is_one_line(kw, needle):
     with pytest.raises(ValueError, match=needle) as e:
         CameraConfig(**kw)
@@ -117,7 +123,7 @@ def test_bad_camera_config_is_one_line(kw, needle):
 
 def test_interval_rounds_to_whole_steps():
     assert CameraConfig(fps=10).interval_steps(0.05) == 2
-    assert CameraConfig(fps=30).interval_steps(0.05) == 1   # at most one frame per step
+    assert CameraConfig(fps=30).interval_steps(0.05) == 1  # at most one frame per step
     assert CameraConfig(fps=3).interval_steps(0.05) == 7
 
 
@@ -141,8 +147,15 @@ def _bridge(env: dict, *params: str) -> subprocess.CompletedProcess:
 
     e = loopback_env(private_domain_id(os.getpid() + 31), base=dict(os.environ, **env))
     e["LASER_ROS_BACKEND"] = os.environ.get("LASER_ROS_BACKEND_UNDER_TEST", "auto")
-    cmd = [sys.executable, "-m", "sim_bridge.bridge.bridge_node", "--ros-args",
-           "-p", "wait_timeout_s:=1.0", *[x for p in params for x in ("-p", p)]]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim_bridge.bridge.bridge_node",
+        "--ros-args",
+        "-p",
+        "wait_timeout_s:=1.0",
+        *[x for p in params for x in ("-p", p)],
+    ]
     return subprocess.run(cmd, env=e, cwd=REPO, capture_output=True, text=True, timeout=120)
 
 
@@ -176,14 +189,20 @@ def camera_bag(tmp_path_factory):
     from synth_bags import write_rollout_bag
 
     d = tmp_path_factory.mktemp("camera_bag")
-    truth = write_rollout_bag(d / "bag", EPISODES, h=3, diag_every=4,
-                              camera={"width": 48, "height": 36, "every": 2})
+    truth = write_rollout_bag(
+        d / "bag", EPISODES, h=3, diag_every=4, camera={"width": 48, "height": 36, "every": 2}
+    )
     return truth
 
 
 def _analyze(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sim_bridge.analysis.cli", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "sim_bridge.analysis.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def _read_mp4(path) -> tuple[dict, list[np.ndarray]]:
@@ -220,7 +239,8 @@ def test_captions_follow_the_steps(camera_bag):
     got = [vf for ep in sorted(by_ep) for vf in by_ep[ep]]
     truth = camera_bag["frames"]
     assert [(v.stamp_ns, v.episode, v.step, v.success) for v in got] == [
-        (f["stamp_ns"], f["episode"], f["step"], f["success"]) for f in truth]
+        (f["stamp_ns"], f["episode"], f["step"], f["success"]) for f in truth
+    ]
     assert all(math.isclose(v.ret, f["return"], abs_tol=1e-9) for v, f in zip(got, truth))
     assert any(v.success for v in got)  # episode 0 ends with success: its last frame shows it
     assert frame_rate(by_ep) == pytest.approx(10.0)
@@ -245,7 +265,9 @@ def test_no_frames_is_one_line_and_exit_2(tmp_path):
     r = _analyze(plain["bag"], "--video", str(tmp_path / "v"), "-q")
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "no camera frames" in lines[0] and "laser-rollout --camera" in lines[0]
+    assert (
+        len(lines) == 1 and "no camera frames" in lines[0] and "laser-rollout --camera" in lines[0]
+    )
     assert not (tmp_path / "v").exists() and r.stdout == ""
 
 
@@ -271,11 +293,35 @@ def test_closed_loop_rollout_with_camera_makes_videos(tmp_path):
     pol = write_policy(tmp_path / "policy")
     bag = tmp_path / "bag"
     env = dict(os.environ, LASER_ROS_BACKEND=os.environ["LASER_ROS_BACKEND_UNDER_TEST"])
-    r = subprocess.run([sys.executable, "-m", "sim_bridge.tools.rollout", "--checkpoint", str(pol),
-                        "--episodes", "1", "--out", str(bag), "--timeout", "300", "--camera",
-                        "--camera-width", "64", "--camera-height", "48", "--camera-fps", "2",
-                        "--domain-id", str(private_domain_id(os.getpid() + 41))],
-                       capture_output=True, text=True, cwd=REPO, env=env, timeout=360)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge.tools.rollout",
+            "--checkpoint",
+            str(pol),
+            "--episodes",
+            "1",
+            "--out",
+            str(bag),
+            "--timeout",
+            "300",
+            "--camera",
+            "--camera-width",
+            "64",
+            "--camera-height",
+            "48",
+            "--camera-fps",
+            "2",
+            "--domain-id",
+            str(private_domain_id(os.getpid() + 41)),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=360,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "21 camera frames" in r.stdout  # 200 steps, one frame every 10, plus the reset
     v = _analyze(str(bag), "--video", str(tmp_path / "v"), "-q")

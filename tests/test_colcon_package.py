@@ -6,6 +6,7 @@ Built once per module from a copy of the repository (nothing is written into the
 a temporary build/install/log base, with the colcon of the test extra (colcon-core, colcon-ros,
 colcon-package-selection); skipped where colcon is not installed. About 10 s here.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -37,7 +38,8 @@ def _missing_colcon() -> list[str]:
 pytestmark = pytest.mark.skipif(
     bool(_missing_colcon()),
     reason=f'colcon is not installed ({", ".join(_missing_colcon())} missing): '
-           "pip install -e '.[test]' brings colcon-core, colcon-ros, colcon-package-selection")
+    "pip install -e '.[test]' brings colcon-core, colcon-ros, colcon-package-selection",
+)
 
 
 def _copy_source(dst: Path) -> None:
@@ -50,11 +52,17 @@ def _copy_source(dst: Path) -> None:
     shutil.copytree(REPO, dst, ignore=ignore, symlinks=True)
 
 
-def _sourced(prefix_root: Path, argv: list[str], env: dict[str, str],
-             **kw) -> subprocess.CompletedProcess:
+def _sourced(
+    prefix_root: Path, argv: list[str], env: dict[str, str], **kw
+) -> subprocess.CompletedProcess:
     """argv run after `. <install>/setup.sh` (what `source install/setup.bash` does in bash)."""
-    return subprocess.run(['sh', '-c', '. "$0/setup.sh" && exec "$@"', str(prefix_root), *argv],
-                          env=env, capture_output=True, text=True, **kw)
+    return subprocess.run(
+        ['sh', '-c', '. "$0/setup.sh" && exec "$@"', str(prefix_root), *argv],
+        env=env,
+        capture_output=True,
+        text=True,
+        **kw,
+    )
 
 
 def _colcon_build(base: Path, *options: str) -> dict:
@@ -64,13 +72,34 @@ def _colcon_build(base: Path, *options: str) -> dict:
     env = dict(os.environ, COLCON_HOME=str(base / 'colcon_home'), PYTHONDONTWRITEBYTECODE='1')
     for k in ('COLCON_DEFAULTS_FILE', 'COLCON_PREFIX_PATH', 'AMENT_PREFIX_PATH', 'COLCON_LOG_PATH'):
         env.pop(k, None)
-    cmd = [sys.executable, '-m', 'colcon', '--log-base', str(out / 'log'), 'build',
-           '--base-paths', str(base / 'src'), '--build-base', str(out / 'build'),
-           '--install-base', str(out / 'install'), '--packages-select', PKG,
-           '--event-handlers', 'console_direct+', *options]
+    cmd = [
+        sys.executable,
+        '-m',
+        'colcon',
+        '--log-base',
+        str(out / 'log'),
+        'build',
+        '--base-paths',
+        str(base / 'src'),
+        '--build-base',
+        str(out / 'build'),
+        '--install-base',
+        str(out / 'install'),
+        '--packages-select',
+        PKG,
+        '--event-handlers',
+        'console_direct+',
+        *options,
+    ]
     r = subprocess.run(cmd, cwd=base, env=env, capture_output=True, text=True, timeout=300)
-    return {'src': base / 'src' / PKG, 'install': out / 'install', 'prefix': out / 'install' / PKG,
-            'result': r, 'output': r.stdout + r.stderr, 'env': env}
+    return {
+        'src': base / 'src' / PKG,
+        'install': out / 'install',
+        'prefix': out / 'install' / PKG,
+        'result': r,
+        'output': r.stdout + r.stderr,
+        'env': env,
+    }
 
 
 @pytest.fixture(scope='module')
@@ -117,8 +146,17 @@ def test_ament_index_marker_and_manifest_are_installed(build):
     project = tomllib.loads((REPO / 'pyproject.toml').read_text())['project']
     assert pkg.version == project['version'], 'package.xml <version> must follow pyproject.toml'
     run_deps = {d.name for d in pkg.exec_depends}
-    assert {'rclpy', 'std_msgs', 'sensor_msgs', 'trajectory_msgs', 'diagnostic_msgs',
-            'geometry_msgs', 'rosgraph_msgs', 'builtin_interfaces', 'rcl_interfaces'} <= run_deps
+    assert {
+        'rclpy',
+        'std_msgs',
+        'sensor_msgs',
+        'trajectory_msgs',
+        'diagnostic_msgs',
+        'geometry_msgs',
+        'rosgraph_msgs',
+        'builtin_interfaces',
+        'rcl_interfaces',
+    } <= run_deps
 
 
 def test_every_console_script_is_an_executable_in_lib_laser_ros(build):
@@ -158,11 +196,21 @@ def test_setup_sh_puts_the_install_tree_first_and_the_node_runs_from_it(build, t
     with its one-line error and exit status 1, before anything is published."""
     prefix = _built(build)
     env = dict(build['env'])
-    r = _sourced(build['install'], [sys.executable, '-c', (
-        'import json, os, laser_ros, laser_train, sim_bridge; print(json.dumps({'
-        '"files": [m.__file__ for m in (laser_ros, laser_train, sim_bridge)], '
-        '"ament": os.environ.get("AMENT_PREFIX_PATH", "")}))')],
-        env, cwd=tmp_path, timeout=120)
+    r = _sourced(
+        build['install'],
+        [
+            sys.executable,
+            '-c',
+            (
+                'import json, os, laser_ros, laser_train, sim_bridge; print(json.dumps({'
+                '"files": [m.__file__ for m in (laser_ros, laser_train, sim_bridge)], '
+                '"ament": os.environ.get("AMENT_PREFIX_PATH", "")}))'
+            ),
+        ],
+        env,
+        cwd=tmp_path,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     info = json.loads(r.stdout.strip().splitlines()[-1])
     from colcon_core.python_install_path import get_python_install_path
@@ -175,9 +223,18 @@ def test_setup_sh_puts_the_install_tree_first_and_the_node_runs_from_it(build, t
     from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
     node_env = loopback_env(private_domain_id(os.getpid() + 4099), base=env)
-    r = _sourced(build['install'], [str(prefix / 'lib' / PKG / 'laser_policy_node'), '--ros-args',
-                                    '-p', f'checkpoint:={tmp_path / "no-policy"}'],
-                 node_env, cwd=tmp_path, timeout=180)
+    r = _sourced(
+        build['install'],
+        [
+            str(prefix / 'lib' / PKG / 'laser_policy_node'),
+            '--ros-args',
+            '-p',
+            f'checkpoint:={tmp_path / "no-policy"}',
+        ],
+        node_env,
+        cwd=tmp_path,
+        timeout=180,
+    )
     err = [ln for ln in r.stderr.splitlines() if ln.strip() and '[INFO]' not in ln]
     assert r.returncode == 1, r.stdout + r.stderr
     assert len(err) == 1 and err[0].startswith('error: ') and 'not found' in err[0], r.stderr
@@ -224,14 +281,21 @@ def test_installed_launch_file_finds_the_installed_executables_and_policy(build,
     assert launch.read_bytes() == (REPO / 'laser_ros' / 'launch' / LAUNCH).read_bytes()
     probe = tmp_path / 'probe.py'
     probe.write_text(_LAUNCH_PROBE)
-    r = _sourced(build['install'], [sys.executable, str(probe), str(launch)], dict(build['env']),
-                 cwd=tmp_path, timeout=120)
+    r = _sourced(
+        build['install'],
+        [sys.executable, str(probe), str(launch)],
+        dict(build['env']),
+        cwd=tmp_path,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert set(got['procs']) == set(NODES)
     for exe, extra in got['procs'].items():
-        assert extra and extra['PATH'].split(os.pathsep)[0] == str(prefix / 'lib' / PKG), \
-            (exe, extra)
+        assert extra and extra['PATH'].split(os.pathsep)[0] == str(prefix / 'lib' / PKG), (
+            exe,
+            extra,
+        )
     ckpt = Path(got['checkpoint'])
     assert ckpt.is_relative_to(prefix) and (ckpt / 'policy.json').is_file(), ckpt
 
@@ -254,8 +318,13 @@ def test_symlink_install_build(colcon_base, tmp_path):
     assert (prefix / 'share' / PKG / 'launch' / LAUNCH).exists()
     for exe in NODES:
         assert os.access(prefix / 'lib' / PKG / exe, os.X_OK)
-    r = _sourced(b['install'], [sys.executable, '-c', 'import laser_ros; print(laser_ros.__file__)'],
-                 dict(b['env']), cwd=tmp_path, timeout=120)
+    r = _sourced(
+        b['install'],
+        [sys.executable, '-c', 'import laser_ros; print(laser_ros.__file__)'],
+        dict(b['env']),
+        cwd=tmp_path,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     if linked:
         assert manifest.resolve() == b['src'] / 'package.xml'

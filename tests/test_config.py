@@ -1,4 +1,5 @@
 """Presets, the paper's Table 2 lookup and command-line overrides."""
+
 import pytest
 
 from laser_train.config import Config, make_config, parse_override, table2
@@ -20,18 +21,24 @@ def test_paper_preset_is_table1():
     assert (c.inv_alpha, c.sigma0_p) == (10.0, 0.999)
     # the authors' budget by task family (their README), not one 1M for every task
     assert c.steps == 2_000_000
-    budget = {"cube-single-noisy-singletask-task1-v0": 1_000_000, "scene-play-singletask-task2-v0": 2_000_000,
-              "cube-double-play-singletask-task2-v0": 2_000_000, "antmaze-large-navigate-singletask-task1-v0": 5_000_000,
-              "antmaze-large-explore-singletask-task1-v0": 8_000_000}
+    budget = {
+        "cube-single-noisy-singletask-task1-v0": 1_000_000,
+        "scene-play-singletask-task2-v0": 2_000_000,
+        "cube-double-play-singletask-task2-v0": 2_000_000,
+        "antmaze-large-navigate-singletask-task1-v0": 5_000_000,
+        "antmaze-large-explore-singletask-task1-v0": 8_000_000,
+    }
     for env, steps in budget.items():
         assert make_config("paper", env=env).resolved().steps == steps, env
-    assert make_config("paper", steps=123).resolved().steps == 123   # an explicit budget wins
+    assert make_config("paper", steps=123).resolved().steps == 123  # an explicit budget wins
 
 
 def test_resolved_fills_table2_but_keeps_explicit():
     c = make_config("cpu", env="cube-double-noisy-singletask-task1-v0").resolved()
     assert (c.horizon, c.rho) == (1, 0.0)
-    c = make_config("cpu", env="cube-double-noisy-singletask-task1-v0", horizon=3, rho=0.25).resolved()
+    c = make_config(
+        "cpu", env="cube-double-noisy-singletask-task1-v0", horizon=3, rho=0.25
+    ).resolved()
     assert (c.horizon, c.rho) == (3, 0.25)
 
 
@@ -65,4 +72,4 @@ def test_bf16_default_and_warning_follow_the_cpus_matrix_units():
     w = precision_warning("bf16", "cpu", AVX2_CPU)
     assert w and w.startswith("warning: precision bf16") and "\n" not in w and "precision=auto" in w
     assert precision_warning("fp32", "cpu", AVX2_CPU) is None
-    assert precision_warning("bf16", "cuda", AVX2_CPU) is None     # the GPU's own bf16 path
+    assert precision_warning("bf16", "cuda", AVX2_CPU) is None  # the GPU's own bf16 path

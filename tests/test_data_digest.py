@@ -13,9 +13,12 @@ def _dataset(episodes=4, steps=5, seed=0):
     rng = np.random.default_rng(seed)
     n = episodes * steps
     terminals = np.zeros(n, bool)
-    terminals[steps - 1::steps] = True
-    return {'observations': rng.standard_normal((n, 3)).astype(np.float32),
-            'actions': rng.uniform(-1, 1, (n, 2)).astype(np.float32), 'terminals': terminals}
+    terminals[steps - 1 :: steps] = True
+    return {
+        'observations': rng.standard_normal((n, 3)).astype(np.float32),
+        'actions': rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        'terminals': terminals,
+    }
 
 
 def test_episode_bounds_follow_terminals():
@@ -32,7 +35,11 @@ def test_one_ulp_in_one_episode_changes_only_that_digest():
     assert len(da) == 4 and len(set(da)) == 4
     assert [i for i in range(4) if da[i] != db[i]] == [2]
     cmp = dg.compare({'episodes': da}, {'episodes': db})
-    assert cmp['first_differing_episode'] == 2 and cmp['differing_episodes'] == 1 and not cmp['same_content']
+    assert (
+        cmp['first_differing_episode'] == 2
+        and cmp['differing_episodes'] == 1
+        and not cmp['same_content']
+    )
     # a dtype change with the same bytes' meaning is a content change too
     c = dict(a, terminals=a['terminals'].astype(np.uint8))
     assert dg.episode_digests(c) != da
@@ -42,7 +49,10 @@ def test_digests_ignore_compression_and_count_missing_episodes(tmp_path):
     data = _dataset()
     write_npz(str(tmp_path / 'z.npz'), data)
     np.savez(tmp_path / 'plain.npz', **data)  # uncompressed: other bytes, same content
-    z, plain = dg.file_digests(str(tmp_path / 'z.npz')), dg.file_digests(str(tmp_path / 'plain.npz'))
+    z, plain = (
+        dg.file_digests(str(tmp_path / 'z.npz')),
+        dg.file_digests(str(tmp_path / 'plain.npz')),
+    )
     assert z['sha256'] != plain['sha256'] and z['episodes'] == plain['episodes']
     assert dg.compare(z, plain)['same_content']
     shorter = dict(plain, episodes=plain['episodes'][:3])
@@ -70,7 +80,14 @@ def test_cli_digest_out_against_and_generate_metadata(tmp_path, capsys):
 
     # laser-data generate's .json holds the digests of both files, picked by name
     meta = tmp_path / 'meta.json'
-    meta.write_text(json.dumps({'sha256': {'d-v0.npz': 'x'}, 'episode_digests': {'d-v0.npz': json.loads(ref.read_text())['episodes']}}))
+    meta.write_text(
+        json.dumps(
+            {
+                'sha256': {'d-v0.npz': 'x'},
+                'episode_digests': {'d-v0.npz': json.loads(ref.read_text())['episodes']},
+            }
+        )
+    )
     assert cli.main(['digest', str(path), '--against', str(meta)]) == 1
     assert json.loads(capsys.readouterr().out)['against']['first_differing_episode'] == 1
     other = tmp_path / 'e-v0.npz'

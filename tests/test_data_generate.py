@@ -16,12 +16,28 @@ warnings.filterwarnings('ignore', message='.*DISPLAY environment variable.*')
 
 
 def _run(tmp, name='cube-single-play', episodes=2, seed=0, workers=1, val=1, max_steps=None):
-    argv = ['generate', name, '--episodes', str(episodes), '--seed', str(seed), '--out', str(tmp),
-            '--workers', str(workers), '--val-episodes', str(val), '--no-progress']
+    argv = [
+        'generate',
+        name,
+        '--episodes',
+        str(episodes),
+        '--seed',
+        str(seed),
+        '--out',
+        str(tmp),
+        '--workers',
+        str(workers),
+        '--val-episodes',
+        str(val),
+        '--no-progress',
+    ]
     if max_steps:
         argv += ['--max-steps', str(max_steps)]
     assert cli.main(argv) == 0
-    return tmp / f'{gen.parse_dataset_name(name).file_stem}.npz', tmp / f'{gen.parse_dataset_name(name).file_stem}-val.npz'
+    return (
+        tmp / f'{gen.parse_dataset_name(name).file_stem}.npz',
+        tmp / f'{gen.parse_dataset_name(name).file_stem}-val.npz',
+    )
 
 
 def test_full_episode_layout_and_ogbench_load(tmp_path):
@@ -79,7 +95,9 @@ def test_episodes_run_with_kernels_pinned_to_avx2(tmp_path, monkeypatch):
     monkeypatch.delenv('NPY_DISABLE_CPU_FEATURES', raising=False)
     env = gen.reproducible_env(['sse4_2', 'avx', 'avx2', 'fma', 'avx512f'])
     assert env['OPENBLAS_CORETYPE'] == 'Haswell' and env['MKL_CBWR'] == 'AVX2'
-    assert set(gen._numpy_targets_above_avx2()) <= set(env.get('NPY_DISABLE_CPU_FEATURES', '').split())
+    assert set(gen._numpy_targets_above_avx2()) <= set(
+        env.get('NPY_DISABLE_CPU_FEATURES', '').split()
+    )
     assert 'X86_V3' not in env.get('NPY_DISABLE_CPU_FEATURES', '')  # AVX2 itself stays on
     assert gen.reproducible_env(['sse4_2', 'avx']) == {}
     for workers in (1, 2):
@@ -105,7 +123,14 @@ def test_episode_seed_depends_only_on_seed_split_index(tmp_path):
 def test_scene_keys_and_dtypes(tmp_path):
     train, _ = _run(tmp_path, name='scene-noisy-v0', episodes=1, val=1, max_steps=30)
     raw = np.load(train)
-    assert sorted(raw.files) == ['actions', 'button_states', 'observations', 'qpos', 'qvel', 'terminals']
+    assert sorted(raw.files) == [
+        'actions',
+        'button_states',
+        'observations',
+        'qpos',
+        'qvel',
+        'terminals',
+    ]
     assert raw['button_states'].dtype == np.int64 and raw['button_states'].shape == (30, 2)
     assert raw['observations'].shape == (30, 40)
 
@@ -125,7 +150,9 @@ def test_scene_rejection_rule():
 
 
 def test_names():
-    assert gen.parse_dataset_name('cube-double-noisy-v0') == gen.parse_dataset_name('cube-double-noisy')
+    assert gen.parse_dataset_name('cube-double-noisy-v0') == gen.parse_dataset_name(
+        'cube-double-noisy'
+    )
     s = gen.parse_dataset_name('scene-play')
     assert (s.env_id, s.kind, s.file_stem) == ('scene-v0', 'play', 'scene-play-v0')
     for bad in ('cube-triple-play', 'cube-single-play-singletask-task1-v0', 'puzzle-3x3-play'):
@@ -134,7 +161,9 @@ def test_names():
 
 
 def test_antmaze_refused_with_one_line(tmp_path, capsys):
-    rc = cli.main(['generate', 'antmaze-large-navigate-v0', '--episodes', '1', '--out', str(tmp_path)])
+    rc = cli.main(
+        ['generate', 'antmaze-large-navigate-v0', '--episodes', '1', '--out', str(tmp_path)]
+    )
     assert rc == 2
     err = capsys.readouterr().err.strip()
     assert 'antmaze' in err and 'official' in err and '\n' not in err
@@ -175,7 +204,14 @@ def test_metadata_records_versions_machine_and_checksums(tmp_path):
     train, val = _run(tmp_path, episodes=1, val=1, max_steps=20)
     meta = json.loads(train.with_suffix('.json').read_text())
     assert meta['command'][:3] == ['laser-data', 'generate', 'cube-single-play']
-    assert set(meta['versions']) >= {'ogbench', 'mujoco', 'numpy', 'scipy', 'dm_control', 'gymnasium'}
+    assert set(meta['versions']) >= {
+        'ogbench',
+        'mujoco',
+        'numpy',
+        'scipy',
+        'dm_control',
+        'gymnasium',
+    }
     assert meta['machine']['arch'] and isinstance(meta['machine']['simd'], list)
     from laser_train.data.digest import file_digests
 
@@ -186,7 +222,9 @@ def test_metadata_records_versions_machine_and_checksums(tmp_path):
         assert len(meta['episode_digests'][p.name]) == 1
     amd = gen.machine_description('model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx avx2 fma\n')
     assert amd['cpu'] == 'AMD EPYC' and amd['simd'] == ['sse4_2', 'avx', 'avx2', 'fma']
-    intel = gen.machine_description('model name : Xeon\nflags : avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n')
+    intel = gen.machine_description(
+        'model name : Xeon\nflags : avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n'
+    )
     assert intel['simd'] == ['avx2', 'avx512f', 'avx512_bf16', 'amx_bf16']
 
 

@@ -52,9 +52,14 @@ def expect_error(path, env, match):
 def test_load_matches_ogbench_relabelling(tmp_path, raw):
     path = write(tmp_path, raw)
     env, train, val = load_task(TASK, dataset_path=path)
-    _, ref_train, ref_val = ogbench.make_env_and_datasets(TASK, dataset_path=path, compact_dataset=False)
-    assert set(train) == set(ref_train) == {'observations', 'actions', 'next_observations', 'terminals',
-                                             'rewards', 'masks'}
+    _, ref_train, ref_val = ogbench.make_env_and_datasets(
+        TASK, dataset_path=path, compact_dataset=False
+    )
+    assert (
+        set(train)
+        == set(ref_train)
+        == {'observations', 'actions', 'next_observations', 'terminals', 'rewards', 'masks'}
+    )
     for k in ref_train:
         np.testing.assert_array_equal(train[k], ref_train[k], err_msg=k)
         np.testing.assert_array_equal(val[k], ref_val[k], err_msg=k)
@@ -76,7 +81,9 @@ def test_resolution_default_dir_and_generate_hint(tmp_path, raw):
     _, train, _ = load_task(TASK, dataset_dir=str(tmp_path))
     assert len(train['observations']) == 3 * (STEPS - 1)
     with pytest.raises(DatasetError, match='antmaze'):
-        resolve_dataset_path('antmaze-large-navigate-singletask-task1-v0', dataset_dir=str(tmp_path))
+        resolve_dataset_path(
+            'antmaze-large-navigate-singletask-task1-v0', dataset_dir=str(tmp_path)
+        )
     with pytest.raises(DatasetError, match='not found'):
         load_task(TASK, dataset_path=str(tmp_path / 'nope.npz'))
 
@@ -97,7 +104,9 @@ def test_truncated_and_corrupt_files(tmp_path, raw, env):
     expect_error(half, env, 'not a readable .npz')
     corrupt = str(tmp_path / 'corrupt.npz')
     mid = len(data) // 3
-    open(corrupt, 'wb').write(data[:mid] + bytes(b ^ 0xFF for b in data[mid:mid + 64]) + data[mid + 64:])
+    open(corrupt, 'wb').write(
+        data[:mid] + bytes(b ^ 0xFF for b in data[mid : mid + 64]) + data[mid + 64 :]
+    )
     with pytest.raises(DatasetError) as ei:
         validate_file(corrupt, env, TASK)
     assert corrupt in str(ei.value) and '\n' not in str(ei.value)
@@ -123,8 +132,18 @@ def test_truncated_and_corrupt_files(tmp_path, raw, env):
         (lambda d: d.__setitem__('actions', d['actions'].astype(np.int64)), 'dtype int64'),
         (lambda d: d.__setitem__('qpos', d['qpos'][:, :20]), 'qpos dim 20'),
     ],
-    ids=['no-actions', 'no-qpos', 'nan', 'obs-dim', 'length', 'last-terminal', 'action-range', 'obs-3d',
-         'action-dtype', 'qpos-dim'],
+    ids=[
+        'no-actions',
+        'no-qpos',
+        'nan',
+        'obs-dim',
+        'length',
+        'last-terminal',
+        'action-range',
+        'obs-3d',
+        'action-dtype',
+        'qpos-dim',
+    ],
 )
 def test_validation_errors(tmp_path, raw, env, mutate, match):
     d = {k: v.copy() for k, v in raw.items()}

@@ -1,4 +1,5 @@
 """laser_train.evaluate's failure breakdown: where the cube went in each episode."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,8 +12,13 @@ ENV_NAME = "cube-single-play-singletask-task2-v0"
 
 
 def _ep(success=False, moved=0.0, lift=0.0, min_d=0.15):
-    return {"success": success, "cube_moved": moved, "cube_lift": lift, "min_target_distance": min_d,
-            "final_target_distance": min_d}
+    return {
+        "success": success,
+        "cube_moved": moved,
+        "cube_lift": lift,
+        "min_target_distance": min_d,
+        "final_target_distance": min_d,
+    }
 
 
 def test_failure_mode_kinds_at_their_thresholds():
@@ -38,18 +44,24 @@ def test_cube_progress_measures_moves_lift_and_target_distance_in_metres():
     assert cube.available
     cube.reset(info)
     assert cube.fields()["final_target_distance"] == pytest.approx(np.linalg.norm(p0 - target))
-    path = [p0 + [0.03, 0.0, 0.0], p0 + [0.0, 0.04, 0.05], target + [0.0, 0.02, 0.0], target + [0.0, 0.0, 0.03]]
+    path = [
+        p0 + [0.03, 0.0, 0.0],
+        p0 + [0.0, 0.04, 0.05],
+        target + [0.0, 0.02, 0.0],
+        target + [0.0, 0.0, 0.03],
+    ]
     for p in path:
         cube.observe({"privileged/block_0_pos": p})
     f = cube.fields()
     assert f["cube_moved"] == pytest.approx(max(np.linalg.norm(p - p0) for p in path))
-    assert f["cube_lift"] == pytest.approx(0.05)            # height above the start, not absolute z
+    assert f["cube_lift"] == pytest.approx(0.05)  # height above the start, not absolute z
     assert f["min_target_distance"] == pytest.approx(0.02)
     assert f["final_target_distance"] == pytest.approx(0.03)
 
 
 class _StillPolicy:
     """Holds the arm still (zero deltas): the cube is never touched."""
+
     training = False
 
     def eval(self):
@@ -91,5 +103,5 @@ def test_physics_snapshot_replays_a_branch_exactly():
     snap.restore()
     assert np.array_equal(branch(), first)
     snap.restore()
-    raw._data.qvel[:] = 0.0       # a restore that forgot the velocities
+    raw._data.qvel[:] = 0.0  # a restore that forgot the velocities
     assert not np.allclose(branch(), first)

@@ -1,4 +1,5 @@
 """Latent geometry and integration (docs/algorithm.md, "Spaces and distributions")."""
+
 from __future__ import annotations
 
 import math
@@ -7,8 +8,14 @@ import pytest
 import torch
 from scipy.stats import chi2, kstest
 
-from laser_train.flows import (ball_radius, base_sigma0, euler_integrate, project_to_ball, sample_uniform_ball,
-                               tanh_radial_squash)
+from laser_train.flows import (
+    ball_radius,
+    base_sigma0,
+    euler_integrate,
+    project_to_ball,
+    sample_uniform_ball,
+    tanh_radial_squash,
+)
 
 
 @pytest.mark.parametrize("d", [1, 2, 5, 25])

@@ -32,7 +32,9 @@ from sim_bridge.tools.rollout import (
     private_domain_id,
 )
 
-pytest.importorskip('foxglove', reason="foxglove-sdk is not installed (pip install 'laser-ros[foxglove]')")
+pytest.importorskip(
+    'foxglove', reason="foxglove-sdk is not installed (pip install 'laser-ros[foxglove]')"
+)
 websockets_sync = pytest.importorskip('websockets.sync.client')
 
 REPO = Path(__file__).resolve().parents[1]
@@ -58,11 +60,21 @@ def child_env(salt: int) -> dict[str, str]:
 
 
 def popen(cmd: list[str], env: dict[str, str]) -> subprocess.Popen:
-    return subprocess.Popen(cmd, env=env, cwd=REPO, text=True, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    return subprocess.Popen(
+        cmd,
+        env=env,
+        cwd=REPO,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
 
 
-def first_line(p: subprocess.Popen, word: str, timeout: float, *, or_exit: bool = False) -> str | None:
+def first_line(
+    p: subprocess.Popen, word: str, timeout: float, *, or_exit: bool = False
+) -> str | None:
     """The rest of the first stdout line starting with ``word``; AssertionError on a timeout, and
     when the process exits first (None instead with ``or_exit``)."""
     import selectors
@@ -81,10 +93,11 @@ def first_line(p: subprocess.Popen, word: str, timeout: float, *, or_exit: bool 
                 break
             seen.append(line.rstrip())
             if line.startswith(word + ' ') or line.rstrip() == word:
-                return line[len(word):].strip()
+                return line[len(word) :].strip()
     p.kill()
-    raise AssertionError(f'no {word!r} line; rc {p.poll()}; stdout: {seen}; stderr: '
-                         f'{p.stderr.read()[-3000:]}')
+    raise AssertionError(
+        f'no {word!r} line; rc {p.poll()}; stdout: {seen}; stderr: {p.stderr.read()[-3000:]}'
+    )
 
 
 def stop(p: subprocess.Popen, timeout: float = 15.0) -> tuple[int, str, str]:
@@ -103,8 +116,9 @@ class Client:
 
     def __init__(self, url: str) -> None:
         # entered as a context manager (what websockets >= 17 asks; older ones accept it too)
-        self._cm = websockets_sync.connect(url, subprotocols=SUBPROTOCOLS, open_timeout=10,
-                                           max_size=None)
+        self._cm = websockets_sync.connect(
+            url, subprotocols=SUBPROTOCOLS, open_timeout=10, max_size=None
+        )
         self.ws = self._cm.__enter__()
         self.server_info: dict[str, Any] | None = None
         self.channels: dict[str, dict[str, Any]] = {}  # topic -> advertised channel
@@ -219,8 +233,11 @@ def test_rollout_starts_the_foxglove_node_only_with_the_flag():
     assert 'extra_readers' not in params(plain['bridge'])
     assert plain['recorder'][:3] == [sys.executable, '-m', RECORDER_MODULE]
 
-    for argv, port in ((['--foxglove'], FOXGLOVE_PORT), (['--foxglove', '0'], 0),
-                       (['--foxglove', '9000', '--seed', '3'], 9000)):
+    for argv, port in (
+        (['--foxglove'], FOXGLOVE_PORT),
+        (['--foxglove', '0'], 0),
+        (['--foxglove', '9000', '--seed', '3'], 9000),
+    ):
         c = cmds(*argv)
         assert list(c) == ['recorder', 'foxglove', 'policy', 'bridge'], argv
         assert c['foxglove'][:3] == [sys.executable, '-m', LIVE_VIEW_MODULE]
@@ -240,8 +257,9 @@ def test_rollout_starts_the_foxglove_node_only_with_the_flag():
     proj = tomllib.loads((REPO / 'pyproject.toml').read_text())['project']
     assert proj["scripts"]["laser_live_view"] == "sim_bridge.tools.live_view_node:main"
     # the former name, for one release: a notice, then the same node
-    assert proj["scripts"]["foxglove_bridge_node"] == \
-        "sim_bridge.tools.live_view_node:deprecated_main"
+    assert (
+        proj["scripts"]["foxglove_bridge_node"] == "sim_bridge.tools.live_view_node:deprecated_main"
+    )
     extras = proj['optional-dependencies']
     assert any(d.startswith('foxglove-sdk') for d in extras['foxglove'])
     assert any(d.startswith('foxglove-sdk') for d in extras['test'])
@@ -268,8 +286,14 @@ def test_bad_port_or_busy_port_stops_startup_with_one_line():
         s.bind(('127.0.0.1', 0))
         s.listen(1)
         busy = s.getsockname()[1]
-        r = subprocess.run(node_command(LIVE_VIEW_MODULE, {'port': busy}), env=env, cwd=REPO,
-                           capture_output=True, text=True, timeout=60)
+        r = subprocess.run(
+            node_command(LIVE_VIEW_MODULE, {'port': busy}),
+            env=env,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert r.returncode == 1, r.stdout + r.stderr
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith('error:')]
     assert len(errors) == 1 and f'127.0.0.1:{busy}' in errors[0], r.stderr
@@ -282,8 +306,10 @@ def test_former_name_prints_one_notice_then_runs_the_same_node():
     import socket
 
     env = child_env(8)
-    code = ('import sys; from sim_bridge.tools.live_view_node import deprecated_main; '
-            'sys.exit(deprecated_main())')
+    code = (
+        'import sys; from sim_bridge.tools.live_view_node import deprecated_main; '
+        'sys.exit(deprecated_main())'
+    )
     with socket.socket() as s:
         s.bind(('127.0.0.1', 0))
         s.listen(1)
@@ -318,8 +344,14 @@ def test_live_topics_reach_a_websocket_client_as_ros2_cdr():
         assert url.startswith('ws://127.0.0.1:') and not url.endswith(':0'), url
         client = Client(url)
         assert client.ws.subprotocol in SUBPROTOCOLS
-        client.until(lambda: client.server_info is not None
-                     and len(client.channels) == len(TOPICS) - len(OPTIONAL_TOPICS), 10, 'advertise')
+        client.until(
+            lambda: (
+                client.server_info is not None
+                and len(client.channels) == len(TOPICS) - len(OPTIONAL_TOPICS)
+            ),
+            10,
+            'advertise',
+        )
         assert client.server_info['name'] == 'laser-test'
         # every contract topic but the optional camera is advertised at once, as ROS 2 CDR
         assert set(client.channels) == set(TOPICS) - OPTIONAL_TOPICS
@@ -338,8 +370,13 @@ def test_live_topics_reach_a_websocket_client_as_ros2_cdr():
         client.until(lambda: camera in client.channels, 20, 'the camera channel (first frame)')
         assert client.channels[camera]['schemaName'] == CAMERA_T
         client.subscribe(camera)
-        client.until(lambda: all(len(client.payloads(t)) >= 3 for t in
-                                 ('/sim/step', '/sim/effector', camera)), 20, 'messages')
+        client.until(
+            lambda: all(
+                len(client.payloads(t)) >= 3 for t in ('/sim/step', '/sim/effector', camera)
+            ),
+            20,
+            'messages',
+        )
     finally:
         if client is not None:
             client.close()
@@ -383,10 +420,28 @@ def test_rollout_with_foxglove_serves_the_bag_bytes_live(tmp_path):
     bag = tmp_path / 'bag'
     env = child_env(23)
     env['LASER_ROS_BACKEND'] = os.environ.get('LASER_ROS_BACKEND_UNDER_TEST', 'auto')
-    ro = popen([sys.executable, '-m', 'sim_bridge.tools.rollout', '--checkpoint', str(policy),
-                '--episodes', '1', '--control-period', '0.02', '--out', str(bag),
-                '--foxglove', '0', '--timeout', '150',
-                '--domain-id', env['ROS_DOMAIN_ID']], env)
+    ro = popen(
+        [
+            sys.executable,
+            '-m',
+            'sim_bridge.tools.rollout',
+            '--checkpoint',
+            str(policy),
+            '--episodes',
+            '1',
+            '--control-period',
+            '0.02',
+            '--out',
+            str(bag),
+            '--foxglove',
+            '0',
+            '--timeout',
+            '150',
+            '--domain-id',
+            env['ROS_DOMAIN_ID'],
+        ],
+        env,
+    )
     topics = ('/laser/observation', '/laser/action_chunk', '/sim/step')
     client = None
     try:
@@ -416,6 +471,7 @@ def test_rollout_with_foxglove_serves_the_bag_bytes_live(tmp_path):
         # before the bridge starts, gets at least half (in practice all) of what was recorded
         assert len(live) >= len(recorded[t]) // 2 and len(recorded[t]) >= 40, (t, len(live))
         assert set(live) <= recorded[t], t
-    obs = typestore().deserialize_cdr(client.payloads('/laser/observation')[0][1],
-                                      'sensor_msgs/msg/JointState')
+    obs = typestore().deserialize_cdr(
+        client.payloads('/laser/observation')[0][1], 'sensor_msgs/msg/JointState'
+    )
     assert len(obs.position) == 28

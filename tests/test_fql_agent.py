@@ -1,5 +1,6 @@
 """FQL (eq. 51): the losses, where their gradients go, the one-step acting path, and the policy
 file the ROS node serves unchanged."""
+
 from __future__ import annotations
 
 import pytest
@@ -21,7 +22,7 @@ def batch(b=16, seed=0):
 
 def test_table3_alpha_and_spec():
     agent = small_fql()
-    assert agent.alpha == 300.0                       # Table 3, cube-single-play
+    assert agent.alpha == 300.0  # Table 3, cube-single-play
     assert agent.spec.acting == "one_step" and agent.spec.latent_prior == "gaussian"
     assert set(agent.networks()) == {"decoder", "onestep", "critic"}
 
@@ -30,7 +31,7 @@ def test_eq51_terms():
     a_pi = torch.tensor([[1.0, 2.0], [0.0, 0.0]], requires_grad=True)
     a_flow = torch.tensor([[0.0, 0.0], [0.0, 2.0]])
     d = distillation_loss(a_pi, a_flow)
-    assert d.item() == pytest.approx((1 + 4 + 0 + 4) / 4)    # mean squared error (FQL code)
+    assert d.item() == pytest.approx((1 + 4 + 0 + 4) / 4)  # mean squared error (FQL code)
     q = torch.tensor([3.0, 5.0])
     assert onestep_policy_loss(q, d, 10.0).item() == pytest.approx(-4.0 + 10 * 2.25)
     d.backward()
@@ -46,7 +47,9 @@ def test_update_moves_every_network_and_the_actor_loss_reaches_only_the_onestep_
     loss.backward()
     assert all(p.grad is None for p in agent.critic.parameters())
     assert all(p.grad is None for p in agent.policy.decoder.parameters())
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in agent.policy.onestep.parameters())
+    assert any(
+        p.grad is not None and p.grad.abs().sum() > 0 for p in agent.policy.onestep.parameters()
+    )
 
 
 def test_q_term_pushes_the_onestep_action_uphill():
@@ -80,8 +83,11 @@ def test_policy_file_acts_one_step_and_loads_for_the_node(tmp_path):
     ref = agent.policy.onestep(obs, z).clamp(-1, 1).view(3, H, ACT)
     assert torch.allclose(a1, ref, atol=1e-6) and a1.abs().max() <= 1.0
     a0, _ = pol.act(obs, deterministic=True)
-    assert torch.allclose(a0, agent.policy.onestep(obs, torch.zeros(3, H * ACT)).clamp(-1, 1).view(3, H, ACT))
+    assert torch.allclose(
+        a0, agent.policy.onestep(obs, torch.zeros(3, H * ACT)).clamp(-1, 1).view(3, H, ACT)
+    )
     from laser_train.acting import build_traced_policy
+
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
     g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)

@@ -31,18 +31,35 @@ SHIPPED = REPO / 'laser_ros' / 'policies' / 'cube-single-play-task2'
 
 def step_values(rec) -> dict[str, str]:  # noqa: ANN001
     """/sim/step's values for a StepRecord, as the bridge publishes them."""
-    vals = {'episode': str(rec.episode), 'step': str(rec.step), 'reward': repr(float(rec.reward)),
-            'success': str(int(rec.success)), 'terminated': str(int(rec.terminated)),
-            'truncated': str(int(rec.truncated)), 'obs_stamp_ns': str(rec.obs_stamp_ns),
-            'chunk_index': str(rec.chunk_index), 'action_source': rec.action_source,
-            'action': format_action(rec.action)}
+    vals = {
+        'episode': str(rec.episode),
+        'step': str(rec.step),
+        'reward': repr(float(rec.reward)),
+        'success': str(int(rec.success)),
+        'terminated': str(int(rec.terminated)),
+        'truncated': str(int(rec.truncated)),
+        'obs_stamp_ns': str(rec.obs_stamp_ns),
+        'chunk_index': str(rec.chunk_index),
+        'action_source': rec.action_source,
+        'action': format_action(rec.action),
+    }
     vals.update({k: format_action(v) for k, v in rec.state.items()})
     return vals
 
 
-def sim_bag(path: Path, episodes: int = 2, *, seed: int = 3, env: str = ENV, max_steps: int = 40,
-            cut_last: bool = False, holds: tuple[int, ...] = (5,), drop_state: bool = False,
-            repeat_episode: bool = False, bad_reward_at: int = 0) -> dict:
+def sim_bag(
+    path: Path,
+    episodes: int = 2,
+    *,
+    seed: int = 3,
+    env: str = ENV,
+    max_steps: int = 40,
+    cut_last: bool = False,
+    holds: tuple[int, ...] = (5,),
+    drop_state: bool = False,
+    repeat_episode: bool = False,
+    bad_reward_at: int = 0,
+) -> dict:
     """A bag of ``episodes`` short episodes of a real Simulation with random actions (step
     ``holds`` of each episode: the bridge's zero hold). Episodes end (truncated, as a time limit
     does) after ``max_steps``; ``cut_last``: the last episode stops mid-way with no summary (a
@@ -64,8 +81,9 @@ def sim_bag(path: Path, episodes: int = 2, *, seed: int = 3, env: str = ENV, max
         for k in range(1, n + 1):
             hold = k in holds
             a = np.zeros(sim.action_dim) if hold else rng.uniform(-1, 1, sim.action_dim)
-            rec = sim.step(a, obs_stamp_ns=0, chunk_index=0,
-                           source='timeout_hold' if hold else 'policy')
+            rec = sim.step(
+                a, obs_stamp_ns=0, chunk_index=0, source='timeout_hold' if hold else 'policy'
+            )
             if k == max_steps and not rec.done:  # a time limit: close the episode like the env
                 rec.truncated = True
                 sim.summary.length, sim.summary.end_stamp_ns = k, sim.stamp_ns
@@ -80,8 +98,9 @@ def sim_bag(path: Path, episodes: int = 2, *, seed: int = 3, env: str = ENV, max
             log += 1000
             w.write('/sim/step', enc.diag(rec.stamp_ns, [(0, 'sim_bridge/step', '', vals)]), log)
             if repeat_episode and ei == 1:  # a second run's steps under the same numbers
-                w.write('/sim/step', enc.diag(rec.stamp_ns + 1,
-                                              [(0, 'sim_bridge/step', '', vals)]), log)
+                w.write(
+                    '/sim/step', enc.diag(rec.stamp_ns + 1, [(0, 'sim_bridge/step', '', vals)]), log
+                )
             ep['obs'].append(sim.obs.copy())
             ep['actions'].append(rec.action.copy())
             ep['holds'].append(hold)
@@ -91,8 +110,11 @@ def sim_bag(path: Path, episodes: int = 2, *, seed: int = 3, env: str = ENV, max
                 break
         if sim.needs_reset:
             s = sim.summaries[-1]
-            w.write('/sim/episode', enc.diag(s.end_stamp_ns, [(0, 'sim_bridge/episode', '',
-                                                              s.as_strings())]), log + 500)
+            w.write(
+                '/sim/episode',
+                enc.diag(s.end_stamp_ns, [(0, 'sim_bridge/episode', '', s.as_strings())]),
+                log + 500,
+            )
         truth.append(ep)
     w.close()
     return {'episodes': truth}
@@ -117,8 +139,9 @@ def test_converted_transitions_are_what_the_simulation_stepped(two_bags, tmp_pat
 
     root, a, b = two_bags
     out = tmp_path / 'rec.npz'
-    rc, s, err = run_cli('from-bags', str(root / 'a'), str(root / 'b'), '--out', str(out),
-                         capsys=capsys)
+    rc, s, err = run_cli(
+        'from-bags', str(root / 'a'), str(root / 'b'), '--out', str(out), capsys=capsys
+    )
     assert rc == 0, err
     # b's last episode was cut short: skipped, one line naming it; the other three converted
     assert s['train_episodes'] == 3 and s['episodes_skipped'] == 1 and s['val_episodes'] == 0
@@ -126,8 +149,11 @@ def test_converted_transitions_are_what_the_simulation_stepped(two_bags, tmp_pat
     assert len(skipped) == 1 and 'episode 1' in skipped[0] and 'cut short' in skipped[0]
     eps = a['episodes'] + b['episodes'][:1]
     assert s['hold_actions'] == 3 and s['transitions_train'] == sum(len(e['actions']) for e in eps)
-    assert s['reward_check'] == {'steps': s['transitions_train'], 'reward_mismatches': 0,
-                                 'success_mismatches': 0}
+    assert s['reward_check'] == {
+        'steps': s['transitions_train'],
+        'reward_mismatches': 0,
+        'success_mismatches': 0,
+    }
 
     raw = np.load(out)
     _, train, val = load_task(ENV, dataset_path=str(out))  # OGBench's own loader and relabelling
@@ -136,12 +162,12 @@ def test_converted_transitions_are_what_the_simulation_stepped(two_bags, tmp_pat
     for e in eps:
         L = len(e['actions'])
         obs = np.asarray(e['obs'], dtype=np.float32)
-        np.testing.assert_array_equal(train['observations'][o:o + L], obs[:-1])
-        np.testing.assert_array_equal(train['next_observations'][o:o + L], obs[1:])
-        np.testing.assert_array_equal(train['actions'][o:o + L], np.asarray(e['actions']))
-        assert train['terminals'][o + L - 1] == 1 and not train['terminals'][o:o + L - 1].any()
+        np.testing.assert_array_equal(train['observations'][o : o + L], obs[:-1])
+        np.testing.assert_array_equal(train['next_observations'][o : o + L], obs[1:])
+        np.testing.assert_array_equal(train['actions'][o : o + L], np.asarray(e['actions']))
+        assert train['terminals'][o + L - 1] == 1 and not train['terminals'][o : o + L - 1].any()
         # OGBench rewards transition k by the state it leaves, as the env's step does
-        np.testing.assert_array_equal(train['rewards'][o:o + L], e['rewards'])
+        np.testing.assert_array_equal(train['rewards'][o : o + L], e['rewards'])
         o += L
     assert o == len(train['observations'])
     rows = np.flatnonzero(raw['hold_actions'])
@@ -153,8 +179,16 @@ def test_provenance_names_bags_with_sha256_and_counts(two_bags, tmp_path, capsys
 
     root, _, _ = two_bags
     out = tmp_path / 'rec.npz'
-    rc, s, err = run_cli('from-bags', str(root / 'a'), str(root / 'b'), '--out', str(out),
-                         '--val', '0.3', capsys=capsys)
+    rc, s, err = run_cli(
+        'from-bags',
+        str(root / 'a'),
+        str(root / 'b'),
+        '--out',
+        str(out),
+        '--val',
+        '0.3',
+        capsys=capsys,
+    )
     assert rc == 0, err
     assert s['train_episodes'] == 2 and s['val_episodes'] == 1
     assert (tmp_path / 'rec-val.npz').is_file()
@@ -179,9 +213,16 @@ def test_other_env_stateless_and_mixed_bags_are_refused_with_one_line(two_bags, 
     sim_bag(tmp_path / 'nostate', episodes=1, drop_state=True)
     sim_bag(tmp_path / 'mixed', episodes=2, repeat_episode=True)
     out = tmp_path / 'rec.npz'
-    rc, s, err = run_cli('from-bags', str(root / 'a'), str(tmp_path / 'other'),
-                         str(tmp_path / 'nostate'), str(tmp_path / 'mixed'), '--out', str(out),
-                         capsys=capsys)
+    rc, s, err = run_cli(
+        'from-bags',
+        str(root / 'a'),
+        str(tmp_path / 'other'),
+        str(tmp_path / 'nostate'),
+        str(tmp_path / 'mixed'),
+        '--out',
+        str(out),
+        capsys=capsys,
+    )
     assert rc == 0, err
     refused = [ln for ln in err.splitlines() if 'refused' in ln]
     assert len(refused) == 3, err
@@ -190,8 +231,9 @@ def test_other_env_stateless_and_mixed_bags_are_refused_with_one_line(two_bags, 
     assert 'mixed sources' in refused[2]
     assert s['bags_refused'] == 3 and s['train_episodes'] == 2
     # only refused bags: nothing to write, one line, no file
-    rc, _, err = run_cli('from-bags', str(tmp_path / 'nostate'), '--out', str(tmp_path / 'x.npz'),
-                         capsys=capsys)
+    rc, _, err = run_cli(
+        'from-bags', str(tmp_path / 'nostate'), '--out', str(tmp_path / 'x.npz'), capsys=capsys
+    )
     assert rc == 2 and 'nothing to write' in err.splitlines()[-1]
     assert not (tmp_path / 'x.npz').exists()
 
@@ -204,8 +246,19 @@ def test_merge_states_proportions_and_loads(two_bags, tmp_path, capsys):
     assert run_cli('from-bags', str(root / 'a'), '--out', str(a), capsys=capsys)[0] == 0
     assert run_cli('from-bags', str(root / 'b'), '--out', str(b), capsys=capsys)[0] == 0
     mix = tmp_path / 'mix.npz'
-    rc, s, err = run_cli('merge', str(a), str(b), '--env', ENV, '--out', str(mix),
-                         '--repeat', '1', '3', capsys=capsys)
+    rc, s, err = run_cli(
+        'merge',
+        str(a),
+        str(b),
+        '--env',
+        ENV,
+        '--out',
+        str(mix),
+        '--repeat',
+        '1',
+        '3',
+        capsys=capsys,
+    )
     assert rc == 0, err
     ra, rb, rm = np.load(a), np.load(b), np.load(mix)
     for k in ('observations', 'actions', 'qpos', 'qvel', 'terminals', 'hold_actions'):
@@ -217,8 +270,18 @@ def test_merge_states_proportions_and_loads(two_bags, tmp_path, capsys):
     assert meta['sources'][1]['repeat'] == 3 and meta['val_path'] is None
     _, train, _ = load_task(ENV, dataset_path=str(mix))
     assert len(train['observations']) == ta + 3 * tb
-    rc, _, err = run_cli('merge', str(a), '--env', ENV, '--out', str(tmp_path / 'm2.npz'),
-                         '--repeat', '1', '2', capsys=capsys)
+    rc, _, err = run_cli(
+        'merge',
+        str(a),
+        '--env',
+        ENV,
+        '--out',
+        str(tmp_path / 'm2.npz'),
+        '--repeat',
+        '1',
+        '2',
+        capsys=capsys,
+    )
     assert rc == 2 and '--repeat has 2 values for 1 inputs' in err
 
 
@@ -249,10 +312,30 @@ def test_round_trip_of_a_real_rollout_of_the_shipped_policy(tmp_path, capsys):
 
     bag = tmp_path / 'bag'
     env = dict(os.environ, LASER_ROS_BACKEND=os.environ.get('LASER_ROS_BACKEND_UNDER_TEST', 'auto'))
-    r = subprocess.run([sys.executable, '-m', 'sim_bridge.tools.rollout', '--checkpoint', str(SHIPPED),
-                        '--episodes', '2', '--seed', '0', '--out', str(bag), '--timeout', '240',
-                        '--domain-id', str(private_domain_id(os.getpid() + 29))],
-                       capture_output=True, text=True, cwd=REPO, env=env, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            '-m',
+            'sim_bridge.tools.rollout',
+            '--checkpoint',
+            str(SHIPPED),
+            '--episodes',
+            '2',
+            '--seed',
+            '0',
+            '--out',
+            str(bag),
+            '--timeout',
+            '240',
+            '--domain-id',
+            str(private_domain_id(os.getpid() + 29)),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     out = tmp_path / 'rec.npz'
     rc, s, err = run_cli('from-bags', str(bag), '--out', str(out), capsys=capsys)
@@ -274,8 +357,9 @@ def test_round_trip_of_a_real_rollout_of_the_shipped_policy(tmp_path, capsys):
         before = vec(v['prev_observation']) if v['step'] == '1' else prev
         np.testing.assert_array_equal(train['observations'][i], before.astype(np.float32))
         np.testing.assert_array_equal(train['actions'][i], vec(v['action']).astype(np.float32))
-        np.testing.assert_array_equal(train['next_observations'][i],
-                                      vec(v['observation']).astype(np.float32))
+        np.testing.assert_array_equal(
+            train['next_observations'][i], vec(v['observation']).astype(np.float32)
+        )
         if v['chunk_index'] == '0':  # the observation this chunk answered is the one stepped from
             frame = f"{v['episode']}:{int(v['step']) - 1}"
             np.testing.assert_array_equal(rec['observations'][frame], before)
@@ -290,8 +374,9 @@ def test_round_trip_of_a_real_rollout_of_the_shipped_policy(tmp_path, capsys):
 
 def test_a_reward_that_ogbench_would_not_give_is_reported(tmp_path, capsys):
     sim_bag(tmp_path / 'bag', episodes=1, bad_reward_at=7)
-    rc, s, err = run_cli('from-bags', str(tmp_path / 'bag'), '--out', str(tmp_path / 'r.npz'),
-                         capsys=capsys)
+    rc, s, err = run_cli(
+        'from-bags', str(tmp_path / 'bag'), '--out', str(tmp_path / 'r.npz'), capsys=capsys
+    )
     assert rc == 0, err
     assert s['reward_check']['reward_mismatches'] == 1
     assert "OGBench's relabelling disagrees with /sim/step on 1 rewards" in err

@@ -6,6 +6,7 @@ inside functions too), so a lazy import that closes a cycle is caught as well as
 An edge goes to the deepest module an import names: ``from pkg import sub`` (a submodule) is an
 edge to ``pkg.sub``, ``from pkg import name`` (an attribute) one to ``pkg`` itself.
 """
+
 from __future__ import annotations
 
 import ast
@@ -24,8 +25,13 @@ KNOWN_UPWARD = {
     ("laser_train.data.from_bags", "sim_bridge"),
 }
 # the ROS layer's node modules: importing them must not load torch (acting is laser_train's)
-NODE_MODULES = ("laser_ros.policy_node", "laser_ros.fleet", "laser_ros.policy_messages",
-                "laser_ros.comm", "laser_ros.topics")
+NODE_MODULES = (
+    "laser_ros.policy_node",
+    "laser_ros.fleet",
+    "laser_ros.policy_messages",
+    "laser_ros.comm",
+    "laser_ros.topics",
+)
 
 
 def _module_name(path: Path) -> str:
@@ -46,7 +52,7 @@ def _imported_names(module: str, path: Path, tree: ast.AST) -> set[str]:
             names.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             if node.level:
-                base = package[:len(package) - (node.level - 1)]
+                base = package[: len(package) - (node.level - 1)]
                 source = ".".join(base + ([node.module] if node.module else []))
             else:
                 source = node.module or ""
@@ -61,7 +67,7 @@ def import_graph() -> dict[str, set[str]]:
     for module, path in mods.items():
         targets = set()
         for name in _imported_names(module, path, ast.parse(path.read_text(), str(path))):
-            while name and name not in mods:   # 'pkg.attr' -> 'pkg'; a foreign name -> ''
+            while name and name not in mods:  # 'pkg.attr' -> 'pkg'; a foreign name -> ''
                 name = name.rpartition(".")[0]
             if name and name != module:
                 targets.add(name)
@@ -71,7 +77,7 @@ def import_graph() -> dict[str, set[str]]:
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str]:
     """One import cycle of ``graph`` as [m0, m1, ..., m0], or [] when there is none."""
-    state: dict[str, int] = {}   # 1: on the current path, 2: done
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
     path: list[str] = []
 
     def visit(m: str) -> list[str]:
@@ -79,7 +85,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str]:
         path.append(m)
         for t in sorted(graph.get(m, ())):
             if state.get(t) == 1:
-                return path[path.index(t):] + [t]
+                return path[path.index(t) :] + [t]
             if t not in state:
                 found = visit(t)
                 if found:
@@ -98,8 +104,9 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str]:
 
 def test_find_cycle_finds_a_cycle_through_a_lazy_import():
     tree = ast.parse("def f():\n    from laser_ros import fleet\n")
-    assert _imported_names("laser_ros.policy_node", ROOT / "laser_ros/policy_node.py", tree) \
-        == {"laser_ros.fleet"}
+    assert _imported_names("laser_ros.policy_node", ROOT / "laser_ros/policy_node.py", tree) == {
+        "laser_ros.fleet"
+    }
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert find_cycle(graph) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) == []
@@ -113,8 +120,12 @@ def test_no_import_cycle_in_the_packages():
 
 
 def test_no_package_imports_one_on_a_floor_above():
-    upward = {(m, t.split(".")[0]) for m, ts in import_graph().items() for t in ts
-              if FLOOR[t.split(".")[0]] > FLOOR[m.split(".")[0]]}
+    upward = {
+        (m, t.split(".")[0])
+        for m, ts in import_graph().items()
+        for t in ts
+        if FLOOR[t.split(".")[0]] > FLOOR[m.split(".")[0]]
+    }
     assert upward - KNOWN_UPWARD == set(), "imports up a floor (docs/architecture.md)"
     assert KNOWN_UPWARD - upward == set(), "gone: remove them from KNOWN_UPWARD"
 
@@ -123,18 +134,28 @@ def test_the_ros_layer_has_no_torch_import():
     found = []
     for path in sorted((ROOT / "laser_ros").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
-            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
-                     [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level
-                     else [])
-            found += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
-                      if n == "torch" or n.startswith("torch.")]
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom) and not node.level
+                else []
+            )
+            found += [
+                f"{path.relative_to(ROOT)}:{node.lineno} {n}"
+                for n in names
+                if n == "torch" or n.startswith("torch.")
+            ]
     assert not found, "torch imported in laser_ros: " + ", ".join(found)
 
 
 def test_importing_the_node_modules_does_not_load_torch():
-    code = (f"import sys\nfor m in {NODE_MODULES!r}:\n    __import__(m)\n"
-            "print('torch' in sys.modules)\n")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    code = (
+        f"import sys\nfor m in {NODE_MODULES!r}:\n    __import__(m)\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"

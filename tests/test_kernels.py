@@ -4,6 +4,7 @@ Each check fails on a plausible kernel bug: a wrong GELU constant or derivative 
 added per row instead of per member, LayerNorm's mean/xhat terms dropped from the backward, a
 bias gradient summed over the wrong axis, a missing double-backward path.
 """
+
 from __future__ import annotations
 
 import os
@@ -11,12 +12,13 @@ from pathlib import Path
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from laser_train import kernels
 from laser_train.networks import Critic, MLP, VelocityField
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason=f"fused kernels not built: {kernels.unavailable_reason()}")
+pytestmark = pytest.mark.skipif(
+    not kernels.available(), reason=f"fused kernels not built: {kernels.unavailable_reason()}"
+)
 
 
 def _grads(fn, x, params, gy):
@@ -37,10 +39,16 @@ def test_fused_layer_matches_aten_fp32(grouped, with_ln):
     b = torch.randn(pshape, generator=g).requires_grad_()
     params = [b]
     if with_ln:
-        params += [(1 + 0.3 * torch.randn(pshape, generator=g)).requires_grad_(),
-                   (0.3 * torch.randn(pshape, generator=g)).requires_grad_()]
+        params += [
+            (1 + 0.3 * torch.randn(pshape, generator=g)).requires_grad_(),
+            (0.3 * torch.randn(pshape, generator=g)).requires_grad_(),
+        ]
     gy = torch.randn(shape, generator=g)
-    ref_fn = (lambda x, *p: kernels.reference_bias_gelu_ln(x, *p, 1e-6)) if with_ln else kernels.reference_bias_gelu
+    ref_fn = (
+        (lambda x, *p: kernels.reference_bias_gelu_ln(x, *p, 1e-6))
+        if with_ln
+        else kernels.reference_bias_gelu
+    )
     fused_fn = (lambda x, *p: kernels.bias_gelu_ln(x, *p, 1e-6)) if with_ln else kernels.bias_gelu
     ref = _grads(ref_fn, x, params, gy)
     with kernels.use(True):
@@ -57,7 +65,7 @@ def test_fused_bf16_is_bf16_rounding_of_the_same_maths():
     with kernels.use(True):
         y = kernels.bias_gelu(x.bfloat16(), b)
     assert y.dtype == torch.bfloat16
-    assert _rel(y, ref) < 8e-3          # bf16 has 8 mantissa bits: 2^-8 = 3.9e-3 relative per value
+    assert _rel(y, ref) < 8e-3  # bf16 has 8 mantissa bits: 2^-8 = 3.9e-3 relative per value
 
 
 def test_networks_fused_equal_eager_in_fp32():
@@ -69,9 +77,14 @@ def test_networks_fused_equal_eager_in_fp32():
         vf.zero_grad(), critic.zero_grad()
         with kernels.use(fused):
             v, q = vf(x, t, s), critic(s, x)
-        gx, = torch.autograd.grad((v.sum() + q.sum()), x, retain_graph=True)
+        (gx,) = torch.autograd.grad((v.sum() + q.sum()), x, retain_graph=True)
         (v.pow(2).mean() + q.pow(2).mean()).backward()
-        outs[fused] = (v, q, gx, *[p.grad.clone() for p in [*vf.parameters(), *critic.parameters()]])
+        outs[fused] = (
+            v,
+            q,
+            gx,
+            *[p.grad.clone() for p in [*vf.parameters(), *critic.parameters()]],
+        )
     for a, b in zip(outs[True], outs[False]):
         assert _rel(a, b) < 1e-5
 
@@ -85,8 +98,8 @@ def test_double_backward_falls_back_to_exact_aten():
     for fused in (False, True):
         with kernels.use(fused):
             y = mlp(x)
-        jac_row, = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)
-        second, = torch.autograd.grad(jac_row.pow(2).sum(), x)
+        (jac_row,) = torch.autograd.grad(y[:, 0].sum(), x, create_graph=True)
+        (second,) = torch.autograd.grad(jac_row.pow(2).sum(), x)
         res[fused] = second
     assert _rel(res[True], res[False]) < 1e-5
 
@@ -107,8 +120,11 @@ def test_kernels_split_rows_across_threads_with_the_same_results():
     assert kernels.multithreaded()
     g = torch.Generator().manual_seed(2)
     x = torch.randn(8, 300, 64, generator=g)
-    params = [torch.randn(8, 64, generator=g), 1 + 0.3 * torch.randn(8, 64, generator=g),
-              0.3 * torch.randn(8, 64, generator=g)]
+    params = [
+        torch.randn(8, 64, generator=g),
+        1 + 0.3 * torch.randn(8, 64, generator=g),
+        0.3 * torch.randn(8, 64, generator=g),
+    ]
     gy = torch.randn(x.shape, generator=g)
     prev, out = torch.get_num_threads(), []
     try:
@@ -120,7 +136,9 @@ def test_kernels_split_rows_across_threads_with_the_same_results():
     finally:
         torch.set_num_threads(prev)
     assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
-    for a, b in zip(out[0][2:], out[1][2:]):     # per-thread partial sums: only the summation order differs
+    for a, b in zip(
+        out[0][2:], out[1][2:]
+    ):  # per-thread partial sums: only the summation order differs
         assert _rel(a, b) < 1e-5
 
 
@@ -131,16 +149,26 @@ def test_a_stale_torch_build_lock_does_not_hang_the_next_load(tmp_path):
     import subprocess
     import sys
     from torch.utils import cpp_extension
+
     real = Path(cpp_extension._get_build_directory(kernels._NAME, verbose=False))
     root = tmp_path / "ext"
-    if (real / f"{kernels._NAME}.so").exists():   # up to date: ninja has nothing to do in the copy
-        shutil.copytree(real, root / kernels._NAME, copy_function=shutil.copy2,
-                        ignore=shutil.ignore_patterns("lock", "laser.flock"))
+    if (real / f"{kernels._NAME}.so").exists():  # up to date: ninja has nothing to do in the copy
+        shutil.copytree(
+            real,
+            root / kernels._NAME,
+            copy_function=shutil.copy2,
+            ignore=shutil.ignore_patterns("lock", "laser.flock"),
+        )
     (root / kernels._NAME).mkdir(parents=True, exist_ok=True)
-    (root / kernels._NAME / "lock").write_text("")   # what a SIGKILLed loader leaves
+    (root / kernels._NAME / "lock").write_text("")  # what a SIGKILLed loader leaves
     code = "from laser_train import kernels; import sys; sys.exit(0 if kernels.available() else 3)"
-    proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "TORCH_EXTENSIONS_DIR": str(root)},
-                          capture_output=True, text=True, timeout=400)
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**os.environ, "TORCH_EXTENSIONS_DIR": str(root)},
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "removing" in proc.stderr and "killed" in proc.stderr
     assert not (root / kernels._NAME / "lock").exists()

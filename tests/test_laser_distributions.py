@@ -10,6 +10,7 @@ Everything trains through the agent's own losses and rollouts (``LaserAgent.base
 schedules; the slow pre-training is shared through module-scoped fixtures. Run with ``-s`` to see
 the measured figures.
 """
+
 from __future__ import annotations
 
 
@@ -36,7 +37,9 @@ def precision(request) -> str:
 
 def toy_agent(action_dim: int, lr: float, hidden=HIDDEN, **cfg) -> LaserAgent:
     """A state-free LASER agent (obs_dim 1, always s = 0) with ``d = action_dim`` (h = 1)."""
-    return LaserAgent(make_config("cpu", horizon=1, rho=0.5, hidden_dims=hidden, lr=lr, **cfg), 1, action_dim)
+    return LaserAgent(
+        make_config("cpu", horizon=1, rho=0.5, hidden_dims=hidden, lr=lr, **cfg), 1, action_dim
+    )
 
 
 def set_lr(agent: LaserAgent, lr: float) -> None:
@@ -47,12 +50,15 @@ def set_lr(agent: LaserAgent, lr: float) -> None:
 def radial_ks(z: torch.Tensor, radius: float) -> float:
     """KS distance between the radii of ``z`` and the uniform ball's radial CDF ``(r/l)^d`` (1 beyond l)."""
     d = z.shape[-1]
-    return float(kstest(z.norm(dim=-1).double().numpy(), lambda r: ((r / radius) ** d).clip(0, 1)).statistic)
+    return float(
+        kstest(z.norm(dim=-1).double().numpy(), lambda r: ((r / radius) ** d).clip(0, 1)).statistic
+    )
 
 
 # ---------------------------------------------------------------------------------------------------
 # base flow q_B -> q_L
 # ---------------------------------------------------------------------------------------------------
+
 
 def train_base(d: int, hidden, steps: int, seed: int = 0, precision: str = "fp32") -> LaserAgent:
     """``steps`` Adam steps of Alg. 1 l.13-18 (lr 1e-3, then 1e-4 for the last 500), batch 512."""
@@ -70,8 +76,10 @@ def train_base(d: int, hidden, steps: int, seed: int = 0, precision: str = "fp32
 @pytest.fixture(scope="module")
 def base_flows(precision) -> dict[int, LaserAgent]:
     """d = 2 (also the adjoint-matching tests' base): 2 x 64, 1.5k steps; d = 5: 3 x 64, 2.5k steps."""
-    return {2: train_base(2, HIDDEN, 1500, precision=precision),
-            5: train_base(5, (64, 64, 64), 2500, precision=precision)}
+    return {
+        2: train_base(2, HIDDEN, 1500, precision=precision),
+        5: train_base(5, (64, 64, 64), 2500, precision=precision),
+    }
 
 
 @pytest.mark.parametrize("d", [2, 5])
@@ -80,14 +88,16 @@ def test_base_flow_radial_cdf_is_uniform_ball(base_flows, d):
     radius = agent.spec.ball_radius
     torch.manual_seed(1)
     w = agent.sample_base(4000)
-    z10 = agent.base_ode(w)                       # the 10 Euler steps every LASER ODE uses
+    z10 = agent.base_ode(w)  # the 10 Euler steps every LASER ODE uses
     with torch.no_grad():
         z100 = euler_integrate(lambda x, t: agent.base(x, t), w, 100)
     ks10, ks100, ks_gauss = radial_ks(z10, radius), radial_ks(z100, radius), radial_ks(w, radius)
     outside = float((z10.norm(dim=-1) > radius).float().mean())
     far = float(z10.norm(dim=-1).max() / radius)
-    print(f"\nbase flow d={d}: KS(10 steps) {ks10:.3f}  KS(100 steps) {ks100:.3f}  KS(q_B itself) {ks_gauss:.3f}  "
-          f"outside {outside:.3f}  max |z|/l {far:.3f}")
+    print(
+        f"\nbase flow d={d}: KS(10 steps) {ks10:.3f}  KS(100 steps) {ks100:.3f}  KS(q_B itself) {ks_gauss:.3f}  "
+        f"outside {outside:.3f}  max |z|/l {far:.3f}"
+    )
     # a prototype measured 0.18 (d=2) / 0.24 (d=5) with 10 steps, 0.07 with 100; q_B 0.57/0.77
     assert ks10 < 0.3
     assert ks100 < 0.15
@@ -113,11 +123,15 @@ def test_decoder_reproduces_bimodal_actions(precision_):
             set_lr(agent, 2e-4)
         k = (torch.rand(b) > MODE0_WEIGHT).long()
         a = (MODES[k] + MODE_STD * torch.randn(b, 2)).clamp(-1, 1)
-        batch = {"observations": torch.zeros(b, 1), "actions": a.view(b, 1, 2), "valid": torch.ones(b, 1)}
+        batch = {
+            "observations": torch.zeros(b, 1),
+            "actions": a.view(b, 1, 2),
+            "valid": torch.ones(b, 1),
+        }
         with agent.compute():
             loss = agent.decoder_loss(batch)
         agent.optimize({"decoder": loss})
-    with torch.no_grad():   # decode z ~ q_L (the BC path of the same decoder)
+    with torch.no_grad():  # decode z ~ q_L (the BC path of the same decoder)
         z = sample_uniform_ball(8000, 2, agent.spec.ball_radius)
         x = agent.policy.decode(z, torch.zeros(8000, 1)).clamp(-1, 1)
     dist = (x[:, None, :] - MODES).norm(dim=-1)
@@ -125,8 +139,10 @@ def test_decoder_reproduces_bimodal_actions(precision_):
     w0 = float((k == 0).float().mean())
     means = [x[k == j].mean(0) for j in (0, 1)]
     between = float((dist.min(-1).values > 0.2).float().mean())
-    print(f"\ndecoder: mode weight {w0:.3f} (data {MODE0_WEIGHT}), means {[m.tolist() for m in means]}, "
-          f"between modes {between:.3f}")
+    print(
+        f"\ndecoder: mode weight {w0:.3f} (data {MODE0_WEIGHT}), means {[m.tolist() for m in means]}, "
+        f"between modes {between:.3f}"
+    )
     assert abs(w0 - MODE0_WEIGHT) < 0.05
     for j in (0, 1):
         assert (means[j] - MODES[j]).abs().max() < 0.07
@@ -145,7 +161,7 @@ Q_WIDTH = 0.35
 def analytic_q(z: torch.Tensor) -> torch.Tensor:
     """Bimodal ``Q(z) = log sum_k w_k exp(-|z - m_k|^2 / (2 s^2))`` on the latent."""
     d2 = (z[:, None, :] - Q_MEANS).pow(2).sum(-1)
-    return torch.logsumexp(torch.log(Q_WEIGHTS) - d2 / (2 * Q_WIDTH ** 2), dim=-1)
+    return torch.logsumexp(torch.log(Q_WEIGHTS) - d2 / (2 * Q_WIDTH**2), dim=-1)
 
 
 def major_mode(z: torch.Tensor) -> torch.Tensor:
@@ -176,19 +192,33 @@ def init_policy_from_base(agent: LaserAgent) -> None:
     with torch.no_grad():
         for name, p in pol.state_dict().items():
             src = base.state_dict()[name]
-            if name == "hidden.0.weight":      # columns [s, x, t] vs [x, t]
+            if name == "hidden.0.weight":  # columns [s, x, t] vs [x, t]
                 p.zero_()
-                p[:, pol.hidden[0].in_features - src.shape[1]:] = src
+                p[:, pol.hidden[0].in_features - src.shape[1] :] = src
             else:
                 p.copy_(src)
 
 
-def train_adjoint_matching(base_agent: LaserAgent, alpha: float, iters: int, batch: int, lr: float,
-                           from_base: bool = True, seed: int = 1, **cfg) -> LaserAgent:
+def train_adjoint_matching(
+    base_agent: LaserAgent,
+    alpha: float,
+    iters: int,
+    batch: int,
+    lr: float,
+    from_base: bool = True,
+    seed: int = 1,
+    **cfg,
+) -> LaserAgent:
     """Only the latent policy, only the adjoint-matching loss, with ``Q(proj(w))`` as the latent Q."""
     torch.manual_seed(seed)
-    agent = toy_agent(2, lr=lr, hidden=base_agent.cfg.hidden_dims, inv_alpha=1 / alpha,
-                      precision=base_agent.cfg.precision, **cfg)
+    agent = toy_agent(
+        2,
+        lr=lr,
+        hidden=base_agent.cfg.hidden_dims,
+        inv_alpha=1 / alpha,
+        precision=base_agent.cfg.precision,
+        **cfg,
+    )
     agent.base.load_state_dict(base_agent.base.state_dict())
     if from_base:
         init_policy_from_base(agent)
@@ -209,7 +239,9 @@ def train_adjoint_matching(base_agent: LaserAgent, alpha: float, iters: int, bat
     return agent
 
 
-def tilt_figures(agent: LaserAgent, base_agent: LaserAgent, alpha: float, n: int = 8000) -> dict[str, float]:
+def tilt_figures(
+    agent: LaserAgent, base_agent: LaserAgent, alpha: float, n: int = 8000
+) -> dict[str, float]:
     """Policy samples (acting path: ODE of v_pol from q_B, proj) against (i) the learned base's tilt by
     self-normalised importance weights on 50k base samples, (ii) the grid integral over the true ball."""
     radius = agent.spec.ball_radius
@@ -226,11 +258,15 @@ def tilt_figures(agent: LaserAgent, base_agent: LaserAgent, alpha: float, n: int
     wg = torch.softmax(qg / alpha, 0)
     hp = histogram(z, radius)
     return {
-        "EQ_policy": float(analytic_q(z).mean()), "EQ_snis": float((wb * qb).sum()), "EQ_grid": float((wg * qg).sum()),
+        "EQ_policy": float(analytic_q(z).mean()),
+        "EQ_snis": float((wb * qb).sum()),
+        "EQ_grid": float((wg * qg).sum()),
         "EQ_uniform": float(qg.mean()),
-        "major_policy": float(major_mode(z).mean()), "major_snis": float((wb * major_mode(zb)).sum()),
+        "major_policy": float(major_mode(z).mean()),
+        "major_snis": float((wb * major_mode(zb)).sum()),
         "major_grid": float((wg * major_mode(grid)).sum()),
-        "TV_snis": tv(hp, histogram(zb, radius, wb)), "TV_grid": tv(hp, histogram(grid, radius, wg)),
+        "TV_snis": tv(hp, histogram(zb, radius, wb)),
+        "TV_grid": tv(hp, histogram(grid, radius, wg)),
         "TV_snis_grid": tv(histogram(zb, radius, wb), histogram(grid, radius, wg)),
     }
 
@@ -245,7 +281,10 @@ def am_figures(base_flows) -> dict[float, dict[str, float]]:
     for alpha in ALPHAS:
         agent = train_adjoint_matching(base, alpha, iters=800, batch=128, lr=2e-3)
         out[alpha] = tilt_figures(agent, base, alpha)
-        print(f"\nadjoint matching ({base.cfg.precision}) alpha={alpha}: " + "  ".join(f"{k} {v:.3f}" for k, v in out[alpha].items()))
+        print(
+            f"\nadjoint matching ({base.cfg.precision}) alpha={alpha}: "
+            + "  ".join(f"{k} {v:.3f}" for k, v in out[alpha].items())
+        )
     return out
 
 
@@ -259,17 +298,17 @@ def test_adjoint_matching_matches_tilt_of_learned_base(am_figures, alpha):
 
 @pytest.mark.parametrize("alpha", ALPHAS)
 def test_adjoint_matching_against_true_uniform_ball_tilt(am_figures, alpha):
-    f = am_figures[alpha]       # off by the base flow's own error as well
+    f = am_figures[alpha]  # off by the base flow's own error as well
     assert abs(f["EQ_policy"] - f["EQ_grid"]) < 0.15
     assert f["TV_grid"] < 0.3
 
 
 def test_tilt_sharpens_as_alpha_falls(am_figures):
     hi, lo = am_figures[0.5], am_figures[0.2]
-    assert lo["EQ_snis"] > hi["EQ_snis"] + 0.2          # the references differ ...
-    assert lo["EQ_policy"] > hi["EQ_policy"] + 0.2      # ... and so do the policies
+    assert lo["EQ_snis"] > hi["EQ_snis"] + 0.2  # the references differ ...
+    assert lo["EQ_policy"] > hi["EQ_policy"] + 0.2  # ... and so do the policies
     assert lo["major_policy"] > hi["major_policy"] + 0.1
-    assert hi["EQ_policy"] > hi["EQ_uniform"] + 1.5     # far from the untilted ball
+    assert hi["EQ_policy"] > hi["EQ_uniform"] + 1.5  # far from the untilted ball
 
 
 @pytest.mark.slow
@@ -280,5 +319,8 @@ def test_adjoint_matching_from_scratch(base_flows, alpha):
     base = base_flows[2]
     agent = train_adjoint_matching(base, alpha, iters=2500, batch=512, lr=1e-3, from_base=False)
     f = tilt_figures(agent, base, alpha)
-    print(f"\nadjoint matching from scratch alpha={alpha}: " + "  ".join(f"{k} {v:.3f}" for k, v in f.items()))
+    print(
+        f"\nadjoint matching from scratch alpha={alpha}: "
+        + "  ".join(f"{k} {v:.3f}" for k, v in f.items())
+    )
     assert abs(f["EQ_policy"] - f["EQ_snis"]) < 0.15

@@ -32,7 +32,7 @@ def scenario_lifecycle(policy: str, missing: str) -> dict[str, Any]:
 
     def answered(stamp: int) -> bool:
         c.observe(stamp, observation(stamp))
-        c.spin(1.0)   # a chunk would be back in milliseconds
+        c.spin(1.0)  # a chunk would be back in milliseconds
         return stamp in c.chunks
 
     try:
@@ -56,8 +56,9 @@ def scenario_lifecycle(policy: str, missing: str) -> dict[str, Any]:
         out['diag_deactivated'] = c.fresh_diag(lambda v: 'unanswered_inactive' in v, 'inactive')
         out['cleanup'] = change(Transition.TRANSITION_CLEANUP)
         out['cleaned'] = state()
-        out['diag_cleaned'] = c.fresh_diag(lambda v: v.get('lifecycle_state') == 'unconfigured',
-                                           'unconfigured')
+        out['diag_cleaned'] = c.fresh_diag(
+            lambda v: v.get('lifecycle_state') == 'unconfigured', 'unconfigured'
+        )
         out['shutdown'] = change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         out['exit'] = c.until(lambda: c.child.poll() is not None, 60, 'exit') and c.child.poll()
         out['stderr'] = [ln for ln in c.child.stderr_tail if not ln.startswith('[INFO]')]
@@ -74,16 +75,20 @@ def small_policy(tmp_path_factory) -> Path:
 
 
 def test_managed_node_follows_the_lifecycle_transitions(small_policy, tmp_path):
-    r = run_scenario('test_lifecycle', 'scenario_lifecycle', policy=str(small_policy),
-                     missing=str(tmp_path / 'nope'))
+    r = run_scenario(
+        'test_lifecycle',
+        'scenario_lifecycle',
+        policy=str(small_policy),
+        missing=str(tmp_path / 'nope'),
+    )
     assert r['start'] == 'unconfigured' and not r['unconfigured_answers']
     assert r['configure_missing'] is False and r['after_failed_configure'] == 'unconfigured'
-    assert r['set_checkpoint'] == [[True, '']]   # changeable while unconfigured
+    assert r['set_checkpoint'] == [[True, '']]  # changeable while unconfigured
     assert r['configure'] and r['configured'] == 'inactive'
     assert not r['inactive_answers']
     d = r['diag_inactive']
     assert d['lifecycle_state'] == 'inactive' and d['_message'].startswith('inactive')
-    assert d['obs_dim'] == '28'   # configured: the identity is known before activation
+    assert d['obs_dim'] == '28'  # configured: the identity is known before activation
     assert r['activate'] and r['active'] == 'active'
     assert r['active_chunk_shape'] == [5, 5]
     assert r['diag_active']['_message'].startswith('ok')
@@ -91,7 +96,7 @@ def test_managed_node_follows_the_lifecycle_transitions(small_policy, tmp_path):
     dd = r['diag_deactivated']
     assert dd['lifecycle_state'] == 'inactive' and int(dd['unanswered_inactive']) >= 3
     assert r['cleanup'] and r['cleaned'] == 'unconfigured'
-    assert 'obs_dim' not in r['diag_cleaned']   # the model is gone
+    assert 'obs_dim' not in r['diag_cleaned']  # the model is gone
     assert r['shutdown'] and r['exit'] == 0
     # the failed configure is one line naming the cause; nothing else went wrong
     errors = [ln for ln in r['stderr'] if 'configure failed' in ln]
@@ -105,16 +110,32 @@ def test_stray_ros_arguments_warn_and_help_exits_0():
 
     from laser_ros.policy_node import PARAMETERS
 
-    r = subprocess.run([sys.executable, '-m', 'laser_ros.policy_node', '--help'],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, '-m', 'laser_ros.policy_node', '--help'],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0 and 'READY' not in r.stdout
     for name in PARAMETERS:
         assert f'  {name} (' in r.stdout
     assert 'seed (int, default 0, [0, inf], live)' in r.stdout
     assert "runtime (string, default 'torch', torch | onnx, read-only)" in r.stdout
-    r = subprocess.run([sys.executable, '-m', 'laser_ros.policy_node', '-p', 'seed:=3',
-                        '--ros-args', '-p', 'checkpoint:=/nonexistent/x'],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            '-m',
+            'laser_ros.policy_node',
+            '-p',
+            'seed:=3',
+            '--ros-args',
+            '-p',
+            'checkpoint:=/nonexistent/x',
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     lines = [ln for ln in r.stderr.splitlines() if not ln.startswith('[INFO]')]
     assert r.returncode == 1, r.stderr
     assert lines[0].startswith("warning: '-p seed:=3' is outside --ros-args"), lines

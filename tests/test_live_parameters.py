@@ -33,8 +33,14 @@ def run_scenario(module: str, function: str, **args: Any) -> dict[str, Any]:
     ok, why = rclpy_usable()
     if not ok:
         pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
-    return run_on_backend('rclpy', module, function, args,
-                          domain=1 + (os.getpid() * 7 + next(_DOMAINS)) % 99, timeout=400)
+    return run_on_backend(
+        'rclpy',
+        module,
+        function,
+        args,
+        domain=1 + (os.getpid() * 7 + next(_DOMAINS)) % 99,
+        timeout=400,
+    )
 
 
 # ---------------------------------------------------------------------------- the client
@@ -58,14 +64,15 @@ class Client:
             node_command,
         )
 
-        ok, why = rclpy_backend.probe()   # rclpy.init, as every node here does
+        ok, why = rclpy_backend.probe()  # rclpy.init, as every node here does
         assert ok, why
         self.rclpy = rclpy
         self.events: queue.Queue = queue.Queue()
         env = loopback_env(int(os.environ['ROS_DOMAIN_ID']))
         env['LASER_ROS_BACKEND'] = 'rclpy'
-        self.child = Child('policy', node_command(POLICY_MODULE, policy_params), env,
-                           self.events, cwd=str(REPO))
+        self.child = Child(
+            'policy', node_command(POLICY_MODULE, policy_params), env, self.events, cwd=str(REPO)
+        )
         self.node = rclpy.create_node(f'client_{os.getpid()}')
         from diagnostic_msgs.msg import DiagnosticArray  # noqa: PLC0415
         from sensor_msgs.msg import JointState  # noqa: PLC0415
@@ -76,9 +83,15 @@ class Client:
         self.diag: dict[str, str] | None = None
         self.obs_pub = self.node.create_publisher(JointState, '/laser/observation', 10)
         self.node.create_subscription(
-            JointTrajectory, '/laser/action_chunk', self._on_chunk,
-            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE))
+            JointTrajectory,
+            '/laser/action_chunk',
+            self._on_chunk,
+            QoSProfile(
+                depth=100,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE,
+            ),
+        )
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
 
     def _on_chunk(self, msg: Any) -> None:
@@ -104,8 +117,10 @@ class Client:
             if self.child.poll() is not None:
                 break
             self.spin(0.02)
-        raise AssertionError(f'no {what} in {timeout} s (node rc {self.child.poll()}):\n'
-                             + '\n'.join(list(self.child.stderr_tail)[-30:]))
+        raise AssertionError(
+            f'no {what} in {timeout} s (node rc {self.child.poll()}):\n'
+            + '\n'.join(list(self.child.stderr_tail)[-30:])
+        )
 
     def ready(self) -> None:
         self.until(lambda: 'READY' in self.child.stdout_lines, 120, 'READY')
@@ -139,7 +154,8 @@ class Client:
         client = self.node.create_client(SetParameters, f'{self.NODE}/set_parameters')
         self.until(lambda: client.service_is_ready(), 60, 'set_parameters service')
         req = SetParameters.Request(
-            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+            parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
+        )
         return client.call_async(req)
 
     def set(self, **values: Any) -> list[tuple[bool, str]]:
@@ -150,16 +166,20 @@ class Client:
     def describe(self, *names: str) -> dict[str, Any]:
         from rcl_interfaces.srv import DescribeParameters  # noqa: PLC0415
 
-        r = self.call(DescribeParameters, f'{self.NODE}/describe_parameters',
-                      DescribeParameters.Request(names=list(names)))
+        r = self.call(
+            DescribeParameters,
+            f'{self.NODE}/describe_parameters',
+            DescribeParameters.Request(names=list(names)),
+        )
         return {d.name: d for d in r.descriptors}
 
     def get(self, name: str) -> Any:
         from rcl_interfaces.srv import GetParameters  # noqa: PLC0415
         from rclpy.parameter import parameter_value_to_python  # noqa: PLC0415
 
-        r = self.call(GetParameters, f'{self.NODE}/get_parameters',
-                      GetParameters.Request(names=[name]))
+        r = self.call(
+            GetParameters, f'{self.NODE}/get_parameters', GetParameters.Request(names=[name])
+        )
         return parameter_value_to_python(r.values[0])
 
     def fresh_diag(self, cond: Any, what: str) -> dict[str, str]:
@@ -198,12 +218,14 @@ def scenario_live_parameters(policy: str) -> dict[str, Any]:
         c.ready()
         x = observation(0)
         out: dict[str, Any] = {}
-        d = c.describe('observation_topic', 'threads', 'device', 'seed', 'checkpoint',
-                       'diagnostics_period_s')
+        d = c.describe(
+            'observation_topic', 'threads', 'device', 'seed', 'checkpoint', 'diagnostics_period_s'
+        )
         out['read_only'] = {k: bool(v.read_only) for k, v in d.items()}
         out['seed_range'] = [r.from_value for r in d['seed'].integer_range]
-        out['period_range'] = [[r.from_value, r.to_value]
-                               for r in d['diagnostics_period_s'].floating_point_range]
+        out['period_range'] = [
+            [r.from_value, r.to_value] for r in d['diagnostics_period_s'].floating_point_range
+        ]
         out['set_topic'] = c.set(observation_topic='/elsewhere')
         out['set_threads'] = c.set(threads=4)
         out['topic_after'] = c.get('observation_topic')
@@ -212,9 +234,12 @@ def scenario_live_parameters(policy: str) -> dict[str, Any]:
         out['set_seed_7'] = c.set(seed=7)
         c3 = c.ask(3, x)
         out['set_seed_0'] = c.set(seed=0)
-        c4 = c.ask(4, x)   # reseeded with 0: the first draw again
-        out['stochastic'] = [bool(np.array_equal(c1, c2)), bool(np.array_equal(c1, c3)),
-                             bool(np.array_equal(c1, c4))]
+        c4 = c.ask(4, x)  # reseeded with 0: the first draw again
+        out['stochastic'] = [
+            bool(np.array_equal(c1, c2)),
+            bool(np.array_equal(c1, c3)),
+            bool(np.array_equal(c1, c4)),
+        ]
         out['diag_seed'] = c.fresh_diag(lambda v: 'seed' in v, 'diagnostics')['seed']
         out['set_deterministic'] = c.set(deterministic=True)
         c5, c6 = c.ask(5, x), c.ask(6, x)
@@ -225,9 +250,10 @@ def scenario_live_parameters(policy: str) -> dict[str, Any]:
         out['set_stochastic'] = c.set(deterministic=False)
         r = c.call(Trigger, f'{c.NODE}/reset', Trigger.Request())
         out['reset'] = [bool(r.success), r.message]
-        out['diag_after_reset'] = c.fresh_diag(lambda v: v.get('chunks_published') == '0',
-                                               'counters cleared')['observations_received']
-        c7 = c.ask(7, x)   # seed 0 again, first draw
+        out['diag_after_reset'] = c.fresh_diag(
+            lambda v: v.get('chunks_published') == '0', 'counters cleared'
+        )['observations_received']
+        c7 = c.ask(7, x)  # seed 0 again, first draw
         out['after_reset_equals_first'] = bool(np.array_equal(c1, c7))
         out['rosout'] = [ln for ln in c.child.stderr_tail if "parameter '" in ln]
         return out
@@ -253,12 +279,12 @@ def scenario_hot_swap(policy: str, other: str, wrong_size: str, broken: str) -> 
             dist = [float(np.abs(chunk - policy_chunk(p, x)).max()) for p in (policy, other)]
             out.setdefault('who', {})[k] = int(np.argmin(dist))
             out.setdefault('dist', {})[k] = min(dist)
-            if k in (40, 50):   # let the swap finish before the end
+            if k in (40, 50):  # let the swap finish before the end
                 for _, f in pending:
                     c.until(f.done, 180, 'set_parameters answer')
         for name, f in pending:
             out[name] = [(r.successful, r.reason) for r in f.result().results]
-        c.spin(0.5)   # any late duplicate chunk would arrive now
+        c.spin(0.5)  # any late duplicate chunk would arrive now
         out['answers'] = {k: len(v) for k, v in c.chunks.items()}
         out['diag'] = c.fresh_diag(lambda v: v.get('policy_generation') == '2', 'new identity')
         out['checkpoint_param'] = c.get('checkpoint')
@@ -279,17 +305,26 @@ def small_policy(tmp_path_factory) -> Path:
 
 def test_read_only_parameters_are_refused_and_live_ones_take_effect(small_policy):
     r = run_scenario('test_live_parameters', 'scenario_live_parameters', policy=str(small_policy))
-    assert r['read_only'] == {'observation_topic': True, 'threads': True, 'device': True,
-                              'seed': False, 'checkpoint': False, 'diagnostics_period_s': True}
+    assert r['read_only'] == {
+        'observation_topic': True,
+        'threads': True,
+        'device': True,
+        'seed': False,
+        'checkpoint': False,
+        'diagnostics_period_s': True,
+    }
     assert r['seed_range'] == [0] and r['period_range'] == [[0.05, 3600.0]]
     for key in ('set_topic', 'set_threads'):
-        (ok, reason), = r[key]
+        ((ok, reason),) = r[key]
         assert not ok and 'read-only' in reason, r[key]
     assert r['topic_after'] == '/laser/observation'
-    (ok, reason), = r['set_negative_seed']
+    ((ok, reason),) = r['set_negative_seed']
     assert not ok and 'out of range' in reason
-    assert all(ok for key in ('set_seed_7', 'set_seed_0', 'set_deterministic', 'set_stochastic')
-               for ok, _ in r[key]), r
+    assert all(
+        ok
+        for key in ('set_seed_7', 'set_seed_0', 'set_deterministic', 'set_stochastic')
+        for ok, _ in r[key]
+    ), r
     # two draws differ, another seed differs, reseeding with 0 gives the first draw again
     assert r['stochastic'] == [False, False, True]
     assert r['diag_seed'] == '0'
@@ -310,24 +345,31 @@ def test_hot_swap_mid_rollout_answers_every_observation_once(small_policy, tmp_p
     broken = write_policy(tmp_path / 'broken', seed=2)
     w = broken / 'policy.safetensors'
     w.write_bytes(w.read_bytes()[:-64])
-    r = run_scenario('test_live_parameters', 'scenario_hot_swap', policy=str(small_policy),
-                     other=str(other), wrong_size=str(wrong), broken=str(broken))
-    assert r['answers'] == {str(k): 1 for k in range(1, 61)}, r['answers']   # none twice or lost
+    r = run_scenario(
+        'test_live_parameters',
+        'scenario_hot_swap',
+        policy=str(small_policy),
+        other=str(other),
+        wrong_size=str(wrong),
+        broken=str(broken),
+    )
+    assert r['answers'] == {str(k): 1 for k in range(1, 61)}, r['answers']  # none twice or lost
     who = [r['who'][str(k)] for k in range(1, 61)]
-    assert max(r['dist'].values()) < 1e-4, r['dist']   # each chunk is exactly one policy's
+    assert max(r['dist'].values()) < 1e-4, r['dist']  # each chunk is exactly one policy's
     first_b = who.index(1)
-    assert who == [0] * first_b + [1] * (60 - first_b), who   # one switch, between observations
+    assert who == [0] * first_b + [1] * (60 - first_b), who  # one switch, between observations
     assert 30 <= first_b + 1 <= 50
-    (ok, reason), = r['broken']
+    ((ok, reason),) = r['broken']
     assert not ok and 'sha256' in reason and 'keeps serving' in reason, reason
-    (ok, reason), = r['wrong_size']
+    ((ok, reason),) = r['wrong_size']
     assert not ok and 'obs_dim 30 (running: 28)' in reason, reason
     assert r['other'] == [[True, '']]
     d = r['diag']
     assert d['checkpoint'] == str(resolve_policy_dir(other))
     assert d['policy_since_stamp_ns'] == str(first_b + 1)
     assert d['weights_sha256'] == json.loads((other / 'policy.json').read_text()).get(
-        'weights_sha256', d['weights_sha256'])
+        'weights_sha256', d['weights_sha256']
+    )
     assert r['checkpoint_param'] == str(other)
 
 
@@ -337,8 +379,12 @@ def scenario_fleet_parameters(policy: str) -> dict[str, Any]:
     c = Client({'checkpoint': policy, 'robots': 2, 'seed': 0})
     try:
         c.until(lambda: 'READY' in c.child.stdout_lines, 120, 'READY')
-        out = {'set_robots': c.set(robots=3), 'set_checkpoint': c.set(checkpoint=policy + '/x'),
-               'set_seed': c.set(seed=5), 'set_deterministic': c.set(deterministic=True)}
+        out = {
+            'set_robots': c.set(robots=3),
+            'set_checkpoint': c.set(checkpoint=policy + '/x'),
+            'set_seed': c.set(seed=5),
+            'set_deterministic': c.set(deterministic=True),
+        }
         out['diag'] = c.fresh_diag(lambda v: v.get('deterministic') == '1', 'fleet diagnostics')
         r = c.call(Trigger, f'{c.NODE}/reset', Trigger.Request())
         out['reset'] = [bool(r.success), r.message]
@@ -349,9 +395,9 @@ def scenario_fleet_parameters(policy: str) -> dict[str, Any]:
 
 def test_fleet_node_changes_seed_and_deterministic_live_and_refuses_the_rest(small_policy):
     r = run_scenario('test_live_parameters', 'scenario_fleet_parameters', policy=str(small_policy))
-    (ok, reason), = r['set_robots']
+    ((ok, reason),) = r['set_robots']
     assert not ok and 'read-only' in reason
-    (ok, reason), = r['set_checkpoint']
+    ((ok, reason),) = r['set_checkpoint']
     assert not ok and 'fleet mode has no hot swap' in reason
     assert r['set_seed'] == [[True, '']] and r['set_deterministic'] == [[True, '']]
     assert r['diag']['seeds'] == '5,6' and r['diag']['seed'] == '5'

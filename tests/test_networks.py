@@ -1,5 +1,6 @@
 """Networks (Table 1): Xavier-uniform weights, zero biases, GELU (tanh), LayerNorm in the critic only,
 the batched critic ensemble equal to K independent MLPs, ``[s, x, t]`` inputs with raw ``t``."""
+
 from __future__ import annotations
 
 import math
@@ -18,7 +19,9 @@ def test_mlp_init_xavier_uniform_zero_bias_no_layernorm():
         fan_out, fan_in = layer.weight.shape
         bound = math.sqrt(6 / (fan_in + fan_out))
         assert layer.weight.abs().max() <= bound
-        assert layer.weight.std().item() == pytest.approx(bound / math.sqrt(3), rel=0.05)   # uniform(-b, b)
+        assert layer.weight.std().item() == pytest.approx(
+            bound / math.sqrt(3), rel=0.05
+        )  # uniform(-b, b)
         assert torch.equal(layer.bias, torch.zeros_like(layer.bias))
     assert net.norms is None
 
@@ -37,7 +40,7 @@ def test_ensemble_equals_independent_members_with_layernorm():
     torch.manual_seed(0)
     k, din, dout, hidden = 4, 5, 1, [16, 16]
     ens = EnsembleMLP(k, din, dout, hidden, layer_norm=True)
-    with torch.no_grad():   # non-trivial LayerNorm affine parameters per member
+    with torch.no_grad():  # non-trivial LayerNorm affine parameters per member
         for p in [*ens.ln_weights, *ens.ln_biases]:
             p.add_(0.3 * torch.randn_like(p))
     x = torch.randn(7, din)
@@ -49,7 +52,10 @@ def test_ensemble_equals_independent_members_with_layernorm():
             h = h @ ens.weights[i][m] + ens.biases[i][m]
             if i < len(ens.weights) - 1:
                 h = F.gelu(h, approximate="tanh")
-                h = F.layer_norm(h, h.shape[-1:], eps=1e-6) * ens.ln_weights[i][m] + ens.ln_biases[i][m]
+                h = (
+                    F.layer_norm(h, h.shape[-1:], eps=1e-6) * ens.ln_weights[i][m]
+                    + ens.ln_biases[i][m]
+                )
         assert torch.allclose(out[m], h, atol=1e-5)
     # members are initialised independently
     assert not torch.equal(ens.weights[0][0], ens.weights[0][1])
@@ -72,6 +78,8 @@ def test_velocity_field_concatenates_s_x_t_with_raw_t():
     x, s = torch.randn(4, 3), torch.randn(4, 2)
     out = v(x, 0.3, s)
     assert torch.allclose(out, v.net(torch.cat([s, x, torch.full((4, 1), 0.3)], -1)))
-    assert torch.allclose(out, v(x, torch.full((4,), 0.3), s)) and torch.allclose(out, v(x, torch.full((4, 1), 0.3), s))
+    assert torch.allclose(out, v(x, torch.full((4,), 0.3), s)) and torch.allclose(
+        out, v(x, torch.full((4, 1), 0.3), s)
+    )
     base = VelocityField(3, 0, [16])
     assert torch.allclose(base(x, 0.7), base.net(torch.cat([x, torch.full((4, 1), 0.7)], -1)))

@@ -38,23 +38,45 @@ ENV_NAME = 'cube-single-play-singletask-task2-v0'
 _DOMAINS = iter(range(1000))
 
 
-def write_policy(directory: Path, *, obs_dim: int = 28, action_dim: int = 5, horizon: int = 5,
-                 hidden: tuple[int, ...] = (32, 32), seed: int = 0) -> Path:
+def write_policy(
+    directory: Path,
+    *,
+    obs_dim: int = 28,
+    action_dim: int = 5,
+    horizon: int = 5,
+    hidden: tuple[int, ...] = (32, 32),
+    seed: int = 0,
+) -> Path:
     """A small untrained LASER policy for cube-single (obs 28, action 5, h 5) on disk: weights
     scaled up so its actions vary and saturate, like a real policy's."""
     from laser_train.flows import base_sigma0
     from laser_train.policy import ChunkPolicy, PolicySpec, write_policy_files
 
     d = horizon * action_dim
-    spec = PolicySpec('laser', obs_dim, action_dim, horizon, d, d ** 0.5, base_sigma0(d, d ** 0.5),
-                      10, hidden, True, env=ENV_NAME, control_dt=0.05)
+    spec = PolicySpec(
+        'laser',
+        obs_dim,
+        action_dim,
+        horizon,
+        d,
+        d**0.5,
+        base_sigma0(d, d**0.5),
+        10,
+        hidden,
+        True,
+        env=ENV_NAME,
+        control_dt=0.05,
+    )
     g = torch.Generator().manual_seed(seed)
     pol = ChunkPolicy(spec)
     with torch.no_grad():
         for p in pol.parameters():
             p.copy_(0.3 * torch.randn(p.shape, generator=g))
-    write_policy_files(directory, pol, {'agent': 'laser', 'env': ENV_NAME, 'step': 0,
-                                        'note': 'untrained test policy'})
+    write_policy_files(
+        directory,
+        pol,
+        {'agent': 'laser', 'env': ENV_NAME, 'step': 0, 'note': 'untrained test policy'},
+    )
     return directory
 
 
@@ -70,13 +92,18 @@ class Harness:
         # a fresh domain per test: a killed process's participant lingers in discovery. (rclpy
         # reads ROS_DOMAIN_ID once, at init: a process whose test nodes are on rclpy passes the
         # domain it was started with, tests/faults/backend_child.py.)
-        self.domain = private_domain_id(os.getpid() + 17 * next(_DOMAINS)) if domain is None else domain
+        self.domain = (
+            private_domain_id(os.getpid() + 17 * next(_DOMAINS)) if domain is None else domain
+        )
         self.env = loopback_env(self.domain)
         self._saved = {k: os.environ.get(k) for k in ('ROS_DOMAIN_ID', 'CYCLONEDDS_URI')}
         os.environ['ROS_DOMAIN_ID'] = self.env['ROS_DOMAIN_ID']
         os.environ['CYCLONEDDS_URI'] = self.env['CYCLONEDDS_URI']
         from laser_ros.comm import backend_name
-        self.env['LASER_ROS_BACKEND'] = backend_name()   # the same backend as this process's test nodes
+
+        self.env['LASER_ROS_BACKEND'] = (
+            backend_name()
+        )  # the same backend as this process's test nodes
         self.events: queue.Queue = queue.Queue()
         self.children: list[Child] = []
         self.nodes: list[Any] = []
@@ -151,8 +178,10 @@ def time_msg(stamp_ns: int) -> Any:
 def diag_values(msg: Any, name: str) -> dict[str, str] | None:
     for st in msg.status:
         if st.name == name:
-            return {kv.key: kv.value for kv in st.values} | {'_level': st.level[0],
-                                                             '_message': st.message}
+            return {kv.key: kv.value for kv in st.values} | {
+                '_level': st.level[0],
+                '_message': st.message,
+            }
     return None
 
 
@@ -165,22 +194,35 @@ def not_info(stderr_lines) -> list[str]:
 
 def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness, policy_dir):
     h = harness
-    pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(policy_dir), 'seed': 3,
-                                            'diagnostics_period_s': 0.2})
+    pol = h.start(
+        'policy',
+        POLICY_MODULE,
+        {'checkpoint': str(policy_dir), 'seed': 3, 'diagnostics_period_s': 0.2},
+    )
     node = h.node()
     JointState = msg_type('sensor_msgs/msg/JointState')
     obs_pub = node.create_publisher(JointState, '/laser/observation', QoSProfile(depth=10))
     chunks: list[Any] = []
     diags: list[dict[str, str]] = []
-    node.create_subscription('trajectory_msgs/msg/JointTrajectory', '/laser/action_chunk',
-                             chunks.append, QoSProfile(depth=50))
-    node.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/diagnostics',
-                             lambda m: diags.append(diag_values(m, 'laser_policy_node')),
-                             QoSProfile(depth=50))
+    node.create_subscription(
+        'trajectory_msgs/msg/JointTrajectory',
+        '/laser/action_chunk',
+        chunks.append,
+        QoSProfile(depth=50),
+    )
+    node.create_subscription(
+        'diagnostic_msgs/msg/DiagnosticArray',
+        '/diagnostics',
+        lambda m: diags.append(diag_values(m, 'laser_policy_node')),
+        QoSProfile(depth=50),
+    )
     h.until(lambda: 'READY' in pol.stdout_lines, 60, 'the policy node')
     h.until(lambda: obs_pub.get_subscription_count() >= 1, 20, 'the policy node to subscribe')
-    h.until(lambda: any(d and d['action_chunk_subscribers'] == '1' for d in diags), 10,
-            'the policy identity')
+    h.until(
+        lambda: any(d and d['action_chunk_subscribers'] == '1' for d in diags),
+        10,
+        'the policy identity',
+    )
     h.spin(0.3)
 
     def obs(stamp_ns: int, values) -> Any:  # noqa: ANN001
@@ -193,21 +235,25 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
     good = rng.normal(size=28)
     bad_nan, bad_inf = good.copy(), good.copy()
     bad_nan[3], bad_inf[27] = np.nan, -np.inf
-    obs_pub.publish(obs(1_000, good[:27]))                    # wrong size
-    obs_pub.publish(obs(2_000, bad_nan))                      # non-finite
-    obs_pub.publish(obs(3_000, bad_inf))                      # non-finite
+    obs_pub.publish(obs(1_000, good[:27]))  # wrong size
+    obs_pub.publish(obs(2_000, bad_nan))  # non-finite
+    obs_pub.publish(obs(3_000, bad_inf))  # non-finite
     big = good.copy()
-    big[5] = 1e39                                             # finite in float64, inf in float32
-    obs_pub.publish(obs(4_000, big))                          # out of range: the input's fault
+    big[5] = 1e39  # finite in float64, inf in float32
+    obs_pub.publish(obs(4_000, big))  # out of range: the input's fault
     # 2M positions (16 MB): dropped by size before decoding (else RSS grows for good)
     obs_pub.publish(obs(5_000, np.zeros(2_000_000)))
     # a sample DDS delivers that does not decode: JointState whose frame_id is not UTF-8
-    obs_pub.publish_raw(b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\x03\x00\x00\x00\xff\xfe\x00\x00'
-                        + b'\x00' * 16)
-    obs_pub.publish(obs(7_000_000_123, good))                 # the only valid one
+    obs_pub.publish_raw(
+        b'\x00\x01\x00\x00' + b'\x00' * 8 + b'\x03\x00\x00\x00\xff\xfe\x00\x00' + b'\x00' * 16
+    )
+    obs_pub.publish(obs(7_000_000_123, good))  # the only valid one
     h.until(lambda: chunks, 10, 'an action chunk')
-    h.until(lambda: any(d and d['rejected_inputs'] == '6' for d in diags), 10,
-            'the rejections on /diagnostics')
+    h.until(
+        lambda: any(d and d['rejected_inputs'] == '6' for d in diags),
+        10,
+        'the rejections on /diagnostics',
+    )
     h.spin(0.3)
     assert len(chunks) == 1, 'only the valid observation is answered'
     c = chunks[0]
@@ -220,20 +266,32 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
     from laser_train.policy import load_policy
 
     ref_pol, _ = load_policy(policy_dir)
-    ref, _ = ref_pol.act(torch.as_tensor(good, dtype=torch.float32).unsqueeze(0), False,
-                         torch.Generator().manual_seed(3))
+    ref, _ = ref_pol.act(
+        torch.as_tensor(good, dtype=torch.float32).unsqueeze(0),
+        False,
+        torch.Generator().manual_seed(3),
+    )
     assert np.array_equal(a, ref[0].double().numpy())
 
     d = [x for x in diags if x and x['rejected_inputs'] == '6'][-1]
-    assert (d['rejected_wrong_size'], d['rejected_non_finite'], d['rejected_malformed']) == ('1', '2', '1')
+    assert (d['rejected_wrong_size'], d['rejected_non_finite'], d['rejected_malformed']) == (
+        '1',
+        '2',
+        '1',
+    )
     # beyond float32 is the input's fault, not the policy's (not a bad_action)
-    assert (d['rejected_out_of_range'], d['rejected_oversized'], d['rejected_bad_action']) == ('1', '1', '0')
+    assert (d['rejected_out_of_range'], d['rejected_oversized'], d['rejected_bad_action']) == (
+        '1',
+        '1',
+        '0',
+    )
     assert d['chunks_published'] == '1' and d['observations_received'] == '5'
     assert d['obs_dim'] == '28' and d['action_dim'] == '5' and d['horizon'] == '5'
     assert len(d['weights_sha256']) == 64 and d['inference_path'] == 'traced'
     assert float(d['latency_p50_ms']) > 0
-    assert any(x and x['_level'] == 2 and 'expects 28' in x['_message'] for x in diags), \
+    assert any(x and x['_level'] == 2 and 'expects 28' in x['_message'] for x in diags), (
         'a wrong-size observation is an ERROR status'
+    )
     pol.signal(signal.SIGINT)
     assert h.wait_exit(pol, 15) == 0
     warn = [ln for ln in pol.stderr_tail if 'rejected observation' in ln]
@@ -254,7 +312,9 @@ def test_missing_or_corrupt_checkpoint_stops_startup_with_one_line(harness, poli
         'corrupt': (corrupt, 'corrupt JSON'),
         'truncated': (truncated, 'sha256 mismatch'),
     }
-    procs = {k: harness.start(k, POLICY_MODULE, {'checkpoint': str(p)}) for k, (p, _) in cases.items()}
+    procs = {
+        k: harness.start(k, POLICY_MODULE, {'checkpoint': str(p)}) for k, (p, _) in cases.items()
+    }
     for k, c in procs.items():
         assert harness.wait_exit(c, 60) == 1, harness.dump()
         lines = not_info(c.stderr_tail)
@@ -268,19 +328,26 @@ def test_checkpoint_that_does_not_fit_the_environment_is_refused(harness, tmp_pa
     h = harness
     wrong = write_policy(tmp_path / 'obs30', obs_dim=30)
     pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(wrong)})
-    bridge = h.start('bridge', BRIDGE_MODULE, {'env': ENV_NAME, 'episodes': 1,
-                                               'wait_timeout_s': 60.0})
+    bridge = h.start(
+        'bridge', BRIDGE_MODULE, {'env': ENV_NAME, 'episodes': 1, 'wait_timeout_s': 60.0}
+    )
     node = h.node()
     seen: list[Any] = []
     node.create_subscription('sensor_msgs/msg/JointState', '/laser/observation', seen.append)
-    node.create_subscription('trajectory_msgs/msg/JointTrajectory', '/laser/action_chunk', seen.append)
+    node.create_subscription(
+        'trajectory_msgs/msg/JointTrajectory', '/laser/action_chunk', seen.append
+    )
     assert h.wait_exit(bridge, 90) == 2
     err = not_info(bridge.stderr_tail)
     assert len(err) == 1 and '[ERROR]' in err[0], err
-    assert 'observations of 30' in err[0] and 'observations of 28' in err[0] and str(wrong) in err[0]
+    assert (
+        'observations of 30' in err[0] and 'observations of 28' in err[0] and str(wrong) in err[0]
+    )
     assert not [ln for ln in bridge.stdout_lines if ln.startswith('EPISODE')]
     # an aborted run still prints its SUMMARY: nothing done, and why it stopped
-    summary = [json.loads(ln.split(' ', 1)[1]) for ln in bridge.stdout_lines if ln.startswith('SUMMARY')]
+    summary = [
+        json.loads(ln.split(' ', 1)[1]) for ln in bridge.stdout_lines if ln.startswith('SUMMARY')
+    ]
     assert len(summary) == 1 and summary[0]['aborted'] and summary[0]['episodes'] == 0
     assert summary[0]['exit_code'] == 2 and 'observations of 30' in summary[0]['error']
     h.spin(0.3)
@@ -306,21 +373,36 @@ class FakePolicy:
         self.episodes: list[dict[str, str]] = []
         self.diags: list[dict[str, str]] = []
         self.pub = n.create_publisher(self.JT, '/laser/action_chunk', QoSProfile(depth=10))
-        n.create_subscription('sensor_msgs/msg/JointState', '/laser/observation', self.obs.append,
-                              QoSProfile(depth=100))
-        n.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/sim/step',
-                              lambda m: self.steps.append(diag_values(m, 'sim_bridge/step')),
-                              QoSProfile(depth=1000))
-        n.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/sim/episode',
-                              lambda m: self.episodes.append(diag_values(m, 'sim_bridge/episode')),
-                              latched(100))
-        n.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/diagnostics',
-                              lambda m: self.diags.append(diag_values(m, 'sim_bridge_node')),
-                              QoSProfile(depth=100))
+        n.create_subscription(
+            'sensor_msgs/msg/JointState',
+            '/laser/observation',
+            self.obs.append,
+            QoSProfile(depth=100),
+        )
+        n.create_subscription(
+            'diagnostic_msgs/msg/DiagnosticArray',
+            '/sim/step',
+            lambda m: self.steps.append(diag_values(m, 'sim_bridge/step')),
+            QoSProfile(depth=1000),
+        )
+        n.create_subscription(
+            'diagnostic_msgs/msg/DiagnosticArray',
+            '/sim/episode',
+            lambda m: self.episodes.append(diag_values(m, 'sim_bridge/episode')),
+            latched(100),
+        )
+        n.create_subscription(
+            'diagnostic_msgs/msg/DiagnosticArray',
+            '/diagnostics',
+            lambda m: self.diags.append(diag_values(m, 'sim_bridge_node')),
+            QoSProfile(depth=100),
+        )
 
     def send(self, stamp_ns: int, points, frame: str = '') -> None:  # noqa: ANN001
-        m = self.JT(joint_names=[f'a{i}' for i in range(5)],
-                    points=[self.Pt(positions=list(map(float, p))) for p in points])
+        m = self.JT(
+            joint_names=[f'a{i}' for i in range(5)],
+            points=[self.Pt(positions=list(map(float, p))) for p in points],
+        )
         m.header.stamp = time_msg(stamp_ns)
         m.header.frame_id = frame
         self.pub.publish(m)
@@ -331,9 +413,19 @@ class FakePolicy:
 
 def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness):
     h = harness
-    bridge = h.start('bridge', BRIDGE_MODULE, {
-        'env': ENV_NAME, 'episodes': 1, 'seed': 4, 'policy_check': False,
-        'action_timeout_s': 0.6, 'diagnostics_period_s': 0.2, 'wait_timeout_s': 60.0})
+    bridge = h.start(
+        'bridge',
+        BRIDGE_MODULE,
+        {
+            'env': ENV_NAME,
+            'episodes': 1,
+            'seed': 4,
+            'policy_check': False,
+            'action_timeout_s': 0.6,
+            'diagnostics_period_s': 0.2,
+            'wait_timeout_s': 60.0,
+        },
+    )
     fake = FakePolicy(h)
     o0 = fake.next_obs(0, 60)
     s0 = ns(o0.header.stamp)
@@ -347,8 +439,8 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
     }
     for a in bad.values():
         fake.send(s0, a)
-    fake.send(s0 + 1, small)             # a stamp no observation had: stale
-    fake.send(s0, small)                 # the valid answer: applied
+    fake.send(s0 + 1, small)  # a stamp no observation had: stale
+    fake.send(s0, small)  # the valid answer: applied
     o1 = fake.next_obs(1)
     s1 = ns(o1.header.stamp)
     assert s1 == s0 + 5 * 50_000_000 and o1.header.frame_id == '0:5'
@@ -358,7 +450,7 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
     assert time.monotonic() - t > 0.4
     s2 = ns(o2.header.stamp)
     assert s2 == s1 + 50_000_000
-    fake.send(s1, small)                 # late: for the old observation, dropped
+    fake.send(s1, small)  # late: for the old observation, dropped
     k, t0 = 2, time.monotonic()
     while bridge.poll() is None and time.monotonic() - t0 < 30:  # answer the rest with zeros
         if len(fake.obs) > k:
@@ -376,8 +468,9 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
     # the steps: five from the valid chunk, one hold for o1, then the zero chunks
     assert [s['step'] for s in fake.steps] == [str(i) for i in range(1, 201)]
     first = fake.steps[:6]
-    assert [(s['obs_stamp_ns'], s['chunk_index'], s['action_source']) for s in first] == \
-        [(str(s0), str(i), 'policy') for i in range(5)] + [(str(s1), '0', 'timeout_hold')]
+    assert [(s['obs_stamp_ns'], s['chunk_index'], s['action_source']) for s in first] == [
+        (str(s0), str(i), 'policy') for i in range(5)
+    ] + [(str(s1), '0', 'timeout_hold')]
     # each step says what it applied: the valid chunk's points (float32), then the hold's zeros
     # (a bridge recording the rejected 1.5 chunk, or the stale one, would fail here)
     applied = [[float(x) for x in s['action'].split(',')] for s in first]
@@ -387,7 +480,9 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
     assert s0 + 1 not in used
     d = [x for x in fake.diags if x]
     last = d[-1]
-    assert last['rejected_actions'] == '4' and last['stale_chunks'] == '2' and last['timeouts'] == '1'
+    assert (
+        last['rejected_actions'] == '4' and last['stale_chunks'] == '2' and last['timeouts'] == '1'
+    )
     assert all(last[f'rejected_{k}'] == '1' for k in bad)
     assert 'outside' in last['last_reject_reason'] or 'points' in last['last_reject_reason']
     lines = bridge.stderr_tail
@@ -399,9 +494,19 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
 def test_bridge_realtime_mode_applies_one_action_per_tick(harness):
     h = harness
     period = 0.004
-    bridge = h.start('bridge', BRIDGE_MODULE, {
-        'env': ENV_NAME, 'episodes': 1, 'seed': 0, 'policy_check': False,
-        'control_period_s': period, 'action_timeout_s': 1.0, 'wait_timeout_s': 60.0})
+    bridge = h.start(
+        'bridge',
+        BRIDGE_MODULE,
+        {
+            'env': ENV_NAME,
+            'episodes': 1,
+            'seed': 0,
+            'policy_check': False,
+            'control_period_s': period,
+            'action_timeout_s': 1.0,
+            'wait_timeout_s': 60.0,
+        },
+    )
     fake = FakePolicy(h)
     fake.next_obs(0, 60)
     answered = 0
@@ -435,4 +540,4 @@ def test_diagnostics_go_out_when_a_subscriber_appears_not_only_on_the_period():
     trigger = OnNewSubscriber(Publisher(), lambda: published.append(True))
     for _ in range(7):
         trigger()
-    assert len(published) == 4   # at start (0 > -1), 0 -> 1, 1 -> 2, and 1 -> 2 again after one left
+    assert len(published) == 4  # at start (0 > -1), 0 -> 1, 1 -> 2, and 1 -> 2 again after one left

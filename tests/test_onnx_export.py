@@ -1,6 +1,7 @@
 """ONNX export: every exportable acting kind matches torch to float tolerance, the file
 names its weights, the ONNX runtime of the policy node draws the same noise as the torch one, and
 a wrong or foreign file is refused with one line."""
+
 from __future__ import annotations
 
 import onnx
@@ -12,15 +13,23 @@ from laser_train.config import make_config
 from laser_train.onnx_policy import OnnxChunkPolicy, check_onnx, export_onnx
 from laser_train.policy import CheckpointError, load_policy, weights_digest, write_policy_files
 
-TINY = dict(hidden_dims=(32, 32), num_critics=2, horizon=3, rho=0.5, flow_steps=4, dsrl_sigma_z=1.0, qam_tau=1.0,
-            fql_alpha=10.0)
+TINY = dict(
+    hidden_dims=(32, 32),
+    num_critics=2,
+    horizon=3,
+    rho=0.5,
+    flow_steps=4,
+    dsrl_sigma_z=1.0,
+    qam_tau=1.0,
+    fql_alpha=10.0,
+)
 
 
 def _policy_dir(tmp_path, agent: str, variant: str = "adjoint", seed: int = 0):
     torch.manual_seed(seed)
     cfg = make_config("cpu", agent=agent, extraction=variant, **TINY).resolved()
     ag = make_agent(cfg, 5, 2)
-    with torch.no_grad():   # random but not tiny weights: the ODEs move, projection happens
+    with torch.no_grad():  # random but not tiny weights: the ODEs move, projection happens
         for p in ag.policy.parameters():
             p.mul_(3.0)
     d = tmp_path / f"{agent}-{variant}-{seed}"
@@ -35,9 +44,18 @@ def laser_export(tmp_path_factory):
     return d, export_onnx(d, tmp / "laser.onnx")
 
 
-@pytest.mark.parametrize("agent,variant", [("bc", "adjoint"), ("laser", "no-entropy"), ("reform", "adjoint"),
-                                           ("dsrl", "adjoint"), ("fql", "adjoint"), ("qam", "adjoint"),
-                                           ("qam-e", "adjoint")])
+@pytest.mark.parametrize(
+    "agent,variant",
+    [
+        ("bc", "adjoint"),
+        ("laser", "no-entropy"),
+        ("reform", "adjoint"),
+        ("dsrl", "adjoint"),
+        ("fql", "adjoint"),
+        ("qam", "adjoint"),
+        ("qam-e", "adjoint"),
+    ],
+)
 def test_every_acting_kind_exports_and_matches_torch(tmp_path, agent, variant):
     d = _policy_dir(tmp_path, agent, variant)
     report = export_onnx(d, tmp_path / "p.onnx", check_batches=(1, 7))
@@ -96,6 +114,7 @@ def test_export_never_replaces_a_file_and_refuses_rejection_sampling(laser_expor
 
 def test_policy_node_serves_the_onnx_runtime(laser_export):
     from laser_ros.policy_node import PARAMETERS, load_server
+
     d, report = laser_export
     params = {k: v[0] for k, v in PARAMETERS.items()}
     params.update(checkpoint=str(d), runtime="onnx", onnx_file=report["onnx"], seed=3)
@@ -105,8 +124,12 @@ def test_policy_node_serves_the_onnx_runtime(laser_export):
     eager, _, _ = load_server(params)
     for _ in range(3):
         obs = torch.randn(5).numpy()
-        torch.testing.assert_close(torch.as_tensor(server.answer(obs)), torch.as_tensor(eager.answer(obs)),
-                                   atol=1e-4, rtol=0)
+        torch.testing.assert_close(
+            torch.as_tensor(server.answer(obs)),
+            torch.as_tensor(eager.answer(obs)),
+            atol=1e-4,
+            rtol=0,
+        )
     params.update(runtime="tensorrt")
     with pytest.raises(CheckpointError, match="runtime must be"):
         load_server(params)

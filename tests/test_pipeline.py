@@ -76,10 +76,28 @@ def rollout(policy_dir, tmp_path_factory):  # noqa: F811
     # the backend a user's laser-rollout gets (rclpy where it is installed; `make test-dds`: DDS)
     env = dict(os.environ, LASER_ROS_BACKEND=os.environ['LASER_ROS_BACKEND_UNDER_TEST'])
     t = time.monotonic()
-    r = subprocess.run(ROLLOUT + ['--checkpoint', str(policy_dir), '--episodes', '3', '--seed', '5',
-                                  '--out', str(bag), '--timeout', '150',
-                                  '--domain-id', str(private_domain_id(os.getpid() + 5))],
-                       capture_output=True, text=True, cwd=REPO, env=env, timeout=200)
+    r = subprocess.run(
+        ROLLOUT
+        + [
+            '--checkpoint',
+            str(policy_dir),
+            '--episodes',
+            '3',
+            '--seed',
+            '5',
+            '--out',
+            str(bag),
+            '--timeout',
+            '150',
+            '--domain-id',
+            str(private_domain_id(os.getpid() + 5)),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=200,
+    )
     wall = time.monotonic() - t
     return {'rc': r.returncode, 'stdout': r.stdout, 'stderr': r.stderr, 'bag': bag, 'wall': wall}
 
@@ -100,7 +118,9 @@ def test_rollout_command_runs_and_reports(rollout):
     out = rollout['stdout']
     assert rollout['rc'] == 0, out + rollout['stderr']
     lines = out.splitlines()
-    assert all(ln.startswith(('[rollout]', '[recorder]', '[policy]', '[bridge]')) for ln in lines), out
+    assert all(
+        ln.startswith(('[rollout]', '[recorder]', '[policy]', '[bridge]')) for ln in lines
+    ), out
     assert f"[rollout] bag: {rollout['bag']}" in out
     assert sum(ln.startswith('[bridge] episode ') for ln in lines) == 3
     assert 'success rate 0.000 (0/3)' in out
@@ -116,8 +136,15 @@ def test_bag_is_rosbag2_mcap_and_rosbags_reads_every_message(rollout):
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
     topics = {t['topic_metadata']['name']: t for t in meta['topics_with_message_count']}
-    assert set(topics) == {'/laser/observation', '/laser/action_chunk', '/sim/step', '/sim/effector',
-                           '/sim/episode', '/clock', '/diagnostics'}
+    assert set(topics) == {
+        '/laser/observation',
+        '/laser/action_chunk',
+        '/sim/step',
+        '/sim/effector',
+        '/sim/episode',
+        '/clock',
+        '/diagnostics',
+    }
     for name, t in topics.items():
         md = t['topic_metadata']
         assert md['serialization_format'] == 'cdr' and md['offered_qos_profiles'], name
@@ -137,7 +164,10 @@ def test_bag_is_rosbag2_mcap_and_rosbags_reads_every_message(rollout):
         summary = reader.get_summary()
         assert {s.encoding for s in summary.schemas.values()} == {'ros2msg'}
         assert {c.message_encoding for c in summary.channels.values()} == {'cdr'}
-        raw = [(ch.topic, m.log_time, m.publish_time, m.data) for _, ch, m in reader.iter_messages(log_time_order=False)]
+        raw = [
+            (ch.topic, m.log_time, m.publish_time, m.data)
+            for _, ch, m in reader.iter_messages(log_time_order=False)
+        ]
     msgs = read_bag(bag)
     assert len(msgs) == len(raw) == meta['message_count'] > 0
     counts: dict[str, int] = {}
@@ -157,7 +187,9 @@ def test_every_observation_is_answered_in_order_with_its_stamp(rollout):
     msgs = read_bag(rollout['bag'])
     obs = [m for t, _, m in msgs if t == '/laser/observation']
     chunks = [m for t, _, m in msgs if t == '/laser/action_chunk']
-    steps = [{kv.key: kv.value for kv in m.status[0].values} for t, _, m in msgs if t == '/sim/step']
+    steps = [
+        {kv.key: kv.value for kv in m.status[0].values} for t, _, m in msgs if t == '/sim/step'
+    ]
     assert len(obs) == len(chunks) > 0
     assert [stamp(o) for o in obs] == [stamp(c) for c in chunks]
     assert [o.header.frame_id for o in obs] == [c.header.frame_id for c in chunks]
@@ -176,7 +208,9 @@ def test_every_observation_is_answered_in_order_with_its_stamp(rollout):
     by_stamp = {str(stamp(c)): c for c in chunks}
     for st in steps:
         point = by_stamp[st['obs_stamp_ns']].points[int(st['chunk_index'])].positions
-        assert [float(x) for x in st['action'].split(',')] == [float(np.float32(x)) for x in point], st
+        assert [float(x) for x in st['action'].split(',')] == [
+            float(np.float32(x)) for x in point
+        ], st
     i = 0
     for g in got:  # an episode may end mid-chunk: skip the unused rest of that chunk
         while expect[i] != g:
@@ -193,12 +227,19 @@ def test_rollout_over_dds_equals_in_process_evaluation(rollout, in_process):
     res, rec = in_process
     msgs = read_bag(rollout['bag'])
     obs = [np.array(m.position) for t, _, m in msgs if t == '/laser/observation']
-    chunks = [np.array([list(p.positions) for p in m.points]) for t, _, m in msgs
-              if t == '/laser/action_chunk']
+    chunks = [
+        np.array([list(p.positions) for p in m.points])
+        for t, _, m in msgs
+        if t == '/laser/action_chunk'
+    ]
     assert len(obs) == len(rec.obs) and len(chunks) == len(rec.chunks)
-    assert all(np.array_equal(a.astype(np.float32), b.astype(np.float32)) for a, b in zip(obs, rec.obs))
+    assert all(
+        np.array_equal(a.astype(np.float32), b.astype(np.float32)) for a, b in zip(obs, rec.obs)
+    )
     assert all(np.array_equal(a, b) for a, b in zip(chunks, rec.chunks))
-    bag_eps = [{kv.key: kv.value for kv in m.status[0].values} for t, _, m in msgs if t == '/sim/episode']
+    bag_eps = [
+        {kv.key: kv.value for kv in m.status[0].values} for t, _, m in msgs if t == '/sim/episode'
+    ]
     per = res['per_episode']
     assert [int(e['seed']) for e in bag_eps] == [p['seed'] for p in per] == [5, 6, 7]
     assert [bool(int(e['success'])) for e in bag_eps] == [p['success'] for p in per]
@@ -221,15 +262,24 @@ def test_success_rate_in_the_bag_equals_the_bridges(rollout, in_process):
     assert lat['matched'] == lat['observations'] == lat['action_chunks'] > 0
     assert lat['unanswered_observations'] == 0 and rep['actions']['non_finite'] == 0
     assert rep['actions']['out_of_range'] == 0
-    ap = rep['applied_actions']   # every step's recorded action is its chunk's point, in the analysis too
+    ap = rep[
+        'applied_actions'
+    ]  # every step's recorded action is its chunk's point, in the analysis too
     assert ap['bad'] == 0 and ap['differs_from_chunk'] == 0 and ap['chunk_not_in_bag'] == 0
     assert ap['equal_to_chunk'] == ap['steps'] == rep['chunk_usage']['policy_steps'] > 0
-    assert rep['rejections']['episode_rejected_actions'] == 0 and rep['rejections']['episode_timeouts'] == 0
+    assert (
+        rep['rejections']['episode_rejected_actions'] == 0
+        and rep['rejections']['episode_timeouts'] == 0
+    )
     assert 'laser_policy_node' in rep['diagnostics'] and 'sim_bridge_node' in rep['diagnostics']
     # lockstep: nothing dropped, and the sequence-number count (rclpy) does not invent a loss
     # ('n/a': the DDS backend, which has no sequence numbers to count with)
     dropped = rep['diagnostics']['laser_policy_node']['last_values']['dropped_observations']
-    assert dropped == 'n/a' if os.environ['LASER_ROS_BACKEND_UNDER_TEST'] == 'dds' else dropped in ('0', 'n/a')
+    assert (
+        dropped == 'n/a'
+        if os.environ['LASER_ROS_BACKEND_UNDER_TEST'] == 'dds'
+        else dropped in ('0', 'n/a')
+    )
 
 
 # ------------------------------------------------------------------------------ recorder
@@ -240,12 +290,18 @@ def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, 
     SIGTERMed at the end and finalises its bag with every message."""
     h = harness
     flush_s = 0.25
-    rec_a = h.start('rec_a', RECORDER_MODULE, {'bag': str(tmp_path / 'a'), 'flush_every_s': flush_s})
+    rec_a = h.start(
+        'rec_a', RECORDER_MODULE, {'bag': str(tmp_path / 'a'), 'flush_every_s': flush_s}
+    )
     rec_b = h.start('rec_b', RECORDER_MODULE, {'bag': str(tmp_path / 'b')})
     node = h.node()
     JointState = msg_type('sensor_msgs/msg/JointState')
     pub = node.create_publisher(JointState, '/laser/observation', QoSProfile(depth=10))
-    h.until(lambda: all('RECORDING' in ' '.join(r.stdout_lines) for r in (rec_a, rec_b)), 60, 'recorders')
+    h.until(
+        lambda: all('RECORDING' in ' '.join(r.stdout_lines) for r in (rec_a, rec_b)),
+        60,
+        'recorders',
+    )
     h.until(lambda: pub.get_subscription_count() >= 2, 20, 'both recorders to subscribe')
     h.spin(0.3)
     sent: list[float] = []
@@ -269,18 +325,34 @@ def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, 
     assert h.wait_exit(rec_a, 5) == -signal.SIGKILL
 
     # B: complete, every message, in order
-    got_b = [int(m.position[0]) for t, _, m in read_bag(tmp_path / 'b') if t == '/laser/observation']
+    got_b = [
+        int(m.position[0]) for t, _, m in read_bag(tmp_path / 'b') if t == '/laser/observation'
+    ]
     assert got_b == list(range(i))
     assert any(ln.startswith(f'BAG {tmp_path / "b"} ') for ln in rec_b.stdout_lines)
 
     # A: no footer, so seeking readers refuse it; recover keeps a prefix with a bounded loss
     with pytest.raises(Exception):
         read_bag(tmp_path / 'a')
-    r = subprocess.run([sys.executable, '-m', 'sim_bridge.bag', 'recover', str(tmp_path / 'a'),
-                        '--out', str(tmp_path / 'a_rec')], capture_output=True, text=True,
-                       cwd=REPO, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            '-m',
+            'sim_bridge.bag',
+            'recover',
+            str(tmp_path / 'a'),
+            '--out',
+            str(tmp_path / 'a_rec'),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
-    got_a = [int(m.position[0]) for t, _, m in read_bag(tmp_path / 'a_rec') if t == '/laser/observation']
+    got_a = [
+        int(m.position[0]) for t, _, m in read_bag(tmp_path / 'a_rec') if t == '/laser/observation'
+    ]
     assert got_a == list(range(len(got_a))), 'a prefix, in order, nothing duplicated'
     # the documented bound: the open chunk, i.e. what arrived in the last 1.1 * flush_every_s
     # (plus delivery and scheduling slack on a loaded 2-core machine)
@@ -307,6 +379,7 @@ def test_rollout_without_a_policy_names_the_training_command(tmp_path, monkeypat
 
 def _stub_launch_modules() -> dict[str, types.ModuleType]:
     """Just enough of ROS 2's `launch` API to evaluate the launch file here."""
+
     class Action:
         def __init__(self, *args, **kw):  # noqa: ANN002, ANN003
             self.args, self.kw = args, kw
@@ -315,11 +388,25 @@ def _stub_launch_modules() -> dict[str, types.ModuleType]:
         def __repr__(self) -> str:
             return f'<{self.args[0]}>'
 
-    mods = {n: types.ModuleType(n) for n in ('launch', 'launch.actions', 'launch.substitutions',
-                                             'launch.event_handlers', 'launch.events')}
+    mods = {
+        n: types.ModuleType(n)
+        for n in (
+            'launch',
+            'launch.actions',
+            'launch.substitutions',
+            'launch.event_handlers',
+            'launch.events',
+        )
+    }
     mods['launch'].LaunchDescription = Action
-    for name in ('DeclareLaunchArgument', 'ExecuteProcess', 'RegisterEventHandler', 'EmitEvent',
-                 'LogInfo', 'Shutdown'):
+    for name in (
+        'DeclareLaunchArgument',
+        'ExecuteProcess',
+        'RegisterEventHandler',
+        'EmitEvent',
+        'LogInfo',
+        'Shutdown',
+    ):
         setattr(mods['launch.actions'], name, type(name, (Action,), {}))
     mods['launch.substitutions'].LaunchConfiguration = LaunchConfiguration
     mods['launch.substitutions'].PythonExpression = type('PythonExpression', (Action,), {})
@@ -342,6 +429,7 @@ def test_launch_file_compiles_and_starts_the_three_nodes_with_declared_parameter
         monkeypatch.setitem(sys.modules, n, m)
     # loaded as `ros2 launch` loads it (launch.launch_description_sources: SourceFileLoader)
     import importlib.machinery
+
     mod = types.ModuleType('laser_rollout_launch')
     mod.__file__ = str(path)
     importlib.machinery.SourceFileLoader(mod.__name__, str(path)).exec_module(mod)
@@ -350,7 +438,9 @@ def test_launch_file_compiles_and_starts_the_three_nodes_with_declared_parameter
     procs = [a for a in actions if type(a).__name__ == 'ExecuteProcess']
     by_exe = {p.kw['cmd'][0]: p.kw['cmd'] for p in procs}
     assert set(by_exe) == {'laser_policy_node', 'sim_bridge_node', 'mcap_recorder'}
-    scripts = __import__('tomllib').loads((REPO / 'pyproject.toml').read_text())['project']['scripts']
+    scripts = __import__('tomllib').loads((REPO / 'pyproject.toml').read_text())['project'][
+        'scripts'
+    ]
     assert set(by_exe) <= set(scripts)
     declared = {'laser_policy_node': POLICY, 'sim_bridge_node': BRIDGE, 'mcap_recorder': RECORDER}
     for exe, cmd in by_exe.items():
@@ -375,12 +465,21 @@ def test_shipped_policy_success_over_dds_equals_in_process(tmp_path):
         pytest.skip(f'no shipped policy at {DEFAULT_CHECKPOINT}')
     bag = tmp_path / 'bag'
     env = dict(os.environ, LASER_ROS_BACKEND=os.environ['LASER_ROS_BACKEND_UNDER_TEST'])
-    r = subprocess.run(ROLLOUT + ['--episodes', '10', '--seed', '0', '--out', str(bag),
-                                  '--timeout', '600'], capture_output=True, text=True, cwd=REPO,
-                       env=env, timeout=700)
+    r = subprocess.run(
+        ROLLOUT + ['--episodes', '10', '--seed', '0', '--out', str(bag), '--timeout', '600'],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=700,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     pol, _ = load_policy(DEFAULT_CHECKPOINT)
     res = evaluate(pol.spec.env, pol, 10, seed=0)
-    eps = [{kv.key: kv.value for kv in m.status[0].values} for t, _, m in read_bag(bag) if t == '/sim/episode']
+    eps = [
+        {kv.key: kv.value for kv in m.status[0].values}
+        for t, _, m in read_bag(bag)
+        if t == '/sim/episode'
+    ]
     assert [bool(int(e['success'])) for e in eps] == [p['success'] for p in res['per_episode']]
     assert [float(e['return']) for e in eps] == [p['episode_return'] for p in res['per_episode']]

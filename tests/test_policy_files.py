@@ -1,16 +1,34 @@
 """The deployable policy file: round trip, and a one-line error for every way it can be bad."""
+
 import json
 
 import pytest
 import torch
 
 from laser_train.flows import base_sigma0
-from laser_train.policy import CheckpointError, ChunkPolicy, PolicySpec, load_policy, write_checksums, write_policy_files
+from laser_train.policy import (
+    CheckpointError,
+    ChunkPolicy,
+    PolicySpec,
+    load_policy,
+    write_checksums,
+    write_policy_files,
+)
 
 
 def _spec(**kw):
-    base = dict(agent="laser", obs_dim=6, action_dim=2, horizon=3, latent_dim=6, ball_radius=6 ** 0.5,
-                sigma0=base_sigma0(6, 6 ** 0.5), flow_steps=10, hidden_dims=(16, 16), latent_policy=True)
+    base = dict(
+        agent="laser",
+        obs_dim=6,
+        action_dim=2,
+        horizon=3,
+        latent_dim=6,
+        ball_radius=6**0.5,
+        sigma0=base_sigma0(6, 6**0.5),
+        flow_steps=10,
+        hidden_dims=(16, 16),
+        latent_policy=True,
+    )
     base.update(kw)
     return PolicySpec(**base)
 
@@ -87,14 +105,19 @@ def test_json_edited_after_writing_fails_its_checksum(saved):
     with pytest.raises(CheckpointError) as e:
         load_policy(path)
     assert "policy.json: sha256 mismatch" in _one_line(e)
-    (path / "SHA256SUMS").unlink()             # a legacy folder without SHA256SUMS still loads
+    (path / "SHA256SUMS").unlink()  # a legacy folder without SHA256SUMS still loads
     load_policy(path)
 
 
-@pytest.mark.parametrize("field,value,words", [("obs_dim", "abc", "'obs_dim' must be int"),
-                                               ("horizon", 0, "'horizon' must be positive"),
-                                               ("hidden_dims", [32, "x"], "'hidden_dims' must be"),
-                                               ("latent_dim", 7, "latent_dim 7 != horizon")])
+@pytest.mark.parametrize(
+    "field,value,words",
+    [
+        ("obs_dim", "abc", "'obs_dim' must be int"),
+        ("horizon", 0, "'horizon' must be positive"),
+        ("hidden_dims", [32, "x"], "'hidden_dims' must be"),
+        ("latent_dim", 7, "latent_dim 7 != horizon"),
+    ],
+)
 def test_bad_spec_field_is_one_line_error(saved, field, value, words):
     """``spec.obs_dim: "abc"`` is a one-line error, not a Python traceback."""
     _, path = saved

@@ -1,4 +1,5 @@
 """The policy node's core: every input validated, every published action finite and in range."""
+
 import numpy as np
 import pytest
 import torch
@@ -10,8 +11,11 @@ from laser_train.policy import ChunkPolicy, PolicySpec
 
 def _policy(obs_dim=6, action_dim=2, h=3):
     d = h * action_dim
-    return ChunkPolicy(PolicySpec("laser", obs_dim, action_dim, h, d, d ** 0.5, base_sigma0(d, d ** 0.5), 10,
-                                  (16, 16), True))
+    return ChunkPolicy(
+        PolicySpec(
+            "laser", obs_dim, action_dim, h, d, d**0.5, base_sigma0(d, d**0.5), 10, (16, 16), True
+        )
+    )
 
 
 def test_answers_a_clipped_chunk_and_counts():
@@ -31,8 +35,14 @@ def test_same_seed_same_actions_as_in_process_policy():
         assert np.array_equal(srv.answer(o), ref[0].double().numpy())
 
 
-@pytest.mark.parametrize("obs, kind", [(np.zeros(5), "wrong_size"), (np.array([0, 0, np.nan, 0, 0, 0.0]), "non_finite"),
-                                       (np.array([0, np.inf, 0, 0, 0, 0.0]), "non_finite")])
+@pytest.mark.parametrize(
+    "obs, kind",
+    [
+        (np.zeros(5), "wrong_size"),
+        (np.array([0, 0, np.nan, 0, 0, 0.0]), "non_finite"),
+        (np.array([0, np.inf, 0, 0, 0, 0.0]), "non_finite"),
+    ],
+)
 def test_bad_observations_rejected_with_reason(obs, kind):
     srv = PolicyServer(_policy())
     with pytest.raises(InputRejected) as e:
@@ -55,6 +65,7 @@ def test_non_finite_policy_output_never_returned():
 
 # ---------------------------------------------------------------------------------- fleet
 
+
 def _fleet(pol, batching, seeds, largest=8):
     from laser_train.acting import build_fleet_actor
     from laser_train.acting import build_traced_policy
@@ -63,20 +74,33 @@ def _fleet(pol, batching, seeds, largest=8):
     traced, _ = build_traced_policy(pol)
     single = traced if traced is not None else pol
     actor = build_fleet_actor(single, batching, largest=largest)
-    return FleetServer(pol, actor, seeds=seeds), actor, [PolicyServer(single, seed=s) for s in seeds]
+    return (
+        FleetServer(pol, actor, seeds=seeds),
+        actor,
+        [PolicyServer(single, seed=s) for s in seeds],
+    )
 
 
 def _ticks(n_robots, obs_dim, rng, ticks=12):
     """Ticks of (robot, observation) with 1..8 observations each, robots interleaved, repeats."""
-    return [[(int(rng.integers(n_robots)), rng.normal(size=obs_dim) * float(rng.choice([0.5, 3.0])))
-             for _ in range(int(rng.integers(1, 9)))] for _ in range(ticks)]
+    return [
+        [
+            (int(rng.integers(n_robots)), rng.normal(size=obs_dim) * float(rng.choice([0.5, 3.0])))
+            for _ in range(int(rng.integers(1, 9)))
+        ]
+        for _ in range(ticks)
+    ]
 
 
-@pytest.mark.parametrize("hidden", [(16, 16), (64, 64)])   # small layers: row loop; large: one baddbmm
+@pytest.mark.parametrize(
+    "hidden", [(16, 16), (64, 64)]
+)  # small layers: row loop; large: one baddbmm
 def test_fleet_batches_are_bit_identical_to_one_server_per_robot(hidden):
     d = 3 * 2
-    pol = ChunkPolicy(PolicySpec("laser", 6, 2, 3, d, d ** 0.5, base_sigma0(d, d ** 0.5), 10, hidden, True))
-    with torch.no_grad():   # weights that move the ODEs and reach the ball's boundary
+    pol = ChunkPolicy(
+        PolicySpec("laser", 6, 2, 3, d, d**0.5, base_sigma0(d, d**0.5), 10, hidden, True)
+    )
+    with torch.no_grad():  # weights that move the ODEs and reach the ball's boundary
         for p in pol.parameters():
             p.mul_(3.0)
     fleet, actor, singles = _fleet(pol, "exact", [5, 6, 7, 8])
@@ -93,9 +117,20 @@ def test_fleet_rejects_a_bad_observation_for_its_robot_only():
     fleet, _, singles = _fleet(_policy(), "exact", [0, 1, 2])
     rng = np.random.default_rng(1)
     good = rng.normal(size=(5, 6))
-    got = fleet.answer_batch([(0, good[0], 0.0), (1, np.array([0, 0, np.nan, 0, 0, 0.0]), 0.0), (2, good[1], 0.0),
-                              (1, np.zeros(5), 0.0), (1, good[2], 0.0)])
-    assert isinstance(got[1], InputRejected) and isinstance(got[3], InputRejected) and "\n" not in str(got[3])
+    got = fleet.answer_batch(
+        [
+            (0, good[0], 0.0),
+            (1, np.array([0, 0, np.nan, 0, 0, 0.0]), 0.0),
+            (2, good[1], 0.0),
+            (1, np.zeros(5), 0.0),
+            (1, good[2], 0.0),
+        ]
+    )
+    assert (
+        isinstance(got[1], InputRejected)
+        and isinstance(got[3], InputRejected)
+        and "\n" not in str(got[3])
+    )
     assert fleet.robots[1].rejected == {"non_finite": 1, "wrong_size": 1}
     assert not fleet.robots[0].rejected and not fleet.robots[2].rejected
     # the rejected ones drew no noise: robot 1's answer is seed 1's first draw
@@ -115,22 +150,46 @@ def test_fleet_fast_batching_is_within_tolerance_and_never_returns_a_bad_action(
         pol.decoder.net.out.bias.fill_(float("nan"))
     got = fleet.answer_batch([(0, np.zeros(6), 0.0), (1, np.ones(6), 0.0)])
     assert all(isinstance(g, InputRejected) and "not published" in str(g) for g in got)
-    assert fleet.robots[0].rejected["bad_action"] == 1 and fleet.robots[1].rejected["bad_action"] == 1
+    assert (
+        fleet.robots[0].rejected["bad_action"] == 1 and fleet.robots[1].rejected["bad_action"] == 1
+    )
 
 
-@pytest.mark.parametrize("agent,variant", [("bc", "adjoint"), ("laser", "no-entropy"), ("reform", "adjoint"),
-                                           ("dsrl", "adjoint"), ("fql", "adjoint"), ("qam-e", "adjoint"),
-                                           ("ifql", "adjoint")])
-def test_every_acting_kind_batches_exactly_or_falls_back_to_one_pass_per_observation(agent, variant):
+@pytest.mark.parametrize(
+    "agent,variant",
+    [
+        ("bc", "adjoint"),
+        ("laser", "no-entropy"),
+        ("reform", "adjoint"),
+        ("dsrl", "adjoint"),
+        ("fql", "adjoint"),
+        ("qam-e", "adjoint"),
+        ("ifql", "adjoint"),
+    ],
+)
+def test_every_acting_kind_batches_exactly_or_falls_back_to_one_pass_per_observation(
+    agent, variant
+):
     from laser_train.agents import make_agent
     from laser_train.config import make_config
 
-    cfg = make_config("cpu", agent=agent, extraction=variant, hidden_dims=(32, 32), num_critics=2, horizon=3,
-                      flow_steps=4, dsrl_sigma_z=1.0, fql_alpha=10.0).resolved()
+    cfg = make_config(
+        "cpu",
+        agent=agent,
+        extraction=variant,
+        hidden_dims=(32, 32),
+        num_critics=2,
+        horizon=3,
+        flow_steps=4,
+        dsrl_sigma_z=1.0,
+        fql_alpha=10.0,
+    ).resolved()
     pol = make_agent(cfg, 5, 2).policy.eval()
     fleet, actor, singles = _fleet(pol, "exact", [0, 1, 2])
     # IFQL's critic ensemble runs all candidates in one baddbmm: not row-exact, so it falls back
-    assert ("one forward pass per observation" in actor.description) == (agent == "ifql"), actor.description
+    assert ("one forward pass per observation" in actor.description) == (agent == "ifql"), (
+        actor.description
+    )
     for tick in _ticks(3, 5, np.random.default_rng(3), ticks=4):
         for (i, o), g in zip(tick, fleet.answer_batch([(i, o, 0.0) for i, o in tick])):
             assert np.array_equal(g, singles[i].answer(o))

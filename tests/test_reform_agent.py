@@ -1,4 +1,5 @@
 """ReFORM (eq. 41, 42, 56): the reflected Euler step, where the loss's gradient goes, the policy file."""
+
 from __future__ import annotations
 
 import math
@@ -9,7 +10,15 @@ import torch
 from laser_train.flows import euler_integrate, reflected_euler_integrate, sample_uniform_ball
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, radial_ks_pvalue, small_agent, toy_batch, update_moves_every_network
+from baseline_support import (
+    ACT,
+    H,
+    OBS,
+    radial_ks_pvalue,
+    small_agent,
+    toy_batch,
+    update_moves_every_network,
+)
 
 
 def small_reform():
@@ -19,8 +28,10 @@ def small_reform():
 def test_reflected_step_inside_is_euler_and_outward_step_is_static():
     r = 1.0
     x0 = torch.tensor([[0.1, 0.0], [0.9, 0.0], [0.0, 0.95]])
-    inward = lambda x, t: -0.5 * x                              # noqa: E731  (stays inside: plain Euler)
-    assert torch.allclose(reflected_euler_integrate(inward, x0, 10, r), euler_integrate(inward, x0, 10))
+    inward = lambda x, t: -0.5 * x  # noqa: E731  (stays inside: plain Euler)
+    assert torch.allclose(
+        reflected_euler_integrate(inward, x0, 10, r), euler_integrate(inward, x0, 10)
+    )
     outward = lambda x, t: 3.0 * x / x.norm(dim=-1, keepdim=True)  # noqa: E731  (along the normal)
     out = reflected_euler_integrate(outward, x0, 10, r)
     # eq. 42: once a step would leave the ball along n, the sample stops where it is ("static flow")
@@ -28,7 +39,7 @@ def test_reflected_step_inside_is_euler_and_outward_step_is_static():
     assert torch.allclose(out[1], x0[1]) and torch.allclose(out[2], x0[2])
     tangential = lambda x, t: torch.stack([-x[:, 1], x[:, 0]], -1) * 5 + x * 2  # noqa: E731
     out = reflected_euler_integrate(tangential, x0, 10, r)
-    assert (out.norm(dim=-1) <= r * 1.3).all()                 # the normal part removed every step
+    assert (out.norm(dim=-1) <= r * 1.3).all()  # the normal part removed every step
 
 
 def test_update_moves_every_network_and_policy_loss_reaches_only_the_latent_policy():
@@ -54,12 +65,17 @@ def test_policy_file_acts_with_the_reflected_flow_and_the_one_step_decoder(tmp_p
     assert pol.spec.acting == "one_step" and pol.spec.base_prior == "ball"
     obs = torch.randn(4, OBS)
     a, _ = pol.act(obs, generator=torch.Generator().manual_seed(2))
-    w = sample_uniform_ball(4, H * ACT, pol.spec.ball_radius, generator=torch.Generator().manual_seed(2))
-    z = reflected_euler_integrate(lambda x, t: pol.latent_policy(x, t, obs), w, 10, pol.spec.ball_radius)
+    w = sample_uniform_ball(
+        4, H * ACT, pol.spec.ball_radius, generator=torch.Generator().manual_seed(2)
+    )
+    z = reflected_euler_integrate(
+        lambda x, t: pol.latent_policy(x, t, obs), w, 10, pol.spec.ball_radius
+    )
     z, _ = pol.to_ball(z)
     assert torch.allclose(a.view(4, -1), pol.onestep(obs, z).clamp(-1, 1), atol=1e-6)
     assert not torch.allclose(a.view(4, -1), pol.decode(z, obs).clamp(-1, 1), atol=1e-3)
     from laser_train.acting import build_traced_policy
+
     traced, why = build_traced_policy(pol)
     assert traced is not None, why
     g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
@@ -75,7 +91,9 @@ def test_flow_decoder_alternative_acts_through_the_flow(tmp_path):
     obs = torch.randn(4, OBS)
     a, _ = pol.act(obs, generator=torch.Generator().manual_seed(2))
     w = pol.spec.sigma0 * torch.randn(4, H * ACT, generator=torch.Generator().manual_seed(2))
-    z = reflected_euler_integrate(lambda x, t: pol.latent_policy(x, t, obs), w, 10, pol.spec.ball_radius)
+    z = reflected_euler_integrate(
+        lambda x, t: pol.latent_policy(x, t, obs), w, 10, pol.spec.ball_radius
+    )
     z, _ = pol.to_ball(z)
     assert torch.allclose(a.view(4, -1), pol.decode(z, obs).clamp(-1, 1), atol=1e-6)
 
@@ -105,7 +123,7 @@ def test_one_step_decoder_matches_the_flow_decoder_after_a_short_distillation():
     opt = torch.optim.Adam(agent.policy.onestep.parameters(), lr=3e-3)
     for _ in range(400):
         opt.zero_grad()
-        agent.distill_loss(s).backward()            # fresh latents in the ball each step, decoder fixed
+        agent.distill_loss(s).backward()  # fresh latents in the ball each step, decoder fixed
         opt.step()
     after = (agent.policy.onestep(s, z) - target).pow(2).mean().item()
     print(f"\nReFORM distillation: mse {before:.4f} -> {after:.5f} (target var {target.var():.4f})")
@@ -123,12 +141,12 @@ def test_q_loss_goes_through_the_one_step_decoder_weighted_0_1():
     q_one = agent.critic(s, agent.policy.onestep(s, z).clamp(-1, 1)).mean(0).mean()
     q_flow = agent.critic(s, agent.policy.decode(z, s).clamp(-1, 1)).mean(0).mean()
     assert loss.item() == pytest.approx(-0.1 * q_one.item(), rel=1e-5)
-    assert abs(q_one.item() - q_flow.item()) > 1e-4        # the two decoders differ at initialisation
+    assert abs(q_one.item() - q_flow.item()) > 1e-4  # the two decoders differ at initialisation
 
 
 def _nan_batch():
     b = toy_batch()
-    b["rewards"][0] = float("nan")                          # the critic's gradient becomes NaN
+    b["rewards"][0] = float("nan")  # the critic's gradient becomes NaN
     return b
 
 
@@ -138,12 +156,12 @@ def test_non_finite_gradients_are_zeroed_and_the_step_goes_on():
     before = [p.detach().clone() for p in agent.parameters()]
     metrics = agent.update(_nan_batch())
     assert metrics["grad_nonfinite"].item() == 1.0
-    assert all(torch.isfinite(v) for v in metrics.values())          # the trainer's check passes
+    assert all(torch.isfinite(v) for v in metrics.values())  # the trainer's check passes
     # first Adam step with zero gradients: nothing moves, nothing is NaN
     assert all(torch.equal(a, p) for a, p in zip(before, agent.parameters()))
     metrics = agent.update(toy_batch())
     assert metrics["grad_nonfinite"].item() == 0.0
     assert all(torch.isfinite(p).all() for p in agent.parameters())
-    keep = small_agent("reform", reform_nonfinite="keep")            # no guard: the weights go NaN
+    keep = small_agent("reform", reform_nonfinite="keep")  # no guard: the weights go NaN
     keep.update(_nan_batch())
     assert not all(torch.isfinite(p).all() for p in keep.critic.parameters())

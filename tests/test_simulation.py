@@ -1,4 +1,5 @@
 """The bridge's simulation core on the real OGBench cube-single env."""
+
 import math
 
 import numpy as np
@@ -29,12 +30,20 @@ def test_same_seed_same_episode_as_a_plain_env():
     a, b = Simulation(ENV, seed=11), Simulation(ENV, seed=11)
     assert np.array_equal(a.reset(), b.reset())
     act = np.full(5, 0.3)
-    assert np.array_equal(a.step(act, obs_stamp_ns=0, chunk_index=0).effector,
-                          b.step(act, obs_stamp_ns=0, chunk_index=0).effector)
+    assert np.array_equal(
+        a.step(act, obs_stamp_ns=0, chunk_index=0).effector,
+        b.step(act, obs_stamp_ns=0, chunk_index=0).effector,
+    )
 
 
-@pytest.mark.parametrize("action, needle", [(np.zeros(4), "expects 5"), (np.array([0, 0, np.nan, 0, 0]), "not finite"),
-                                            (np.array([0, 0, 1.5, 0, 0]), "outside")])
+@pytest.mark.parametrize(
+    "action, needle",
+    [
+        (np.zeros(4), "expects 5"),
+        (np.array([0, 0, np.nan, 0, 0]), "not finite"),
+        (np.array([0, 0, 1.5, 0, 0]), "outside"),
+    ],
+)
 def test_bad_actions_rejected(sim, action, needle):
     with pytest.raises(ActionRejected, match=needle):
         sim.validate_action(action)

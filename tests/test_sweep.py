@@ -1,4 +1,5 @@
 """`laser-train sweep` (Ray, resumable, failures recorded) and `laser-train table` (Table 5 from the runs)."""
+
 import csv
 import io
 import json
@@ -11,7 +12,15 @@ import pytest
 from laser_train.cli import main as cli
 from laser_train.data.load import DatasetError
 from laser_train.sweep import Progress, plan_action, sweep, write_json_atomic
-from laser_train.table import PAPER_AGENTS, PAPER_BOLD_OFF_RULE, PAPER_TABLE5, bold_flags, collect, curve, render
+from laser_train.table import (
+    PAPER_AGENTS,
+    PAPER_BOLD_OFF_RULE,
+    PAPER_TABLE5,
+    bold_flags,
+    collect,
+    curve,
+    render,
+)
 
 from trainer_support import ENV, TINY, make_tiny_dataset
 
@@ -22,12 +31,22 @@ NOISY = "cube-single-noisy-singletask-task1-v0"
 # The table, on a hand-made sweep directory (no Ray, no training)
 # ---------------------------------------------------------------------------------------------
 
-def _fake_run(root: Path, env: str, agent: str, seed: int, success: float | None, steps: int = 1000,
-              curve_rows=()) -> Path:
+
+def _fake_run(
+    root: Path,
+    env: str,
+    agent: str,
+    seed: int,
+    success: float | None,
+    steps: int = 1000,
+    curve_rows=(),
+) -> Path:
     run = root / env / agent / f"seed{seed}"
     run.mkdir(parents=True)
     if success is not None:
-        (run / "eval.json").write_text(json.dumps({"episodes": 10, "success_rate": success, "steps": steps}))
+        (run / "eval.json").write_text(
+            json.dumps({"episodes": 10, "success_rate": success, "steps": steps})
+        )
     if curve_rows:
         with open(run / "eval_metrics.csv", "w", newline="") as f:
             w = csv.writer(f)
@@ -49,22 +68,30 @@ def fake_sweep(tmp_path):
     _fake_run(root, NOISY, "laser", 0, None, curve_rows=[(300, 0.2), (600, 0.4)])
     _fake_run(root, NOISY, "bc", 0, 0.0, steps=1000)
     _fake_run(root, NOISY, "bc", 1, None)  # no evaluation at all yet
-    (root / "data").mkdir()              # not a task
+    (root / "data").mkdir()  # not a task
     return root
 
 
 def test_table_mean_std_bolding_and_fallback(fake_sweep):
     res = collect(fake_sweep)
-    assert list(res.cells) == [ENV, NOISY]                       # the paper's row order
-    assert list(res.cells[ENV]) == ["bc", "laser", "fql"]        # the trainer's agent order
+    assert list(res.cells) == [ENV, NOISY]  # the paper's row order
+    assert list(res.cells[ENV]) == ["bc", "laser", "fql"]  # the trainer's agent order
     laser = res.cells[ENV]["laser"]
-    assert laser.seeds == [0, 1] and laser.mean == pytest.approx(0.9) and laser.std == pytest.approx(0.1)  # ddof=0
+    assert (
+        laser.seeds == [0, 1]
+        and laser.mean == pytest.approx(0.9)
+        and laser.std == pytest.approx(0.1)
+    )  # ddof=0
     assert res.cells[NOISY]["laser"].success == [0.4] and res.cells[NOISY]["laser"].steps == [600]
     assert res.cells[NOISY]["laser"].partial == [0]
     assert res.missing == [f"{NOISY}/bc/seed1"]
 
     # 95% of the best (0.9) is 0.855: 0.86 is bold, 0.5 is not; a best of 0 makes the whole row bold
-    assert bold_flags({"laser": 0.9, "bc": 0.86, "fql": 0.5}) == {"laser": True, "bc": True, "fql": False}
+    assert bold_flags({"laser": 0.9, "bc": 0.86, "fql": 0.5}) == {
+        "laser": True,
+        "bc": True,
+        "fql": False,
+    }
     assert bold_flags({"a": 0.0, "b": 0.0}) == {"a": True, "b": True}
 
     md = render(res, "markdown")
@@ -75,13 +102,22 @@ def test_table_mean_std_bolding_and_fallback(fake_sweep):
 
     rows = list(csv.DictReader(io.StringIO(render(res, "csv", paper=True))))
     by = {(r["env"], r["agent"]): r for r in rows}
-    assert by[(ENV, "laser")]["success_pct_mean"] == "90.00" and by[(ENV, "laser")]["success_pct_std"] == "10.00"
+    assert (
+        by[(ENV, "laser")]["success_pct_mean"] == "90.00"
+        and by[(ENV, "laser")]["success_pct_std"] == "10.00"
+    )
     assert by[(ENV, "fql")]["bold"] == "0" and by[(ENV, "bc")]["bold"] == "1"
-    assert by[(ENV, "laser")]["paper_pct_mean"] == "100.0" and by[(ENV, "bc")]["paper_pct_mean"] == ""
+    assert (
+        by[(ENV, "laser")]["paper_pct_mean"] == "100.0" and by[(ENV, "bc")]["paper_pct_mean"] == ""
+    )
     assert by[(NOISY, "laser")]["partial_seeds"] == "0"
 
     steps, mean, std, n = curve(laser)
-    assert steps == [500, 1000] and mean == pytest.approx([0.4, 0.9]) and std == pytest.approx([0.2, 0.1])
+    assert (
+        steps == [500, 1000]
+        and mean == pytest.approx([0.4, 0.9])
+        and std == pytest.approx([0.2, 0.1])
+    )
     assert n == [2, 2]
 
 
@@ -120,12 +156,13 @@ def test_paper_table5_transcription():
 # Sweep planning and validation (no Ray)
 # ---------------------------------------------------------------------------------------------
 
+
 def test_plan_action(tmp_path):
     fresh = tmp_path / "fresh"
-    assert plan_action(fresh, 100) == "fresh"                         # nothing there
+    assert plan_action(fresh, 100) == "fresh"  # nothing there
     (fresh / "checkpoints").mkdir(parents=True)
     (fresh / "config.json").write_text("{}")
-    assert plan_action(fresh, 100) == "fresh"                         # died before its first checkpoint
+    assert plan_action(fresh, 100) == "fresh"  # died before its first checkpoint
     interrupted = tmp_path / "interrupted" / "checkpoints"
     interrupted.mkdir(parents=True)
     (interrupted / "latest").write_text("step_00000050")
@@ -134,7 +171,7 @@ def test_plan_action(tmp_path):
     done.mkdir()
     (done / "eval.json").write_text(json.dumps({"steps": 100, "success_rate": 0.5}))
     assert plan_action(done, 100) == "skip"
-    assert plan_action(done, 200) == "resume"                          # asked for more steps: continue it
+    assert plan_action(done, 200) == "resume"  # asked for more steps: continue it
 
 
 def test_sweep_refuses_bad_arguments_before_starting(tmp_path, monkeypatch):
@@ -147,7 +184,9 @@ def test_sweep_refuses_bad_arguments_before_starting(tmp_path, monkeypatch):
         sweep(["bc"], [ENV], [0], out, sets=["nope=1"])
     with pytest.raises(DatasetError, match="dataset file not found"):
         sweep(["bc"], [ENV], [0], out, sets=[f"dataset={tmp_path / 'missing.npz'}"])
-    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.ogbench/data: the error names the generate command
+    monkeypatch.setenv(
+        "HOME", str(tmp_path)
+    )  # no ~/.ogbench/data: the error names the generate command
     with pytest.raises(DatasetError, match="laser-data generate cube-single-play --episodes 1000"):
         sweep(["bc"], [ENV], [0], out)
     assert not out.exists()  # nothing was started
@@ -157,13 +196,19 @@ def test_sweep_json_written_atomically_and_eta(tmp_path):
     path = tmp_path / "sweep.json"
     write_json_atomic(path, {"runs": {}})
     write_json_atomic(path, {"runs": {"a": 1}})
-    assert json.loads(path.read_text()) == {"runs": {"a": 1}} and [p.name for p in tmp_path.iterdir()] == ["sweep.json"]
+    assert json.loads(path.read_text()) == {"runs": {"a": 1}} and [
+        p.name for p in tmp_path.iterdir()
+    ] == ["sweep.json"]
     p = Progress(total=4, workers=2, stream=io.StringIO())
-    runs = {"a": {"status": "done"}, "b": {"status": "pending"}, "c": {"status": "pending"},
-            "d": {"status": "running", "started_unix": 0.0}}
-    assert p.eta(runs, now=0.0) == "?"                    # nothing finished yet: no estimate
+    runs = {
+        "a": {"status": "done"},
+        "b": {"status": "pending"},
+        "c": {"status": "pending"},
+        "d": {"status": "running", "started_unix": 0.0},
+    }
+    assert p.eta(runs, now=0.0) == "?"  # nothing finished yet: no estimate
     p.walls = [100.0]
-    assert p.eta(runs, now=40.0) == "2m10s"               # (2 x 100 + 60 left of the running one) / 2 workers
+    assert p.eta(runs, now=40.0) == "2m10s"  # (2 x 100 + 60 left of the running one) / 2 workers
     assert "1/4 finished (1 done, 0 skipped, 0 failed), 1 running, 2 pending" in p.line(runs)
 
 
@@ -171,8 +216,13 @@ def test_sweep_json_written_atomically_and_eta(tmp_path):
 # A real sweep through a local Ray instance
 # ---------------------------------------------------------------------------------------------
 
+
 def _mtimes(run_dir: Path) -> dict[str, int]:
-    return {str(p.relative_to(run_dir)): p.stat().st_mtime_ns for p in sorted(run_dir.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(run_dir)): p.stat().st_mtime_ns
+        for p in sorted(run_dir.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs(tmp_path, capsys):
@@ -180,19 +230,56 @@ def test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs(tmp_path,
     dataset = make_tiny_dataset(tmp_path / "data")
     out = tmp_path / "sweep"
     tiny = [*TINY, "--set", "eval_episodes=1", "--set", "save_every=10"]
-    args = ["sweep", "--agents", "bc,laser", "--envs", ENV, "--seeds", "0,1", "--steps", "20", "--out", str(out),
-            "--set", f"dataset={dataset}", *tiny, "--workers", "2"]
+    args = [
+        "sweep",
+        "--agents",
+        "bc,laser",
+        "--envs",
+        ENV,
+        "--seeds",
+        "0,1",
+        "--steps",
+        "20",
+        "--out",
+        str(out),
+        "--set",
+        f"dataset={dataset}",
+        *tiny,
+        "--workers",
+        "2",
+    ]
     runs = {(a, s): out / ENV / a / f"seed{s}" for a in ("bc", "laser") for s in (0, 1)}
     # an interrupted run (checkpoint at step 10, no eval.json): the sweep must resume it, not restart it
-    assert cli(["train", "--agent", "bc", "--env", ENV, "--dataset", dataset, "--steps", "10", "--seed", "1",
-                "--out", str(runs["bc", 1]), "--set", "threads=1", *tiny]) == 0
+    assert (
+        cli(
+            [
+                "train",
+                "--agent",
+                "bc",
+                "--env",
+                ENV,
+                "--dataset",
+                dataset,
+                "--steps",
+                "10",
+                "--seed",
+                "1",
+                "--out",
+                str(runs["bc", 1]),
+                "--set",
+                "threads=1",
+                *tiny,
+            ]
+        )
+        == 0
+    )
     (runs["bc", 1] / "eval.json").unlink()
     # a run made to fail: its checkpoint pointer names a checkpoint that does not exist
     (runs["laser", 1] / "checkpoints").mkdir(parents=True)
     (runs["laser", 1] / "checkpoints" / "latest").write_text("step_00000099")
     capsys.readouterr()
 
-    assert cli(args) == 1                                   # one run failed; the other three finished
+    assert cli(args) == 1  # one run failed; the other three finished
     captured = capsys.readouterr()
     assert "| task | seeds | steps | BC | LASER |" in captured.out
     assert "FAILED" in captured.err and "laser-train: error:" in captured.err
@@ -202,9 +289,14 @@ def test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs(tmp_path,
     assert rec["bc", 1]["action"] == "resume" and rec["bc", 0]["action"] == "fresh"
     assert "step_00000099" in rec["laser", 1]["error"] and "\n" not in rec["laser", 1]["error"]
     for k in (("bc", 0), ("bc", 1), ("laser", 0)):
-        assert rec[k]["steps"] == 20 and 0.0 <= rec[k]["success_rate"] <= 1.0 and rec[k]["wall_s"] > 0
+        assert (
+            rec[k]["steps"] == 20 and 0.0 <= rec[k]["success_rate"] <= 1.0 and rec[k]["wall_s"] > 0
+        )
         assert (runs[k] / "eval.json").exists() and (runs[k] / "train.log").stat().st_size > 0
-    assert sorted(p.name for p in (runs["bc", 1] / "checkpoints").glob("step_*")) == ["step_00000010", "step_00000020"]
+    assert sorted(p.name for p in (runs["bc", 1] / "checkpoints").glob("step_*")) == [
+        "step_00000010",
+        "step_00000020",
+    ]
     assert (out / f"curves_{ENV}.png").exists()
     before = {k: _mtimes(runs[k]) for k in (("bc", 0), ("bc", 1), ("laser", 0))}
 
@@ -218,7 +310,7 @@ def test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs(tmp_path,
     assert rec["bc", 0]["wall_s"] is not None and rec["bc", 0]["success_rate"] is not None
 
     capsys.readouterr()
-    assert cli(args) == 0                                    # all finished: no Ray at all
+    assert cli(args) == 0  # all finished: no Ray at all
     assert "nothing to train" in capsys.readouterr().err
     assert cli(["table", str(out)]) == 0
     table = capsys.readouterr().out

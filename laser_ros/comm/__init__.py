@@ -46,13 +46,40 @@ from .qos import (
 )
 
 __all__ = [
-    'ArgumentError', 'BEST_EFFORT', 'BackendError', 'KEEP_ALL', 'KEEP_LAST', 'MessageInfo',
-    'Node', 'PARAMETER_TYPES', 'ParamOverride', 'ParameterError', 'QOS_CLOCK', 'QOS_DEFAULT',
-    'QOS_SENSOR_DATA', 'QoSProfile', 'RELIABLE', 'RosArgs', 'TRANSIENT_LOCAL', 'VOLATILE',
-    'backend_name', 'backend_reason', 'create_node', 'deserialize', 'install_signal_handlers',
-    'latched', 'msg_type', 'parameter_override', 'msgdef', 'offered_qos_profiles_yaml',
-    'parse_ros_args', 'rihs01',
-    'serialize', 'signal_received', 'type_name', 'ENV_BACKEND',
+    'ArgumentError',
+    'BEST_EFFORT',
+    'BackendError',
+    'KEEP_ALL',
+    'KEEP_LAST',
+    'MessageInfo',
+    'Node',
+    'PARAMETER_TYPES',
+    'ParamOverride',
+    'ParameterError',
+    'QOS_CLOCK',
+    'QOS_DEFAULT',
+    'QOS_SENSOR_DATA',
+    'QoSProfile',
+    'RELIABLE',
+    'RosArgs',
+    'TRANSIENT_LOCAL',
+    'VOLATILE',
+    'backend_name',
+    'backend_reason',
+    'create_node',
+    'deserialize',
+    'install_signal_handlers',
+    'latched',
+    'msg_type',
+    'parameter_override',
+    'msgdef',
+    'offered_qos_profiles_yaml',
+    'parse_ros_args',
+    'rihs01',
+    'serialize',
+    'signal_received',
+    'type_name',
+    'ENV_BACKEND',
 ]
 
 ENV_BACKEND = 'LASER_ROS_BACKEND'
@@ -109,9 +136,14 @@ def _backend_detail() -> str:
     return f'ROS_DISTRO={os.environ.get("ROS_DISTRO", "?")}'
 
 
-def create_node(default_name: str, argv: list[str] | None = None, *,
-                namespace: str | None = None, handle_signals: bool = True,
-                managed: bool = False) -> Node:
+def create_node(
+    default_name: str,
+    argv: list[str] | None = None,
+    *,
+    namespace: str | None = None,
+    handle_signals: bool = True,
+    managed: bool = False,
+) -> Node:
     """Create a node on the selected backend.
 
     argv: like sys.argv (program name first; the default is sys.argv); its `--ros-args`
@@ -123,21 +155,26 @@ def create_node(default_name: str, argv: list[str] | None = None, *,
     """
     name = backend_name()
     if managed and name != 'rclpy':
-        raise ArgumentError('managed:=true needs the rclpy backend (lifecycle services); '
-                            f'this process uses {name} ({backend_reason()})')
+        raise ArgumentError(
+            'managed:=true needs the rclpy backend (lifecycle services); '
+            f'this process uses {name} ({backend_reason()})'
+        )
     if name == 'rclpy':
         from .rclpy_backend import RclpyNode as cls  # noqa: PLC0415
     else:
         from .dds_backend import DdsNode as cls  # noqa: PLC0415
     kwargs = {'managed': True} if managed else {}
     node = cls(default_name, argv, namespace=namespace, handle_signals=handle_signals, **kwargs)
-    node.get_logger().info(f'laser_ros backend: {name} ({_backend_detail()}; '
-                           f'{backend_reason()}), node {node.fully_qualified_name}')
+    node.get_logger().info(
+        f'laser_ros backend: {name} ({_backend_detail()}; '
+        f'{backend_reason()}), node {node.fully_qualified_name}'
+    )
     return node
 
 
-def parameter_override(default_name: str, argv: list[str] | None, name: str,
-                       default: Any = None) -> Any:
+def parameter_override(
+    default_name: str, argv: list[str] | None, name: str, default: Any = None
+) -> Any:
     """The value `-p`/`--params-file` give parameter `name` of the node that
     `create_node(default_name, argv)` would create (`default` if none): for a parameter that
     decides how the node is created (e.g. `managed`). Its type is checked at declaration."""
@@ -148,8 +185,9 @@ def parameter_override(default_name: str, argv: list[str] | None, name: str,
 
     args = parse_ros_args(list(sys.argv if argv is None else argv))
     node_name = args.node_name_remap(default_name) or default_name
-    fqn = fully_qualified_node_name(normalize_namespace(args.namespace_remap(default_name)),
-                                    node_name)
+    fqn = fully_qualified_node_name(
+        normalize_namespace(args.namespace_remap(default_name)), node_name
+    )
     ov = collect_overrides(args, node_name, fqn).get(name)
     return default if ov is None else ov.value
 

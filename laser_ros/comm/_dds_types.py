@@ -18,9 +18,19 @@ from cyclonedds.idl import types as t
 from laser_ros.msgs import FieldType, dds_type_name, get_spec, normalize_type_name
 
 _PRIM = {
-    'bool': bool, 'byte': t.byte, 'char': t.uint8, 'int8': t.int8, 'uint8': t.uint8,
-    'int16': t.int16, 'uint16': t.uint16, 'int32': t.int32, 'uint32': t.uint32,
-    'int64': t.int64, 'uint64': t.uint64, 'float32': t.float32, 'float64': t.float64,
+    'bool': bool,
+    'byte': t.byte,
+    'char': t.uint8,
+    'int8': t.int8,
+    'uint8': t.uint8,
+    'int16': t.int16,
+    'uint16': t.uint16,
+    'int32': t.int32,
+    'uint32': t.uint32,
+    'int64': t.int64,
+    'uint64': t.uint64,
+    'float32': t.float32,
+    'float64': t.float64,
 }
 _CACHE: dict[str, type] = {}
 

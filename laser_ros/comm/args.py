@@ -77,8 +77,12 @@ class RosArgs:
 
 
 _FLAGS_NO_VALUE = {
-    '--enable-rosout-logs', '--disable-rosout-logs', '--enable-stdout-logs',
-    '--disable-stdout-logs', '--enable-external-lib-logs', '--disable-external-lib-logs',
+    '--enable-rosout-logs',
+    '--disable-rosout-logs',
+    '--enable-stdout-logs',
+    '--disable-stdout-logs',
+    '--enable-external-lib-logs',
+    '--disable-external-lib-logs',
 }
 _IGNORED_WITH_VALUE = {'-e', '--enclave', '--log-config-file', '--log-file-name'}
 _LOG_LEVELS = {'debug', 'info', 'warn', 'warning', 'error', 'fatal', 'unset'}
@@ -90,7 +94,7 @@ def _split_assignment(text: str, opt: str) -> tuple[str | None, str, str]:
     lhs, rhs = text.split(':=', 1)
     for prefix in ('rostopic://', 'rosservice://'):
         if lhs.startswith(prefix):
-            lhs = lhs[len(prefix):]
+            lhs = lhs[len(prefix) :]
     node = None
     if ':' in lhs:
         node, lhs = lhs.rsplit(':', 1)
@@ -159,8 +163,9 @@ def parse_ros_args(argv: list[str] | None) -> RosArgs:
         elif a in ('-p', '--param'):
             text = value_of(a)
             node, name, raw = _split_assignment(text, a)
-            out.params.append(ParamOverride(name, parse_yaml_value(raw), node,
-                                            f'-p {text}', raw=raw))
+            out.params.append(
+                ParamOverride(name, parse_yaml_value(raw), node, f'-p {text}', raw=raw)
+            )
         elif a in ('-r', '--remap'):
             text = value_of(a)
             node, frm, to = _split_assignment(text, a)
@@ -176,8 +181,9 @@ def parse_ros_args(argv: list[str] | None) -> RosArgs:
             else:
                 logger, level = None, text
             if level.lower() not in _LOG_LEVELS:
-                raise ArgumentError(f'--log-level {text!r}: level must be one of '
-                                    'debug, info, warn, error, fatal')
+                raise ArgumentError(
+                    f'--log-level {text!r}: level must be one of debug, info, warn, error, fatal'
+                )
             out.log_levels[logger] = level.lower()
         elif a in _IGNORED_WITH_VALUE:
             v = value_of(a)
@@ -186,8 +192,9 @@ def parse_ros_args(argv: list[str] | None) -> RosArgs:
         elif a in _FLAGS_NO_VALUE:
             pass
         else:
-            raise ArgumentError(f'unknown ROS argument {a!r} after --ros-args '
-                                '(end the ROS arguments with --)')
+            raise ArgumentError(
+                f'unknown ROS argument {a!r} after --ros-args (end the ROS arguments with --)'
+            )
         i += 1
     return out
 
@@ -278,8 +285,9 @@ def collect_overrides(args: RosArgs, node_name: str, node_fqn: str) -> dict[str,
                 continue
             wild = is_wildcard(key)
             for name, value in params.items():
-                out[name] = ParamOverride(name, value, key, f'{path} ({key})',
-                                          from_wildcard_file=wild)
+                out[name] = ParamOverride(
+                    name, value, key, f'{path} ({key})', from_wildcard_file=wild
+                )
     for p in args.params:
         if node_matches(p.node, node_name, node_fqn):
             out[p.name] = p

@@ -22,7 +22,14 @@ import threading
 import time
 from typing import Any, Callable
 
-from cyclonedds.core import GuardCondition, InstanceState, ReadCondition, SampleState, ViewState, WaitSet
+from cyclonedds.core import (
+    GuardCondition,
+    InstanceState,
+    ReadCondition,
+    SampleState,
+    ViewState,
+    WaitSet,
+)
 from cyclonedds.domain import Domain, DomainParticipant
 from cyclonedds.pub import DataWriter
 from cyclonedds.qos import Policy, Qos
@@ -109,20 +116,28 @@ def _ensure_domain(domain_id: int) -> None:
 def _entity_qos(qos: QoSProfile, type_name: str | None) -> Qos:
     policies: list[Any] = [
         Policy.Reliability.Reliable(max_blocking_time=duration(seconds=1))
-        if qos.reliability == RELIABLE else Policy.Reliability.BestEffort,
-        Policy.Durability.TransientLocal if qos.durability == TRANSIENT_LOCAL
+        if qos.reliability == RELIABLE
+        else Policy.Reliability.BestEffort,
+        Policy.Durability.TransientLocal
+        if qos.durability == TRANSIENT_LOCAL
         else Policy.Durability.Volatile,
-        Policy.History.KeepLast(int(qos.depth)) if qos.history == KEEP_LAST
+        Policy.History.KeepLast(int(qos.depth))
+        if qos.history == KEEP_LAST
         else Policy.History.KeepAll,
         Policy.DataRepresentation(use_cdrv0_representation=True),
     ]
     if qos.durability == TRANSIENT_LOCAL:
         # Cyclone serves late joiners from the durability-service history (default depth 1);
         # rmw_cyclonedds sets it to the topic's history, and so do we
-        policies.append(Policy.DurabilityService(
-            cleanup_delay=0,
-            history=policies[2],
-            max_samples=-1, max_instances=-1, max_samples_per_instance=-1))
+        policies.append(
+            Policy.DurabilityService(
+                cleanup_delay=0,
+                history=policies[2],
+                max_samples=-1,
+                max_instances=-1,
+                max_samples_per_instance=-1,
+            )
+        )
     if type_name:
         policies.append(Policy.Userdata(f'typehash={rihs01(type_name)};'.encode()))
     return Qos(*policies)
@@ -130,11 +145,13 @@ def _entity_qos(qos: QoSProfile, type_name: str | None) -> Qos:
 
 def qos_from_dds(q: Any) -> QoSProfile:
     """Our QoSProfile from a cyclonedds Qos (e.g. a matched publisher's)."""
+
     def get(policy: Any) -> Any:
         try:
             return q[policy]
         except (KeyError, ValueError, TypeError):
             return None
+
     rel = get(Policy.Reliability)
     dur = get(Policy.Durability)
     his = get(Policy.History)
@@ -143,8 +160,7 @@ def qos_from_dds(q: Any) -> QoSProfile:
     if isinstance(his, Policy.History.KeepLast):
         return QoSProfile(depth=max(1, his.depth), reliability=reliability, durability=durability)
     if his is Policy.History.KeepAll:
-        return QoSProfile(depth=0, reliability=reliability, durability=durability,
-                          history=KEEP_ALL)
+        return QoSProfile(depth=0, reliability=reliability, durability=durability, history=KEEP_ALL)
     return QoSProfile(depth=1, reliability=reliability, durability=durability)
 
 
@@ -159,8 +175,9 @@ class DdsPublisher(PublisherBase):
         self.type_name = type_name
         self.topic_name = topic
         self.qos = qos
-        self._writer = DataWriter(node._dp, node._topic(topic, type_name),
-                                  qos=_entity_qos(qos, type_name))
+        self._writer = DataWriter(
+            node._dp, node._topic(topic, type_name), qos=_entity_qos(qos, type_name)
+        )
         self._ref = self._writer._ref
         self.gid = self._writer.guid.bytes
 
@@ -181,9 +198,11 @@ class DdsPublisher(PublisherBase):
     def _write(self, data: bytes) -> None:
         ret = ddspy_write(self._ref, _pad4(data))
         if ret < 0:
-            raise RuntimeError(f'DDS write on {self.topic_name} failed (retcode {ret}): '
-                               'the sample is not a valid encoding of the topic type or the '
-                               'writer timed out')
+            raise RuntimeError(
+                f'DDS write on {self.topic_name} failed (retcode {ret}): '
+                'the sample is not a valid encoding of the topic type or the '
+                'writer timed out'
+            )
 
     def get_subscription_count(self) -> int:
         return len(self._writer.get_matched_subscriptions())
@@ -204,16 +223,24 @@ class DdsPublisher(PublisherBase):
 
 
 class DdsSubscription(SubscriptionBase):
-    def __init__(self, node: 'DdsNode', type_name: str, topic: str, callback: Callable[..., Any],
-                 qos: QoSProfile, raw: bool) -> None:
+    def __init__(
+        self,
+        node: 'DdsNode',
+        type_name: str,
+        topic: str,
+        callback: Callable[..., Any],
+        qos: QoSProfile,
+        raw: bool,
+    ) -> None:
         self.node = node
         self.type_name = type_name
         self.topic_name = topic
         self.qos = qos
         self.raw = raw
         self.callback = callback
-        self._reader = DataReader(node._dp, node._topic(topic, type_name),
-                                  qos=_entity_qos(qos, type_name))
+        self._reader = DataReader(
+            node._dp, node._topic(topic, type_name), qos=_entity_qos(qos, type_name)
+        )
         self._ref = self._reader._ref
         self._cond = ReadCondition(self._reader, _ANY)
         self.gid = self._reader.guid.bytes
@@ -241,14 +268,16 @@ class DdsSubscription(SubscriptionBase):
                 self.received += 1
                 n += 1
                 if self.raw:
-                    self.guard.call(self.callback, data,
-                                    MessageInfo(time.time_ns(), int(info.source_timestamp)))
+                    self.guard.call(
+                        self.callback, data, MessageInfo(time.time_ns(), int(info.source_timestamp))
+                    )
                     continue
                 if self.max_sample_bytes and len(data) > self.max_sample_bytes:
                     # never decode a hostile sample: decoding 10M floats grew the node's RSS for good
                     self.oversized += 1
-                    self.last_drop_reason = (f'dropped an oversized sample ({len(data)} bytes > '
-                                             f'{self.max_sample_bytes})')
+                    self.last_drop_reason = (
+                        f'dropped an oversized sample ({len(data)} bytes > {self.max_sample_bytes})'
+                    )
                     self.guard.report(self.last_drop_reason, 'warning', 'oversized')
                     continue
                 try:
@@ -308,15 +337,21 @@ class DdsTimer:
 class DdsNode(Node):
     backend = 'dds'
 
-    def __init__(self, default_name: str, argv: list[str] | None = None,
-                 namespace: str | None = None, handle_signals: bool = True) -> None:
+    def __init__(
+        self,
+        default_name: str,
+        argv: list[str] | None = None,
+        namespace: str | None = None,
+        handle_signals: bool = True,
+    ) -> None:
         super().__init__(default_name, argv, namespace, handle_signals)
         self._logger = Logger(self._logger_name(), self._initial_log_level())
         self.domain_id = domain_id_from_env()
         _ensure_domain(self.domain_id)
         enclave = self._args.enclave or '/'
-        self._dp = DomainParticipant(self.domain_id,
-                                     qos=Qos(Policy.Userdata(f'enclave={enclave};'.encode())))
+        self._dp = DomainParticipant(
+            self.domain_id, qos=Qos(Policy.Userdata(f'enclave={enclave};'.encode()))
+        )
         self._topics: dict[str, Topic] = {}
         self._pubs: list[DdsPublisher] = []
         self._subs: list[DdsSubscription] = []
@@ -326,8 +361,10 @@ class DdsNode(Node):
         self._ws.attach(self._guard)
         self._lock = threading.RLock()
         self._info_writer = DataWriter(
-            self._dp, Topic(self._dp, DISCOVERY_TOPIC, idl_type(DISCOVERY_TYPE)),
-            qos=_entity_qos(QoSProfile(depth=1, durability=TRANSIENT_LOCAL), DISCOVERY_TYPE))
+            self._dp,
+            Topic(self._dp, DISCOVERY_TOPIC, idl_type(DISCOVERY_TYPE)),
+            qos=_entity_qos(QoSProfile(depth=1, durability=TRANSIENT_LOCAL), DISCOVERY_TYPE),
+        )
         self._publish_graph()
 
     def message_class(self, type_name: Any) -> type:
@@ -350,29 +387,38 @@ class DdsNode(Node):
     def _publish_graph(self) -> None:
         Gid = msgs.get_class('rmw_dds_common/msg/Gid')
         info = msgs.get_class('rmw_dds_common/msg/NodeEntitiesInfo')(
-            node_namespace=self._namespace, node_name=self._name,
+            node_namespace=self._namespace,
+            node_name=self._name,
             reader_gid_seq=[Gid(data=s.gid) for s in self._subs],
-            writer_gid_seq=[Gid(data=p.gid) for p in self._pubs])
-        sample = msgs.get_class(DISCOVERY_TYPE)(gid=Gid(data=self._dp.guid.bytes),
-                                                node_entities_info_seq=[info])
+            writer_gid_seq=[Gid(data=p.gid) for p in self._pubs],
+        )
+        sample = msgs.get_class(DISCOVERY_TYPE)(
+            gid=Gid(data=self._dp.guid.bytes), node_entities_info_seq=[info]
+        )
         ddspy_write(self._info_writer._ref, _pad4(msgs.serialize(sample, DISCOVERY_TYPE)))
 
     # ---- entities
 
-    def _b_create_publisher(self, msg_type: Any, topic: str, resolved: str,
-                            qos: QoSProfile) -> DdsPublisher:
+    def _b_create_publisher(
+        self, msg_type: Any, topic: str, resolved: str, qos: QoSProfile
+    ) -> DdsPublisher:
         with self._lock:
             pub = DdsPublisher(self, normalize_type_name(msg_type), resolved, qos)
             self._pubs.append(pub)
             self._publish_graph()
         return pub
 
-    def _b_create_subscription(self, msg_type: Any, topic: str, resolved: str,
-                               callback: Callable[..., Any], qos: QoSProfile,
-                               raw: bool) -> DdsSubscription:
+    def _b_create_subscription(
+        self,
+        msg_type: Any,
+        topic: str,
+        resolved: str,
+        callback: Callable[..., Any],
+        qos: QoSProfile,
+        raw: bool,
+    ) -> DdsSubscription:
         with self._lock:
-            sub = DdsSubscription(self, normalize_type_name(msg_type), resolved, callback, qos,
-                                  raw)
+            sub = DdsSubscription(self, normalize_type_name(msg_type), resolved, callback, qos, raw)
             self._subs.append(sub)
             self._ws.attach(sub._cond)
             self._publish_graph()

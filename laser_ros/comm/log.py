@@ -39,9 +39,16 @@ class Logger:
     def get_child(self, name: str) -> 'Logger':
         return Logger(f'{self.name}.{name}', self._level, self._stream)
 
-    def log(self, message: Any, level: int, *, once: bool = False,
-            throttle_duration_sec: float | None = None, skip_first: bool = False,
-            **_ignored: Any) -> bool:
+    def log(
+        self,
+        message: Any,
+        level: int,
+        *,
+        once: bool = False,
+        throttle_duration_sec: float | None = None,
+        skip_first: bool = False,
+        **_ignored: Any,
+    ) -> bool:
         if level < self._level:
             return False
         caller = sys._getframe(2)

@@ -15,8 +15,9 @@ class NameError_(ValueError):
 
 def validate_node_name(name: str) -> str:
     if not _NODE_NAME.fullmatch(name or ''):
-        raise NameError_(f'invalid node name {name!r}: letters, digits and _ only, not starting '
-                         'with a digit')
+        raise NameError_(
+            f'invalid node name {name!r}: letters, digits and _ only, not starting with a digit'
+        )
     return name
 
 
@@ -39,8 +40,10 @@ def _validate_absolute(name: str, what: str) -> None:
         raise NameError_(f'invalid {what} {name!r}')
     for tok in name[1:].split('/'):
         if not _TOKEN.fullmatch(tok):
-            raise NameError_(f'invalid {what} {name!r}: token {tok!r} must be letters, digits '
-                             'and _, not starting with a digit')
+            raise NameError_(
+                f'invalid {what} {name!r}: token {tok!r} must be letters, digits '
+                'and _, not starting with a digit'
+            )
 
 
 def fully_qualified_node_name(namespace: str, name: str) -> str:

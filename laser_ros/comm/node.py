@@ -38,14 +38,14 @@ class _Declared(NamedTuple):
     value: Any
     description: str
     read_only: bool = False
-    min: Any = None        # inclusive bounds of an int/double (each element of an array)
+    min: Any = None  # inclusive bounds of an int/double (each element of an array)
     max: Any = None
-    choices: tuple[Any, ...] | None = None   # the values a string/int may take
+    choices: tuple[Any, ...] | None = None  # the values a string/int may take
     default: Any = None
 
 
 # rclpy's ParameterType.PARAMETER_INTEGER is an int64
-INT64_MIN, INT64_MAX = -(2 ** 63), 2 ** 63 - 1
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
 # A live-change callback: ``callback(new_value)`` returns None once the change has taken effect,
 # or a one-line reason why it is refused (raising refuses with the exception's text).
@@ -204,8 +204,8 @@ class SequenceGaps:
 
     def __init__(self, publishers: Callable[[], int] | None = None, max_lanes: int = 64) -> None:
         self.lost = 0
-        self.restarts = 0                     # lanes started while every lane was in use
-        self._lanes: list[list[float]] = []   # [last sequence number, monotonic time of it]
+        self.restarts = 0  # lanes started while every lane was in use
+        self._lanes: list[list[float]] = []  # [last sequence number, monotonic time of it]
         self._publishers = publishers or (lambda: 1)
         self._max_lanes = max_lanes
 
@@ -219,9 +219,9 @@ class SequenceGaps:
             best[0], best[1] = seq, time.monotonic()
             return
         n = max(1, min(self._max_lanes, int(self._publishers())))
-        if len(lanes) > n:                    # publishers went away: keep the busiest lanes
+        if len(lanes) > n:  # publishers went away: keep the busiest lanes
             lanes.sort(key=lambda lane: lane[1])
-            del lanes[:len(lanes) - n]
+            del lanes[: len(lanes) - n]
             if best is not None and best not in lanes:
                 best = None
         if best is not None and len(lanes) >= n:
@@ -262,8 +262,11 @@ class CallbackGuard:
             raise
         except Exception as e:  # noqa: BLE001
             self.errors += 1
-            self.report(f'callback raised {type(e).__name__}: {e}{_where(e)}; continuing',
-                        'error', 'callback')
+            self.report(
+                f'callback raised {type(e).__name__}: {e}{_where(e)}; continuing',
+                'error',
+                'callback',
+            )
 
 
 class Node:
@@ -271,15 +274,21 @@ class Node:
 
     backend: str = '?'
 
-    def __init__(self, default_name: str, argv: list[str] | None = None,
-                 namespace: str | None = None, handle_signals: bool = True) -> None:
+    def __init__(
+        self,
+        default_name: str,
+        argv: list[str] | None = None,
+        namespace: str | None = None,
+        handle_signals: bool = True,
+    ) -> None:
         self._args: RosArgs = parse_ros_args(list(sys.argv if argv is None else argv))
         original = default_name
         self._name = validate_node_name(self._args.node_name_remap(original) or original)
         self._namespace = normalize_namespace(self._args.namespace_remap(original) or namespace)
         self._fqn = fully_qualified_node_name(self._namespace, self._name)
         self._overrides: dict[str, ParamOverride] = collect_overrides(
-            self._args, self._name, self._fqn)
+            self._args, self._name, self._fqn
+        )
         self._declared: dict[str, _Declared] = {}
         self._change_callbacks: dict[str, ChangeCallback] = {}
         self._transition_callbacks: dict[str, Callable[[], Any]] = {}
@@ -325,10 +334,18 @@ class Node:
 
     # ---- parameters
 
-    def declare_parameter(self, name: str, default: Any = None, type: Any = None,
-                          description: str = '', *, read_only: bool = False,
-                          min: Any = None, max: Any = None,
-                          choices: Any = None) -> Any:
+    def declare_parameter(
+        self,
+        name: str,
+        default: Any = None,
+        type: Any = None,
+        description: str = '',
+        *,
+        read_only: bool = False,
+        min: Any = None,
+        max: Any = None,
+        choices: Any = None,
+    ) -> Any:
         """Declare a parameter and return its value: the last override from
         `--params-file`/`-p` for this node, else `default`. `type` is bool, int, float, str,
         list[float]... or 'bool'/'int'/'double'/'string'/'double[]'...; inferred from
@@ -347,14 +364,16 @@ class Node:
         except ValueError as e:
             raise TypeError(f'declare_parameter({name!r}): {e}') from None
         if ptype is None:
-            raise TypeError(f'declare_parameter({name!r}): pass type= when the default is '
-                            f'{default!r}')
+            raise TypeError(
+                f'declare_parameter({name!r}): pass type= when the default is {default!r}'
+            )
         if default is not None:
             try:
                 default = P.coerce(default, ptype)
             except TypeError:
-                raise TypeError(f'declare_parameter({name!r}): default {default!r} is not a '
-                                f'{ptype}') from None
+                raise TypeError(
+                    f'declare_parameter({name!r}): default {default!r} is not a {ptype}'
+                ) from None
         value = default
         ov = self._overrides.get(name)
         if ov is not None:
@@ -366,14 +385,23 @@ class Node:
             except TypeError:
                 raise ParameterError(
                     f"parameter '{name}' of node '{self._fqn}' expects {ptype}, got "
-                    f'{P.describe_value(v)} from {ov.source}', name) from None
-        d = _Declared(ptype, value, description, bool(read_only), min, max,
-                      tuple(choices) if choices is not None else None, default)
+                    f'{P.describe_value(v)} from {ov.source}',
+                    name,
+                ) from None
+        d = _Declared(
+            ptype,
+            value,
+            description,
+            bool(read_only),
+            min,
+            max,
+            tuple(choices) if choices is not None else None,
+            default,
+        )
         problem = value_problem(d, value)
         if problem is not None:
             where = f' (from {ov.source})' if ov is not None else ' (its default)'
-            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' {problem}{where}",
-                                 name)
+            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' {problem}{where}", name)
         self._declared[name] = d
         self._b_declare_parameter(name, ptype, value, description)
         return value
@@ -447,8 +475,11 @@ class Node:
         try:
             v = P.coerce(value, d.type)
         except TypeError:
-            raise ParameterError(f"parameter '{name}' of node '{self._fqn}' expects {d.type}, "
-                                 f'got {P.describe_value(value)}', name) from None
+            raise ParameterError(
+                f"parameter '{name}' of node '{self._fqn}' expects {d.type}, "
+                f'got {P.describe_value(value)}',
+                name,
+            ) from None
         self._declared[name] = d._replace(value=v)
         self._b_set_parameter(name, d.type, v)
 
@@ -468,8 +499,11 @@ class Node:
             if name in self._declared or ov.from_wildcard_file:
                 continue
             known = ', '.join(f'{k} ({d.type})' for k, d in self._declared.items()) or 'none'
-            raise ParameterError(f"unknown parameter '{name}' for node '{self._fqn}' (from "
-                                 f'{ov.source}); declared: {known}', name)
+            raise ParameterError(
+                f"unknown parameter '{name}' for node '{self._fqn}' (from "
+                f'{ov.source}); declared: {known}',
+                name,
+            )
 
     # ---- lifecycle (managed nodes: `create_node(..., managed=True)`, rclpy backend)
 
@@ -491,8 +525,10 @@ class Node:
         (the transition then fails and the state stays). After a successful 'shutdown' spin()
         returns."""
         if transition not in self.LIFECYCLE_TRANSITIONS:
-            raise ValueError(f'unknown transition {transition!r}; use one of '
-                             f'{", ".join(self.LIFECYCLE_TRANSITIONS)}')
+            raise ValueError(
+                f'unknown transition {transition!r}; use one of '
+                f'{", ".join(self.LIFECYCLE_TRANSITIONS)}'
+            )
         self._transition_callbacks[transition] = callback
 
     def _run_transition(self, transition: str) -> bool:
@@ -519,20 +555,30 @@ class Node:
 
     # ---- entities
 
-    def create_publisher(self, msg_type: Any, topic: str, qos: QoSProfile | int | None = None) -> Any:
+    def create_publisher(
+        self, msg_type: Any, topic: str, qos: QoSProfile | int | None = None
+    ) -> Any:
         """A publisher with `.publish(msg)` (msg, or bytes = serialized CDR with header)."""
-        return self._b_create_publisher(msg_type, topic, self.resolve_topic_name(topic),
-                                        as_qos(qos))
+        return self._b_create_publisher(
+            msg_type, topic, self.resolve_topic_name(topic), as_qos(qos)
+        )
 
-    def create_subscription(self, msg_type: Any, topic: str, callback: Callable[..., Any],
-                            qos: QoSProfile | int | None = None, *, raw: bool = False) -> Any:
+    def create_subscription(
+        self,
+        msg_type: Any,
+        topic: str,
+        callback: Callable[..., Any],
+        qos: QoSProfile | int | None = None,
+        *,
+        raw: bool = False,
+    ) -> Any:
         """`callback(msg)`; with raw=True `callback(data: bytes, info: MessageInfo)` where
         `data` is the CDR sample with its 4-byte header, as rosbag2 stores it."""
-        return self._b_create_subscription(msg_type, topic, self.resolve_topic_name(topic),
-                                           callback, as_qos(qos), raw)
+        return self._b_create_subscription(
+            msg_type, topic, self.resolve_topic_name(topic), callback, as_qos(qos), raw
+        )
 
-    def create_service(self, srv_type: str, name: str,
-                       callback: Callable[[Any, Any], Any]) -> Any:
+    def create_service(self, srv_type: str, name: str, callback: Callable[[Any, Any], Any]) -> Any:
         """A service server `callback(request, response) -> response` ('pkg/srv/Type', e.g.
         'std_srvs/srv/Trigger'; `~/x` is private to the node). rclpy backend only: the DDS
         backend has no services and returns None (the caller says what is missing)."""
@@ -553,8 +599,9 @@ class Node:
     def now_msg(self) -> Any:
         """now_ns() as a builtin_interfaces/msg/Time of this backend."""
         t = self.now_ns()
-        return self.message_class('builtin_interfaces/msg/Time')(sec=t // 1_000_000_000,
-                                                                 nanosec=t % 1_000_000_000)
+        return self.message_class('builtin_interfaces/msg/Time')(
+            sec=t // 1_000_000_000, nanosec=t % 1_000_000_000
+        )
 
     def message_class(self, type_name: Any) -> type:
         """The class of 'pkg/msg/Type' on this node's backend (as ``laser_ros.comm.msg_type``)."""
@@ -639,19 +686,26 @@ class Node:
         pass
 
     # `topic` is the name as the node gave it, `resolved` after expansion and remapping
-    def _b_create_publisher(self, msg_type: Any, topic: str, resolved: str,
-                            qos: QoSProfile) -> Any:
+    def _b_create_publisher(self, msg_type: Any, topic: str, resolved: str, qos: QoSProfile) -> Any:
         raise NotImplementedError
 
-    def _b_create_subscription(self, msg_type: Any, topic: str, resolved: str,
-                               callback: Callable[..., Any], qos: QoSProfile, raw: bool) -> Any:
+    def _b_create_subscription(
+        self,
+        msg_type: Any,
+        topic: str,
+        resolved: str,
+        callback: Callable[..., Any],
+        qos: QoSProfile,
+        raw: bool,
+    ) -> Any:
         raise NotImplementedError
 
     def _b_create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
         raise NotImplementedError
 
-    def _b_create_service(self, srv_type: str, name: str,
-                          callback: Callable[[Any, Any], Any]) -> Any:
+    def _b_create_service(
+        self, srv_type: str, name: str, callback: Callable[[Any, Any], Any]
+    ) -> Any:
         return None
 
     def _b_spin_once(self, timeout_s: float) -> int:

@@ -10,11 +10,26 @@ BOOL_ARRAY, INT_ARRAY, DOUBLE_ARRAY, STRING_ARRAY = 'bool[]', 'int[]', 'double[]
 PARAMETER_TYPES = (BOOL, INT, DOUBLE, STRING, BOOL_ARRAY, INT_ARRAY, DOUBLE_ARRAY, STRING_ARRAY)
 
 _ALIASES = {
-    'bool': BOOL, 'boolean': BOOL, 'int': INT, 'integer': INT, 'int64': INT,
-    'double': DOUBLE, 'float': DOUBLE, 'float64': DOUBLE, 'str': STRING, 'string': STRING,
-    'bool[]': BOOL_ARRAY, 'bool_array': BOOL_ARRAY, 'int[]': INT_ARRAY, 'integer_array': INT_ARRAY,
-    'double[]': DOUBLE_ARRAY, 'double_array': DOUBLE_ARRAY, 'float[]': DOUBLE_ARRAY,
-    'string[]': STRING_ARRAY, 'string_array': STRING_ARRAY, 'str[]': STRING_ARRAY,
+    'bool': BOOL,
+    'boolean': BOOL,
+    'int': INT,
+    'integer': INT,
+    'int64': INT,
+    'double': DOUBLE,
+    'float': DOUBLE,
+    'float64': DOUBLE,
+    'str': STRING,
+    'string': STRING,
+    'bool[]': BOOL_ARRAY,
+    'bool_array': BOOL_ARRAY,
+    'int[]': INT_ARRAY,
+    'integer_array': INT_ARRAY,
+    'double[]': DOUBLE_ARRAY,
+    'double_array': DOUBLE_ARRAY,
+    'float[]': DOUBLE_ARRAY,
+    'string[]': STRING_ARRAY,
+    'string_array': STRING_ARRAY,
+    'str[]': STRING_ARRAY,
 }
 _PY = {bool: BOOL, int: INT, float: DOUBLE, str: STRING}
 
@@ -34,7 +49,9 @@ def normalize_type(ptype: Any) -> str:
     if isinstance(ptype, str):
         t = _ALIASES.get(ptype.strip().lower())
         if t is None:
-            raise ValueError(f'unknown parameter type {ptype!r}; use one of {", ".join(PARAMETER_TYPES)}')
+            raise ValueError(
+                f'unknown parameter type {ptype!r}; use one of {", ".join(PARAMETER_TYPES)}'
+            )
         return t
     if ptype in _PY:
         return _PY[ptype]
@@ -78,6 +95,7 @@ def describe_value(value: Any) -> str:
 
 def coerce(value: Any, ptype: str) -> Any:
     """Return `value` as `ptype` or raise TypeError. ints are accepted for doubles."""
+
     def scalar(v: Any, t: str) -> Any:
         if t == BOOL and isinstance(v, bool):
             return v

@@ -84,14 +84,23 @@ def msg_class(type_name: Any) -> type:
         module = importlib.import_module(f'{pkg}.{sub}')
         return getattr(module, base)
     except (ImportError, AttributeError):
-        raise ImportError(f'{pkg}/{sub}/{base} not found: install ros-jazzy-{pkg.replace("_", "-")}'
-                          ) from None
+        raise ImportError(
+            f'{pkg}/{sub}/{base} not found: install ros-jazzy-{pkg.replace("_", "-")}'
+        ) from None
 
 
 # The private rclpy internals RclpyNode._wait_exact relies on (rclpy 7.1, ROS 2 Jazzy); a node
 # on an rclpy that lacks any of them spins with the stock executor instead (one warning line).
-WAITSET_METHODS = ('clear_entities', 'add_subscription', 'add_timer', 'add_guard_condition',
-                   'add_client', 'add_service', 'wait', 'get_ready_entities')
+WAITSET_METHODS = (
+    'clear_entities',
+    'add_subscription',
+    'add_timer',
+    'add_guard_condition',
+    'add_client',
+    'add_service',
+    'wait',
+    'get_ready_entities',
+)
 SUBSCRIPTION_ATTRIBUTES = ('_callback_type', 'msg_type', 'raw', 'callback', 'handle')
 WAITABLE_METHODS = ('get_num_entities', 'add_to_wait_set', 'is_ready')
 NODE_ENTITY_LISTS = ('subscriptions', 'timers', 'clients', 'services', 'guards', 'waitables')
@@ -106,7 +115,7 @@ def exact_wait_missing(rnode: Any, executor: Any) -> list[str]:
     except ImportError as e:
         return [f'rclpy.impl.implementation_singleton ({e})']
     missing = [f'Node.{a}' for a in NODE_ENTITY_LISTS if not hasattr(rnode, a)]
-    try:   # six entity counts and the context, as _wait_plan builds them
+    try:  # six entity counts and the context, as _wait_plan builds them
         ws = _rclpy.WaitSet(0, 0, 0, 0, 0, 0, rnode.context.handle)
         missing += [f'WaitSet.{m}' for m in WAITSET_METHODS if not hasattr(ws, m)]
     except Exception as e:  # noqa: BLE001  (any failure: the wait set is not the one we know)
@@ -122,10 +131,17 @@ def exact_wait_missing(rnode: Any, executor: Any) -> list[str]:
 
 def entities_missing(subscriptions: list[Any], waitables: list[Any]) -> list[str]:
     """What the exact-entity wait needs of each subscription and waitable that one lacks."""
-    missing = {f'Subscription.{a}' for s in subscriptions for a in SUBSCRIPTION_ATTRIBUTES
-               if not hasattr(s, a)}
-    missing |= {'Subscription.handle.take_message' for s in subscriptions
-                if not hasattr(getattr(s, 'handle', None), 'take_message')}
+    missing = {
+        f'Subscription.{a}'
+        for s in subscriptions
+        for a in SUBSCRIPTION_ATTRIBUTES
+        if not hasattr(s, a)
+    }
+    missing |= {
+        'Subscription.handle.take_message'
+        for s in subscriptions
+        if not hasattr(getattr(s, 'handle', None), 'take_message')
+    }
     missing |= {f'Waitable.{m}' for w in waitables for m in WAITABLE_METHODS if not hasattr(w, m)}
     return sorted(missing)
 
@@ -141,9 +157,11 @@ def to_rclpy_qos(qos: QoSProfile) -> Any:
     return RQoS(
         history=HistoryPolicy.KEEP_ALL if qos.history == KEEP_ALL else HistoryPolicy.KEEP_LAST,
         depth=int(qos.depth) if qos.history != KEEP_ALL else 0,
-        reliability=ReliabilityPolicy.RELIABLE if qos.reliability == RELIABLE
+        reliability=ReliabilityPolicy.RELIABLE
+        if qos.reliability == RELIABLE
         else ReliabilityPolicy.BEST_EFFORT,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if qos.durability == TRANSIENT_LOCAL
+        durability=DurabilityPolicy.TRANSIENT_LOCAL
+        if qos.durability == TRANSIENT_LOCAL
         else DurabilityPolicy.VOLATILE,
     )
 
@@ -154,8 +172,7 @@ def from_rclpy_qos(q: Any) -> QoSProfile:
     reliability = BEST_EFFORT if q.reliability == ReliabilityPolicy.BEST_EFFORT else RELIABLE
     durability = TRANSIENT_LOCAL if q.durability == DurabilityPolicy.TRANSIENT_LOCAL else VOLATILE
     if q.history == HistoryPolicy.KEEP_ALL:
-        return QoSProfile(depth=0, reliability=reliability, durability=durability,
-                          history=KEEP_ALL)
+        return QoSProfile(depth=0, reliability=reliability, durability=durability, history=KEEP_ALL)
     return QoSProfile(depth=max(1, int(q.depth)), reliability=reliability, durability=durability)
 
 
@@ -163,10 +180,14 @@ def _rcl_param_type(ptype: str) -> Any:
     from rclpy.parameter import Parameter  # noqa: PLC0415
 
     return {
-        P.BOOL: Parameter.Type.BOOL, P.INT: Parameter.Type.INTEGER,
-        P.DOUBLE: Parameter.Type.DOUBLE, P.STRING: Parameter.Type.STRING,
-        P.BOOL_ARRAY: Parameter.Type.BOOL_ARRAY, P.INT_ARRAY: Parameter.Type.INTEGER_ARRAY,
-        P.DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY, P.STRING_ARRAY: Parameter.Type.STRING_ARRAY,
+        P.BOOL: Parameter.Type.BOOL,
+        P.INT: Parameter.Type.INTEGER,
+        P.DOUBLE: Parameter.Type.DOUBLE,
+        P.STRING: Parameter.Type.STRING,
+        P.BOOL_ARRAY: Parameter.Type.BOOL_ARRAY,
+        P.INT_ARRAY: Parameter.Type.INTEGER_ARRAY,
+        P.DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY,
+        P.STRING_ARRAY: Parameter.Type.STRING_ARRAY,
     }[ptype]
 
 
@@ -195,14 +216,15 @@ def _lifecycle_entity(node: 'RclpyNode') -> Any:
             return run('shutdown')
 
         def on_error(self, state: Any) -> Any:
-            return TransitionCallbackReturn.SUCCESS   # back to unconfigured
+            return TransitionCallbackReturn.SUCCESS  # back to unconfigured
 
     return Entity()
 
 
 class RclpyPublisher(PublisherBase):
-    def __init__(self, node: 'RclpyNode', cls: type, type_name: str, pub: Any,
-                 qos: QoSProfile) -> None:
+    def __init__(
+        self, node: 'RclpyNode', cls: type, type_name: str, pub: Any, qos: QoSProfile
+    ) -> None:
         self.node = node
         self.msg_class = cls
         self.type_name = type_name
@@ -243,8 +265,9 @@ def _source_ns(info: Any) -> int:
 
 
 class RclpySubscription(SubscriptionBase):
-    def __init__(self, node: 'RclpyNode', type_name: str, qos: QoSProfile, raw: bool,
-                 guard: CallbackGuard) -> None:
+    def __init__(
+        self, node: 'RclpyNode', type_name: str, qos: QoSProfile, raw: bool, guard: CallbackGuard
+    ) -> None:
         self.node = node
         self.type_name = type_name
         self.qos = qos
@@ -257,7 +280,7 @@ class RclpySubscription(SubscriptionBase):
         # publication sequence numbers rmw_fastrtps puts in the message info
         # (the publisher count, a graph lookup of ~4 us, is asked only when a sample is missing)
         self.gaps = SequenceGaps(self.get_publisher_count)
-        self._sequenced: bool | None = None   # None: no sample yet; False: rmw gives none
+        self._sequenced: bool | None = None  # None: no sample yet; False: rmw gives none
 
     @property
     def lost(self) -> int | None:  # type: ignore[override]
@@ -297,9 +320,14 @@ class RclpySubscription(SubscriptionBase):
 class RclpyNode(Node):
     backend = 'rclpy'
 
-    def __init__(self, default_name: str, argv: list[str] | None = None,
-                 namespace: str | None = None, handle_signals: bool = True,
-                 managed: bool = False) -> None:
+    def __init__(
+        self,
+        default_name: str,
+        argv: list[str] | None = None,
+        namespace: str | None = None,
+        handle_signals: bool = True,
+        managed: bool = False,
+    ) -> None:
         super().__init__(default_name, argv, namespace, handle_signals)
         ok, reason = probe()
         if not ok:
@@ -339,7 +367,7 @@ class RclpyNode(Node):
         self._exact_wait = os.environ.get('LASER_RCLPY_EXECUTOR', 'exact') != 'stock'
         if self._exact_wait:
             self._use_stock_executor_if_missing(exact_wait_missing(self._rnode, self._executor))
-        self._plan: tuple[Any, ...] | None = None   # _wait_plan's cache
+        self._plan: tuple[Any, ...] | None = None  # _wait_plan's cache
         self._events_polled = 0.0
         level = self._initial_log_level()
         if level != 'info':
@@ -347,7 +375,8 @@ class RclpyNode(Node):
                 from rclpy.logging import LoggingSeverity  # noqa: PLC0415
 
                 self._rnode.get_logger().set_level(
-                    getattr(LoggingSeverity, level.upper().replace('WARNING', 'WARN')))
+                    getattr(LoggingSeverity, level.upper().replace('WARNING', 'WARN'))
+                )
             except Exception:  # noqa: BLE001
                 pass
 
@@ -380,8 +409,10 @@ class RclpyNode(Node):
             time.sleep(timeout_s)
             return 0
         if self._pump_ws is None or self._pump_ws[0] != tuple(map(id, subs)):
-            self._pump_ws = (tuple(map(id, subs)),
-                             _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self._rnode.context.handle))
+            self._pump_ws = (
+                tuple(map(id, subs)),
+                _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self._rnode.context.handle),
+            )
         ws = self._pump_ws[1]
         ws.clear_entities()
         for e in subs:
@@ -417,23 +448,34 @@ class RclpyNode(Node):
         )
 
         d = self.describe_parameter(name)
-        desc = ParameterDescriptor(name=name, type=_rcl_param_type(d.type).value,
-                                   description=d.description, read_only=d.read_only)
+        desc = ParameterDescriptor(
+            name=name,
+            type=_rcl_param_type(d.type).value,
+            description=d.description,
+            read_only=d.read_only,
+        )
         if d.choices is not None:
             desc.additional_constraints = 'one of: ' + ', '.join(map(str, d.choices))
         if d.min is not None or d.max is not None:
             if d.type in (P.INT, P.INT_ARRAY):
-                desc.integer_range = [IntegerRange(
-                    from_value=int(d.min) if d.min is not None else INT64_MIN,
-                    to_value=int(d.max) if d.max is not None else INT64_MAX, step=0)]
+                desc.integer_range = [
+                    IntegerRange(
+                        from_value=int(d.min) if d.min is not None else INT64_MIN,
+                        to_value=int(d.max) if d.max is not None else INT64_MAX,
+                        step=0,
+                    )
+                ]
             elif d.type in (P.DOUBLE, P.DOUBLE_ARRAY):
-                desc.floating_point_range = [FloatingPointRange(
-                    from_value=float(d.min) if d.min is not None else -math.inf,
-                    to_value=float(d.max) if d.max is not None else math.inf, step=0.0)]
+                desc.floating_point_range = [
+                    FloatingPointRange(
+                        from_value=float(d.min) if d.min is not None else -math.inf,
+                        to_value=float(d.max) if d.max is not None else math.inf,
+                        step=0.0,
+                    )
+                ]
         return desc
 
     def _b_declare_parameter(self, name: str, ptype: str, value: Any, description: str) -> None:
-        from rclpy.parameter import Parameter  # noqa: PLC0415
 
         rtype = _rcl_param_type(ptype)
         desc = self._descriptor(name)
@@ -442,8 +484,9 @@ class RclpyNode(Node):
         typed_unset = value is None or (isinstance(value, list) and not value)
         self._internal_set = True
         try:
-            self._rnode.declare_parameter(name, rtype if typed_unset else value, desc,
-                                          ignore_override=True)
+            self._rnode.declare_parameter(
+                name, rtype if typed_unset else value, desc, ignore_override=True
+            )
         finally:
             self._internal_set = False
         if typed_unset and value is not None:
@@ -457,12 +500,15 @@ class RclpyNode(Node):
         try:
             # the node's own set: with the descriptor given, rclpy skips the read-only check
             r = self._rnode._set_parameters_atomically_common(
-                [param], {name: self._descriptor(name)})
+                [param], {name: self._descriptor(name)}
+            )
         finally:
             self._internal_set = False
         if not r.successful:
-            raise P.ParameterError(f"parameter '{name}' of node '{self._fqn}': rclpy "
-                                   f'refused {value!r}: {r.reason}', name)
+            raise P.ParameterError(
+                f"parameter '{name}' of node '{self._fqn}': rclpy refused {value!r}: {r.reason}",
+                name,
+            )
 
     def _on_set_parameters(self, params: list[Any]) -> Any:
         """rclpy's on-set callback: a SetParameters from outside goes through the shared checks
@@ -479,16 +525,23 @@ class RclpyNode(Node):
 
     # ---- entities
 
-    def _b_create_publisher(self, msg_type: Any, topic: str, resolved: str,
-                            qos: QoSProfile) -> RclpyPublisher:
+    def _b_create_publisher(
+        self, msg_type: Any, topic: str, resolved: str, qos: QoSProfile
+    ) -> RclpyPublisher:
         cls = msg_class(msg_type)
         type_name = normalize_type_name(cls)
         pub = self._rnode.create_publisher(cls, topic, to_rclpy_qos(qos))
         return RclpyPublisher(self, cls, type_name, pub, qos)
 
-    def _b_create_subscription(self, msg_type: Any, topic: str, resolved: str,
-                               callback: Callable[..., Any], qos: QoSProfile,
-                               raw: bool) -> RclpySubscription:
+    def _b_create_subscription(
+        self,
+        msg_type: Any,
+        topic: str,
+        resolved: str,
+        callback: Callable[..., Any],
+        qos: QoSProfile,
+        raw: bool,
+    ) -> RclpySubscription:
         cls = msg_class(msg_type)
         type_name = normalize_type_name(cls)
         guard = CallbackGuard(self, f'subscription {resolved} [{type_name}]')
@@ -496,20 +549,23 @@ class RclpyNode(Node):
 
         # two parameters: rclpy passes the message info too (its sequence number: wrapper.lost)
         if raw:
+
             def on_msg(data: Any, info: Any) -> None:
                 wrapper.received += 1
                 self._ran += 1
                 wrapper._sequence(info)
                 guard.call(callback, bytes(data), MessageInfo(time.time_ns(), _source_ns(info)))
         else:
+
             def on_msg(msg: Any, info: Any) -> None:
                 wrapper.received += 1
                 self._ran += 1
                 wrapper._sequence(info)
                 guard.call(callback, msg)
 
-        wrapper._sub = self._rnode.create_subscription(cls, topic, on_msg, to_rclpy_qos(qos),
-                                                       raw=raw)
+        wrapper._sub = self._rnode.create_subscription(
+            cls, topic, on_msg, to_rclpy_qos(qos), raw=raw
+        )
         return wrapper
 
     def _b_create_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
@@ -526,14 +582,16 @@ class RclpyNode(Node):
             pass
         return timer
 
-    def _b_create_service(self, srv_type: str, name: str,
-                          callback: Callable[[Any, Any], Any]) -> Any:
+    def _b_create_service(
+        self, srv_type: str, name: str, callback: Callable[[Any, Any], Any]
+    ) -> Any:
         pkg, sub, base = srv_type.strip('/').split('/')
         try:
             cls = getattr(importlib.import_module(f'{pkg}.{sub}'), base)
         except (ImportError, AttributeError):
-            raise ImportError(f'{srv_type} not found: install ros-jazzy-{pkg.replace("_", "-")}'
-                              ) from None
+            raise ImportError(
+                f'{srv_type} not found: install ros-jazzy-{pkg.replace("_", "-")}'
+            ) from None
         guard = CallbackGuard(self, f'service {name} [{srv_type}]')
 
         def on_request(request: Any, response: Any) -> Any:
@@ -564,7 +622,8 @@ class RclpyNode(Node):
             self._exact_wait = False
             self._rnode.get_logger().warning(
                 f'this rclpy lacks what the exact-entity wait uses ({", ".join(missing)}); '
-                'spinning with the stock SingleThreadedExecutor')
+                'spinning with the stock SingleThreadedExecutor'
+            )
 
     def _wait_plan(self) -> tuple[Any, ...]:
         """The node's entities, and per entity set (their identities) the two wait sets:
@@ -574,25 +633,52 @@ class RclpyNode(Node):
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
 
         n, ex = self._rnode, self._executor
-        subs, timers, clients, services = (list(n.subscriptions), list(n.timers), list(n.clients),
-                                           list(n.services))
+        subs, timers, clients, services = (
+            list(n.subscriptions),
+            list(n.timers),
+            list(n.clients),
+            list(n.services),
+        )
         guards = [*n.guards, ex._guard, ex._sigint_gc]
         waitables = list(n.waitables)
         key = tuple(map(id, (*subs, *timers, *clients, *services, *guards, *waitables)))
         if self._plan is not None and self._plan[0] == key:
             return self._plan
         missing = entities_missing(subs, waitables)
-        if missing:   # checked once per set of entities
+        if missing:  # checked once per set of entities
             self._use_stock_executor_if_missing(missing)
-            self._plan = (key, False, subs, timers, clients, services, guards, waitables,
-                          None, None)
+            self._plan = (
+                key,
+                False,
+                subs,
+                timers,
+                clients,
+                services,
+                guards,
+                waitables,
+                None,
+                None,
+            )
             return self._plan
         nums = [w.get_num_entities() for w in waitables]
-        modeled = not any(k.num_subscriptions or k.num_timers or k.num_clients or k.num_services
-                          or k.num_guard_conditions for k in nums)
+        modeled = not any(
+            k.num_subscriptions
+            or k.num_timers
+            or k.num_clients
+            or k.num_services
+            or k.num_guard_conditions
+            for k in nums
+        )
         fast = _rclpy.WaitSet(len(subs), len(guards), len(timers), 0, 0, 0, n.context.handle)
-        full = _rclpy.WaitSet(len(subs), len(guards), len(timers), len(clients), len(services),
-                              sum(k.num_events for k in nums), n.context.handle)
+        full = _rclpy.WaitSet(
+            len(subs),
+            len(guards),
+            len(timers),
+            len(clients),
+            len(services),
+            sum(k.num_events for k in nums),
+            n.context.handle,
+        )
         self._plan = (key, modeled, subs, timers, clients, services, guards, waitables, fast, full)
         return self._plan
 
@@ -611,10 +697,11 @@ class RclpyNode(Node):
         dispatches it exactly as before. ``LASER_RCLPY_EXECUTOR=stock`` uses the executor alone
         (benchmarks/bench_pipeline.py compares both).
         """
-        (_, modeled, subs, timers, clients, services, guards, waitables, fast,
-         full) = self._wait_plan()
+        (_, modeled, subs, timers, clients, services, guards, waitables, fast, full) = (
+            self._wait_plan()
+        )
         ex = self._executor
-        if not modeled:   # a waitable we do not model, or internals missing: the stock path
+        if not modeled:  # a waitable we do not model, or internals missing: the stock path
             ex.spin_once(timeout_sec=timeout_s)
             return
         now = time.monotonic()
@@ -660,11 +747,21 @@ class RclpyNode(Node):
             if ex._guard.handle.pointer in gready:
                 ex._guard.trigger()
                 other_guard = True
-            other_guard = other_guard or any(g.handle.pointer in gready for g in guards[:-2]
-                                             if g is not self._wake_gc)
-        if (other_guard or ws.get_ready_entities('timer')
-                or (with_events and (ws.get_ready_entities('client') or ws.get_ready_entities('service')
-                                     or any(w.is_ready(ws) for w in waitables)))):
+            other_guard = other_guard or any(
+                g.handle.pointer in gready for g in guards[:-2] if g is not self._wake_gc
+            )
+        if (
+            other_guard
+            or ws.get_ready_entities('timer')
+            or (
+                with_events
+                and (
+                    ws.get_ready_entities('client')
+                    or ws.get_ready_entities('service')
+                    or any(w.is_ready(ws) for w in waitables)
+                )
+            )
+        ):
             ex.spin_once(timeout_sec=0)
 
     def _b_spin_once(self, timeout_s: float) -> int:

@@ -1,6 +1,6 @@
 """laser-listener: print std_msgs/String from `chatter` (remap it with `-r chatter:=...`).
 
-    laser-listener --ros-args -r __ns:=/demo -r chatter:=greetings
+laser-listener --ros-args -r __ns:=/demo -r chatter:=greetings
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """laser-talker: publish std_msgs/String on `chatter` (remap it with `-r chatter:=...`).
 
-    laser-talker --ros-args -r __ns:=/demo -r chatter:=greetings -p rate_hz:=5.0
+laser-talker --ros-args -r __ns:=/demo -r chatter:=greetings -p rate_hz:=5.0
 """
 
 from __future__ import annotations
@@ -13,11 +13,15 @@ from laser_ros.comm import QOS_DEFAULT, create_node, msg_type
 def main(argv: list[str] | None = None) -> int:
     String = msg_type('std_msgs/msg/String')
     node = create_node('talker', argv=sys.argv if argv is None else argv)
-    rate_hz = node.declare_parameter('rate_hz', 2.0, float, 'messages per second', read_only=True, min=1e-3)
+    rate_hz = node.declare_parameter(
+        'rate_hz', 2.0, float, 'messages per second', read_only=True, min=1e-3
+    )
     text = node.declare_parameter('text', 'hello', str, 'message prefix (live: `ros2 param set`)')
-    count = node.declare_parameter('count', 0, int, 'stop after this many (0: never)', read_only=True)
+    count = node.declare_parameter(
+        'count', 0, int, 'stop after this many (0: never)', read_only=True
+    )
 
-    def set_text(value: str) -> None:   # a live parameter: the next message uses it
+    def set_text(value: str) -> None:  # a live parameter: the next message uses it
         nonlocal text
         text = value
 

@@ -44,8 +44,9 @@ from launch.substitutions import LaunchConfiguration
 def _shipped_policy(name='cube-single-play-task2'):
     """laser_ros/policies/<name>: beside this file in the source tree, else in the installed
     laser_ros Python package (colcon or pip install; located without importing it)."""
-    here = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)),
-                                         '..', 'policies', name))
+    here = os.path.normpath(
+        os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'policies', name)
+    )
     spec = None if os.path.isdir(here) else importlib.util.find_spec('laser_ros')
     if spec is None or not spec.submodule_search_locations:
         return here
@@ -54,10 +55,14 @@ def _shipped_policy(name='cube-single-play-task2'):
 
 SHIPPED_POLICY = _shipped_policy()
 # colcon install: <prefix>/share/laser_ros/launch/ -> <prefix>/lib/laser_ros/ (the executables)
-COLCON_LIB = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)),
-                                           '..', '..', '..', 'lib', 'laser_ros'))
-NODE_ENV = ({'PATH': COLCON_LIB + os.pathsep + os.environ.get('PATH', '')}
-            if os.path.isfile(os.path.join(COLCON_LIB, 'laser_policy_node')) else None)
+COLCON_LIB = os.path.normpath(
+    os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', '..', '..', 'lib', 'laser_ros')
+)
+NODE_ENV = (
+    {'PATH': COLCON_LIB + os.pathsep + os.environ.get('PATH', '')}
+    if os.path.isfile(os.path.join(COLCON_LIB, 'laser_policy_node'))
+    else None
+)
 
 
 def _params(**params):
@@ -71,43 +76,95 @@ def _params(**params):
 def generate_launch_description():
     arg = LaunchConfiguration
     args = [
-        DeclareLaunchArgument('checkpoint', default_value=SHIPPED_POLICY,
-                              description='policy directory (policy.json + policy.safetensors)'),
-        DeclareLaunchArgument('env', default_value='cube-single-play-singletask-task2-v0',
-                              description='OGBench single-task environment'),
+        DeclareLaunchArgument(
+            'checkpoint',
+            default_value=SHIPPED_POLICY,
+            description='policy directory (policy.json + policy.safetensors)',
+        ),
+        DeclareLaunchArgument(
+            'env',
+            default_value='cube-single-play-singletask-task2-v0',
+            description='OGBench single-task environment',
+        ),
         DeclareLaunchArgument('episodes', default_value='10', description='episodes to run'),
-        DeclareLaunchArgument('seed', default_value='0',
-                              description='episode i resets with seed+i; policy noise seed'),
-        DeclareLaunchArgument('deterministic', default_value='false',
-                              description='policy without sampling noise'),
+        DeclareLaunchArgument(
+            'seed', default_value='0', description='episode i resets with seed+i; policy noise seed'
+        ),
+        DeclareLaunchArgument(
+            'deterministic', default_value='false', description='policy without sampling noise'
+        ),
         DeclareLaunchArgument('device', default_value='cpu', description='torch device'),
-        DeclareLaunchArgument('control_period_s', default_value='0.0',
-                              description='0: lockstep; > 0: realtime, one action per period'),
-        DeclareLaunchArgument('action_timeout_s', default_value='10.0',
-                              description='hold and re-ask after this long without a valid chunk'),
-        DeclareLaunchArgument('camera', default_value='false',
-                              description='also record rendered camera frames (laser-analyze --video)'),
-        DeclareLaunchArgument('bag', default_value=f'bags/rollout_{datetime.now():%Y_%m_%d-%H_%M_%S}',
-                              description='bag directory to create'),
+        DeclareLaunchArgument(
+            'control_period_s',
+            default_value='0.0',
+            description='0: lockstep; > 0: realtime, one action per period',
+        ),
+        DeclareLaunchArgument(
+            'action_timeout_s',
+            default_value='10.0',
+            description='hold and re-ask after this long without a valid chunk',
+        ),
+        DeclareLaunchArgument(
+            'camera',
+            default_value='false',
+            description='also record rendered camera frames (laser-analyze --video)',
+        ),
+        DeclareLaunchArgument(
+            'bag',
+            default_value=f'bags/rollout_{datetime.now():%Y_%m_%d-%H_%M_%S}',
+            description='bag directory to create',
+        ),
     ]
     recorder = ExecuteProcess(
-        name='mcap_recorder', output='screen', sigterm_timeout='15', additional_env=NODE_ENV,
-        cmd=['mcap_recorder', '--ros-args', *_params(bag=arg('bag'))])
+        name='mcap_recorder',
+        output='screen',
+        sigterm_timeout='15',
+        additional_env=NODE_ENV,
+        cmd=['mcap_recorder', '--ros-args', *_params(bag=arg('bag'))],
+    )
     policy = ExecuteProcess(
-        name='laser_policy_node', output='screen', additional_env=NODE_ENV,
-        cmd=['laser_policy_node', '--ros-args', *_params(
-            checkpoint=arg('checkpoint'), seed=arg('seed'), deterministic=arg('deterministic'),
-            device=arg('device'))])
+        name='laser_policy_node',
+        output='screen',
+        additional_env=NODE_ENV,
+        cmd=[
+            'laser_policy_node',
+            '--ros-args',
+            *_params(
+                checkpoint=arg('checkpoint'),
+                seed=arg('seed'),
+                deterministic=arg('deterministic'),
+                device=arg('device'),
+            ),
+        ],
+    )
     bridge = ExecuteProcess(
-        name='sim_bridge_node', output='screen', additional_env=NODE_ENV,
-        cmd=['sim_bridge_node', '--ros-args', *_params(
-            env=arg('env'), episodes=arg('episodes'), seed=arg('seed'),
-            control_period_s=arg('control_period_s'), action_timeout_s=arg('action_timeout_s'),
-            camera=arg('camera'), wait_for_subscribers='2', wait_for_recorder='true',
-            policy_check='true')])
+        name='sim_bridge_node',
+        output='screen',
+        additional_env=NODE_ENV,
+        cmd=[
+            'sim_bridge_node',
+            '--ros-args',
+            *_params(
+                env=arg('env'),
+                episodes=arg('episodes'),
+                seed=arg('seed'),
+                control_period_s=arg('control_period_s'),
+                action_timeout_s=arg('action_timeout_s'),
+                camera=arg('camera'),
+                wait_for_subscribers='2',
+                wait_for_recorder='true',
+                policy_check='true',
+            ),
+        ],
+    )
     # the bridge exits after its episodes: then stop the others (SIGINT; the recorder finalises)
-    done = RegisterEventHandler(OnProcessExit(
-        target_action=bridge,
-        on_exit=[LogInfo(msg=['rollout finished; bag: ', arg('bag')]),
-                 EmitEvent(event=Shutdown(reason='the bridge finished its episodes'))]))
+    done = RegisterEventHandler(
+        OnProcessExit(
+            target_action=bridge,
+            on_exit=[
+                LogInfo(msg=['rollout finished; bag: ', arg('bag')]),
+                EmitEvent(event=Shutdown(reason='the bridge finished its episodes')),
+            ],
+        )
+    )
     return LaunchDescription([*args, recorder, policy, bridge, done])

@@ -186,7 +186,7 @@ def _parse_type(token: str, pkg: str) -> FieldType:
         base = token
     bound = 0
     if base.startswith('string<='):
-        base, bound = 'string', int(base[len('string<='):])
+        base, bound = 'string', int(base[len('string<=') :])
     base = _ALIASES.get(base, base)
     if base not in PRIMITIVES and base != 'string':
         if base.startswith('wstring'):
@@ -227,8 +227,13 @@ def parse_msg(name: str, text: str) -> MsgSpec:
             value = value.strip()
             if typ != 'string':
                 value = value.split('#')[0].strip()
-            constants.append(Constant(cname.strip(), _ALIASES.get(typ, typ),
-                                      _parse_constant_value(_ALIASES.get(typ, typ), value)))
+            constants.append(
+                Constant(
+                    cname.strip(),
+                    _ALIASES.get(typ, typ),
+                    _parse_constant_value(_ALIASES.get(typ, typ), value),
+                )
+            )
             continue
         rest = rest.split('#')[0].strip()
         fname = rest.split()[0]
@@ -247,7 +252,8 @@ def get_spec(name: Any) -> MsgSpec:
     if spec is None:
         if n not in MSG_DEFINITIONS:
             raise UnknownTypeError(
-                f'unknown message type {n!r}; known: {", ".join(sorted(MSG_DEFINITIONS))}')
+                f'unknown message type {n!r}; known: {", ".join(sorted(MSG_DEFINITIONS))}'
+            )
         spec = _SPECS[n] = parse_msg(n, MSG_DEFINITIONS[n])
     return spec
 
@@ -293,9 +299,21 @@ def msgdef(name: Any) -> str:
 
 
 _TIDMAP = {
-    'int8': 2, 'uint8': 3, 'int16': 4, 'uint16': 5, 'int32': 6, 'uint32': 7, 'int64': 8,
-    'uint64': 9, 'float32': 10, 'float64': 11, 'char': 13, 'bool': 15, 'byte': 16,
-    'string': 17, 'bounded_string': 21,
+    'int8': 2,
+    'uint8': 3,
+    'int16': 4,
+    'uint16': 5,
+    'int32': 6,
+    'uint32': 7,
+    'int64': 8,
+    'uint64': 9,
+    'float32': 10,
+    'float64': 11,
+    'char': 13,
+    'bool': 15,
+    'byte': 16,
+    'string': 17,
+    'bounded_string': 21,
 }
 _HASHES: dict[str, str] = {}
 
@@ -325,9 +343,15 @@ def rihs01(name: Any) -> str:
             string_capacity = ft.string_bound
         else:
             tid = inc + _TIDMAP[ft.base]
-        return {'name': fname, 'type': {'type_id': tid, 'capacity': capacity,
-                                        'string_capacity': string_capacity,
-                                        'nested_type_name': subtype}}
+        return {
+            'name': fname,
+            'type': {
+                'type_id': tid,
+                'capacity': capacity,
+                'string_capacity': string_capacity,
+                'nested_type_name': subtype,
+            },
+        }
 
     def struct_of(t: str) -> dict:
         if t not in structs:
@@ -336,8 +360,10 @@ def rihs01(name: Any) -> str:
             structs[t] = {'type_name': t, 'fields': [field(f, ft) for f, ft in fields]}
         return structs[t]
 
-    dct = {'type_description': struct_of(n),
-           'referenced_type_descriptions': [v for k, v in sorted(structs.items()) if k != n]}
+    dct = {
+        'type_description': struct_of(n),
+        'referenced_type_descriptions': [v for k, v in sorted(structs.items()) if k != n],
+    }
     digest = hashlib.sha256(json.dumps(dct).encode()).hexdigest()
     _HASHES[n] = f'RIHS01_{digest}'
     return _HASHES[n]
@@ -513,8 +539,10 @@ def _make_scalar_writer(ft: FieldType) -> Writer:
             buf += struct.pack('<I', len(b) + 1)
             buf += b
             buf.append(0)
+
         return write_string
     if base == 'byte':
+
         def write_byte(buf: bytearray, v: Any) -> None:
             if isinstance(v, (bytes, bytearray)):
                 if len(v) != 1:
@@ -522,10 +550,13 @@ def _make_scalar_writer(ft: FieldType) -> Writer:
                 buf += v
             else:
                 buf.append(int(v))
+
         return write_byte
     if base == 'bool':
+
         def write_bool(buf: bytearray, v: Any) -> None:
             buf.append(1 if v else 0)
+
         return write_bool
     st = struct.Struct('<' + PRIMITIVES[base][0])
     size = st.size
@@ -536,6 +567,7 @@ def _make_scalar_writer(ft: FieldType) -> Writer:
         if r:
             buf.extend(b'\x00' * (size - r))
         buf += pack(v)
+
     return write_prim
 
 
@@ -568,6 +600,7 @@ def _make_field_writer(fname: str, ft: FieldType) -> Writer:
             if n:
                 _pad(buf, size)
                 buf += data
+
         return write_prim_array
     el = _make_scalar_writer(FieldType(ft.base, ft.string_bound))
 
@@ -576,6 +609,7 @@ def _make_field_writer(fname: str, ft: FieldType) -> Writer:
         write_length(buf, len(items))
         for item in items:
             el(buf, item)
+
     return write_array
 
 
@@ -597,6 +631,7 @@ def _writer_for(name: str) -> Writer:
                 raise
             except Exception as e:  # noqa: BLE001
                 raise _FieldError(f'{name}.{fname}: {e}') from e
+
     _WRITERS[name] = write_msg  # before compiling parts: recursive types
     parts.extend((f, _make_field_writer(f, ft)) for f, ft in spec.fields)
     return write_msg
@@ -644,18 +679,22 @@ def _make_scalar_reader(ft: FieldType, e: str) -> Reader:
                 raise DeserializationError(f'string of length {n} does not fit')
             if mv[end - 1] != 0:
                 raise DeserializationError('string not NUL-terminated')
-            s = bytes(mv[off:end - 1]).decode('utf-8')
+            s = bytes(mv[off : end - 1]).decode('utf-8')
             if bound and len(s) > bound:
                 raise DeserializationError(f'string longer than its bound {bound}')
             return s, end
+
         return read_string
     if base == 'byte':
+
         def read_byte(mv: memoryview, off: int) -> tuple[bytes, int]:
             if off >= len(mv):
                 raise DeserializationError('truncated')
-            return bytes(mv[off:off + 1]), off + 1
+            return bytes(mv[off : off + 1]), off + 1
+
         return read_byte
     if base == 'bool':
+
         def read_bool(mv: memoryview, off: int) -> tuple[bool, int]:
             if off >= len(mv):
                 raise DeserializationError('truncated')
@@ -663,6 +702,7 @@ def _make_scalar_reader(ft: FieldType, e: str) -> Reader:
             if b > 1:
                 raise DeserializationError(f'bool byte {b}')
             return bool(b), off + 1
+
         return read_bool
     st = struct.Struct(e + PRIMITIVES[base][0])
     size = st.size
@@ -671,6 +711,7 @@ def _make_scalar_reader(ft: FieldType, e: str) -> Reader:
     def read_prim(mv: memoryview, off: int) -> tuple[Any, int]:
         off += (-off) & (size - 1)
         return unpack(mv, off)[0], off + size
+
     return read_prim
 
 
@@ -722,6 +763,7 @@ def _make_field_reader(ft: FieldType, e: str) -> Reader:
                 if swap and size > 1:
                     val.byteswap()
             return val, end
+
         return read_prim_array
 
     el = _make_scalar_reader(FieldType(ft.base, ft.string_bound), e)
@@ -734,6 +776,7 @@ def _make_field_reader(ft: FieldType, e: str) -> Reader:
             v, off = el(mv, off)
             out.append(v)
         return out, off
+
     return read_array
 
 
@@ -755,6 +798,7 @@ def _reader_for(name: str, e: str) -> Reader:
         if empty:
             off += 1
         return msg, off
+
     _READERS[key] = read_msg
     parts.extend((f, _make_field_reader(ft, e)) for f, ft in spec.fields)
     return read_msg
@@ -772,7 +816,8 @@ def deserialize(data: bytes | bytearray | memoryview, type_name: Any) -> Any:
     kind = mv[1]
     if mv[0] != 0 or kind not in (0, 1):
         raise DeserializationError(
-            f'{name}: encapsulation {bytes(mv[:2]).hex()} is not plain CDR (XCDR1)')
+            f'{name}: encapsulation {bytes(mv[:2]).hex()} is not plain CDR (XCDR1)'
+        )
     e = '<' if kind == 1 else '>'
     try:
         msg, _ = _reader_for(name, e)(mv[4:], 0)

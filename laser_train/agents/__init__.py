@@ -1,4 +1,5 @@
 """Agent registry: ``make_agent(cfg, obs_dim, action_dim)``; one module per agent, imported on use."""
+
 from __future__ import annotations
 
 import importlib
@@ -23,4 +24,6 @@ def make_agent(cfg: Config, obs_dim: int, action_dim: int, **kw) -> Agent:
     if cfg.agent not in REGISTRY:
         raise ValueError(f"unknown agent {cfg.agent!r}; choose from {', '.join(REGISTRY)}")
     module, cls = REGISTRY[cfg.agent]
-    return getattr(importlib.import_module(f"{__name__}.{module}"), cls)(cfg, obs_dim, action_dim, **kw)
+    return getattr(importlib.import_module(f"{__name__}.{module}"), cls)(
+        cfg, obs_dim, action_dim, **kw
+    )

@@ -4,6 +4,7 @@ An agent is an ``nn.Module`` whose ``policy`` (a ``ChunkPolicy``) is the only pa
 needs; everything else (critics, target critics, base flow) is training state. ``update(batch)``
 performs one gradient step on all components at once and returns scalar metrics.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -22,27 +23,56 @@ from ..policy import ChunkPolicy, PolicySpec
 class Agent(nn.Module):
     name = "agent"
 
-    def __init__(self, cfg: Config, obs_dim: int, action_dim: int, *, latent_policy: bool,
-                 latent_map: str = "project", control_dt: float = 0.05, acting: str = "flow",
-                 latent_prior: str = "ball", num_samples: int = 0, latent_scale: float = 0.0,
-                 edit_scale: float = 0.0):
+    def __init__(
+        self,
+        cfg: Config,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        latent_policy: bool,
+        latent_map: str = "project",
+        control_dt: float = 0.05,
+        acting: str = "flow",
+        latent_prior: str = "ball",
+        num_samples: int = 0,
+        latent_scale: float = 0.0,
+        edit_scale: float = 0.0,
+    ):
         super().__init__()
-        if cfg.max_grad_norm <= 0:   # an unresolved config (tests, notebooks): Table 1's value
-            cfg = dataclasses.replace(cfg, max_grad_norm=1.0 if cfg.agent in ("qam", "qam-e") else 10.0)
-        unset = {k: v for k, v in choice_defaults(cfg.agent, cfg.variant).items() if not getattr(cfg, k)}
-        if unset:                    # likewise: the variant's choices
+        if cfg.max_grad_norm <= 0:  # an unresolved config (tests, notebooks): Table 1's value
+            cfg = dataclasses.replace(
+                cfg, max_grad_norm=1.0 if cfg.agent in ("qam", "qam-e") else 10.0
+            )
+        unset = {
+            k: v for k, v in choice_defaults(cfg.agent, cfg.variant).items() if not getattr(cfg, k)
+        }
+        if unset:  # likewise: the variant's choices
             cfg = dataclasses.replace(cfg, **unset)
         self.cfg = cfg
         h = cfg.horizon
         d = h * action_dim
         radius = cfg.ball_radius if cfg.ball_radius > 0 else ball_radius(d)
-        self.spec = PolicySpec(agent=self.name, obs_dim=obs_dim, action_dim=action_dim, horizon=h,
-                               latent_dim=d, ball_radius=radius, sigma0=base_sigma0(d, radius, cfg.sigma0_p),
-                               flow_steps=cfg.flow_steps, hidden_dims=tuple(cfg.hidden_dims),
-                               latent_policy=latent_policy, latent_map=latent_map, env=cfg.env,
-                               control_dt=control_dt, acting=acting, latent_prior=latent_prior,
-                               num_samples=num_samples, num_critics=cfg.num_critics if acting == "rejection" else 0,
-                               latent_scale=latent_scale, edit_scale=edit_scale)
+        self.spec = PolicySpec(
+            agent=self.name,
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            horizon=h,
+            latent_dim=d,
+            ball_radius=radius,
+            sigma0=base_sigma0(d, radius, cfg.sigma0_p),
+            flow_steps=cfg.flow_steps,
+            hidden_dims=tuple(cfg.hidden_dims),
+            latent_policy=latent_policy,
+            latent_map=latent_map,
+            env=cfg.env,
+            control_dt=control_dt,
+            acting=acting,
+            latent_prior=latent_prior,
+            num_samples=num_samples,
+            num_critics=cfg.num_critics if acting == "rejection" else 0,
+            latent_scale=latent_scale,
+            edit_scale=edit_scale,
+        )
         self.policy = ChunkPolicy(self.spec)
 
     # -- execution ------------------------------------------------------------------------------
@@ -52,10 +82,16 @@ class Agent(nn.Module):
         for ``fused``. The backward pass and the optimiser step run outside it, in fp32."""
         stack = contextlib.ExitStack()
         device = torch.device(self.cfg.device).type
-        precision = self.cfg.precision if self.cfg.precision != "auto" else default_precision(self.cfg.device)
+        precision = (
+            self.cfg.precision
+            if self.cfg.precision != "auto"
+            else default_precision(self.cfg.device)
+        )
         if precision == "bf16":
             stack.enter_context(torch.autocast(device, dtype=torch.bfloat16))
-        stack.enter_context(kernels.use(self.cfg.fused and device == "cpu" and getattr(self, "fused_ok", True)))
+        stack.enter_context(
+            kernels.use(self.cfg.fused and device == "cpu" and getattr(self, "fused_ok", True))
+        )
         return stack
 
     # -- optimisation -----------------------------------------------------------------------------
@@ -115,7 +151,9 @@ class Agent(nn.Module):
         metrics.update({f"loss/{k}": v.detach() for k, v in losses.items()})
         return metrics
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    def losses(
+        self, batch: dict[str, torch.Tensor]
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """Every network's loss on one batch (named as in ``networks()``) and extra metrics."""
         raise NotImplementedError
 
@@ -134,9 +172,15 @@ class Agent(nn.Module):
         """Polyak ``phi' <- phi' + tau (phi - phi')`` of the target critic (agents that have one)."""
         target = getattr(self, "target_critic", None)
         if target is not None:
-            torch._foreach_lerp_(list(target.parameters()), list(self.critic.parameters()), self.cfg.tau)
+            torch._foreach_lerp_(
+                list(target.parameters()), list(self.critic.parameters()), self.cfg.tau
+            )
 
     # -- bookkeeping --------------------------------------------------------------------------------
     def policy_metadata(self) -> dict[str, Any]:
-        return {"agent": self.name, "variant": self.cfg.variant if self.name == "laser" else "",
-                "extraction": getattr(self, "extraction", ""), "config": self.cfg.to_json()}
+        return {
+            "agent": self.name,
+            "variant": self.cfg.variant if self.name == "laser" else "",
+            "extraction": getattr(self, "extraction", ""),
+            "config": self.cfg.to_json(),
+        }

@@ -3,6 +3,7 @@
 The latent prior is ``q_L = U(B_l^d)`` (not a Gaussian), so this is exactly LASER's decoder and
 the BC row of every comparison. Acting samples ``z ~ q_L`` (or ``z = 0``), decodes, clips.
 """
+
 from __future__ import annotations
 
 import torch
@@ -11,7 +12,9 @@ from ..flows import sample_uniform_ball
 from .base import Agent
 
 
-def decoder_flow_matching_loss(policy, s: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def decoder_flow_matching_loss(
+    policy, s: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
     """Eq. (8): ``E |v_dec(x_t, t; s) - (x1 - x0)|^2``, ``x0 ~ q_L``, ``x1 = a`` (clipped to ±(1-1e-5)),
     ``x_t = (1-t) x0 + t x1``, ``t ~ U[0, 1]``. ``q_L`` is the policy spec's ``latent_prior``: the
     ball ``U(B_l^d)`` (LASER, BC, ReFORM) or ``N(0, I)`` (FQL and the other Gaussian-latent baselines).
@@ -43,5 +46,7 @@ class BCAgent(Agent):
 
     def update(self, batch):
         with self.compute():
-            loss = decoder_flow_matching_loss(self.policy, batch["observations"], batch["actions"], batch["valid"])
+            loss = decoder_flow_matching_loss(
+                self.policy, batch["observations"], batch["actions"], batch["valid"]
+            )
         return self.optimize({"decoder": loss})

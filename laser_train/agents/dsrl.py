@@ -25,6 +25,7 @@ uniformly from the policy's box ``[-sigma_z, sigma_z]^d``, and the actor maximis
 Acting (``PolicySpec.acting = 'squashed_gaussian'``): ``eps ~ N(0, I)`` (or ``0``),
 ``z = sigma_z tanh(mu(s) + sigma(s) eps)``, ``a = clip(mu_dec(z; s))``.
 """
+
 from __future__ import annotations
 
 import copy
@@ -41,11 +42,14 @@ from .critic import chunked_td_loss
 from .laser import _frozen
 
 
-def squashed_gaussian_log_prob(u: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor,
-                               scale: float) -> torch.Tensor:
+def squashed_gaussian_log_prob(
+    u: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor, scale: float
+) -> torch.Tensor:
     """``log pi(z | s)`` of ``z = scale * tanh(u)``, ``u ~ N(mu, exp(log_std)^2)``: the Gaussian log
     density minus ``log |dz/du| = sum log(scale (1 - tanh(u)^2))`` (computed stably)."""
-    gauss = (-0.5 * ((u - mu) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    gauss = (-0.5 * ((u - mu) / log_std.exp()).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(
+        -1
+    )
     log_det = (math.log(scale) + 2 * (math.log(2.0) - u - nn.functional.softplus(-2 * u))).sum(-1)
     return gauss - log_det
 
@@ -58,8 +62,9 @@ class Temperature(nn.Module):
         self.log_alpha = nn.Parameter(torch.zeros(()))
 
 
-def temperature_loss(log_alpha: torch.Tensor, logp: torch.Tensor, target_entropy: float,
-                     form: str = "alpha") -> torch.Tensor:
+def temperature_loss(
+    log_alpha: torch.Tensor, logp: torch.Tensor, target_entropy: float, form: str = "alpha"
+) -> torch.Tensor:
     """SAC's temperature loss with ``H = -E[log pi]`` frozen: ``alpha (H - H*)`` (``'alpha'``, the
     DSRL and QAM-E code's) or ``log alpha (H - H*)`` (``'log_alpha'``); the same fixed point, the
     ``'alpha'`` gradient in ``log alpha`` is ``alpha`` times the other."""
@@ -76,23 +81,37 @@ class DSRLAgent(Agent):
     name = "dsrl"
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
-        super().__init__(cfg, obs_dim, action_dim, latent_policy=False, acting="squashed_gaussian",
-                         latent_prior="gaussian", latent_scale=float(cfg.dsrl_sigma_z), **kw)
+        super().__init__(
+            cfg,
+            obs_dim,
+            action_dim,
+            latent_policy=False,
+            acting="squashed_gaussian",
+            latent_prior="gaussian",
+            latent_scale=float(cfg.dsrl_sigma_z),
+            **kw,
+        )
         d = self.spec.latent_dim
         self.sigma_z = float(cfg.dsrl_sigma_z)
         if self.sigma_z <= 0:
             raise ValueError("dsrl_sigma_z must be > 0 (Table 3; resolve the config first)")
         self.target_entropy = target_entropy(cfg.dsrl_target_entropy, cfg.dsrl_entropy_per_dim, d)
-        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)          # Q^A(s, a)
+        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)  # Q^A(s, a)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         # Q^W(s, z) only for noise aliasing; the code's DSRL has none
-        self.latent_critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics) if cfg.dsrl_latent_critic else None
+        self.latent_critic = (
+            Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics) if cfg.dsrl_latent_critic else None
+        )
         self.temperature = Temperature()
         self.make_optimizer()
 
     def networks(self):
-        nets = {"decoder": self.policy.decoder, "critic": self.critic, "latent_actor": self.policy.latent_actor,
-                "temperature": self.temperature}
+        nets = {
+            "decoder": self.policy.decoder,
+            "critic": self.critic,
+            "latent_actor": self.policy.latent_actor,
+            "temperature": self.temperature,
+        }
         if self.latent_critic is not None:
             nets["latent_critic"] = self.latent_critic
         return nets
@@ -101,14 +120,18 @@ class DSRLAgent(Agent):
         """``z ~ pi_L(.|s)`` by reparameterisation, and ``log pi_L(z|s)``."""
         mu, log_std = self.policy.latent_actor(s)
         u = mu + log_std.exp() * torch.randn_like(mu)
-        return self.sigma_z * torch.tanh(u), squashed_gaussian_log_prob(u, mu, log_std, self.sigma_z)
+        return self.sigma_z * torch.tanh(u), squashed_gaussian_log_prob(
+            u, mu, log_std, self.sigma_z
+        )
 
     def critic_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
         s_next = batch["next_observations"]
         with torch.no_grad():
             eps = torch.randn(s_next.shape[0], self.spec.latent_dim, device=s_next.device)
             a_next, _ = self.policy.act_from_noise(s_next, eps)
-        return chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
+        return chunked_td_loss(
+            self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode
+        )
 
     def latent_critic_loss(self, s: torch.Tensor) -> torch.Tensor:
         """Noise aliasing: ``mean_{k,b} (Q^W_k(s, z) - Qbar^A(s, clip(mu_dec(z; s))))^2``, ``z`` uniform in the box."""
@@ -133,15 +156,29 @@ class DSRLAgent(Agent):
         alpha = self.temperature.log_alpha.exp()
         q = self.latent_q(s, z)
         actor = (alpha.detach() * logp - q).mean()
-        temp = temperature_loss(self.temperature.log_alpha, logp, self.target_entropy, self.cfg.sac_alpha_loss)
-        return actor, temp, {"policy_q": q.detach().mean(), "entropy": -logp.detach().mean(), "alpha": alpha.detach()}
+        temp = temperature_loss(
+            self.temperature.log_alpha, logp, self.target_entropy, self.cfg.sac_alpha_loss
+        )
+        return (
+            actor,
+            temp,
+            {
+                "policy_q": q.detach().mean(),
+                "entropy": -logp.detach().mean(),
+                "alpha": alpha.detach(),
+            },
+        )
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]
         critic_loss, info = self.critic_loss(batch)
         actor_loss, temp_loss, ainfo = self.actor_losses(s)
-        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                  "critic": critic_loss, "latent_actor": actor_loss, "temperature": temp_loss}
+        losses = {
+            "decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+            "critic": critic_loss,
+            "latent_actor": actor_loss,
+            "temperature": temp_loss,
+        }
         if self.latent_critic is not None:
             losses["latent_critic"] = self.latent_critic_loss(s)
         return losses, {**info, **ainfo}

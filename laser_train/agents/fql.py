@@ -22,6 +22,7 @@ Where the paper and the FQL code differ, and what is followed here:
 * the FQL code's critic is 2 members with a plain (min or mean) backup; the paper runs every
   baseline with Table 1's 8-member mean ensemble and Table 2's pessimistic backup: the paper's.
 """
+
 from __future__ import annotations
 
 import copy
@@ -50,18 +51,29 @@ class FQLAgent(Agent):
     name = "fql"
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
-        super().__init__(cfg, obs_dim, action_dim, latent_policy=False, acting="one_step",
-                         latent_prior="gaussian", **kw)
+        super().__init__(
+            cfg,
+            obs_dim,
+            action_dim,
+            latent_policy=False,
+            acting="one_step",
+            latent_prior="gaussian",
+            **kw,
+        )
         d = self.spec.latent_dim
         self.alpha = float(cfg.fql_alpha)
         if self.alpha <= 0:
             raise ValueError("fql_alpha must be > 0 (Table 3; resolve the config first)")
-        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)     # Q_k(s, a) -> (K, B)
+        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)  # Q_k(s, a) -> (K, B)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.make_optimizer()
 
     def networks(self):
-        return {"decoder": self.policy.decoder, "onestep": self.policy.onestep, "critic": self.critic}
+        return {
+            "decoder": self.policy.decoder,
+            "onestep": self.policy.onestep,
+            "critic": self.critic,
+        }
 
     def sample_noise(self, n: int, device=None) -> torch.Tensor:
         """``z ~ q_L = N(0, I_d)``."""
@@ -70,8 +82,12 @@ class FQLAgent(Agent):
     def critic_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
         s_next = batch["next_observations"]
         with torch.no_grad():
-            a_next, _ = self.policy.act_from_noise(s_next, self.sample_noise(s_next.shape[0], s_next.device))
-        return chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
+            a_next, _ = self.policy.act_from_noise(
+                s_next, self.sample_noise(s_next.shape[0], s_next.device)
+            )
+        return chunked_td_loss(
+            self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode
+        )
 
     def actor_loss(self, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """Eq. 51 on ``z ~ N(0, I)``; the critic enters frozen (its parameters get no gradient)."""
@@ -81,14 +97,19 @@ class FQLAgent(Agent):
         a_pi = self.policy.onestep(s, z)
         q = _frozen(self.critic)(s, a_pi.clamp(-1.0, 1.0)).mean(0)
         distill = distillation_loss(a_pi, a_flow)
-        return onestep_policy_loss(q, distill, self.alpha), {"policy_q": q.detach().mean(),
-                                                              "distill": distill.detach()}
+        return onestep_policy_loss(q, distill, self.alpha), {
+            "policy_q": q.detach().mean(),
+            "distill": distill.detach(),
+        }
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         """Decoder flow matching, chunked TD, eq. 51 (``Agent.update`` takes one step on their sum)."""
         s = batch["observations"]
         critic_loss, info = self.critic_loss(batch)
         actor_loss, actor_info = self.actor_loss(s)
-        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                  "critic": critic_loss, "onestep": actor_loss}
+        losses = {
+            "decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+            "critic": critic_loss,
+            "onestep": actor_loss,
+        }
         return losses, {**info, **actor_info}

@@ -23,6 +23,7 @@ The critic's backup is chunked like every agent of the paper (Table 2's ``h``):
 The code's ``kappa = 0.9`` and ``N = 32`` (the paper gives neither) are followed
 (``iql_expectile``, ``ifql_samples``).
 """
+
 from __future__ import annotations
 
 import copy
@@ -43,7 +44,9 @@ def expectile_loss(u: torch.Tensor, kappa: float) -> torch.Tensor:
     return (weight * u.pow(2)).mean()
 
 
-def iql_critic_target(v_next: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor) -> torch.Tensor:
+def iql_critic_target(
+    v_next: torch.Tensor, rewards: torch.Tensor, discounts: torch.Tensor
+) -> torch.Tensor:
     """Eq. 53's target with chunking: ``R^(n) + gamma^n mask V(s')``."""
     return rewards + discounts * v_next
 
@@ -58,13 +61,23 @@ class IFQLAgent(Agent):
     name = "ifql"
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
-        super().__init__(cfg, obs_dim, action_dim, latent_policy=False, acting="rejection",
-                         latent_prior="gaussian", num_samples=cfg.ifql_samples, **kw)
+        super().__init__(
+            cfg,
+            obs_dim,
+            action_dim,
+            latent_policy=False,
+            acting="rejection",
+            latent_prior="gaussian",
+            num_samples=cfg.ifql_samples,
+            **kw,
+        )
         self.spec = dataclasses.replace(self.spec, rejection_q=cfg.ifql_select)
-        self.policy = ChunkPolicy(self.spec)   # rebuilt: the spec the policy file carries
-        self.critic = self.policy.critic                                   # acts too (eq. 55)
+        self.policy = ChunkPolicy(self.spec)  # rebuilt: the spec the policy file carries
+        self.critic = self.policy.critic  # acts too (eq. 55)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        self.value = EnsembleMLP(1, obs_dim, 1, cfg.hidden_dims, layer_norm=True)   # V(s), critic-style net
+        self.value = EnsembleMLP(
+            1, obs_dim, 1, cfg.hidden_dims, layer_norm=True
+        )  # V(s), critic-style net
         self.kappa = float(cfg.iql_expectile)
         self.make_optimizer()
 
@@ -78,10 +91,12 @@ class IFQLAgent(Agent):
         """Eq. 53 (chunked): ``mean_{k,b} (Q_k(s, a) - R^(n) - gamma^n mask V(s'))^2``."""
         s = batch["observations"]
         with torch.no_grad():
-            target = iql_critic_target(self.v(batch["next_observations"]), batch["rewards"], batch["discounts"])
+            target = iql_critic_target(
+                self.v(batch["next_observations"]), batch["rewards"], batch["discounts"]
+            )
         q = self.critic(s, batch["actions"].reshape(s.shape[0], -1))
         sq = (q - target).pow(2)
-        if "weight" in batch:   # 0 for a chunk across an episode end (chunk_targets='whole-chunk')
+        if "weight" in batch:  # 0 for a chunk across an episode end (chunk_targets='whole-chunk')
             sq = sq * batch["weight"]
         return sq.mean(), {"q_mean": q.detach().mean(), "target_q_mean": target.mean()}
 
@@ -90,8 +105,11 @@ class IFQLAgent(Agent):
         s = batch["observations"]
         with torch.no_grad():
             qs = self.target_critic(s, batch["actions"].reshape(s.shape[0], -1))
-            q = value_target(qs, self.cfg.rho if self.cfg.ifql_value_target == "pessimistic" else 0.0,
-                             self.cfg.std_mode)
+            q = value_target(
+                qs,
+                self.cfg.rho if self.cfg.ifql_value_target == "pessimistic" else 0.0,
+                self.cfg.std_mode,
+            )
         v = self.v(s)
         return expectile_loss(q - v, self.kappa), {"v_mean": v.detach().mean()}
 
@@ -99,6 +117,9 @@ class IFQLAgent(Agent):
         s = batch["observations"]
         critic_loss, info = self.critic_loss(batch)
         value_loss, vinfo = self.value_loss(batch)
-        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                  "critic": critic_loss, "value": value_loss}
+        losses = {
+            "decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+            "critic": critic_loss,
+            "value": value_loss,
+        }
         return losses, {**info, **vinfo}

@@ -55,6 +55,7 @@ Choices the paper leaves open, fixed here:
 * ``bptt``: eq. 12's entropy is that of ``mu_pol`` before the projection (the projected law has no
   density on the sphere); the ``projected_fraction`` metric is the acting path's (ODE at ``s'``).
 """
+
 from __future__ import annotations
 
 import copy
@@ -70,15 +71,19 @@ from .base import Agent
 from .bc import decoder_flow_matching_loss
 from .critic import chunked_td_loss, ensemble_std, pessimistic_td_target  # noqa: F401  (eq. 2 / 48)
 
-Velocity = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x, t) -> v; t a float or a (n, 1) tensor
+Velocity = Callable[
+    [torch.Tensor, torch.Tensor], torch.Tensor
+]  # (x, t) -> v; t a float or a (n, 1) tensor
 
 
 # ---------------------------------------------------------------------------------------------------
 # 2. base flow q_B -> q_L
 # ---------------------------------------------------------------------------------------------------
 
-def base_flow_matching_loss(v_base: nn.Module, n: int, d: int, radius: float, sigma0: float,
-                            device=None) -> torch.Tensor:
+
+def base_flow_matching_loss(
+    v_base: nn.Module, n: int, d: int, radius: float, sigma0: float, device=None
+) -> torch.Tensor:
     """Alg. 1 l.13-18: ``E |v_base(x_t, t) - (x1 - x0)|^2`` with ``x0 ~ q_B = N(0, sigma0^2 I)``,
     ``x1 ~ q_L^unif = U(B_l^d)``, ``x_t = (1-t) x0 + t x1``, ``t ~ U[0, 1]``. State-independent."""
     x0 = sigma0 * torch.randn(n, d, device=device)
@@ -99,6 +104,7 @@ def base_flow_matching_loss(v_base: nn.Module, n: int, d: int, radius: float, si
 # 4. latent policy: adjoint matching
 # ---------------------------------------------------------------------------------------------------
 
+
 def am_schedule(steps: int, sigma0: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Times ``t_i = i/N`` and the memoryless noise ``sigma_i = sigma0 sqrt(2 (1 - t_i + dt) / (t_i + dt))``.
 
@@ -111,14 +117,17 @@ def am_schedule(steps: int, sigma0: float, device=None) -> tuple[torch.Tensor, t
     return t, sigma0 * torch.sqrt(2 * (1 - t + dt) / (t + dt))
 
 
-def memoryless_sde_step(w: torch.Tensor, v: torch.Tensor, t: float, sigma: float, dt: float,
-                        noise: torch.Tensor) -> torch.Tensor:
+def memoryless_sde_step(
+    w: torch.Tensor, v: torch.Tensor, t: float, sigma: float, dt: float, noise: torch.Tensor
+) -> torch.Tensor:
     """One Euler-Maruyama step of eq. 16 as discretised by eq. 49 (docs/algorithm.md):
     ``w + dt (2 v - w/(t + dt)) + sqrt(dt) sigma n``."""
     return w + dt * (2 * v - w / (t + dt)) + math.sqrt(dt) * sigma * noise
 
 
-def clip_terminal_adjoint(g: torch.Tensor, mode: str = "norm", quantile: float = 0.9) -> torch.Tensor:
+def clip_terminal_adjoint(
+    g: torch.Tensor, mode: str = "norm", quantile: float = 0.9
+) -> torch.Tensor:
     """Reward clipping (App. D, after [16]). ``norm``: samples whose L2 norm exceeds the batch's
     ``quantile`` are rescaled to that norm, direction kept; ``element``: every entry is clipped to
     the ``quantile`` of the absolute entries; ``off``: unchanged."""
@@ -132,8 +141,9 @@ def clip_terminal_adjoint(g: torch.Tensor, mode: str = "norm", quantile: float =
     return g * torch.clamp(thr / norm.clamp_min(1e-12), max=1.0)
 
 
-def lean_adjoint(v_base: Velocity, ws: torch.Tensor, g_final: torch.Tensor, ts: torch.Tensor,
-                 dt: float) -> torch.Tensor:
+def lean_adjoint(
+    v_base: Velocity, ws: torch.Tensor, g_final: torch.Tensor, ts: torch.Tensor, dt: float
+) -> torch.Tensor:
     """Eq. 19 integrated backwards by eq. 50: ``g_i = g_{i+1} + dt * VJP(b_i, g_{i+1})`` at ``w_i``,
     ``b_i(w) = 2 v_base(w, t_i + dt) - w / (t_i + dt)`` (1/t and the network's time at the right end
     of the step, docs/algorithm.md). ``ws`` is ``(N, B, d)`` = ``w_0..w_{N-1}``; returns ``g_0..g_{N-1}``.
@@ -149,14 +159,19 @@ def lean_adjoint(v_base: Velocity, ws: torch.Tensor, g_final: torch.Tensor, ts: 
         t = float(ts[i]) + dt
         with torch.enable_grad():
             w = ws[i].detach().requires_grad_(True)
-            vjp, = torch.autograd.grad(v_base(w, t), w, grad_outputs=g)
+            (vjp,) = torch.autograd.grad(v_base(w, t), w, grad_outputs=g)
         g = g + dt * (2 * vjp - g / t)
         out[i] = g
     return torch.stack(out)
 
 
-def adjoint_matching_loss(v_pol_all: torch.Tensor, v_base_all: torch.Tensor, gs: torch.Tensor,
-                          sigmas: torch.Tensor, scale: str = "mean") -> torch.Tensor:
+def adjoint_matching_loss(
+    v_pol_all: torch.Tensor,
+    v_base_all: torch.Tensor,
+    gs: torch.Tensor,
+    sigmas: torch.Tensor,
+    scale: str = "mean",
+) -> torch.Tensor:
     """Eq. 20 with eq. 18, Alg. 1 l.25: ``mean_batch (1/(2N)) sum_i |(2/sigma_i)(v_pol - v*_i)|^2``,
     ``v*_i = v_base(w_i, t_i) - sigma_i^2 g_i / 2``, computed as ``(2/sigma_i)(v_pol - v_base) + sigma_i g_i``.
     ``scale = 'sum'``: ``mean_batch sum_i |...|^2`` (the authors' code; ``2N`` times larger).
@@ -180,12 +195,13 @@ def normalise_adjoint(g: torch.Tensor, inv_alpha: float) -> torch.Tensor:
 # the `bptt` variant: entropy by the continuity equation (eq. 12)
 # ---------------------------------------------------------------------------------------------------
 
+
 def input_jacobian(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``J[b, j, k] = dv_j / dx_k`` per row, differentiable (``create_graph``): ``d`` VJPs batched in
     one backward call (``is_grads_batched``)."""
     b, d = x.shape
     eye = torch.eye(d, dtype=x.dtype, device=x.device).unsqueeze(1).expand(d, b, d)
-    jac, = torch.autograd.grad(v, x, grad_outputs=eye, is_grads_batched=True, create_graph=True)
+    (jac,) = torch.autograd.grad(v, x, grad_outputs=eye, is_grads_batched=True, create_graph=True)
     return jac.transpose(0, 1)  # (d, B, d) [j, b, k] -> (B, d, d)
 
 
@@ -195,26 +211,29 @@ def divergence(v: torch.Tensor, x: torch.Tensor, exact: bool = True) -> torch.Te
     if exact:
         return input_jacobian(v, x).diagonal(dim1=1, dim2=2).sum(-1)
     eps = torch.randint(0, 2, x.shape, device=x.device).to(x.dtype) * 2 - 1
-    vjp, = torch.autograd.grad(v, x, grad_outputs=eps, create_graph=True)
+    (vjp,) = torch.autograd.grad(v, x, grad_outputs=eps, create_graph=True)
     return (vjp * eps).sum(-1)
 
 
 def gaussian_neg_log_prob(w: torch.Tensor, sigma0: float) -> torch.Tensor:
     """``-log q_B(w)`` for ``q_B = N(0, sigma0^2 I_d)``."""
     d = w.shape[-1]
-    return 0.5 * d * math.log(2 * math.pi * sigma0 ** 2) + w.pow(2).sum(-1) / (2 * sigma0 ** 2)
+    return 0.5 * d * math.log(2 * math.pi * sigma0**2) + w.pow(2).sum(-1) / (2 * sigma0**2)
 
 
 ENTROPY_ESTIMATORS = ("trace", "hutchinson")
 
 
-def flow_with_entropy(velocity: Callable, w: torch.Tensor, steps: int, sigma0: float,
-                      estimator: str = "trace") -> tuple[torch.Tensor, torch.Tensor]:
+def flow_with_entropy(
+    velocity: Callable, w: torch.Tensor, steps: int, sigma0: float, estimator: str = "trace"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``mu_pol(w)`` by eq. 47 and the per-sample entropy term of eq. 12,
     ``-log q_B(w) + sum_k dt * div v(x_k, t_k)`` (the continuity equation, Euler in time), with the
     exact Jacobian trace (``trace``, small ``d``) or one-probe Hutchinson (``hutchinson``)."""
     if estimator not in ENTROPY_ESTIMATORS:
-        raise ValueError(f"entropy estimator must be one of {ENTROPY_ESTIMATORS}, got {estimator!r}")
+        raise ValueError(
+            f"entropy estimator must be one of {ENTROPY_ESTIMATORS}, got {estimator!r}"
+        )
     dt = 1.0 / steps
     x = w if w.requires_grad else w.requires_grad_(True)
     ent = gaussian_neg_log_prob(w.detach(), sigma0)
@@ -236,35 +255,48 @@ def _frozen(module: nn.Module) -> Callable:
 # the agent
 # ---------------------------------------------------------------------------------------------------
 
+
 class LaserAgent(Agent):
     name = "laser"
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
         # bptt only: how eq. 12's volume change is computed (flow_with_entropy); not a Config field
         self.entropy_estimator = kw.pop("entropy_estimator", "trace")
-        super().__init__(cfg, obs_dim, action_dim, latent_policy=True,
-                         latent_map="tanh_squash" if cfg.extraction == "no-entropy" else "project", **kw)
+        super().__init__(
+            cfg,
+            obs_dim,
+            action_dim,
+            latent_policy=True,
+            latent_map="tanh_squash" if cfg.extraction == "no-entropy" else "project",
+            **kw,
+        )
         self.extraction = cfg.extraction
         # bptt differentiates a divergence (create_graph): the fused kernels' exact double-backward
         # fallback recomputes every layer in ATen and measured far slower than plain ATen there
         self.fused_ok = cfg.extraction != "bptt"
         d = self.spec.latent_dim
         self.alpha = 1.0 / cfg.inv_alpha
-        self.base = VelocityField(d, 0, cfg.hidden_dims)                       # v_base(w, t)
-        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)     # Q_k(s, a) -> (K, B)
-        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)  # Polyak, not optimised
+        self.base = VelocityField(d, 0, cfg.hidden_dims)  # v_base(w, t)
+        self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)  # Q_k(s, a) -> (K, B)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(
+            False
+        )  # Polyak, not optimised
         # base used inside adjoint matching: the current network (default) or an EMA copy
         self.base_ema = copy.deepcopy(self.base).requires_grad_(False) if cfg.base_ema > 0 else None
         ts, sigmas = am_schedule(cfg.flow_steps, self.spec.sigma0)
         self.register_buffer("am_t", ts, persistent=False)
         self.register_buffer("am_sigma", sigmas, persistent=False)
-        self._am_t = ts.tolist()          # python floats for the per-step loops (no tensor syncs)
+        self._am_t = ts.tolist()  # python floats for the per-step loops (no tensor syncs)
         self._am_sigma = sigmas.tolist()
         self.make_optimizer()
 
     def networks(self):
-        return {"decoder": self.policy.decoder, "base": self.base, "critic": self.critic,
-                "latent_policy": self.policy.latent_policy}
+        return {
+            "decoder": self.policy.decoder,
+            "base": self.base,
+            "critic": self.critic,
+            "latent_policy": self.policy.latent_policy,
+        }
 
     @property
     def am_base(self) -> VelocityField:
@@ -276,11 +308,14 @@ class LaserAgent(Agent):
 
     # -- 1. decoder (eq. 8) and 2. base flow -------------------------------------------------------
     def decoder_loss(self, batch) -> torch.Tensor:
-        return decoder_flow_matching_loss(self.policy, batch["observations"], batch["actions"], batch["valid"])
+        return decoder_flow_matching_loss(
+            self.policy, batch["observations"], batch["actions"], batch["valid"]
+        )
 
     def base_loss(self, n: int, device=None) -> torch.Tensor:
-        return base_flow_matching_loss(self.base, n, self.spec.latent_dim, self.spec.ball_radius,
-                                       self.spec.sigma0, device)
+        return base_flow_matching_loss(
+            self.base, n, self.spec.latent_dim, self.spec.ball_radius, self.spec.sigma0, device
+        )
 
     @torch.no_grad()
     def base_ode(self, w: torch.Tensor) -> torch.Tensor:
@@ -289,9 +324,14 @@ class LaserAgent(Agent):
 
     # -- the rollouts -------------------------------------------------------------------------------
     @torch.no_grad()
-    def policy_paths(self, s: torch.Tensor, w0: torch.Tensor, s_next: torch.Tensor | None = None,
-                     w0_next: torch.Tensor | None = None, noise: torch.Tensor | None = None
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def policy_paths(
+        self,
+        s: torch.Tensor,
+        w0: torch.Tensor,
+        s_next: torch.Tensor | None = None,
+        w0_next: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """The two latent rollouts of an adjoint-matching update, one ``v_pol`` call per step on 2B rows.
 
         * rows ``[:B]``: the memoryless SDE (eq. 16, discretised by eq. 49) at ``s`` from ``w0 ~ q_B``,
@@ -323,16 +363,23 @@ class LaserAgent(Agent):
             z = z + dt * v_pol(z, t, s_next)
         return torch.stack(ws), w_final, z
 
-    def latent_q(self, w: torch.Tensor, s: torch.Tensor, project: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    def latent_q(
+        self, w: torch.Tensor, s: torch.Tensor, project: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The latent-space Q (eq. 7): ``Qbar(s, clip(mu_dec(proj(w); s)))``, ``Qbar`` the ensemble mean
         of the online critic (``adjoint_critic = 'online'``) or of the target critic (``'target'``);
         and which ``w`` needed projection. ``project=False``: ``w`` is already in the ball."""
         critic = self.target_critic if self.cfg.adjoint_critic == "target" else self.critic
-        z, outside = self.policy.to_ball(w) if project else (w, torch.zeros(w.shape[0], dtype=torch.bool, device=w.device))
+        z, outside = (
+            self.policy.to_ball(w)
+            if project
+            else (w, torch.zeros(w.shape[0], dtype=torch.bool, device=w.device))
+        )
         return critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0), outside
 
-    def terminal_adjoint(self, w_final: torch.Tensor, s: torch.Tensor,
-                         latent_q: Callable | None = None) -> tuple[torch.Tensor, dict]:
+    def terminal_adjoint(
+        self, w_final: torch.Tensor, s: torch.Tensor, latent_q: Callable | None = None
+    ) -> tuple[torch.Tensor, dict]:
         """Alg. 1 l.22: ``g_N = -(1/alpha) grad_w Qbar(s, clip(mu_dec(proj(w_N); s)))`` w.r.t. ``w_N``
         only (through the decoder's 10 steps, no parameter gradients), then reward clipping.
 
@@ -350,20 +397,33 @@ class LaserAgent(Agent):
             else:
                 w = w_final.detach().requires_grad_(True)
                 q, outside = (latent_q or self.latent_q)(w, s)
-            grad, = torch.autograd.grad(q.sum(), w)
+            (grad,) = torch.autograd.grad(q.sum(), w)
         g = -grad / self.alpha
         if self.cfg.adjoint_scale == "mean-norm":
-            g_clipped = normalise_adjoint(clip_terminal_adjoint(-grad, self.cfg.reward_clip,
-                                                                self.cfg.reward_clip_quantile), self.cfg.inv_alpha)
+            g_clipped = normalise_adjoint(
+                clip_terminal_adjoint(-grad, self.cfg.reward_clip, self.cfg.reward_clip_quantile),
+                self.cfg.inv_alpha,
+            )
         else:
-            g_clipped = clip_terminal_adjoint(g, self.cfg.reward_clip, self.cfg.reward_clip_quantile)
-        info = {"adjoint_norm": g.norm(dim=-1).mean(), "adjoint_norm_clipped": g_clipped.norm(dim=-1).mean(),
-                "policy_q": q.detach().mean(), "projected_fraction_am": outside.float().mean()}
+            g_clipped = clip_terminal_adjoint(
+                g, self.cfg.reward_clip, self.cfg.reward_clip_quantile
+            )
+        info = {
+            "adjoint_norm": g.norm(dim=-1).mean(),
+            "adjoint_norm_clipped": g_clipped.norm(dim=-1).mean(),
+            "policy_q": q.detach().mean(),
+            "projected_fraction_am": outside.float().mean(),
+        }
         return g_clipped, info
 
     # -- 4. latent policy losses -------------------------------------------------------------------
-    def adjoint_matching_step(self, s: torch.Tensor, ws: torch.Tensor, w_final: torch.Tensor,
-                              latent_q: Callable | None = None) -> tuple[torch.Tensor, dict]:
+    def adjoint_matching_step(
+        self,
+        s: torch.Tensor,
+        ws: torch.Tensor,
+        w_final: torch.Tensor,
+        latent_q: Callable | None = None,
+    ) -> tuple[torch.Tensor, dict]:
         """Alg. 1 l.19-25 given the forward rollout: terminal adjoint, lean adjoint, regression (eq. 18-20)."""
         n, b, d = ws.shape
         dt = 1.0 / n
@@ -386,7 +446,9 @@ class LaserAgent(Agent):
         velocity = lambda x, t: v_pol(x, t, s)
         info = {}
         if self.extraction == "bptt":
-            z, ent = flow_with_entropy(velocity, w, self.spec.flow_steps, self.spec.sigma0, self.entropy_estimator)
+            z, ent = flow_with_entropy(
+                velocity, w, self.spec.flow_steps, self.spec.sigma0, self.entropy_estimator
+            )
         else:
             z = euler_integrate(velocity, w, self.spec.flow_steps)
         zb, outside = self.policy.to_ball(z)
@@ -400,7 +462,9 @@ class LaserAgent(Agent):
         return -q.mean(), info
 
     # -- 3. critic (eq. 2 / 48) -------------------------------------------------------------------
-    def critic_loss(self, batch: dict[str, torch.Tensor], w_next: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    def critic_loss(
+        self, batch: dict[str, torch.Tensor], w_next: torch.Tensor
+    ) -> tuple[torch.Tensor, dict]:
         """TD loss ``mean_{k,b} (Q_k(s, a) - y)^2`` with the pessimistic chunked target ``y``
         (``pessimistic_td_target``) at ``a' = clip(mu_dec(proj(w_next); s'))``, where ``w_next =
         mu_pol(w; s')``, ``w ~ q_B``, is the acting path's latent (computed without gradients)."""
@@ -408,10 +472,16 @@ class LaserAgent(Agent):
         with torch.no_grad():
             z_next, outside = self.policy.to_ball(w_next)
             a_next = self.policy.decode(z_next, s_next).clamp(-1.0, 1.0)
-            if self.cfg.tps_noise > 0:   # target policy smoothing (TD3), Fig. 2b: a' + clip(eps), eps ~ N(0, s^2)
-                eps = (self.cfg.tps_noise * torch.randn_like(a_next)).clamp(-self.cfg.tps_clip, self.cfg.tps_clip)
+            if (
+                self.cfg.tps_noise > 0
+            ):  # target policy smoothing (TD3), Fig. 2b: a' + clip(eps), eps ~ N(0, s^2)
+                eps = (self.cfg.tps_noise * torch.randn_like(a_next)).clamp(
+                    -self.cfg.tps_clip, self.cfg.tps_clip
+                )
                 a_next = (a_next + eps).clamp(-1.0, 1.0)
-        loss, info = chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
+        loss, info = chunked_td_loss(
+            self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode
+        )
         info["projected_fraction"] = outside.float().mean()
         return loss, info
 
@@ -424,8 +494,9 @@ class LaserAgent(Agent):
         with self.compute():
             if self.extraction == "adjoint":
                 # one rollout pass for both: the critic's next latent at s' (ODE) and the AM paths at s (SDE)
-                ws, w_final, w_next = self.policy_paths(s, self.sample_base(b, s.device), s_next,
-                                                        self.sample_base(b, s.device))
+                ws, w_final, w_next = self.policy_paths(
+                    s, self.sample_base(b, s.device), s_next, self.sample_base(b, s.device)
+                )
                 critic_loss, info = self.critic_loss(batch, w_next)
                 policy_loss, policy_info = self.adjoint_matching_step(s, ws, w_final)
             else:
@@ -433,8 +504,12 @@ class LaserAgent(Agent):
                     w_next = self.policy.latent_ode(self.sample_base(b, s.device), s_next)
                 critic_loss, info = self.critic_loss(batch, w_next)
                 policy_loss, policy_info = self.reparameterised_policy_loss(s)
-            losses = {"decoder": self.decoder_loss(batch), "base": self.base_loss(b, s.device),
-                      "critic": critic_loss, "latent_policy": policy_loss}
+            losses = {
+                "decoder": self.decoder_loss(batch),
+                "base": self.base_loss(b, s.device),
+                "critic": critic_loss,
+                "latent_policy": policy_loss,
+            }
         metrics = self.optimize(losses)
         self.update_targets()
         metrics.update({k: v.detach() for k, v in {**info, **policy_info}.items()})
@@ -445,4 +520,6 @@ class LaserAgent(Agent):
         """Polyak ``phi' <- phi' + tau (phi - phi')``; the base EMA likewise with rate ``base_ema``."""
         super().update_targets()
         if self.base_ema is not None:
-            torch._foreach_lerp_(list(self.base_ema.parameters()), list(self.base.parameters()), self.cfg.base_ema)
+            torch._foreach_lerp_(
+                list(self.base_ema.parameters()), list(self.base.parameters()), self.cfg.base_ema
+            )

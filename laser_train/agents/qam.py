@@ -29,6 +29,7 @@ support. By default as the authors' code runs it for Table 5 (the paper's text s
 Acting: ``x_0 ~ N(0, I)`` (or ``0``), the fine-tuned flow's ODE (10 Euler steps), clip: a plain
 ``flow`` policy file with a Gaussian prior.
 """
+
 from __future__ import annotations
 
 import copy
@@ -38,26 +39,37 @@ import torch
 from ..networks import Critic, VelocityField
 from .base import Agent
 from .critic import chunked_td_loss
-from .laser import (_frozen, adjoint_matching_loss, am_schedule, clip_terminal_adjoint, lean_adjoint,
-                    memoryless_sde_step)
+from .laser import (
+    _frozen,
+    adjoint_matching_loss,
+    am_schedule,
+    clip_terminal_adjoint,
+    lean_adjoint,
+    memoryless_sde_step,
+)
 
 
 class QAMAgent(Agent):
     name = "qam"
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
-        super().__init__(cfg, obs_dim, action_dim, latent_policy=False, latent_prior="gaussian", **kw)
+        super().__init__(
+            cfg, obs_dim, action_dim, latent_policy=False, latent_prior="gaussian", **kw
+        )
         d = self.spec.latent_dim
         self.tau_q = float(cfg.qam_tau)
         if self.tau_q <= 0:
             raise ValueError("qam_tau must be > 0 (Table 3; resolve the config first)")
-        self.behaviour = VelocityField(d, obs_dim, cfg.hidden_dims)          # v_beta(x, t; s)
+        self.behaviour = VelocityField(d, obs_dim, cfg.hidden_dims)  # v_beta(x, t; s)
         # the code's reference flow: a Polyak copy of v_beta (updated with the target critic)
-        self.behaviour_target = (copy.deepcopy(self.behaviour).requires_grad_(False)
-                                 if cfg.qam_reference == "ema" else None)
+        self.behaviour_target = (
+            copy.deepcopy(self.behaviour).requires_grad_(False)
+            if cfg.qam_reference == "ema"
+            else None
+        )
         self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        ts, sigmas = am_schedule(cfg.flow_steps, 1.0)                        # sigma0 = 1: q_L = N(0, I)
+        ts, sigmas = am_schedule(cfg.flow_steps, 1.0)  # sigma0 = 1: q_L = N(0, I)
         self.register_buffer("am_t", ts, persistent=False)
         self.register_buffer("am_sigma", sigmas, persistent=False)
         self._am_t, self._am_sigma = ts.tolist(), sigmas.tolist()
@@ -76,8 +88,11 @@ class QAMAgent(Agent):
         """Polyak updates of the target critic and, with ``qam_reference = 'ema'``, the reference flow."""
         super().update_targets()
         if self.behaviour_target is not None:
-            torch._foreach_lerp_(list(self.behaviour_target.parameters()), list(self.behaviour.parameters()),
-                                 self.cfg.tau)
+            torch._foreach_lerp_(
+                list(self.behaviour_target.parameters()),
+                list(self.behaviour.parameters()),
+                self.cfg.tau,
+            )
 
     def behaviour_loss(self, batch) -> torch.Tensor:
         """Eq. 8 for ``v_beta`` from ``N(0, I)`` (masked past episode ends, as the decoder loss)."""
@@ -93,9 +108,12 @@ class QAMAgent(Agent):
         s_next = batch["next_observations"]
         with torch.no_grad():
             # the acting path's noise (QAM: x_0 ~ N(0, I); QAM-E: x_0 and the edit's eps)
-            a_next, _ = self.policy.act_from_noise(s_next, self.policy.draw_noise(s_next.shape[0],
-                                                                                  device=s_next.device))
-        return chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
+            a_next, _ = self.policy.act_from_noise(
+                s_next, self.policy.draw_noise(s_next.shape[0], device=s_next.device)
+            )
+        return chunked_td_loss(
+            self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode
+        )
 
     @torch.no_grad()
     def forward_paths(self, s: torch.Tensor, x0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,8 +123,14 @@ class QAMAgent(Agent):
         v_theta = self.policy.decoder
         x, xs = x0, [x0]
         for i in range(n - 1):
-            x = memoryless_sde_step(x, v_theta(x, self._am_t[i], s), self._am_t[i], self._am_sigma[i], dt,
-                                    torch.randn_like(x))
+            x = memoryless_sde_step(
+                x,
+                v_theta(x, self._am_t[i], s),
+                self._am_t[i],
+                self._am_sigma[i],
+                dt,
+                torch.randn_like(x),
+            )
             xs.append(x)
         return torch.stack(xs), x + dt * self.reference(x, self._am_t[n - 1], s)
 
@@ -118,7 +142,7 @@ class QAMAgent(Agent):
         with torch.enable_grad():
             a = x_final.detach().requires_grad_(True)
             q = _frozen(critic)(s, a.clamp(-1.0, 1.0)).mean(0)
-            grad, = torch.autograd.grad(q.sum(), a)
+            (grad,) = torch.autograd.grad(q.sum(), a)
         g_final = -self.tau_q * clip_terminal_adjoint(grad, self.cfg.qam_adjoint_clip, 0.9)
         ref = self.reference
         gs = lean_adjoint(lambda x, t: ref(x, t, s), xs, g_final, self._am_t, 1.0 / n)
@@ -129,11 +153,13 @@ class QAMAgent(Agent):
         with torch.no_grad():
             v_beta = ref(x, t, s_rep).view(n, b, d)
         loss = adjoint_matching_loss(v_theta, v_beta, gs, self.am_sigma)
-        if self.cfg.qam_loss_scale == "sum":   # the code's sum over steps: LASER's 1/(2N) undone
+        if self.cfg.qam_loss_scale == "sum":  # the code's sum over steps: LASER's 1/(2N) undone
             loss = loss * (2 * n)
         return loss, {
-            "policy_q": q.detach().mean(), "adjoint_norm": g_final.norm(dim=-1).mean(),
-            "adjoint_norm_max": g_final.norm(dim=-1).max()}
+            "policy_q": q.detach().mean(),
+            "adjoint_norm": g_final.norm(dim=-1).mean(),
+            "adjoint_norm_max": g_final.norm(dim=-1).max(),
+        }
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]

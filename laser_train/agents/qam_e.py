@@ -28,6 +28,7 @@ chunk is the acting path's, edit included (as the QAM code's ``sample_actions``)
 Acting (``PolicySpec.edit_scale = sigma_a``): noise ``(x_0, eps)`` of ``2d`` values, the flow's ODE
 from ``x_0``, clip, the edit from ``eps`` (``eps = 0`` in the deterministic mode), clip.
 """
+
 from __future__ import annotations
 
 import torch
@@ -37,8 +38,13 @@ from .laser import _frozen
 from .qam import QAMAgent
 
 
-def edit_policy_losses(logp: torch.Tensor, q: torch.Tensor, log_beta: torch.Tensor, target_entropy: float,
-                       form: str = "alpha") -> tuple[torch.Tensor, torch.Tensor]:
+def edit_policy_losses(
+    logp: torch.Tensor,
+    q: torch.Tensor,
+    log_beta: torch.Tensor,
+    target_entropy: float,
+    form: str = "alpha",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """SAC on the edit: ``E[beta log pi - Qbar]`` (beta frozen) and the temperature loss
     ``beta (H - H*)`` (``form = 'alpha'``) or ``log beta (H - H*)`` (``'log_alpha'``), log pi frozen."""
     beta = log_beta.exp()
@@ -56,12 +62,18 @@ class QAMEAgent(QAMAgent):
         self.sigma_a = float(cfg.qame_sigma_a)
         self.target_entropy = target_entropy(cfg.qame_target_entropy, cfg.qame_entropy_per_dim, d)
         self.edit_temperature = Temperature()
-        self.make_optimizer()   # again: QAM's optimiser did not know the edit policy and its temperature
+        self.make_optimizer()  # again: QAM's optimiser did not know the edit policy and its temperature
 
     def networks(self):
-        if "edit_temperature" not in self._modules:   # QAMAgent.__init__ builds an optimiser before it exists
+        if (
+            "edit_temperature" not in self._modules
+        ):  # QAMAgent.__init__ builds an optimiser before it exists
             return super().networks()
-        return {**super().networks(), "edit_actor": self.policy.edit_actor, "edit_temperature": self.edit_temperature}
+        return {
+            **super().networks(),
+            "edit_actor": self.policy.edit_actor,
+            "edit_temperature": self.edit_temperature,
+        }
 
     def edit_losses(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """Items 4-5 of the module docstring on the fine-tuned flow's chunks at ``s``."""
@@ -73,11 +85,19 @@ class QAMEAgent(QAMAgent):
         logp = squashed_gaussian_log_prob(u, mu, log_std, 1.0)
         a_edit = (a + self.sigma_a * torch.tanh(u)).clamp(-1.0, 1.0)
         q = _frozen(self.critic)(s, a_edit).mean(0)
-        edit_loss, temp_loss = edit_policy_losses(logp, q, self.edit_temperature.log_alpha, self.target_entropy,
-                                                  self.cfg.sac_alpha_loss)
-        return edit_loss, temp_loss, {"edit_q": q.detach().mean(), "edit_entropy": -logp.detach().mean(),
-                                      "edit_beta": self.edit_temperature.log_alpha.detach().exp(),
-                                      "edit_size": (a_edit - a).detach().abs().mean()}
+        edit_loss, temp_loss = edit_policy_losses(
+            logp, q, self.edit_temperature.log_alpha, self.target_entropy, self.cfg.sac_alpha_loss
+        )
+        return (
+            edit_loss,
+            temp_loss,
+            {
+                "edit_q": q.detach().mean(),
+                "edit_entropy": -logp.detach().mean(),
+                "edit_beta": self.edit_temperature.log_alpha.detach().exp(),
+                "edit_size": (a_edit - a).detach().abs().mean(),
+            },
+        )
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         losses, info = super().losses(batch)

@@ -30,6 +30,7 @@ step's ``grad_nonfinite`` metric is 1 and its non-finite metrics are reported as
 trainer's finite-metrics check does not stop the run. The critic is Table 1's 8-member mean
 ensemble with Table 2's pessimistic backup, as for every baseline in the paper.
 """
+
 from __future__ import annotations
 
 import copy
@@ -58,11 +59,18 @@ class ReformAgent(Agent):
 
     def __init__(self, cfg, obs_dim: int, action_dim: int, **kw):
         one_step = cfg.reform_decoder == "one_step"
-        super().__init__(cfg, obs_dim, action_dim, latent_policy=True, latent_map="reflect",
-                         acting="one_step" if one_step else "flow", **kw)
+        super().__init__(
+            cfg,
+            obs_dim,
+            action_dim,
+            latent_policy=True,
+            latent_map="reflect",
+            acting="one_step" if one_step else "flow",
+            **kw,
+        )
         base_prior = "ball" if cfg.reform_base == "ball" else "gaussian"
         self.spec = dataclasses.replace(self.spec, base_prior=base_prior)
-        self.policy = ChunkPolicy(self.spec)   # rebuilt: the spec the policy file carries
+        self.policy = ChunkPolicy(self.spec)  # rebuilt: the spec the policy file carries
         d = self.spec.latent_dim
         self.critic = Critic(obs_dim, d, cfg.hidden_dims, cfg.num_critics)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
@@ -73,7 +81,11 @@ class ReformAgent(Agent):
             self.optimizer.register_step_pre_hook(self._zero_nonfinite_grads)
 
     def networks(self):
-        nets = {"decoder": self.policy.decoder, "critic": self.critic, "latent_policy": self.policy.latent_policy}
+        nets = {
+            "decoder": self.policy.decoder,
+            "critic": self.critic,
+            "latent_policy": self.policy.latent_policy,
+        }
         if self.policy.onestep is not None:
             nets["onestep"] = self.policy.onestep
         return nets
@@ -81,21 +93,29 @@ class ReformAgent(Agent):
     def sample_base(self, n: int, device=None) -> torch.Tensor:
         """``w ~ U(B_l^d)`` (the code's base) or ``w ~ q_B = N(0, sigma0^2 I_d)`` (eq. 56)."""
         if self.spec.base_prior == "ball":
-            return sample_uniform_ball(n, self.spec.latent_dim, self.spec.ball_radius, device=device)
+            return sample_uniform_ball(
+                n, self.spec.latent_dim, self.spec.ball_radius, device=device
+            )
         return self.spec.sigma0 * torch.randn(n, self.spec.latent_dim, device=device)
 
     def critic_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
         s_next = batch["next_observations"]
         with torch.no_grad():
-            a_next, outside = self.policy.act_from_noise(s_next, self.sample_base(s_next.shape[0], s_next.device))
-        loss, info = chunked_td_loss(self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode)
+            a_next, outside = self.policy.act_from_noise(
+                s_next, self.sample_base(s_next.shape[0], s_next.device)
+            )
+        loss, info = chunked_td_loss(
+            self.critic, self.target_critic, batch, a_next, self.cfg.rho, self.cfg.std_mode
+        )
         info["projected_fraction"] = outside.float().mean()
         return loss, info
 
     def distill_loss(self, s: torch.Tensor) -> torch.Tensor:
         """The one-step decoder's loss: ``mean |mu_w(s, z) - clip(mu_dec(z; s))|^2``, ``z ~ U(B_l^d)``,
         the 10-step flow decoder a fixed target."""
-        z = sample_uniform_ball(s.shape[0], self.spec.latent_dim, self.spec.ball_radius, device=s.device)
+        z = sample_uniform_ball(
+            s.shape[0], self.spec.latent_dim, self.spec.ball_radius, device=s.device
+        )
         with torch.no_grad():
             a_flow = self.policy.decode(z, s).clamp(-1.0, 1.0)
         return distillation_loss(self.policy.onestep(s, z), a_flow)
@@ -112,19 +132,26 @@ class ReformAgent(Agent):
     def latent_policy_loss(self, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """Eq. 56 through the reflected latent flow (eq. 41), the frozen decoder and the frozen
         critic ensemble's mean, weighted by ``reform_q_coef``."""
-        z = self.policy.latent_ode(self.sample_base(s.shape[0], s.device), s)      # reflected, differentiable
+        z = self.policy.latent_ode(
+            self.sample_base(s.shape[0], s.device), s
+        )  # reflected, differentiable
         zb, outside = self.policy.to_ball(z)
         a = self.frozen_decoder(s)(zb).clamp(-1.0, 1.0)
         q = _frozen(self.critic)(s, a).mean(0)
-        return reform_policy_loss(q, self.q_coef), {"policy_q": q.detach().mean(),
-                                                    "projected_fraction_policy": outside.float().mean()}
+        return reform_policy_loss(q, self.q_coef), {
+            "policy_q": q.detach().mean(),
+            "projected_fraction_policy": outside.float().mean(),
+        }
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
         s = batch["observations"]
         critic_loss, info = self.critic_loss(batch)
         policy_loss, policy_info = self.latent_policy_loss(s)
-        losses = {"decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
-                  "critic": critic_loss, "latent_policy": policy_loss}
+        losses = {
+            "decoder": decoder_flow_matching_loss(self.policy, s, batch["actions"], batch["valid"]),
+            "critic": critic_loss,
+            "latent_policy": policy_loss,
+        }
         if self.policy.onestep is not None:
             losses["onestep"] = self.distill_loss(s)
         return losses, {**info, **policy_info}
@@ -144,7 +171,10 @@ class ReformAgent(Agent):
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         metrics = super().update(batch)
         if self.cfg.reform_nonfinite == "zero":
-            if self._nonfinite > 0:   # this step's losses / norms may be NaN: reported as 0, counted
-                metrics = {k: torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0) for k, v in metrics.items()}
+            if self._nonfinite > 0:  # this step's losses / norms may be NaN: reported as 0, counted
+                metrics = {
+                    k: torch.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
+                    for k, v in metrics.items()
+                }
             metrics["grad_nonfinite"] = self._nonfinite.clone()
         return metrics

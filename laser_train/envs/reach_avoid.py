@@ -28,6 +28,7 @@ grid (8-neighbour moves), ``T(s) = dist / 0.08`` steps, ``V*(s) = -(1 - gamma^T)
 ``Q*(s, a) = r + gamma V*(s')`` with ``s'`` by the rules above; bilinear in ``s'`` (``grid_sample``),
 hence differentiable in ``a``. It is the "ground-truth Q-function" of the bandit figures (3 and 7).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,7 +40,7 @@ import torch
 
 @dataclass(frozen=True)
 class Layout:
-    wall: tuple[float, float, float, float] = (-0.8, 0.55, -0.15, 0.05)      # x0, x1, y0, y1
+    wall: tuple[float, float, float, float] = (-0.8, 0.55, -0.15, 0.05)  # x0, x1, y0, y1
     start_left: tuple[float, float, float, float] = (-0.75, -0.45, -0.9, -0.75)
     start_right: tuple[float, float, float, float] = (0.45, 0.75, -0.9, -0.75)
     goal: tuple[float, float] = (0.0, 0.75)
@@ -78,6 +79,7 @@ class ReachAvoidEnv(gym.Env):
     ``reset(seed=k)`` draws the start from the left range for even ``k`` and the right range for
     odd ``k`` (so any evaluation over consecutive seeds covers both), or from ``options['side']``.
     """
+
     metadata = {"render_modes": []}
 
     def __init__(self, layout: Layout = LAYOUT):
@@ -94,8 +96,12 @@ class ReachAvoidEnv(gym.Env):
         super().reset(seed=seed)
         side = (options or {}).get("side")
         if side is None:
-            side = "left" if (seed is None and self.np_random.random() < 0.5) or (seed is not None and seed % 2 == 0) \
+            side = (
+                "left"
+                if (seed is None and self.np_random.random() < 0.5)
+                or (seed is not None and seed % 2 == 0)
                 else "right"
+            )
         if side not in ("left", "right"):
             raise ValueError(f"side must be 'left' or 'right', got {side!r}")
         x0, x1, y0, y1 = self.layout.start_left if side == "left" else self.layout.start_right
@@ -110,8 +116,13 @@ class ReachAvoidEnv(gym.Env):
         self._pos = step_position(self._pos, a, self.layout)
         self._t += 1
         success = bool(at_goal(self._pos, self.layout))
-        return (self._pos.astype(np.float32), float(success) - 1.0, success, self._t >= self.layout.max_steps and
-                not success, {"success": success})
+        return (
+            self._pos.astype(np.float32),
+            float(success) - 1.0,
+            success,
+            self._t >= self.layout.max_steps and not success,
+            {"success": success},
+        )
 
 
 # -- the behaviour dataset ------------------------------------------------------------------------
@@ -121,30 +132,52 @@ def _route(side_gap: str, layout: Layout) -> list[np.ndarray]:
     return [np.array([gx, y0 - 0.2]), np.array([gx, y1 + 0.2]), np.array(layout.goal)]
 
 
-def generate_dataset(episodes: int, seed: int = 0, *, noise: float = 0.4, greedy_fraction: float = 0.2,
-                     layout: Layout = LAYOUT) -> dict[str, np.ndarray]:
+def generate_dataset(
+    episodes: int,
+    seed: int = 0,
+    *,
+    noise: float = 0.4,
+    greedy_fraction: float = 0.2,
+    layout: Layout = LAYOUT,
+) -> dict[str, np.ndarray]:
     """Noisy waypoint demonstrations (module docstring), OGBench's non-compact layout, float32."""
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
     rng = np.random.default_rng(seed)
     env = ReachAvoidEnv(layout)
-    cols: dict[str, list] = {k: [] for k in ("observations", "actions", "next_observations", "rewards", "masks",
-                                             "terminals")}
+    cols: dict[str, list] = {
+        k: []
+        for k in ("observations", "actions", "next_observations", "rewards", "masks", "terminals")
+    }
     for ep in range(episodes):
         obs, _ = env.reset(seed=int(rng.integers(2**31)))
         greedy = rng.random() < greedy_fraction
-        waypoints = [np.array(layout.goal)] if greedy else _route("left" if rng.random() < 0.5 else "right", layout)
+        waypoints = (
+            [np.array(layout.goal)]
+            if greedy
+            else _route("left" if rng.random() < 0.5 else "right", layout)
+        )
         done = False
         while not done:
             p = obs.astype(np.float64)
             while len(waypoints) > 1 and np.linalg.norm(waypoints[0] - p) < 0.1:
                 waypoints.pop(0)
             direction = waypoints[0] - p
-            a = np.clip(direction / max(np.linalg.norm(direction), 1e-6) + noise * rng.standard_normal(2), -1, 1)
+            a = np.clip(
+                direction / max(np.linalg.norm(direction), 1e-6) + noise * rng.standard_normal(2),
+                -1,
+                1,
+            )
             nxt, r, terminated, truncated, _ = env.step(a)
             done = terminated or truncated
-            for k, v in (("observations", obs), ("actions", a), ("next_observations", nxt), ("rewards", r),
-                         ("masks", 0.0 if terminated else 1.0), ("terminals", float(done))):
+            for k, v in (
+                ("observations", obs),
+                ("actions", a),
+                ("next_observations", nxt),
+                ("rewards", r),
+                ("masks", 0.0 if terminated else 1.0),
+                ("terminals", float(done)),
+            ):
                 cols[k].append(v)
             obs = nxt
     return {k: np.asarray(v, dtype=np.float32) for k, v in cols.items()}
@@ -153,6 +186,7 @@ def generate_dataset(episodes: int, seed: int = 0, *, noise: float = 0.4, greedy
 def save_dataset(data: dict[str, np.ndarray], path: str) -> None:
     """``np.savez`` written to a temporary name and renamed (never a half-written file)."""
     import os
+
     tmp = f"{path}.tmp.npz"
     np.savez(tmp, **data)
     os.replace(tmp, path)
@@ -164,6 +198,7 @@ def optimal_value_grid(gamma: float, n: int = 241, layout: Layout = LAYOUT) -> n
     worst value. Geodesic distance by Dijkstra from the goal cells (8-neighbour moves)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
+
     g = np.linspace(-1.0, 1.0, n)
     xx, yy = np.meshgrid(g, g)
     pts = np.stack([xx, yy], -1)
@@ -172,15 +207,19 @@ def optimal_value_grid(gamma: float, n: int = 241, layout: Layout = LAYOUT) -> n
     idx = np.arange(n * n).reshape(n, n)
     rows, cols, w = [], [], []
     for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        a = idx[max(0, -di):n - max(0, di), max(0, -dj):n - max(0, dj)]
-        b = idx[max(0, di):n + min(0, di) or n, max(0, dj):n + min(0, dj) or n]
+        a = idx[max(0, -di) : n - max(0, di), max(0, -dj) : n - max(0, dj)]
+        b = idx[max(0, di) : n + min(0, di) or n, max(0, dj) : n + min(0, dj) or n]
         ok = free.ravel()[a.ravel()] & free.ravel()[b.ravel()]
-        rows.append(a.ravel()[ok]); cols.append(b.ravel()[ok]); w.append(np.full(ok.sum(), h * np.hypot(di, dj)))
-    graph = coo_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n * n, n * n)).tocsr()
+        rows.append(a.ravel()[ok])
+        cols.append(b.ravel()[ok])
+        w.append(np.full(ok.sum(), h * np.hypot(di, dj)))
+    graph = coo_matrix(
+        (np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(n * n, n * n)
+    ).tocsr()
     goal = np.flatnonzero((at_goal(pts, layout) & free).ravel())
     dist = dijkstra(graph, directed=False, indices=goal, min_only=True).reshape(n, n)
     steps = dist / layout.speed
-    v = -(1.0 - gamma ** steps) / (1.0 - gamma)
+    v = -(1.0 - gamma**steps) / (1.0 - gamma)
     worst = -1.0 / (1.0 - gamma)
     v[~np.isfinite(v) | ~free] = worst
     return v.astype(np.float32)
@@ -193,11 +232,15 @@ class OptimalQ(torch.nn.Module):
     def __init__(self, gamma: float, layout: Layout = LAYOUT, n: int = 241):
         super().__init__()
         self.gamma, self.layout = gamma, layout
-        self.register_buffer("v", torch.from_numpy(optimal_value_grid(gamma, n, layout))[None, None])
+        self.register_buffer(
+            "v", torch.from_numpy(optimal_value_grid(gamma, n, layout))[None, None]
+        )
 
     def value(self, p: torch.Tensor) -> torch.Tensor:
         grid = p.reshape(1, -1, 1, 2).to(self.v.dtype)
-        return torch.nn.functional.grid_sample(self.v, grid, align_corners=True, padding_mode="border").reshape(p.shape[:-1])
+        return torch.nn.functional.grid_sample(
+            self.v, grid, align_corners=True, padding_mode="border"
+        ).reshape(p.shape[:-1])
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         nxt = s + self.layout.speed * a.clamp(-1.0, 1.0)

@@ -18,6 +18,7 @@ reference instead, so higher derivatives stay exact.
 it); acting (``ChunkPolicy.act``) always runs eager, so evaluation, the ROS node and the traced
 fast path compute exactly the same actions.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -42,8 +43,15 @@ def _isa_flags() -> list[str]:
     except OSError:
         flags = set()
     if {"avx512f", "avx512bw", "avx512vl", "avx512dq"} <= flags:
-        return ["-DCPU_CAPABILITY=AVX512", "-DCPU_CAPABILITY_AVX512", "-mavx512f", "-mavx512bw", "-mavx512vl",
-                "-mavx512dq", "-mfma"]
+        return [
+            "-DCPU_CAPABILITY=AVX512",
+            "-DCPU_CAPABILITY_AVX512",
+            "-mavx512f",
+            "-mavx512bw",
+            "-mavx512vl",
+            "-mavx512dq",
+            "-mfma",
+        ]
     if {"avx2", "fma"} <= flags:
         return ["-DCPU_CAPABILITY=AVX2", "-DCPU_CAPABILITY_AVX2", "-mavx2", "-mfma", "-mf16c"]
     return ["-DCPU_CAPABILITY=DEFAULT", "-DCPU_CAPABILITY_DEFAULT"]
@@ -63,8 +71,11 @@ def _build_lock(build_dir: Path):
         fcntl.flock(f, fcntl.LOCK_EX)
         stale = build_dir / "lock"
         if stale.exists():
-            print(f"laser_train.kernels: removing {stale}, left by a process killed while it built or "
-                  "loaded the fused kernels", file=sys.stderr)
+            print(
+                f"laser_train.kernels: removing {stale}, left by a process killed while it built or "
+                "loaded the fused kernels",
+                file=sys.stderr,
+            )
             stale.unlink(missing_ok=True)
         try:
             yield
@@ -82,17 +93,26 @@ def _load():
         return None
     try:
         from torch.utils import cpp_extension
+
         src = Path(__file__).with_name("bias_gelu.cpp")
         build_dir = Path(cpp_extension._get_build_directory(_NAME, verbose=False))
         # -fopenmp: ATen's at::parallel_for is a header template that runs serially unless the
         # extension itself is built with OpenMP; libgomp.so.1 resolves to the copy torch already loaded
         with _build_lock(build_dir):
-            _ext = cpp_extension.load(name=_NAME, sources=[str(src)], build_directory=str(build_dir),
-                                      extra_cflags=["-O3", "-fopenmp", *_isa_flags()],
-                                      extra_ldflags=["-fopenmp"], verbose=False)
+            _ext = cpp_extension.load(
+                name=_NAME,
+                sources=[str(src)],
+                build_directory=str(build_dir),
+                extra_cflags=["-O3", "-fopenmp", *_isa_flags()],
+                extra_ldflags=["-fopenmp"],
+                verbose=False,
+            )
     except Exception as e:  # no compiler / ninja / headers: eager ATen path instead
         _error = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
-        print(f"laser_train.kernels: fused kernels unavailable ({_error}); using eager ATen ops", file=sys.stderr)
+        print(
+            f"laser_train.kernels: fused kernels unavailable ({_error}); using eager ATen ops",
+            file=sys.stderr,
+        )
         _ext = None
     return _ext
 
@@ -179,17 +199,34 @@ class _BiasGeluLN(torch.autograd.Function):
     def backward(ctx, gy):
         x, b, gamma, beta = ctx.saved_tensors
         if torch.is_grad_enabled():
-            return (*_double_backward(lambda *a: reference_bias_gelu_ln(*a, ctx.eps), (x, b, gamma, beta),
-                                      ctx.needs_input_grad[:4], gy), None)
+            return (
+                *_double_backward(
+                    lambda *a: reference_bias_gelu_ln(*a, ctx.eps),
+                    (x, b, gamma, beta),
+                    ctx.needs_input_grad[:4],
+                    gy,
+                ),
+                None,
+            )
         params = any(ctx.needs_input_grad[1:4])
         gx, gb, ggamma, gbeta = _ext.ln_backward(gy, x, b, gamma, ctx.eps, params)
         n = ctx.needs_input_grad
-        return gx, (gb if n[1] else None), (ggamma if n[2] else None), (gbeta if n[3] else None), None
+        return (
+            gx,
+            (gb if n[1] else None),
+            (ggamma if n[2] else None),
+            (gbeta if n[3] else None),
+            None,
+        )
 
 
 def _fusable(x: torch.Tensor, *params: torch.Tensor) -> bool:
-    return active() and x.device.type == "cpu" and x.dtype in (torch.float32, torch.bfloat16) \
+    return (
+        active()
+        and x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.bfloat16)
         and all(p.dtype == torch.float32 for p in params)
+    )
 
 
 def bias_gelu(x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -200,10 +237,13 @@ def bias_gelu(x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return reference_bias_gelu(x, b)
 
 
-def bias_gelu_ln(x: torch.Tensor, b: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
-                 eps: float = 1e-6) -> torch.Tensor:
+def bias_gelu_ln(
+    x: torch.Tensor, b: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, eps: float = 1e-6
+) -> torch.Tensor:
     """``layer_norm(gelu_tanh(x + b)) * gamma + beta`` (the critic's hidden layer), parameters
     ``(n,)`` or per group ``(G, n)``: one fused pass when ``active()``, else ATen ops."""
     if _fusable(x, b, gamma, beta):
-        return _BiasGeluLN.apply(x.contiguous(), b.contiguous(), gamma.contiguous(), beta.contiguous(), eps)
+        return _BiasGeluLN.apply(
+            x.contiguous(), b.contiguous(), gamma.contiguous(), beta.contiguous(), eps
+        )
     return reference_bias_gelu_ln(x, b, gamma, beta, eps)

@@ -8,5 +8,12 @@ last complete chunk) and returns a JSON-serialisable report; see ``cli`` for the
 from .core import CONTRACT_TOPICS, SCHEMA_VERSION, BagAnalyzer, analyze_bag, compare
 from .stats import summarize, wilson_interval
 
-__all__ = ["BagAnalyzer", "analyze_bag", "compare", "CONTRACT_TOPICS", "SCHEMA_VERSION",
-           "summarize", "wilson_interval"]
+__all__ = [
+    "BagAnalyzer",
+    "analyze_bag",
+    "compare",
+    "CONTRACT_TOPICS",
+    "SCHEMA_VERSION",
+    "summarize",
+    "wilson_interval",
+]

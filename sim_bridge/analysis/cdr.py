@@ -69,7 +69,7 @@ def _string(buf, o: int, base: int, u32) -> tuple[str, int]:
     o += 4
     if n == 0:
         return "", o
-    s = bytes(buf[o:o + n - 1]).decode("utf-8", "replace")
+    s = bytes(buf[o : o + n - 1]).decode("utf-8", "replace")
     return s, o + n
 
 
@@ -184,7 +184,7 @@ def decode_diagnostic_array(buf, start: int = 0, end: int | None = None):
             o += (-(o - base)) & 3
             (ln,) = u32(buf, o)
             o += 4
-            strs.append(buf[o:o + ln - 1].decode("utf-8", "replace") if ln else "")
+            strs.append(buf[o : o + ln - 1].decode("utf-8", "replace") if ln else "")
             o += ln
         o += (-(o - base)) & 3
         (nv,) = u32(buf, o)
@@ -194,12 +194,12 @@ def decode_diagnostic_array(buf, start: int = 0, end: int | None = None):
             o += (-(o - base)) & 3
             (ln,) = u32(buf, o)
             o += 4
-            k = buf[o:o + ln - 1].decode("utf-8", "replace") if ln else ""
+            k = buf[o : o + ln - 1].decode("utf-8", "replace") if ln else ""
             o += ln
             o += (-(o - base)) & 3
             (ln,) = u32(buf, o)
             o += 4
-            values[k] = buf[o:o + ln - 1].decode("utf-8", "replace") if ln else ""
+            values[k] = buf[o : o + ln - 1].decode("utf-8", "replace") if ln else ""
             o += ln
         out.append((level, strs[0], strs[1], strs[2], values))
     _within(o, end, "DiagnosticArray")
@@ -234,4 +234,4 @@ def decode_compressed_image(buf, start: int = 0, end: int | None = None):
     o += 4
     if end is not None and o + n > end:
         raise CdrError("CompressedImage data runs past the message")
-    return stamp, frame, fmt, bytes(buf[o:o + n])
+    return stamp, frame, fmt, bytes(buf[o : o + n])

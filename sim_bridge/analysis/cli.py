@@ -87,17 +87,28 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="laser-analyze",
         description="Analyse LASER rollout bags (MCAP replay): episodes, success rate, "
-                    "latency, actions, chunk usage, rejections.")
+        "latency, actions, chunk usage, rejections.",
+    )
     ap.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 directory or .mcap file")
     ap.add_argument("--json", action="store_true", help="print one JSON document on stdout")
-    ap.add_argument("--csv", metavar="FILE_OR_DIR",
-                    help="FILE.csv: episode table; DIR: episodes/summary/actions/latency.csv")
+    ap.add_argument(
+        "--csv",
+        metavar="FILE_OR_DIR",
+        help="FILE.csv: episode table; DIR: episodes/summary/actions/latency.csv",
+    )
     ap.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
-    ap.add_argument("--video", metavar="DIR",
-                    help="write one MP4 per episode into DIR from the camera frames "
-                         "(recorded with laser-rollout --camera)")
-    ap.add_argument("--episode", type=int, default=None,
-                    help="episode for the action/effector traces (default: the first)")
+    ap.add_argument(
+        "--video",
+        metavar="DIR",
+        help="write one MP4 per episode into DIR from the camera frames "
+        "(recorded with laser-rollout --camera)",
+    )
+    ap.add_argument(
+        "--episode",
+        type=int,
+        default=None,
+        help="episode for the action/effector traces (default: the first)",
+    )
     ap.add_argument("-q", "--quiet", action="store_true", help="no warnings on stderr")
     return ap
 
@@ -116,8 +127,11 @@ def _analyze_all(args: argparse.Namespace) -> tuple[list[dict], list[BagAnalyzer
             return None
         if sum(rep["messages_by_topic"].values()) == 0:
             # an empty or unreadable file is not an empty rollout: say so and fail
-            print(f"laser-analyze: error: {bag}: no messages could be read (empty, not an MCAP file, "
-                  f"or truncated before its first chunk)", file=sys.stderr)
+            print(
+                f"laser-analyze: error: {bag}: no messages could be read (empty, not an MCAP file, "
+                f"or truncated before its first chunk)",
+                file=sys.stderr,
+            )
             return None
         if not rep["decoded_messages"]:
             print(f"laser-analyze: error: {bag}: {_not_a_rollout(rep)}", file=sys.stderr)
@@ -136,12 +150,15 @@ def _print_text(args: argparse.Namespace, reports: list[dict], video_plans: list
     if len(reports) > 1:
         out.append(comparison_text(reports))
     if args.plots:
-        out.append("plots: " + ", ".join(sorted({p for r in reports
-                                                  for p in r.get("plots", [])})))
+        out.append("plots: " + ", ".join(sorted({p for r in reports for p in r.get("plots", [])})))
     if args.video:
-        out.append("videos: " + ", ".join(
-            f"{v['path']} ({v['frames']} frames)" for r in reports for v in r.get("videos", []))
-            + f" at {video_plans[0].fps:g} fps")
+        out.append(
+            "videos: "
+            + ", ".join(
+                f"{v['path']} ({v['frames']} frames)" for r in reports for v in r.get("videos", [])
+            )
+            + f" at {video_plans[0].fps:g} fps"
+        )
     if args.csv:
         out.append("csv: " + ", ".join(reports[0].get("csv", [])))
     sys.stdout.write("\n\n".join(out) + "\n")
@@ -164,8 +181,9 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 if not rep["camera"]["frames"]:
                     raise no_frames(rep["bag"])
-                video_plans.append(plan_videos(rep["bag"], root if len(reports) == 1
-                                               else root / rep["label"]))
+                video_plans.append(
+                    plan_videos(rep["bag"], root if len(reports) == 1 else root / rep["label"])
+                )
             except VideoError as exc:
                 print(f"laser-analyze: error: {exc}", file=sys.stderr)
                 return 2
@@ -191,8 +209,10 @@ def main(argv: list[str] | None = None) -> int:
             return 2
 
     if args.csv:
-        samples = {rep["label"]: [(s, d / 1e6) for s, d in zip(an.lat_stamp, an.lat_ns)]
-                   for rep, an in zip(reports, analyzers)}
+        samples = {
+            rep["label"]: [(s, d / 1e6) for s, d in zip(an.lat_stamp, an.lat_ns)]
+            for rep, an in zip(reports, analyzers)
+        }
         files = write_csv(args.csv, reports, samples)
         for rep in reports:
             rep["csv"] = [str(f) for f in files]
@@ -203,10 +223,16 @@ def main(argv: list[str] | None = None) -> int:
         _print_text(args, reports, video_plans)
     mixed = [r for r in reports if r["mixed_sources"]]
     for r in mixed:  # after the report (it shows what was mixed), one line per bag
-        print(f"laser-analyze: error: {r['bag']}: mixed sources, not one rollout: "
-              f"{r['mixed_sources'][0]}" + (f" (and {len(r['mixed_sources']) - 1} more signs)"
-                                            if len(r["mixed_sources"]) > 1 else ""),
-              file=sys.stderr)
+        print(
+            f"laser-analyze: error: {r['bag']}: mixed sources, not one rollout: "
+            f"{r['mixed_sources'][0]}"
+            + (
+                f" (and {len(r['mixed_sources']) - 1} more signs)"
+                if len(r["mixed_sources"]) > 1
+                else ""
+            ),
+            file=sys.stderr,
+        )
     return 3 if mixed else 0
 
 
@@ -216,10 +242,13 @@ def _not_a_rollout(rep: dict) -> str:
     rollout = [t for t in topics if t in CONTRACT_TOPICS]
     if not rollout:
         shown = ", ".join(sorted(topics)[:5]) + (", ..." if len(topics) > 5 else "")
-        return (f"no LASER rollout topics (docs/topics.md) in it; it holds {shown}: "
-                f"not a rollout bag")
-    return (f"none of the {sum(topics[t] for t in rollout)} messages on the rollout topics "
-            f"({', '.join(sorted(rollout))}) decode as their contract types")
+        return (
+            f"no LASER rollout topics (docs/topics.md) in it; it holds {shown}: not a rollout bag"
+        )
+    return (
+        f"none of the {sum(topics[t] for t in rollout)} messages on the rollout topics "
+        f"({', '.join(sorted(rollout))}) decode as their contract types"
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -43,8 +43,18 @@ _SAT_EPS = 1e-9
 _PENDING_MAX = 4096
 _USAGE_WINDOW = 512
 _JOIN_WINDOW = 1024
-_COUNTER_WORDS = ("reject", "drop", "invalid", "timeout", "error", "skip", "late", "nan",
-                  "stale", "duplicate")
+_COUNTER_WORDS = (
+    "reject",
+    "drop",
+    "invalid",
+    "timeout",
+    "error",
+    "skip",
+    "late",
+    "nan",
+    "stale",
+    "duplicate",
+)
 
 
 def _norm_type(name: str) -> str:
@@ -103,8 +113,14 @@ class BagAnalyzer:
     first one in the bag).
     """
 
-    def __init__(self, bag: str | Path, *, episode: int | None = None, label: str | None = None,
-                 keep_samples: bool = True):
+    def __init__(
+        self,
+        bag: str | Path,
+        *,
+        episode: int | None = None,
+        label: str | None = None,
+        keep_samples: bool = True,
+    ):
         self.bag = Path(bag)
         self.label = label or (self.bag.stem if self.bag.suffix == ".mcap" else self.bag.name)
         self.sel_episode = episode
@@ -149,16 +165,20 @@ class BagAnalyzer:
         self.applied_without = 0
         self.applied_bad_values = 0
         self.applied_max_abs = 0.0
-        self.applied_equal = 0          # a policy step's action == its chunk's point (float32)
-        self.applied_differs = 0        # ... != : the bridge applied what the policy did not send
-        self.applied_unverified = 0     # its chunk is not in the bag (or not in the window)
-        self._chunk_f32: dict[int, list[list[float]]] = {}  # recent chunks' points, rounded to float32
+        self.applied_equal = 0  # a policy step's action == its chunk's point (float32)
+        self.applied_differs = 0  # ... != : the bridge applied what the policy did not send
+        self.applied_unverified = 0  # its chunk is not in the bag (or not in the window)
+        self._chunk_f32: dict[
+            int, list[list[float]]
+        ] = {}  # recent chunks' points, rounded to float32
         # policy steps logged before the chunk they name (DDS may deliver the bridge's step to the
         # recorder before the policy's chunk): observation stamp -> [(chunk index, action)]
         self._applied_waiting: dict[int, list[tuple[int, list[float]]]] = {}
         self._last_final_stamp = -1
         # episodes
-        self.steps: dict[int, list] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
+        self.steps: dict[
+            int, list
+        ] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
         self.summaries: dict[int, dict[str, Any]] = {}
         self.stale_summaries: list[int] = []
         # effector
@@ -267,10 +287,13 @@ class BagAnalyzer:
             n = h * A
             try:
                 flat = struct.unpack(f"<{n}f", struct.pack(f"<{n}f", *[x for p in ok for x in p]))
-                cf[stamp] = pts = [list(flat[i:i + A]) for i in range(0, n, A)]
+                cf[stamp] = pts = [list(flat[i : i + A]) for i in range(0, n, A)]
                 for j, a in self._applied_waiting.pop(stamp, ()):
                     self._compare_applied(pts, j, a)
-            except (OverflowError, struct.error):  # beyond float32: no bridge applies it (counted above)
+            except (
+                OverflowError,
+                struct.error,
+            ):  # beyond float32: no bridge applies it (counted above)
                 pass
             if len(cf) > _PENDING_MAX:
                 for k in list(cf)[: _PENDING_MAX // 2]:
@@ -332,7 +355,9 @@ class BagAnalyzer:
         succ = vals.get("success", "0") in ("1", "1.0", "true", "True")
         obs_stamp = int(vals.get("obs_stamp_ns", "-1"))
         src = vals.get("action_source", "policy")
-        self._applied(vals.get("action"), obs_stamp if src == "policy" else None, vals.get("chunk_index"))
+        self._applied(
+            vals.get("action"), obs_stamp if src == "policy" else None, vals.get("chunk_index")
+        )
         rec = self.steps.get(ep)
         if rec is None:
             rec = self.steps[ep] = [0, 0.0, None, 0, 0, 0, stamp, stamp]
@@ -386,7 +411,9 @@ class BagAnalyzer:
             self.applied_bad_values += 1
             return
         mags = [abs(v) for v in a]
-        if not all(v <= 1.0 for v in mags):  # `not <=`: NaN anywhere counts too (max() would skip it)
+        if not all(
+            v <= 1.0 for v in mags
+        ):  # `not <=`: NaN anywhere counts too (max() would skip it)
             self.applied_bad_values += 1
             return
         if max(mags) > self.applied_max_abs:
@@ -398,7 +425,7 @@ class BagAnalyzer:
         if points is not None:
             self._compare_applied(points, j, a)
             return
-        w = self._applied_waiting   # the chunk may still come: compared when it does
+        w = self._applied_waiting  # the chunk may still come: compared when it does
         w.setdefault(obs_stamp, []).append((j, a))
         if len(w) > _PENDING_MAX:
             for k in list(w)[: _PENDING_MAX // 2]:
@@ -419,16 +446,22 @@ class BagAnalyzer:
         if self.applied_bad_values:
             self.warnings.append(
                 f"{self.applied_bad_values} applied action(s) in /sim/step are not finite, not in "
-                "[-1, 1] or unreadable: the simulation got a bad command")
+                "[-1, 1] or unreadable: the simulation got a bad command"
+            )
         if self.applied_differs:
             self.warnings.append(
                 f"{self.applied_differs} policy step(s) in /sim/step applied an action that differs from "
-                "the point of the chunk they name: the simulation got what the policy did not send")
-        return {"steps": self.applied_n, "steps_without_action": self.applied_without,
-                "bad": self.applied_bad_values,
-                "max_abs": self.applied_max_abs if self.applied_n else None,
-                "equal_to_chunk": self.applied_equal, "differs_from_chunk": self.applied_differs,
-                "chunk_not_in_bag": self.applied_unverified}
+                "the point of the chunk they name: the simulation got what the policy did not send"
+            )
+        return {
+            "steps": self.applied_n,
+            "steps_without_action": self.applied_without,
+            "bad": self.applied_bad_values,
+            "max_abs": self.applied_max_abs if self.applied_n else None,
+            "equal_to_chunk": self.applied_equal,
+            "differs_from_chunk": self.applied_differs,
+            "chunk_not_in_bag": self.applied_unverified,
+        }
 
     def _finalize_usage(self, n: int | None) -> None:
         u = self._usage
@@ -507,8 +540,13 @@ class BagAnalyzer:
             self.sources.status(name, hw, vals)
             d = self.diag.get(name)
             if d is None:
-                d = self.diag[name] = {"reports": 0, "levels": Counter(), "last": {},
-                                       "numeric": {}, "last_message": ""}
+                d = self.diag[name] = {
+                    "reports": 0,
+                    "levels": Counter(),
+                    "last": {},
+                    "numeric": {},
+                    "last_message": "",
+                }
             d["reports"] += 1
             d["levels"][level] += 1
             d["last"].update(vals)
@@ -532,11 +570,15 @@ class BagAnalyzer:
         self.files = files
         self.meta = meta
         if bag_dir is not None and meta is None:
-            self.warnings.append(f"{self.bag}: no (readable) metadata.yaml; reading "
-                                 f"{', '.join(f.name for f in files)}")
+            self.warnings.append(
+                f"{self.bag}: no (readable) metadata.yaml; reading "
+                f"{', '.join(f.name for f in files)}"
+            )
         for name in missing_bag_files(bag_dir, meta):
-            self.warnings.append(f"metadata.yaml lists {name}, which is not in the bag directory: "
-                                 f"its messages are missing from this analysis")
+            self.warnings.append(
+                f"metadata.yaml lists {name}, which is not in the bag directory: "
+                f"its messages are missing from this analysis"
+            )
         for path in files:
             st = McapStream(path, self._on_channel)
             st.on_decode_error = lambda ch, exc: self.decode_errors.update([ch.topic])
@@ -555,7 +597,8 @@ class BagAnalyzer:
                 self.warnings.append(
                     f"{path}: truncated ({res.error}); recovered {res.messages} complete "
                     f"messages in {res.chunks} chunks, up to byte {res.bytes_ok} of "
-                    f"{res.bytes_total} (the last complete chunk){expect}")
+                    f"{res.bytes_total} (the last complete chunk){expect}"
+                )
         self._flush_actions()
         self._finalize_usage(None)
         return self.report()
@@ -563,12 +606,16 @@ class BagAnalyzer:
     # ------------------------------------------------------------------ report
     def report(self) -> dict[str, Any]:
         missing, ignored, mixed = self._topic_warnings()
-        decoded = sum(self.topic_counts.get(t, 0) - self.decode_errors.get(t, 0)
-                      for t in self.handled_topics)
+        decoded = sum(
+            self.topic_counts.get(t, 0) - self.decode_errors.get(t, 0) for t in self.handled_topics
+        )
         episodes, incomplete = self._episode_table()
         rets = [e["return"] for e in episodes]
-        tts = [e["time_to_success"] for e in episodes if e["success"]
-               and not math.isnan(e["time_to_success"])]
+        tts = [
+            e["time_to_success"]
+            for e in episodes
+            if e["success"] and not math.isnan(e["time_to_success"])
+        ]
         latency = self._latency_stats()
         actions = self._action_stats()
         usage = self._usage_stats()
@@ -582,8 +629,10 @@ class BagAnalyzer:
             "truncated": any(s.truncated for s in self.scans),
             "damaged_chunks": [d.to_dict() for s in self.scans for d in s.damaged],
             "recovered_messages": sum(s.messages for s in self.scans),
-            "bytes": {"total": sum(s.bytes_total for s in self.scans),
-                      "read": sum(s.bytes_ok for s in self.scans)},
+            "bytes": {
+                "total": sum(s.bytes_total for s in self.scans),
+                "read": sum(s.bytes_ok for s in self.scans),
+            },
             "metadata_yaml": self.meta is not None,
             "decoded_messages": decoded,
             "mixed_sources": mixed,
@@ -607,8 +656,9 @@ class BagAnalyzer:
                 "messages": self.n_effector,
                 "episodes_with_effector": len(self.eff_by_episode),
             },
-            "camera": {"frames": 0 if CAMERA in self.type_mismatch
-                       else self.topic_counts.get(CAMERA, 0)},
+            "camera": {
+                "frames": 0 if CAMERA in self.type_mismatch else self.topic_counts.get(CAMERA, 0)
+            },
             "trace_episode": sel,
             "warnings": list(self.warnings),
         }
@@ -620,11 +670,17 @@ class BagAnalyzer:
         W = self.warnings
         present = {t for t, n in self.topic_counts.items() if n > 0}
         # an optional topic (the camera) is missing only if it is there with the wrong type
-        missing = [t for t in CONTRACT_TOPICS if t in self.type_mismatch
-                   or (t not in present and t not in OPTIONAL_TOPICS)]
+        missing = [
+            t
+            for t in CONTRACT_TOPICS
+            if t in self.type_mismatch or (t not in present and t not in OPTIONAL_TOPICS)
+        ]
         for t in missing:
-            why = (f" (type {self.type_mismatch[t]}, expected {CONTRACT_TOPICS[t]})"
-                   if t in self.type_mismatch else "")
+            why = (
+                f" (type {self.type_mismatch[t]}, expected {CONTRACT_TOPICS[t]})"
+                if t in self.type_mismatch
+                else ""
+            )
             W.append(f"topic {t} missing from the bag{why}: {_MISSING_EFFECT[t]}")
         ignored = sorted(t for t in self.topic_counts if t not in CONTRACT_TOPICS)
         for t, n in sorted(self.decode_errors.items()):
@@ -641,7 +697,10 @@ class BagAnalyzer:
         for name, d in self.diag.items():
             for k, (n, s, mn, mx) in d["numeric"].items():
                 policy_reported[f"{name}/{k}"] = {
-                    "count": n, "mean": s / n, "min": mn, "max": mx,
+                    "count": n,
+                    "mean": s / n,
+                    "min": mn,
+                    "max": mx,
                     "last": _number(d["last"].get(k)),
                 }
         return {
@@ -676,7 +735,9 @@ class BagAnalyzer:
             st = self.steps.get(ep)
             if st is not None:
                 rec = {
-                    "length": st[0], "return": st[1], "success": 1 if st[2] is not None else 0,
+                    "length": st[0],
+                    "return": st[1],
+                    "success": 1 if st[2] is not None else 0,
                     "time_to_success": float(st[2]) if st[2] is not None else float("nan"),
                     "timeout_hold_steps": st[5],
                 }
@@ -685,8 +746,10 @@ class BagAnalyzer:
                 if row["length"] is not None and row["length"] != rec["length"]:
                     diffs.append(f"length {row['length']} vs {rec['length']}")
                 r0, r1 = row["return"], rec["return"]
-                if not (math.isclose(r0, r1, rel_tol=1e-6, abs_tol=1e-6)
-                        or (math.isnan(r0) and math.isnan(r1))):
+                if not (
+                    math.isclose(r0, r1, rel_tol=1e-6, abs_tol=1e-6)
+                    or (math.isnan(r0) and math.isnan(r1))
+                ):
                     diffs.append(f"return {r0:.6g} vs {r1:.6g}")
                 if int(bool(row["success"])) != rec["success"]:
                     diffs.append(f"success {row['success']} vs {rec['success']}")
@@ -695,8 +758,10 @@ class BagAnalyzer:
                     diffs.append(f"time_to_success {t0:g} vs {t1:g}")
                 row["agrees_with_steps"] = not diffs
                 if diffs:
-                    W.append(f"episode {ep}: /sim/episode summary disagrees with /sim/step "
-                             f"(summary vs recomputed): {'; '.join(diffs)}")
+                    W.append(
+                        f"episode {ep}: /sim/episode summary disagrees with /sim/step "
+                        f"(summary vs recomputed): {'; '.join(diffs)}"
+                    )
             elif have_steps:
                 # /sim/episode is transient-local: a recorder that joins late receives the
                 # summaries of episodes run before it started.  Not part of this recording.
@@ -710,7 +775,8 @@ class BagAnalyzer:
             W.append(
                 f"/sim/episode summaries without any /sim/step in the bag (episodes "
                 f"{', '.join(map(str, self.stale_summaries))}): transient-local replays from "
-                f"before the recording started?  Not counted")
+                f"before the recording started?  Not counted"
+            )
         incomplete = []
         no_summaries = not self.summaries
         for ep in sorted(self.steps):
@@ -718,24 +784,37 @@ class BagAnalyzer:
                 continue
             st = self.steps[ep]
             row = {
-                "episode": ep, "env": "", "task": "", "seed": None, "length": st[0],
-                "return": st[1], "success": 1 if st[2] is not None else 0,
+                "episode": ep,
+                "env": "",
+                "task": "",
+                "seed": None,
+                "length": st[0],
+                "return": st[1],
+                "success": 1 if st[2] is not None else 0,
                 "time_to_success": float(st[2]) if st[2] is not None else float("nan"),
-                "start_stamp_ns": st[6], "end_stamp_ns": st[7],
-                "rejected_actions": None, "timeouts": st[5],
-                "recomputed": None, "agrees_with_steps": None, "source": "steps",
+                "start_stamp_ns": st[6],
+                "end_stamp_ns": st[7],
+                "rejected_actions": None,
+                "timeouts": st[5],
+                "recomputed": None,
+                "agrees_with_steps": None,
+                "source": "steps",
             }
             if no_summaries and (st[3] or st[4]):
                 episodes.append(row)  # finished (terminated/truncated) per /sim/step
             else:
                 incomplete.append(row)
         if no_summaries and episodes:
-            W.append("no /sim/episode summaries: the episode table is recomputed from /sim/step "
-                     "(task and seed unknown)")
+            W.append(
+                "no /sim/episode summaries: the episode table is recomputed from /sim/step "
+                "(task and seed unknown)"
+            )
         if incomplete:
             eps = ", ".join(str(e["episode"]) for e in incomplete)
-            W.append(f"episode(s) {eps}: /sim/step messages but no /sim/episode summary "
-                     f"(bag ended mid-episode?); not counted in the success rate")
+            W.append(
+                f"episode(s) {eps}: /sim/step messages but no /sim/episode summary "
+                f"(bag ended mid-episode?); not counted in the success rate"
+            )
         return episodes, incomplete
 
     def _action_stats(self) -> dict[str, Any]:
@@ -746,24 +825,38 @@ class BagAnalyzer:
                 n = self._act_cnt[i]
                 mean = self._act_sum[i] / n if n else float("nan")
                 var = max(0.0, self._act_sq[i] / n - mean * mean) if n else float("nan")
-                per_dim.append({
-                    "dim": i, "name": f"a{i}", "count": int(n), "mean": float(mean),
-                    "std": float(math.sqrt(var)) if n else float("nan"),
-                    "min": float(self._act_min[i]), "max": float(self._act_max[i]),
-                    "saturation_frac": float(self._act_sat[i] / n) if n else float("nan"),
-                    "saturated_low_frac": float(self._act_sat_lo[i] / n) if n else float("nan"),
-                    "saturated_high_frac": float(self._act_sat_hi[i] / n) if n else float("nan"),
-                })
-        total = float(self._act_sat.sum() / self._act_cnt.sum()) if (
-            self._act_sum is not None and self._act_cnt.sum()) else None
+                per_dim.append(
+                    {
+                        "dim": i,
+                        "name": f"a{i}",
+                        "count": int(n),
+                        "mean": float(mean),
+                        "std": float(math.sqrt(var)) if n else float("nan"),
+                        "min": float(self._act_min[i]),
+                        "max": float(self._act_max[i]),
+                        "saturation_frac": float(self._act_sat[i] / n) if n else float("nan"),
+                        "saturated_low_frac": float(self._act_sat_lo[i] / n) if n else float("nan"),
+                        "saturated_high_frac": float(self._act_sat_hi[i] / n)
+                        if n
+                        else float("nan"),
+                    }
+                )
+        total = (
+            float(self._act_sat.sum() / self._act_cnt.sum())
+            if (self._act_sum is not None and self._act_cnt.sum())
+            else None
+        )
         hz = self.horizons
         return {
             "chunks": self.n_chunks,
             "actions": int(self._act_n),
             "action_dim": self.action_dim,
-            "horizon": {"min": min(hz) if hz else None, "max": max(hz) if hz else None,
-                        "mode": hz.most_common(1)[0][0] if hz else None,
-                        "histogram": {str(k): v for k, v in sorted(hz.items())}},
+            "horizon": {
+                "min": min(hz) if hz else None,
+                "max": max(hz) if hz else None,
+                "mode": hz.most_common(1)[0][0] if hz else None,
+                "histogram": {str(k): v for k, v in sorted(hz.items())},
+            },
             "per_dim": per_dim,
             "saturation_frac": total,
             "non_finite": self.act_nonfinite,
@@ -782,7 +875,8 @@ class BagAnalyzer:
             "chunks_unused": hist.get(0, 0),
             "mean_actions_used": mean_used,
             "mean_fraction_used": (self.usage_frac_sum / self.usage_frac_n)
-            if self.usage_frac_n else None,
+            if self.usage_frac_n
+            else None,
             "histogram": {str(k): v for k, v in sorted(hist.items())},
             "policy_steps": self.policy_steps,
             "timeout_hold_steps": self.hold_steps,
@@ -809,7 +903,8 @@ class BagAnalyzer:
             "diagnostics_counters": counters,  # last reported value (counters are cumulative)
             "diagnostics_reasons": reasons,
             "diagnostics_error_reports": {
-                name: int(d["levels"].get(2, 0)) for name, d in self.diag.items()
+                name: int(d["levels"].get(2, 0))
+                for name, d in self.diag.items()
                 if d["levels"].get(2, 0)
             },
         }
@@ -830,16 +925,22 @@ class BagAnalyzer:
             if ci == 0 and s == "policy":
                 chunk_start.append(i)
         eff = np.array([e[1:] for e in sorted(self.sel_effector)], dtype=np.float64).reshape(-1, 3)
-        return {"episode": self.sel_episode, "actions": acts, "source": src,
-                "chunk_starts": chunk_start, "effector": eff,
-                "rewards": np.array([s[4] for s in steps])}
+        return {
+            "episode": self.sel_episode,
+            "actions": acts,
+            "source": src,
+            "chunk_starts": chunk_start,
+            "effector": eff,
+            "rewards": np.array([s[4] for s in steps]),
+        }
 
 
 _LEVELS = {0: "OK", 1: "WARN", 2: "ERROR", 3: "STALE"}
 
 
-def analyze_bag(bag: str | Path, *, episode: int | None = None,
-                label: str | None = None) -> tuple[dict[str, Any], BagAnalyzer]:
+def analyze_bag(
+    bag: str | Path, *, episode: int | None = None, label: str | None = None
+) -> tuple[dict[str, Any], BagAnalyzer]:
     """Analyse one bag; returns ``(report, analyzer)`` (the analyzer holds plot traces)."""
     an = BagAnalyzer(bag, episode=episode, label=label)
     return an.run(), an
@@ -851,18 +952,26 @@ def compare(reports: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in reports:
         lat = r["latency"]["observation_to_action_ms"]
         s = r["success"]
-        rows.append({
-            "label": r["label"], "bag": r["bag"], "episodes": s["episodes"],
-            "successes": s["successes"], "success_rate": s["rate"],
-            "ci95_low": s["ci95"][0], "ci95_high": s["ci95"][1],
-            "mean_return": r["returns"]["mean"], "mean_length":
-                (sum(e["length"] or 0 for e in r["episodes"]) / len(r["episodes"]))
-                if r["episodes"] else None,
-            "latency_p50_ms": lat["p50"], "latency_p95_ms": lat["p95"],
-            "mean_actions_used": r["chunk_usage"]["mean_actions_used"],
-            "saturation_frac": r["actions"]["saturation_frac"],
-            "rejected_actions": r["rejections"]["episode_rejected_actions"],
-            "timeouts": r["rejections"]["episode_timeouts"],
-            "truncated": r["truncated"],
-        })
+        rows.append(
+            {
+                "label": r["label"],
+                "bag": r["bag"],
+                "episodes": s["episodes"],
+                "successes": s["successes"],
+                "success_rate": s["rate"],
+                "ci95_low": s["ci95"][0],
+                "ci95_high": s["ci95"][1],
+                "mean_return": r["returns"]["mean"],
+                "mean_length": (sum(e["length"] or 0 for e in r["episodes"]) / len(r["episodes"]))
+                if r["episodes"]
+                else None,
+                "latency_p50_ms": lat["p50"],
+                "latency_p95_ms": lat["p95"],
+                "mean_actions_used": r["chunk_usage"]["mean_actions_used"],
+                "saturation_frac": r["actions"]["saturation_frac"],
+                "rejected_actions": r["rejections"]["episode_rejected_actions"],
+                "timeouts": r["rejections"]["episode_timeouts"],
+                "truncated": r["truncated"],
+            }
+        )
     return rows

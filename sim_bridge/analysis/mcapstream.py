@@ -84,8 +84,15 @@ class _Truncated(Exception):
 
 
 # what a malformed message can raise in a decoder: counted per channel, the pass goes on
-_DECODE_ERRORS = (IndexError, ValueError, KeyError, TypeError, UnicodeError, OverflowError,
-                  struct.error)
+_DECODE_ERRORS = (
+    IndexError,
+    ValueError,
+    KeyError,
+    TypeError,
+    UnicodeError,
+    OverflowError,
+    struct.error,
+)
 
 
 def _str(buf, off: int) -> tuple[str, int]:
@@ -139,8 +146,14 @@ class McapStream:
     channels with a handler are passed to it, the others are only counted.
     """
 
-    def __init__(self, path: str | Path, on_channel: Callable[[ChannelInfo], Handler | None],
-                 *, validate_crc: bool = True, read_size: int = 1 << 20):
+    def __init__(
+        self,
+        path: str | Path,
+        on_channel: Callable[[ChannelInfo], Handler | None],
+        *,
+        validate_crc: bool = True,
+        read_size: int = 1 << 20,
+    ):
         self.path = Path(path)
         self.on_channel = on_channel
         self.validate_crc = validate_crc
@@ -163,7 +176,7 @@ class McapStream:
         name, o = _str(buf, off + 2)
         enc, o = _str(buf, o)
         (n,) = _U32.unpack_from(buf, o)
-        self.schemas[sid] = SchemaInfo(sid, name, enc, bytes(buf[o + 4:o + 4 + n]))
+        self.schemas[sid] = SchemaInfo(sid, name, enc, bytes(buf[o + 4 : o + 4 + n]))
 
     def _channel(self, buf, off: int, end: int) -> None:
         cid, sid = struct.unpack_from("<HH", buf, off)
@@ -265,7 +278,7 @@ class McapStream:
         o += 8
         if o + rlen > len(body):
             raise _Truncated("chunk records run past the chunk")
-        raw = memoryview(body)[o:o + rlen]
+        raw = memoryview(body)[o : o + rlen]
         data = _decompress(comp, raw, usize)
         if len(data) != usize:
             raise ValueError("chunk decompressed to the wrong size")

@@ -38,12 +38,18 @@ def plot_episodes(report: dict[str, Any], path: Path) -> Path:
         colors = np.where(succ == 1, "tab:green", "tab:red")
         a0.bar(x, ret, color=colors)
         cum = np.cumsum(succ) / np.arange(1, len(succ) + 1)
-        lo_hi = np.array([wilson_interval(int(s), n) for s, n in
-                          zip(np.cumsum(succ), np.arange(1, len(succ) + 1))], float)
+        lo_hi = np.array(
+            [
+                wilson_interval(int(s), n)
+                for s, n in zip(np.cumsum(succ), np.arange(1, len(succ) + 1))
+            ],
+            float,
+        )
         a1.scatter(x, succ, c=colors, s=18, zorder=3, label="success (0/1)")
         a1.plot(x, cum, color="black", label="running success rate")
-        a1.fill_between(x, lo_hi[:, 0], lo_hi[:, 1], color="gray", alpha=0.25,
-                        label="95% Wilson CI")
+        a1.fill_between(
+            x, lo_hi[:, 0], lo_hi[:, 1], color="gray", alpha=0.25, label="95% Wilson CI"
+        )
         a1.legend(loc="lower right", fontsize=8)
     a0.set_ylabel("return")
     a0.set_title(f"{report['label']}: return per episode (green = success)")
@@ -85,14 +91,24 @@ def plot_actions(report: dict[str, Any], tr: dict[str, Any], path: Path) -> Path
             for c in tr["chunk_starts"]:
                 a.axvline(c + 1, color="gray", lw=0.5, alpha=0.5)
             if hold.any():
-                a.fill_between(steps, -1.1, 1.1, where=hold, color="tab:red", alpha=0.15,
-                               step="mid", label="timeout_hold")
+                a.fill_between(
+                    steps,
+                    -1.1,
+                    1.1,
+                    where=hold,
+                    color="tab:red",
+                    alpha=0.15,
+                    step="mid",
+                    label="timeout_hold",
+                )
             a.axhline(1, color="k", lw=0.5, ls=":")
             a.axhline(-1, color="k", lw=0.5, ls=":")
             a.set_ylim(-1.1, 1.1)
             a.set_ylabel(f"a{i}")
-    ax[0, 0].set_title(f"{report['label']}: applied actions, episode {tr['episode']} "
-                       "(grey lines: start of a chunk)")
+    ax[0, 0].set_title(
+        f"{report['label']}: applied actions, episode {tr['episode']} "
+        "(grey lines: start of a chunk)"
+    )
     if not A:
         ax[0, 0].text(0.5, 0.5, "no action traces", ha="center", transform=ax[0, 0].transAxes)
     ax[rows - 1, 0].set_xlabel("step")
@@ -123,27 +139,47 @@ def plot_effector(report: dict[str, Any], tr: dict[str, Any], path: Path) -> Pat
     return _save(fig, path)
 
 
-def plot_comparison(reports: list[dict[str, Any]], analyzers: list[BagAnalyzer],
-                    path: Path) -> Path:
+def plot_comparison(
+    reports: list[dict[str, Any]], analyzers: list[BagAnalyzer], path: Path
+) -> Path:
     fig, ax = _fig(11, 7.5, 2, 2)
     labels = [r["label"] for r in reports]
     x = np.arange(len(reports))
     a = ax[0, 0]
-    rate = np.array([r["success"]["rate"] if r["success"]["rate"] is not None else np.nan
-                     for r in reports], float)
-    lo = np.array([r["success"]["ci95"][0] if r["success"]["ci95"][0] is not None else np.nan
-                   for r in reports], float)
-    hi = np.array([r["success"]["ci95"][1] if r["success"]["ci95"][1] is not None else np.nan
-                   for r in reports], float)
+    rate = np.array(
+        [r["success"]["rate"] if r["success"]["rate"] is not None else np.nan for r in reports],
+        float,
+    )
+    lo = np.array(
+        [
+            r["success"]["ci95"][0] if r["success"]["ci95"][0] is not None else np.nan
+            for r in reports
+        ],
+        float,
+    )
+    hi = np.array(
+        [
+            r["success"]["ci95"][1] if r["success"]["ci95"][1] is not None else np.nan
+            for r in reports
+        ],
+        float,
+    )
     a.bar(x, rate, color="tab:green", alpha=0.7)
-    a.errorbar(x, rate, yerr=[np.clip(rate - lo, 0, None), np.clip(hi - rate, 0, None)],
-               fmt="none", ecolor="black", capsize=5)
+    a.errorbar(
+        x,
+        rate,
+        yerr=[np.clip(rate - lo, 0, None), np.clip(hi - rate, 0, None)],
+        fmt="none",
+        ecolor="black",
+        capsize=5,
+    )
     a.set_xticks(x, labels, rotation=15)
     a.set_ylim(0, 1.05)
     a.set_title("success rate (95% Wilson CI)")
     b = ax[0, 1]
-    data = [[e["return"] for e in r["episodes"] if e["return"] is not None] or [np.nan]
-            for r in reports]
+    data = [
+        [e["return"] for e in r["episodes"] if e["return"] is not None] or [np.nan] for r in reports
+    ]
     b.boxplot(data, tick_labels=labels)
     b.set_title("return per episode")
     c = ax[1, 0]
@@ -164,8 +200,10 @@ def plot_comparison(reports: list[dict[str, Any]], analyzers: list[BagAnalyzer],
 
 def write_plots(report: dict[str, Any], an: BagAnalyzer, out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = [plot_episodes(report, out_dir / "episodes.png"),
-             plot_latency(report, np.asarray(an.lat_ns, float) / 1e6, out_dir / "latency_hist.png")]
+    files = [
+        plot_episodes(report, out_dir / "episodes.png"),
+        plot_latency(report, np.asarray(an.lat_ns, float) / 1e6, out_dir / "latency_hist.png"),
+    ]
     tr = an.traces()
     ep = tr["episode"] if tr["episode"] is not None else "none"
     files.append(plot_actions(report, tr, out_dir / f"actions_ep{ep}.png"))

@@ -26,8 +26,19 @@ from typing import Any
 
 # the identity keys of the policy node's and the bridge's status (laser_ros.policy_node,
 # sim_bridge.bridge.bridge_node)
-_IDENTITY_KEYS = ("checkpoint", "weights_sha256", "sha256", "agent", "variant", "env", "seed",
-                  "bridge_id", "deterministic", "step", "mode")
+_IDENTITY_KEYS = (
+    "checkpoint",
+    "weights_sha256",
+    "sha256",
+    "agent",
+    "variant",
+    "env",
+    "seed",
+    "bridge_id",
+    "deterministic",
+    "step",
+    "mode",
+)
 
 
 class SourceCheck:
@@ -90,47 +101,72 @@ class SourceCheck:
         """One line per sign that the bag mixes two sources (empty: one rollout)."""
         out = []
         if self.obs_conflicting:
-            out.append(f"{self.obs_conflicting} /laser/observation stamp(s) carry two different "
-                       "observations: two bridges (or robots) publish on the same topic")
+            out.append(
+                f"{self.obs_conflicting} /laser/observation stamp(s) carry two different "
+                "observations: two bridges (or robots) publish on the same topic"
+            )
         if self.chunks_conflicting:
-            out.append(f"{self.chunks_conflicting} /laser/action_chunk stamp(s) carry two "
-                       "different chunks: two policy nodes answer the same observations")
+            out.append(
+                f"{self.chunks_conflicting} /laser/action_chunk stamp(s) carry two "
+                "different chunks: two policy nodes answer the same observations"
+            )
         if self.steps_repeated:
-            out.append(f"{self.steps_repeated} /sim/step (episode, step) pair(s) occur twice: two "
-                       "bridges' episodes are interleaved under the same numbers")
+            out.append(
+                f"{self.steps_repeated} /sim/step (episode, step) pair(s) occur twice: two "
+                "bridges' episodes are interleaved under the same numbers"
+            )
         if self.summaries_conflicting:
-            out.append(f"{self.summaries_conflicting} episode(s) have two different /sim/episode "
-                       "summaries: two bridges")
+            out.append(
+                f"{self.summaries_conflicting} episode(s) have two different /sim/episode "
+                "summaries: two bridges"
+            )
         for name, hws in sorted(self._hw.items()):
             if len(hws) > 1:
-                out.append(f"/diagnostics status {name!r} comes from {len(hws)} nodes "
-                           f"({', '.join(sorted(hws))})")
-        for name in sorted(self.identity_interleaved - {n for n, h in self._hw.items()
-                                                        if len(h) > 1}):
-            out.append(f"/diagnostics status {name!r} alternates between model identities "
-                       f"({_differing(self._identity[name])}): two nodes of one name")
+                out.append(
+                    f"/diagnostics status {name!r} comes from {len(hws)} nodes "
+                    f"({', '.join(sorted(hws))})"
+                )
+        for name in sorted(
+            self.identity_interleaved - {n for n, h in self._hw.items() if len(h) > 1}
+        ):
+            out.append(
+                f"/diagnostics status {name!r} alternates between model identities "
+                f"({_differing(self._identity[name])}): two nodes of one name"
+            )
         return out
 
     def stamp_warnings(self) -> list[str]:
         out = []
         if self.obs_zero:
-            out.append(f"{self.obs_zero} observation(s) stamped 0 (header not filled?): stamps "
-                       "must be unique per observation, the chunk that answers one names it")
+            out.append(
+                f"{self.obs_zero} observation(s) stamped 0 (header not filled?): stamps "
+                "must be unique per observation, the chunk that answers one names it"
+            )
         if self.obs_repeated:
-            out.append(f"{self.obs_repeated} observation stamp(s) repeated (same content): stamps "
-                       "must be unique per observation")
+            out.append(
+                f"{self.obs_repeated} observation stamp(s) repeated (same content): stamps "
+                "must be unique per observation"
+            )
         if self.chunks_repeated:
-            out.append(f"{self.chunks_repeated} action chunk(s) recorded twice (same stamp and "
-                       "points)")
+            out.append(
+                f"{self.chunks_repeated} action chunk(s) recorded twice (same stamp and points)"
+            )
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {"observation_stamps": {"zero": self.obs_zero, "repeated": self.obs_repeated,
-                                       "conflicting": self.obs_conflicting},
-                "action_chunk_stamps": {"repeated": self.chunks_repeated,
-                                        "conflicting": self.chunks_conflicting},
-                "steps_repeated": self.steps_repeated,
-                "summaries_conflicting": self.summaries_conflicting}
+        return {
+            "observation_stamps": {
+                "zero": self.obs_zero,
+                "repeated": self.obs_repeated,
+                "conflicting": self.obs_conflicting,
+            },
+            "action_chunk_stamps": {
+                "repeated": self.chunks_repeated,
+                "conflicting": self.chunks_conflicting,
+            },
+            "steps_repeated": self.steps_repeated,
+            "summaries_conflicting": self.summaries_conflicting,
+        }
 
 
 def _again(table: dict[int, int], key: int, payload) -> int:
@@ -146,5 +182,7 @@ def _again(table: dict[int, int], key: int, payload) -> int:
 def _differing(idents: list[tuple]) -> str:
     keys = {k for ident in idents for k, _v in ident}
     vary = sorted(k for k in keys if len({dict(i).get(k) for i in idents}) > 1)
-    return ", ".join(f"{k}: {' / '.join(sorted({str(dict(i).get(k)) for i in idents}))}"
-                     for k in vary) or "?"
+    return (
+        ", ".join(f"{k}: {' / '.join(sorted({str(dict(i).get(k)) for i in idents}))}" for k in vary)
+        or "?"
+    )

@@ -20,7 +20,13 @@ def summarize(values: Iterable[float]) -> dict[str, float | int | None]:
         return {k: (0 if k == "count" else None) for k in _KEYS}
     q = np.percentile(a, [50, 90, 95, 99])
     return {
-        "count": int(a.size), "mean": float(a.mean()), "std": float(a.std()),
-        "min": float(a.min()), "p50": float(q[0]), "p90": float(q[1]), "p95": float(q[2]),
-        "p99": float(q[3]), "max": float(a.max()),
+        "count": int(a.size),
+        "mean": float(a.mean()),
+        "std": float(a.std()),
+        "min": float(a.min()),
+        "p50": float(q[0]),
+        "p90": float(q[1]),
+        "p95": float(q[2]),
+        "p99": float(q[3]),
+        "max": float(a.max()),
     }

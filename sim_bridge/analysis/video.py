@@ -79,9 +79,15 @@ def read_bag(bag: str | Path) -> BagFrames:
         for st in statuses:
             if st[1] == "sim_bridge/step" or len(statuses) == 1:
                 v = st[4]
-                out.steps.append((stamp, int(v["episode"]), int(v.get("step", -1)),
-                                  float(v.get("reward", "nan")),
-                                  v.get("success", "0") in ("1", "1.0", "true", "True")))
+                out.steps.append(
+                    (
+                        stamp,
+                        int(v["episode"]),
+                        int(v.get("step", -1)),
+                        float(v.get("reward", "nan")),
+                        v.get("success", "0") in ("1", "1.0", "true", "True"),
+                    )
+                )
                 return
 
     def on_episode(buf, s, e, log):
@@ -122,8 +128,8 @@ def assign(bf: BagFrames) -> dict[int | None, list[VideoFrame]]:
             continue
         seen.add(stamp)
         vf = VideoFrame(stamp, fmt, data)
-        i = bisect.bisect_right(stamps, stamp) - 1   # last step at or before the frame
-        j = bisect.bisect_left(stamps, stamp)        # first step at or after it
+        i = bisect.bisect_right(stamps, stamp) - 1  # last step at or before the frame
+        j = bisect.bisect_left(stamps, stamp)  # first step at or after it
         if i >= 0 and stamps[i] == stamp:
             prev, vf.episode = states[i], states[i][1]
         elif j < len(states):
@@ -135,8 +141,9 @@ def assign(bf: BagFrames) -> dict[int | None, list[VideoFrame]]:
             prev, vf.episode = states[i], states[i][1]
         else:
             prev = None
-            vf.episode = next((ep for ep, (a, b) in sorted(bf.episodes.items()) if a <= stamp <= b),
-                              None)
+            vf.episode = next(
+                (ep for ep, (a, b) in sorted(bf.episodes.items()) if a <= stamp <= b), None
+            )
         if prev is not None:
             vf.step, vf.ret, vf.success = prev[2], prev[3], prev[4]
         out.setdefault(vf.episode, []).append(vf)
@@ -145,8 +152,12 @@ def assign(bf: BagFrames) -> dict[int | None, list[VideoFrame]]:
 
 def frame_rate(by_episode: dict[Any, list[VideoFrame]]) -> float:
     """Frames per second of sim time: 1 / the median gap between frames of an episode."""
-    gaps = [b.stamp_ns - a.stamp_ns for frames in by_episode.values()
-            for a, b in zip(frames, frames[1:]) if b.stamp_ns > a.stamp_ns]
+    gaps = [
+        b.stamp_ns - a.stamp_ns
+        for frames in by_episode.values()
+        for a, b in zip(frames, frames[1:])
+        if b.stamp_ns > a.stamp_ns
+    ]
     if not gaps:
         return DEFAULT_FPS
     return round(1e9 / statistics.median(gaps), 6)
@@ -195,8 +206,10 @@ class Captioner:
             img = Image.open(io.BytesIO(vf.data))
             img.load()
         except Exception as e:  # noqa: BLE001  (Pillow raises several kinds)
-            raise VideoError(f"camera frame at stamp {vf.stamp_ns} ns is not a readable "
-                             f"{vf.fmt or 'image'} ({type(e).__name__}: {e})") from None
+            raise VideoError(
+                f"camera frame at stamp {vf.stamp_ns} ns is not a readable "
+                f"{vf.fmt or 'image'} ({type(e).__name__}: {e})"
+            ) from None
         img = img.convert("RGB")
         if img.size != (self.w, self.h):
             img = img.resize((self.w, self.h))
@@ -233,9 +246,16 @@ def write_mp4(path: Path, frames: list[VideoFrame], fps: float) -> dict[str, Any
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.partial.mp4")
     try:
         gen = imageio_ffmpeg.write_frames(
-            str(tmp), (cap.out_w, cap.out_h), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
-            macro_block_size=2, quality=8, ffmpeg_log_level="error",
-            output_params=["-movflags", "+faststart"])
+            str(tmp),
+            (cap.out_w, cap.out_h),
+            fps=fps,
+            codec="libx264",
+            pix_fmt_out="yuv420p",
+            macro_block_size=2,
+            quality=8,
+            ffmpeg_log_level="error",
+            output_params=["-movflags", "+faststart"],
+        )
         gen.send(None)
         try:
             for vf in frames:
@@ -245,12 +265,19 @@ def write_mp4(path: Path, frames: list[VideoFrame], fps: float) -> dict[str, Any
         try:
             os.link(tmp, path)  # atomic, and fails rather than replace an existing file
         except FileExistsError:
-            raise VideoError(f"{path} already exists; not overwriting it (choose another "
-                             f"--video directory or remove it)") from None
+            raise VideoError(
+                f"{path} already exists; not overwriting it (choose another "
+                f"--video directory or remove it)"
+            ) from None
     finally:
         tmp.unlink(missing_ok=True)
-    return {"path": str(path), "frames": len(frames), "fps": fps,
-            "width": cap.out_w, "height": cap.out_h}
+    return {
+        "path": str(path),
+        "frames": len(frames),
+        "fps": fps,
+        "width": cap.out_w,
+        "height": cap.out_h,
+    }
 
 
 @dataclass
@@ -284,8 +311,10 @@ def plan_videos(bag: str | Path, out_dir: str | Path) -> VideoPlan:
     try:
         import imageio_ffmpeg  # noqa: F401,PLC0415
     except ImportError:
-        raise VideoError("--video needs imageio-ffmpeg (a dependency of this package): "
-                         "pip install imageio-ffmpeg") from None
+        raise VideoError(
+            "--video needs imageio-ffmpeg (a dependency of this package): "
+            "pip install imageio-ffmpeg"
+        ) from None
     bf = read_bag(bag)
     if not bf.frames:
         raise no_frames(bag)
@@ -293,8 +322,10 @@ def plan_videos(bag: str | Path, out_dir: str | Path) -> VideoPlan:
     plan = VideoPlan(str(bag), Path(out_dir), by_ep, frame_rate(by_ep))
     for p in plan.paths().values():
         if p.exists():
-            raise VideoError(f"{p} already exists; not overwriting it (choose another --video "
-                             f"directory or remove it)")
+            raise VideoError(
+                f"{p} already exists; not overwriting it (choose another --video "
+                f"directory or remove it)"
+            )
     return plan
 
 

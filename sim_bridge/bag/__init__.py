@@ -14,14 +14,29 @@ as ``sim_bridge.bag.writer.BagWriter``.
 
 from sim_bridge.bag.format import default_qos_yaml, qos_profile_yaml
 from sim_bridge.bag.reader import (
-    DamagedChunk, FrameScan, bag_info, iter_frames, missing_bag_files, read_index,
+    DamagedChunk,
+    FrameScan,
+    bag_info,
+    iter_frames,
+    missing_bag_files,
+    read_index,
     resolve_bag_files,
 )
 from sim_bridge.bag.recover import RecoveryReport, recover
 from sim_bridge.bag.writer import BagWriteError, BagWriter
 
 __all__ = [
-    "BagWriteError", "BagWriter", "RecoveryReport", "recover", "bag_info", "qos_profile_yaml",
-    "default_qos_yaml", "resolve_bag_files", "missing_bag_files", "DamagedChunk", "FrameScan",
-    "iter_frames", "read_index",
+    "BagWriteError",
+    "BagWriter",
+    "RecoveryReport",
+    "recover",
+    "bag_info",
+    "qos_profile_yaml",
+    "default_qos_yaml",
+    "resolve_bag_files",
+    "missing_bag_files",
+    "DamagedChunk",
+    "FrameScan",
+    "iter_frames",
+    "read_index",
 ]

@@ -18,11 +18,17 @@ def _state(info: dict[str, Any]) -> str:
     dmg = info.get("damaged_chunks") or []
     if dmg:
         nums = ", ".join(f"{d['file']} chunk {c}" for d in dmg for c in d["chunks"]) or "records"
-        tail = ("footer and index intact" if info["complete"] and all(
-            i == "intact" for i in info.get("index", [])) else
-            "footer intact, index not" if info["complete"] else "no footer")
-        return (f"DAMAGED ({len(dmg)} damaged region(s) skipped: {nums}; {tail}; every intact "
-                f"chunk read; `laser-bag recover` keeps them)")
+        tail = (
+            "footer and index intact"
+            if info["complete"] and all(i == "intact" for i in info.get("index", []))
+            else "footer intact, index not"
+            if info["complete"]
+            else "no footer"
+        )
+        return (
+            f"DAMAGED ({len(dmg)} damaged region(s) skipped: {nums}; {tail}; every intact "
+            f"chunk read; `laser-bag recover` keeps them)"
+        )
     if info["complete"]:
         return "complete"
     return "TRUNCATED (no footer; run `laser-bag recover`)"
@@ -33,7 +39,9 @@ def _print_info(info: dict[str, Any]) -> None:
     for f in info["files"]:
         print(f"file:       {f}")
     print(f"state:      {_state(info)}")
-    print(f"metadata:   {'metadata.yaml present' if info['has_metadata_yaml'] else 'no metadata.yaml'}")
+    print(
+        f"metadata:   {'metadata.yaml present' if info['has_metadata_yaml'] else 'no metadata.yaml'}"
+    )
     print(f"duration:   {info['duration_s']:.3f} s")
     print(f"messages:   {info['message_count']}")
     w = max([len(t) for t in info["topics"]] + [5])

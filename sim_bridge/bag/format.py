@@ -9,6 +9,7 @@ ROSBAG2_VERSION = 9
 MCAP_PROFILE = "ros2"
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first and last 8 bytes of every MCAP file
 
+
 def qos_profile_yaml(
     *,
     reliability: str = "reliable",
@@ -19,8 +20,13 @@ def qos_profile_yaml(
     """One offered QoS profile as the YAML list rosbag2 (Jazzy, metadata v9) stores."""
     from laser_ros.comm.qos import QoSProfile, offered_qos_profiles_yaml
 
-    return offered_qos_profiles_yaml([QoSProfile(depth=int(depth), reliability=reliability,
-                                                 durability=durability, history=history)])
+    return offered_qos_profiles_yaml(
+        [
+            QoSProfile(
+                depth=int(depth), reliability=reliability, durability=durability, history=history
+            )
+        ]
+    )
 
 
 def default_qos_yaml(topic: str) -> str:

@@ -83,15 +83,22 @@ class DamagedChunk:
     messages: int | None = None  # lost, per the message index (None: not known)
 
     def __str__(self) -> str:
-        what = (f"chunk {', '.join(map(str, self.chunks))}" if self.chunks
-                else "a damaged record")
+        what = f"chunk {', '.join(map(str, self.chunks))}" if self.chunks else "a damaged record"
         lost = "" if self.messages is None else f", {self.messages} messages lost"
-        return (f"{self.file}: {what} (bytes {self.offset}-{self.end}) damaged ({self.error}): "
-                f"skipped{lost}")
+        return (
+            f"{self.file}: {what} (bytes {self.offset}-{self.end}) damaged ({self.error}): "
+            f"skipped{lost}"
+        )
 
     def to_dict(self) -> dict[str, Any]:
-        return {"file": self.file, "chunks": self.chunks, "offset": self.offset,
-                "end": self.end, "error": self.error, "messages_lost": self.messages}
+        return {
+            "file": self.file,
+            "chunks": self.chunks,
+            "offset": self.offset,
+            "end": self.end,
+            "error": self.error,
+            "messages_lost": self.messages,
+        }
 
 
 @dataclass
@@ -113,7 +120,7 @@ def _records_of(buf: bytes) -> Iterator[tuple[int, bytes]]:
     off = 0
     while off + 9 <= len(buf):
         op, length = struct.unpack_from("<BQ", buf, off)
-        body = buf[off + 9:off + 9 + length]
+        body = buf[off + 9 : off + 9 + length]
         if len(body) < length:
             raise ValueError("summary record runs past the summary")
         yield op, body
@@ -182,7 +189,7 @@ def chunk_payload(body, *, validate_crc: bool = True) -> bytes:
     (n,) = struct.unpack_from("<I", body, 28)
     if 32 + n + 8 > len(body):
         raise ValueError("chunk header damaged")
-    comp = bytes(body[32:32 + n]).decode("ascii", "replace")
+    comp = bytes(body[32 : 32 + n]).decode("ascii", "replace")
     (rlen,) = struct.unpack_from("<Q", body, 32 + n)
     o = 40 + n
     if o + rlen != len(body):
@@ -247,8 +254,9 @@ def _find_chunk(f, start: int, size: int, block: int = 1 << 20) -> int | None:
     return None
 
 
-def _bad_header(op: int, length: int, pos: int, size: int, index: McapIndex | None,
-                expect: dict[int, int]) -> str:
+def _bad_header(
+    op: int, length: int, pos: int, size: int, index: McapIndex | None, expect: dict[int, int]
+) -> str:
     """Why the record header at ``pos`` cannot be trusted ("" when it can)."""
     if pos in expect and (op != _OP_CHUNK or length + 9 != expect[pos]):
         return "chunk record header damaged"
@@ -397,9 +405,17 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
     """Summary of a bag; works on a truncated one too (streaming count)."""
     bag_dir, files, meta = resolve_bag_files(bag)
     out: dict[str, Any] = {
-        "bag": str(bag), "files": [str(f) for f in files], "has_metadata_yaml": meta is not None,
-        "complete": True, "topics": {}, "message_count": 0, "start_ns": None, "end_ns": None,
-        "errors": [], "damaged_chunks": [], "index": [],
+        "bag": str(bag),
+        "files": [str(f) for f in files],
+        "has_metadata_yaml": meta is not None,
+        "complete": True,
+        "topics": {},
+        "message_count": 0,
+        "start_ns": None,
+        "end_ns": None,
+        "errors": [],
+        "damaged_chunks": [],
+        "index": [],
     }
     topics: dict[str, dict[str, Any]] = out["topics"]
     tmin = tmax = None
@@ -413,8 +429,14 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
             elif isinstance(rec, Channel):
                 chans[rec.id] = rec
                 s = schemas.get(rec.schema_id)
-                topics.setdefault(rec.topic, {"type": s.name if s else "", "count": 0,
-                                              "qos": rec.metadata.get("offered_qos_profiles", "")})
+                topics.setdefault(
+                    rec.topic,
+                    {
+                        "type": s.name if s else "",
+                        "count": 0,
+                        "qos": rec.metadata.get("offered_qos_profiles", ""),
+                    },
+                )
             elif isinstance(rec, Message):
                 ch = chans.get(rec.channel_id)
                 if ch is None:
@@ -430,9 +452,12 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
             out["complete"] = False
             out["errors"].append(
                 f"{path.name}: truncated at byte {scan.bytes_ok} of {scan.bytes_total} "
-                f"({scan.error or 'no footer'})")
-    out["errors"] += [f"metadata.yaml lists {name}, which is not in the bag directory"
-                      for name in missing_bag_files(bag_dir, meta)]
+                f"({scan.error or 'no footer'})"
+            )
+    out["errors"] += [
+        f"metadata.yaml lists {name}, which is not in the bag directory"
+        for name in missing_bag_files(bag_dir, meta)
+    ]
     out["start_ns"], out["end_ns"] = tmin, tmax
     out["duration_s"] = (tmax - tmin) / 1e9 if tmin is not None else 0.0
     if meta:

@@ -63,7 +63,9 @@ from sim_bridge.node_params import Param, command_line_manners, declare_checked
 
 # docs/topics.md: topic -> (type, reliability, durability, depth)
 CONTRACT: dict[str, tuple[str, str, str, int]] = {
-    name: (t.type_name, t.qos.reliability, t.qos.durability, t.qos.depth) for name, t in TOPICS.items()}
+    name: (t.type_name, t.qos.reliability, t.qos.durability, t.qos.depth)
+    for name, t in TOPICS.items()
+}
 # the recorder's readers keep more than the writers: a burst must not overflow them
 READER_DEPTH = 1000
 
@@ -72,14 +74,20 @@ READER_DEPTH = 1000
 PARAMETERS: dict[str, Param] = {
     'bag': Param('', str, 'bag directory to create (default: <bags_dir>/rollout_<date-time>)'),
     'bags_dir': Param('bags', str, 'where the default bag directory goes'),
-    'topics': Param([], 'string[]', 'topics: "name" (a docs/topics.md topic) or '
-                                    '"name:pkg/msg/Type"; empty: all of topics.md'),
-    'chunk_size': Param(64 * 1024, int, 'MCAP chunk size in bytes (bounds the SIGKILL loss)',
-                        1, 1 << 30),
-    'flush_every_s': Param(0.25, float, 'write the open chunk out when its oldest message is '
-                                        'this old', 0.001, 3600.0),
-    'flush_every_n': Param(1000, int, 'write the open chunk out at this many messages',
-                           1, 10_000_000),
+    'topics': Param(
+        [],
+        'string[]',
+        'topics: "name" (a docs/topics.md topic) or "name:pkg/msg/Type"; empty: all of topics.md',
+    ),
+    'chunk_size': Param(
+        64 * 1024, int, 'MCAP chunk size in bytes (bounds the SIGKILL loss)', 1, 1 << 30
+    ),
+    'flush_every_s': Param(
+        0.25, float, 'write the open chunk out when its oldest message is this old', 0.001, 3600.0
+    ),
+    'flush_every_n': Param(
+        1000, int, 'write the open chunk out at this many messages', 1, 10_000_000
+    ),
     'compression': Param('none', str, 'chunk compression', choices=('none', 'zstd', 'lz4')),
     'fsync': Param(False, bool, 'fsync after every periodic flush (power-loss safety, slower)'),
 }
@@ -112,6 +120,7 @@ def _stamp_reader(type_name: str):
         fmt = '<iI' if data[1] & 1 else '>iI'
         sec, nsec = struct.unpack_from(fmt, data, 4)
         return sec * 1_000_000_000 + nsec if sec >= 0 else None
+
     return read
 
 
@@ -128,14 +137,17 @@ def parse_topics(entries: list[str]) -> dict[str, tuple[str, str, str, int]]:
         elif name in CONTRACT:
             out[name] = CONTRACT[name]
         else:
-            raise SystemExit(f"error: topic {name!r} is not in docs/topics.md: give its type "
-                             f"as '{name}:pkg/msg/Type'")
+            raise SystemExit(
+                f"error: topic {name!r} is not in docs/topics.md: give its type "
+                f"as '{name}:pkg/msg/Type'"
+            )
     for name, (typ, *_rest) in out.items():
         try:
             msg_type(typ)
         except Exception as e:  # noqa: BLE001  (unknown or uninstalled type: one line)
-            raise SystemExit(f'error: topic {name!r}: cannot record type {typ!r}: '
-                             f'{" ".join(str(e).split())}') from None
+            raise SystemExit(
+                f'error: topic {name!r}: cannot record type {typ!r}: {" ".join(str(e).split())}'
+            ) from None
     return out
 
 
@@ -145,20 +157,23 @@ class Recorder:
 
         self.node = node
         self.log = node.get_logger()
-        self.topics = parse_topics(list(params['topics']))   # before the bag exists
+        self.topics = parse_topics(list(params['topics']))  # before the bag exists
         bag = params['bag'] or str(default_bag_dir(params['bags_dir']))
         comp = params['compression']
         try:
-            self.writer = BagWriter(bag, chunk_size=params['chunk_size'],
-                                    flush_every_s=params['flush_every_s'],
-                                    flush_every_n=params['flush_every_n'],
-                                    compression=None if comp in ('', 'none') else comp,
-                                    fsync=params['fsync'],
-                                    custom_data={'recorder': 'mcap_recorder (laser-ros)'})
+            self.writer = BagWriter(
+                bag,
+                chunk_size=params['chunk_size'],
+                flush_every_s=params['flush_every_s'],
+                flush_every_n=params['flush_every_n'],
+                compression=None if comp in ('', 'none') else comp,
+                fsync=params['fsync'],
+                custom_data={'recorder': 'mcap_recorder (laser-ros)'},
+            )
         except (FileExistsError, ValueError, OSError) as e:
             raise SystemExit(f'error: cannot create bag {bag}: {e}') from None
         self.path = self.writer.path
-        self.error: Exception | None = None   # the write failure that stopped the recording
+        self.error: Exception | None = None  # the write failure that stopped the recording
         self.subs: dict[str, Any] = {}
         self.channels: dict[str, int] = {}
         # samples of transient-local history published before this (ns since the epoch) are
@@ -167,11 +182,15 @@ class Recorder:
         self.skipped_history: dict[str, int] = {}
         for topic, (typ, rel, dur, depth) in self.topics.items():
             latched = dur == TRANSIENT_LOCAL and topic in LATCHED_TOPICS
-            qos = QoSProfile(depth=max(depth, 100 if rel == BEST_EFFORT or latched else READER_DEPTH),
-                             reliability=rel, durability=dur)
+            qos = QoSProfile(
+                depth=max(depth, 100 if rel == BEST_EFFORT or latched else READER_DEPTH),
+                reliability=rel,
+                durability=dur,
+            )
             skip_before = self.start_ns if dur == TRANSIENT_LOCAL and not latched else None
             self.subs[topic] = node.create_subscription(
-                typ, topic, self._callback(topic, typ, skip_before), qos, raw=True)
+                typ, topic, self._callback(topic, typ, skip_before), qos, raw=True
+            )
 
     def _callback(self, topic: str, typ: str, skip_before: int | None):
         stamp_of = _stamp_reader(typ)
@@ -181,7 +200,7 @@ class Recorder:
 
         def on_raw(data: bytes, info: Any) -> None:
             if skip_before is not None and 0 < info.source_ns < skip_before:
-                skipped[topic] = skipped.get(topic, 0) + 1   # history from before the recording
+                skipped[topic] = skipped.get(topic, 0) + 1  # history from before the recording
                 return
             try:  # (after a failure, every write raises it again and counts one refused)
                 cid = state['cid']
@@ -193,6 +212,7 @@ class Recorder:
                 if self.error is None:
                     self.error = e
                     self.node.request_shutdown()
+
         return on_raw
 
     def _add(self, topic: str, typ: str) -> int:
@@ -237,13 +257,18 @@ def main(argv: list[str] | None = None) -> int:
         while stop['signal'] is None and node.ok():
             node.spin_once(0.1)
         if stop['signal'] is not None:
-            node.get_logger().info(f'{signal.Signals(stop["signal"]).name} received: draining, '
-                                   'closing the bag')
+            node.get_logger().info(
+                f'{signal.Signals(stop["signal"]).name} received: draining, closing the bag'
+            )
         # take what DDS already delivered: until 0.2 s without a sample (at most 3 s)
         end = time.monotonic() + 3.0
         quiet_since = time.monotonic()
-        while (rec.error is None and time.monotonic() < end
-               and time.monotonic() - quiet_since < 0.2 and stop['count'] < 2):
+        while (
+            rec.error is None
+            and time.monotonic() < end
+            and time.monotonic() - quiet_since < 0.2
+            and stop['count'] < 2
+        ):
             if node.spin_once(0.05):
                 quiet_since = time.monotonic()
     finally:
@@ -252,11 +277,15 @@ def main(argv: list[str] | None = None) -> int:
             counts = rec.writer.counts
             node.get_logger().info(
                 f'bag {rec.path} closed: {rec.writer.message_count} messages ('
-                + ', '.join(f'{t} {n}' for t, n in sorted(counts.items())) + ')')
+                + ', '.join(f'{t} {n}' for t, n in sorted(counts.items()))
+                + ')'
+            )
             if rec.skipped_history:
                 node.get_logger().info(
                     'not recorded, published before the recording started (transient-local '
-                    'history): ' + ', '.join(f'{t} {n}' for t, n in sorted(rec.skipped_history.items())))
+                    'history): '
+                    + ', '.join(f'{t} {n}' for t, n in sorted(rec.skipped_history.items()))
+                )
             print(f'BAG {rec.path} {rec.writer.message_count}', flush=True)
         node.shutdown()
     if rec is not None and rec.error is not None:

@@ -34,10 +34,16 @@ class RecoveryReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "source": self.source, "out_dir": self.out_dir, "files": self.files,
-            "complete": self.complete, "messages": self.messages, "total": self.total,
-            "expected": self.expected, "bytes_total": self.bytes_total,
-            "bytes_recovered": self.bytes_recovered, "errors": self.errors,
+            "source": self.source,
+            "out_dir": self.out_dir,
+            "files": self.files,
+            "complete": self.complete,
+            "messages": self.messages,
+            "total": self.total,
+            "expected": self.expected,
+            "bytes_total": self.bytes_total,
+            "bytes_recovered": self.bytes_recovered,
+            "errors": self.errors,
             "damaged_chunks": [d.to_dict() for d in self.damaged],
         }
 
@@ -57,19 +63,27 @@ class RecoveryReport:
         return "\n".join(lines)
 
 
-def _copy_channel(w: BagWriter, rec: Channel, sch: Schema | None,
-                  known: dict[tuple, int]) -> int:
+def _copy_channel(w: BagWriter, rec: Channel, sch: Schema | None, known: dict[tuple, int]) -> int:
     """The channel id in the new bag ``w`` for the source channel ``rec`` (with its schema
     ``sch``): registered once per distinct (topic, schema, encoding, metadata), as the source
     had it; ``known`` maps those keys to the ids already given."""
     sname = sch.name if sch else ""
-    key = (rec.topic, sname, sch.encoding if sch else "", bytes(sch.data) if sch else b"",
-           rec.message_encoding, tuple(sorted(rec.metadata.items())))
+    key = (
+        rec.topic,
+        sname,
+        sch.encoding if sch else "",
+        bytes(sch.data) if sch else b"",
+        rec.message_encoding,
+        tuple(sorted(rec.metadata.items())),
+    )
     if key not in known:
         with w._lock:
             cid = w._add_channel_raw(
-                rec.topic, sname, sch.encoding if sch else "",
-                bytes(sch.data) if sch else b"", rec.metadata,
+                rec.topic,
+                sname,
+                sch.encoding if sch else "",
+                bytes(sch.data) if sch else b"",
+                rec.metadata,
                 rec.message_encoding,
             )
             qos = rec.metadata.get("offered_qos_profiles", "")
@@ -110,8 +124,15 @@ def recover(
         }
     custom = dict((meta or {}).get("custom_data") or {})
     custom.setdefault("recovered_from", str(src))
-    w = BagWriter(out, overwrite=overwrite, compression=compression, custom_data=custom,
-                  background_flush=False, flush_every_s=3600.0, flush_every_n=1 << 30)
+    w = BagWriter(
+        out,
+        overwrite=overwrite,
+        compression=compression,
+        custom_data=custom,
+        background_flush=False,
+        flush_every_s=3600.0,
+        flush_every_n=1 << 30,
+    )
     try:
         chan_key_to_id: dict[tuple, int] = {}
         for path in files:
@@ -123,8 +144,9 @@ def recover(
                 if isinstance(rec, Schema):
                     schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
-                    chan_map[rec.id] = _copy_channel(w, rec, schemas.get(rec.schema_id),
-                                                     chan_key_to_id)
+                    chan_map[rec.id] = _copy_channel(
+                        w, rec, schemas.get(rec.schema_id), chan_key_to_id
+                    )
                 elif isinstance(rec, Message):
                     cid = chan_map.get(rec.channel_id)
                     if cid is None:  # its channel record was lost (a damaged chunk, no index)
@@ -134,12 +156,15 @@ def recover(
             report.bytes_total += scan.bytes_total
             report.bytes_recovered += scan.bytes_ok - sum(d.end - d.offset for d in scan.damaged)
             report.damaged += scan.damaged
-            report.errors += [f"{path.name}: {n} messages on channel {c}, whose definition is lost "
-                              f"(not kept)" for c, n in sorted(orphans.items())]
+            report.errors += [
+                f"{path.name}: {n} messages on channel {c}, whose definition is lost (not kept)"
+                for c, n in sorted(orphans.items())
+            ]
             if not scan.complete:
                 report.complete = False
                 report.errors.append(
-                    f"{path.name} @ byte {scan.bytes_ok}: {scan.error or 'no footer'}")
+                    f"{path.name} @ byte {scan.bytes_ok}: {scan.error or 'no footer'}"
+                )
         report.messages = {t: n for t, n in w.counts.items()}
     except BaseException:
         w.close()

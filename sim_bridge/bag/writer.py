@@ -78,7 +78,12 @@ import yaml
 from mcap.writer import CompressionType, Writer
 
 from sim_bridge.bag.format import (
-    MCAP_PROFILE, ROS_DISTRO, ROSBAG2_VERSION, default_qos_yaml, normalise_type, type_hash,
+    MCAP_PROFILE,
+    ROS_DISTRO,
+    ROSBAG2_VERSION,
+    default_qos_yaml,
+    normalise_type,
+    type_hash,
     typestore,
 )
 
@@ -92,25 +97,37 @@ class BagWriteError(OSError):
     in it); False: cut back to its last complete chunk, without a footer (``laser-bag recover``).
     The message is one line."""
 
-    def __init__(self, err: OSError, path: Path, *, complete: bool, messages: int, dropped: int,
-                 lost: int = 0):
+    def __init__(
+        self,
+        err: OSError,
+        path: Path,
+        *,
+        complete: bool,
+        messages: int,
+        dropped: int,
+        lost: int = 0,
+    ):
         self.what = os.strerror(err.errno) if err.errno else str(err)
         super().__init__(err.errno, self.what)
         self.complete = complete
         self.messages = messages  # in the bag
-        self.lost = lost          # accepted, then lost with the chunk whose write failed
-        self.dropped = dropped    # refused (kept up to date: every write() after adds one)
+        self.lost = lost  # accepted, then lost with the chunk whose write failed
+        self.dropped = dropped  # refused (kept up to date: every write() after adds one)
         self.path = path
 
     def __str__(self) -> str:
         if self.complete:
-            return (f"{self.what} writing {self.path}: stopped; the bag is closed and "
-                    f"complete with {self.messages} messages ({self.dropped} refused after it "
-                    f"filled up)")
-        return (f"{self.what} writing {self.path}: stopped; the bag ends with its last "
-                f"complete chunk ({self.messages} messages; {self.lost} lost with the chunk being "
-                f"written, {self.dropped} refused after), without an index: `laser-bag recover "
-                f"{self.path} --out DIR` (on a disk with space) rewrites it")
+            return (
+                f"{self.what} writing {self.path}: stopped; the bag is closed and "
+                f"complete with {self.messages} messages ({self.dropped} refused after it "
+                f"filled up)"
+            )
+        return (
+            f"{self.what} writing {self.path}: stopped; the bag ends with its last "
+            f"complete chunk ({self.messages} messages; {self.lost} lost with the chunk being "
+            f"written, {self.dropped} refused after), without an index: `laser-bag recover "
+            f"{self.path} --out DIR` (on a disk with space) rewrites it"
+        )
 
 
 def _load_fallocate():
@@ -153,7 +170,9 @@ class _UnbufferedFile:
         if not self.can_reserve or end <= self._reserved_to:
             return
         err = 0
-        for length in ((end - self._pos + int(slack), end - self._pos) if slack else (end - self._pos,)):
+        for length in (
+            (end - self._pos + int(slack), end - self._pos) if slack else (end - self._pos,)
+        ):
             if _FALLOCATE(self._fd, _FALLOC_FL_KEEP_SIZE, self._pos, length) == 0:
                 self._reserved_to = self._pos + length
                 return
@@ -168,8 +187,12 @@ class _UnbufferedFile:
         if self.can_reserve and self._fd >= 0 and self._reserved_to > self._pos:
             # tmpfs, xfs: a hole punched beyond the end; ext4 ignores that but frees the blocks
             # past the end on a truncate to the same size
-            _FALLOCATE(self._fd, _FALLOC_FL_PUNCH_HOLE | _FALLOC_FL_KEEP_SIZE, self._pos,
-                       self._reserved_to - self._pos)
+            _FALLOCATE(
+                self._fd,
+                _FALLOC_FL_PUNCH_HOLE | _FALLOC_FL_KEEP_SIZE,
+                self._pos,
+                self._reserved_to - self._pos,
+            )
             try:
                 os.ftruncate(self._fd, self._pos)
             except OSError:
@@ -320,10 +343,10 @@ class BagWriter:
         self.error: BagWriteError | None = None
         self.dropped = 0  # messages refused after the disk filled up
         self.metadata_error: OSError | None = None
-        self.lost = 0     # accepted, then lost with a chunk whose write failed (cut-back)
+        self.lost = 0  # accepted, then lost with a chunk whose write failed (cut-back)
         # what the reserve must cover besides the open chunk (see _reserve_needed)
-        self._summary_bytes = 0   # schema and channel records: repeated in the summary
-        self._open_meta = 0       # schema and channel records in the open chunk
+        self._summary_bytes = 0  # schema and channel records: repeated in the summary
+        self._open_meta = 0  # schema and channel records in the open chunk
         self._metadata_bytes = 1024
         # the end of the last complete chunk, and the counts there (for a cut-back)
         self._good_end = self._file.tell()
@@ -348,8 +371,9 @@ class BagWriter:
         self.mcap_name = f"{self.path.name}_0.mcap"
         self.mcap_path = self.path / self.mcap_name
         self.metadata_path = self.path / "metadata.yaml"
-        existing = [p for p in self.path.iterdir()
-                    if p.suffix == ".mcap" or p.name == "metadata.yaml"]
+        existing = [
+            p for p in self.path.iterdir() if p.suffix == ".mcap" or p.name == "metadata.yaml"
+        ]
         if existing:
             if not overwrite:
                 raise FileExistsError(f"{self.path} already holds a bag ({existing[0].name})")
@@ -385,8 +409,10 @@ class BagWriter:
             try:
                 if self._file.can_reserve:  # the new schema and channel records, twice
                     try:
-                        self._file.reserve(self._reserve_needed(2 * (len(msgdef) + len(qos)) + 512),
-                                           slack=self.chunk_size)
+                        self._file.reserve(
+                            self._reserve_needed(2 * (len(msgdef) + len(qos)) + 512),
+                            slack=self.chunk_size,
+                        )
                     except OSError as e:
                         self._fail_locked(e)
                 cid = self._add_channel_raw(topic, type_name, "ros2msg", msgdef.encode(), meta)
@@ -401,8 +427,13 @@ class BagWriter:
         return cid
 
     def _add_channel_raw(
-        self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
-        metadata: dict[str, str], message_encoding: str = "cdr",
+        self,
+        topic: str,
+        schema_name: str,
+        schema_encoding: str,
+        schema_data: bytes,
+        metadata: dict[str, str],
+        message_encoding: str = "cdr",
     ) -> int:
         key = (schema_name, schema_encoding, bytes(schema_data))
         sid = self._schemas.get(key)
@@ -411,8 +442,12 @@ class BagWriter:
             sid = self._mw.register_schema(schema_name, schema_encoding, bytes(schema_data))
             self._schemas[key] = sid
             n += 32 + len(schema_name) + len(schema_encoding) + len(schema_data)
-        n += 48 + len(topic) + len(message_encoding) + sum(
-            8 + len(k) + len(v) for k, v in metadata.items())
+        n += (
+            48
+            + len(topic)
+            + len(message_encoding)
+            + sum(8 + len(k) + len(v) for k, v in metadata.items())
+        )
         # the records go into the open chunk now and into the summary at close
         self._summary_bytes += n
         self._open_meta += n
@@ -464,14 +499,16 @@ class BagWriter:
                         t = self._topics[topic]
                     except KeyError:
                         raise KeyError(
-                            f"topic {topic!r} was not added (call add_topic first)") from None
+                            f"topic {topic!r} was not added (call add_topic first)"
+                        ) from None
                 cid = t.channel_id
                 log_time_ns = int(log_time_ns)
                 data = bytes(cdr_bytes)
                 if self._file.can_reserve:
                     try:  # the disk space of this message, its chunk and a close, or refuse it
-                        self._file.reserve(self._reserve_needed(31 + len(data)),
-                                           slack=self.chunk_size)
+                        self._file.reserve(
+                            self._reserve_needed(31 + len(data)), slack=self.chunk_size
+                        )
                     except OSError as e:
                         self.dropped += 1
                         self._fail_locked(e)
@@ -479,7 +516,9 @@ class BagWriter:
                     sequence = self._seq[cid]
                     self._seq[cid] = sequence + 1
                 self._mw.add_message(
-                    cid, log_time_ns, data,
+                    cid,
+                    log_time_ns,
+                    data,
                     log_time_ns if publish_time_ns is None else int(publish_time_ns),
                     sequence & 0xFFFFFFFF,
                 )
@@ -534,8 +573,12 @@ class BagWriter:
                 self._fail_locked(e)
             self.flush_count += 1
             self._good_end = self._file.tell()
-            self._good = (self.message_count, {c: t.count for c, t in self._by_channel.items()},
-                          self._t_min, self._t_max)
+            self._good = (
+                self.message_count,
+                {c: t.count for c, t in self._by_channel.items()},
+                self._t_min,
+                self._t_max,
+            )
         self._open_msgs = 0
         self._open_bytes = 0
         self._open_meta = 0
@@ -553,8 +596,13 @@ class BagWriter:
         if self.compression:
             chunk += chunk // 64 + 1024  # incompressible data grows a little in a frame
         index = 32 * n_ch + 16 * (self._open_msgs + 1)
-        summary = (self._summary_bytes + (self.flush_count + 2) * (128 + 16 * n_ch)
-                   + 64 * n_ch + 2 * self._metadata_bytes + 4096)
+        summary = (
+            self._summary_bytes
+            + (self.flush_count + 2) * (128 + 16 * n_ch)
+            + 64 * n_ch
+            + 2 * self._metadata_bytes
+            + 4096
+        )
         return chunk + index + summary + 2 * (self._metadata_bytes + 512 * n_ch) + 8192
 
     def _fail_locked(self, err: OSError) -> None:
@@ -571,9 +619,14 @@ class BagWriter:
             if self.error is None:
                 if not complete:
                     self._cut_back_locked()
-                self.error = BagWriteError(err, self.path, complete=complete,
-                                           messages=self.message_count, dropped=self.dropped,
-                                           lost=self.lost)
+                self.error = BagWriteError(
+                    err,
+                    self.path,
+                    complete=complete,
+                    messages=self.message_count,
+                    dropped=self.dropped,
+                    lost=self.lost,
+                )
         raise self.error
 
     def _cut_back_locked(self) -> None:
@@ -688,9 +741,14 @@ class BagWriter:
             except OSError as e:  # the summary did not fit (no reserve here): cut back
                 if self.error is None:
                     self._cut_back_locked()
-                    self.error = BagWriteError(e, self.path, complete=False,
-                                               messages=self.message_count, dropped=self.dropped,
-                                               lost=self.lost)
+                    self.error = BagWriteError(
+                        e,
+                        self.path,
+                        complete=False,
+                        messages=self.message_count,
+                        dropped=self.dropped,
+                        lost=self.lost,
+                    )
                 raise self.error from None
         if self._flusher is not None and self._flusher is not threading.current_thread():
             self._flusher.join(timeout=1.0)
@@ -706,8 +764,10 @@ class BagWriter:
         self._mw.add_metadata(
             "rosbag2",
             # as rosbag2 Jazzy's MCAP plugin writes it: the metadata and the distro
-            {"serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip(),
-             "ROS_DISTRO": ROS_DISTRO},
+            {
+                "serialized_metadata": yaml.safe_dump(inner, sort_keys=False).strip(),
+                "ROS_DISTRO": ROS_DISTRO,
+            },
         )
         self._mw.finish()  # summary (schemas, channels, statistics, indexes), footer
         self._file.fsync()

@@ -88,7 +88,11 @@ from laser_ros.comm import ParameterError, create_node, msg_type
 from laser_ros.topics import TOPICS
 from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, one_line, stamp_ns
 from sim_bridge.node_params import (
-    INT64_MAX, MAX_SECONDS, Param, command_line_manners, declare_checked,
+    INT64_MAX,
+    MAX_SECONDS,
+    Param,
+    command_line_manners,
+    declare_checked,
 )
 
 # gymnasium's passive env checker warns about OGBench's float64 bounds at the first reset
@@ -106,45 +110,76 @@ PARAMETERS: dict[str, Param] = {
     'env': Param(DEFAULT_ENV, str, 'OGBench single-task environment'),
     'seed': Param(0, int, 'episode i resets with seed + i', 0, INT64_MAX),
     'episodes': Param(0, int, 'exit after this many episodes (0: run until stopped)', 0, INT64_MAX),
-    'control_period_s': Param(0.0, float, '0: lockstep (apply a chunk as soon as it arrives); '
-                                          '> 0: realtime, one action per period', 0.0, 60.0),
-    'action_timeout_s': Param(10.0, float, 'no valid chunk this long after an observation: one '
-                                           'hold action, a fresh observation', 0.001, MAX_SECONDS,
-                              live=True),
-    'max_consecutive_timeouts': Param(0, int, 'give up (exit 3) after this many timeouts in a row '
-                                              '(0: never)', 0, INT64_MAX),
-    'max_chunk_points': Param(256, int, 'largest accepted chunk (until the policy identity '
-                                        'gives h)', 1, 65_536),
-    'wait_for_subscribers': Param(1, int, 'readers of the observation topic needed before the '
-                                          'first observation', 0, 1000),
+    'control_period_s': Param(
+        0.0,
+        float,
+        '0: lockstep (apply a chunk as soon as it arrives); > 0: realtime, one action per period',
+        0.0,
+        60.0,
+    ),
+    'action_timeout_s': Param(
+        10.0,
+        float,
+        'no valid chunk this long after an observation: one hold action, a fresh observation',
+        0.001,
+        MAX_SECONDS,
+        live=True,
+    ),
+    'max_consecutive_timeouts': Param(
+        0, int, 'give up (exit 3) after this many timeouts in a row (0: never)', 0, INT64_MAX
+    ),
+    'max_chunk_points': Param(
+        256, int, 'largest accepted chunk (until the policy identity gives h)', 1, 65_536
+    ),
+    'wait_for_subscribers': Param(
+        1, int, 'readers of the observation topic needed before the first observation', 0, 1000
+    ),
     'wait_for_recorder': Param(False, bool, 'also wait for a reader on every other topic'),
-    'extra_readers': Param(0, int, 'readers besides the policy node and the recorder '
-                                   '(laser-rollout --foxglove: the laser_live_view node) that '
-                                   'every topic and the action chunks need too', 0, 1000),
-    'policy_check': Param(True, bool, "wait for the policy node's identity on /diagnostics and "
-                                      'check its sizes'),
-    'wait_timeout_s': Param(60.0, float, 'give up start-up after this long (0: wait forever)',
-                            0.0, MAX_SECONDS),
+    'extra_readers': Param(
+        0,
+        int,
+        'readers besides the policy node and the recorder '
+        '(laser-rollout --foxglove: the laser_live_view node) that '
+        'every topic and the action chunks need too',
+        0,
+        1000,
+    ),
+    'policy_check': Param(
+        True, bool, "wait for the policy node's identity on /diagnostics and check its sizes"
+    ),
+    'wait_timeout_s': Param(
+        60.0, float, 'give up start-up after this long (0: wait forever)', 0.0, MAX_SECONDS
+    ),
     'observation_topic': Param('/laser/observation', str, 'output: sensor_msgs/JointState'),
     'action_topic': Param('/laser/action_chunk', str, 'input: trajectory_msgs/JointTrajectory'),
     'step_topic': Param('/sim/step', str, 'output: diagnostic_msgs/DiagnosticArray per step'),
     'effector_topic': Param('/sim/effector', str, 'output: geometry_msgs/PointStamped per step'),
-    'episode_topic': Param('/sim/episode', str, 'output: diagnostic_msgs/DiagnosticArray per '
-                                                'episode (transient-local)'),
+    'episode_topic': Param(
+        '/sim/episode', str, 'output: diagnostic_msgs/DiagnosticArray per episode (transient-local)'
+    ),
     'clock_topic': Param('/clock', str, 'output: rosgraph_msgs/Clock (sim time)'),
-    'diagnostics_topic': Param('/diagnostics', str, 'output (own status) and input (policy '
-                                                    'identity)'),
+    'diagnostics_topic': Param(
+        '/diagnostics', str, 'output (own status) and input (policy identity)'
+    ),
     'diagnostics_period_s': Param(1.0, float, 'period of the /diagnostics status', 0.05, 3600.0),
-    'camera': Param(False, bool, 'also publish rendered camera frames '
-                                 '(sensor_msgs/CompressedImage)'),
+    'camera': Param(
+        False, bool, 'also publish rendered camera frames (sensor_msgs/CompressedImage)'
+    ),
     'camera_width': Param(160, int, 'camera frame width in pixels', 1, 8192),
     'camera_height': Param(120, int, 'camera frame height in pixels', 1, 8192),
-    'camera_fps': Param(10.0, float, 'frames per second of SIM time: one every round(1/(fps*dt)) '
-                                     'steps, plus reset and last state', 0.001, 1000.0),
+    'camera_fps': Param(
+        10.0,
+        float,
+        'frames per second of SIM time: one every round(1/(fps*dt)) '
+        'steps, plus reset and last state',
+        0.001,
+        1000.0,
+    ),
     'camera_format': Param('jpeg', str, 'frame encoding: jpeg or png'),
     'camera_quality': Param(85, int, 'JPEG quality (1..100)', 1, 100),
-    'camera_topic': Param(topics.CAMERA, str, 'output: sensor_msgs/CompressedImage (with '
-                                              'camera:=true)'),
+    'camera_topic': Param(
+        topics.CAMERA, str, 'output: sensor_msgs/CompressedImage (with camera:=true)'
+    ),
 }
 TOPIC_PARAMETERS = tuple(k for k in PARAMETERS if k.endswith('_topic'))
 
@@ -174,10 +209,13 @@ def camera_config(params: dict[str, Any]) -> Any:
         return None
     from sim_bridge.bridge.camera import CameraConfig  # noqa: PLC0415
 
-    return CameraConfig(width=int(params['camera_width']), height=int(params['camera_height']),
-                        fps=float(params['camera_fps']),
-                        format=str(params['camera_format']).strip().lower(),
-                        quality=int(params['camera_quality']))
+    return CameraConfig(
+        width=int(params['camera_width']),
+        height=int(params['camera_height']),
+        fps=float(params['camera_fps']),
+        format=str(params['camera_format']).strip().lower(),
+        quality=int(params['camera_quality']),
+    )
 
 
 class BridgeNode:
@@ -188,18 +226,18 @@ class BridgeNode:
         self.log = node.get_logger()
         self.sim = sim
         self.lockstep = float(params['control_period_s']) <= 0
-        self.timeout_s = float(params['action_timeout_s'])   # live: on_timeout_change
+        self.timeout_s = float(params['action_timeout_s'])  # live: on_timeout_change
         self.exit_code = 0
 
         self._open_topics()
 
         # run state
-        self.state = 'starting'           # -> 'settling' -> 'running' -> 'done'
+        self.state = 'starting'  # -> 'settling' -> 'running' -> 'done'
         self.t_start = time.monotonic()
         self.t_settle = 0.0
         self.policy_identity: dict[str, str] | None = None
         self.horizon: int | None = None
-        self.cur_stamp = -1               # the observation waiting for its chunk (-1: none)
+        self.cur_stamp = -1  # the observation waiting for its chunk (-1: none)
         self.cur_sent = 0.0
         self.queue: list[np.ndarray] = []
         self.qi = 0
@@ -209,9 +247,9 @@ class BridgeNode:
         self.policy_steps = 0
         self.timeouts = 0
         self.consecutive_timeouts = 0
-        self.stale = 0                    # every chunk dropped for its stamp (the sum of:)
-        self.duplicates = 0               # ... for an observation already answered
-        self.late = 0                     # ... for one that timed out
+        self.stale = 0  # every chunk dropped for its stamp (the sum of:)
+        self.duplicates = 0  # ... for an observation already answered
+        self.late = 0  # ... for one that timed out
         self.answered: deque[int] = deque(maxlen=STAMP_MEMORY)
         self.timed_out: deque[int] = deque(maxlen=STAMP_MEMORY)
         # other sources on our topics (a second policy node, a second bridge): see sources_check
@@ -246,28 +284,49 @@ class BridgeNode:
         self.DiagnosticArray = T('diagnostic_msgs/msg/DiagnosticArray')
         self.DiagnosticStatus = T('diagnostic_msgs/msg/DiagnosticStatus')
         self.KeyValue = T('diagnostic_msgs/msg/KeyValue')
-        self.PointStamped, self.Point = T('geometry_msgs/msg/PointStamped'), T('geometry_msgs/msg/Point')
+        self.PointStamped, self.Point = (
+            T('geometry_msgs/msg/PointStamped'),
+            T('geometry_msgs/msg/Point'),
+        )
         self.Clock = T('rosgraph_msgs/msg/Clock')
         self.CompressedImage = T('sensor_msgs/msg/CompressedImage')
 
         q = {name: t.qos for name, t in TOPICS.items()}  # docs/topics.md
-        self.obs_pub = node.create_publisher(self.JointState, params['observation_topic'], q[topics.OBSERVATION])
-        self.step_pub = node.create_publisher(self.DiagnosticArray, params['step_topic'], q[topics.STEP])
-        self.eff_pub = node.create_publisher(self.PointStamped, params['effector_topic'], q[topics.EFFECTOR])
-        self.episode_pub = node.create_publisher(self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE])
+        self.obs_pub = node.create_publisher(
+            self.JointState, params['observation_topic'], q[topics.OBSERVATION]
+        )
+        self.step_pub = node.create_publisher(
+            self.DiagnosticArray, params['step_topic'], q[topics.STEP]
+        )
+        self.eff_pub = node.create_publisher(
+            self.PointStamped, params['effector_topic'], q[topics.EFFECTOR]
+        )
+        self.episode_pub = node.create_publisher(
+            self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE]
+        )
         self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], q[topics.CLOCK])
-        self.diag_pub = node.create_publisher(self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS])
+        self.diag_pub = node.create_publisher(
+            self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS]
+        )
         # no camera, no camera topic: a recording without it has no camera channel at all
-        self.camera_pub = (node.create_publisher(self.CompressedImage, params['camera_topic'],
-                                                 q[topics.CAMERA])
-                           if self.sim.camera is not None else None)
+        self.camera_pub = (
+            node.create_publisher(self.CompressedImage, params['camera_topic'], q[topics.CAMERA])
+            if self.sim.camera is not None
+            else None
+        )
         self.frames = 0
-        self.chunk_sub = node.create_subscription('trajectory_msgs/msg/JointTrajectory',
-                                                  params['action_topic'], self.on_chunk,
-                                                  topics.BRIDGE_CHUNK_QOS)
-        self.diag_sub = node.create_subscription('diagnostic_msgs/msg/DiagnosticArray',
-                                                 params['diagnostics_topic'], self.on_diagnostics,
-                                                 q[topics.DIAGNOSTICS])
+        self.chunk_sub = node.create_subscription(
+            'trajectory_msgs/msg/JointTrajectory',
+            params['action_topic'],
+            self.on_chunk,
+            topics.BRIDGE_CHUNK_QOS,
+        )
+        self.diag_sub = node.create_subscription(
+            'diagnostic_msgs/msg/DiagnosticArray',
+            params['diagnostics_topic'],
+            self.on_diagnostics,
+            q[topics.DIAGNOSTICS],
+        )
 
     # ---------------------------------------------------------------- live control
     def on_timeout_change(self, value: float) -> str | None:
@@ -281,8 +340,9 @@ class BridgeNode:
     def _offer_reset_service(self) -> Any:
         """``~/reset_episode`` (std_srvs/srv/Trigger), where the backend has services."""
         try:
-            srv = self.node.create_service('std_srvs/srv/Trigger', '~/reset_episode',
-                                           self.on_reset_episode)
+            srv = self.node.create_service(
+                'std_srvs/srv/Trigger', '~/reset_episode', self.on_reset_episode
+            )
         except ImportError as e:  # the message package is not installed: say what is missing
             self.log.warning(f'~/reset_episode not offered: {one_line(e)}')
             return None
@@ -314,8 +374,13 @@ class BridgeNode:
         self.exit_code = code
         self.state = 'done'
         # an aborted run still reports what it did: the episodes finished so far, and why
-        print('SUMMARY', json.dumps({**self.run_summary(), 'aborted': True, 'exit_code': code,
-                                     'error': one_line(text)}), flush=True)
+        print(
+            'SUMMARY',
+            json.dumps(
+                {**self.run_summary(), 'aborted': True, 'exit_code': code, 'error': one_line(text)}
+            ),
+            flush=True,
+        )
         self.node.request_shutdown()
 
     # ---------------------------------------------------------------- start-up
@@ -360,15 +425,19 @@ class BridgeNode:
             return
         sim = self.sim
         if od != sim.obs_dim or ad != sim.action_dim:
-            self.fail(EXIT_STARTUP,
-                      f"policy checkpoint {v.get('checkpoint', '?')} (trained for {v.get('env') or '?'}) "
-                      f'expects observations of {od} and actions of {ad} values; {sim.env_name} has '
-                      f'observations of {sim.obs_dim} and actions of {sim.action_dim}: not starting')
+            self.fail(
+                EXIT_STARTUP,
+                f"policy checkpoint {v.get('checkpoint', '?')} (trained for {v.get('env') or '?'}) "
+                f'expects observations of {od} and actions of {ad} values; {sim.env_name} has '
+                f'observations of {sim.obs_dim} and actions of {sim.action_dim}: not starting',
+            )
             return
         self.horizon = h
         if self.policy_identity is None:
-            self.log.info(f"policy node: {v.get('agent', '?')} policy for {v.get('env', '?')}, "
-                          f"sha256 {v.get('weights_sha256', '')[:12]}, h {h}; sizes match {sim.env_name}")
+            self.log.info(
+                f"policy node: {v.get('agent', '?')} policy for {v.get('env', '?')}, "
+                f"sha256 {v.get('weights_sha256', '')[:12]}, h {h}; sizes match {sim.env_name}"
+            )
         self.policy_identity = v
 
     def on_diagnostics(self, msg: Any) -> None:
@@ -398,13 +467,15 @@ class BridgeNode:
         if not other or other == self.bridge_id:
             return
         if v.get('observation_topic') != self.obs_pub.topic_name:
-            return   # another robot of a fleet, on its own topics
+            return  # another robot of a fleet, on its own topics
         if other not in self.other_bridges:
-            self.report_source('other_bridges',
-                               f'another sim_bridge_node ({other}) publishes observations on '
-                               f'{self.obs_pub.topic_name}: the policy answers both, their '
-                               'stamps collide and the runs mix; give each bridge its own '
-                               'topics (a namespace: laser_ros.fleet)')
+            self.report_source(
+                'other_bridges',
+                f'another sim_bridge_node ({other}) publishes observations on '
+                f'{self.obs_pub.topic_name}: the policy answers both, their '
+                'stamps collide and the runs mix; give each bridge its own '
+                'topics (a namespace: laser_ros.fleet)',
+            )
         self.other_bridges[other] = time.monotonic()
 
     def on_control(self) -> None:
@@ -417,19 +488,27 @@ class BridgeNode:
             elif self.p['wait_timeout_s'] > 0 and now - self.t_start > self.p['wait_timeout_s']:
                 self.fail(EXIT_STARTUP, f'not starting after {self.p["wait_timeout_s"]:g} s: {why}')
             else:
-                self.log.info(f'waiting for the run to be wired up: {why}', throttle_duration_sec=5.0)
+                self.log.info(
+                    f'waiting for the run to be wired up: {why}', throttle_duration_sec=5.0
+                )
             return
         if self.state == 'settling':
             # the writers see the readers; give the readers the same time to see the writers
             if now - self.t_settle >= 0.3:
                 self.state = 'running'
-                self.log.info(f'{self.sim.env_name}: {"lockstep" if self.lockstep else "realtime"} '
-                              f'mode, seed {self.sim.seed}, '
-                              f'{self.sim.max_episodes or "unlimited"} episodes')
+                self.log.info(
+                    f'{self.sim.env_name}: {"lockstep" if self.lockstep else "realtime"} '
+                    f'mode, seed {self.sim.seed}, '
+                    f'{self.sim.max_episodes or "unlimited"} episodes'
+                )
                 self.start_episode()
             return
-        if self.state == 'running' and self.lockstep and self.cur_stamp >= 0 \
-                and now - self.cur_sent > self.timeout_s:
+        if (
+            self.state == 'running'
+            and self.lockstep
+            and self.cur_stamp >= 0
+            and now - self.cur_sent > self.timeout_s
+        ):
             self.on_timeout()
 
     # ---------------------------------------------------------------- observations
@@ -437,9 +516,12 @@ class BridgeNode:
         try:
             self.sim.reset()
         except Exception as e:  # noqa: BLE001  (a run that cannot go on must end, not hang)
-            self.fail(EXIT_SIMULATION, f'episode {self.sim.episode} (seed '
-                                       f'{self.sim.seed + self.sim.episode}) cannot reset: '
-                                       f'{one_line(f"{type(e).__name__}: {e}")}')
+            self.fail(
+                EXIT_SIMULATION,
+                f'episode {self.sim.episode} (seed '
+                f'{self.sim.seed + self.sim.episode}) cannot reset: '
+                f'{one_line(f"{type(e).__name__}: {e}")}',
+            )
             return
         self.publish_frame()
         self.publish_observation()
@@ -451,18 +533,23 @@ class BridgeNode:
             return
         sec, nsec = _time_fields(f.stamp_ns)
         self.frames += 1
-        self.camera_pub.publish(self.CompressedImage(
-            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='camera'),
-            format=f.format, data=array.array('B', f.data)))
+        self.camera_pub.publish(
+            self.CompressedImage(
+                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='camera'),
+                format=f.format,
+                data=array.array('B', f.data),
+            )
+        )
 
     def publish_observation(self) -> None:
         sim = self.sim
         ns = sim.stamp_ns
         sec, nsec = _time_fields(ns)
-        m = self.JointState(header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec),
-                                               frame_id=sim.frame_id),
-                            # array('d') is taken as is (a list is type-checked per element)
-                            position=array.array('d', np.asarray(sim.obs, dtype=np.float64).tobytes()))
+        m = self.JointState(
+            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id=sim.frame_id),
+            # array('d') is taken as is (a list is type-checked per element)
+            position=array.array('d', np.asarray(sim.obs, dtype=np.float64).tobytes()),
+        )
         self.cur_stamp, self.cur_sent = ns, time.monotonic()
         self.queue, self.qi = [], 0
         self.observations += 1
@@ -478,19 +565,26 @@ class BridgeNode:
         pts = msg.points
         n = len(pts)
         if self.horizon is not None and n != self.horizon:
-            raise ChunkRejected('points', f'chunk has {n} points, the policy node announced '
-                                          f'h = {self.horizon}')
+            raise ChunkRejected(
+                'points', f'chunk has {n} points, the policy node announced h = {self.horizon}'
+            )
         if not 1 <= n <= int(self.p['max_chunk_points']):
-            raise ChunkRejected('points', f'chunk has {n} points (accepted: '
-                                          f'1..{self.p["max_chunk_points"]})')
+            raise ChunkRejected(
+                'points', f'chunk has {n} points (accepted: 1..{self.p["max_chunk_points"]})'
+            )
         out = []
         for j, pt in enumerate(pts):
             a = np.asarray(pt.positions, dtype=np.float64)
             try:
                 out.append(self.sim.validate_action(a))
             except ActionRejected as e:
-                kind = ('wrong_size' if a.size != self.sim.action_dim else
-                        'non_finite' if not np.isfinite(a).all() else 'out_of_range')
+                kind = (
+                    'wrong_size'
+                    if a.size != self.sim.action_dim
+                    else 'non_finite'
+                    if not np.isfinite(a).all()
+                    else 'out_of_range'
+                )
                 raise ChunkRejected(kind, f'point {j}: {e}') from None
         return out
 
@@ -522,18 +616,23 @@ class BridgeNode:
         self.stale += 1
         if stamp in self.answered:
             self.duplicates += 1
-            self.report_source('duplicates',
-                               f'{self.duplicates} observations answered twice (the last: '
-                               f'{stamp} ns, frame {frame!r}): a second publisher of '
-                               f'{self.chunk_sub.topic_name} answers them '
-                               f'({self.chunk_sub.get_publisher_count()} matched), or a '
-                               f'second bridge publishes on {self.obs_pub.topic_name}; the '
-                               'bridge applies whichever chunk arrives first')
+            self.report_source(
+                'duplicates',
+                f'{self.duplicates} observations answered twice (the last: '
+                f'{stamp} ns, frame {frame!r}): a second publisher of '
+                f'{self.chunk_sub.topic_name} answers them '
+                f'({self.chunk_sub.get_publisher_count()} matched), or a '
+                f'second bridge publishes on {self.obs_pub.topic_name}; the '
+                'bridge applies whichever chunk arrives first',
+            )
             return
         if stamp in self.timed_out:
             self.late += 1
-        self.log.warning(f'dropped a stale action chunk (stamp {stamp} ns, frame {frame!r}; '
-                         f'waiting for {self.cur_stamp} ns)', throttle_duration_sec=1.0)
+        self.log.warning(
+            f'dropped a stale action chunk (stamp {stamp} ns, frame {frame!r}; '
+            f'waiting for {self.cur_stamp} ns)',
+            throttle_duration_sec=1.0,
+        )
 
     def report_source(self, kind: str, text: str) -> None:
         """A problem with who publishes on our topics (``kind``: duplicates, other_bridges,
@@ -552,10 +651,12 @@ class BridgeNode:
         is an error (unless it is one node restarting: then the duplicates say so)."""
         n = self.chunk_sub.get_publisher_count()
         if n > 1 and n != self.chunk_publishers:
-            self.report_source('graph',
-                               f'{n} publishers of {self.chunk_sub.topic_name}: more than one '
-                               'policy node answers this bridge (a restarted node\'s '
-                               'predecessor can linger in the graph for a few seconds)')
+            self.report_source(
+                'graph',
+                f'{n} publishers of {self.chunk_sub.topic_name}: more than one '
+                'policy node answers this bridge (a restarted node\'s '
+                'predecessor can linger in the graph for a few seconds)',
+            )
         elif n <= 1:
             self.source_problems.pop('graph', None)
         self.chunk_publishers = n
@@ -567,7 +668,9 @@ class BridgeNode:
         self.rejected_kinds[e.kind] = self.rejected_kinds.get(e.kind, 0) + 1
         self.last_reject_reason = text
         self.sim.reject()
-        self.log.warning(f'rejected an action chunk, not applied: {text}', throttle_duration_sec=1.0)
+        self.log.warning(
+            f'rejected an action chunk, not applied: {text}', throttle_duration_sec=1.0
+        )
 
     def apply_next(self) -> bool:
         """Apply the next action of the queue; False when the episode ended."""
@@ -591,8 +694,11 @@ class BridgeNode:
             return self.sim.step(a, **kw)
         except Exception as e:  # noqa: BLE001
             self.queue, self.qi = [], 0
-            self.fail(EXIT_SIMULATION, f'episode {self.sim.episode}: the simulation step failed: '
-                                       f'{one_line(f"{type(e).__name__}: {e}")}')
+            self.fail(
+                EXIT_SIMULATION,
+                f'episode {self.sim.episode}: the simulation step failed: '
+                f'{one_line(f"{type(e).__name__}: {e}")}',
+            )
             return None
 
     def after_chunk(self) -> None:
@@ -620,18 +726,25 @@ class BridgeNode:
         self.timed_out.append(stamp)
         self.timeouts += 1
         self.consecutive_timeouts += 1
-        self.log.warning(f'no valid action chunk {self.timeout_s:g} s after observation {stamp} ns: '
-                         'applying one hold action (zeros)', throttle_duration_sec=1.0)
-        rec = self.step_sim(np.zeros(self.sim.action_dim), obs_stamp_ns=stamp, chunk_index=0,
-                            source='timeout_hold')
+        self.log.warning(
+            f'no valid action chunk {self.timeout_s:g} s after observation {stamp} ns: '
+            'applying one hold action (zeros)',
+            throttle_duration_sec=1.0,
+        )
+        rec = self.step_sim(
+            np.zeros(self.sim.action_dim), obs_stamp_ns=stamp, chunk_index=0, source='timeout_hold'
+        )
         if rec is None:
             return
         self.publish_step(rec)
         limit = int(self.p['max_consecutive_timeouts'])
         if limit > 0 and self.consecutive_timeouts >= limit:
-            self.fail(EXIT_TIMEOUTS, f'{self.consecutive_timeouts} consecutive action timeouts '
-                                     f'({self.timeout_s:g} s each): is the policy node running and '
-                                     f'answering {self.obs_pub.topic_name}?')
+            self.fail(
+                EXIT_TIMEOUTS,
+                f'{self.consecutive_timeouts} consecutive action timeouts '
+                f'({self.timeout_s:g} s each): is the policy node running and '
+                f'answering {self.obs_pub.topic_name}?',
+            )
             return
         if rec.done:
             self.end_episode()
@@ -651,54 +764,80 @@ class BridgeNode:
             self._publish_step_record(rec, sec, nsec)
         if self.eff_pub.get_subscription_count():
             e = rec.effector
-            self.eff_pub.publish(self.PointStamped(
-                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
-                point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2]))))
+            self.eff_pub.publish(
+                self.PointStamped(
+                    header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
+                    point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2])),
+                )
+            )
         if self.clock_pub.get_subscription_count():
             self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
         self.publish_frame()
 
     def _publish_step_record(self, rec: Any, sec: int, nsec: int) -> None:
         KV = self.KeyValue
-        vals = [KV(key='episode', value=str(rec.episode)), KV(key='step', value=str(rec.step)),
-                KV(key='reward', value=repr(float(rec.reward))),
-                KV(key='success', value=str(int(rec.success))),
-                KV(key='terminated', value=str(int(rec.terminated))),
-                KV(key='truncated', value=str(int(rec.truncated))),
-                KV(key='obs_stamp_ns', value=str(rec.obs_stamp_ns)),
-                KV(key='chunk_index', value=str(rec.chunk_index)),
-                KV(key='action_source', value=rec.action_source),
-                # the action applied, in the same message as the step: the bag holds every command
-                # the simulation got even where the chunk that carried it was not recorded (a policy
-                # node killed mid-publish reaches the bridge but not the recorder; a recorder that
-                # matched the policy node late) -- sim_bridge.analysis checks it
-                KV(key='action', value=format_action(rec.action))]
+        vals = [
+            KV(key='episode', value=str(rec.episode)),
+            KV(key='step', value=str(rec.step)),
+            KV(key='reward', value=repr(float(rec.reward))),
+            KV(key='success', value=str(int(rec.success))),
+            KV(key='terminated', value=str(int(rec.terminated))),
+            KV(key='truncated', value=str(int(rec.truncated))),
+            KV(key='obs_stamp_ns', value=str(rec.obs_stamp_ns)),
+            KV(key='chunk_index', value=str(rec.chunk_index)),
+            KV(key='action_source', value=rec.action_source),
+            # the action applied, in the same message as the step: the bag holds every command
+            # the simulation got even where the chunk that carried it was not recorded (a policy
+            # node killed mid-publish reaches the bridge but not the recorder; a recorder that
+            # matched the policy node late) -- sim_bridge.analysis checks it
+            KV(key='action', value=format_action(rec.action)),
+        ]
         # the state after the step (and the reset state at step 1): laser-data from-bags
         vals += [KV(key=k, value=format_action(v)) for k, v in rec.state.items()]
-        self.step_pub.publish(self.DiagnosticArray(
-            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
-            status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)]))
+        self.step_pub.publish(
+            self.DiagnosticArray(
+                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
+                status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)],
+            )
+        )
 
     @staticmethod
     def summary_json(s: Any) -> dict[str, Any]:
         tts = None if math.isnan(s.time_to_success) else int(s.time_to_success)
-        return {'episode': s.episode, 'seed': s.seed, 'success': bool(s.success),
-                'return': float(s.episode_return), 'length': s.length, 'time_to_success': tts,
-                'rejected_actions': s.rejected_actions, 'timeouts': s.timeouts}
+        return {
+            'episode': s.episode,
+            'seed': s.seed,
+            'success': bool(s.success),
+            'return': float(s.episode_return),
+            'length': s.length,
+            'time_to_success': tts,
+            'rejected_actions': s.rejected_actions,
+            'timeouts': s.timeouts,
+        }
 
     def end_episode(self) -> None:
         s = self.sim.summaries[-1]
         sec, nsec = _time_fields(s.end_stamp_ns)
         vals = [self.KeyValue(key=k, value=v) for k, v in s.as_strings().items()]
-        self.episode_pub.publish(self.DiagnosticArray(
-            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
-            status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/episode',
-                                          message='success' if s.success else 'failure',
-                                          values=vals)]))
+        self.episode_pub.publish(
+            self.DiagnosticArray(
+                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
+                status=[
+                    self.DiagnosticStatus(
+                        level=b'\x00',
+                        name='sim_bridge/episode',
+                        message='success' if s.success else 'failure',
+                        values=vals,
+                    )
+                ],
+            )
+        )
         total = self.sim.max_episodes or '-'
-        self.log.info(f'episode {s.episode + 1}/{total} (seed {s.seed}): '
-                      f'{"success" if s.success else "failure"}, return {s.episode_return:g}, '
-                      f'length {s.length}, rejected {s.rejected_actions}, timeouts {s.timeouts}')
+        self.log.info(
+            f'episode {s.episode + 1}/{total} (seed {s.seed}): '
+            f'{"success" if s.success else "failure"}, return {s.episode_return:g}, '
+            f'length {s.length}, rejected {s.rejected_actions}, timeouts {s.timeouts}'
+        )
         print('EPISODE', json.dumps(self.summary_json(s)), flush=True)
         if self.sim.finished:
             self.finish()
@@ -708,21 +847,32 @@ class BridgeNode:
     def run_summary(self) -> dict[str, Any]:
         eps = [self.summary_json(s) for s in self.sim.summaries]
         n = len(eps)
-        busy = (self.t_last_step - self.t_first_obs) if (self.t_first_obs and self.t_last_step) else 0.0
+        busy = (
+            (self.t_last_step - self.t_first_obs)
+            if (self.t_first_obs and self.t_last_step)
+            else 0.0
+        )
         return {
-            'env': self.sim.env_name, 'seed': self.sim.seed,
-            'mode': 'lockstep' if self.lockstep else 'realtime', 'episodes': n,
+            'env': self.sim.env_name,
+            'seed': self.sim.seed,
+            'mode': 'lockstep' if self.lockstep else 'realtime',
+            'episodes': n,
             'successes': sum(e['success'] for e in eps),
             'success_rate': (sum(e['success'] for e in eps) / n) if n else None,
             'return_mean': (sum(e['return'] for e in eps) / n) if n else None,
             'length_mean': (sum(e['length'] for e in eps) / n) if n else None,
-            'steps': self.steps, 'policy_steps': self.policy_steps,
+            'steps': self.steps,
+            'policy_steps': self.policy_steps,
             **({'camera_frames': self.frames} if self.camera_pub is not None else {}),
-            'observations': self.observations, 'timeouts': self.timeouts,
-            'rejected_chunks': self.rejected, 'stale_chunks': self.stale,
-            'duplicate_chunks': self.duplicates, 'late_chunks': self.late,
+            'observations': self.observations,
+            'timeouts': self.timeouts,
+            'rejected_chunks': self.rejected,
+            'stale_chunks': self.stale,
+            'duplicate_chunks': self.duplicates,
+            'late_chunks': self.late,
             'source_problem': self.source_problem,
-            'run_s': busy, 'steps_per_s': (self.steps / busy) if busy > 0 else None,
+            'run_s': busy,
+            'steps_per_s': (self.steps / busy) if busy > 0 else None,
             # the policy's share of the run: observation out -> chunk in (ROS both ways + inference)
             'round_trip_ms': self._percentiles(self.round_trips),
             'per_episode': eps,
@@ -733,8 +883,12 @@ class BridgeNode:
         if not xs:
             return None
         a = np.asarray(xs) * 1e3
-        return {'p50': round(float(np.percentile(a, 50)), 3), 'p99': round(float(np.percentile(a, 99)), 3),
-                'mean': round(float(a.mean()), 3), 'n': int(a.size)}
+        return {
+            'p50': round(float(np.percentile(a, 50)), 3),
+            'p99': round(float(np.percentile(a, 99)), 3),
+            'mean': round(float(a.mean()), 3),
+            'n': int(a.size),
+        }
 
     def finish(self) -> None:
         self.state = 'done'
@@ -742,11 +896,20 @@ class BridgeNode:
         self.publish_diagnostics()
         deadline = time.monotonic() + 5.0
         cam = [self.camera_pub] if self.camera_pub is not None else []
-        for pub in (self.episode_pub, self.step_pub, self.eff_pub, self.obs_pub, self.diag_pub, *cam):
+        for pub in (
+            self.episode_pub,
+            self.step_pub,
+            self.eff_pub,
+            self.obs_pub,
+            self.diag_pub,
+            *cam,
+        ):
             pub.wait_for_acks(max(0.1, deadline - time.monotonic()))
         s = self.run_summary()
-        self.log.info(f'{s["episodes"]} episodes done: success rate {s["success_rate"]:.3f}, '
-                      f'{s["steps"]} steps in {s["run_s"]:.2f} s')
+        self.log.info(
+            f'{s["episodes"]} episodes done: success rate {s["success_rate"]:.3f}, '
+            f'{s["steps"]} steps in {s["run_s"]:.2f} s'
+        )
         print('SUMMARY', json.dumps(s), flush=True)
         self.node.request_shutdown()
 
@@ -754,48 +917,66 @@ class BridgeNode:
     def publish_diagnostics(self) -> None:
         self.sources_check()
         sim = self.sim
-        v = {'env': sim.env_name, 'seed': str(sim.seed),
-             'mode': 'lockstep' if self.lockstep else 'realtime',
-             'control_period_s': repr(float(self.p['control_period_s'])),
-             'action_timeout_s': repr(self.timeout_s), 'state': self.state,
-             'episodes_done': str(len(sim.summaries)), 'steps': str(self.steps),
-             'observations': str(self.observations),
-             'success_rate': repr(sum(s.success for s in sim.summaries) / len(sim.summaries))
-             if sim.summaries else 'nan',
-             'rejected_actions': str(self.rejected),
-             **{f'rejected_{k}': str(n) for k, n in sorted(self.rejected_kinds.items())},
-             'last_reject_reason': self.last_reject_reason,
-             'timeouts': str(self.timeouts), 'stale_chunks': str(self.stale),
-             'duplicate_chunks': str(self.duplicates), 'late_chunks': str(self.late),
-             'action_chunk_publishers': str(self.chunk_publishers),
-             'other_bridges': ', '.join(sorted(self.other_bridges)),
-             'source_problem': self.source_problem,
-             'bridge_id': self.bridge_id, 'observation_topic': self.obs_pub.topic_name,
-             'action_topic': self.chunk_sub.topic_name,
-             'waiting_ticks': str(self.waiting_ticks)}
+        v = {
+            'env': sim.env_name,
+            'seed': str(sim.seed),
+            'mode': 'lockstep' if self.lockstep else 'realtime',
+            'control_period_s': repr(float(self.p['control_period_s'])),
+            'action_timeout_s': repr(self.timeout_s),
+            'state': self.state,
+            'episodes_done': str(len(sim.summaries)),
+            'steps': str(self.steps),
+            'observations': str(self.observations),
+            'success_rate': repr(sum(s.success for s in sim.summaries) / len(sim.summaries))
+            if sim.summaries
+            else 'nan',
+            'rejected_actions': str(self.rejected),
+            **{f'rejected_{k}': str(n) for k, n in sorted(self.rejected_kinds.items())},
+            'last_reject_reason': self.last_reject_reason,
+            'timeouts': str(self.timeouts),
+            'stale_chunks': str(self.stale),
+            'duplicate_chunks': str(self.duplicates),
+            'late_chunks': str(self.late),
+            'action_chunk_publishers': str(self.chunk_publishers),
+            'other_bridges': ', '.join(sorted(self.other_bridges)),
+            'source_problem': self.source_problem,
+            'bridge_id': self.bridge_id,
+            'observation_topic': self.obs_pub.topic_name,
+            'action_topic': self.chunk_sub.topic_name,
+            'waiting_ticks': str(self.waiting_ticks),
+        }
         if self.camera_pub is not None:
             v['camera_frames'] = str(self.frames)
         level = 1 if (self.rejected or self.timeouts) else 0
         if self.exit_code or self.source_problem:
             level = 2
-        msg = (f'{len(sim.summaries)} episodes, {self.steps} steps'
-               + (f'; MIXED SOURCES: {self.source_problem}' if self.source_problem else '')
-               + (f', {self.rejected} rejected chunks' if self.rejected else '')
-               + (f', {self.timeouts} timeouts' if self.timeouts else ''))
-        st = self.DiagnosticStatus(level=bytes([level]), name=STATUS_NAME, message=msg,
-                                   hardware_id=self.node.fully_qualified_name,
-                                   values=[self.KeyValue(key=k, value=x) for k, x in v.items()])
-        self.diag_pub.publish(self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()),
-                                                   status=[st]))
+        msg = (
+            f'{len(sim.summaries)} episodes, {self.steps} steps'
+            + (f'; MIXED SOURCES: {self.source_problem}' if self.source_problem else '')
+            + (f', {self.rejected} rejected chunks' if self.rejected else '')
+            + (f', {self.timeouts} timeouts' if self.timeouts else '')
+        )
+        st = self.DiagnosticStatus(
+            level=bytes([level]),
+            name=STATUS_NAME,
+            message=msg,
+            hardware_id=self.node.fully_qualified_name,
+            values=[self.KeyValue(key=k, value=x) for k, x in v.items()],
+        )
+        self.diag_pub.publish(
+            self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()), status=[st])
+        )
 
 
 def check_topics(params: dict[str, Any]) -> None:
     """The observation and action topics must differ (the bridge would read its own
     observations as chunks): ParameterError, one line."""
     if params['observation_topic'].strip() == params['action_topic'].strip():
-        raise ParameterError(f"parameters 'observation_topic' and 'action_topic' are both "
-                             f"{params['action_topic']!r}: give each its own topic",
-                             'action_topic')
+        raise ParameterError(
+            f"parameters 'observation_topic' and 'action_topic' are both "
+            f"{params['action_topic']!r}: give each its own topic",
+            'action_topic',
+        )
 
 
 def make_simulation(params: dict[str, Any]) -> Any:
@@ -805,13 +986,18 @@ def make_simulation(params: dict[str, Any]) -> Any:
     from sim_bridge.bridge.simulation import Simulation  # noqa: PLC0415
 
     try:
-        return Simulation(params['env'], seed=params['seed'], episodes=params['episodes'],
-                          camera=camera_config(params))
+        return Simulation(
+            params['env'],
+            seed=params['seed'],
+            episodes=params['episodes'],
+            camera=camera_config(params),
+        )
     except RenderError as e:
         raise SystemExit(f'error: {one_line(e, 600)}') from None
     except Exception as e:  # noqa: BLE001  (unknown env name, MuJoCo failure: one line)
-        raise SystemExit(f'error: cannot make env {params["env"]!r}: '
-                         f'{one_line(f"{type(e).__name__}: {e}")}') from None
+        raise SystemExit(
+            f'error: cannot make env {params["env"]!r}: {one_line(f"{type(e).__name__}: {e}")}'
+        ) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -838,11 +1024,14 @@ def main(argv: list[str] | None = None) -> int:
         except (SystemExit, KeyboardInterrupt):
             raise
         except Exception as e:  # noqa: BLE001  (a topic name rmw refuses: one line)
-            raise SystemExit(f'error: cannot set up the bridge\'s topics: '
-                             f'{one_line(f"{type(e).__name__}: {e}")}') from None
-        node.get_logger().info(f'{sim.env_name}: observations of {sim.obs_dim}, actions of '
-                               f'{sim.action_dim}, dt {sim.dt:g} s; publishing '
-                               f'{bridge.obs_pub.topic_name}, waiting for the policy node')
+            raise SystemExit(
+                f'error: cannot set up the bridge\'s topics: {one_line(f"{type(e).__name__}: {e}")}'
+            ) from None
+        node.get_logger().info(
+            f'{sim.env_name}: observations of {sim.obs_dim}, actions of '
+            f'{sim.action_dim}, dt {sim.dt:g} s; publishing '
+            f'{bridge.obs_pub.topic_name}, waiting for the policy node'
+        )
         print('READY', flush=True)
         node.spin()
         if bridge.state != 'done' and bridge.exit_code == 0:  # stopped by a signal

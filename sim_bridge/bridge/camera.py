@@ -20,6 +20,7 @@ Off-screen rendering needs a working OpenGL platform (``MUJOCO_GL``: ``egl``, th
 here as by ``laser_train.evaluate``, or ``osmesa``); :func:`probe_gl` checks that at start-up and
 raises :class:`RenderError` with one line saying what to install.
 """
+
 from __future__ import annotations
 
 import io
@@ -47,9 +48,11 @@ def render_hint(exc: BaseException) -> str:
     if len(why) > 140:
         why = why[:137] + '...'
     gl = os.environ.get('MUJOCO_GL', '<unset>')
-    return (f'camera: off-screen rendering does not work with MUJOCO_GL={gl}: install EGL '
-            f'(apt-get install libegl1) and set MUJOCO_GL=egl, or OSMesa (apt-get install '
-            f'libosmesa6) and set MUJOCO_GL=osmesa; or run without the camera (cause: {why})')
+    return (
+        f'camera: off-screen rendering does not work with MUJOCO_GL={gl}: install EGL '
+        f'(apt-get install libegl1) and set MUJOCO_GL=egl, or OSMesa (apt-get install '
+        f'libosmesa6) and set MUJOCO_GL=osmesa; or run without the camera (cause: {why})'
+    )
 
 
 @dataclass(frozen=True)
@@ -60,12 +63,13 @@ class CameraConfig:
     height: int = 120
     fps: float = 10.0
     format: str = 'jpeg'
-    quality: int = 85   # JPEG quality, 1..100 (Pillow); ignored for PNG
+    quality: int = 85  # JPEG quality, 1..100 (Pillow); ignored for PNG
 
     def __post_init__(self) -> None:
         if not (1 <= int(self.width) <= 4096 and 1 <= int(self.height) <= 4096):
-            raise ValueError(f'camera size {self.width}x{self.height}: width and height must be '
-                             f'in 1..4096')
+            raise ValueError(
+                f'camera size {self.width}x{self.height}: width and height must be in 1..4096'
+            )
         if not (math.isfinite(float(self.fps)) and float(self.fps) > 0):
             raise ValueError(f'camera_fps {self.fps!r} must be > 0')
         if self.format not in FORMATS:
@@ -84,8 +88,8 @@ class Frame:
 
     stamp_ns: int
     episode: int
-    step: int            # steps into the episode (0: the frame at reset)
-    format: str          # CompressedImage.format: 'jpeg' or 'png'
+    step: int  # steps into the episode (0: the frame at reset)
+    format: str  # CompressedImage.format: 'jpeg' or 'png'
     data: bytes
 
 
@@ -110,8 +114,10 @@ def probe_gl(width: int, height: int) -> None:
     try:
         import mujoco  # noqa: PLC0415
 
-        xml = (f'<mujoco><visual><global offwidth="{int(width)}" offheight="{int(height)}"/>'
-               f'</visual><worldbody><light pos="0 0 2"/><geom size="0.1"/></worldbody></mujoco>')
+        xml = (
+            f'<mujoco><visual><global offwidth="{int(width)}" offheight="{int(height)}"/>'
+            f'</visual><worldbody><light pos="0 0 2"/><geom size="0.1"/></worldbody></mujoco>'
+        )
         model = mujoco.MjModel.from_xml_string(xml)
         data = mujoco.MjData(model)
         renderer = mujoco.Renderer(model, height=int(height), width=int(width))
@@ -138,8 +144,13 @@ def make_camera_env(env_name: str, cfg: CameraConfig) -> Any:
         raise
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
-        return ogbench.make_env_and_datasets(env_name, env_only=True, render_mode='rgb_array',
-                                             width=int(cfg.width), height=int(cfg.height))
+        return ogbench.make_env_and_datasets(
+            env_name,
+            env_only=True,
+            render_mode='rgb_array',
+            width=int(cfg.width),
+            height=int(cfg.height),
+        )
 
 
 class Camera:
@@ -172,5 +183,10 @@ class Camera:
 
     def capture(self, stamp_ns: int, episode: int, step: int) -> Frame:
         self.frames += 1
-        return Frame(stamp_ns, episode, step, FORMATS[self.cfg.format][1],
-                     encode(self.render(), self.cfg.format, self.cfg.quality))
+        return Frame(
+            stamp_ns,
+            episode,
+            step,
+            FORMATS[self.cfg.format][1],
+            encode(self.render(), self.cfg.format, self.cfg.quality),
+        )

@@ -11,6 +11,7 @@ scene at every reset, every ``camera.interval`` steps and at the end of every ep
 rendered) to the bridge. Rendering only reads the state: the rollout is the same with and
 without it.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,12 +35,12 @@ class StepRecord:
     success: bool
     terminated: bool
     truncated: bool
-    obs_stamp_ns: int        # the observation whose chunk produced this action
+    obs_stamp_ns: int  # the observation whose chunk produced this action
     chunk_index: int
-    action_source: str       # 'policy' | 'timeout_hold'
-    stamp_ns: int            # sim time after the step
-    effector: np.ndarray     # world-frame effector position after the step
-    action: np.ndarray       # the action applied, exactly as the environment got it (float32)
+    action_source: str  # 'policy' | 'timeout_hold'
+    stamp_ns: int  # sim time after the step
+    effector: np.ndarray  # world-frame effector position after the step
+    action: np.ndarray  # the action applied, exactly as the environment got it (float32)
     # the state after the step (observation, qpos, qvel) and, at an episode's first step, the
     # reset state (prev_observation, prev_qpos, prev_qvel): what turns a bag into a dataset
     state: dict[str, np.ndarray] = field(default_factory=dict)
@@ -63,20 +64,30 @@ class EpisodeSummary:
     end_stamp_ns: int = 0
     rejected_actions: int = 0
     timeouts: int = 0
-    reset: bool = False              # ended early by a reset request (Simulation.end_now)
+    reset: bool = False  # ended early by a reset request (Simulation.end_now)
 
     def as_strings(self) -> dict[str, str]:
-        return {"episode": str(self.episode), "env": self.env, "task": self.task, "seed": str(self.seed),
-                "length": str(self.length), "return": repr(float(self.episode_return)),
-                "success": str(int(self.success)), "time_to_success": repr(float(self.time_to_success)),
-                "start_stamp_ns": str(self.start_stamp_ns), "end_stamp_ns": str(self.end_stamp_ns),
-                "rejected_actions": str(self.rejected_actions), "timeouts": str(self.timeouts),
-                "reset": str(int(self.reset))}
+        return {
+            "episode": str(self.episode),
+            "env": self.env,
+            "task": self.task,
+            "seed": str(self.seed),
+            "length": str(self.length),
+            "return": repr(float(self.episode_return)),
+            "success": str(int(self.success)),
+            "time_to_success": repr(float(self.time_to_success)),
+            "start_stamp_ns": str(self.start_stamp_ns),
+            "end_stamp_ns": str(self.end_stamp_ns),
+            "rejected_actions": str(self.rejected_actions),
+            "timeouts": str(self.timeouts),
+            "reset": str(int(self.reset)),
+        }
 
 
 class Simulation:
-    def __init__(self, env_name: str, *, seed: int = 0, episodes: int = 0,
-                 camera: CameraConfig | None = None):
+    def __init__(
+        self, env_name: str, *, seed: int = 0, episodes: int = 0, camera: CameraConfig | None = None
+    ):
         """``camera``: render frames too; RenderError (one line) when off-screen GL does not
         work here -- checked now, before the first episode. A negative ``seed`` or
         ``episodes``: ValueError (gymnasium would refuse every reset; -1 episodes never end)."""
@@ -96,7 +107,7 @@ class Simulation:
         self.action_dim = int(self.env.action_space.shape[0])
         self.obs_dim = int(self.env.observation_space.shape[0])
         self.seed = seed
-        self.max_episodes = episodes          # 0 -> run until stopped
+        self.max_episodes = episodes  # 0 -> run until stopped
         self.tick = 0
         self.episode = -1
         self.obs: np.ndarray | None = None
@@ -123,8 +134,14 @@ class Simulation:
         self.tick += 1
         seed = self.seed + self.episode
         self.obs, _ = self.env.reset(seed=seed)
-        self.summary = EpisodeSummary(self.episode, self.env_name, self.env_name.split("-singletask-")[-1].replace("-v0", ""),
-                                      seed, start_stamp_ns=self.stamp_ns, end_stamp_ns=self.stamp_ns)
+        self.summary = EpisodeSummary(
+            self.episode,
+            self.env_name,
+            self.env_name.split("-singletask-")[-1].replace("-v0", ""),
+            seed,
+            start_stamp_ns=self.stamp_ns,
+            end_stamp_ns=self.stamp_ns,
+        )
         self.needs_reset = False
         self._capture(0)
         return self.obs
@@ -142,9 +159,13 @@ class Simulation:
     def validate_action(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape[0] != self.action_dim:
-            raise ActionRejected(f"action has {a.shape[0]} values, {self.env_name} expects {self.action_dim}")
+            raise ActionRejected(
+                f"action has {a.shape[0]} values, {self.env_name} expects {self.action_dim}"
+            )
         if not np.isfinite(a).all():
-            raise ActionRejected(f"action value {int(np.flatnonzero(~np.isfinite(a))[0])} is not finite")
+            raise ActionRejected(
+                f"action value {int(np.flatnonzero(~np.isfinite(a))[0])} is not finite"
+            )
         if np.abs(a).max() > 1.0 + 1e-9:
             raise ActionRejected(f"action value {float(np.abs(a).max()):.4g} is outside [-1, 1]")
         return a
@@ -160,8 +181,11 @@ class Simulation:
             return {}
         out = {"observation": np.asarray(self.obs), "qpos": info["qpos"], "qvel": info["qvel"]}
         if first:
-            out.update(prev_observation=np.asarray(prev_obs), prev_qpos=info["prev_qpos"],
-                       prev_qvel=info["prev_qvel"])
+            out.update(
+                prev_observation=np.asarray(prev_obs),
+                prev_qpos=info["prev_qpos"],
+                prev_qvel=info["prev_qvel"],
+            )
         return out
 
     def end_now(self) -> None:
@@ -173,7 +197,9 @@ class Simulation:
         self.summaries.append(s)
         self.needs_reset = True
 
-    def step(self, action: np.ndarray, *, obs_stamp_ns: int, chunk_index: int, source: str = "policy") -> StepRecord:
+    def step(
+        self, action: np.ndarray, *, obs_stamp_ns: int, chunk_index: int, source: str = "policy"
+    ) -> StepRecord:
         """Apply one validated action; closes the episode summary when the episode ends."""
         assert self.summary is not None and not self.needs_reset
         applied = action.astype(np.float32)
@@ -188,10 +214,21 @@ class Simulation:
             s.time_to_success = float(s.length)
         if source != "policy":
             s.timeouts += 1
-        rec = StepRecord(self.episode, s.length, float(reward), success, bool(terminated), bool(truncated),
-                         obs_stamp_ns, chunk_index, source, self.stamp_ns,
-                         np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64),
-                         applied, self._state(prev_obs, info, first=s.length == 1))
+        rec = StepRecord(
+            self.episode,
+            s.length,
+            float(reward),
+            success,
+            bool(terminated),
+            bool(truncated),
+            obs_stamp_ns,
+            chunk_index,
+            source,
+            self.stamp_ns,
+            np.asarray(info.get("proprio/effector_pos", np.zeros(3)), dtype=np.float64),
+            applied,
+            self._state(prev_obs, info, first=s.length == 1),
+        )
         self._capture(s.length, last=rec.done)
         if rec.done:
             s.success = success

@@ -51,10 +51,18 @@ LOOPBACK_HOSTS = ('127.0.0.1', 'localhost', '::1')
 INSTALL_HINT = "pip install 'laser-ros[foxglove]' (or: pip install foxglove-sdk)"
 
 PARAMETERS: dict[str, tuple[Any, Any, str]] = {
-    'host': ('127.0.0.1', str, 'address to bind: 127.0.0.1 (default) accepts clients on this machine '
-                               'only; any other (0.0.0.0...) is your decision: no authentication, no TLS'),
+    'host': (
+        '127.0.0.1',
+        str,
+        'address to bind: 127.0.0.1 (default) accepts clients on this machine '
+        'only; any other (0.0.0.0...) is your decision: no authentication, no TLS',
+    ),
     'port': (DEFAULT_PORT, int, 'TCP port of the WebSocket server (0: any free port)'),
-    'topics': ([], 'string[]', 'topics: "name" (a docs/topics.md topic) or "name:pkg/msg/Type"; empty: all of topics.md'),
+    'topics': (
+        [],
+        'string[]',
+        'topics: "name" (a docs/topics.md topic) or "name:pkg/msg/Type"; empty: all of topics.md',
+    ),
     'server_name': ('laser-ros', str, 'server name shown in Foxglove'),
     'message_backlog': (1024, int, 'messages buffered per client before the oldest is dropped'),
 }
@@ -65,8 +73,10 @@ def import_foxglove() -> Any:
     try:
         import foxglove  # noqa: PLC0415
     except ImportError as e:
-        raise SystemExit(f'error: laser_live_view needs the foxglove-sdk package '
-                         f'({type(e).__name__}: {e}); {INSTALL_HINT}') from None
+        raise SystemExit(
+            f'error: laser_live_view needs the foxglove-sdk package '
+            f'({type(e).__name__}: {e}); {INSTALL_HINT}'
+        ) from None
     return foxglove
 
 
@@ -93,26 +103,36 @@ class LiveView:
         self._fg = fg
         self.context = fg.Context()  # private: nothing else in this process logs to our server
         try:
-            self.server = fg.start_server(name=str(params['server_name']), host=self.host, port=port,
-                                          context=self.context, message_backlog_size=backlog)
+            self.server = fg.start_server(
+                name=str(params['server_name']),
+                host=self.host,
+                port=port,
+                context=self.context,
+                message_backlog_size=backlog,
+            )
         except Exception as e:  # noqa: BLE001  (RuntimeError: FoxgloveError, e.g. address in use)
-            raise SystemExit(f'error: cannot serve Foxglove WebSocket on {self.host}:{port}: '
-                             f'{" ".join(str(e).split())}') from None
+            raise SystemExit(
+                f'error: cannot serve Foxglove WebSocket on {self.host}:{port}: '
+                f'{" ".join(str(e).split())}'
+            ) from None
         self.port = int(self.server.port)
         host = f'[{self.host}]' if ':' in self.host else self.host
         self.url = f'ws://{host}:{self.port}'
         if self.host not in LOOPBACK_HOSTS:
-            self.log.warning(f'serving on {self.host}:{self.port}: reachable from other machines, '
-                             'without authentication or encryption')
+            self.log.warning(
+                f'serving on {self.host}:{self.port}: reachable from other machines, '
+                'without authentication or encryption'
+            )
         self.channels: dict[str, Any] = {}
         self.received: dict[str, int] = {t: 0 for t in self.topics}
         self.sent = 0
         self.subs: dict[str, Any] = {}
         for topic, (typ, rel, dur, depth) in self.topics.items():
             if topic not in LATCHED_TOPICS:
-                dur = VOLATILE   # a live view: no replay of the chunks sent before it started
-            qos = QoSProfile(depth=max(depth, 10 if rel == BEST_EFFORT else 100),
-                             reliability=rel, durability=dur)
+                dur = VOLATILE  # a live view: no replay of the chunks sent before it started
+            qos = QoSProfile(
+                depth=max(depth, 10 if rel == BEST_EFFORT else 100), reliability=rel, durability=dur
+            )
             sub = node.create_subscription(typ, topic, self._callback(topic, typ), qos, raw=True)
             self.subs[topic] = sub
             if topic not in OPTIONAL_TOPICS:
@@ -120,9 +140,12 @@ class LiveView:
 
     def _advertise(self, topic: str, typ: str) -> Any:
         name, encoding, data = schema_for(typ)
-        ch = self._fg.Channel(self.subs[topic].topic_name, message_encoding='cdr',
-                              schema=self._fg.Schema(name=name, encoding=encoding, data=data),
-                              context=self.context)
+        ch = self._fg.Channel(
+            self.subs[topic].topic_name,
+            message_encoding='cdr',
+            schema=self._fg.Schema(name=name, encoding=encoding, data=data),
+            context=self.context,
+        )
         self.channels[topic] = ch
         return ch
 
@@ -133,6 +156,7 @@ class LiveView:
             if ch.has_sinks():  # a client subscribed to it
                 ch.log(bytes(data), log_time=int(info.recv_ns))
                 self.sent += 1
+
         return on_raw
 
     def close(self) -> None:
@@ -150,15 +174,16 @@ def main(argv: list[str] | None = None) -> int:
         fx = LiveView(node, params)
         node.get_logger().info(
             f'serving {len(fx.topics)} topics on {fx.url} (Foxglove: Open connection > Foxglove '
-            f'WebSocket > {fx.url})')
+            f'WebSocket > {fx.url})'
+        )
         print(f'FOXGLOVE {fx.url}', flush=True)
         node.spin()
     finally:
         if fx is not None:
             fx.close()
             node.get_logger().info(
-                f'stopped: {sum(fx.received.values())} messages received, {fx.sent} sent to '
-                f'clients')
+                f'stopped: {sum(fx.received.values())} messages received, {fx.sent} sent to clients'
+            )
         node.shutdown()
     return 0
 
@@ -166,8 +191,12 @@ def main(argv: list[str] | None = None) -> int:
 def deprecated_main(argv: list[str] | None = None) -> int:
     """``foxglove_bridge_node``, the former name (kept for one release): a one-line notice on
     stderr, then :func:`main` with the same arguments."""
-    print(f'{OLD_NAME} is deprecated and will be removed in the next release: use {NODE_NAME} '
-          '(the same node)', file=sys.stderr, flush=True)
+    print(
+        f'{OLD_NAME} is deprecated and will be removed in the next release: use {NODE_NAME} '
+        '(the same node)',
+        file=sys.stderr,
+        flush=True,
+    )
     return main(argv)
 
 

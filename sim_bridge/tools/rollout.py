@@ -56,9 +56,11 @@ RECORDER_MODULE = 'sim_bridge.bag.recorder_node'
 LIVE_VIEW_MODULE = 'sim_bridge.tools.live_view_node'
 FOXGLOVE_PORT = 8765
 DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
-TRAIN_HINT = ('laser-train train --agent laser --env cube-single-play-singletask-task2-v0 '
-              '--dataset data/cube-single-play-v0.npz --out runs/laser, then pass '
-              '--checkpoint runs/laser')
+TRAIN_HINT = (
+    'laser-train train --agent laser --env cube-single-play-singletask-task2-v0 '
+    '--dataset data/cube-single-play-v0.npz --out runs/laser, then pass '
+    '--checkpoint runs/laser'
+)
 
 
 # ---------------------------------------------------------------------------- DDS environment
@@ -70,7 +72,9 @@ def private_domain_id(salt: int | None = None) -> int:
     return 1 + (os.getpid() if salt is None else salt) % 99
 
 
-def loopback_env(domain_id: int | None = None, base: dict[str, str] | None = None) -> dict[str, str]:
+def loopback_env(
+    domain_id: int | None = None, base: dict[str, str] | None = None
+) -> dict[str, str]:
     """The environment for the processes of one run: a private ``ROS_DOMAIN_ID``,
     ``CYCLONEDDS_URI`` = laser_ros.comm's loopback-only configuration (127.0.0.1, no
     multicast), ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` for rclpy nodes, unbuffered output,
@@ -112,15 +116,28 @@ def node_command(module: str, params: dict[str, Any], ros_args: Iterable[str] = 
 class Child:
     """A node process whose output lines go to a shared event queue."""
 
-    def __init__(self, name: str, cmd: list[str], env: dict[str, str], events: queue.Queue,
-                 cwd: str | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        cmd: list[str],
+        env: dict[str, str],
+        events: queue.Queue,
+        cwd: str | None = None,
+    ) -> None:
         self.name = name
         self.cmd = cmd
         self.stderr_tail: deque[str] = deque(maxlen=40)
         self.stdout_lines: list[str] = []
-        self.p = subprocess.Popen(cmd, env=env, cwd=cwd, text=True, stdin=subprocess.DEVNULL,
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                  start_new_session=True)
+        self.p = subprocess.Popen(
+            cmd,
+            env=env,
+            cwd=cwd,
+            text=True,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
         self.rc: int | None = None
         self._open = 2
         self._events = events
@@ -175,29 +192,63 @@ def robot_remaps(namespace: str) -> list[str]:
 
     ns = '/' + namespace.strip('/')
     args = ['-r', f'__ns:={ns}']
-    for t in (topics.OBSERVATION, topics.ACTION_CHUNK, topics.STEP, topics.EFFECTOR, topics.EPISODE,
-              topics.CLOCK, topics.CAMERA):
+    for t in (
+        topics.OBSERVATION,
+        topics.ACTION_CHUNK,
+        topics.STEP,
+        topics.EFFECTOR,
+        topics.EPISODE,
+        topics.CLOCK,
+        topics.CAMERA,
+    ):
         args += ['-r', f'{t}:={ns}{t}']
     return args
 
 
-def policy_params(checkpoint: str, *, seed: int = 0, deterministic: bool = False,
-                  device: str = 'cpu', **extra: Any) -> dict[str, Any]:
-    return {'checkpoint': checkpoint, 'seed': seed, 'deterministic': deterministic,
-            'device': device, **extra}
+def policy_params(
+    checkpoint: str,
+    *,
+    seed: int = 0,
+    deterministic: bool = False,
+    device: str = 'cpu',
+    **extra: Any,
+) -> dict[str, Any]:
+    return {
+        'checkpoint': checkpoint,
+        'seed': seed,
+        'deterministic': deterministic,
+        'device': device,
+        **extra,
+    }
 
 
-def bridge_params(env: str, episodes: int, *, seed: int = 0, control_period_s: float = 0.0,
-                  action_timeout_s: float = 10.0, recorder: bool = True,
-                  max_consecutive_timeouts: int = 10, wait_timeout_s: float = 120.0,
-                  viewers: int = 0, **extra: Any) -> dict[str, Any]:
+def bridge_params(
+    env: str,
+    episodes: int,
+    *,
+    seed: int = 0,
+    control_period_s: float = 0.0,
+    action_timeout_s: float = 10.0,
+    recorder: bool = True,
+    max_consecutive_timeouts: int = 10,
+    wait_timeout_s: float = 120.0,
+    viewers: int = 0,
+    **extra: Any,
+) -> dict[str, Any]:
     """``viewers``: readers of every topic besides the policy node and the recorder (1 with
     ``--foxglove``): the bridge waits for them too, so one cannot stand in for the recorder."""
-    p = {'env': env, 'episodes': episodes, 'seed': seed,
-         'control_period_s': float(control_period_s), 'action_timeout_s': float(action_timeout_s),
-         'max_consecutive_timeouts': max_consecutive_timeouts,
-         'wait_for_subscribers': (2 if recorder else 1) + viewers, 'wait_for_recorder': recorder,
-         'policy_check': True, 'wait_timeout_s': float(wait_timeout_s)}
+    p = {
+        'env': env,
+        'episodes': episodes,
+        'seed': seed,
+        'control_period_s': float(control_period_s),
+        'action_timeout_s': float(action_timeout_s),
+        'max_consecutive_timeouts': max_consecutive_timeouts,
+        'wait_for_subscribers': (2 if recorder else 1) + viewers,
+        'wait_for_recorder': recorder,
+        'policy_check': True,
+        'wait_timeout_s': float(wait_timeout_s),
+    }
     if viewers:
         p['extra_readers'] = viewers
     return {**p, **extra}
@@ -256,14 +307,20 @@ class Rollout:
             elif word == 'EPISODE':
                 e = json.loads(rest)
                 self.episodes.append(e)
-                self.say(c.name, f"episode {e['episode']} (seed {e['seed']}): "
-                                 f"{'success' if e['success'] else 'failure'}, return "
-                                 f"{e['return']:g}, length {e['length']}"
-                                 + (f", {e['timeouts']} timeouts" if e['timeouts'] else '')
-                                 + (f", {e['rejected_actions']} rejected" if e['rejected_actions'] else ''))
+                self.say(
+                    c.name,
+                    f"episode {e['episode']} (seed {e['seed']}): "
+                    f"{'success' if e['success'] else 'failure'}, return "
+                    f"{e['return']:g}, length {e['length']}"
+                    + (f", {e['timeouts']} timeouts" if e['timeouts'] else '')
+                    + (f", {e['rejected_actions']} rejected" if e['rejected_actions'] else ''),
+                )
             elif word == 'FOXGLOVE':
-                self.say(c.name, f'live view on {rest.strip()} (Foxglove: Open connection > '
-                                 f'Foxglove WebSocket > {rest.strip()})')
+                self.say(
+                    c.name,
+                    f'live view on {rest.strip()} (Foxglove: Open connection > '
+                    f'Foxglove WebSocket > {rest.strip()})',
+                )
             elif word == 'SUMMARY':
                 self.summary = json.loads(rest)
             elif self.verbose:
@@ -297,8 +354,14 @@ class Rollout:
                 self._on_line(c, kind, line)
 
     # -- running --------------------------------------------------------------------------
-    def wait_for(self, name: str, *, others: Iterable[str], timeout: float | None,
-                 stop_flag: threading.Event | None = None) -> str:
+    def wait_for(
+        self,
+        name: str,
+        *,
+        others: Iterable[str],
+        timeout: float | None,
+        stop_flag: threading.Event | None = None,
+    ) -> str:
         """Until ``name`` exits ('exited'), one of ``others`` exits ('failed'), the timeout
         ('timeout') or ``stop_flag`` ('interrupted')."""
         end = None if not timeout else time.monotonic() + timeout
@@ -344,39 +407,94 @@ class Rollout:
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog='laser-rollout', description=__doc__.split('\n\n')[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--checkpoint', default=None,
-                    help=f'policy directory (default: the shipped policy, {DEFAULT_CHECKPOINT})')
+    ap = argparse.ArgumentParser(
+        prog='laser-rollout',
+        description=__doc__.split('\n\n')[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        '--checkpoint',
+        default=None,
+        help=f'policy directory (default: the shipped policy, {DEFAULT_CHECKPOINT})',
+    )
     ap.add_argument('--env', default=None, help="OGBench single-task env (default: the policy's)")
     ap.add_argument('--episodes', type=int, default=10, help='episodes to run (default 10)')
-    ap.add_argument('--out', default=None,
-                    help='bag directory to create (default: bags/rollout_<date-time>)')
-    ap.add_argument('--seed', type=int, default=0,
-                    help='episode i resets with seed+i; the policy noise generator is seeded with it')
+    ap.add_argument(
+        '--out', default=None, help='bag directory to create (default: bags/rollout_<date-time>)'
+    )
+    ap.add_argument(
+        '--seed',
+        type=int,
+        default=0,
+        help='episode i resets with seed+i; the policy noise generator is seeded with it',
+    )
     ap.add_argument('--deterministic', action='store_true', help='policy without sampling noise')
-    ap.add_argument('--control-period', type=float, default=0.0, metavar='S',
-                    help='0: lockstep (default); > 0: realtime, one action every S seconds')
-    ap.add_argument('--action-timeout', type=float, default=10.0, metavar='S',
-                    help='hold and re-ask when no valid chunk arrives within S seconds (default 10)')
-    ap.add_argument('--max-timeouts', type=int, default=10,
-                    help='give up after this many consecutive timeouts (0: never; default 10)')
+    ap.add_argument(
+        '--control-period',
+        type=float,
+        default=0.0,
+        metavar='S',
+        help='0: lockstep (default); > 0: realtime, one action every S seconds',
+    )
+    ap.add_argument(
+        '--action-timeout',
+        type=float,
+        default=10.0,
+        metavar='S',
+        help='hold and re-ask when no valid chunk arrives within S seconds (default 10)',
+    )
+    ap.add_argument(
+        '--max-timeouts',
+        type=int,
+        default=10,
+        help='give up after this many consecutive timeouts (0: never; default 10)',
+    )
     ap.add_argument('--device', default='cpu', help='torch device of the policy node')
-    ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (default: private, from the pid)')
-    ap.add_argument('--timeout', type=float, default=0.0, metavar='S',
-                    help='stop everything after S seconds (0: no limit)')
-    ap.add_argument('--camera', action='store_true',
-                    help='record rendered camera frames too (/sim/camera/image/compressed; '
-                         'laser-analyze BAG --video DIR makes MP4s of them); slower')
-    ap.add_argument('--camera-width', type=int, default=160, metavar='PX', help='frame width (default 160)')
-    ap.add_argument('--camera-height', type=int, default=120, metavar='PX', help='frame height (default 120)')
-    ap.add_argument('--camera-fps', type=float, default=10.0, metavar='FPS',
-                    help='frames per second of sim time (default 10)')
-    ap.add_argument('--foxglove', nargs='?', type=int, const=FOXGLOVE_PORT, default=None, metavar='PORT',
-                    help='also serve the live topics to Foxglove on ws://127.0.0.1:PORT (default '
-                         f'{FOXGLOVE_PORT}; 0: any free port); needs foxglove-sdk')
-    ap.add_argument('--analyze', action='store_true', help='run laser-analyze on the bag at the end')
-    ap.add_argument('-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines")
+    ap.add_argument(
+        '--domain-id', type=int, default=None, help='ROS_DOMAIN_ID (default: private, from the pid)'
+    )
+    ap.add_argument(
+        '--timeout',
+        type=float,
+        default=0.0,
+        metavar='S',
+        help='stop everything after S seconds (0: no limit)',
+    )
+    ap.add_argument(
+        '--camera',
+        action='store_true',
+        help='record rendered camera frames too (/sim/camera/image/compressed; '
+        'laser-analyze BAG --video DIR makes MP4s of them); slower',
+    )
+    ap.add_argument(
+        '--camera-width', type=int, default=160, metavar='PX', help='frame width (default 160)'
+    )
+    ap.add_argument(
+        '--camera-height', type=int, default=120, metavar='PX', help='frame height (default 120)'
+    )
+    ap.add_argument(
+        '--camera-fps',
+        type=float,
+        default=10.0,
+        metavar='FPS',
+        help='frames per second of sim time (default 10)',
+    )
+    ap.add_argument(
+        '--foxglove',
+        nargs='?',
+        type=int,
+        const=FOXGLOVE_PORT,
+        default=None,
+        metavar='PORT',
+        help='also serve the live topics to Foxglove on ws://127.0.0.1:PORT (default '
+        f'{FOXGLOVE_PORT}; 0: any free port); needs foxglove-sdk',
+    )
+    ap.add_argument(
+        '--analyze', action='store_true', help='run laser-analyze on the bag at the end'
+    )
+    ap.add_argument(
+        '-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines"
+    )
     a = ap.parse_args(argv)
     check_numbers(ap, a)
     if a.foxglove is not None:
@@ -407,9 +525,12 @@ def check_numbers(ap: argparse.ArgumentParser, a: argparse.Namespace) -> None:
         ap.error(f'--seed must be >= 0 (episode i resets with seed + i), got {a.seed}')
     if a.max_timeouts < 0:
         ap.error(f'--max-timeouts must be >= 0 (0: never give up), got {a.max_timeouts}')
-    for flag, v, lo in (('--timeout', a.timeout, 0.0), ('--control-period', a.control_period, 0.0),
-                        ('--action-timeout', a.action_timeout, 0.001),
-                        ('--camera-fps', a.camera_fps, 0.001)):
+    for flag, v, lo in (
+        ('--timeout', a.timeout, 0.0),
+        ('--control-period', a.control_period, 0.0),
+        ('--action-timeout', a.action_timeout, 0.001),
+        ('--camera-fps', a.camera_fps, 0.001),
+    ):
         if not math.isfinite(v) or v < lo:
             ap.error(f'{flag} must be a finite number >= {lo:g}, got {v!r}')
 
@@ -419,27 +540,50 @@ def camera_params(a: argparse.Namespace) -> dict[str, Any]:
     is off)."""
     if not a.camera:
         return {}
-    return {'camera': True, 'camera_width': a.camera_width, 'camera_height': a.camera_height,
-            'camera_fps': float(a.camera_fps)}
+    return {
+        'camera': True,
+        'camera_width': a.camera_width,
+        'camera_height': a.camera_height,
+        'camera_fps': float(a.camera_fps),
+    }
 
 
-def plan(a: argparse.Namespace, ckpt: str | Path, env_name: str, bag: str | Path) -> dict[str, list[str]]:
+def plan(
+    a: argparse.Namespace, ckpt: str | Path, env_name: str, bag: str | Path
+) -> dict[str, list[str]]:
     """The node processes of a run, in start order: name -> command (``foxglove`` only with
     ``--foxglove``)."""
     cmds = {'recorder': node_command(RECORDER_MODULE, {'bag': str(bag)})}
     if a.foxglove is not None:
         cmds['foxglove'] = node_command(LIVE_VIEW_MODULE, {'host': '127.0.0.1', 'port': a.foxglove})
-    cmds['policy'] = node_command(POLICY_MODULE, policy_params(
-        str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device))
-    cmds['bridge'] = node_command(BRIDGE_MODULE, bridge_params(
-        env_name, a.episodes, seed=a.seed, control_period_s=a.control_period,
-        action_timeout_s=a.action_timeout, max_consecutive_timeouts=a.max_timeouts,
-        viewers=1 if a.foxglove is not None else 0, **camera_params(a)))
+    cmds['policy'] = node_command(
+        POLICY_MODULE,
+        policy_params(str(ckpt), seed=a.seed, deterministic=a.deterministic, device=a.device),
+    )
+    cmds['bridge'] = node_command(
+        BRIDGE_MODULE,
+        bridge_params(
+            env_name,
+            a.episodes,
+            seed=a.seed,
+            control_period_s=a.control_period,
+            action_timeout_s=a.action_timeout,
+            max_consecutive_timeouts=a.max_timeouts,
+            viewers=1 if a.foxglove is not None else 0,
+            **camera_params(a),
+        ),
+    )
     return cmds
 
 
-def _supervise(run: Rollout, cmds: dict[str, list[str]], others: tuple[str, ...],
-               order: tuple[str, ...], a: argparse.Namespace, stop_flag: threading.Event) -> int:
+def _supervise(
+    run: Rollout,
+    cmds: dict[str, list[str]],
+    others: tuple[str, ...],
+    order: tuple[str, ...],
+    a: argparse.Namespace,
+    stop_flag: threading.Event,
+) -> int:
     """Start the run's processes, wait for the bridge to finish (or a failure, the timeout, an
     interrupt) and stop the others; the run's exit status."""
     rc = 0
@@ -460,8 +604,9 @@ def _supervise(run: Rollout, cmds: dict[str, list[str]], others: tuple[str, ...]
         dead = [n for n in others if run.children[n].poll() is not None]
         run.pump(0.2)
         for n in dead:
-            run.report_failure(n, f'exited with status {run.children[n].poll()} before the '
-                                  'bridge finished')
+            run.report_failure(
+                n, f'exited with status {run.children[n].poll()} before the bridge finished'
+            )
         run.stop(order)
         rc = 1
     elif how == 'timeout':
@@ -482,13 +627,16 @@ def _say_summary(run: Rollout) -> None:
         n = f' ({run.bag_messages} messages)' if run.bag_messages is not None else ''
         run.say('rollout', f'bag: {run.bag}{n}')
     if s and s['episodes']:
-        run.say('rollout', f"{s['env']}: {s['episodes']} episodes, seed {s['seed']}: success rate "
-                           f"{s['success_rate']:.3f} ({s['successes']}/{s['episodes']}), mean return "
-                           f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
-                           f"steps in {s['run_s']:.2f} s ({(s['steps_per_s'] or 0):.0f} steps/s), "
-                           f"{s['timeouts']} timeouts, {s['rejected_chunks']} rejected chunks, "
-                           f"{s['stale_chunks']} stale chunks"
-                           + (f", {s['camera_frames']} camera frames" if 'camera_frames' in s else ''))
+        run.say(
+            'rollout',
+            f"{s['env']}: {s['episodes']} episodes, seed {s['seed']}: success rate "
+            f"{s['success_rate']:.3f} ({s['successes']}/{s['episodes']}), mean return "
+            f"{s['return_mean']:.2f}, mean length {s['length_mean']:.1f}; {s['steps']} "
+            f"steps in {s['run_s']:.2f} s ({(s['steps_per_s'] or 0):.0f} steps/s), "
+            f"{s['timeouts']} timeouts, {s['rejected_chunks']} rejected chunks, "
+            f"{s['stale_chunks']} stale chunks"
+            + (f", {s['camera_frames']} camera frames" if 'camera_frames' in s else ''),
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -497,27 +645,40 @@ def main(argv: list[str] | None = None) -> int:
     spec = read_policy_spec(ckpt)
     if spec is None:
         if a.checkpoint is None:
-            print(f'laser-rollout: error: no policy at {DEFAULT_CHECKPOINT} (none shipped in this '
-                  f'checkout); train one: {TRAIN_HINT}', file=sys.stderr)
+            print(
+                f'laser-rollout: error: no policy at {DEFAULT_CHECKPOINT} (none shipped in this '
+                f'checkout); train one: {TRAIN_HINT}',
+                file=sys.stderr,
+            )
         else:
-            print(f'laser-rollout: error: {ckpt}: not a policy checkpoint (no readable '
-                  f'policy.json)', file=sys.stderr)
+            print(
+                f'laser-rollout: error: {ckpt}: not a policy checkpoint (no readable policy.json)',
+                file=sys.stderr,
+            )
         return 2
     env_name = a.env or spec.get('env') or DEFAULT_ENV
     from sim_bridge.bag.recorder_node import default_bag_dir  # noqa: PLC0415
 
     bag = Path(a.out) if a.out else default_bag_dir('bags')
     if bag.exists() and any(bag.glob('*.mcap')):
-        print(f'laser-rollout: error: {bag} already holds a bag; choose another --out',
-              file=sys.stderr)
+        print(
+            f'laser-rollout: error: {bag} already holds a bag; choose another --out',
+            file=sys.stderr,
+        )
         return 2
     env = loopback_env(a.domain_id)
     run = Rollout(env=env, verbose=a.verbose)
-    cam = (f'camera {a.camera_width}x{a.camera_height} at {a.camera_fps:g} fps (sim time); '
-           if a.camera else '')
-    run.say('rollout', f'{Path(ckpt)} on {env_name}: {a.episodes} episodes, seed {a.seed}, '
-                       f'{"lockstep" if a.control_period <= 0 else f"realtime {a.control_period:g} s"}; '
-                       f'{cam}ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, loopback only')
+    cam = (
+        f'camera {a.camera_width}x{a.camera_height} at {a.camera_fps:g} fps (sim time); '
+        if a.camera
+        else ''
+    )
+    run.say(
+        'rollout',
+        f'{Path(ckpt)} on {env_name}: {a.episodes} episodes, seed {a.seed}, '
+        f'{"lockstep" if a.control_period <= 0 else f"realtime {a.control_period:g} s"}; '
+        f'{cam}ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, loopback only',
+    )
     stop_flag = threading.Event()
 
     def on_sigint(signum: int, frame: Any) -> None:

@@ -43,14 +43,22 @@ def python_for(backend: str) -> str:
 
 def rclpy_available() -> tuple[bool, str]:
     """Whether a real rclpy initialises here, probed in a child (never in this process)."""
-    code = ('import sys\n'
-            'from laser_ros.comm import rclpy_backend\n'
-            'ok, why = rclpy_backend.probe()\n'
-            'print(why)\n'
-            'sys.exit(0 if ok else 1)\n')
+    code = (
+        'import sys\n'
+        'from laser_ros.comm import rclpy_backend\n'
+        'ok, why = rclpy_backend.probe()\n'
+        'print(why)\n'
+        'sys.exit(0 if ok else 1)\n'
+    )
     try:
-        r = subprocess.run([RCLPY_PYTHON, '-c', code], capture_output=True, text=True,
-                           cwd=REPO, timeout=60, env=dict(os.environ, PYTHONPATH=str(REPO)))
+        r = subprocess.run(
+            [RCLPY_PYTHON, '-c', code],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=60,
+            env=dict(os.environ, PYTHONPATH=str(REPO)),
+        )
     except OSError as e:
         return False, f'{RCLPY_PYTHON}: {e}'
     return r.returncode == 0, (r.stdout.strip() or r.stderr.strip()[-300:])
@@ -82,17 +90,26 @@ class Proc:
         if env:
             e.update(env)
         self.args = args
-        self.p = subprocess.Popen([python_for(backend), *args], cwd=REPO, env=e, text=True,
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, start_new_session=True)
+        self.p = subprocess.Popen(
+            [python_for(backend), *args],
+            cwd=REPO,
+            env=e,
+            text=True,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
         self.out: list[str] = []
         self.err: list[str] = []
         self._q: queue.Queue[str | None] = queue.Queue()
         self._seen = 0
-        threading.Thread(target=self._pump, args=(self.p.stdout, self.out, True),
-                         daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.p.stderr, self.err, False),
-                         daemon=True).start()
+        threading.Thread(
+            target=self._pump, args=(self.p.stdout, self.out, True), daemon=True
+        ).start()
+        threading.Thread(
+            target=self._pump, args=(self.p.stderr, self.err, False), daemon=True
+        ).start()
 
     def _pump(self, stream, sink: list[str], to_queue: bool) -> None:  # noqa: ANN001
         for line in stream:
@@ -118,13 +135,14 @@ class Proc:
                 self._q.put(None)
                 break
             if line.startswith(prefix):
-                return line[len(prefix):].strip()
-        raise AssertionError(f'{self.args}: no line {prefix!r} within {timeout}s\n'
-                             f'stdout:\n' + '\n'.join(self.out[-30:]) +
-                             '\nstderr:\n' + '\n'.join(self.err[-30:]))
+                return line[len(prefix) :].strip()
+        raise AssertionError(
+            f'{self.args}: no line {prefix!r} within {timeout}s\n'
+            f'stdout:\n' + '\n'.join(self.out[-30:]) + '\nstderr:\n' + '\n'.join(self.err[-30:])
+        )
 
     def lines(self, prefix: str) -> list[str]:
-        return [ln[len(prefix):].strip() for ln in self.out if ln.startswith(prefix)]
+        return [ln[len(prefix) :].strip() for ln in self.out if ln.startswith(prefix)]
 
     def send(self, text: str = 'go') -> None:
         assert self.p.stdin is not None
@@ -149,5 +167,3 @@ class Proc:
         if self.p.poll() is None:
             self.p.kill()
             self.p.wait(5)
-
-

@@ -32,8 +32,10 @@ def spawn():
 @pytest.fixture
 def peer(spawn):  # noqa: ANN001
     """peer(mode, *args, backend='dds') -> Proc running tests/comm/peer.py."""
+
     def make(mode: str, *args: str, backend: str = 'dds', env: dict | None = None) -> Proc:
         return spawn([PEER, mode, *args], backend, env)
+
     return make
 
 

@@ -32,10 +32,12 @@ def say(*parts: object) -> None:
 
 
 def qos_of(a: argparse.Namespace) -> QoSProfile:
-    return QoSProfile(depth=a.depth,
-                      reliability='best_effort' if a.best_effort else 'reliable',
-                      durability='transient_local' if a.transient_local else 'volatile',
-                      history=KEEP_ALL if a.keep_all else 'keep_last')
+    return QoSProfile(
+        depth=a.depth,
+        reliability='best_effort' if a.best_effort else 'reliable',
+        durability='transient_local' if a.transient_local else 'volatile',
+        history=KEEP_ALL if a.keep_all else 'keep_last',
+    )
 
 
 def make_msg(type_name: str, i: int, text: str | None = None):  # noqa: ANN201
@@ -79,6 +81,7 @@ def stdin_flag() -> threading.Event:
     def wait() -> None:
         sys.stdin.readline()
         ev.set()
+
     threading.Thread(target=wait, daemon=True).start()
     return ev
 
@@ -99,13 +102,16 @@ def mode_sub(a: argparse.Namespace) -> None:
 
     def on_raw(data: bytes, info) -> None:  # noqa: ANN001
         got.append(len(data))
-        say('RAW', json.dumps({'hex': data.hex(), 'recv_ns': info.recv_ns,
-                               'source_ns': info.source_ns}))
+        say(
+            'RAW',
+            json.dumps({'hex': data.hex(), 'recv_ns': info.recv_ns, 'source_ns': info.source_ns}),
+        )
         if a.count and len(got) >= a.count:
             node.request_shutdown()
 
-    sub = node.create_subscription(a.type, a.topic, on_raw if a.raw else on_msg, qos_of(a),
-                                   raw=a.raw)
+    sub = node.create_subscription(
+        a.type, a.topic, on_raw if a.raw else on_msg, qos_of(a), raw=a.raw
+    )
     say('TOPIC', sub.topic_name)
     if a.hold_until_stdin:
         go = stdin_flag()
@@ -118,9 +124,17 @@ def mode_sub(a: argparse.Namespace) -> None:
         # needs before any sample: the writer sees the match first
         say('MATCHED' if sub.wait_for_publishers(a.wait_pubs, timeout_s=20) else 'NO_PUBLISHER')
     node.spin(timeout_s=a.timeout)
-    say('STATS', json.dumps({'received': len(got), 'malformed': sub.malformed,
-                             'callback_errors': sub.callback_errors,
-                             'publishers_qos': [q.describe() for q in sub.offered_qos_profiles()]}))
+    say(
+        'STATS',
+        json.dumps(
+            {
+                'received': len(got),
+                'malformed': sub.malformed,
+                'callback_errors': sub.callback_errors,
+                'publishers_qos': [q.describe() for q in sub.offered_qos_profiles()],
+            }
+        ),
+    )
     say('AFTER_SPIN')
     node.shutdown()
 
@@ -187,8 +201,16 @@ def mode_params(a: argparse.Namespace) -> None:
         'nested.value': node.declare_parameter('nested.value', 0, int),
     }
     node.check_parameters()
-    say('PARAMS', json.dumps({'values': vals, 'name': node.fully_qualified_name,
-                              'non_ros_args': node.non_ros_args[1:]}))
+    say(
+        'PARAMS',
+        json.dumps(
+            {
+                'values': vals,
+                'name': node.fully_qualified_name,
+                'non_ros_args': node.non_ros_args[1:],
+            }
+        ),
+    )
     node.shutdown()
 
 
@@ -205,6 +227,7 @@ def mode_hold(a: argparse.Namespace) -> None:
         if ticks[0] == 1:
             say('READY')
         pub.publish(make_msg('std_msgs/msg/String', ticks[0]))
+
     node.create_timer(0.05, tick)
     node.spin()
     say('AFTER_SPIN', ticks[0])
@@ -233,8 +256,9 @@ def main() -> None:
     ap.add_argument('--hold', action='store_true')
     ap.add_argument('extra', nargs='*')
     a = ap.parse_args(argv[1:])
-    {'sub': mode_sub, 'pub': mode_pub, 'junk': mode_junk, 'params': mode_params,
-     'hold': mode_hold}[a.mode](a)
+    {'sub': mode_sub, 'pub': mode_pub, 'junk': mode_junk, 'params': mode_params, 'hold': mode_hold}[
+        a.mode
+    ](a)
 
 
 if __name__ == '__main__':

@@ -29,15 +29,18 @@ from laser_ros.comm.names import NameError_, RemapRule, expand_topic_name, remap
 # ---------------------------------------------------------------------------- names (rcl)
 
 
-@pytest.mark.parametrize('topic,ns,expected', [
-    ('chatter', '/', '/chatter'),
-    ('chatter', '/robot', '/robot/chatter'),
-    ('/abs', '/robot', '/abs'),
-    ('~/private', '/robot', '/robot/talker/private'),
-    ('~', '/', '/talker'),
-    ('{node}/x', '/ns', '/ns/talker/x'),
-    ('a/b', '/ns', '/ns/a/b'),
-])
+@pytest.mark.parametrize(
+    'topic,ns,expected',
+    [
+        ('chatter', '/', '/chatter'),
+        ('chatter', '/robot', '/robot/chatter'),
+        ('/abs', '/robot', '/abs'),
+        ('~/private', '/robot', '/robot/talker/private'),
+        ('~', '/', '/talker'),
+        ('{node}/x', '/ns', '/ns/talker/x'),
+        ('a/b', '/ns', '/ns/a/b'),
+    ],
+)
 def test_expand_topic_name(topic, ns, expected):
     assert expand_topic_name(topic, 'talker', ns) == expected
 
@@ -49,28 +52,58 @@ def test_invalid_topic_names(bad):
 
 
 def test_remap_rules_first_match_relative_to_namespace():
-    rules = [RemapRule('other', 'x'), RemapRule('chatter', 'greetings'),
-             RemapRule('chatter', 'second'), RemapRule('/abs/in', '/abs/out'),
-             RemapRule('foo', 'bar', node='someone_else')]
+    rules = [
+        RemapRule('other', 'x'),
+        RemapRule('chatter', 'greetings'),
+        RemapRule('chatter', 'second'),
+        RemapRule('/abs/in', '/abs/out'),
+        RemapRule('foo', 'bar', node='someone_else'),
+    ]
     assert remap_topic('chatter', 'talker', '/ns', rules) == '/ns/greetings'
     assert remap_topic('/ns/chatter', 'talker', '/ns', rules) == '/ns/greetings'
     assert remap_topic('/abs/in', 'talker', '/ns', rules) == '/abs/out'
     assert remap_topic('foo', 'talker', '/', rules) == '/foo'  # rule for another node
     assert remap_topic('foo', 'someone_else', '/', rules) == '/bar'
-    assert remap_topic('chatter', 'talker', '/elsewhere', [RemapRule('/ns/chatter', 'x')]) \
+    assert (
+        remap_topic('chatter', 'talker', '/elsewhere', [RemapRule('/ns/chatter', 'x')])
         == '/elsewhere/chatter'
+    )
 
 
 # ---------------------------------------------------------------------------- --ros-args
 
 
 def test_parse_ros_args_sections_and_separators():
-    a = parse_ros_args(['prog', 'x', '--ros-args', '-r', 'a:=b', '-p', 'n:=1', '--', 'y',
-                        '--ros-args', '--params-file', 'f.yaml', '-r', 'talker:__ns:=/q',
-                        '--log-level', 'debug', '-e', '/enc', '--disable-rosout-logs',
-                        '--log-level', 'rcl:=warn'])
+    a = parse_ros_args(
+        [
+            'prog',
+            'x',
+            '--ros-args',
+            '-r',
+            'a:=b',
+            '-p',
+            'n:=1',
+            '--',
+            'y',
+            '--ros-args',
+            '--params-file',
+            'f.yaml',
+            '-r',
+            'talker:__ns:=/q',
+            '--log-level',
+            'debug',
+            '-e',
+            '/enc',
+            '--disable-rosout-logs',
+            '--log-level',
+            'rcl:=warn',
+        ]
+    )
     assert a.non_ros_args == ['prog', 'x', 'y']
-    assert [(r.from_, r.to, r.node) for r in a.remaps] == [('a', 'b', None), ('__ns', '/q', 'talker')]
+    assert [(r.from_, r.to, r.node) for r in a.remaps] == [
+        ('a', 'b', None),
+        ('__ns', '/q', 'talker'),
+    ]
     assert [(p.name, p.value) for p in a.params] == [('n', 1)]
     assert a.param_files == ['f.yaml']
     assert a.log_levels == {None: 'debug', 'rcl': 'warn'}
@@ -78,20 +111,34 @@ def test_parse_ros_args_sections_and_separators():
     assert a.namespace_remap('talker') == '/q' and a.namespace_remap('other') is None
 
 
-@pytest.mark.parametrize('text,value', [
-    ('1', 1), ('1.5', 1.5), ('true', True), ('False', False), ('[1, 2]', [1, 2]),
-    ('[0.5, 1]', [0.5, 1]), ('hello', 'hello'), ('"3"', '3'), ('', ''), ('a: b', 'a: b'),
-])
+@pytest.mark.parametrize(
+    'text,value',
+    [
+        ('1', 1),
+        ('1.5', 1.5),
+        ('true', True),
+        ('False', False),
+        ('[1, 2]', [1, 2]),
+        ('[0.5, 1]', [0.5, 1]),
+        ('hello', 'hello'),
+        ('"3"', '3'),
+        ('', ''),
+        ('a: b', 'a: b'),
+    ],
+)
 def test_param_values_are_yaml(text, value):
     assert parse_ros_args(['p', '--ros-args', '-p', f'x:={text}']).params[0].value == value
 
 
-@pytest.mark.parametrize('argv,word', [
-    (['p', '--ros-args', '-p'], '-p needs a value'),
-    (['p', '--ros-args', '-p', 'novalue'], ':='),
-    (['p', '--ros-args', '--bogus'], '--bogus'),
-    (['p', '--ros-args', '--log-level', 'loud'], 'loud'),
-])
+@pytest.mark.parametrize(
+    'argv,word',
+    [
+        (['p', '--ros-args', '-p'], '-p needs a value'),
+        (['p', '--ros-args', '-p', 'novalue'], ':='),
+        (['p', '--ros-args', '--bogus'], '--bogus'),
+        (['p', '--ros-args', '--log-level', 'loud'], 'loud'),
+    ],
+)
 def test_bad_ros_args(argv, word):
     with pytest.raises(ArgumentError, match=word):
         parse_ros_args(argv)
@@ -122,13 +169,17 @@ def test_qos_profiles_and_rosbag2_yaml_parse_back_with_rosbags():
 
 
 def _select(env: dict, extra_path: str | None = None) -> subprocess.CompletedProcess:
-    code = ('from laser_ros.comm import backend_name, backend_reason\n'
-            'print(backend_name()); print(backend_reason())\n')
+    code = (
+        'from laser_ros.comm import backend_name, backend_reason\n'
+        'print(backend_name()); print(backend_reason())\n'
+    )
     import os
+
     e = dict(os.environ, **env)
     e['PYTHONPATH'] = (extra_path + os.pathsep if extra_path else '') + str(REPO)
-    return subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                          env=e, cwd=REPO, timeout=60)
+    return subprocess.run(
+        [sys.executable, '-c', code], capture_output=True, text=True, env=e, cwd=REPO, timeout=60
+    )
 
 
 def test_auto_falls_back_to_dds_when_rclpy_imports_but_cannot_init(tmp_path):
@@ -136,7 +187,8 @@ def test_auto_falls_back_to_dds_when_rclpy_imports_but_cannot_init(tmp_path):
     fake.mkdir()
     (fake / '__init__.py').write_text(  # like rclpy-intellisense: imports, has no C core
         'def ok():\n    return False\n'
-        'def init(*a, **k):\n    raise ImportError("rclpy C extension not found")\n')
+        'def init(*a, **k):\n    raise ImportError("rclpy C extension not found")\n'
+    )
     r = _select({'LASER_ROS_BACKEND': 'auto'}, str(tmp_path))
     assert r.returncode == 0, r.stderr
     name, reason = r.stdout.splitlines()
@@ -155,8 +207,9 @@ def test_auto_falls_back_to_dds_when_rclpy_imports_but_cannot_init(tmp_path):
 def test_in_process_nodes_timers_params_and_shutdown():
     String = msg_type('std_msgs/msg/String')
     topic = unique('inproc')
-    a = create_node('a', argv=['prog', '--ros-args', '-r', '__ns:=/t', '-p', 'k:=3'],
-                    handle_signals=False)
+    a = create_node(
+        'a', argv=['prog', '--ros-args', '-r', '__ns:=/t', '-p', 'k:=3'], handle_signals=False
+    )
     b = create_node('b', argv=['prog', '--ros-args', '-r', '__ns:=/t'], handle_signals=False)
     try:
         assert a.declare_parameter('k', 1) == 3
@@ -211,7 +264,11 @@ def test_publisher_rejects_the_wrong_message_type():
 def test_wire_names_types_userdata_and_ros_discovery_info(peer):
     """What a Jazzy host would see: rt/ topics, dds_ type names, typehash USER_DATA, and
     ros_discovery_info listing our node with its reader and writer gids."""
-    from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication, BuiltinTopicDcpsSubscription
+    from cyclonedds.builtin import (
+        BuiltinDataReader,
+        BuiltinTopicDcpsPublication,
+        BuiltinTopicDcpsSubscription,
+    )
     from cyclonedds.core import InstanceState, SampleState, ViewState
     from cyclonedds.domain import DomainParticipant
     from cyclonedds.qos import Policy, Qos
@@ -229,9 +286,16 @@ def test_wire_names_types_userdata_and_ros_discovery_info(peer):
     try:
         pubs = BuiltinDataReader(dp, BuiltinTopicDcpsPublication)
         subs = BuiltinDataReader(dp, BuiltinTopicDcpsSubscription)
-        info = DataReader(dp, Topic(dp, 'ros_discovery_info', idl_type(DISCOVERY_TYPE)), qos=Qos(
-            Policy.Reliability.Reliable(0), Policy.Durability.TransientLocal,
-            Policy.History.KeepLast(100), Policy.DataRepresentation(use_cdrv0_representation=True)))
+        info = DataReader(
+            dp,
+            Topic(dp, 'ros_discovery_info', idl_type(DISCOVERY_TYPE)),
+            qos=Qos(
+                Policy.Reliability.Reliable(0),
+                Policy.Durability.TransientLocal,
+                Policy.History.KeepLast(100),
+                Policy.DataRepresentation(use_cdrv0_representation=True),
+            ),
+        )
         mask = SampleState.Any | ViewState.Any | InstanceState.Any
         endpoints: dict[str, object] = {}
         nodes = []
@@ -240,13 +304,20 @@ def test_wire_names_types_userdata_and_ros_discovery_info(peer):
             for ep in pubs.take(N=100) + subs.take(N=100):
                 endpoints[ep.topic_name] = ep
             from cyclonedds._clayer import ddspy_take
+
             for data, si in ddspy_take(info._ref, mask, 100):
                 if si.valid_data:
                     nodes.append(deserialize(data, DISCOVERY_TYPE))
-            found = [n for pe in nodes for n in pe.node_entities_info_seq
-                     if n.node_name == 'peer_hold']
-            if f'rt/wire_ns/{topic}' in endpoints and f'rt/wire_ns/{topic}_in' in endpoints \
-                    and found and found[-1].reader_gid_seq and found[-1].writer_gid_seq:
+            found = [
+                n for pe in nodes for n in pe.node_entities_info_seq if n.node_name == 'peer_hold'
+            ]
+            if (
+                f'rt/wire_ns/{topic}' in endpoints
+                and f'rt/wire_ns/{topic}_in' in endpoints
+                and found
+                and found[-1].reader_gid_seq
+                and found[-1].writer_gid_seq
+            ):
                 break
             time.sleep(0.05)
         ep = endpoints[f'rt/wire_ns/{topic}']
@@ -263,6 +334,7 @@ def test_wire_names_types_userdata_and_ros_discovery_info(peer):
         assert bytes(ep.key.bytes[:12]) == bytes(nodes[-1].gid.data[:12])  # same participant
     finally:
         from cyclonedds.core import Entity
+
         Entity._entities.pop(dp._ref, None)
         dp._delete(dp._ref)
     assert p.stop() == 0

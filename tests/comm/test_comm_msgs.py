@@ -17,20 +17,39 @@ from laser_ros.msgs import DeserializationError, FieldType, get_class, get_spec,
 TS = get_typestore(Stores.ROS2_JAZZY)
 TYPES = known_types()
 NEEDED = [  # what the project's topic contract and ros_discovery_info use
-    'builtin_interfaces/msg/Time', 'builtin_interfaces/msg/Duration', 'std_msgs/msg/Header',
-    'std_msgs/msg/String', 'std_msgs/msg/Float32MultiArray', 'std_msgs/msg/MultiArrayLayout',
-    'std_msgs/msg/MultiArrayDimension', 'std_msgs/msg/Float64MultiArray',
-    'sensor_msgs/msg/JointState', 'sensor_msgs/msg/CompressedImage',
+    'builtin_interfaces/msg/Time',
+    'builtin_interfaces/msg/Duration',
+    'std_msgs/msg/Header',
+    'std_msgs/msg/String',
+    'std_msgs/msg/Float32MultiArray',
+    'std_msgs/msg/MultiArrayLayout',
+    'std_msgs/msg/MultiArrayDimension',
+    'std_msgs/msg/Float64MultiArray',
+    'sensor_msgs/msg/JointState',
+    'sensor_msgs/msg/CompressedImage',
     'trajectory_msgs/msg/JointTrajectory',
-    'trajectory_msgs/msg/JointTrajectoryPoint', 'geometry_msgs/msg/Point',
-    'geometry_msgs/msg/PointStamped', 'diagnostic_msgs/msg/DiagnosticArray',
-    'diagnostic_msgs/msg/DiagnosticStatus', 'diagnostic_msgs/msg/KeyValue',
-    'rosgraph_msgs/msg/Clock', 'rmw_dds_common/msg/ParticipantEntitiesInfo',
-    'rmw_dds_common/msg/Gid', 'rmw_dds_common/msg/NodeEntitiesInfo',
+    'trajectory_msgs/msg/JointTrajectoryPoint',
+    'geometry_msgs/msg/Point',
+    'geometry_msgs/msg/PointStamped',
+    'diagnostic_msgs/msg/DiagnosticArray',
+    'diagnostic_msgs/msg/DiagnosticStatus',
+    'diagnostic_msgs/msg/KeyValue',
+    'rosgraph_msgs/msg/Clock',
+    'rmw_dds_common/msg/ParticipantEntitiesInfo',
+    'rmw_dds_common/msg/Gid',
+    'rmw_dds_common/msg/NodeEntitiesInfo',
 ]
-_INT_RANGE = {'int8': (-128, 127), 'uint8': (0, 255), 'char': (0, 255), 'int16': (-2**15, 2**15 - 1),
-              'uint16': (0, 2**16 - 1), 'int32': (-2**31, 2**31 - 1), 'uint32': (0, 2**32 - 1),
-              'int64': (-2**63, 2**63 - 1), 'uint64': (0, 2**64 - 1)}
+_INT_RANGE = {
+    'int8': (-128, 127),
+    'uint8': (0, 255),
+    'char': (0, 255),
+    'int16': (-(2**15), 2**15 - 1),
+    'uint16': (0, 2**16 - 1),
+    'int32': (-(2**31), 2**31 - 1),
+    'uint32': (0, 2**32 - 1),
+    'int64': (-(2**63), 2**63 - 1),
+    'uint64': (0, 2**64 - 1),
+}
 
 
 def _scalar(ft: FieldType, rng: random.Random):  # noqa: ANN202
@@ -72,8 +91,7 @@ def to_rosbags(msg, type_name: str):  # noqa: ANN001, ANN201
     for fname, ft in get_spec(type_name).fields:
         v = getattr(msg, fname)
         if ft.is_message:
-            kw[fname] = ([to_rosbags(x, ft.base) for x in v] if ft.array
-                         else to_rosbags(v, ft.base))
+            kw[fname] = [to_rosbags(x, ft.base) for x in v] if ft.array else to_rosbags(v, ft.base)
         elif ft.array and ft.is_primitive and ft.base not in ('bool', 'byte'):
             kw[fname] = np.array(list(v), dtype=msgs._runtime.PRIMITIVES[ft.base][3])
         elif ft.array and ft.base == 'bool':
@@ -89,6 +107,7 @@ def to_rosbags(msg, type_name: str):  # noqa: ANN001, ANN201
 
 def to_idl(msg, type_name: str):  # noqa: ANN001, ANN201
     from laser_ros.comm._dds_types import idl_type
+
     kw = {}
     for fname, ft in get_spec(type_name).fields:
         v = getattr(msg, fname)

@@ -12,24 +12,60 @@ from comm_support import unique
 
 def test_entry_points_exchange_messages_with_remaps(spawn, backend):
     ns = '/' + unique('demo')
-    listener = spawn(['-m', 'laser_ros.examples.listener', '--ros-args', '-r', f'__ns:={ns}',
-                      '-r', 'chatter:=greetings', '-p', 'count:=3'], backend)
-    talker = spawn(['-m', 'laser_ros.examples.talker', '--ros-args', '-r', f'__ns:={ns}',
-                    '-r', '__node:=speaker', '-r', 'speaker:chatter:=greetings',
-                    '-p', 'rate_hz:=20.0', '-p', 'text:=hi'], backend)
+    listener = spawn(
+        [
+            '-m',
+            'laser_ros.examples.listener',
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-r',
+            'chatter:=greetings',
+            '-p',
+            'count:=3',
+        ],
+        backend,
+    )
+    talker = spawn(
+        [
+            '-m',
+            'laser_ros.examples.talker',
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-r',
+            '__node:=speaker',
+            '-r',
+            'speaker:chatter:=greetings',
+            '-p',
+            'rate_hz:=20.0',
+            '-p',
+            'text:=hi',
+        ],
+        backend,
+    )
     assert listener.wait(20) == 0, listener.stderr
     assert len(listener.out) == 3 and all(ln.startswith('hi ') for ln in listener.out)
     assert f'on {ns}/greetings' in listener.stderr
     assert talker.stop(signal.SIGINT) == 0, talker.stderr
-    assert f'published "hi' in talker.stderr and f'on {ns}/greetings' in talker.stderr
+    assert 'published "hi' in talker.stderr and f'on {ns}/greetings' in talker.stderr
     assert f'[{ns[1:]}.speaker]' in talker.stderr  # node renamed by -r __node:=
     assert f'backend: {backend}' in talker.stderr
 
 
 def test_unremapped_subscriber_hears_nothing(peer, backend):
     topic = unique('plain')
-    sub = peer('sub', '--topic', 'other', '--timeout', '1.5', '--ros-args',
-               '-r', f'other:={topic}_elsewhere', backend=backend)
+    sub = peer(
+        'sub',
+        '--topic',
+        'other',
+        '--timeout',
+        '1.5',
+        '--ros-args',
+        '-r',
+        f'other:={topic}_elsewhere',
+        backend=backend,
+    )
     sub.expect('READY')
     pub = peer('pub', '--topic', topic, '--count', '5', backend=backend)
     assert pub.wait(15) == 0, pub.stderr
@@ -42,11 +78,33 @@ def test_unremapped_subscriber_hears_nothing(peer, backend):
 def test_reliable_burst_delivers_everything_in_order(peer, backend):
     topic = unique('burst')
     n = 1000
-    sub = peer('sub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
-               '--keep-all', '--count', str(n), '--timeout', '30', backend=backend)
+    sub = peer(
+        'sub',
+        '--type',
+        'std_msgs/msg/Float32MultiArray',
+        '--topic',
+        topic,
+        '--keep-all',
+        '--count',
+        str(n),
+        '--timeout',
+        '30',
+        backend=backend,
+    )
     sub.expect('READY')
-    pub = peer('pub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
-               '--keep-all', '--count', str(n), '--wait-subs', '1', backend=backend)
+    pub = peer(
+        'pub',
+        '--type',
+        'std_msgs/msg/Float32MultiArray',
+        '--topic',
+        topic,
+        '--keep-all',
+        '--count',
+        str(n),
+        '--wait-subs',
+        '1',
+        backend=backend,
+    )
     assert pub.wait(30) == 0, pub.stderr
     sub.expect('STATS', 30)
     assert sub.wait() == 0, sub.stderr
@@ -55,11 +113,34 @@ def test_reliable_burst_delivers_everything_in_order(peer, backend):
 
 def test_keep_last_drops_as_configured(peer, backend):
     topic = unique('keeplast')
-    sub = peer('sub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
-               '--depth', '5', '--hold-until-stdin', '--timeout', '1.5', backend=backend)
+    sub = peer(
+        'sub',
+        '--type',
+        'std_msgs/msg/Float32MultiArray',
+        '--topic',
+        topic,
+        '--depth',
+        '5',
+        '--hold-until-stdin',
+        '--timeout',
+        '1.5',
+        backend=backend,
+    )
     sub.expect('READY')
-    pub = peer('pub', '--type', 'std_msgs/msg/Float32MultiArray', '--topic', topic,
-               '--depth', '50', '--count', '50', '--wait-subs', '1', backend=backend)
+    pub = peer(
+        'pub',
+        '--type',
+        'std_msgs/msg/Float32MultiArray',
+        '--topic',
+        topic,
+        '--depth',
+        '50',
+        '--count',
+        '50',
+        '--wait-subs',
+        '1',
+        backend=backend,
+    )
     assert pub.wait(20) == 0, pub.stderr
     sub.send('go')  # only now does the subscriber take: its keep-last 5 history kept 45..49
     sub.expect('STATS')
@@ -69,11 +150,32 @@ def test_keep_last_drops_as_configured(peer, backend):
 
 def test_transient_local_late_joiner_gets_last_samples(peer, backend):
     topic = unique('latched')
-    pub = peer('pub', '--topic', topic, '--transient-local', '--depth', '3', '--count', '5',
-               '--hold', backend=backend)
+    pub = peer(
+        'pub',
+        '--topic',
+        topic,
+        '--transient-local',
+        '--depth',
+        '3',
+        '--count',
+        '5',
+        '--hold',
+        backend=backend,
+    )
     pub.expect('PUBLISHED')
-    sub = peer('sub', '--topic', topic, '--transient-local', '--depth', '3', '--count', '3',
-               '--timeout', '10', backend=backend)
+    sub = peer(
+        'sub',
+        '--topic',
+        topic,
+        '--transient-local',
+        '--depth',
+        '3',
+        '--count',
+        '3',
+        '--timeout',
+        '10',
+        backend=backend,
+    )
     stats = json.loads(sub.expect('STATS', 15))
     assert sub.lines('MSG') == ['"2"', '"3"', '"4"']
     if backend == 'dds':
@@ -87,11 +189,32 @@ def test_transient_local_late_joiner_gets_last_samples(peer, backend):
 
 def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
     topic = unique('be')
-    sub = peer('sub', '--topic', topic, '--best-effort', '--count', '3', '--timeout', '30',
-               '--wait-pubs', '1', backend=backend)
+    sub = peer(
+        'sub',
+        '--topic',
+        topic,
+        '--best-effort',
+        '--count',
+        '3',
+        '--timeout',
+        '30',
+        '--wait-pubs',
+        '1',
+        backend=backend,
+    )
     sub.expect('READY')
-    pub = peer('pub', '--topic', topic, '--count', '3', '--wait-subs', '1', '--go-on-stdin',
-               '--hold', backend=backend)
+    pub = peer(
+        'pub',
+        '--topic',
+        topic,
+        '--count',
+        '3',
+        '--wait-subs',
+        '1',
+        '--go-on-stdin',
+        '--hold',
+        backend=backend,
+    )
     # Both ends matched before the first sample: a best-effort reader drops what a writer sends
     # before the reader's side of the match (the old fixed 1 s wait was a guess at that).
     # And the writer stays until the reader has them all: when a writer leaves, Fast DDS drops
@@ -107,8 +230,18 @@ def test_best_effort_subscriber_gets_reliable_publisher(peer, backend):
 
 def test_malformed_samples_and_raising_callback_are_logged_and_skipped(peer, backend):
     topic = unique('junk')
-    sub = peer('sub', '--topic', topic, '--raise-on', 'boom', '--until', 'ok2',
-               '--timeout', '15', backend=backend)
+    sub = peer(
+        'sub',
+        '--topic',
+        topic,
+        '--raise-on',
+        'boom',
+        '--until',
+        'ok2',
+        '--timeout',
+        '15',
+        backend=backend,
+    )
     sub.expect('READY')
     junk = peer('junk', '--topic', topic, backend=backend)
     assert junk.wait(20) == 0, junk.stderr
@@ -136,8 +269,7 @@ def test_malformed_samples_and_raising_callback_are_logged_and_skipped(peer, bac
 def test_raw_subscription_gets_cdr_bytes_with_header(peer, backend):
     topic = unique('raw')
     # generous budgets: they only matter when discovery is slow (a loaded CI machine)
-    sub = peer('sub', '--topic', topic, '--raw', '--count', '2', '--timeout', '30',
-               backend=backend)
+    sub = peer('sub', '--topic', topic, '--raw', '--count', '2', '--timeout', '30', backend=backend)
     sub.expect('READY')
     pub = peer('pub', '--topic', topic, '--count', '2', '--wait-subs', '1', backend=backend)
     assert pub.wait(40) == 0, pub.stderr
@@ -145,8 +277,11 @@ def test_raw_subscription_gets_cdr_bytes_with_header(peer, backend):
     raws = [json.loads(x) for x in sub.lines('RAW')]
     assert len(raws) == 2
     from laser_ros.msgs import deserialize
-    assert [deserialize(bytes.fromhex(r['hex']), 'std_msgs/msg/String').data
-            for r in raws] == ['0', '1']
+
+    assert [deserialize(bytes.fromhex(r['hex']), 'std_msgs/msg/String').data for r in raws] == [
+        '0',
+        '1',
+    ]
     assert all(bytes.fromhex(r['hex'])[:4] == b'\x00\x01\x00\x00' for r in raws)
     assert all(r['recv_ns'] > 1e18 for r in raws)
 
@@ -162,7 +297,8 @@ def test_sigterm_and_sigint_end_spin_and_run_cleanup(peer, backend):
 
 def test_parameters_from_file_and_command_line(peer, backend, tmp_path):
     f1 = tmp_path / 'a.yaml'
-    f1.write_text(textwrap.dedent("""\
+    f1.write_text(
+        textwrap.dedent("""\
         /**:
           ros__parameters:
             label: from_wildcard
@@ -174,25 +310,54 @@ def test_parameters_from_file_and_command_line(peer, backend, tmp_path):
             gains: [0.5, 1.5]
             nested:
               value: 4
-        """))
+        """)
+    )
     f2 = tmp_path / 'b.yaml'
-    f2.write_text(textwrap.dedent("""\
+    f2.write_text(
+        textwrap.dedent("""\
         robot:
           peer_params:
             ros__parameters:
               enabled: true
               steps: 8
-        """))
-    p = peer('params', 'extra1', '--ros-args', '-r', '__ns:=/robot', '--params-file', str(f1),
-             '--', 'extra2', '--ros-args', '--params-file', str(f2), '-p', 'steps:=9',
-             '-p', 'peer_params:label:=cli', '-p', 'names:=[a, b]', '--log-level', 'warn',
-             backend=backend)
+        """)
+    )
+    p = peer(
+        'params',
+        'extra1',
+        '--ros-args',
+        '-r',
+        '__ns:=/robot',
+        '--params-file',
+        str(f1),
+        '--',
+        'extra2',
+        '--ros-args',
+        '--params-file',
+        str(f2),
+        '-p',
+        'steps:=9',
+        '-p',
+        'peer_params:label:=cli',
+        '-p',
+        'names:=[a, b]',
+        '--log-level',
+        'warn',
+        backend=backend,
+    )
     out = json.loads(p.expect('PARAMS'))
     assert p.wait() == 0, p.stderr
     assert out['name'] == '/robot/peer_params'
     assert out['non_ros_args'] == ['params', 'extra1', 'extra2']
-    assert out['values'] == {'rate_hz': 25.0, 'label': 'cli', 'steps': 9, 'enabled': True,
-                             'gains': [0.5, 1.5], 'names': ['a', 'b'], 'nested.value': 4}
+    assert out['values'] == {
+        'rate_hz': 25.0,
+        'label': 'cli',
+        'steps': 9,
+        'enabled': True,
+        'gains': [0.5, 1.5],
+        'names': ['a', 'b'],
+        'nested.value': 4,
+    }
     assert isinstance(out['values']['rate_hz'], float)
 
 
@@ -207,8 +372,7 @@ def test_bad_parameters_give_one_line_errors(peer, backend, tmp_path):
         (['-r', 'broken'], ['-r', ':=']),
         (['--no-such-flag'], ['--no-such-flag']),
     ]
-    procs = [(peer('params', '--ros-args', *args, backend=backend), words)
-             for args, words in cases]
+    procs = [(peer('params', '--ros-args', *args, backend=backend), words) for args, words in cases]
     for p, words in procs:
         assert p.wait() == 1
         lines = [ln for ln in p.stderr.splitlines() if not ln.startswith('[INFO]')]
@@ -225,16 +389,39 @@ def test_dds_backend_and_real_rclpy_interoperate(peer):
     """Our Cyclone DDS backend and a real ROS 2 rclpy node (Jazzy's default RMW) exchange
     messages both ways: the DDS backend speaks the ROS 2 wire format."""
     from comm_support import require_rclpy
+
     require_rclpy()
-    for pub_b, sub_b, type_name in (('dds', 'rclpy', 'sensor_msgs/msg/JointState'),
-                                    ('rclpy', 'dds', 'sensor_msgs/msg/JointState'),
-                                    ('dds', 'rclpy', 'std_msgs/msg/Float32MultiArray')):
+    for pub_b, sub_b, type_name in (
+        ('dds', 'rclpy', 'sensor_msgs/msg/JointState'),
+        ('rclpy', 'dds', 'sensor_msgs/msg/JointState'),
+        ('dds', 'rclpy', 'std_msgs/msg/Float32MultiArray'),
+    ):
         topic = unique('x')
-        sub = peer('sub', '--type', type_name, '--topic', topic, '--count', '5',
-                   '--timeout', '20', backend=sub_b)
+        sub = peer(
+            'sub',
+            '--type',
+            type_name,
+            '--topic',
+            topic,
+            '--count',
+            '5',
+            '--timeout',
+            '20',
+            backend=sub_b,
+        )
         sub.expect('READY')
-        pub = peer('pub', '--type', type_name, '--topic', topic, '--count', '5',
-                   '--wait-subs', '1', backend=pub_b)
+        pub = peer(
+            'pub',
+            '--type',
+            type_name,
+            '--topic',
+            topic,
+            '--count',
+            '5',
+            '--wait-subs',
+            '1',
+            backend=pub_b,
+        )
         assert pub.wait(30) == 0, pub.stderr
         sub.expect('STATS', 30)
         assert sub.wait() == 0, sub.stderr
@@ -244,9 +431,18 @@ def test_dds_backend_and_real_rclpy_interoperate(peer):
 def test_rclpy_lists_dds_backend_nodes(peer, spawn):
     """`ros2 node list` works from ros_discovery_info: a real rclpy sees our DDS node."""
     from comm_support import require_rclpy
+
     require_rclpy()
-    hold = peer('hold', '--topic', unique('graph'), '--ros-args', '-r', '__ns:=/graph_ns',
-                '-r', '__node:=listed')
+    hold = peer(
+        'hold',
+        '--topic',
+        unique('graph'),
+        '--ros-args',
+        '-r',
+        '__ns:=/graph_ns',
+        '-r',
+        '__node:=listed',
+    )
     hold.expect('READY')
     code = textwrap.dedent("""\
         import time, rclpy

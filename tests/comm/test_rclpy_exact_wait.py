@@ -42,14 +42,24 @@ print('REPORT ' + json.dumps(report), flush=True)
 
 
 def _run(change: str) -> tuple[dict, str]:
-    env = dict(os.environ, PYTHONPATH=str(REPO), LASER_ROS_BACKEND='rclpy',
-               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(REPO),
+        LASER_ROS_BACKEND='rclpy',
+        ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+    )
     env.pop('LASER_RCLPY_EXECUTOR', None)
-    r = subprocess.run([python_for('rclpy'), '-c', CHILD, change, unique('exact_wait')],
-                       capture_output=True, text=True, cwd=REPO, env=env, timeout=120)
+    r = subprocess.run(
+        [python_for('rclpy'), '-c', CHILD, change, unique('exact_wait')],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=120,
+    )
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith('REPORT ')]
     assert r.returncode == 0 and lines, r.stderr[-2000:]
-    return json.loads(lines[-1][len('REPORT '):]), r.stderr
+    return json.loads(lines[-1][len('REPORT ') :]), r.stderr
 
 
 @pytest.fixture(autouse=True)
@@ -59,10 +69,12 @@ def _rclpy():
 
 def test_this_rclpy_has_every_internal_the_exact_wait_uses():
     report, stderr = _run('none')
-    assert report['missing_at_start'] == [], \
+    assert report['missing_at_start'] == [], (
         f"rclpy changed what RclpyNode._wait_exact uses: {report['missing_at_start']}"
-    assert report['missing_per_entity'] == [], \
+    )
+    assert report['missing_per_entity'] == [], (
         f"rclpy changed what RclpyNode._wait_exact uses: {report['missing_per_entity']}"
+    )
     assert report['exact'] is True and report['got'] == ['hello']
     assert 'stock SingleThreadedExecutor' not in stderr
 
@@ -74,5 +86,6 @@ def test_a_changed_rclpy_falls_back_to_the_stock_executor(change):
     assert report['got'] == ['hello'], 'the stock executor delivers the message'
     warnings = [ln for ln in stderr.splitlines() if 'stock SingleThreadedExecutor' in ln]
     assert len(warnings) == 1, stderr[-2000:]
-    assert ('renamed_in_a_later_rclpy' if change == 'executor' else '_renamed_callback_type') \
-        in warnings[0]
+    assert (
+        'renamed_in_a_later_rclpy' if change == 'executor' else '_renamed_callback_type'
+    ) in warnings[0]

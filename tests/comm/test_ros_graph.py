@@ -63,11 +63,29 @@ OBSERVER = textwrap.dedent('''
 def test_plain_rclpy_process_lists_our_node_gets_sets_parameters_and_reads_rosout(spawn):
     require_rclpy()
     ns = '/' + unique('graph')
-    talker = spawn(['-m', 'laser_ros.examples.talker', '--ros-args', '-r', f'__ns:={ns}',
-                    '-p', 'rate_hz:=5.0', '-p', 'text:=hi'], 'rclpy')
+    talker = spawn(
+        [
+            '-m',
+            'laser_ros.examples.talker',
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'rate_hz:=5.0',
+            '-p',
+            'text:=hi',
+        ],
+        'rclpy',
+    )
     env = dict(os.environ, PYTHONPATH=str(REPO), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    r = subprocess.run([RCLPY_PYTHON, '-c', OBSERVER, ns, 'talker'], capture_output=True, text=True,
-                       timeout=120, env=env, cwd=REPO)
+    r = subprocess.run(
+        [RCLPY_PYTHON, '-c', OBSERVER, ns, 'talker'],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+        cwd=REPO,
+    )
     line = next((ln for ln in r.stdout.splitlines() if ln.startswith('RESULT')), None)
     assert line, r.stderr[-2000:]
     out = json.loads(line.split(' ', 1)[1])
@@ -76,7 +94,9 @@ def test_plain_rclpy_process_lists_our_node_gets_sets_parameters_and_reads_rosou
     assert out['get'] == [5.0, 'hi']
     assert out['set_ok'] and out['after_set'] == 'changed'
     assert out['wrong_type_refused'], 'a parameter of the wrong type must be refused'
-    assert any(m.startswith(('published "hi', 'published "changed')) for m in out['rosout']), out['rosout']
+    assert any(m.startswith(('published "hi', 'published "changed')) for m in out['rosout']), out[
+        'rosout'
+    ]
     assert talker.stop(signal.SIGINT) == 0, talker.stderr
 
 
@@ -103,11 +123,27 @@ def test_incompatible_qos_reaches_our_node_as_a_qos_event(spawn):
     and hands ready ones to rclpy's executor."""
     require_rclpy()
     ns = '/' + unique('qos')
-    talker = spawn(['-m', 'laser_ros.examples.talker', '--ros-args', '-r', f'__ns:={ns}',
-                    '-p', 'rate_hz:=20.0'], 'rclpy')
+    talker = spawn(
+        [
+            '-m',
+            'laser_ros.examples.talker',
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'rate_hz:=20.0',
+        ],
+        'rclpy',
+    )
     env = dict(os.environ, PYTHONPATH=str(REPO), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    r = subprocess.run([RCLPY_PYTHON, '-c', INCOMPATIBLE_SUBSCRIBER, f'{ns}/chatter', '6'],
-                       capture_output=True, text=True, timeout=60, env=env, cwd=REPO)
+    r = subprocess.run(
+        [RCLPY_PYTHON, '-c', INCOMPATIBLE_SUBSCRIBER, f'{ns}/chatter', '6'],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert talker.stop(signal.SIGINT) == 0, talker.stderr
     text = '\n'.join(talker.err + talker.out)

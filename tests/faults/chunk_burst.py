@@ -24,11 +24,14 @@ def main() -> None:
     node = create_node('chunk_burst', argv=['chunk_burst'])
     JointTrajectory = msg_type('trajectory_msgs/msg/JointTrajectory')
     Point = msg_type('trajectory_msgs/msg/JointTrajectoryPoint')
-    pub = node.create_publisher(JointTrajectory, topics.ACTION_CHUNK,
-                                topics.TOPICS[topics.ACTION_CHUNK].qos)
+    pub = node.create_publisher(
+        JointTrajectory, topics.ACTION_CHUNK, topics.TOPICS[topics.ACTION_CHUNK].qos
+    )
     for i in range(count):
-        m = JointTrajectory(joint_names=['a0', 'a1'],
-                            points=[Point(positions=[0.1 * j, -0.1 * j]) for j in range(5)])
+        m = JointTrajectory(
+            joint_names=['a0', 'a1'],
+            points=[Point(positions=[0.1 * j, -0.1 * j]) for j in range(5)],
+        )
         m.header.stamp.sec = first + i
         m.header.frame_id = str(i)
         pub.publish(m)
@@ -40,6 +43,7 @@ def main() -> None:
         if n != readers[0] and pub.wait_for_acks(10.0):
             readers[0] = n
             print('ACKED', n, flush=True)
+
     node.create_timer(0.05, watch)
     node.spin()
     node.shutdown()

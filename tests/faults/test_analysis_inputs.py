@@ -16,8 +16,11 @@ from sim_bridge.analysis.cli import main as analyze_main
 from synth_bags import Encoder, write_rollout_bag
 from sim_bridge.bag import BagWriter, bag_info
 
-EPISODES = [{"length": 12, "success_at": 9, "seed": 1}, {"length": 10, "success_at": None},
-            {"length": 14, "success_at": 11}]
+EPISODES = [
+    {"length": 12, "success_at": 9, "seed": 1},
+    {"length": 10, "success_at": None},
+    {"length": 14, "success_at": 11},
+]
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +45,10 @@ def test_foreign_mcap_is_an_error(tmp_path, enc, capsys):
 
 def test_payloads_that_do_not_decode_are_an_error(tmp_path, capsys):
     with BagWriter(tmp_path / "junk") as w:
-        for t, ty in (("/laser/observation", "sensor_msgs/msg/JointState"),
-                      ("/sim/step", "diagnostic_msgs/msg/DiagnosticArray")):
+        for t, ty in (
+            ("/laser/observation", "sensor_msgs/msg/JointState"),
+            ("/sim/step", "diagnostic_msgs/msg/DiagnosticArray"),
+        ):
             w.add_topic(t, ty)
             for i in range(10):
                 w.write(t, b"\x00\x01\x00\x00" + b"\xff" * 6, 1000 + i)
@@ -95,8 +100,14 @@ def test_two_bridges_on_the_same_topics_are_refused(tmp_path, enc, capsys):
     merge them (reporting 3 episodes where the bag holds 6)."""
     w = BagWriter(tmp_path / "two")
     write_rollout_bag(tmp_path / "two", EPISODES, encoder=enc, writer=w, seed=1)
-    write_rollout_bag(tmp_path / "two", EPISODES, encoder=enc, writer=w, seed=2,
-                      base_log_ns=1_700_000_000_000_500_000)
+    write_rollout_bag(
+        tmp_path / "two",
+        EPISODES,
+        encoder=enc,
+        writer=w,
+        seed=2,
+        base_log_ns=1_700_000_000_000_500_000,
+    )
     w.close()
     assert analyze_main([str(tmp_path / "two"), "--json"]) == 3
     cap = capsys.readouterr()
@@ -143,12 +154,22 @@ def test_interleaved_model_identities_and_stale_chunks(tmp_path, enc, capsys):
     w = BagWriter(tmp_path / "run")
     write_rollout_bag(tmp_path / "run", EPISODES, encoder=enc, writer=w)
     for i, seed in enumerate((1, 2, 1, 2)):
-        w.write("/diagnostics", enc.diag(10**12 + i, [
-            (0, "laser_policy_node", "ok", {"seed": seed, "checkpoint": "p"}),
-            (0, "sim_bridge_node", "ok", {"stale_chunks": 7, "seed": 0})]), 10**12 + i)
+        w.write(
+            "/diagnostics",
+            enc.diag(
+                10**12 + i,
+                [
+                    (0, "laser_policy_node", "ok", {"seed": seed, "checkpoint": "p"}),
+                    (0, "sim_bridge_node", "ok", {"stale_chunks": 7, "seed": 0}),
+                ],
+            ),
+            10**12 + i,
+        )
     w.close()
     assert analyze_main([str(tmp_path / "run"), "--json"]) == 3
     r = json.loads(capsys.readouterr().out)["bags"][0]
-    assert any("alternates between model identities" in m and "seed: 1 / 2" in m
-               for m in r["mixed_sources"])
+    assert any(
+        "alternates between model identities" in m and "seed: 1 / 2" in m
+        for m in r["mixed_sources"]
+    )
     assert r["rejections"]["diagnostics_counters"]["sim_bridge_node"]["stale_chunks"] == 7

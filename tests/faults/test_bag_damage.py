@@ -18,8 +18,15 @@ from synth_bags import write_rollout_bag
 from sim_bridge.bag import bag_info, recover
 from sim_bridge.bag.cli import main as bag_main
 
-EPISODES = [{"length": 20 + 3 * i, "success_at": (12 + i) if i % 2 else None,
-             "task": "task1", "seed": 100 + i} for i in range(8)]
+EPISODES = [
+    {
+        "length": 20 + 3 * i,
+        "success_at": (12 + i) if i % 2 else None,
+        "task": "task1",
+        "seed": 100 + i,
+    }
+    for i in range(8)
+]
 
 
 def _layout(mcap: Path) -> list[dict]:
@@ -66,18 +73,24 @@ def _damaged_copy(pristine, tmp_path: Path, chunk: int, where: str, *, summary: 
     i = (c["start"] + c["end"]) // 2 if where == "content" else c["start"] + 6
     data[i] ^= 0xFF
     if not summary:
-        data = data[:layout[-1]["end"] + 100]
+        data = data[: layout[-1]["end"] + 100]
     mcap.write_bytes(bytes(data))
     return dst
 
 
-CASES = [(1, "content", True), (4, "content", True), (3, "length", True),
-         (4, "content", False), (3, "length", False)]
+CASES = [
+    (1, "content", True),
+    (4, "content", True),
+    (3, "length", True),
+    (4, "content", False),
+    (3, "length", False),
+]
 
 
 @pytest.mark.parametrize("chunk,where,summary", CASES)
-def test_info_names_the_damaged_chunk_and_counts_the_rest(pristine, tmp_path, capsys, chunk,
-                                                           where, summary):
+def test_info_names_the_damaged_chunk_and_counts_the_rest(
+    pristine, tmp_path, capsys, chunk, where, summary
+):
     _src, layout = pristine
     bag = _damaged_copy(pristine, tmp_path, chunk, where, summary=summary)
     total = sum(c["messages"] for c in layout)
@@ -109,8 +122,9 @@ def test_recover_keeps_every_intact_chunk(pristine, tmp_path, capsys, chunk, whe
 
 
 @pytest.mark.parametrize("chunk,where,summary", CASES)
-def test_analyze_reports_the_episodes_of_intact_chunks(pristine, tmp_path, capsys, chunk,
-                                                       where, summary):
+def test_analyze_reports_the_episodes_of_intact_chunks(
+    pristine, tmp_path, capsys, chunk, where, summary
+):
     _src, layout = pristine
     bag = _damaged_copy(pristine, tmp_path, chunk, where, summary=summary)
     assert analyze_main([str(bag), "--json"]) == 0
@@ -118,8 +132,10 @@ def test_analyze_reports_the_episodes_of_intact_chunks(pristine, tmp_path, capsy
     r = json.loads(cap.out)["bags"][0]
     intact = sorted(e for i, c in enumerate(layout) if i != chunk - 1 for e in c["episodes"])
     assert sorted(e["episode"] for e in r["episodes"]) == intact
-    assert r["recovered_messages"] == sum(c["messages"] for c in layout) \
-        - layout[chunk - 1]["messages"]
+    assert (
+        r["recovered_messages"]
+        == sum(c["messages"] for c in layout) - layout[chunk - 1]["messages"]
+    )
     assert [d["chunks"] for d in r["damaged_chunks"]] == [[chunk]]
     assert f"chunk {chunk} " in cap.err and "damaged" in cap.err
     assert analyze_main([str(bag)]) == 0

@@ -66,8 +66,15 @@ def test_bad_bridge_parameters_stop_startup_with_one_line(tmp_path):
     try:
         procs = {}
         for name, value in BAD_BRIDGE_PARAMETERS.items():
-            cmd = _bridge_cmd('--ros-args', '-p', f'env:={ENV_NAME}', '-p', 'policy_check:=false',
-                              '-p', f'{name}:={_ros_text(value)}')
+            cmd = _bridge_cmd(
+                '--ros-args',
+                '-p',
+                f'env:={ENV_NAME}',
+                '-p',
+                'policy_check:=false',
+                '-p',
+                f'{name}:={_ros_text(value)}',
+            )
             procs[name] = Child(name, cmd, h.env, h.events, cwd=str(REPO))
         h.children.extend(procs.values())
         for name, c in procs.items():
@@ -85,8 +92,14 @@ def test_bad_bridge_parameters_stop_startup_with_one_line(tmp_path):
 
 
 def test_help_prints_every_parameter_with_type_default_and_range():
-    r = subprocess.run(_bridge_cmd('--help'), capture_output=True, text=True, cwd=REPO,
-                       env=loopback_env(next(_DOMAIN)), timeout=60)
+    r = subprocess.run(
+        _bridge_cmd('--help'),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=loopback_env(next(_DOMAIN)),
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     out = r.stdout
     assert 'READY' not in out
@@ -103,9 +116,14 @@ def test_help_prints_every_parameter_with_type_default_and_range():
 def test_p_without_ros_args_warns():
     """``sim_bridge_node -p seed:=3`` would run with seed 0: say so. (Here with a bad seed inside
     --ros-args, so the bridge stops at once after the warning.)"""
-    r = subprocess.run(_bridge_cmd('-p', 'episodes:=3', '--ros-args', '-p', 'seed:=-1'),
-                       capture_output=True, text=True, cwd=REPO, env=loopback_env(next(_DOMAIN)),
-                       timeout=60)
+    r = subprocess.run(
+        _bridge_cmd('-p', 'episodes:=3', '--ros-args', '-p', 'seed:=-1'),
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=loopback_env(next(_DOMAIN)),
+        timeout=60,
+    )
     assert r.returncode != 0
     lines = not_info(r.stderr.splitlines())
     warn = [ln for ln in lines if 'episodes:=3' in ln]
@@ -113,15 +131,25 @@ def test_p_without_ros_args_warns():
     assert any(ln.startswith('error: ') and "'seed'" in ln for ln in lines), lines
 
 
-@pytest.mark.parametrize('argv', [['--seed', '-1'], ['--timeout', 'nan'], ['--timeout', '-3'],
-                                  ['--action-timeout', 'nan'], ['--action-timeout', '0'],
-                                  ['--control-period', 'nan'], ['--max-timeouts', '-1'],
-                                  ['--camera-fps', 'inf']])
+@pytest.mark.parametrize(
+    'argv',
+    [
+        ['--seed', '-1'],
+        ['--timeout', 'nan'],
+        ['--timeout', '-3'],
+        ['--action-timeout', 'nan'],
+        ['--action-timeout', '0'],
+        ['--control-period', 'nan'],
+        ['--max-timeouts', '-1'],
+        ['--camera-fps', 'inf'],
+    ],
+)
 def test_rollout_refuses_bad_arguments_before_starting_anything(argv, capsys):
     """Before: ``--seed -1`` started three nodes and never ended (the bridge hung)."""
     with pytest.raises(SystemExit) as e:
-        rollout.main(argv + ['--checkpoint', '/nonexistent/policy', '--out',
-                             '/nonexistent/never-created'])
+        rollout.main(
+            argv + ['--checkpoint', '/nonexistent/policy', '--out', '/nonexistent/never-created']
+        )
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert argv[0] in err and 'error' in err
@@ -160,10 +188,13 @@ def describe_parameters(node: Any, target: str, names: list[str]) -> dict[str, A
     node.destroy_client(cli)
     out = {}
     for d in r.descriptors:
-        rng = (list(d.floating_point_range) or list(d.integer_range))
-        out[d.name] = {'read_only': bool(d.read_only), 'type': int(d.type),
-                       'description': d.description,
-                       'range': [rng[0].from_value, rng[0].to_value] if rng else None}
+        rng = list(d.floating_point_range) or list(d.integer_range)
+        out[d.name] = {
+            'read_only': bool(d.read_only),
+            'type': int(d.type),
+            'description': d.description,
+            'range': [rng[0].from_value, rng[0].to_value] if rng else None,
+        }
     return out
 
 
@@ -178,22 +209,42 @@ def live_timeout_scenario() -> dict[str, Any]:
 
     env = loopback_env(int(os.environ['ROS_DOMAIN_ID']))
     env['LASER_ROS_BACKEND'] = 'rclpy'
-    bridge = Child('bridge', node_command(BRIDGE_MODULE, {
-        'env': ENV_NAME, 'episodes': 1, 'policy_check': False, 'action_timeout_s': 1000.0,
-        'diagnostics_period_s': 0.2, 'wait_timeout_s': 120.0}), env, __import__('queue').Queue(),
-        cwd=str(REPO))
+    bridge = Child(
+        'bridge',
+        node_command(
+            BRIDGE_MODULE,
+            {
+                'env': ENV_NAME,
+                'episodes': 1,
+                'policy_check': False,
+                'action_timeout_s': 1000.0,
+                'diagnostics_period_s': 0.2,
+                'wait_timeout_s': 120.0,
+            },
+        ),
+        env,
+        __import__('queue').Queue(),
+        cwd=str(REPO),
+    )
     rclpy.init()
     node = rclpy.create_node('plain_client')
     obs, steps, diags = [], [], []
     node.create_subscription(JointState, '/laser/observation', obs.append, 10)
     node.create_publisher(JointTrajectory, '/laser/action_chunk', 10)
     node.create_subscription(
-        DiagnosticArray, '/sim/step',
-        lambda m: steps.append({kv.key: kv.value for kv in m.status[0].values}), 100)
+        DiagnosticArray,
+        '/sim/step',
+        lambda m: steps.append({kv.key: kv.value for kv in m.status[0].values}),
+        100,
+    )
     node.create_subscription(
-        DiagnosticArray, '/diagnostics',
-        lambda m: diags.extend({kv.key: kv.value for kv in s.values} for s in m.status
-                               if s.name == 'sim_bridge_node'), 100)
+        DiagnosticArray,
+        '/diagnostics',
+        lambda m: diags.extend(
+            {kv.key: kv.value for kv in s.values} for s in m.status if s.name == 'sim_bridge_node'
+        ),
+        100,
+    )
 
     def spin_until(cond, timeout: float) -> bool:  # noqa: ANN001
         end = time.monotonic() + timeout
@@ -204,13 +255,15 @@ def live_timeout_scenario() -> dict[str, Any]:
     try:
         assert spin_until(lambda: obs, 120), bridge.stderr_tail
         out: dict[str, Any] = {'steps_before': len(steps)}
-        out['describe'] = describe_parameters(node, '/sim_bridge_node',
-                                              ['seed', 'action_timeout_s', 'env'])
+        out['describe'] = describe_parameters(
+            node, '/sim_bridge_node', ['seed', 'action_timeout_s', 'env']
+        )
         out['set_nan'] = set_parameter(node, '/sim_bridge_node', 'action_timeout_s', float('nan'))
         out['set_seed'] = set_parameter(node, '/sim_bridge_node', 'seed', 7)
         out['set_timeout'] = set_parameter(node, '/sim_bridge_node', 'action_timeout_s', 0.3)
-        out['hold'] = spin_until(lambda: any(s['action_source'] == 'timeout_hold' for s in steps),
-                                 60)
+        out['hold'] = spin_until(
+            lambda: any(s['action_source'] == 'timeout_hold' for s in steps), 60
+        )
         spin_until(lambda: diags and diags[-1]['action_timeout_s'] == '0.3', 10)
         out['diag_timeout'] = diags[-1]['action_timeout_s'] if diags else None
         out['diag_seed'] = diags[-1]['seed'] if diags else None
@@ -227,12 +280,18 @@ def test_action_timeout_is_live_and_read_only_parameters_are_refused():
     ok, why = rclpy_usable()
     if not ok:
         pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
-    r = run_on_backend('rclpy', 'faults.test_bridge_inputs', 'live_timeout_scenario', {},
-                       domain=1 + (os.getpid() + 7 * next(_DOMAIN)) % 99, timeout=300)
+    r = run_on_backend(
+        'rclpy',
+        'faults.test_bridge_inputs',
+        'live_timeout_scenario',
+        {},
+        domain=1 + (os.getpid() + 7 * next(_DOMAIN)) % 99,
+        timeout=300,
+    )
     assert r['steps_before'] == 0
     ok_nan, why_nan = r['set_nan']
     assert not ok_nan and ('finite' in why_nan or 'action_timeout_s' in why_nan), r['set_nan']
-    assert r['set_seed'][0] is False, r['set_seed']       # read-only: rclpy refuses it
+    assert r['set_seed'][0] is False, r['set_seed']  # read-only: rclpy refuses it
     assert r['set_timeout'][0] is True, r['set_timeout']
     assert r['hold'], 'the new 0.3 s timeout took effect: one hold action'
     assert r['diag_timeout'] == '0.3' and r['diag_seed'] == '0'
@@ -262,19 +321,34 @@ def reset_episode_scenario() -> dict[str, Any]:
 
     env = loopback_env(int(os.environ['ROS_DOMAIN_ID']))
     env['LASER_ROS_BACKEND'] = 'rclpy'
-    bridge = Child('bridge', node_command(BRIDGE_MODULE, {
-        'env': ENV_NAME, 'episodes': 2, 'seed': 5, 'policy_check': False,
-        'action_timeout_s': 1000.0, 'wait_timeout_s': 120.0}), env, __import__('queue').Queue(),
-        cwd=str(REPO))
+    bridge = Child(
+        'bridge',
+        node_command(
+            BRIDGE_MODULE,
+            {
+                'env': ENV_NAME,
+                'episodes': 2,
+                'seed': 5,
+                'policy_check': False,
+                'action_timeout_s': 1000.0,
+                'wait_timeout_s': 120.0,
+            },
+        ),
+        env,
+        __import__('queue').Queue(),
+        cwd=str(REPO),
+    )
     rclpy.init()
     node = rclpy.create_node('plain_client')
     obs, episodes = [], []
     node.create_subscription(JointState, '/laser/observation', obs.append, 10)
     node.create_publisher(JointTrajectory, '/laser/action_chunk', 10)
     node.create_subscription(
-        DiagnosticArray, '/sim/episode',
+        DiagnosticArray,
+        '/sim/episode',
         lambda m: episodes.append({kv.key: kv.value for kv in m.status[0].values}),
-        QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL),
+    )
     cli = node.create_client(Trigger, '/sim_bridge_node/reset_episode')
 
     def spin_until(cond, timeout: float) -> bool:  # noqa: ANN001
@@ -290,10 +364,14 @@ def reset_episode_scenario() -> dict[str, Any]:
         second = _rclpy_call(node, cli, Trigger.Request())
         rc = bridge.p.wait(60)
         spin_until(lambda: len(episodes) >= 2, 10)
-        return {'first': [first.success, first.message], 'second': [second.success,
-                                                                    second.message],
-                'frames': [o.header.frame_id for o in obs], 'episodes': episodes, 'rc': rc,
-                'summary': [ln for ln in bridge.stdout_lines if ln.startswith('SUMMARY')]}
+        return {
+            'first': [first.success, first.message],
+            'second': [second.success, second.message],
+            'frames': [o.header.frame_id for o in obs],
+            'episodes': episodes,
+            'rc': rc,
+            'summary': [ln for ln in bridge.stdout_lines if ln.startswith('SUMMARY')],
+        }
     finally:
         bridge.kill()
         print('BRIDGE_STDERR ' + json.dumps(list(bridge.stderr_tail)[-20:]))
@@ -306,13 +384,21 @@ def test_reset_episode_service_ends_the_episode_and_starts_the_next():
     if not ok:
         pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
     pytest.importorskip('std_srvs.srv', reason='std_srvs (ros-jazzy-std-srvs) is not installed')
-    r = run_on_backend('rclpy', 'faults.test_bridge_inputs', 'reset_episode_scenario', {},
-                       domain=1 + (os.getpid() + 13 * next(_DOMAIN)) % 99, timeout=300)
+    r = run_on_backend(
+        'rclpy',
+        'faults.test_bridge_inputs',
+        'reset_episode_scenario',
+        {},
+        domain=1 + (os.getpid() + 13 * next(_DOMAIN)) % 99,
+        timeout=300,
+    )
     assert r['first'] == [True, 'episode 0 ended at step 0 (reset)'], r
     assert r['second'] == [True, 'episode 1 ended at step 0 (reset)'], r
     assert r['frames'][:2] == ['0:0', '1:0'], 'the next episode starts at once'
-    assert [(e['episode'], e['seed'], e['reset'], e['success']) for e in r['episodes']] == \
-        [('0', '5', '1', '0'), ('1', '6', '1', '0')]
+    assert [(e['episode'], e['seed'], e['reset'], e['success']) for e in r['episodes']] == [
+        ('0', '5', '1', '0'),
+        ('1', '6', '1', '0'),
+    ]
     assert r['rc'] == 0
     summary = json.loads(r['summary'][-1].split(' ', 1)[1])
     assert summary['episodes'] == 2 and summary['successes'] == 0

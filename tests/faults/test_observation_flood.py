@@ -35,7 +35,7 @@ N_FLOOD = 5000
 # always reach the node (the keep-last queues keep them), so at least one rejection is seen
 BAD_EVERY = 100
 assert N_FLOOD % BAD_EVERY == 0
-LOCKSTEP = 20            # observations answered one at a time before and after the flood
+LOCKSTEP = 20  # observations answered one at a time before and after the flood
 # Node RSS growth across the flood. Measured +0.0 to +0.3 MiB (node ~314 MiB on DDS, ~341 MiB on
 # rclpy; 2 cores): the queues are keep-last 10, so a flood cannot pile up. 16 MiB is 50x that; a node that
 # buffered the flood (5,000 x ~0.5 KiB decoded) or leaked per sample would still pass it only if it
@@ -67,12 +67,17 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
     from laser_ros.topics import TOPICS
     from sim_bridge.tools.rollout import POLICY_MODULE
 
-    pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(policy_dir), 'seed': 3,
-                                            'diagnostics_period_s': 0.2})
+    pol = h.start(
+        'policy',
+        POLICY_MODULE,
+        {'checkpoint': str(policy_dir), 'seed': 3, 'diagnostics_period_s': 0.2},
+    )
     node = h.node()
     JointState = msg_type('sensor_msgs/msg/JointState')
     # the bridge's QoS (docs/topics.md): reliable, volatile, keep-last 10
-    obs_pub = node.create_publisher(JointState, '/laser/observation', TOPICS[topics.OBSERVATION].qos)
+    obs_pub = node.create_publisher(
+        JointState, '/laser/observation', TOPICS[topics.OBSERVATION].qos
+    )
     answered: set[int] = set()
     diag: dict[str, Any] = {'last': None}
 
@@ -81,14 +86,22 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
         if d:
             diag['last'] = d
 
-    node.create_subscription('trajectory_msgs/msg/JointTrajectory', '/laser/action_chunk',
-                             lambda m: answered.add(ns(m.header.stamp)), QoSProfile(depth=1000))
-    node.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/diagnostics', on_diag,
-                             QoSProfile(depth=10))
+    node.create_subscription(
+        'trajectory_msgs/msg/JointTrajectory',
+        '/laser/action_chunk',
+        lambda m: answered.add(ns(m.header.stamp)),
+        QoSProfile(depth=1000),
+    )
+    node.create_subscription(
+        'diagnostic_msgs/msg/DiagnosticArray', '/diagnostics', on_diag, QoSProfile(depth=10)
+    )
     h.until(lambda: 'READY' in pol.stdout_lines, 90, 'the policy node')
     h.until(lambda: obs_pub.get_subscription_count() >= 1, 30, 'the policy node to subscribe')
-    h.until(lambda: diag['last'] and diag['last']['action_chunk_subscribers'] == '1', 20,
-            'the policy node to see the chunk subscriber')
+    h.until(
+        lambda: diag['last'] and diag['last']['action_chunk_subscribers'] == '1',
+        20,
+        'the policy node to see the chunk subscriber',
+    )
     h.spin(0.3)
     rng = np.random.default_rng(0)
     base = rng.normal(size=(64, 28))
@@ -119,9 +132,16 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
         dropped; DDS, which cannot count drops: received unchanged for 1.5 s)."""
         t0 = time.monotonic()
         if node.backend == 'rclpy':
-            h.until(lambda: diag['last'] and int(diag['last']['observations_received'])
-                    + int(diag['last']['dropped_observations']) >= total, 60,
-                    f'{total} observations accounted for on /diagnostics')
+            h.until(
+                lambda: (
+                    diag['last']
+                    and int(diag['last']['observations_received'])
+                    + int(diag['last']['dropped_observations'])
+                    >= total
+                ),
+                60,
+                f'{total} observations accounted for on /diagnostics',
+            )
         else:
             last, since = None, time.monotonic()
             while time.monotonic() - since < 1.5:
@@ -130,7 +150,7 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
                 cur = diag['last'] and diag['last']['observations_received']
                 if cur != last:
                     last, since = cur, time.monotonic()
-        h.spin(0.5)   # one more report: nothing changes after the count is reached
+        h.spin(0.5)  # one more report: nothing changes after the count is reached
         return dict(diag['last'])
 
     before = lockstep(1_000_000_000, LOCKSTEP)
@@ -147,7 +167,7 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
     flood_s = time.perf_counter() - t
     rss_peak = rss0
     t_end = time.monotonic() + 2.0
-    while time.monotonic() < t_end:   # while the node works through what reached it
+    while time.monotonic() < t_end:  # while the node works through what reached it
         h.spin(0.1)
         rss_peak = max(rss_peak, rss_mib(pol.pid))
     d_flood = settled(LOCKSTEP + n)
@@ -161,13 +181,20 @@ def _flood(h: Harness, policy_dir: Path, n: int) -> dict[str, Any]:
     err = list(pol.stderr_tail)
     flood_answers = sum(1 for s in answered if 2_000_000_000 <= s < 3_000_000_000)
     return {
-        'backend': node.backend, 'sent': sent['n'], 'flood': n, 'flood_wrong_size': sent['bad'],
+        'backend': node.backend,
+        'sent': sent['n'],
+        'flood': n,
+        'flood_wrong_size': sent['bad'],
         'flood_publish_s': round(flood_s, 3),
-        'diag_before': d_before, 'diag_flood': d_flood, 'diag_after': d_after,
-        'lockstep_before_ms': before, 'lockstep_after_ms': after,
+        'diag_before': d_before,
+        'diag_flood': d_flood,
+        'diag_after': d_after,
+        'lockstep_before_ms': before,
+        'lockstep_after_ms': after,
         'flood_answers_seen': flood_answers,
         'rss_mib': [round(rss0, 2), round(rss_peak, 2), round(rss1, 2), round(rss2, 2)],
-        'alive_after': alive, 'exit': rc,
+        'alive_after': alive,
+        'exit': rc,
         'traceback': any('Traceback' in ln for ln in err),
         'reject_warnings': sum('rejected observation' in ln for ln in err),
     }
@@ -189,15 +216,22 @@ def _run(backend: str, policy: Path) -> dict[str, Any]:
         ok, why = rclpy_usable()
         if not ok:
             pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
-    r = run_on_backend(backend, 'faults.test_observation_flood', 'flood_scenario',
-                       {'policy_dir': str(policy)}, domain=1 + (os.getpid() + next(_DOMAIN)) % 99,
-                       timeout=300)
+    r = run_on_backend(
+        backend,
+        'faults.test_observation_flood',
+        'flood_scenario',
+        {'policy_dir': str(policy)},
+        domain=1 + (os.getpid() + next(_DOMAIN)) % 99,
+        timeout=300,
+    )
     d = r['diag_flood']
-    print(f"FLOOD {backend}: sent {r['flood']} in {r['flood_publish_s']} s; node received "
-          f"{int(d['observations_received']) - LOCKSTEP}, dropped {d['dropped_observations']}, "
-          f"answered {int(d['chunks_published']) - LOCKSTEP}, rejected {d['rejected_inputs']}; "
-          f"RSS MiB before/peak/after/after lockstep {r['rss_mib']}; lockstep after: p50 "
-          f"{np.percentile(r['lockstep_after_ms'], 50):.2f} ms")
+    print(
+        f"FLOOD {backend}: sent {r['flood']} in {r['flood_publish_s']} s; node received "
+        f"{int(d['observations_received']) - LOCKSTEP}, dropped {d['dropped_observations']}, "
+        f"answered {int(d['chunks_published']) - LOCKSTEP}, rejected {d['rejected_inputs']}; "
+        f"RSS MiB before/peak/after/after lockstep {r['rss_mib']}; lockstep after: p50 "
+        f"{np.percentile(r['lockstep_after_ms'], 50):.2f} ms"
+    )
     # the node kept answering, and stopped cleanly
     assert r['alive_after'] and r['exit'] == 0 and not r['traceback'], r
     assert len(r['lockstep_after_ms']) == LOCKSTEP
@@ -206,7 +240,9 @@ def _run(backend: str, policy: Path) -> dict[str, Any]:
         d = r[key]
         got = int(d['observations_received'])
         assert int(d['chunks_published']) + int(d['rejected_inputs']) == got, d
-        assert int(d['rejected_bad_action']) == 0 and d['rejected_inputs'] == d['rejected_wrong_size'], d
+        assert (
+            int(d['rejected_bad_action']) == 0 and d['rejected_inputs'] == d['rejected_wrong_size']
+        ), d
     assert r['flood_answers_seen'] <= int(r['diag_flood']['chunks_published']) - LOCKSTEP
     rss0, peak, _, rss2 = r['rss_mib']
     assert peak - rss0 < MAX_RSS_GROWTH_MIB and rss2 - rss0 < MAX_RSS_GROWTH_MIB, r['rss_mib']
@@ -215,8 +251,11 @@ def _run(backend: str, policy: Path) -> dict[str, Any]:
 
 def test_flood_every_observation_is_answered_rejected_or_counted_dropped_rclpy(flood_policy):
     r = _run('rclpy', flood_policy)
-    for key, total in (('diag_before', LOCKSTEP), ('diag_flood', LOCKSTEP + N_FLOOD),
-                       ('diag_after', 2 * LOCKSTEP + N_FLOOD)):
+    for key, total in (
+        ('diag_before', LOCKSTEP),
+        ('diag_flood', LOCKSTEP + N_FLOOD),
+        ('diag_after', 2 * LOCKSTEP + N_FLOOD),
+    ):
         d = r[key]
         # the promise: nothing unaccounted for, nothing counted twice
         assert int(d['observations_received']) + int(d['dropped_observations']) == total, (key, d)
@@ -226,42 +265,47 @@ def test_flood_every_observation_is_answered_rejected_or_counted_dropped_rclpy(f
     assert dropped > 0, 'a flood faster than the node must overflow the keep-last queue'
     # a wrong-size observation either reached the node (rejected and counted) or was dropped
     assert 1 <= int(d['rejected_wrong_size']) <= r['flood_wrong_size']
-    assert r['diag_after']['dropped_observations'] == d['dropped_observations'], \
+    assert r['diag_after']['dropped_observations'] == d['dropped_observations'], (
         'lockstep after the flood: nothing more dropped'
+    )
 
 
 @pytest.mark.slow
 def test_flood_on_dds_backend_bounded_and_still_answering(flood_policy):
     r = _run('dds', flood_policy)
     d = r['diag_flood']
-    assert d['dropped_observations'] == 'n/a', 'no sequence numbers on Cyclone: not counted, not faked'
+    assert d['dropped_observations'] == 'n/a', (
+        'no sequence numbers on Cyclone: not counted, not faked'
+    )
     assert LOCKSTEP < int(d['observations_received']) <= LOCKSTEP + N_FLOOD
-    assert int(r['diag_after']['observations_received']) == int(d['observations_received']) + LOCKSTEP
+    assert (
+        int(r['diag_after']['observations_received']) == int(d['observations_received']) + LOCKSTEP
+    )
 
 
 def test_sequence_gaps_count_holes_per_publisher_and_none_without_a_loss():
     from laser_ros.comm.node import SequenceGaps
 
     g = SequenceGaps()
-    for s in [342, 343, 344, 391, 392, 5000]:    # a late joiner: what came before 342 is unknown
+    for s in [342, 343, 344, 391, 392, 5000]:  # a late joiner: what came before 342 is unknown
         g.see(s)
     assert g.lost == (391 - 344 - 1) + (5000 - 392 - 1)
     g = SequenceGaps()
-    for s in [1, 2, 3, 1, 2, 5]:                 # the publisher restarted: numbers start again
+    for s in [1, 2, 3, 1, 2, 5]:  # the publisher restarted: numbers start again
         g.see(s)
     assert (g.lost, g.restarts) == (2, 1)
     pubs = {'n': 2}
     g = SequenceGaps(lambda: pubs['n'])
     a, b = iter(range(700, 2000)), iter(range(1, 2000))
     rng = np.random.default_rng(1)
-    for _ in range(1000):                        # two publishers interleaved, nothing lost
+    for _ in range(1000):  # two publishers interleaved, nothing lost
         g.see(next(a) if rng.random() < 0.5 else next(b))
     assert g.lost == 0
     la, lb = next(a), next(b)
-    for s in (la + 5, lb + 3, la + 6, lb + 4):   # then la..la+4 and lb..lb+2 lost
+    for s in (la + 5, lb + 3, la + 6, lb + 4):  # then la..la+4 and lb..lb+2 lost
         g.see(s)
     assert g.lost == 5 + 3
-    pubs['n'] = 1                                # b went away: its lane is dropped
+    pubs['n'] = 1  # b went away: its lane is dropped
     g.see(la + 7)
     g.see(la + 9)
     assert g.lost == 5 + 3 + 1

@@ -11,8 +11,16 @@ import pytest
 
 from laser_train.cli import main as train_main
 from laser_train.flows import base_sigma0
-from laser_train.policy import (CHECKSUMS, MAX_FLOW_STEPS, CheckpointError, ChunkPolicy,
-                                PolicySpec, load_policy, write_checksums, write_policy_files)
+from laser_train.policy import (
+    CHECKSUMS,
+    MAX_FLOW_STEPS,
+    CheckpointError,
+    ChunkPolicy,
+    PolicySpec,
+    load_policy,
+    write_checksums,
+    write_policy_files,
+)
 
 TASK2 = "cube-single-play-singletask-task2-v0"
 TASK1 = "cube-single-play-singletask-task1-v0"
@@ -21,9 +29,19 @@ TASK1 = "cube-single-play-singletask-task1-v0"
 @pytest.fixture
 def folder(tmp_path):
     d = 25
-    spec = PolicySpec(agent="laser", obs_dim=28, action_dim=5, horizon=5, latent_dim=d,
-                      ball_radius=d ** 0.5, sigma0=base_sigma0(d, d ** 0.5), flow_steps=10,
-                      hidden_dims=(16, 16), latent_policy=True, env=TASK2)
+    spec = PolicySpec(
+        agent="laser",
+        obs_dim=28,
+        action_dim=5,
+        horizon=5,
+        latent_dim=d,
+        ball_radius=d**0.5,
+        sigma0=base_sigma0(d, d**0.5),
+        flow_steps=10,
+        hidden_dims=(16, 16),
+        latent_policy=True,
+        env=TASK2,
+    )
     write_policy_files(tmp_path / "p", ChunkPolicy(spec), {"step": 1})
     return tmp_path / "p"
 
@@ -38,16 +56,19 @@ def _edit(folder, **fields):
     write_checksums(folder)
 
 
-@pytest.mark.parametrize("field,value,words", [
-    ("agent", "mystery", "unknown agent 'mystery'"),
-    ("ball_radius", 0.0, "'ball_radius' (l) must be positive"),
-    ("sigma0", -0.5, "'sigma0' (std of q_B) must be >= 0"),
-    ("flow_steps", 10000, f"more than {MAX_FLOW_STEPS}"),
-    ("control_dt", math.nan, "'control_dt' must be finite"),
-    ("control_dt", 1e300, "'control_dt' must be in (0, 3600]"),
-    ("control_dt", 0.0, "'control_dt' must be in (0, 3600]"),
-    ("control_dt", -0.05, "'control_dt' must be in (0, 3600]"),
-])
+@pytest.mark.parametrize(
+    "field,value,words",
+    [
+        ("agent", "mystery", "unknown agent 'mystery'"),
+        ("ball_radius", 0.0, "'ball_radius' (l) must be positive"),
+        ("sigma0", -0.5, "'sigma0' (std of q_B) must be >= 0"),
+        ("flow_steps", 10000, f"more than {MAX_FLOW_STEPS}"),
+        ("control_dt", math.nan, "'control_dt' must be finite"),
+        ("control_dt", 1e300, "'control_dt' must be in (0, 3600]"),
+        ("control_dt", 0.0, "'control_dt' must be in (0, 3600]"),
+        ("control_dt", -0.05, "'control_dt' must be in (0, 3600]"),
+    ],
+)
 def test_bad_values_are_refused_in_one_line(folder, capsys, field, value, words):
     _edit(folder, **{field: value})
     with pytest.raises(CheckpointError) as e:

@@ -20,12 +20,21 @@ REPO = Path(__file__).resolve().parents[2]
 
 CASES = {
     'empty observation topic': (['observation_topic:='], 'observation_topic', 'empty'),
-    'observation topic with a space': (["observation_topic:=a b"], 'observation_topic',
-                                       'invalid topic name'),
-    'observation topic = action topic': (['observation_topic:=/laser/action_chunk'],
-                                         'action_topic', 'answer its own chunks'),
-    'infinite diagnostics period': (['diagnostics_period_s:=.inf'], 'diagnostics_period_s',
-                                    'finite'),
+    'observation topic with a space': (
+        ["observation_topic:=a b"],
+        'observation_topic',
+        'invalid topic name',
+    ),
+    'observation topic = action topic': (
+        ['observation_topic:=/laser/action_chunk'],
+        'action_topic',
+        'answer its own chunks',
+    ),
+    'infinite diagnostics period': (
+        ['diagnostics_period_s:=.inf'],
+        'diagnostics_period_s',
+        'finite',
+    ),
     'seed beyond int64': (['seed:=18446744073709551616'], 'seed', '64-bit'),
     'negative seed': (['seed:=-1'], 'seed', 'must be in [0, inf]'),
     'unknown runtime': (['runtime:=tensorrt'], 'runtime', "one of 'torch', 'onnx'"),

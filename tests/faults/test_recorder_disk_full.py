@@ -37,8 +37,11 @@ def small_fs(tmp_path):
     d.mkdir()
     if os.geteuid() != 0:
         pytest.skip('mounting a 2 MiB tmpfs needs root (the RLIMIT_FSIZE test runs anyway)')
-    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', f'size={FS_BYTES}', 'tmpfs', str(d)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        ['mount', '-t', 'tmpfs', '-o', f'size={FS_BYTES}', 'tmpfs', str(d)],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
         pytest.skip(f'cannot mount a tmpfs here: {r.stderr.strip() or r.returncode}')
     yield d
@@ -55,7 +58,9 @@ def _mcap_count(bag: Path) -> int:
 
 
 def _meta_count(bag: Path) -> int:
-    return yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']['message_count']
+    return yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information'][
+        'message_count'
+    ]
 
 
 def _flood_recorder(h: Harness, rec: Child, *, floats: int = 500, limit_s: float = 60.0) -> int:
@@ -96,7 +101,7 @@ def test_recorder_on_a_full_tmpfs_closes_a_complete_bag_and_exits_with_one_line(
         bag = small_fs / 'bag'
         rec = h.start('recorder', RECORDER_MODULE, {'bag': str(bag)})
         sent = _flood_recorder(h, rec)
-        assert h.wait_exit(rec, 30) == 1, h.dump()      # stopped by itself, no signal, no hang
+        assert h.wait_exit(rec, 30) == 1, h.dump()  # stopped by itself, no signal, no hang
     finally:
         h.close()
     err = _one_error_line(rec)
@@ -125,7 +130,9 @@ def test_bag_writer_on_a_full_tmpfs_every_compression_and_the_reserve_given_back
     with BagWriter(small_fs / 'small_bag') as w:
         w.add_topic('/a', 'std_msgs/msg/String')
         for i in range(100):
-            w.write('/a', bytes(ts.serialize_cdr(String(data=f'{i}' * 50), 'std_msgs/msg/String')), i)
+            w.write(
+                '/a', bytes(ts.serialize_cdr(String(data=f'{i}' * 50), 'std_msgs/msg/String')), i
+            )
     f = next((small_fs / 'small_bag').glob('*.mcap'))
     assert f.stat().st_blocks * 512 < f.stat().st_size + 4096 * 2
     for comp in (None, 'zstd', 'lz4'):
@@ -136,19 +143,22 @@ def test_bag_writer_on_a_full_tmpfs_every_compression_and_the_reserve_given_back
         i = 0
         with pytest.raises(BagWriteError) as exc:
             while True:
-                data = bytes(ts.serialize_cdr(String(data=os.urandom(200).hex()), 'std_msgs/msg/String'))
+                data = bytes(
+                    ts.serialize_cdr(String(data=os.urandom(200).hex()), 'std_msgs/msg/String')
+                )
                 w.write(('/a', '/b', '/c')[i % 3], data, i)
                 i += 1
         e = exc.value
         assert e.complete and e.messages == i and e.errno == 28, str(e)
         with pytest.raises(BagWriteError):
-            w.write('/a', data, i)                     # refused, counted
+            w.write('/a', data, i)  # refused, counted
         assert w.dropped == 2 and e.dropped == 2
-        w.close()                                      # already closed: nothing to do
+        w.close()  # already closed: nothing to do
         got = [(t, m.data) for t, _, m in read_bag(bag)]
         assert len(got) == i == _mcap_count(bag) == _meta_count(bag)
         import shutil
-        shutil.rmtree(bag)                             # room for the next one
+
+        shutil.rmtree(bag)  # room for the next one
 
 
 def test_recover_onto_a_full_disk_is_one_line_and_leaves_a_complete_prefix(small_fs, tmp_path):
@@ -159,26 +169,52 @@ def test_recover_onto_a_full_disk_is_one_line_and_leaves_a_complete_prefix(small
     from sim_bridge.bag import BagWriter
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    w = BagWriter(tmp_path / 'killed')                 # 3 MiB of messages, then a "crash"
+    w = BagWriter(tmp_path / 'killed')  # 3 MiB of messages, then a "crash"
     w.add_topic('/a', 'std_msgs/msg/String')
     for i in range(6000):
-        w.write('/a', bytes(ts.serialize_cdr(ts.types['std_msgs/msg/String'](data=f'{i:08d}' + 'y' * 500),
-                                             'std_msgs/msg/String')), i)
+        w.write(
+            '/a',
+            bytes(
+                ts.serialize_cdr(
+                    ts.types['std_msgs/msg/String'](data=f'{i:08d}' + 'y' * 500),
+                    'std_msgs/msg/String',
+                )
+            ),
+            i,
+        )
     w.flush()
     w.abort()
-    r = subprocess.run([sys.executable, '-m', 'sim_bridge.bag', 'recover', str(tmp_path / 'killed'),
-                        '--out', str(small_fs / 'rec')], capture_output=True, text=True, cwd=REPO,
-                       timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            '-m',
+            'sim_bridge.bag',
+            'recover',
+            str(tmp_path / 'killed'),
+            '--out',
+            str(small_fs / 'rec'),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     err = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(err) == 1 and 'No space left on device' in err[0], r.stderr
     got = [int(m.data[:8]) for t, _, m in read_bag(small_fs / 'rec')]
-    assert got == list(range(len(got))) and 0 < len(got) < 6000 and _mcap_count(small_fs / 'rec') == len(got)
+    assert (
+        got == list(range(len(got)))
+        and 0 < len(got) < 6000
+        and _mcap_count(small_fs / 'rec') == len(got)
+    )
 
 
 _FSIZE = 1024 * 1024
-_RLIMIT_WRAPPER = ('import os, resource, sys\n'
-                   f'resource.setrlimit(resource.RLIMIT_FSIZE, ({_FSIZE}, {_FSIZE}))\n'
-                   'os.execv(sys.executable, [sys.executable] + sys.argv[1:])\n')
+_RLIMIT_WRAPPER = (
+    'import os, resource, sys\n'
+    f'resource.setrlimit(resource.RLIMIT_FSIZE, ({_FSIZE}, {_FSIZE}))\n'
+    'os.execv(sys.executable, [sys.executable] + sys.argv[1:])\n'
+)
 
 
 def test_recorder_at_a_file_size_limit_cuts_back_to_its_last_chunk_and_recover_reads_it(tmp_path):
@@ -188,8 +224,13 @@ def test_recorder_at_a_file_size_limit_cuts_back_to_its_last_chunk_and_recover_r
     bag = tmp_path / 'bag'
     cmd = node_command(RECORDER_MODULE, {'bag': str(bag)})
     try:
-        rec = Child('recorder', [sys.executable, '-c', _RLIMIT_WRAPPER] + cmd[1:], h.env, h.events,
-                    cwd=str(REPO))
+        rec = Child(
+            'recorder',
+            [sys.executable, '-c', _RLIMIT_WRAPPER] + cmd[1:],
+            h.env,
+            h.events,
+            cwd=str(REPO),
+        )
         rec.stderr_tail = __import__('collections').deque(maxlen=2000)
         h.children.append(rec)
         sent = _flood_recorder(h, rec)
@@ -197,7 +238,9 @@ def test_recorder_at_a_file_size_limit_cuts_back_to_its_last_chunk_and_recover_r
     finally:
         h.close()
     err = _one_error_line(rec)
-    assert 'File too large' in err and 'laser-bag recover' in err and 'last complete chunk' in err, err
+    assert (
+        'File too large' in err and 'laser-bag recover' in err and 'last complete chunk' in err
+    ), err
     n = _bag_line_count(rec)
     assert 0 < n < sent and _meta_count(bag) == n
     mcap = next(bag.glob('*.mcap'))
@@ -206,12 +249,28 @@ def test_recorder_at_a_file_size_limit_cuts_back_to_its_last_chunk_and_recover_r
 
     info = bag_info(bag)
     assert not info['complete'] and info['message_count'] == n
-    assert f'at byte {mcap.stat().st_size} of {mcap.stat().st_size}' in info['errors'][0], \
+    assert f'at byte {mcap.stat().st_size} of {mcap.stat().st_size}' in info['errors'][0], (
         'cut at a record boundary: nothing half-written at the end'
-    r = subprocess.run([sys.executable, '-m', 'sim_bridge.bag', 'recover', str(bag), '--out',
-                        str(tmp_path / 'rec')], capture_output=True, text=True, cwd=REPO, timeout=60)
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            '-m',
+            'sim_bridge.bag',
+            'recover',
+            str(bag),
+            '--out',
+            str(tmp_path / 'rec'),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
-    got = [int(m.position[0]) for t, _, m in read_bag(tmp_path / 'rec') if t == '/laser/observation']
+    got = [
+        int(m.position[0]) for t, _, m in read_bag(tmp_path / 'rec') if t == '/laser/observation'
+    ]
     assert got == list(range(n))
     print(f'FILE SIZE LIMIT (1 MiB): {n} of {sent} observations up to the last chunk, recovered')
 
@@ -223,7 +282,9 @@ def test_a_normal_close_gives_the_reserve_back(tmp_path):
     from sim_bridge.bag import BagWriter
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    data = bytes(ts.serialize_cdr(ts.types['std_msgs/msg/String'](data='x' * 500), 'std_msgs/msg/String'))
+    data = bytes(
+        ts.serialize_cdr(ts.types['std_msgs/msg/String'](data='x' * 500), 'std_msgs/msg/String')
+    )
     w = BagWriter(tmp_path / 'bag')
     w.add_topic('/a', 'std_msgs/msg/String')
     for i in range(1000):
@@ -233,5 +294,7 @@ def test_a_normal_close_gives_the_reserve_back(tmp_path):
     w.close()
     st = f.stat()
     assert st.st_blocks * 512 < st.st_size + 16 * 1024, (reserved, st.st_blocks * 512, st.st_size)
-    print(f'reserve while recording: {reserved} bytes beyond the end; after close: '
-          f'{st.st_blocks * 512 - st.st_size}')
+    print(
+        f'reserve while recording: {reserved} bytes beyond the end; after close: '
+        f'{st.st_blocks * 512 - st.st_size}'
+    )

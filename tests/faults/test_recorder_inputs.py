@@ -45,8 +45,16 @@ def test_bad_recorder_parameters_stop_startup_with_one_line_and_create_nothing(t
         for name, values in BAD.items():
             for i, v in enumerate(values):
                 bag = tmp_path / f'{name}_{i}'
-                cmd = [sys.executable, '-m', RECORDER_MODULE, '--ros-args', '-p', f'bag:={bag}',
-                       '-p', f'{name}:={v}']
+                cmd = [
+                    sys.executable,
+                    '-m',
+                    RECORDER_MODULE,
+                    '--ros-args',
+                    '-p',
+                    f'bag:={bag}',
+                    '-p',
+                    f'{name}:={v}',
+                ]
                 procs[(name, v, bag)] = Child(f'{name}={v}', cmd, h.env, h.events, cwd=str(REPO))
         h.children.extend(procs.values())
         for (name, v, bag), c in procs.items():
@@ -62,8 +70,14 @@ def test_bad_recorder_parameters_stop_startup_with_one_line_and_create_nothing(t
 
 
 def test_recorder_help_prints_every_parameter():
-    r = subprocess.run([sys.executable, '-m', RECORDER_MODULE, '--help'], capture_output=True,
-                       text=True, cwd=REPO, env=loopback_env(next(_DOMAIN)), timeout=60)
+    r = subprocess.run(
+        [sys.executable, '-m', RECORDER_MODULE, '--help'],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=loopback_env(next(_DOMAIN)),
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     from sim_bridge.bag.recorder_node import PARAMETERS
 
@@ -84,8 +98,9 @@ def read_only_scenario(bag: str) -> dict[str, Any]:
 
     env = loopback_env(int(os.environ['ROS_DOMAIN_ID']))
     env['LASER_ROS_BACKEND'] = 'rclpy'
-    rec = Child('recorder', node_command(RECORDER_MODULE, {'bag': bag}), env, queue.Queue(),
-                cwd=str(REPO))
+    rec = Child(
+        'recorder', node_command(RECORDER_MODULE, {'bag': bag}), env, queue.Queue(), cwd=str(REPO)
+    )
     rclpy.init()
     node = rclpy.create_node('plain_client')
     try:
@@ -123,9 +138,14 @@ def test_recorder_parameters_are_read_only_and_a_set_is_refused(tmp_path):
     if not ok:
         pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
     bag = tmp_path / 'bag'
-    r = run_on_backend('rclpy', 'faults.test_recorder_inputs', 'read_only_scenario',
-                       {'bag': str(bag)}, domain=1 + (os.getpid() + 11 * next(_DOMAIN)) % 99,
-                       timeout=300)
+    r = run_on_backend(
+        'rclpy',
+        'faults.test_recorder_inputs',
+        'read_only_scenario',
+        {'bag': str(bag)},
+        domain=1 + (os.getpid() + 11 * next(_DOMAIN)) % 99,
+        timeout=300,
+    )
     for k in ('set_bag', 'set_compression', 'set_flush'):
         assert r[k][0] is False, (k, r[k])
     assert all(d['read_only'] for d in r['describe'].values()), r['describe']

@@ -32,10 +32,10 @@ from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import POLICY_MODULE, private_domain_id
 
 N = int(os.environ.get('LASER_SOAK_N', '20000'))
-WARMUP = 1000          # valid observations answered before the first RSS sample
-BAD_EVERY = 100        # every 100th observation has the wrong size (1%)
+WARMUP = 1000  # valid observations answered before the first RSS sample
+BAD_EVERY = 100  # every 100th observation has the wrong size (1%)
 ANSWER_TIMEOUT_S = 5.0  # per observation; a miss counts as lost
-MAX_LOST = 0           # lockstep over reliable loopback DDS: nothing may be lost
+MAX_LOST = 0  # lockstep over reliable loopback DDS: nothing may be lost
 # RSS growth after warm-up (1000 answers): measured +0.1 MiB at 20k and +0.2 MiB at 100k observations
 # (node RSS ~314 MiB, DDS backend, 2 CPU cores). 8 MiB (~2.5%) is 40x the noise seen, yet a steady leak
 # fails it: one of ~440 B per observation at 20k, of ~85 B at 100k (LASER_SOAK_N=100000).
@@ -65,9 +65,14 @@ def test_policy_node_soak_lockstep_bounded_memory_rclpy(tmp_path):
     if not ok:
         pytest.skip(f'needs a ROS 2 Jazzy rclpy that initialises; here: {why}')
     policy_dir = write_policy(tmp_path / 'small')
-    summary = run_on_backend('rclpy', 'faults.test_soak', 'soak_scenario',
-                             {'policy_dir': str(policy_dir)},
-                             domain=private_domain_id(os.getpid() + 11), timeout=120 + 0.02 * N)
+    summary = run_on_backend(
+        'rclpy',
+        'faults.test_soak',
+        'soak_scenario',
+        {'policy_dir': str(policy_dir)},
+        domain=private_domain_id(os.getpid() + 11),
+        timeout=120 + 0.02 * N,
+    )
     assert summary['backend'] == 'rclpy' and summary['lost'] == 0, summary
 
 
@@ -81,19 +86,22 @@ def soak_scenario(policy_dir: str) -> dict[str, Any]:
 
 
 def _soak(h: Harness, policy_dir: Path) -> dict[str, Any]:
-    pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(policy_dir), 'seed': 3,
-                                            'diagnostics_period_s': 0.5})
+    pol = h.start(
+        'policy',
+        POLICY_MODULE,
+        {'checkpoint': str(policy_dir), 'seed': 3, 'diagnostics_period_s': 0.5},
+    )
     node = h.node()
     JointState = msg_type('sensor_msgs/msg/JointState')
     obs_pub = node.create_publisher(JointState, '/laser/observation', QoSProfile(depth=10))
     state: dict[str, Any] = {'last': None, 'bad_chunks': 0, 'unexpected': 0, 'answered': 0}
-    expected: set[int] = set()   # the stamp awaiting its answer (lockstep: one at a time)
+    expected: set[int] = set()  # the stamp awaiting its answer (lockstep: one at a time)
     diag: dict[str, Any] = {'last': None}
 
     def on_chunk(m: Any) -> None:
         stamp = ns(m.header.stamp)
         if stamp not in expected:
-            state['unexpected'] += 1          # e.g. an answer to a wrong-size observation
+            state['unexpected'] += 1  # e.g. an answer to a wrong-size observation
             return
         expected.discard(stamp)
         a = np.array([list(p.positions) for p in m.points], dtype=np.float64)
@@ -107,14 +115,19 @@ def _soak(h: Harness, policy_dir: Path) -> dict[str, Any]:
         if d:
             diag['last'] = d
 
-    node.create_subscription('trajectory_msgs/msg/JointTrajectory', '/laser/action_chunk',
-                             on_chunk, QoSProfile(depth=10))
-    node.create_subscription('diagnostic_msgs/msg/DiagnosticArray', '/diagnostics', on_diag,
-                             QoSProfile(depth=10))
+    node.create_subscription(
+        'trajectory_msgs/msg/JointTrajectory', '/laser/action_chunk', on_chunk, QoSProfile(depth=10)
+    )
+    node.create_subscription(
+        'diagnostic_msgs/msg/DiagnosticArray', '/diagnostics', on_diag, QoSProfile(depth=10)
+    )
     h.until(lambda: 'READY' in pol.stdout_lines, 60, 'the policy node')
     h.until(lambda: obs_pub.get_subscription_count() >= 1, 20, 'the policy node to subscribe')
-    h.until(lambda: diag['last'] and diag['last']['action_chunk_subscribers'] == '1', 10,
-            'the policy node to see the chunk subscriber')
+    h.until(
+        lambda: diag['last'] and diag['last']['action_chunk_subscribers'] == '1',
+        10,
+        'the policy node to see the chunk subscriber',
+    )
     h.spin(0.3)
 
     rng = np.random.default_rng(0)
@@ -128,7 +141,7 @@ def _soak(h: Harness, policy_dir: Path) -> dict[str, Any]:
         stamp = 1_000_000_000 + i * 50_000_000
         msg.header.stamp = time_msg(stamp)
         msg.header.frame_id = f'0:{stamp}'
-        if i % BAD_EVERY == BAD_EVERY - 1:     # wrong size: no answer expected, no wait
+        if i % BAD_EVERY == BAD_EVERY - 1:  # wrong size: no answer expected, no wait
             msg.position = base[i % 64, : 27 if (i // BAD_EVERY) % 2 else 29].tolist()
             obs_pub.publish(msg)
             n_bad += 1
@@ -151,21 +164,30 @@ def _soak(h: Harness, policy_dir: Path) -> dict[str, Any]:
         if n_valid == WARMUP:
             rss_warm = rss_mib(pol.pid)
     wall = time.monotonic() - t0
-    h.spin(0.5)                                 # a late answer to a wrong-size one would land here
+    h.spin(0.5)  # a late answer to a wrong-size one would land here
     assert rss_warm is not None
     rss_end = rss_mib(pol.pid)
-    h.until(lambda: diag['last'] and int(diag['last']['rejected_wrong_size']) >= n_bad, 10,
-            f'{n_bad} wrong-size rejections on /diagnostics')
+    h.until(
+        lambda: diag['last'] and int(diag['last']['rejected_wrong_size']) >= n_bad,
+        10,
+        f'{n_bad} wrong-size rejections on /diagnostics',
+    )
     d = diag['last']
     lat = latencies[:n_valid]
     lat = lat[np.isfinite(lat)]
     summary = {
-        'n': N, 'valid': n_valid, 'wrong_size': n_bad, 'answered': state['answered'], 'lost': lost,
-        'rss_warm_mib': round(rss_warm, 1), 'rss_end_mib': round(rss_end, 1),
+        'n': N,
+        'valid': n_valid,
+        'wrong_size': n_bad,
+        'answered': state['answered'],
+        'lost': lost,
+        'rss_warm_mib': round(rss_warm, 1),
+        'rss_end_mib': round(rss_end, 1),
         'latency_p50_ms': round(float(np.percentile(lat, 50)), 3),
         'latency_p99_ms': round(float(np.percentile(lat, 99)), 3),
         'latency_max_ms': round(float(lat.max()), 3),
-        'wall_s': round(wall, 1), 'backend': h.env['LASER_ROS_BACKEND'],
+        'wall_s': round(wall, 1),
+        'backend': h.env['LASER_ROS_BACKEND'],
     }
     print('SOAK ' + json.dumps(summary))
     assert lost <= MAX_LOST and state['answered'] == n_valid - lost, summary

@@ -5,6 +5,7 @@
 5. ``--steps 0`` / ``-3`` exited 0 without a checkpoint, ``batch_size=0`` surfaced as a NaN loss;
 and, with them, the promise that a refused command leaves every file of the run as it was.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -24,8 +25,11 @@ def dataset(tmp_path_factory):
 
 
 def _snapshot(run: Path) -> dict[str, str]:
-    return {str(p.relative_to(run)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(run.rglob("*")) if p.is_file() and "tb" not in p.parts}
+    return {
+        str(p.relative_to(run)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(run.rglob("*"))
+        if p.is_file() and "tb" not in p.parts
+    }
 
 
 @pytest.fixture(scope="module")
@@ -37,22 +41,32 @@ def finished_run(dataset, tmp_path_factory):
 
 def _copy(run: Path, tmp_path: Path) -> Path:
     import shutil
+
     dst = tmp_path / "run"
     shutil.copytree(run, dst)
     return dst
 
 
 def _error(capsys) -> str:
-    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("laser-train: error")]
+    err = [
+        line
+        for line in capsys.readouterr().err.splitlines()
+        if line.startswith("laser-train: error")
+    ]
     assert len(err) == 1, err
     return err[0]
 
 
-def test_resume_with_dangling_latest_is_an_error_and_changes_nothing(finished_run, dataset, tmp_path, capsys):
+def test_resume_with_dangling_latest_is_an_error_and_changes_nothing(
+    finished_run, dataset, tmp_path, capsys
+):
     run = _copy(finished_run, tmp_path)
     (run / "checkpoints" / "latest").write_text("step_00000099")
     before = _snapshot(run)
-    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "40"]) == 2
+    assert (
+        train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "40"])
+        == 2
+    )
     assert "names 'step_00000099', which does not exist" in _error(capsys)
     assert _snapshot(run) == before
     assert json.loads((run / "config.json").read_text())["agent"] == "bc"
@@ -62,39 +76,55 @@ def test_resume_of_a_run_without_checkpoint_is_an_error(dataset, tmp_path, capsy
     run = tmp_path / "fresh"
     assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset]) == 2
     assert "does not exist" in _error(capsys)
-    assert not run.exists()                       # nothing was started
+    assert not run.exists()  # nothing was started
 
 
 def test_run_without_checkpoint_is_not_overwritten(finished_run, dataset, tmp_path, capsys):
     run = _copy(finished_run, tmp_path)
     import shutil
-    shutil.rmtree(run / "checkpoints")            # killed before its first checkpoint: logs remain
+
+    shutil.rmtree(run / "checkpoints")  # killed before its first checkpoint: logs remain
     before = _snapshot(run)
     assert train_cli(_args(dataset, run, 20, agent="laser")) == 2
     assert "already holds a run" in _error(capsys)
     assert _snapshot(run) == before
 
 
-@pytest.mark.parametrize("victim", ["train_state.safetensors", "train_state.json", "policy.safetensors", "policy.json"])
-def test_flipped_bytes_in_any_checkpoint_file_stop_the_resume(finished_run, dataset, tmp_path, capsys, victim):
+@pytest.mark.parametrize(
+    "victim", ["train_state.safetensors", "train_state.json", "policy.safetensors", "policy.json"]
+)
+def test_flipped_bytes_in_any_checkpoint_file_stop_the_resume(
+    finished_run, dataset, tmp_path, capsys, victim
+):
     run = _copy(finished_run, tmp_path)
     path = run / "checkpoints" / "step_00000020" / victim
     data = bytearray(path.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 64] = bytes(b ^ 0x5A for b in data[mid:mid + 64])
+    data[mid : mid + 64] = bytes(b ^ 0x5A for b in data[mid : mid + 64])
     path.write_bytes(bytes(data))
     before = _snapshot(run)
-    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "40"]) == 2
+    assert (
+        train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "40"])
+        == 2
+    )
     msg = _error(capsys)
     assert victim in msg and ("sha256 mismatch" in msg or "corrupt JSON" in msg)
-    assert _snapshot(run) == before               # no new 'latest', no rewritten logs
+    assert _snapshot(run) == before  # no new 'latest', no rewritten logs
 
 
 def test_checkpoint_directory_verifies_with_sha256sum(finished_run):
     import subprocess
+
     ckpt = finished_run / "checkpoints" / "step_00000020"
-    names = sorted(line.split("  ", 1)[1] for line in (ckpt / "SHA256SUMS").read_text().splitlines())
-    assert names == ["policy.json", "policy.safetensors", "train_state.json", "train_state.safetensors"]
+    names = sorted(
+        line.split("  ", 1)[1] for line in (ckpt / "SHA256SUMS").read_text().splitlines()
+    )
+    assert names == [
+        "policy.json",
+        "policy.safetensors",
+        "train_state.json",
+        "train_state.safetensors",
+    ]
     assert subprocess.run(["sha256sum", "--quiet", "-c", "SHA256SUMS"], cwd=ckpt).returncode == 0
 
 
@@ -111,8 +141,9 @@ def test_nonpositive_steps_or_batch_are_refused(dataset, tmp_path, capsys, bad):
 
 
 @pytest.mark.parametrize("victim", ["safetensors", "json"])
-def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(finished_run, dataset, tmp_path, capsys,
-                                                                      monkeypatch, victim):
+def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(
+    finished_run, dataset, tmp_path, capsys, monkeypatch, victim
+):
     """ENOSPC in the middle of writing a checkpoint (injected): the run stops with one line, the
     previous checkpoint stays ``latest`` and verifies, no temporary directory is left behind."""
     import errno
@@ -125,11 +156,15 @@ def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(finished_r
 
     def full(*_a, **_k):
         raise OSError(errno.ENOSPC, "No space left on device")
+
     if victim == "safetensors":
         monkeypatch.setattr(ck, "save_file", full)
     else:
         monkeypatch.setattr(ck, "write_checksums", full)
-    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "30"]) == 2
+    assert (
+        train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "30"])
+        == 2
+    )
     assert "No space left on device" in _error(capsys)
     ckpts = run / "checkpoints"
     assert (ckpts / "latest").read_text() == "step_00000020"
@@ -139,6 +174,7 @@ def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(finished_r
 
 def _rewrite_saved_config(ckpt: Path, edit) -> None:
     from laser_train.policy import write_checksums
+
     spec = ckpt / "train_state.json"
     doc = json.loads(spec.read_text())
     edit(doc["config"])
@@ -146,19 +182,43 @@ def _rewrite_saved_config(ckpt: Path, edit) -> None:
     write_checksums(ckpt)
 
 
-def test_checkpoint_from_before_a_config_field_existed_resumes(finished_run, dataset, tmp_path, capsys):
+def test_checkpoint_from_before_a_config_field_existed_resumes(
+    finished_run, dataset, tmp_path, capsys
+):
     """A run started before ``fql_alpha``/``qam_tau`` existed failed to resume ("checkpoint None, now
     0.0"): a missing field ran with its default, so it must resume; a changed value must still not."""
     run = _copy(finished_run, tmp_path)
     ckpt = run / "checkpoints" / (run / "checkpoints" / "latest").read_text().strip()
-    _rewrite_saved_config(ckpt, lambda c: [c.pop(k) for k in ("fql_alpha", "qam_tau", "iql_expectile")])
-    assert train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "30"]) == 0
+    _rewrite_saved_config(
+        ckpt, lambda c: [c.pop(k) for k in ("fql_alpha", "qam_tau", "iql_expectile")]
+    )
+    assert (
+        train_cli(["train", "--out", str(run), "--resume", "--dataset", dataset, "--steps", "30"])
+        == 0
+    )
     assert (run / "checkpoints" / "step_00000030").is_dir()
 
     run2 = _copy(finished_run, tmp_path / "b")
     ckpt2 = run2 / "checkpoints" / (run2 / "checkpoints" / "latest").read_text().strip()
-    _rewrite_saved_config(ckpt2, lambda c: c.pop("iql_expectile"))   # missing: ran with the default 0.9
+    _rewrite_saved_config(
+        ckpt2, lambda c: c.pop("iql_expectile")
+    )  # missing: ran with the default 0.9
     capsys.readouterr()
-    assert train_cli(["train", "--out", str(run2), "--resume", "--dataset", dataset, "--steps", "30",
-                      "--set", "iql_expectile=0.7"]) == 2
+    assert (
+        train_cli(
+            [
+                "train",
+                "--out",
+                str(run2),
+                "--resume",
+                "--dataset",
+                dataset,
+                "--steps",
+                "30",
+                "--set",
+                "iql_expectile=0.7",
+            ]
+        )
+        == 2
+    )
     assert "different iql_expectile (checkpoint 0.9, now 0.7)" in _error(capsys)

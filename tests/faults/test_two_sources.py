@@ -21,9 +21,20 @@ from sim_bridge.tools.rollout import BRIDGE_MODULE
 
 
 def _bridge(h, **extra):  # noqa: ANN001, ANN202
-    return h.start('bridge', BRIDGE_MODULE, {
-        'env': ENV_NAME, 'episodes': 2, 'seed': 1, 'policy_check': False,
-        'action_timeout_s': 5.0, 'diagnostics_period_s': 0.2, 'wait_timeout_s': 60.0, **extra})
+    return h.start(
+        'bridge',
+        BRIDGE_MODULE,
+        {
+            'env': ENV_NAME,
+            'episodes': 2,
+            'seed': 1,
+            'policy_check': False,
+            'action_timeout_s': 5.0,
+            'diagnostics_period_s': 0.2,
+            'wait_timeout_s': 60.0,
+            **extra,
+        },
+    )
 
 
 def _answer_all(fakes, answered: set, actions) -> None:  # noqa: ANN001
@@ -51,9 +62,14 @@ def test_two_policy_nodes_answering_one_bridge_are_reported(harness):  # noqa: F
     d = h.until(mixed, 60, 'the bridge to report two sources of chunks')
     assert d['_level'] == 2 and 'MIXED SOURCES' in d['_message']
     assert 'answered twice' in d['source_problem'] or 'publishers of' in d['source_problem']
-    h.until(lambda: _answer_all((first, second), answered, actions) or
-            [x for x in first.diags if x and x['action_chunk_publishers'] == '2'], 30,
-            'the graph count of chunk publishers')
+    h.until(
+        lambda: (
+            _answer_all((first, second), answered, actions)
+            or [x for x in first.diags if x and x['action_chunk_publishers'] == '2']
+        ),
+        30,
+        'the graph count of chunk publishers',
+    )
     errors = [ln for ln in bridge.stderr_tail if '[ERROR]' in ln and 'mixed sources' in ln]
     assert errors, h.dump()
     assert 'Traceback' not in '\n'.join(bridge.stderr_tail)
@@ -79,8 +95,9 @@ def test_two_bridges_on_the_same_topics_are_reported(harness):  # noqa: F811
         assert me not in others and len(others) == 1 and others[0] in ids, ids
         assert d['_level'] == 2 and 'another sim_bridge_node' in d['source_problem']
     for c in (a, b):
-        assert any('[ERROR]' in ln and 'another sim_bridge_node' in ln for ln in c.stderr_tail), \
+        assert any('[ERROR]' in ln and 'another sim_bridge_node' in ln for ln in c.stderr_tail), (
             h.dump()
+        )
 
 
 def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
@@ -90,12 +107,15 @@ def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
     bridge = _bridge(h, episodes=1, action_timeout_s=0.5)
     fake = FakePolicy(h)
     o0 = fake.next_obs(0, 60)
-    fake.next_obs(1, 30)      # o0 unanswered: held after 0.5 s, a fresh observation
-    fake.send(ns(o0.header.stamp), np.zeros((5, 5)))   # late
+    fake.next_obs(1, 30)  # o0 unanswered: held after 0.5 s, a fresh observation
+    fake.send(ns(o0.header.stamp), np.zeros((5, 5)))  # late
     answered = {(id(fake), 0)}
     zeros = (np.zeros((5, 5)),)
-    h.until(lambda: _answer_all((fake,), answered, zeros) or bridge.poll() is not None, 90,
-            'the bridge to finish')
+    h.until(
+        lambda: _answer_all((fake,), answered, zeros) or bridge.poll() is not None,
+        90,
+        'the bridge to finish',
+    )
     assert h.wait_exit(bridge, 15) == 0, h.dump()
     d = [x for x in fake.diags if x][-1]
     assert d['source_problem'] == '' and d['duplicate_chunks'] == '0' and d['other_bridges'] == ''
