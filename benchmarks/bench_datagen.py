@@ -1,6 +1,7 @@
 """Dataset generation speed, 1 vs 2 workers, on this machine in one run; prints JSON.
 
-    .venv/bin/python benchmarks/bench_datagen.py [--name cube-single-play] [--episodes 4] [--workers 1 2]
+    .venv/bin/python benchmarks/bench_datagen.py [--name cube-single-play] [--episodes 4]
+        [--workers 1 2]
 
 Each run is the full ``laser-data generate`` pipeline (worker start-up, environment creation,
 ``episodes`` training episodes plus 1 validation episode of 1001 steps, writing both files), so

@@ -19,8 +19,9 @@ published -> its chunk received, in the driver) p50/p99. ``CPU/s`` is the CPU ti
 processes used per second of it, ``obs/CPU-s`` the observations answered per CPU-second of node
 time: on a shared machine N processes get N scheduler shares against the other load where one
 process gets one, so obs/s alone flatters N single-robot nodes; obs/CPU-s does not. A robot
-whose answer is lost is re-asked after 2 s (counted as ``resent``; 0 in a healthy run). Node memory is the summed RSS of the node
-processes; ``batch`` the fleet node's mean observations per forward pass (its /diagnostics).
+whose answer is lost is re-asked after 2 s (counted as ``resent``; 0 in a healthy run). Node memory
+is the summed RSS of the node processes; ``batch`` the fleet node's mean observations per forward
+pass (its /diagnostics).
 
     .venv/bin/python benchmarks/bench_fleet.py                       # shipped policy, N = 1 4 16 64
     .venv/bin/python benchmarks/bench_fleet.py --robots 1 4 --seconds 5 --max-single 4
@@ -135,7 +136,8 @@ class Driver:
             self.send(i)
 
     def wait_matched(self, nodes_reached: Any, timeout: float) -> bool:
-        """Until every robot's topics are matched both ways (the nodes say their chunks reach us)."""
+        """Until every robot's topics are matched both
+        ways (the nodes say their chunks reach us)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             self.node.spin_once(0.05)
@@ -148,7 +150,8 @@ class Driver:
         return False
 
     def run(self, warmup: float, seconds: float, pids: list[int]) -> tuple[float, float]:
-        """Closed loops for warmup + seconds; (measured wall seconds, the nodes' CPU seconds in them)."""
+        """Closed loops for warmup + seconds; (measured
+        wall seconds, the nodes' CPU seconds in them)."""
         self.running = True
         for i in range(self.n):
             self.send(i)
@@ -207,7 +210,8 @@ def run_config(kind: str, n: int, ckpt: Path, env: dict[str, str], a: argparse.N
     driver = Driver(n, a.obs_dim)
     t_start = time.monotonic()
     try:
-        # every node's chunks must reach the driver before the loops start (else a first answer is lost)
+        # every node's chunks must reach the driver before
+        # the loops start (else a first answer is lost)
         need = 1 if kind.startswith('fleet') else n
 
         def reached(d: dict[str, dict[str, str]]) -> bool:
@@ -321,7 +325,8 @@ def main() -> int:
         for kind in a.configs:
             if kind == 'single' and n > a.max_single:
                 why = (
-                    f'single x {n}: not run (--max-single {a.max_single}: {n} processes of ~300 MiB and '
+                    f'single x {n}: not run (--max-single {a.max_single}: {n} processes of '
+                    f'~300 MiB and '
                     f'seconds of start-up CPU each on this machine)'
                 )
                 res['not_run'].append(why)
@@ -334,8 +339,9 @@ def main() -> int:
             res['rows'].append(row)
             print(
                 f"{row['config']:<14}{n:>4}{row['processes']:>6}{row['observations_per_s']:>9.1f}"
-                f"{row['p50_ms']:>9.2f}{row['p99_ms']:>9.2f}{row.get('batch_mean', float('nan')):>7.2f}"
-                f"{row['node_cpu_per_s']:>7.2f}{row['observations_per_cpu_s'] or float('nan'):>10.1f}"
+                f"{row['p50_ms']:>9.2f}{row['p99_ms']:>9.2f}"
+                f"{row.get('batch_mean', float('nan')):>7.2f}{row['node_cpu_per_s']:>7.2f}"
+                f"{row['observations_per_cpu_s'] or float('nan'):>10.1f}"
                 f"{row['node_rss_mib']:>9.0f}{row['startup_s']:>8.1f}{row['resent']:>7}",
                 flush=True,
             )

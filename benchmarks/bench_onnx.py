@@ -4,10 +4,11 @@ at batch 1 and 16, on the same policy, one thread each. Prints one JSON document
     .venv/bin/python benchmarks/bench_onnx.py                     # the shipped policy
     .venv/bin/python benchmarks/bench_onnx.py --policy runs/laser --repeats 300
 
-Each row is the act path alone (noise drawn by the torch policy, as the node does): ``ChunkPolicy.act``
-(eager), ``build_traced_policy(...).act`` (batch 1 only: the node traces batch 1) and
-``OnnxChunkPolicy.act`` (onnxruntime CPU provider, one intra-op thread). p50 / p99 in ms, measured
-after 20 warm-up calls; the three paths are first checked to agree (traced: bit for bit; onnx: 1e-4).
+Each row is the act path alone (noise drawn by the torch policy, as the node does):
+``ChunkPolicy.act`` (eager), ``build_traced_policy(...).act`` (batch 1 only: the node traces batch
+1) and ``OnnxChunkPolicy.act`` (onnxruntime CPU provider, one intra-op thread). p50 / p99 in ms,
+measured after 20 warm-up calls; the three paths are first checked to agree (traced: bit for bit;
+onnx: 1e-4).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Speed of the deployment pipeline (not a test). Prints one JSON document.
+r"""Speed of the deployment pipeline (not a test). Prints one JSON document.
 
 1. Policy latency per action chunk at batch 1 (``PolicyServer.answer``: validation + act +
    checks), p50/p99 in ms, eager vs the traced fast path of ``laser_policy_node``; both paths
@@ -10,8 +10,9 @@
      each as a fraction of the in-process rate; and the full
      ``laser-rollout`` trio (+ ``mcap_recorder``) on rclpy.
 
-    .venv/bin/python benchmarks/bench_pipeline.py                 # shipped policy, or a cpu-preset-sized one
-    .venv/bin/python benchmarks/bench_pipeline.py --checkpoint runs/laser/checkpoints/latest --episodes 5
+    .venv/bin/python benchmarks/bench_pipeline.py  # shipped policy, or a cpu-preset-sized one
+    .venv/bin/python benchmarks/bench_pipeline.py --checkpoint runs/laser/checkpoints/latest \
+        --episodes 5
 
 Loopback only, private ROS_DOMAIN_ID (sim_bridge.tools.rollout.loopback_env).
 """

@@ -1,17 +1,20 @@
-"""Training throughput: BC, LASER (adjoint matching) and ``bptt``, fp32 vs bf16, eager vs fused, 1 vs all
-threads, both presets; GFLOP per step and the fraction of a plain matmul's speed; policy act latency.
+"""Training throughput: BC, LASER (adjoint matching) and ``bptt``, fp32 vs bf16, eager vs fused, 1
+vs all threads, both presets; GFLOP per step and the fraction of a plain matmul's speed; policy act
+latency.
 
 Synthetic batches of cube-single-play's shapes (obs 28, action 5, h = 5, so d = 25) in the format of
 ``laser_train.batches.ChunkSampler``; networks from ``config.make_config(preset)`` ('cpu' and
 'paper' = Table 1). Prints one JSON document (and a markdown table on stderr). The paper reports
 123 it/s (LASER) vs 34 it/s (BPTT), 3.6x, on an RTX 4090 (Table 4, Sec. 5 Q3).
 
-    python benchmarks/bench_train.py                      # everything (~10 min on 2 cores)
-    python benchmarks/bench_train.py --quick              # LASER cpu preset only
-    python benchmarks/bench_train.py --device cuda        # the same on a GPU (benchmarks/bench_gpu.sh)
-    python benchmarks/bench_train.py --profile laser      # only: torch.profiler table of one LASER step
-    python benchmarks/bench_train.py --mkl-compare        # only: MKL's default vs vectorised path (AMD CPUs)
-    python benchmarks/bench_train.py --agents             # every agent (Table 4's comparison), cpu preset
+    python benchmarks/bench_train.py                  # everything (~10 min on 2 cores)
+    python benchmarks/bench_train.py --quick          # LASER cpu preset only
+    python benchmarks/bench_train.py --device cuda    # the same on a GPU (benchmarks/bench_gpu.sh)
+    python benchmarks/bench_train.py --profile laser  # only: torch.profiler table of one LASER step
+    python benchmarks/bench_train.py --mkl-compare    # only: MKL's default vs vectorised path
+                                                      # (AMD CPUs)
+    python benchmarks/bench_train.py --agents         # every agent (Table 4's comparison), cpu
+                                                      # preset
 Run it on an idle machine: the numbers are ratios measured side by side in one process.
 """
 
@@ -73,7 +76,8 @@ def _sync(device: str) -> None:
 
 
 def its_per_s_for(agent, batch, seconds: float, device: str = "cpu") -> float:
-    """``its_per_s`` with the iteration count sized from one timed warm-up update to ~``seconds``."""
+    """``its_per_s`` with the iteration count sized
+    from one timed warm-up update to ~``seconds``."""
     t0 = time.perf_counter()
     agent.update(batch)
     per = max(time.perf_counter() - t0, 1e-3)
@@ -189,7 +193,8 @@ def profile_step(which: str, dev: str) -> None:
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         agent.update(batch)
     print(
-        f"{which}: cpu preset, precision {cfg.precision}, fused {cfg.fused}, {torch.get_num_threads()} thread(s), "
+        f"{which}: cpu preset, precision {cfg.precision}, fused {cfg.fused}, "
+        f"{torch.get_num_threads()} thread(s), "
         f"{mkl_path.describe() or 'MKL default path'}"
     )
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
@@ -210,8 +215,8 @@ def mkl_child(presets: list[str], seconds: float) -> None:
 
 
 def mkl_compare(presets: list[str], seconds: float, repeats: int = 2) -> None:
-    """MKL's default path vs the preloaded library (``laser_train.mkl_path``), each setting in a fresh
-    process (the choice is made when MKL loads), ``repeats`` times, interleaved."""
+    """MKL's default path vs the preloaded library (``laser_train.mkl_path``), each setting in a
+    fresh process (the choice is made when MKL loads), ``repeats`` times, interleaved."""
     import subprocess
 
     lib = mkl_path.build_shim()
@@ -243,7 +248,8 @@ def mkl_compare(presets: list[str], seconds: float, repeats: int = 2) -> None:
                 )
             print(json.dumps(doc), file=sys.stderr, flush=True)
     print(
-        f"machine: {mkl_path.cpu_vendor() or platform.machine()}, {os.cpu_count()} threads, fp32 + fused, torch {torch.__version__}"
+        f"machine: {mkl_path.cpu_vendor() or platform.machine()}, {os.cpu_count()} threads, "
+        f"fp32 + fused, torch {torch.__version__}"
     )
     print(
         "| preset | run | MKL default (it/s) | vectorised (it/s) | ratio |\n|---|---|---|---|---|"
@@ -251,7 +257,8 @@ def mkl_compare(presets: list[str], seconds: float, repeats: int = 2) -> None:
     for (preset, name), by in results.items():
         d, v = by["default"], by["vectorised"]
         print(
-            f"| {preset} | {name} | {' / '.join(f'{x:.2f}' for x in d)} | {' / '.join(f'{x:.2f}' for x in v)} | "
+            f"| {preset} | {name} | {' / '.join(f'{x:.2f}' for x in d)} | "
+            f"{' / '.join(f'{x:.2f}' for x in v)} | "
             f"{(sum(v) / len(v)) / (sum(d) / len(d)):.2f}x |"
         )
 
@@ -272,7 +279,8 @@ def main() -> None:
     ap.add_argument(
         "--agents",
         action="store_true",
-        help="only: it/s of every agent (bc, laser, the baselines), cpu preset, bf16 + fused, 1 thread",
+        help="only: it/s of every agent (bc, laser, the baselines), cpu preset, bf16 + fused, "
+        "1 thread",
     )
     ap.add_argument(
         "--profile",
@@ -282,8 +290,9 @@ def main() -> None:
     ap.add_argument(
         "--mkl-compare",
         action="store_true",
-        help="only: BC and LASER (fp32, fused, all threads, both presets) on MKL's default path and with "
-        "laser_train.mkl_path's library preloaded, each in its own process, twice, interleaved",
+        help="only: BC and LASER (fp32, fused, all threads, both presets) on MKL's default path "
+        "and with laser_train.mkl_path's library preloaded, each in its own process, twice, "
+        "interleaved",
     )
     ap.add_argument("--mkl-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -332,8 +341,9 @@ def main() -> None:
                     continue
                 for precision in ("fp32", "bf16"):
                     for fused in fused_opts:
-                        # bptt (exact divergence, minutes per step at 4x512) only fp32 eager and the fastest path
-                        # (bptt never uses the fused kernels: their double-backward fallback is slower)
+                        # bptt (exact divergence, minutes per step at 4x512) only fp32 eager and the
+                        # fastest path (bptt never uses the fused kernels: their double-backward
+                        # fallback is slower)
                         if name == "bptt" and (precision, fused) not in (
                             ("fp32", False),
                             ("bf16", False),
@@ -398,12 +408,14 @@ def main() -> None:
     out["act_latency_batch1"] = {p: act_latency(p, dev, 300) for p in presets}
     print(json.dumps(out, indent=2))
     print(
-        "\n| preset | run | threads | precision | fused | it/s | GFLOP/step | of matmul peak |\n|---|---|---|---|---|---|---|---|",
+        "\n| preset | run | threads | precision | fused | it/s | GFLOP/step | of matmul peak |"
+        "\n|---|---|---|---|---|---|---|---|",
         file=sys.stderr,
     )
     for r in out["runs"]:
         print(
-            f"| {r['preset']} | {r['run']} | {r['threads']} | {r['precision']} | {r['fused']} | {r['it_per_s']} | "
+            f"| {r['preset']} | {r['run']} | {r['threads']} | {r['precision']} | {r['fused']} | "
+            f"{r['it_per_s']} | "
             f"{r.get('gflop_per_step', '')} | {r.get('fraction_of_matmul', '')} |",
             file=sys.stderr,
         )

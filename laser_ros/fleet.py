@@ -15,10 +15,11 @@ Batching. Subscription callbacks only queue ``(robot, observation, arrival time)
 loop waits for the first observation, then runs every callback that is ready at once (a tick:
 what arrived while the previous batch was computed; ``batch_window_s`` > 0 also waits that long
 for more), at most ``max_batch`` observations, and answers them in one forward pass. Each valid
-observation draws its noise from its robot's own generator (``torch.Generator().manual_seed(seed_i)``,
-``seed_i = seeds[i]`` or ``seed + i``) in that robot's arrival order, exactly as a single-robot node
-draws it; rejected ones draw nothing and never enter the batch. So robot ``i``'s chunks are those of
-a single-robot node with seed ``seed_i`` given the same observations, whatever the other robots send:
+observation draws its noise from its robot's own generator
+(``torch.Generator().manual_seed(seed_i)``, ``seed_i = seeds[i]`` or ``seed + i``) in that robot's
+arrival order, exactly as a single-robot node draws it; rejected ones draw nothing and never enter
+the batch. So robot ``i``'s chunks are those of a single-robot node with seed ``seed_i`` given the
+same observations, whatever the other robots send:
 
 * ``batching:=exact`` (default): the deterministic part runs batched with every ``Linear`` layer
   evaluated row by row inside one ``baddbmm`` (per row the same kernel as batch 1: CPU batched
@@ -111,7 +112,8 @@ def fleet_config(params: dict[str, Any]) -> FleetConfig:
 
 
 def robot_topic(namespace: str, topic: str) -> str:
-    """``topic`` under a robot's namespace: ('/robot_0', '/laser/observation') -> '/robot_0/laser/observation'."""
+    """``topic`` under a robot's namespace: ('/robot_0', '/laser/observation') ->
+    '/robot_0/laser/observation'."""
     return namespace.rstrip('/') + '/' + topic.lstrip('/')
 
 
@@ -307,7 +309,8 @@ class FleetPolicyNode:
         message = (
             f'{ns}: {message}'
             if level
-            else f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots ({self.inference_path})'
+            else f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots '
+            f'({self.inference_path})'
         )
         statuses.insert(0, self._status(STATUS_NAME, level, message, v))
         self.diag_pub.publish(
@@ -381,7 +384,8 @@ def run_fleet(
     config: FleetConfig,
     path: str,
 ) -> None:
-    """Serve the fleet of ``config`` with the single-robot node's ``server`` actor until shutdown."""
+    """Serve the fleet of ``config`` with the single-robot
+    node's ``server`` actor until shutdown."""
     from laser_train.acting import FleetServer, build_fleet_actor  # noqa: PLC0415
 
     single = server.policy
@@ -409,8 +413,9 @@ def run_fleet(
         f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
         f'sha256 {str(meta["weights_sha256"])[:12]}; {inference}; seeds '
         f'{",".join(map(str, config.seeds))}, '
-        f'{"deterministic" if params["deterministic"] else "stochastic"}) from {meta["directory"]}: '
-        f'a fleet of {n} robots, answering {fn.obs_subs[0].topic_name} on {fn.chunk_pubs[0].topic_name}'
+        f'{"deterministic" if params["deterministic"] else "stochastic"}) from '
+        f'{meta["directory"]}: a fleet of {n} robots, answering {fn.obs_subs[0].topic_name} on '
+        f'{fn.chunk_pubs[0].topic_name}'
         + (f' ... {fn.obs_subs[-1].topic_name} on {fn.chunk_pubs[-1].topic_name}' if n > 1 else '')
         + f'; up to {config.max_batch} observations per forward pass'
     )

@@ -73,7 +73,8 @@ def chunk_stop_indices(terminals: np.ndarray, masks: np.ndarray) -> tuple[np.nda
 
 
 class ChunkSampler:
-    """Uniform sampler of length-``horizon`` action chunks with ``n``-step returns (see module doc)."""
+    """Uniform sampler of length-``horizon`` action chunks with ``n``-step
+    returns (see module doc)."""
 
     def __init__(
         self, dataset: dict, horizon: int, gamma: float, seed: int, targets: str = "to-success"
@@ -81,7 +82,8 @@ class ChunkSampler:
         missing = [k for k in _REQUIRED if k not in dataset]
         if missing:
             raise KeyError(
-                f'ChunkSampler: dataset lacks {", ".join(missing)} (use a single-task OGBench dataset)'
+                f'ChunkSampler: dataset lacks {", ".join(missing)} (use a single-task OGBench '
+                'dataset)'
             )
         if int(horizon) < 1:
             raise ValueError(f'horizon must be >= 1, got {horizon}')
@@ -192,7 +194,8 @@ class ChunkSampler:
         }
 
     def set_state(self, state: dict) -> None:
-        """Restore :meth:`get_state`'s output (refuses a state taken on another dataset size/horizon)."""
+        """Restore :meth:`get_state`'s output (refuses a state taken on
+        another dataset size/horizon)."""
         if state.get('bit_generator', 'PCG64') != 'PCG64':
             raise ValueError(
                 f"ChunkSampler.set_state: expected a PCG64 state, got {state.get('bit_generator')}"
@@ -200,7 +203,8 @@ class ChunkSampler:
         for key, mine in (('size', self.size), ('horizon', self.horizon)):
             if key in state and int(state[key]) != mine:
                 raise ValueError(
-                    f'ChunkSampler.set_state: state is for {key}={state[key]}, this sampler has {mine}'
+                    f'ChunkSampler.set_state: state is for {key}={state[key]}, this sampler has '
+                    f'{mine}'
                 )
         self.rng.bit_generator.state = {
             'bit_generator': 'PCG64',

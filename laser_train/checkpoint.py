@@ -2,10 +2,10 @@
 
 Layout of ``RUN_DIR/checkpoints/step_00001000/``::
 
-    policy.safetensors, policy.json         what a deployment loads (laser_train.policy)
-    train_state.safetensors                 critics, target critics, base flow, Adam moments, torch RNG
-    train_state.json                        config, step, sampler RNG state, optimiser hyperparameters,
-                                            env, dataset, git commit
+    policy.safetensors, policy.json     what a deployment loads (laser_train.policy)
+    train_state.safetensors             critics, target critics, base flow, Adam moments, torch RNG
+    train_state.json                    config, step, sampler RNG state, optimiser hyperparameters,
+                                        env, dataset, git commit
 
 A checkpoint directory is assembled under a temporary name and renamed into place, and
 ``RUN_DIR/checkpoints/latest`` (a text file naming it) is replaced atomically afterwards, so a
@@ -95,7 +95,8 @@ def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict[str, Any])
 def save_checkpoint(
     run_dir: str | Path, step: int, agent, *, sampler_state: dict, extra: dict[str, Any]
 ) -> Path:
-    """Write checkpoint ``step`` of ``agent`` under ``run_dir/checkpoints`` atomically; returns its path."""
+    """Write checkpoint ``step`` of ``agent`` under ``run_dir/checkpoints``
+    atomically; returns its path."""
     ckpt_root = Path(run_dir) / "checkpoints"
     ckpt_root.mkdir(parents=True, exist_ok=True)
     final = ckpt_root / f"step_{step:08d}"
@@ -157,9 +158,10 @@ def save_checkpoint(
 
 
 def prune_checkpoints(run_dir: str | Path, keep_every: int, newest: int) -> list[Path]:
-    """Remove the checkpoints older than step ``newest`` whose step is not a multiple of ``keep_every``
-    (config ``keep_every``); called after ``newest`` is written and ``latest`` names it, so a kill at any
-    point leaves the newest checkpoint and every kept one. Returns what was removed."""
+    """Remove the checkpoints older than step ``newest`` whose step is not a multiple of
+    ``keep_every`` (config ``keep_every``); called after ``newest`` is written and ``latest`` names
+    it, so a kill at any point leaves the newest checkpoint and every kept one.
+    Returns what was removed."""
     root = Path(run_dir) / "checkpoints"
     removed = []
     for d in sorted(root.glob("step_*")):
@@ -219,7 +221,8 @@ def read_train_spec(ckpt: str | Path) -> dict[str, Any]:
 
 
 def load_checkpoint(ckpt: str | Path, agent) -> dict[str, Any]:
-    """Restore ``agent`` (weights, optimiser, torch RNG) from ``ckpt``; returns its train_state.json."""
+    """Restore ``agent`` (weights, optimiser, torch RNG) from ``ckpt``;
+    returns its train_state.json."""
     ckpt = Path(ckpt)
     doc = read_train_spec(ckpt)
     if doc.get("weights_sha256") and sha256_file(ckpt / TRAIN_WEIGHTS) != doc["weights_sha256"]:
@@ -233,11 +236,12 @@ def load_checkpoint(ckpt: str | Path, agent) -> dict[str, Any]:
     policy, _ = load_policy(ckpt)
     if policy.spec != agent.spec:
         raise CheckpointError(
-            f"{ckpt}: policy spec does not match this run's (checkpoint {policy.spec}, run {agent.spec})"
+            f"{ckpt}: policy spec does not match this run's (checkpoint {policy.spec}, run "
+            f"{agent.spec})"
         )
     try:
         tensors = load_file(str(ckpt / TRAIN_WEIGHTS))
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own types: one CheckpointError
         raise CheckpointError(
             f"{ckpt / TRAIN_WEIGHTS}: unreadable safetensors ({str(e).splitlines()[0]})"
         ) from None

@@ -10,8 +10,10 @@
     laser-train diagnose --checkpoint runs/laser --episodes 10   # critic Q vs Monte Carlo returns
     laser-train sweep --agents laser,fql --envs ENV1,ENV2 --seeds 0,1,2 --steps 20000 --out sweeps/s
     laser-train table sweeps/s --paper                   # Table 5 from a sweep
-    laser-train package runs/laser --out laser_ros/policies/NAME   # final checkpoint -> a policy folder
-    laser-train snapshot runs/laser --out kept/laser     # latest checkpoint + logs, resumable elsewhere
+    # final checkpoint -> a policy folder
+    laser-train package runs/laser --out laser_ros/policies/NAME
+    # latest checkpoint + logs, resumable elsewhere
+    laser-train snapshot runs/laser --out kept/laser
     laser-train compare authors:0=runs/a0 paper-text:0=runs/p0 --csv ab.csv --png ab.png
 """
 
@@ -187,20 +189,15 @@ def _figure(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="laser-train",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sub = p.add_subparsers(dest="command", required=True)
+def _add_train_parser(sub) -> None:
+    """The ``train`` subcommand: train (or resume) one agent."""
     t = sub.add_parser("train", help="train (or --resume) an agent")
     t.add_argument("--agent", choices=AGENTS)
     t.add_argument(
         "--variant",
         choices=VARIANTS,
-        help="which LASER: 'paper-text' (the paper's text) or 'authors' (the authors' released code); "
-        "sets the fields listed in docs/algorithm.md together, each one --set-able",
+        help="which LASER: 'paper-text' (the paper's text) or 'authors' (the authors' released "
+        "code); sets the fields listed in docs/algorithm.md together, each one --set-able",
     )
     t.add_argument(
         "--extraction",
@@ -226,10 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--accept-data-change",
         action="store_true",
-        help="with --resume: go on although the dataset file differs from the one the run trained on "
-        "(same size; recorded in the checkpoints' dataset_history)",
+        help="with --resume: go on although the dataset file differs from the one the run trained "
+        "on (same size; recorded in the checkpoints' dataset_history)",
     )
     t.set_defaults(func=_train)
+
+
+def _add_eval_parser(sub) -> None:
+    """The ``eval`` subcommand: evaluate a policy checkpoint in its OGBench env."""
     e = sub.add_parser("eval", help="evaluate a policy checkpoint in its OGBench env")
     e.add_argument("--checkpoint", required=True)
     e.add_argument("--env")
@@ -238,6 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--deterministic", action="store_true", help="w = 0 instead of w ~ q_B")
     e.add_argument("--per-episode", action="store_true")
     e.set_defaults(func=_eval)
+
+
+def _add_diagnose_parser(sub) -> None:
+    """The ``diagnose`` subcommand: critic Q vs Monte Carlo returns."""
     d = sub.add_parser(
         "diagnose", help="critic Q vs Monte Carlo returns of the policy's own rollouts, log summary"
     )
@@ -256,6 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
         "them as their returns do? (~20 s per episode)",
     )
     d.set_defaults(func=_diagnose)
+
+
+def _add_plot_parser(sub) -> None:
+    """The ``plot`` subcommand: a run's training and learning curves."""
     pl = sub.add_parser(
         "plot",
         help="write RUN_DIR/training_curves.png (losses, success) and "
@@ -263,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pl.add_argument("run_dir")
     pl.set_defaults(func=_plot)
+
+
+def _add_export_parser(sub) -> None:
+    """The ``export`` subcommand: a policy's acting path to ONNX."""
     x = sub.add_parser(
         "export", help="export a policy's acting path to ONNX (checked against torch)"
     )
@@ -271,6 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     x.add_argument("--onnx", required=True, help="output .onnx file (never replaced)")
     x.set_defaults(func=_export)
+
+
+def _add_figure_parser(sub) -> None:
+    """The ``figure`` subcommand: reproduce a paper figure."""
     f = sub.add_parser("figure", help="reproduce a paper figure: reach-avoid (Figures 1, 2, 3, 7)")
     f.add_argument("name", choices=["reach-avoid"])
     f.add_argument("--out", required=True, help="output directory (PNGs, results.json, policies/)")
@@ -310,14 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="config field for every method, e.g. hidden_dims=64,64,64",
     )
     f.set_defaults(func=_figure)
-    from . import sweep, table  # neither imports Ray, torch or matplotlib here
 
-    sweep.add_parser(sub)
-    table.add_parser(sub)
-    from . import package, snapshot
 
-    package.add_parser(sub)
-    snapshot.add_parser(sub)
+def _add_compare_parser(sub) -> None:
+    """The ``compare`` subcommand: several runs' evaluation curves side by side."""
     c = sub.add_parser(
         "compare",
         help="several runs' evaluation curves side by side: a CSV, a PNG, a summary table",
@@ -329,6 +342,30 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--png", type=Path, help="write success and critic mean Q vs steps")
     c.add_argument("--title", default="")
     c.set_defaults(func=_compare)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="laser-train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_train_parser(sub)
+    _add_eval_parser(sub)
+    _add_diagnose_parser(sub)
+    _add_plot_parser(sub)
+    _add_export_parser(sub)
+    _add_figure_parser(sub)
+    from . import sweep, table  # neither imports Ray, torch or matplotlib here
+
+    sweep.add_parser(sub)
+    table.add_parser(sub)
+    from . import package, snapshot
+
+    package.add_parser(sub)
+    snapshot.add_parser(sub)
+    _add_compare_parser(sub)
     return p
 
 

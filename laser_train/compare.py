@@ -1,7 +1,8 @@
 """Evaluation curves of several runs side by side: one CSV row per evaluation, a PNG, a summary.
 
     laser-train compare authors:0=runs/laser-authors-s0 authors:1=runs/laser-authors-s1 \\
-        paper-text:0=kept_runs/laser-task2-fp32-s0 --csv docs/results/ab.csv --png docs/results/ab.png
+        paper-text:0=kept_runs/laser-task2-fp32-s0 \\
+        --csv docs/results/ab.csv --png docs/results/ab.png
 
 Each argument is ``LABEL:SEED=RUN_DIR``; a run directory needs ``eval_metrics.csv`` (a run, a
 snapshot or a transcribed curve) and may have ``train_metrics.csv``, from which the critic's
@@ -105,7 +106,8 @@ def swing(curve: Curve, last: int = 5) -> float:
 def summary(curves: list[Curve]) -> str:
     """A Markdown table: per run, the last step, success at each 10k, swing, clip and non-finite."""
     lines = [
-        "| run | last step | success by 10k | swing (std, last 5) | clipped (fraction of steps) | non-finite |",
+        "| run | last step | success by 10k | swing (std, last 5) | clipped (fraction of steps) | "
+        "non-finite |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for c in curves:

@@ -28,7 +28,8 @@ TABLE2: dict[str, tuple[int, float]] = {
     "scene-noisy": (5, 0.5),
 }
 
-# Table 3 (unique hyperparameters of the baselines), by dataset prefix; QAM-E's column is (tau, sigma_a)
+# Table 3 (unique hyperparameters of the baselines), by dataset prefix; QAM-E's
+# column is (tau, sigma_a)
 TABLE3: dict[str, dict[str, float]] = {
     "antmaze-large-navigate": {
         "fql_alpha": 3.0,
@@ -191,7 +192,8 @@ def choice_defaults(agent: str, variant: str) -> dict[str, str]:
 
 
 def table2(env_name: str) -> tuple[int, float]:
-    """``(h, rho)`` for an OGBench singletask name such as ``cube-single-play-singletask-task2-v0``."""
+    """``(h, rho)`` for an OGBench singletask name such as
+    ``cube-single-play-singletask-task2-v0``."""
     for prefix, value in TABLE2.items():
         if env_name.startswith(prefix):
             return value
@@ -207,7 +209,8 @@ def table3(env_name: str, key: str) -> float:
 
 
 def dataset_name(env_name: str) -> str:
-    """``cube-single-play-singletask-task2-v0`` -> ``cube-single-play-v0`` (the dataset file's stem)."""
+    """``cube-single-play-singletask-task2-v0`` -> ``cube-single-play-v0``
+    (the dataset file's stem)."""
     base = env_name.split("-singletask")[0]
     return base if base.endswith("-v0") else base + "-v0"
 
@@ -224,7 +227,8 @@ def cpu_has_bf16_units(cpuinfo: str | None = None) -> bool:
 
 def default_precision(device: str = "cpu") -> str:
     """``bf16`` where the hardware has bf16 matrix units (CPU: AMX or AVX512-BF16; CUDA: compute
-    capability >= 8), else ``fp32``. The fp32-vs-bf16 comparison behind this default is in the README."""
+    capability >= 8), else ``fp32``. The fp32-vs-bf16 comparison behind this
+    default is in the README."""
     if device.startswith("cuda"):
         import torch
 
@@ -245,8 +249,9 @@ def precision_warning(
     if precision != "bf16" or not device.startswith("cpu") or cpu_has_bf16_units(cpuinfo):
         return None
     return (
-        "warning: precision bf16 on a CPU without bf16 matrix units (no amx_bf16 or avx512_bf16 in "
-        "/proc/cpuinfo): matmuls are emulated, ~20x slower than fp32 here; --set precision=auto picks fp32"
+        "warning: precision bf16 on a CPU without bf16 matrix units (no amx_bf16 or avx512_bf16 "
+        "in /proc/cpuinfo): matmuls are emulated, ~20x slower than fp32 here; --set "
+        "precision=auto picks fp32"
     )
 
 
@@ -290,7 +295,8 @@ class Config:
     )
     reward_clip_quantile: float = 0.9
     base_ema: float = 0.0  # EMA rate of the base flow used in adjoint matching; 0 -> current net
-    # where the paper's text and the authors' code differ ('' -> set by `variant`; docs/algorithm.md)
+    # where the paper's text and the authors' code differ ('' -> set by
+    # `variant`; docs/algorithm.md)
     adjoint_scale: str = (
         ""  # terminal adjoint: 'alpha' (-grad/alpha) | 'mean-norm' (batch-mean norm 1/alpha)
     )
@@ -303,7 +309,8 @@ class Config:
         ""  # a non-finite gradient: 'abort' the run | 'zero' that clip group's step
     )
     chunk_targets: str = ""  # 'to-success' (return stops at a success) | 'whole-chunk' (batches.py)
-    # target policy smoothing (TD3; the paper's Fig. 2b on `no-entropy`): noise on a' in the TD target
+    # target policy smoothing (TD3; the paper's Fig. 2b on `no-entropy`): noise
+    # on a' in the TD target
     tps_noise: float = 0.0  # std of the Gaussian added to each action of a'; 0 -> off
     tps_clip: float = 0.5  # the noise is clipped to [-tps_clip, tps_clip] (TD3's 0.5)
     # baselines (Table 3; 0 -> looked up by task)

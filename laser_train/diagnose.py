@@ -44,7 +44,8 @@ from .policy import resolve_policy_dir
 
 
 def load_agent(path: str | Path):
-    """The full agent (critics included) of a training checkpoint (a run dir, its latest, a step dir)."""
+    """The full agent (critics included) of a training checkpoint (a run
+    dir, its latest, a step dir)."""
     ckpt = resolve_policy_dir(path)
     doc = read_train_spec(ckpt)
     cfg = Config.from_json(doc["config"]).resolved()
@@ -100,7 +101,10 @@ def critic_vs_monte_carlo(
             q_mean.append(qm)
             q_pess.append(qp)
     q_mean, q_pess, mc, q_trunc, mc_trunc = map(np.asarray, (q_mean, q_pess, mc, q_trunc, mc_trunc))
-    mean = lambda x: float(x.mean()) if len(x) else float("nan")
+
+    def mean(x):
+        return float(x.mean()) if len(x) else float("nan")
+
     out = {
         "episodes": episodes,
         "success_rate": float(np.mean(succ)),
@@ -114,8 +118,9 @@ def critic_vs_monte_carlo(
         "failure_modes": failure_modes(cube_eps),
     }
     if len(q_trunc):
-        # With rewards <= 0 (OGBench's singletask rewards are in {-1, 0}) the return truncated at the
-        # horizon bounds the true return from above, so Q above it is optimism the rollout disproves.
+        # With rewards <= 0 (OGBench's singletask rewards are in {-1, 0}) the return truncated at
+        # the horizon bounds the true return from above, so Q above it is optimism
+        # the rollout disproves.
         out["truncated_rollouts"] = {
             "chunk_starts": int(len(q_trunc)),
             "q_mean": mean(q_trunc),
@@ -146,19 +151,19 @@ def latent_radii(agent, states: torch.Tensor, n_base: int = 4096, seed: int = 0)
     base flow's ``mu_base(w)`` and the latent policy's ``mu_pol(w; s)`` at ``states``, ``w ~ q_B``,
     against the uniform ball's exact radius quantiles ``q^(1/d)``."""
     spec = agent.spec
-    d, l = spec.latent_dim, spec.ball_radius
+    d, radius = spec.latent_dim, spec.ball_radius
     gen = torch.Generator().manual_seed(seed)
     w = spec.sigma0 * torch.randn(n_base, d, generator=gen)
     w_s = spec.sigma0 * torch.randn(states.shape[0], d, generator=gen)
     return {
-        "ball_radius": float(l),
+        "ball_radius": float(radius),
         "uniform_ball_r_over_l_quantiles": {
             str(q): float(q ** (1.0 / d)) for q in RADIUS_QUANTILES
         },
-        "base_flow": radius_summary(agent.base_ode(w), l),
+        "base_flow": radius_summary(agent.base_ode(w), radius),
         "policy_at_rollout_states": {
             "states": int(states.shape[0]),
-            **radius_summary(agent.policy.latent_ode(w_s, states), l),
+            **radius_summary(agent.policy.latent_ode(w_s, states), radius),
         },
     }
 
@@ -173,7 +178,9 @@ def policy_extraction(agent, states: torch.Tensor, samples: int = 32, seed: int 
     b, d = states.shape[0], spec.latent_dim
     gen = torch.Generator().manual_seed(seed)
     s = states.repeat_interleave(n, 0)
-    q_at = lambda z: agent.latent_q(z, s)[0].view(b, n)  # eq. 7, as the terminal adjoint sees it
+
+    def q_at(z):  # eq. 7, as the terminal adjoint sees it
+        return agent.latent_q(z, s)[0].view(b, n)
 
     q_base = q_at(agent.base_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen)))
     q_pol = q_at(agent.policy.latent_ode(spec.sigma0 * torch.randn(b * n, d, generator=gen), s))
@@ -274,12 +281,12 @@ def critic_ranking(
     """Does the critic rank the policy's own candidate chunks the way the environment does?
 
     What adjoint matching uses is the *difference* of Q between actions at one state (the tilt
-    ``exp(Q/alpha)``), which the Monte Carlo comparison above cannot see. At every ``every``-th chunk
-    start of the policy's rollouts: draw ``candidates`` chunks from the policy at that state, score
-    each with ``Qbar``, then play each (restoring the physics, ``PhysicsSnapshot``) followed by the
-    policy for up to ``horizon`` steps and take its discounted return ``G_k``. Per state where the
-    returns differ: Spearman's correlation of Q and G, and ``G[argmax Q] - mean G`` (what choosing
-    by Q gains over a random candidate) and ``max G - G[argmax Q]`` (what it misses).
+    ``exp(Q/alpha)``), which the Monte Carlo comparison above cannot see. At every ``every``-th
+    chunk start of the policy's rollouts: draw ``candidates`` chunks from the policy at that state,
+    score each with ``Qbar``, then play each (restoring the physics, ``PhysicsSnapshot``) followed
+    by the policy for up to ``horizon`` steps and take its discounted return ``G_k``. Per state
+    where the returns differ: Spearman's correlation of Q and G, and ``G[argmax Q] - mean G`` (what
+    choosing by Q gains over a random candidate) and ``max G - G[argmax Q]`` (what it misses).
     Returns truncated at ``horizon`` are upper bounds when rewards are <= 0; all candidates of a
     state are truncated alike.
     """
@@ -323,7 +330,10 @@ def critic_ranking(
 
     for ep in range(episodes):
         run_episode(env, agent.policy, seed + ep, generator=gen, on_chunk=rank_candidates)
-    mean = lambda x: float(np.mean(x)) if len(x) else float("nan")
+
+    def mean(x):
+        return float(np.mean(x)) if len(x) else float("nan")
+
     return {
         "episodes": episodes,
         "candidates": candidates,

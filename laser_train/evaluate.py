@@ -40,7 +40,8 @@ def env_for_policy(env_name: str, spec):
 
     try:
         env = make_eval_env(env_name)
-    except Exception as e:  # gymnasium/OGBench raise several kinds for a name they do not know
+    # gymnasium/OGBench raise several kinds for a name they do not know: one ValueError for all
+    except Exception as e:  # noqa: BLE001
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise ValueError(f"cannot make env {env_name!r}: {first}") from None
     with warnings.catch_warnings():  # the spaces are built on first access: the same notes
@@ -79,8 +80,9 @@ class EpisodeResult:
 
 
 class CubeProgress:
-    """Tracks cube 0 of an OGBench cube task (cube-single's only cube) over one episode: how far it moved and rose
-    from its start, and how close it came to its target (OGBench's success: within 4 cm).
+    """Tracks cube 0 of an OGBench cube task (cube-single's only cube) over one episode: how far it
+    moved and rose from its start, and how close it came to its target
+    (OGBench's success: within 4 cm).
 
     The cube's position is public (``info['privileged/block_i_pos']``); the target's is the env's
     target mocap body, read from ``env.unwrapped`` (OGBench keeps no public accessor for it).
@@ -132,9 +134,9 @@ MOVED_M, LIFTED_M, NEAR_M = 0.01, 0.01, 0.08
 
 
 def failure_mode(r: dict) -> str | None:
-    """One failed episode's kind: ``untouched`` (the cube never moved 1 cm), ``pushed`` (moved, never
-    lifted 1 cm), ``lifted_far`` (lifted, never within 8 cm of the target), ``near_miss`` (came within
-    8 cm, did not end within 4 cm); None for a success or without cube data."""
+    """One failed episode's kind: ``untouched`` (the cube never moved 1 cm), ``pushed`` (moved,
+    never lifted 1 cm), ``lifted_far`` (lifted, never within 8 cm of the target), ``near_miss``
+    (came within 8 cm, did not end within 4 cm); None for a success or without cube data."""
     if r["success"] or r.get("cube_moved") is None:
         return None
     if r["cube_moved"] < MOVED_M:
@@ -203,7 +205,8 @@ def run_episode(
 def evaluate(
     env_name: str, policy, episodes: int, *, seed: int = 0, deterministic: bool = False, env=None
 ) -> dict:
-    """Run ``episodes`` episodes with seeds ``seed .. seed+episodes-1``; success rate, return, length.
+    """Run ``episodes`` episodes with seeds ``seed .. seed+episodes-1``;
+    success rate, return, length.
 
     The policy's sampling noise comes from its own generator (seeded with ``seed``), so evaluating
     never disturbs the training run's random stream.

@@ -1,8 +1,8 @@
 """Latent-space geometry and flow integration (docs/algorithm.md, "Spaces and distributions").
 
 * ``q_L``: uniform on the ``d``-ball of radius ``l = sqrt(d)``.
-* ``q_B = N(0, sigma0^2 I)`` with ``sigma0 = l / sqrt(chi2_d.ppf(p))``, ``p = 0.999`` (Sec. F.3/F.5):
-  the ball holds a fraction ``p`` of the base's mass.
+* ``q_B = N(0, sigma0^2 I)`` with ``sigma0 = l / sqrt(chi2_d.ppf(p))``, ``p = 0.999``
+  (Sec. F.3/F.5): the ball holds a fraction ``p`` of the base's mass.
 * Euler integration of a velocity field, eq. (47): ``z_{k+1} = z_k + dt * v(z_k, k dt; s)``.
 """
 
@@ -43,7 +43,8 @@ def project_to_ball(z: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch
 
 
 def tanh_radial_squash(z: torch.Tensor, radius: float) -> torch.Tensor:
-    """``z -> l * tanh(|z|/l) * z/|z|``: maps R^d into the open ball (the ``no-entropy`` ablation, Fig. 1c)."""
+    """``z -> l * tanh(|z|/l) * z/|z|``: maps R^d into the open ball (the
+    ``no-entropy`` ablation, Fig. 1c)."""
     norm = z.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return z * (radius * torch.tanh(norm / radius) / norm)
 

@@ -47,7 +47,8 @@ _GUARD = "LASER_MKL_SHIM_TRIED"  # set before the re-exec: a process re-executes
 
 
 def cpu_vendor(cpuinfo: str | None = None) -> str:
-    """``vendor_id`` of the first CPU in ``/proc/cpuinfo`` (``AuthenticAMD``, ``GenuineIntel``), or ''."""
+    """``vendor_id`` of the first CPU in ``/proc/cpuinfo`` (``AuthenticAMD``,
+    ``GenuineIntel``), or ''."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
@@ -150,8 +151,8 @@ def reexec_for_training(prog: str) -> None:
         os.execve(sys.executable, argv, preload_env(lib, os.environ))
     except OSError as e:  # exec refused (noexec mount, seccomp): carry on in this process
         print(
-            f"{prog}: warning: could not re-execute with MKL's vectorised path ({e.strerror or e}); "
-            f"training on MKL's default path",
+            f"{prog}: warning: could not re-execute with MKL's vectorised path "
+            f"({e.strerror or e}); training on MKL's default path",
             file=sys.stderr,
             flush=True,
         )

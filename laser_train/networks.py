@@ -141,7 +141,8 @@ class EnsembleMLP(nn.Module):
 
 
 class VelocityField(nn.Module):
-    """A flow's velocity field ``v(x, t; s)``: MLP on ``[s, x, t]`` (``s`` omitted when ``cond_dim == 0``)."""
+    """A flow's velocity field ``v(x, t; s)``: MLP on ``[s, x, t]`` (``s``
+    omitted when ``cond_dim == 0``)."""
 
     def __init__(self, x_dim: int, cond_dim: int, hidden_dims: Sequence[int]):
         super().__init__()
@@ -176,7 +177,8 @@ class Critic(nn.Module):
 
 
 class OneStepPolicy(nn.Module):
-    """FQL's one-step policy ``mu_w(s, z)``: MLP on ``[s, z]`` -> a flattened action chunk (eq. 51)."""
+    """FQL's one-step policy ``mu_w(s, z)``: MLP on ``[s, z]`` -> a
+    flattened action chunk (eq. 51)."""
 
     def __init__(self, x_dim: int, cond_dim: int, hidden_dims: Sequence[int]):
         super().__init__()
@@ -187,8 +189,9 @@ class OneStepPolicy(nn.Module):
 
 
 class GaussianActor(nn.Module):
-    """A diagonal Gaussian ``N(mu(s), sigma(s)^2)`` over ``d`` dimensions (DSRL's latent policy before
-    its tanh squashing): MLP on ``s`` -> ``(mu, log sigma)``, ``log sigma`` clipped to [-5, 2] (SAC)."""
+    """A diagonal Gaussian ``N(mu(s), sigma(s)^2)`` over ``d`` dimensions (DSRL's latent policy
+    before its tanh squashing): MLP on ``s`` -> ``(mu, log sigma)``, ``log sigma``
+    clipped to [-5, 2] (SAC)."""
 
     def __init__(self, x_dim: int, cond_dim: int, hidden_dims: Sequence[int]):
         super().__init__()

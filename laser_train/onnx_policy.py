@@ -8,9 +8,9 @@ latent policy), is an *input*, so the caller owns the random stream and an ONNX 
 same noise sends the same chunk as the torch one (checked to float tolerance on export).
 
     inputs   observation  float32 (B, obs_dim)
-             noise        float32 (B, latent_dim)       latent_dim = horizon * action_dim
+             noise        float32 (B, latent_dim)  latent_dim = horizon * action_dim
     outputs  actions      float32 (B, horizon * action_dim), in [-1, 1]
-             projected    bool    (B,)                   rows whose latent needed the ball projection
+             projected    bool    (B,)             rows whose latent needed the ball projection
 
 ``B`` is dynamic. The model's metadata (``metadata_props``) carries the policy spec (JSON), the
 policy file's weights digest and the noise law, so a C++ robot can draw ``w`` itself:
@@ -66,8 +66,9 @@ def export_onnx(
     atol: float = 1e-4,
     seed: int = 0,
 ) -> dict:
-    """Export the policy at ``policy_path`` (run dir, checkpoint or policy dir) to ``out``; verify it with
-    onnxruntime against the torch policy on random observations and noise; never replace ``out``."""
+    """Export the policy at ``policy_path`` (run dir, checkpoint or policy dir) to ``out``; verify
+    it with onnxruntime against the torch policy on random observations and
+    noise; never replace ``out``."""
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"{out} already exists; choose another --onnx path")
@@ -155,8 +156,8 @@ def check_onnx(
         worst = max(worst, err)
         if not err <= atol or not np.array_equal(got_p.astype(bool), want_p.numpy()):
             raise CheckpointError(
-                f"{path}: onnxruntime differs from torch at batch {b} (max abs {err:.2e} > {atol:g} "
-                f"or projection flags differ)"
+                f"{path}: onnxruntime differs from torch at batch {b} (max abs {err:.2e} > "
+                f"{atol:g} or projection flags differ)"
             )
     return {"max_abs_error": worst, "checked_batches": list(batches)}
 
@@ -184,7 +185,7 @@ class OnnxChunkPolicy:
             )
         try:
             self.session = onnx_session(path, threads)
-        except Exception as e:  # onnxruntime raises its own types for a bad file
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types for a bad file
             raise CheckpointError(
                 f"{path}: not a loadable ONNX model ({str(e).splitlines()[0][:160]})"
             ) from None
@@ -212,7 +213,8 @@ class OnnxChunkPolicy:
     def act_from_noise(
         self, obs: torch.Tensor, w: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``ChunkPolicy.act_from_noise`` on onnxruntime: chunks ``(B, h * A)`` and the projected rows."""
+        """``ChunkPolicy.act_from_noise`` on onnxruntime: chunks
+        ``(B, h * A)`` and the projected rows."""
         a, outside = self.session.run(
             None,
             {

@@ -1,9 +1,12 @@
-"""``laser-train package``: a run's checkpoint -> a policy folder that a node can serve and a reader can trust.
+"""``laser-train package``: a run's checkpoint -> a policy folder that a node can
+serve and a reader can trust.
 
 The folder holds what a deployment loads and what says where it came from, nothing else::
 
-    policy.safetensors, policy.json   byte for byte the checkpoint's (its training state is not copied)
-    learning_curve.png                success (Wilson band), critic mean Q, projected latents vs steps
+    policy.safetensors, policy.json   byte for byte the checkpoint's (its training state is
+                                      not copied)
+    learning_curve.png                success (Wilson band), critic mean Q, projected latents
+                                      vs steps
     eval_metrics.csv                  the run's evaluations up to the packaged step
     PROVENANCE.md                     written from the run's own files: config, the command that
                                       reproduces it, data sha256, each kept checkpoint's commit and
@@ -131,31 +134,31 @@ def _fmt(x: Any, nd: int = 2) -> str:
     return "–" if x is None or x == "" else f"{float(x):.{nd}f}"
 
 
-def provenance(
-    run_dir: Path, ckpt: Path, meta: dict[str, Any], data_sha: str | None, compare: dict[str, Path]
-) -> str:
-    from .checkpoint import checkpoint_to_resume
-    from .policy import CHECKSUMS, CheckpointError
-
+def _summary_lines(
+    run_dir: Path,
+    ckpt: Path,
+    meta: dict[str, Any],
+    data_sha: str | None,
+    is_latest: bool,
+    total: float | None,
+) -> list[str]:
+    """The title, the run's description and the table of what made this policy: agent and
+    config, dataset, the command that rebuilds it, execution, code."""
     cfg = meta.get("config", {})
     step = int(meta["step"])
-    evals = _read_csv(run_dir / "eval_metrics.csv", step)
-    train = _read_csv(run_dir / "train_metrics.csv", step)
-    last = train[-1] if train else {}
-    history = _checkpoint_history(run_dir)
-    try:
-        is_latest = ckpt == checkpoint_to_resume(run_dir)
-    except CheckpointError:  # no (or a dangling) checkpoints/latest: --step named one
-        is_latest = False
-    total = next((h["train_seconds_total"] for h in history if h["step"] == step), None)
+    trained_for = (
+        "%.0f s" % total
+        if total is not None
+        else "not recorded (checkpoint older than train_seconds_total)"
+    )
     lines = [
         f"# Policy: {cfg.get('agent', meta.get('agent'))} on {meta.get('env')}",
         "",
-        f"Step **{step:,}** of the run `{run_dir}` (checkpoint `{ckpt.name}`"
-        f"{', the one checkpoints/latest named' if is_latest else ''}), "
-        f"of the {int(cfg.get('steps', 0)):,} steps the run is declared for. Written by "
-        f"`laser-train package` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} from the run's "
-        "own files; the weights are byte for byte the checkpoint's.",
+        f"Step **{step:,}** of the run `{run_dir}` (checkpoint "
+        f"`{ckpt.name}`{', the one checkpoints/latest named' if is_latest else ''}), of the "
+        f"{int(cfg.get('steps', 0)):,} steps the run is declared for. Written by `laser-train "
+        f"package` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} from the run's own "
+        "files; the weights are byte for byte the checkpoint's.",
         "",
         "| | |",
         "| --- | --- |",
@@ -165,23 +168,34 @@ def provenance(
             if cfg.get("agent") == "laser"
             else ""
         )
-        + f", preset `{cfg.get('preset')}`: MLPs {'x'.join(str(h) for h in cfg.get('hidden_dims', []))}, "
-        f"batch {cfg.get('batch_size')}, {cfg.get('num_critics')} critics, h = {cfg.get('horizon')}, "
-        f"rho = {cfg.get('rho')}, 1/alpha = {cfg.get('inv_alpha')} |",
+        + f", preset `{cfg.get('preset')}`: MLPs "
+        f"{'x'.join(str(h) for h in cfg.get('hidden_dims', []))}, "
+        f"batch {cfg.get('batch_size')}, {cfg.get('num_critics')} critics, h = "
+        f"{cfg.get('horizon')}, rho = {cfg.get('rho')}, 1/alpha = {cfg.get('inv_alpha')} |",
         f"| dataset | `{cfg.get('dataset') or '(OGBench default path)'}`, sha256 "
         f"`{data_sha or 'not available here (file absent)'}` |",
-        f"| command (rebuilds this config) | `{train_command(cfg)}`, then `laser-train train --out {cfg.get('out')} --resume` for each "
-        "later sitting (a resume checks that the maths fields are unchanged) |",
-        f"| execution | precision {cfg.get('precision')}, {cfg.get('threads') or 'all'} thread(s) at the last start, "
-        f"fused kernels {'on' if cfg.get('fused') else 'off'}, device {cfg.get('device')}; training time to this "
-        f"step {'%.0f s' % total if total is not None else 'not recorded (checkpoint older than train_seconds_total)'} |",
-        f"| code | commit `{meta.get('git_commit', 'unknown')}` (the code of the process that wrote this checkpoint; "
-        "before 2026-12-17 the checkout's HEAD when it was written); the kept checkpoints' are listed below |",
+        f"| command (rebuilds this config) | `{train_command(cfg)}`, then `laser-train train --out "
+        f"{cfg.get('out')} --resume` for each later sitting (a resume checks that the maths fields "
+        "are unchanged) |",
+        f"| execution | precision {cfg.get('precision')}, {cfg.get('threads') or 'all'} thread(s) "
+        f"at the last start, fused kernels {'on' if cfg.get('fused') else 'off'}, device "
+        f"{cfg.get('device')}; training time to this step {trained_for} |",
+        f"| code | commit `{meta.get('git_commit', 'unknown')}` (the code of the process that "
+        "wrote this checkpoint; older checkpoints record the checkout's HEAD when written); the "
+        "kept checkpoints' are listed below |",
     ]
+    return lines
+
+
+def _step_rows(step: int, last: dict[str, str], evals: list[dict[str, str]]) -> list[str]:
+    """The table rows of the packaged step: its last logged training batch and the trainer's
+    evaluation at it (or how to run one)."""
+    lines: list[str] = []
     if last:
         lines.append(
-            f"| last logged training batch (step {int(float(last['step'])):,}) | mean Q {_fmt(last.get('q_mean'))}, "
-            f"projected latents {_fmt(last.get('projected_fraction'), 3)} |"
+            f"| last logged training batch (step {int(float(last['step'])):,}) | mean Q "
+            f"{_fmt(last.get('q_mean'))}, projected latents "
+            f"{_fmt(last.get('projected_fraction'), 3)} |"
         )
     if evals:
         at = next((e for e in evals if int(float(e["step"])) == step), None)
@@ -190,16 +204,22 @@ def provenance(
             k = round(float(at["success_rate"]) * n)
             lo, hi = wilson_interval(k, n)
             lines.append(
-                f"| evaluation at this step (by the trainer) | success **{float(at['success_rate']):.2f}** "
-                f"({k}/{n}, 95% Wilson {lo:.0%}–{hi:.0%}), mean return {_fmt(at.get('return_mean'))}, "
-                f"mean length {_fmt(at.get('length_mean'), 1)} |"
+                "| evaluation at this step (by the trainer) | success "
+                f"**{float(at['success_rate']):.2f}** ({k}/{n}, 95% Wilson {lo:.0%}–{hi:.0%}), "
+                f"mean return {_fmt(at.get('return_mean'))}, mean length "
+                f"{_fmt(at.get('length_mean'), 1)} |"
             )
         else:
             lines.append(
-                "| evaluation at this step | none by the trainer: run `laser-train eval --checkpoint DIR "
-                "--episodes 50 --seed 10000` and `laser-rollout` (over ROS 2) |"
+                "| evaluation at this step | none by the trainer: run `laser-train eval "
+                "--checkpoint DIR --episodes 50 --seed 10000` and `laser-rollout` (over ROS 2) |"
             )
-    lines += ["", "## Evaluation curve", ""]
+    return lines
+
+
+def _evaluation_curve(evals: list[dict[str, str]]) -> list[str]:
+    """The run's evaluations up to the packaged step, one table row each (95% Wilson band)."""
+    lines: list[str] = []
     if evals:
         lines += [
             "| step | success | episodes | 95% Wilson | mean return |",
@@ -215,14 +235,12 @@ def provenance(
             )
     else:
         lines.append("The run made no evaluations (`eval_every`).")
-    if compare:
-        lines += [
-            "",
-            "Compared in `learning_curve.png`: "
-            + ", ".join(f"{k} (`{v}`)" for k, v in compare.items())
-            + ".",
-        ]
-    lines += [
+    return lines
+
+
+def _checkpoint_rows(history: list[dict[str, Any]]) -> list[str]:
+    """The table of the checkpoints the run holds: commit and training seconds of each."""
+    lines = [
         "",
         "## Checkpoints the run holds",
         "",
@@ -235,10 +253,42 @@ def provenance(
         for h in history
         if isinstance(h["step"], int)
     ]
+    return lines
+
+
+def provenance(
+    run_dir: Path, ckpt: Path, meta: dict[str, Any], data_sha: str | None, compare: dict[str, Path]
+) -> str:
+    """``PROVENANCE.md`` of the policy folder, written from the run's own files."""
+    from .checkpoint import checkpoint_to_resume
+    from .policy import CHECKSUMS, CheckpointError
+
+    step = int(meta["step"])
+    evals = _read_csv(run_dir / "eval_metrics.csv", step)
+    train = _read_csv(run_dir / "train_metrics.csv", step)
+    last = train[-1] if train else {}
+    history = _checkpoint_history(run_dir)
+    try:
+        is_latest = ckpt == checkpoint_to_resume(run_dir)
+    except CheckpointError:  # no (or a dangling) checkpoints/latest: --step named one
+        is_latest = False
+    total = next((h["train_seconds_total"] for h in history if h["step"] == step), None)
+    lines = _summary_lines(run_dir, ckpt, meta, data_sha, is_latest, total)
+    lines += _step_rows(step, last, evals)
+    lines += ["", "## Evaluation curve", ""]
+    lines += _evaluation_curve(evals)
+    if compare:
+        lines += [
+            "",
+            "Compared in `learning_curve.png`: "
+            + ", ".join(f"{k} (`{v}`)" for k, v in compare.items())
+            + ".",
+        ]
+    lines += _checkpoint_rows(history)
     lines += [
         "",
-        f"Every file here is listed in `{CHECKSUMS}` (`sha256sum -c {CHECKSUMS}`) and verified on load. "
-        "No training state is shipped.",
+        f"Every file here is listed in `{CHECKSUMS}` (`sha256sum -c {CHECKSUMS}`) and verified on "
+        "load. No training state is shipped.",
         "",
     ]
     return "\n".join(lines)
@@ -253,7 +303,8 @@ def package(
     compare: dict[str, str | Path] | None = None,
     label: str | None = None,
 ) -> Path:
-    """Write the policy folder ``out`` from ``run_dir``'s latest checkpoint (or ``step``'s); returns ``out``."""
+    """Write the policy folder ``out`` from ``run_dir``'s latest checkpoint (or
+    ``step``'s); returns ``out``."""
     from .checkpoint import checkpoint_to_resume
     from .policy import (
         POLICY_SPEC,
@@ -274,7 +325,8 @@ def package(
         raise CheckpointError(f"{ckpt}: no such checkpoint in {run_dir}")
     if out.exists() and not replace:
         raise FileExistsError(
-            f"{out} exists; pass --replace to replace it (the new folder is complete before the old goes)"
+            f"{out} exists; pass --replace to replace it (the new folder is complete before the "
+            "old goes)"
         )
     compare = {k: Path(v) for k, v in (compare or {}).items()}
     for name, d in compare.items():
@@ -284,7 +336,8 @@ def package(
         ckpt
     )  # verifies SHA256SUMS, the spec and the weights; returns the metadata
     data = Path(meta.get("config", {}).get("dataset") or "")
-    # the file's own hash where it is here, else the one the trainer recorded when it wrote the checkpoint
+    # the file's own hash where it is here, else the one the trainer recorded when it
+    # wrote the checkpoint
     data_sha = sha256_file(data) if str(data) and data.is_file() else meta.get("dataset_sha256")
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -320,8 +373,8 @@ def package(
 
 
 def install_folder(tmp: Path, out: Path) -> None:
-    """Move the complete folder ``tmp`` to ``out``, replacing an existing ``out`` by two renames: a kill
-    leaves the old folder or the new one, and at worst the old one under ``.<name>.old-*``."""
+    """Move the complete folder ``tmp`` to ``out``, replacing an existing ``out`` by two renames: a
+    kill leaves the old folder or the new one, and at worst the old one under ``.<name>.old-*``."""
     if out.exists():
         old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
         old.rmdir()

@@ -111,7 +111,8 @@ class CheckpointError(ValueError):
 
 @dataclass(frozen=True)
 class PolicySpec:
-    """Everything needed to rebuild the acting networks (sizes, ``sigma0``, ``l``, ``h``, flow steps)."""
+    """Everything needed to rebuild the acting networks (sizes, ``sigma0``,
+    ``l``, ``h``, flow steps)."""
 
     agent: str  # 'bc' | 'laser' (any variant)
     obs_dim: int
@@ -141,8 +142,10 @@ class PolicySpec:
     latent_scale: float = (
         0.0  # 'squashed_gaussian' (DSRL): z = sigma_z tanh(u), u ~ N(mu(s), sigma(s)^2)
     )
-    edit_scale: float = 0.0  # QAM-E: a = clip(a_flow + sigma_a tanh(u)), u ~ N(mu(s, a_flow), sigma^2); 0 -> no edit
-    base_prior: str = "gaussian"  # latent policy's base: 'gaussian' q_B = N(0, sigma0^2 I) | 'ball' U(B_l^d) (ReFORM)
+    # QAM-E: a = clip(a_flow + sigma_a tanh(u)), u ~ N(mu(s, a_flow), sigma^2); 0 -> no edit
+    edit_scale: float = 0.0
+    # latent policy's base: 'gaussian' q_B = N(0, sigma0^2 I) | 'ball' U(B_l^d) (ReFORM)
+    base_prior: str = "gaussian"
     rejection_q: str = (
         "mean"  # 'rejection': the candidates' score, the ensemble's 'mean' | 'min' (IFQL's code)
     )
@@ -240,11 +243,13 @@ class ChunkPolicy(nn.Module):
         self.latent_policy = (
             VelocityField(d, spec.obs_dim, spec.hidden_dims) if spec.latent_policy else None
         )  # v_pol(w, t; s)
-        # FQL's one-step policy mu_w(s, z) (eq. 51): acts alone; the decoder is its distillation target
+        # FQL's one-step policy mu_w(s, z) (eq. 51): acts alone; the decoder is
+        # its distillation target
         self.onestep = (
             OneStepPolicy(d, spec.obs_dim, spec.hidden_dims) if spec.acting == "one_step" else None
         )
-        # DSRL's latent policy: a squashed Gaussian over the N(0, I) decoder's latent, bounded by sigma_z
+        # DSRL's latent policy: a squashed Gaussian over the N(0, I) decoder's
+        # latent, bounded by sigma_z
         self.latent_actor = (
             GaussianActor(d, spec.obs_dim, spec.hidden_dims)
             if spec.acting == "squashed_gaussian"
@@ -256,7 +261,8 @@ class ChunkPolicy(nn.Module):
             if spec.acting == "rejection"
             else None
         )
-        # QAM-E's edit policy: a squashed Gaussian on (s, a_flow), scaled by sigma_a, added to the flow's chunk
+        # QAM-E's edit policy: a squashed Gaussian on (s, a_flow), scaled by sigma_a,
+        # added to the flow's chunk
         self.edit_actor = (
             GaussianActor(d, spec.obs_dim + d, spec.hidden_dims) if spec.edit_scale > 0 else None
         )
@@ -267,8 +273,8 @@ class ChunkPolicy(nn.Module):
         return euler_integrate(lambda x, t: self.decoder(x, t, s), z, self.spec.flow_steps)
 
     def latent_ode(self, w: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        """``mu_pol(w; s)``: the latent policy's flow map at ``t = 1`` (eq. 10); ReFORM integrates it
-        with the reflected Euler step (eq. 41)."""
+        """``mu_pol(w; s)``: the latent policy's flow map at ``t = 1`` (eq. 10); ReFORM integrates
+        it with the reflected Euler step (eq. 41)."""
         if self.spec.latent_map == "reflect":
             return reflected_euler_integrate(
                 lambda x, t: self.latent_policy(x, t, s),
@@ -318,14 +324,15 @@ class ChunkPolicy(nn.Module):
     def latent_from_noise(
         self, w: torch.Tensor, s: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The decoder's latent for noise ``w``: ``proj(mu_pol(w; s))`` with a latent policy, else ``w``
-        itself; and which rows needed projection."""
+        """The decoder's latent for noise ``w``: ``proj(mu_pol(w; s))`` with a latent policy, else
+        ``w`` itself; and which rows needed projection."""
         if self.latent_policy is None:
             return w, torch.zeros(w.shape[0], dtype=torch.bool, device=w.device)
         return self.to_ball(self.latent_ode(w, s))
 
     def act_from_noise(self, s: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The deterministic part of acting: flattened chunks ``(B, d)`` in [-1, 1] and the projected rows."""
+        """The deterministic part of acting: flattened chunks ``(B, d)`` in
+        [-1, 1] and the projected rows."""
         if self.onestep is not None:  # FQL: a = mu_w(s, w); ReFORM: a = mu_w(s, proj(mu_pol(w; s)))
             z, outside = self.latent_from_noise(w, s)
             return self.onestep(s, z).clamp(-1.0, 1.0), outside
@@ -348,18 +355,21 @@ class ChunkPolicy(nn.Module):
         return self.decode(z, s).clamp(-1.0, 1.0), outside
 
     def edited(self, s: torch.Tensor, a: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-        """QAM-E: ``clip(a + sigma_a tanh(mu + sigma eps))``, ``(mu, log sigma) = edit_actor(s, a)``."""
+        """QAM-E: ``clip(a + sigma_a tanh(mu + sigma eps))``,
+        ``(mu, log sigma) = edit_actor(s, a)``."""
         mu, log_std = self.edit_actor(torch.cat([s, a], -1))
         return (a + self.spec.edit_scale * torch.tanh(mu + log_std.exp() * eps)).clamp(-1.0, 1.0)
 
     def squashed_latent(self, s: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
-        """DSRL: ``z = sigma_z tanh(mu(s) + sigma(s) eps)``, ``eps ~ N(0, I)`` (``eps = 0``: ``sigma_z tanh(mu(s))``)."""
+        """DSRL: ``z = sigma_z tanh(mu(s) + sigma(s) eps)``, ``eps ~ N(0, I)``
+        (``eps = 0``: ``sigma_z tanh(mu(s))``)."""
         mu, log_std = self.latent_actor(s)
         return self.spec.latent_scale * torch.tanh(mu + log_std.exp() * eps)
 
     def rejection_sample(self, s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """Eq. 55: ``a* = argmax_i Qbar(s, a_i)``, ``a_i = clip(mu_dec(z_i; s))``, ``z_i`` the ``N`` rows
-        of ``w`` per state (``(B * N, d)``; all zeros in the deterministic mode: one candidate)."""
+        """Eq. 55: ``a* = argmax_i Qbar(s, a_i)``, ``a_i = clip(mu_dec(z_i; s))``, ``z_i`` the ``N``
+        rows of ``w`` per state (``(B * N, d)``; all zeros in the
+        deterministic mode: one candidate)."""
         b, n_cand = s.shape[0], w.shape[0] // s.shape[0]
         s_rep = s.repeat_interleave(n_cand, 0)
         a = self.decode(w, s_rep).clamp(-1.0, 1.0)
@@ -434,7 +444,8 @@ def write_checksums(directory: str | Path, names: list[str] | None = None) -> No
 
 def verify_checksums(directory: str | Path, required: tuple[str, ...] = ()) -> bool:
     """Check ``directory/SHA256SUMS``; ``False`` if the directory has none (a legacy folder). Raises
-    ``CheckpointError`` naming the first file that is missing or differs, or a required file not listed."""
+    ``CheckpointError`` naming the first file that is missing or differs, or a
+    required file not listed."""
     directory = Path(directory)
     manifest = directory / CHECKSUMS
     if not manifest.is_file():
@@ -460,8 +471,8 @@ def verify_checksums(directory: str | Path, required: tuple[str, ...] = ()) -> b
 def write_policy_files(
     directory: str | Path, policy: ChunkPolicy, metadata: dict[str, Any]
 ) -> None:
-    """Write ``policy.safetensors`` + ``policy.json`` into ``directory`` (each file atomically), then
-    ``SHA256SUMS`` over every file there."""
+    """Write ``policy.safetensors`` + ``policy.json`` into ``directory`` (each file atomically),
+    then ``SHA256SUMS`` over every file there."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
@@ -521,7 +532,8 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
         ) from None
     if not isinstance(doc, dict) or doc.get("format") != POLICY_FORMAT:
         raise CheckpointError(
-            f"{spec_path}: unknown format {doc.get('format') if isinstance(doc, dict) else None!r}, expected {POLICY_FORMAT!r}"
+            f"{spec_path}: unknown format "
+            f"{doc.get('format') if isinstance(doc, dict) else None!r}, expected {POLICY_FORMAT!r}"
         )
     try:
         spec = PolicySpec.from_json(doc["spec"])
@@ -532,7 +544,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
         raise CheckpointError(f"{weights_path}: sha256 mismatch (truncated or modified file)")
     try:
         tensors = load_file(str(weights_path), device=device)
-    except Exception as e:  # safetensors raises its own error types for bad headers
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own types for bad headers
         raise CheckpointError(
             f"{weights_path}: unreadable safetensors ({str(e).splitlines()[0]})"
         ) from None

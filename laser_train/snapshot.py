@@ -28,7 +28,8 @@ LOGS = ("train_metrics.csv", "eval_metrics.csv")
 
 
 def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> dict:
-    """Write the resumable minimum of ``run_dir`` (its latest checkpoint) to ``out``; returns SNAPSHOT.json's content."""
+    """Write the resumable minimum of ``run_dir`` (its latest checkpoint) to ``out``;
+    returns SNAPSHOT.json's content."""
     from .checkpoint import checkpoint_to_resume, read_train_spec
     from .package import install_folder
     from .policy import load_policy
@@ -39,7 +40,8 @@ def snapshot(run_dir: str | Path, out: str | Path, *, replace: bool = False) -> 
         raise ValueError(f"--out {out} is the run itself")
     if out.exists() and not replace:
         raise FileExistsError(
-            f"{out} exists; pass --replace to replace it (the new snapshot is complete before the old goes)"
+            f"{out} exists; pass --replace to replace it (the new snapshot is complete before the "
+            "old goes)"
         )
     ckpt = checkpoint_to_resume(run_dir)
     doc = read_train_spec(ckpt)  # verifies SHA256SUMS over the training state

@@ -8,7 +8,8 @@ Z95 = 1.959963984540054
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float | None, float | None]:
-    """Wilson score interval for a binomial proportion (95% by default); ``(None, None)`` if ``n == 0``."""
+    """Wilson score interval for a binomial proportion (95% by default);
+    ``(None, None)`` if ``n == 0``."""
     if n <= 0:
         return None, None
     p = successes / n

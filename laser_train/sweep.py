@@ -5,9 +5,10 @@
         [--workers K] [--address ray://host:10001]
     laser-train table sweeps/cube --paper         # Table 5 from the runs (laser_train.table)
 
-Each ``(agent, env, seed)`` is one run of the ordinary trainer in ``SWEEP_DIR/<env>/<agent>/seed<k>/``
-(the layout of ``laser-train train --out``: ``config.json``, ``*_metrics.csv``, ``checkpoints/``,
-``eval.json`` at the end), plus ``train.log`` with that run's output.
+Each ``(agent, env, seed)`` is one run of the ordinary trainer in
+``SWEEP_DIR/<env>/<agent>/seed<k>/`` (the layout of ``laser-train train --out``: ``config.json``,
+``*_metrics.csv``, ``checkpoints/``, ``eval.json`` at the end), plus
+``train.log`` with that run's output.
 
 * Where it runs. Without ``--address``, a private local Ray instance bound to the loopback
   interface, ``--workers`` CPUs (default: every core), one run per CPU. Each run is trained with
@@ -15,9 +16,9 @@ Each ``(agent, env, seed)`` is one run of the ordinary trainer in ``SWEEP_DIR/<e
   slower than two 1-thread runs) in a fresh worker process (a crash or a leak stays with its run).
   With ``--address``, the sweep connects to that cluster instead (``ray://host:port`` through Ray
   Client, or ``host:port`` / ``auto`` from a cluster node: Ray retries an unreachable GCS
-  address for minutes, so from outside the cluster use ``ray://``); its nodes need this project installed
-  and must see ``SWEEP_DIR`` and the datasets at the same absolute paths (a shared filesystem).
-  ``--workers`` then caps the runs in flight (default: the cluster's CPUs).
+  address for minutes, so from outside the cluster use ``ray://``); its nodes need this project
+  installed and must see ``SWEEP_DIR`` and the datasets at the same absolute paths (a shared
+  filesystem). ``--workers`` then caps the runs in flight (default: the cluster's CPUs).
 * Datasets are resolved once per dataset, before any run starts, by the trainer's rule
   (``laser_train.data.load``): ``--set dataset=PATH`` for every env, else
   ``~/.ogbench/data/<dataset>-v0.npz``. A missing dataset is NOT generated behind the user's
@@ -61,7 +62,8 @@ SWEEP_FILE = "sweep.json"
 LOG_FILE = "train.log"
 # fields the sweep's own flags decide for every run; --set must not contradict them
 RESERVED = ("agent", "env", "seed", "out", "preset", "steps")
-# what the trainer writes into a run directory before its first checkpoint (removed before a fresh start)
+# what the trainer writes into a run directory before its first checkpoint (removed
+# before a fresh start)
 _LEFTOVERS = (
     "config.json",
     "train_metrics.csv",
@@ -80,7 +82,8 @@ class RunKey:
 
     @property
     def rel(self) -> str:
-        """``<env>/<agent>/seed<k>``: the run directory relative to SWEEP_DIR, and its key in sweep.json."""
+        """``<env>/<agent>/seed<k>``: the run directory relative to
+        SWEEP_DIR, and its key in sweep.json."""
         return f"{self.env}/{self.agent}/seed{self.seed}"
 
 
@@ -126,7 +129,8 @@ def plan_action(run_dir: Path, steps: int) -> str:
 
 
 def resolve_datasets(envs: list[str], dataset: str | None) -> dict[str, str]:
-    """``{env: absolute dataset path}``, resolved once per dataset file (DatasetError if missing)."""
+    """``{env: absolute dataset path}``, resolved once per dataset file
+    (DatasetError if missing)."""
     from .data.load import resolve_dataset_path, split_task_name
 
     by_file: dict[str, str] = {}
@@ -140,7 +144,8 @@ def resolve_datasets(envs: list[str], dataset: str | None) -> dict[str, str]:
 
 
 def one_line(e: BaseException, limit: int = 400) -> str:
-    """An exception as one line: ``Type: message`` (whitespace collapsed, at most ``limit`` chars)."""
+    """An exception as one line: ``Type: message`` (whitespace collapsed,
+    at most ``limit`` chars)."""
     text = " ".join(f"{type(e).__name__}: {e}".split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -217,8 +222,8 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     }
     with _output_to(out / LOG_FILE) as log:
         print(
-            f"=== laser-train sweep: {task['action']} {task['agent']} {task['env']} seed {task['seed']} "
-            f"({time.strftime('%Y-%m-%d %H:%M:%S')})",
+            f"=== laser-train sweep: {task['action']} {task['agent']} {task['env']} seed "
+            f"{task['seed']} ({time.strftime('%Y-%m-%d %H:%M:%S')})",
             flush=True,
         )
         try:
@@ -496,6 +501,21 @@ def _dispatch(
         save()
 
 
+def _sweep_doc(
+    command: dict[str, Any], datasets: dict[str, str], runs: dict[str, dict]
+) -> dict[str, Any]:
+    """sweep.json's document: the command's arguments, the dataset file of each dataset name and
+    the runs (``runs`` itself, so the document follows their status)."""
+    from .data.load import split_task_name
+
+    return {
+        "format": FORMAT,
+        "command": command,
+        "datasets": {split_task_name(e)[0]: p for e, p in datasets.items()},
+        "runs": runs,
+    }
+
+
 def sweep(
     agents: list[str],
     envs: list[str],
@@ -519,23 +539,17 @@ def sweep(
     keys = grid(agents, envs, seeds)
     old = _read_json(root / SWEEP_FILE) or {}
     runs, tasks = _plan_runs(root, keys, old, steps, preset, sets, datasets)
-    from .data.load import split_task_name
-
-    doc: dict[str, Any] = {
-        "format": FORMAT,
-        "command": {
-            "agents": agents,
-            "envs": envs,
-            "seeds": seeds,
-            "preset": preset,
-            "steps": steps,
-            "set": list(sets),
-            "address": address,
-            "workers": workers,
-        },
-        "datasets": {split_task_name(e)[0]: p for e, p in datasets.items()},
-        "runs": runs,
+    command = {
+        "agents": agents,
+        "envs": envs,
+        "seeds": seeds,
+        "preset": preset,
+        "steps": steps,
+        "set": list(sets),
+        "address": address,
+        "workers": workers,
     }
+    doc = _sweep_doc(command, datasets, runs)
 
     def save() -> None:
         doc["updated_unix"] = time.time()
@@ -547,7 +561,10 @@ def sweep(
 
     in_grid = {k.rel for k in keys}
     progress = Progress(len(keys), 1, stream)
-    grid_runs = lambda: {k: r for k, r in runs.items() if k in in_grid}  # noqa: E731
+
+    def grid_runs() -> dict[str, dict]:
+        return {k: r for k, r in runs.items() if k in in_grid}
+
     save()
     if not tasks:
         progress.show(grid_runs(), "nothing to train")
@@ -617,7 +634,8 @@ def _cmd(args: argparse.Namespace) -> int:
         )
     except KeyboardInterrupt:
         print(
-            "laser-train: interrupted; rerun the same command to resume (finished runs are skipped)",
+            "laser-train: interrupted; rerun the same command to resume (finished runs are "
+            "skipped)",
             file=sys.stderr,
         )
         return 130
@@ -669,6 +687,7 @@ def add_parser(sub) -> None:
         "--workers",
         type=int,
         default=0,
-        help="runs at once (local: the CPUs Ray gets; default every core; cluster: default its CPUs)",
+        help="runs at once (local: the CPUs Ray gets; default every core; cluster: default its "
+        "CPUs)",
     )
     s.set_defaults(func=_cmd)

@@ -48,9 +48,9 @@ DISPLAY = {
 }
 BOLD_FRACTION = 0.95
 
-# Table 5 of the paper ("Full results on 40 OGBench tasks"), row by row as printed: success rate in %,
-# "mean±std" over 3 seeds x 50 episodes, columns PAPER_AGENTS (FQL QAM QAM-E IFQL DSRL ReFORM LASER),
-# "*" = printed in bold. Task names without "-singletask", as in the paper.
+# Table 5 of the paper ("Full results on 40 OGBench tasks"), row by row as printed: success rate in
+# %, "mean±std" over 3 seeds x 50 episodes, columns PAPER_AGENTS (FQL QAM QAM-E IFQL DSRL ReFORM
+# LASER), "*" = printed in bold. Task names without "-singletask", as in the paper.
 _TABLE5_ROWS: dict[str, str] = {
     "antmaze-large-navigate-task1-v0": "64±45 96±3* 93±2* 79±13 90±3 91±2 95±1*",
     "antmaze-large-navigate-task2-v0": "31±43 60±42 94±3* 65±5 81±5 78±2 89±2*",
@@ -112,7 +112,8 @@ class PaperCell:
 
 
 def singletask_name(task: str) -> str:
-    """The paper's ``cube-single-play-task1-v0`` -> OGBench's ``cube-single-play-singletask-task1-v0``."""
+    """The paper's ``cube-single-play-task1-v0`` -> OGBench's
+    ``cube-single-play-singletask-task1-v0``."""
     base, rest = task.rsplit("-task", 1)
     return f"{base}-singletask-task{rest}"
 
@@ -138,7 +139,8 @@ PAPER_TABLE5: dict[str, dict[str, PaperCell]] = {
 
 
 def bold_flags(means: dict[str, float]) -> dict[str, bool]:
-    """Table 5's rule: bold where the mean is at least 95% of the row's best (all bold if the best is 0)."""
+    """Table 5's rule: bold where the mean is at least 95% of the row's best
+    (all bold if the best is 0)."""
     if not means:
         return {}
     best = max(means.values())
@@ -209,7 +211,8 @@ def read_eval_rows(run_dir: Path) -> list[tuple[int, float, int]]:
 
 
 def run_result(run_dir: Path) -> tuple[float, int, int, bool] | None:
-    """``(final success rate, step, episodes, partial)`` of one run, or None if it has no evaluation."""
+    """``(final success rate, step, episodes, partial)`` of one run, or
+    None if it has no evaluation."""
     try:
         ev = json.loads((run_dir / "eval.json").read_text())
     except (OSError, ValueError):
@@ -234,7 +237,8 @@ def _order(items, preferred) -> list:
 
 
 def collect(sweep_dir: str | Path) -> Results:
-    """Every ``<env>/<agent>/seed<k>/`` under ``sweep_dir`` with an evaluation; ValueError if none."""
+    """Every ``<env>/<agent>/seed<k>/`` under ``sweep_dir`` with an
+    evaluation; ValueError if none."""
     root = Path(sweep_dir)
     if not root.is_dir():
         raise ValueError(f"{root}: no such directory")
@@ -312,15 +316,16 @@ def _render_markdown(results: Results, paper: bool) -> str:
     seeds = [c.n for c in all_cells]
     episodes = [e for c in all_cells for e in c.episodes]
     lines = [
-        "Final success rate (%), mean ± std over seeds; **bold**: at or above 95% of the best mean of the row "
-        "(Table 5's rule; ours among our agents).",
+        "Final success rate (%), mean ± std over seeds; **bold**: at or above 95% of the best "
+        "mean of the row (Table 5's rule; ours among our agents).",
         "",
-        f"Ours: {_span(steps)} gradient steps, {_span(seeds)} seed(s) x {_span(episodes)} evaluation episodes.",
+        f"Ours: {_span(steps)} gradient steps, {_span(seeds)} seed(s) x {_span(episodes)} "
+        "evaluation episodes.",
     ]
     if paper:
         lines.append(
-            f"Paper (Table 5): {PAPER_STEPS:,} gradient steps, {PAPER_SEEDS} seeds x {PAPER_EPISODES} "
-            f"evaluation episodes; bold as printed there."
+            f"Paper (Table 5): {PAPER_STEPS:,} gradient steps, {PAPER_SEEDS} seeds x "
+            f"{PAPER_EPISODES} evaluation episodes; bold as printed there."
         )
     lines.append("")
     header = ["task", "seeds", "steps"]
@@ -431,8 +436,8 @@ def _render_csv(results: Results, paper: bool) -> str:
 
 
 def curve(cell: Cell) -> tuple[list[int], list[float], list[float], list[int]]:
-    """``(steps, mean, std, n)`` of the evaluation success (fractions) over the cell's seeds, at every
-    step any seed evaluated (mean and std over the seeds that did)."""
+    """``(steps, mean, std, n)`` of the evaluation success (fractions) over the cell's seeds, at
+    every step any seed evaluated (mean and std over the seeds that did)."""
     by_step: dict[int, list[float]] = {}
     for run_dir in cell.run_dirs:
         for step, rate, _ in read_eval_rows(run_dir):
@@ -447,7 +452,8 @@ def curve(cell: Cell) -> tuple[list[int], list[float], list[float], list[int]]:
 
 
 def write_curves(sweep_dir: str | Path, results: Results | None = None) -> list[Path]:
-    """``SWEEP_DIR/curves_<env>.png`` per task: success (%) vs step per agent, mean ± std over seeds."""
+    """``SWEEP_DIR/curves_<env>.png`` per task: success (%) vs step per
+    agent, mean ± std over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")

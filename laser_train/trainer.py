@@ -62,7 +62,8 @@ RESUMABLE_CHANGES = {
 
 
 class TrainingStopped(Exception):
-    """A run stopped by a signal after writing the checkpoint of ``step`` (``--resume`` continues it)."""
+    """A run stopped by a signal after writing the checkpoint of ``step``
+    (``--resume`` continues it)."""
 
     def __init__(self, signum: int, step: int, checkpoint: Path):
         self.signum, self.step, self.checkpoint = signum, step, checkpoint
@@ -78,8 +79,9 @@ class _StopRequest:
 
 @contextmanager
 def _stop_signals(enabled: bool, agent_name: str) -> Iterator[_StopRequest]:
-    """While training, turn the first SIGINT/SIGTERM into a request to stop at the next step boundary;
-    the second one gets the default behaviour (stop now). Only the main thread can own signals."""
+    """While training, turn the first SIGINT/SIGTERM into a request to stop at the next step
+    boundary; the second one gets the default behaviour (stop now). Only the
+    main thread can own signals."""
     request = _StopRequest()
     if not enabled or threading.current_thread() is not threading.main_thread():
         yield request
@@ -95,8 +97,8 @@ def _stop_signals(enabled: bool, agent_name: str) -> Iterator[_StopRequest]:
             return
         request.signum = signum
         print(
-            f"[{agent_name}] {signal.Signals(signum).name}: stopping after this step with a checkpoint "
-            f"(send it again to stop at once, keeping the previous checkpoint)",
+            f"[{agent_name}] {signal.Signals(signum).name}: stopping after this step with a "
+            "checkpoint (send it again to stop at once, keeping the previous checkpoint)",
             file=sys.stderr,
             flush=True,
         )
@@ -125,8 +127,8 @@ def trim_log(src: Path, dst: Path, until_step: int) -> tuple[list[str] | None, i
 
 
 def complete_log_rows(path: Path, until_step: int) -> tuple[list[str] | None, list[dict[str, str]]]:
-    """The header and the complete rows of a metrics CSV up to ``until_step``; a row cut short (a kill
-    or a full disk mid-write) or with an unreadable step is left out, never half-kept."""
+    """The header and the complete rows of a metrics CSV up to ``until_step``; a row cut short (a
+    kill or a full disk mid-write) or with an unreadable step is left out, never half-kept."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         rows = []
@@ -163,8 +165,8 @@ class CsvLog:
 
 
 def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None:
-    # A checkpoint written before a field existed ran with that field's default (every field was added
-    # with the default that keeps the old behaviour): fill it in and resolve, then compare.
+    # A checkpoint written before a field existed ran with that field's default (every field was
+    # added with the default that keeps the old behaviour): fill it in and resolve, then compare.
     saved = upgrade_config_dict(saved)
     missing = [k for k in cfg.to_json() if k not in saved]
     if missing:
@@ -179,7 +181,8 @@ def _check_resume_config(saved: dict[str, Any], cfg: Config, ckpt: Path) -> None
     if diffs:
         k = diffs[0]
         raise CheckpointError(
-            f"{ckpt}: cannot resume with a different {k} (checkpoint {saved.get(k)!r}, now {cfg.to_json()[k]!r})"
+            f"{ckpt}: cannot resume with a different {k} (checkpoint {saved.get(k)!r}, now "
+            f"{cfg.to_json()[k]!r})"
         )
 
 
@@ -197,7 +200,8 @@ def train(
     (``TrainingStopped``); for a process's main thread only (the CLI).
     ``accept_data_change``: resume although the dataset file is not the one the run trained on
     (a regeneration that came out different on another CPU); it must have the same size, and every
-    later checkpoint records the files the run trained on and from which step (``dataset_history``)."""
+    later checkpoint records the files the run trained on and from which
+    step (``dataset_history``)."""
     cfg = cfg.resolved()
     run_dir = Path(cfg.out)
     if resume:
@@ -276,16 +280,16 @@ def _dataset_history(
     if trained_on and trained_on != data_sha:
         if not accept_data_change:
             raise CheckpointError(
-                f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the run "
-                f"trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
-                "with the same `laser-data generate` command and seed on a CPU like the one "
-                "that made it gives it), or pass --accept-data-change to go on with this one"
+                f"--resume: {cfg.dataset or cfg.env}'s dataset has sha256 {data_sha[:16]}…, the "
+                f"run trained on {trained_on[:16]}… ({ckpt}); put that file back (regenerating it "
+                "with the same `laser-data generate` command and seed on a CPU like the one that "
+                "made it gives it), or pass --accept-data-change to go on with this one"
             )
         step = int(spec.get("step", 0))
         history = [*history, {"sha256": data_sha, "from_step": step}]
         print(
-            f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step {step}; "
-            f"it goes on with {data_sha[:16]}… (recorded in every later checkpoint)",
+            f"[{cfg.agent}] --accept-data-change: the run trained on {trained_on[:16]}… until step "
+            f"{step}; it goes on with {data_sha[:16]}… (recorded in every later checkpoint)",
             file=sys.stderr,
             flush=True,
         )
@@ -411,18 +415,12 @@ def _finish(
     return result
 
 
-def _train(
-    cfg: Config,
-    ckpt: Path | None,
-    progress: bool | None,
-    threads: int,
-    stop: _StopRequest | None = None,
-    accept_data_change: bool = False,
-) -> dict[str, Any]:
-    run_dir = Path(cfg.out)
-    _announce(cfg, threads)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
+def _start_run(
+    cfg: Config, ckpt: Path | None, accept_data_change: bool
+) -> tuple[Any, ChunkSampler, Any, int, float, str, list[dict[str, Any]]]:
+    """The env, the sampler and the agent of a run, restored from ``ckpt`` when it resumes: returns
+    ``(env, sampler, agent, start step, earlier training seconds, dataset sha256, dataset
+    history)``."""
     # the data a run trains on is part of the run: a resume on another file (a regenerated one that
     # came out different, another task's) would silently train a different run
     data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
@@ -435,11 +433,12 @@ def _train(
     )
     agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
     start, earlier_s = _resume_state(cfg, ckpt, spec, agent, sampler)
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
-    logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
+    return env, sampler, agent, start, earlier_s, data_sha, history
 
-    show = sys.stderr.isatty() if progress is None else progress
-    bar = tqdm(
+
+def _progress_bar(cfg: Config, start: int, show: bool) -> tqdm:
+    """The step progress bar (``show=False``: disabled, the run prints a line every 30 s)."""
+    return tqdm(
         total=cfg.steps,
         initial=start,
         disable=not show,
@@ -447,13 +446,68 @@ def _train(
         unit="it",
         desc=f"{cfg.agent}{'/' + cfg.variant if cfg.agent == 'laser' else ''}",
     )
+
+
+def _write_checkpoint(
+    cfg: Config,
+    step: int,
+    agent,
+    sampler: ChunkSampler,
+    provenance: dict[str, Any],
+    t0: float,
+    earlier_s: float,
+) -> Path:
+    """Checkpoint ``step`` with its provenance (commit, dataset) and training seconds, then prune
+    the older ones (``keep_every``); returns the checkpoint's path."""
+    run_dir = Path(cfg.out)
+    written = save_checkpoint(
+        run_dir,
+        step,
+        agent,
+        sampler_state=sampler.get_state(),
+        extra={
+            **provenance,
+            "train_seconds": time.time() - t0,
+            "train_seconds_total": earlier_s + time.time() - t0,
+        },
+    )
+    if cfg.keep_every:
+        prune_checkpoints(run_dir, cfg.keep_every, newest=step)
+    return written
+
+
+def _train(
+    cfg: Config,
+    ckpt: Path | None,
+    progress: bool | None,
+    threads: int,
+    stop: _StopRequest | None = None,
+    accept_data_change: bool = False,
+) -> dict[str, Any]:
+    run_dir = Path(cfg.out)
+    _announce(cfg, threads)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    env, sampler, agent, start, earlier_s, data_sha, history = _start_run(
+        cfg, ckpt, accept_data_change
+    )
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
+    logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
+
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = _progress_bar(cfg, start, show)
     from .checkpoint import git_commit
 
-    code = git_commit()  # the code this process runs, whatever the checkout moves to meanwhile
+    # the code this process runs, whatever the checkout moves to meanwhile
+    provenance = {
+        "git_commit": git_commit(),
+        "dataset_sha256": data_sha,
+        "dataset_history": history,
+    }
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
-    # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on the
-    # device between two log rows and logged as the fraction of those steps (`<event>_frac`)
+    # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on
+    # the device between two log rows and logged as the fraction of those steps (`<event>_frac`)
     events: dict[str, torch.Tensor] = {}
     event_steps = 0
     for step in range(start + 1, cfg.steps + 1):
@@ -495,21 +549,7 @@ def _train(
                 f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}"
             )
         if saving or (stop is not None and stop.signum is not None):
-            written = save_checkpoint(
-                run_dir,
-                step,
-                agent,
-                sampler_state=sampler.get_state(),
-                extra={
-                    "git_commit": code,
-                    "dataset_sha256": data_sha,
-                    "dataset_history": history,
-                    "train_seconds": time.time() - t0,
-                    "train_seconds_total": earlier_s + time.time() - t0,
-                },
-            )
-            if cfg.keep_every:
-                prune_checkpoints(run_dir, cfg.keep_every, newest=step)
+            written = _write_checkpoint(cfg, step, agent, sampler, provenance, t0, earlier_s)
             if stop is not None and stop.signum is not None:
                 bar.close()
                 logs.close()

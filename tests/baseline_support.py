@@ -1,4 +1,5 @@
-"""Shared by the baselines' tests: a small agent of any kind on cube-single's task and a toy batch."""
+"""Shared by the baselines' tests: a small agent of
+any kind on cube-single's task and a toy batch."""
 
 from __future__ import annotations
 

@@ -308,7 +308,8 @@ def test_bad_applied_action_is_counted_and_warned(tmp_path, enc, capsys):
 
 def test_applied_actions_compared_when_the_chunk_is_logged_after_its_step(tmp_path, enc, capsys):
     """DDS may hand the recorder the bridge's step before the policy's chunk (seen on the DDS
-    backend): those steps are compared once the chunk comes, not reported as chunks not in the bag."""
+    backend): those steps are compared once the chunk comes, not reported as chunks not in the
+    bag."""
     truth = write_rollout_bag(
         tmp_path / "late", EPISODES[:2], encoder=enc, chunks_after_first_step=True
     )

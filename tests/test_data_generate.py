@@ -41,7 +41,8 @@ def _run(tmp, name='cube-single-play', episodes=2, seed=0, workers=1, val=1, max
 
 
 def test_full_episode_layout_and_ogbench_load(tmp_path):
-    """One full 1001-step episode (+1 val): OGBench's file layout, 1000 transitions after loading."""
+    """One full 1001-step episode (+1 val): OGBench's
+    file layout, 1000 transitions after loading."""
     train, val = _run(tmp_path, episodes=1, val=1)
     raw = np.load(train, allow_pickle=False)
     assert sorted(raw.files) == ['actions', 'observations', 'qpos', 'qvel', 'terminals']

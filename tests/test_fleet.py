@@ -13,10 +13,16 @@ import signal
 import numpy as np
 import torch
 
-from test_nodes import ENV_NAME, diag_values, harness, ns, policy_dir, time_msg  # noqa: F401
+import test_nodes
+from test_nodes import ENV_NAME, diag_values, ns, time_msg
 
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import BRIDGE_MODULE, POLICY_MODULE, Child, node_command, robot_remaps
+
+# test_nodes' fixtures, shared: bound by assignment so the tests' parameters of the same name
+# are the fixtures, not redefinitions of an import
+harness = test_nodes.harness
+policy_dir = test_nodes.policy_dir
 
 
 def reference(policy_dir, seed: int, observations) -> list[np.ndarray]:  # noqa: ANN001
@@ -234,8 +240,8 @@ def test_a_bad_observation_on_one_robot_leaves_the_others_untouched(harness, pol
 
 def test_fleet_of_bridges_reproduces_each_robots_in_process_evaluation(harness, policy_dir):
     """Two sim_bridge_node processes side by side (robot_remaps) and a fleet node of three robots
-    (the third never connects: each bridge waits for its own robot's readers only), lockstep, on
-    the backend under test (rclpy by default): each robot's episode is evaluate()'s with its seed."""
+    (the third never connects: each bridge waits for its own robot's readers only), lockstep, on the
+    backend under test (rclpy by default): each robot's episode is evaluate()'s with its seed."""
     from laser_train.evaluate import evaluate
     from laser_train.policy import load_policy
 

@@ -21,22 +21,22 @@ from laser_train.flows import (
 @pytest.mark.parametrize("d", [1, 2, 5, 25])
 def test_uniform_ball_sampler_radial_cdf_and_isotropy(d):
     torch.manual_seed(0)
-    l = ball_radius(d)
-    assert l == pytest.approx(math.sqrt(d))
-    z = sample_uniform_ball(20_000, d, l)
+    radius = ball_radius(d)
+    assert radius == pytest.approx(math.sqrt(d))
+    z = sample_uniform_ball(20_000, d, radius)
     r = z.norm(dim=-1)
-    assert r.max() <= l * (1 + 1e-6)
-    assert kstest(r.double().numpy(), lambda x: (x / l) ** d).statistic < 0.015
-    assert z.mean(0).abs().max() < 0.05 * l
+    assert r.max() <= radius * (1 + 1e-6)
+    assert kstest(r.double().numpy(), lambda x: (x / radius) ** d).statistic < 0.015
+    assert z.mean(0).abs().max() < 0.05 * radius
 
 
 @pytest.mark.parametrize("d", [2, 5, 25])
 def test_base_sigma0_puts_mass_p_inside_the_ball(d):
-    l = ball_radius(d)
-    s0 = base_sigma0(d, l, 0.999)
-    assert s0 == pytest.approx(l / math.sqrt(chi2.ppf(0.999, d)))
-    assert chi2.cdf((l / s0) ** 2, d) == pytest.approx(0.999)
-    assert base_sigma0(d, l, 0.9) > s0
+    radius = ball_radius(d)
+    s0 = base_sigma0(d, radius, 0.999)
+    assert s0 == pytest.approx(radius / math.sqrt(chi2.ppf(0.999, d)))
+    assert chi2.cdf((radius / s0) ** 2, d) == pytest.approx(0.999)
+    assert base_sigma0(d, radius, 0.9) > s0
 
 
 def test_projection_and_tanh_squash():

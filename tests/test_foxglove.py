@@ -191,7 +191,8 @@ try:
         s = DiagnosticArray()
         s.header.stamp.sec, s.header.stamp.nanosec = k, 1000 * k
         s.header.frame_id = 'sim'
-        s.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name='test/step', message=f'step {k}',
+        s.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name='test/step',
+                                     message=f'step {k}',
                                      values=[KeyValue(key='k', value=str(k))])]
         step.publish(s)
         e = PointStamped()

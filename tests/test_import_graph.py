@@ -44,7 +44,8 @@ def _modules() -> dict[str, Path]:
 
 
 def _imported_names(module: str, path: Path, tree: ast.AST) -> set[str]:
-    """Every dotted name an import in ``tree`` asks for (``from a import b`` -> ``a.b`` and ``a``)."""
+    """Every dotted name an import in ``tree`` asks
+    for (``from a import b`` -> ``a.b`` and ``a``)."""
     package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
     names: set[str] = set()
     for node in ast.walk(tree):

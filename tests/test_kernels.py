@@ -90,7 +90,8 @@ def test_networks_fused_equal_eager_in_fp32():
 
 
 def test_double_backward_falls_back_to_exact_aten():
-    """``bptt`` differentiates a divergence (create_graph): the fused layer must stay exact there."""
+    """``bptt`` differentiates a divergence (create_graph):
+    the fused layer must stay exact there."""
     torch.manual_seed(0)
     mlp = MLP(4, 4, (16,))
     x = torch.randn(8, 4, requires_grad=True)
@@ -116,7 +117,8 @@ def test_use_is_scoped():
 
 def test_kernels_split_rows_across_threads_with_the_same_results():
     """Built with OpenMP (else ATen's header-only ``parallel_for`` runs serially and a second core
-    sits idle), and 2 threads give the 1-thread forward bit for bit and the gradients to rounding."""
+    sits idle), and 2 threads give the 1-thread forward bit for bit and the gradients to
+    rounding."""
     assert kernels.multithreaded()
     g = torch.Generator().manual_seed(2)
     x = torch.randn(8, 300, 64, generator=g)

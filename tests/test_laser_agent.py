@@ -279,7 +279,8 @@ BANDIT_MODES = torch.tensor([[0.6, 0.6], [-0.6, -0.2]])
 
 
 def bandit_batch(b: int) -> dict[str, torch.Tensor]:
-    """One-step task: behaviour is bimodal, the rarer mode (30%) pays 1, the other 0; no bootstrap."""
+    """One-step task: behaviour is bimodal, the rarer
+    mode (30%) pays 1, the other 0; no bootstrap."""
     k = (torch.rand(b) > 0.3).long()
     a = (BANDIT_MODES[k] + 0.05 * torch.randn(b, 2)).clamp(-1, 1)
     return {
@@ -295,11 +296,11 @@ def bandit_batch(b: int) -> dict[str, torch.Tensor]:
 
 @pytest.mark.slow
 def test_laser_picks_the_rewarded_mode_and_stays_in_support():
-    """End to end on a bandit. With the default per-sample p90 norm clipping the policy first picks the
-    rewarded mode, then drifts back towards the behaviour once fewer than 10% of the terminal
+    """End to end on a bandit. With the default per-sample p90 norm clipping the policy first picks
+    the rewarded mode, then drifts back towards the behaviour once fewer than 10% of the terminal
     adjoints carry signal (they are all clipped to the uninformative p90 norm); without clipping it
-    holds. Measured (seed 0): 'off' rewarded mode 0.98-0.99, off-support 0.03-0.11; 'norm' rewarded 0.97 at
-    1.2k steps, 0.58 at 2.4k, 0.41 at 3k."""
+    holds. Measured (seed 0): 'off' rewarded mode 0.98-0.99, off-support 0.03-0.11; 'norm' rewarded
+    0.97 at 1.2k steps, 0.58 at 2.4k, 0.41 at 3k."""
     torch.manual_seed(0)
     cfg = make_config(
         "cpu", horizon=1, rho=0.0, hidden_dims=(64, 64), num_critics=2, lr=1e-3, reward_clip="off"

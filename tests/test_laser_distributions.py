@@ -48,16 +48,17 @@ def set_lr(agent: LaserAgent, lr: float) -> None:
 
 
 def radial_ks(z: torch.Tensor, radius: float) -> float:
-    """KS distance between the radii of ``z`` and the uniform ball's radial CDF ``(r/l)^d`` (1 beyond l)."""
+    """KS distance between the radii of ``z`` and the
+    uniform ball's radial CDF ``(r/l)^d`` (1 beyond l)."""
     d = z.shape[-1]
     return float(
         kstest(z.norm(dim=-1).double().numpy(), lambda r: ((r / radius) ** d).clip(0, 1)).statistic
     )
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # base flow q_B -> q_L
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 
 def train_base(d: int, hidden, steps: int, seed: int = 0, precision: str = "fp32") -> LaserAgent:
@@ -75,7 +76,8 @@ def train_base(d: int, hidden, steps: int, seed: int = 0, precision: str = "fp32
 
 @pytest.fixture(scope="module")
 def base_flows(precision) -> dict[int, LaserAgent]:
-    """d = 2 (also the adjoint-matching tests' base): 2 x 64, 1.5k steps; d = 5: 3 x 64, 2.5k steps."""
+    """d = 2 (also the adjoint-matching tests' base):
+    2 x 64, 1.5k steps; d = 5: 3 x 64, 2.5k steps."""
     return {
         2: train_base(2, HIDDEN, 1500, precision=precision),
         5: train_base(5, (64, 64, 64), 2500, precision=precision),
@@ -95,7 +97,8 @@ def test_base_flow_radial_cdf_is_uniform_ball(base_flows, d):
     outside = float((z10.norm(dim=-1) > radius).float().mean())
     far = float(z10.norm(dim=-1).max() / radius)
     print(
-        f"\nbase flow d={d}: KS(10 steps) {ks10:.3f}  KS(100 steps) {ks100:.3f}  KS(q_B itself) {ks_gauss:.3f}  "
+        f"\nbase flow d={d}: KS(10 steps) {ks10:.3f}  KS(100 steps) {ks100:.3f}  "
+        f"KS(q_B itself) {ks_gauss:.3f}  "
         f"outside {outside:.3f}  max |z|/l {far:.3f}"
     )
     # a prototype measured 0.18 (d=2) / 0.24 (d=5) with 10 steps, 0.07 with 100; q_B 0.57/0.77
@@ -105,9 +108,9 @@ def test_base_flow_radial_cdf_is_uniform_ball(base_flows, d):
     assert outside < 0.05 and far < 1.15
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # decoder: eq. 8 on a bimodal toy
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 MODES = torch.tensor([[0.5, 0.5], [-0.5, -0.4]])
 MODE0_WEIGHT, MODE_STD = 0.7, 0.05
@@ -140,7 +143,8 @@ def test_decoder_reproduces_bimodal_actions(precision_):
     means = [x[k == j].mean(0) for j in (0, 1)]
     between = float((dist.min(-1).values > 0.2).float().mean())
     print(
-        f"\ndecoder: mode weight {w0:.3f} (data {MODE0_WEIGHT}), means {[m.tolist() for m in means]}, "
+        f"\ndecoder: mode weight {w0:.3f} (data {MODE0_WEIGHT}), "
+        f"means {[m.tolist() for m in means]}, "
         f"between modes {between:.3f}"
     )
     assert abs(w0 - MODE0_WEIGHT) < 0.05
@@ -149,9 +153,9 @@ def test_decoder_reproduces_bimodal_actions(precision_):
     assert between < 0.15
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # adjoint matching alone: fixed analytic Q on the 2-D ball
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 Q_MEANS = torch.tensor([[0.55, 0.55], [-0.65, -0.35]])
 Q_WEIGHTS = torch.tensor([0.6, 0.4])
@@ -209,7 +213,8 @@ def train_adjoint_matching(
     seed: int = 1,
     **cfg,
 ) -> LaserAgent:
-    """Only the latent policy, only the adjoint-matching loss, with ``Q(proj(w))`` as the latent Q."""
+    """Only the latent policy, only the adjoint-matching
+    loss, with ``Q(proj(w))`` as the latent Q."""
     torch.manual_seed(seed)
     agent = toy_agent(
         2,
@@ -242,8 +247,9 @@ def train_adjoint_matching(
 def tilt_figures(
     agent: LaserAgent, base_agent: LaserAgent, alpha: float, n: int = 8000
 ) -> dict[str, float]:
-    """Policy samples (acting path: ODE of v_pol from q_B, proj) against (i) the learned base's tilt by
-    self-normalised importance weights on 50k base samples, (ii) the grid integral over the true ball."""
+    """Policy samples (acting path: ODE of v_pol from q_B, proj) against (i) the learned base's tilt
+    by self-normalised importance weights on 50k base samples, (ii) the grid integral over the true
+    ball."""
     radius = agent.spec.ball_radius
     torch.manual_seed(2)
     with torch.no_grad():

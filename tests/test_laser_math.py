@@ -38,7 +38,7 @@ def small_agent(variant="adjoint", obs_dim=3, action_dim=2, horizon=2, **cfg) ->
     return LaserAgent(c, obs_dim, action_dim)
 
 
-# -- schedule and forward SDE ------------------------------------------------------------------------
+# -- schedule and forward SDE ----------------------------------------------------------------------
 
 
 def test_memoryless_schedule_by_hand():
@@ -87,7 +87,7 @@ def test_policy_paths_equal_step_by_step_rollouts():
     assert ws.shape == (n, b, d)
 
 
-# -- lean adjoint --------------------------------------------------------------------------------------
+# -- lean adjoint ----------------------------------------------------------------------------------
 
 
 def _linear_field(a0: np.ndarray, a1: np.ndarray):
@@ -98,10 +98,10 @@ def _linear_field(a0: np.ndarray, a1: np.ndarray):
 
 @pytest.mark.parametrize("time_dependent", [False, True])
 def test_lean_adjoint_is_exact_adjoint_of_discretised_ode(time_dependent):
-    """On ``v = A(t) w`` the discretised map ``w_{i+1} = M_i w_i``, ``M_i = I + dt (2 A(t_i+dt) - I/(t_i+dt))``
-    has the adjoint ``g_i = M_i^T ... M_{N-1}^T g_N`` in closed form; eq. 50 must reproduce it.
-    (With a time-independent field this is also the adjoint of the reference SDE's drift, whose
-    network is called at ``t_i``.)"""
+    """On ``v = A(t) w`` the discretised map ``w_{i+1} = M_i w_i``, ``M_i = I + dt (2 A(t_i+dt) -
+    I/(t_i+dt))`` has the adjoint ``g_i = M_i^T ... M_{N-1}^T g_N`` in closed form; eq. 50 must
+    reproduce it. (With a time-independent field this is also the adjoint of the reference SDE's
+    drift, whose network is called at ``t_i``.)"""
     rng = np.random.default_rng(0)
     d, n, b = 3, 10, 4
     dt = 1 / n
@@ -147,7 +147,7 @@ def test_lean_adjoint_uses_first_derivative_only_and_no_parameter_gradients():
     assert torch.allclose(gs[n - 1], g + 0.1 * (2 * vjp - g / 1.0), atol=1e-5)
 
 
-# -- terminal adjoint ------------------------------------------------------------------------------------
+# -- terminal adjoint ------------------------------------------------------------------------------
 
 
 def test_terminal_adjoint_is_decoder_critic_gradient_wrt_w_final():
@@ -205,7 +205,7 @@ def test_reward_clipping_per_sample_norm_at_quantile():
     assert el.max().item() == pytest.approx(4.0) and el.min().item() == pytest.approx(-4.1)
 
 
-# -- regression loss -------------------------------------------------------------------------------------
+# -- regression loss -------------------------------------------------------------------------------
 
 
 def test_adjoint_matching_loss_by_hand():
@@ -244,13 +244,14 @@ def test_adjoint_matching_step_equals_per_step_evaluation():
     assert loss.item() == pytest.approx((total / (2 * n)).mean().item(), rel=1e-5)
 
 
-# -- critic target ---------------------------------------------------------------------------------------
+# -- critic target ---------------------------------------------------------------------------------
 
 NEXT_Q = torch.tensor(
     [[1.0, 2.0, -4.0], [2.0, 4.0, -4.0], [3.0, 0.0, -4.0]]
 )  # K = 3 members, B = 3 chunks
 REWARDS = torch.tensor([-1.0, -0.5, -2.0])
-# full chunk (h = 5), success after 3 steps (mask 0), chunk truncated by the episode end after 3 steps
+# full chunk (h = 5), success after 3 steps (mask 0),
+# chunk truncated by the episode end after 3 steps
 DISCOUNTS = torch.tensor([GAMMA**5, 0.0, GAMMA**3])
 
 
@@ -310,7 +311,7 @@ def test_agent_critic_loss_uses_pessimistic_target_at_acting_path_action(mode):
     assert torch.allclose(a_seen, agent.policy.decode(z, batch["next_observations"]).clamp(-1, 1))
 
 
-# -- bptt entropy (eq. 12) -------------------------------------------------------------------------------
+# -- bptt entropy (eq. 12) -------------------------------------------------------------------------
 
 
 def test_exact_divergence_and_hutchinson_on_linear_field():
@@ -325,7 +326,8 @@ def test_exact_divergence_and_hutchinson_on_linear_field():
 
 
 def test_flow_entropy_on_linear_field_closed_form():
-    """``v = c x``: the continuity-equation term is ``sum_k dt * d * c`` and ``-log q_B(w)`` exact."""
+    """``v = c x``: the continuity-equation term is
+    ``sum_k dt * d * c`` and ``-log q_B(w)`` exact."""
     c, d, sigma0 = 0.3, 3, 0.7
     w = torch.randn(10, d)
     z, ent = flow_with_entropy(lambda x, t: c * x, w.clone(), steps=10, sigma0=sigma0)

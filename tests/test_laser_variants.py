@@ -33,7 +33,7 @@ def with_fields(a: LaserAgent, **fields) -> LaserAgent:
     return a
 
 
-# -- the switch --------------------------------------------------------------------------------------
+# -- the switch ------------------------------------------------------------------------------------
 
 
 def test_a_variant_sets_every_field_and_set_overrides_one():
@@ -56,7 +56,7 @@ def test_a_config_saved_when_variant_named_the_extraction_resumes_as_paper_text(
     assert c.grad_clip == "global" and c.chunk_targets == "to-success"
 
 
-# -- 1. terminal adjoint scale -------------------------------------------------------------------------
+# -- 1. terminal adjoint scale ---------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("q_scale", [1e-3, 1.0, 1e3])
@@ -74,7 +74,7 @@ def test_mean_norm_adjoint_has_mean_norm_inv_alpha_whatever_the_critic_scale(q_s
     torch.testing.assert_close(g, -q_scale * u * a.cfg.inv_alpha)
 
 
-# -- 2. which critic the adjoint differentiates --------------------------------------------------------
+# -- 2. which critic the adjoint differentiates ----------------------------------------------------
 
 
 def test_the_adjoint_moves_with_the_target_critic_not_the_online_one():
@@ -98,7 +98,7 @@ def test_the_adjoint_moves_with_the_target_critic_not_the_online_one():
     assert not torch.allclose(a.terminal_adjoint(w, s)[0], g_online)
 
 
-# -- 3. where the gradient is taken ---------------------------------------------------------------------
+# -- 3. where the gradient is taken ----------------------------------------------------------------
 
 
 def test_projected_mode_takes_the_gradient_at_the_projected_latent():
@@ -127,7 +127,7 @@ def test_projected_mode_takes_the_gradient_at_the_projected_latent():
     assert g.norm(dim=-1).min() > 1e-2
 
 
-# -- 4. adjoint-matching loss scale --------------------------------------------------------------------
+# -- 4. adjoint-matching loss scale ----------------------------------------------------------------
 
 
 def test_am_loss_sum_is_2n_times_the_paper_texts_mean():
@@ -148,7 +148,7 @@ def test_am_loss_sum_is_2n_times_the_paper_texts_mean():
     assert total.item() == pytest.approx(by_hand.item(), rel=1e-6)
 
 
-# -- 5. gradient clipping groups ------------------------------------------------------------------------
+# -- 5. gradient clipping groups -------------------------------------------------------------------
 
 
 def _huge_losses(a: LaserAgent) -> dict[str, torch.Tensor]:
@@ -182,7 +182,7 @@ def test_policy_vs_rest_clips_each_group_within_its_own_bound():
     assert (pol**2 + rest**2) ** 0.5 == pytest.approx(bound, rel=1e-4)
 
 
-# -- 6. non-finite gradients ---------------------------------------------------------------------------
+# -- 6. non-finite gradients -----------------------------------------------------------------------
 
 
 def test_a_non_finite_group_is_zeroed_and_counted_the_other_group_steps():
@@ -208,7 +208,7 @@ def test_a_non_finite_group_is_zeroed_and_counted_the_other_group_steps():
     assert not torch.isfinite(m["grad_norm/rest"]) and "nonfinite/rest" not in m
 
 
-# -- 7. chunk batches -----------------------------------------------------------------------------------
+# -- 7. chunk batches ------------------------------------------------------------------------------
 
 
 def episodes():

@@ -26,7 +26,10 @@ on_amd = pytest.mark.skipif(mkl_path.cpu_vendor() != "AuthenticAMD", reason="not
 
 
 def test_vendor_is_read_from_cpuinfo():
-    text = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nprocessor\t: 1\nvendor_id\t: X\n"
+    text = (
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\n"
+        "processor\t: 1\nvendor_id\t: X\n"
+    )
     assert mkl_path.cpu_vendor(text) == "AuthenticAMD"
     assert mkl_path.cpu_vendor("processor : 0\nflags : avx2\n") == ""
 
@@ -65,7 +68,8 @@ def test_built_library_answers_mkls_question_and_is_cached(tmp_path):
 @needs_cc
 def test_matmuls_with_the_library_preloaded_compute_the_same_values(tmp_path):
     """Only the kernels change: an MLP-sized fp32 matmul (and a batched one, as the critic ensemble)
-    agrees with MKL's default path to float rounding, and the child really has the library mapped."""
+    agrees with MKL's default path to float rounding, and the child really has the library
+    mapped."""
     lib = mkl_path.build_shim(tmp_path)
     code = (
         "import sys, torch, numpy as np\n"
@@ -96,8 +100,8 @@ def test_matmuls_with_the_library_preloaded_compute_the_same_values(tmp_path):
 @needs_cc
 @on_amd
 def test_a_training_process_on_amd_runs_with_the_library_unless_opted_out(tmp_path):
-    """``python -m laser_train.cli train`` re-executes itself once (same pid, same arguments) and says
-    so on its start-up line; ``LASER_NO_MKL_SHIM=1`` keeps MKL's default path, also said."""
+    """``python -m laser_train.cli train`` re-executes itself once (same pid, same arguments) and
+    says so on its start-up line; ``LASER_NO_MKL_SHIM=1`` keeps MKL's default path, also said."""
     dataset = make_tiny_dataset(tmp_path / "data")
     env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "LASER_MKL_SHIM_TRIED")}
     env["XDG_CACHE_HOME"] = str(tmp_path / "cache")
@@ -121,8 +125,8 @@ def test_a_training_process_on_amd_runs_with_the_library_unless_opted_out(tmp_pa
 
 
 def test_acting_commands_never_reexecute(monkeypatch):
-    """eval / rollouts keep MKL's default path (they must agree with the ROS node episode for episode):
-    ``main`` calls the re-exec only for the training commands."""
+    """eval / rollouts keep MKL's default path (they must agree with the ROS node episode for
+    episode): ``main`` calls the re-exec only for the training commands."""
     from laser_train import cli
 
     calls = []
@@ -139,7 +143,8 @@ def test_acting_commands_never_reexecute(monkeypatch):
 
 
 def test_a_refused_exec_warns_once_and_the_process_carries_on(monkeypatch, tmp_path, capsys):
-    """``os.execve`` failing (a noexec mount, a sandbox) must not stop training: one warning, return."""
+    """``os.execve`` failing (a noexec mount, a sandbox)
+    must not stop training: one warning, return."""
     lib = tmp_path / "lib.so"
     lib.write_text("")
     monkeypatch.setattr(mkl_path, "cpu_vendor", lambda cpuinfo=None: "AuthenticAMD")

@@ -1,5 +1,6 @@
-"""Networks (Table 1): Xavier-uniform weights, zero biases, GELU (tanh), LayerNorm in the critic only,
-the batched critic ensemble equal to K independent MLPs, ``[s, x, t]`` inputs with raw ``t``."""
+"""Networks (Table 1): Xavier-uniform weights, zero biases, GELU (tanh), LayerNorm in the critic
+only, the batched critic ensemble equal to K independent MLPs, ``[s, x, t]`` inputs with raw
+``t``."""
 
 from __future__ import annotations
 

@@ -527,7 +527,8 @@ def test_bridge_realtime_mode_applies_one_action_per_tick(harness):
 
 def test_diagnostics_go_out_when_a_subscriber_appears_not_only_on_the_period():
     """Both policy nodes publish their identity the moment the diagnostics publisher gains a
-    subscriber (the bridge waits for it); a subscriber leaving, or none changing, publishes nothing."""
+    subscriber (the bridge waits for it); a subscriber leaving, or none changing, publishes
+    nothing."""
     from laser_ros.policy_node import OnNewSubscriber
 
     counts = iter([0, 1, 1, 2, 1, 2, 2])

@@ -1,5 +1,6 @@
-"""QAM-E (Sec. F.2): QAM plus a squashed-Gaussian edit policy bounded by sigma_a (Table 3). A missing
-bound, a wrong sign of the edit's Q term or a next chunk without the edit would fail these."""
+"""QAM-E (Sec. F.2): QAM plus a squashed-Gaussian edit policy bounded by sigma_a (Table 3). A
+missing bound, a wrong sign of the edit's Q term or a next chunk without the edit would fail
+these."""
 
 from __future__ import annotations
 

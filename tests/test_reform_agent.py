@@ -1,4 +1,5 @@
-"""ReFORM (eq. 41, 42, 56): the reflected Euler step, where the loss's gradient goes, the policy file."""
+"""ReFORM (eq. 41, 42, 56): the reflected Euler step,
+where the loss's gradient goes, the policy file."""
 
 from __future__ import annotations
 
@@ -99,18 +100,18 @@ def test_flow_decoder_alternative_acts_through_the_flow(tmp_path):
 
 
 def test_latent_base_is_uniform_in_the_ball_of_radius_sqrt_d():
-    """KS test of the radial law: ``(|w|/l)^d ~ U(0, 1)`` for ``U(B_l^d)``, ``l = sqrt(d)``; eq. 56's
-    Gaussian ``q_B`` (the alternative) fails the same test."""
+    """KS test of the radial law: ``(|w|/l)^d ~ U(0, 1)`` for ``U(B_l^d)``, ``l = sqrt(d)``; eq.
+    56's Gaussian ``q_B`` (the alternative) fails the same test."""
     torch.manual_seed(0)
     agent = small_reform()
-    l = math.sqrt(H * ACT)
-    assert agent.spec.ball_radius == pytest.approx(l)
+    radius = math.sqrt(H * ACT)
+    assert agent.spec.ball_radius == pytest.approx(radius)
     for w in (agent.sample_base(4000), agent.policy.draw_noise(4000)):
-        assert w.norm(dim=-1).max() <= l + 1e-5
-        assert radial_ks_pvalue(w, l) > 1e-3
+        assert w.norm(dim=-1).max() <= radius + 1e-5
+        assert radial_ks_pvalue(w, radius) > 1e-3
     gauss = small_agent("reform", reform_base="gaussian")
-    assert radial_ks_pvalue(gauss.sample_base(4000), l) < 1e-6
-    assert radial_ks_pvalue(gauss.policy.draw_noise(4000), l) < 1e-6
+    assert radial_ks_pvalue(gauss.sample_base(4000), radius) < 1e-6
+    assert radial_ks_pvalue(gauss.policy.draw_noise(4000), radius) < 1e-6
 
 
 def test_one_step_decoder_matches_the_flow_decoder_after_a_short_distillation():

@@ -1,4 +1,5 @@
-"""`laser-train sweep` (Ray, resumable, failures recorded) and `laser-train table` (Table 5 from the runs)."""
+"""`laser-train sweep` (Ray, resumable, failures recorded)
+and `laser-train table` (Table 5 from the runs)."""
 
 import csv
 import io
@@ -249,7 +250,8 @@ def test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs(tmp_path,
         "2",
     ]
     runs = {(a, s): out / ENV / a / f"seed{s}" for a in ("bc", "laser") for s in (0, 1)}
-    # an interrupted run (checkpoint at step 10, no eval.json): the sweep must resume it, not restart it
+    # an interrupted run (checkpoint at step 10, no
+    # eval.json): the sweep must resume it, not restart it
     assert (
         cli(
             [

@@ -1,4 +1,5 @@
-"""End-to-end training on a tiny regenerated dataset: logs, checkpoints, exact resume after SIGKILL."""
+"""End-to-end training on a tiny regenerated dataset:
+logs, checkpoints, exact resume after SIGKILL."""
 
 import json
 import os
@@ -48,7 +49,8 @@ def test_train_writes_logs_checkpoints_and_plot(dataset, tmp_path):
     rows = (out / "train_metrics.csv").read_text().splitlines()
     assert rows[0].startswith("step,it_per_s") and len(rows) == 1 + 4
     assert (out / "training_curves.png").stat().st_size > 1000
-    # `laser-train plot` adds the policy folder's learning curve (success, mean Q, projected latents)
+    # `laser-train plot` adds the policy folder's
+    # learning curve (success, mean Q, projected latents)
     assert train_cli(["plot", str(out)]) == 0
     assert (out / "learning_curve.png").stat().st_size > 1000
     assert train_cli(["plot", str(tmp_path / "not-a-run")]) == 2
@@ -88,8 +90,9 @@ def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
         "laser_train.cli",
         *_args(dataset, killed, steps, extra=["--set", "save_every=100"]),
     ]
-    # MKL's default path, as the in-process reference and resume: on an AMD CPU a `train` process would
-    # otherwise re-execute with laser_train.mkl_path's library, whose kernels round differently
+    # MKL's default path, as the in-process reference and resume: on an AMD CPU a `train` process
+    # would otherwise re-execute with laser_train.mkl_path's library, whose kernels round
+    # differently
     env = {**os.environ, "LASER_NO_MKL_SHIM": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     latest = killed / "checkpoints" / "latest"
@@ -173,9 +176,9 @@ def test_a_signal_stops_at_a_step_with_a_checkpoint_and_resume_is_exact(dataset,
 
 
 def test_resume_drops_a_log_row_cut_short_by_a_kill(dataset, tmp_path):
-    """A metrics row half-written when the process died (here cut inside its step field, "3" of "30")
-    is dropped on resume, not kept as step 3 with empty fields; the complete rows stay. The same for
-    a snapshot taken while a row is being written."""
+    """A metrics row half-written when the process died (here cut inside its step field, "3" of
+    "30") is dropped on resume, not kept as step 3 with empty fields; the complete rows stay. The
+    same for a snapshot taken while a row is being written."""
     out = tmp_path / "run"
     assert train_cli(_args(dataset, out, 20, extra=["--set", "save_every=20"])) == 0
     log = out / "train_metrics.csv"
@@ -200,8 +203,8 @@ def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
 
 
 def test_a_snapshot_resumes_exactly_like_its_run(dataset, tmp_path):
-    """``laser-train snapshot``: only the latest checkpoint and the logs up to it, and a resume of the
-    snapshot ends bit for bit where a resume of the run itself does; an existing snapshot is
+    """``laser-train snapshot``: only the latest checkpoint and the logs up to it, and a resume of
+    the snapshot ends bit for bit where a resume of the run itself does; an existing snapshot is
     replaced only with --replace."""
     run, kept = tmp_path / "run", tmp_path / "kept" / "laser"
     assert train_cli(_args(dataset, run, 30, agent="laser", extra=["--set", "save_every=10"])) == 0
@@ -376,8 +379,9 @@ def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent
 
 
 def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, tmp_path):
-    """``laser-train diagnose`` on a barely trained LASER run: one rollout, its chunk starts scored, the
-    log summarised at the checkpoint's step, and the (failed) episode classified by where the cube went."""
+    """``laser-train diagnose`` on a barely trained LASER run: one rollout, its chunk starts scored,
+    the log summarised at the checkpoint's step, and the (failed) episode classified by where the
+    cube went."""
     from laser_train.diagnose import diagnose
 
     out = tmp_path / "run"
@@ -386,8 +390,9 @@ def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, 
     assert d["step"] == 20 and d["checkpoint"].endswith("step_00000020")
     cm = d["critic_vs_monte_carlo"]
     assert cm["episodes"] == 1 and cm["success_rate"] == 0.0
-    # a failed 200-step rollout: every chunk start is within `tail` of the truncation, so none enters
-    # the Monte Carlo comparison; all 40 are scored against the return up to the horizon instead
+    # a failed 200-step rollout: every chunk start is within `tail` of the truncation, so none
+    # enters the Monte Carlo comparison; all 40 are scored against the return up to the horizon
+    # instead
     assert cm["chunk_starts"] == 0
     tr = cm["truncated_rollouts"]
     assert tr["chunk_starts"] == 40 and -200.0 < tr["partial_return"] < 0.0
@@ -415,8 +420,8 @@ def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, 
 
 def test_policy_extraction_weights_base_samples_by_exp_q_over_alpha():
     """The tilt target is ``pi* ∝ p_base exp(Q/alpha)`` (eq. 13): with an analytic critic whose Q is
-    the first latent coordinate, its importance-weighted Q matches the closed form of a Gaussian tilt
-    to 1/alpha and not to alpha (a wrong exponent's sign or factor moves it far)."""
+    the first latent coordinate, its importance-weighted Q matches the closed form of a Gaussian
+    tilt to 1/alpha and not to alpha (a wrong exponent's sign or factor moves it far)."""
     import torch
     from types import SimpleNamespace
     from laser_train.diagnose import policy_extraction
@@ -438,8 +443,9 @@ def test_policy_extraction_weights_base_samples_by_exp_q_over_alpha():
 
 
 def test_radius_summary_measures_radii_relative_to_the_ball():
-    """The fraction outside counts only |z| > l (a latent on the sphere needs no projection), and the
-    radii are |z| / l: a wrong norm (squared), a wrong scale or >= would each change these numbers."""
+    """The fraction outside counts only |z| > l (a latent on the sphere needs no projection), and
+    the radii are |z| / l: a wrong norm (squared), a wrong scale or >= would each change these
+    numbers."""
     import torch
     from laser_train.diagnose import radius_summary
 

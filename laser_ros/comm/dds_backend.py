@@ -273,7 +273,8 @@ class DdsSubscription(SubscriptionBase):
                     )
                     continue
                 if self.max_sample_bytes and len(data) > self.max_sample_bytes:
-                    # never decode a hostile sample: decoding 10M floats grew the node's RSS for good
+                    # never decode a hostile sample: decoding
+                    # 10M floats grew the node's RSS for good
                     self.oversized += 1
                     self.last_drop_reason = (
                         f'dropped an oversized sample ({len(data)} bytes > {self.max_sample_bytes})'
@@ -300,7 +301,7 @@ class DdsSubscription(SubscriptionBase):
         for h in self._reader.get_matched_publications():
             try:
                 ep = self._reader.get_matched_publication_data(h)
-            except Exception:  # noqa: BLE001
+            except Exception:  # noqa: BLE001, S112 - the publication left between list and lookup
                 continue
             if ep is not None:
                 out.append(qos_from_dds(ep.qos))

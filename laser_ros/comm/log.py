@@ -69,7 +69,10 @@ class Logger:
                     return False
                 self._last[site] = now
             t = time.time_ns()
-            line = f'[{_NAMES.get(level, level)}] [{t // 1_000_000_000}.{t % 1_000_000_000:09d}] [{self.name}]: {message}\n'
+            line = (
+                f'[{_NAMES.get(level, level)}] [{t // 1_000_000_000}.{t % 1_000_000_000:09d}] '
+                f'[{self.name}]: {message}\n'
+            )
             stream = self._stream or sys.stderr
             try:
                 stream.write(line)

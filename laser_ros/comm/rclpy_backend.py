@@ -683,7 +683,8 @@ class RclpyNode(Node):
         return self._plan
 
     def _wait_exact(self, timeout_s: float) -> None:
-        """One wait on exactly this node's entities, then its ready subscriptions taken and run here.
+        """One wait on exactly this node's entities, then its ready subscriptions taken and
+        run here.
 
         rclpy's ``SingleThreadedExecutor.spin_once`` rebuilds its wait set through a Python
         generator on every call (a context manager per entity, a timeout ``Timer``, a ``Task`` per
@@ -729,6 +730,13 @@ class RclpyNode(Node):
         elif slow:
             timeout_s = min(timeout_s, max(0.0, self._events_polled + self.EVENT_POLL_S - now))
         ws.wait(int(timeout_s * 1e9))
+        self._run_ready_subscriptions(ws, subs)
+        if self._executor_has_work(ws, guards, waitables, with_events):
+            ex.spin_once(timeout_sec=0)
+
+    @staticmethod
+    def _run_ready_subscriptions(ws: Any, subs: list[Any]) -> None:
+        """Take each subscription that ``ws`` reports ready and call its callback here."""
         ready = ws.get_ready_entities('subscription')
         if ready:
             for sub in subs:
@@ -739,6 +747,14 @@ class RclpyNode(Node):
                             sub.callback(taken[0])
                         else:
                             sub.callback(*taken)
+
+    def _executor_has_work(
+        self, ws: Any, guards: list[Any], waitables: list[Any], with_events: bool
+    ) -> bool:
+        """Whether anything but a subscription is ready in ``ws`` (a guard condition other than
+        our wake-up, a timer, or, on a wait that polled them, a client, service or QoS event):
+        the executor then dispatches it."""
+        ex = self._executor
         # guard conditions are consumed by the wait: ours only wakes us; the executor's own
         # (_guard: node added/removed) is retriggered so that its next spin sees it
         gready = ws.get_ready_entities('guard_condition')
@@ -750,7 +766,7 @@ class RclpyNode(Node):
             other_guard = other_guard or any(
                 g.handle.pointer in gready for g in guards[:-2] if g is not self._wake_gc
             )
-        if (
+        return bool(
             other_guard
             or ws.get_ready_entities('timer')
             or (
@@ -761,8 +777,7 @@ class RclpyNode(Node):
                     or any(w.is_ready(ws) for w in waitables)
                 )
             )
-        ):
-            ex.spin_once(timeout_sec=0)
+        )
 
     def _b_spin_once(self, timeout_s: float) -> int:
         from rclpy.executors import ExternalShutdownException  # noqa: PLC0415

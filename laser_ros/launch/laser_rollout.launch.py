@@ -73,9 +73,9 @@ def _params(**params):
     return out
 
 
-def generate_launch_description():
-    arg = LaunchConfiguration
-    args = [
+def _launch_arguments():
+    """The launch arguments: the rollout's settings, each with its default and description."""
+    return [
         DeclareLaunchArgument(
             'checkpoint',
             default_value=SHIPPED_POLICY,
@@ -115,6 +115,11 @@ def generate_launch_description():
             description='bag directory to create',
         ),
     ]
+
+
+def _node_processes():
+    """The recorder, the policy node and the bridge, each started by name with its parameters."""
+    arg = LaunchConfiguration
     recorder = ExecuteProcess(
         name='mcap_recorder',
         output='screen',
@@ -157,6 +162,13 @@ def generate_launch_description():
             ),
         ],
     )
+    return recorder, policy, bridge
+
+
+def generate_launch_description():
+    arg = LaunchConfiguration
+    args = _launch_arguments()
+    recorder, policy, bridge = _node_processes()
     # the bridge exits after its episodes: then stop the others (SIGINT; the recorder finalises)
     done = RegisterEventHandler(
         OnProcessExit(

@@ -66,7 +66,8 @@ class UnknownTypeError(KeyError):
 
 
 def normalize_type_name(name: Any) -> str:
-    """'pkg/msg/T', 'pkg/T', 'pkg::msg::T', 'pkg::msg::dds_::T_', a class or instance -> 'pkg/msg/T'."""
+    """'pkg/msg/T', 'pkg/T', 'pkg::msg::T',
+    'pkg::msg::dds_::T_', a class or instance -> 'pkg/msg/T'."""
     if not isinstance(name, str):
         found = type_name_of(name)
         if found is None:

@@ -1,4 +1,5 @@
-"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``; one module per agent, imported on use."""
+"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``; one module per
+agent, imported on use."""
 
 from __future__ import annotations
 

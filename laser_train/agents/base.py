@@ -77,9 +77,9 @@ class Agent(nn.Module):
 
     # -- execution ------------------------------------------------------------------------------
     def compute(self):
-        """The context the losses are computed in: bf16 autocast for ``precision='bf16'`` (matmuls in
-        bf16, fp32 master weights, fp32 outputs and reductions: ``networks``) and the fused kernels
-        for ``fused``. The backward pass and the optimiser step run outside it, in fp32."""
+        """The context the losses are computed in: bf16 autocast for ``precision='bf16'`` (matmuls
+        in bf16, fp32 master weights, fp32 outputs and reductions: ``networks``) and the fused
+        kernels for ``fused``. The backward pass and the optimiser step run outside it, in fp32."""
         stack = contextlib.ExitStack()
         device = torch.device(self.cfg.device).type
         precision = (
@@ -96,7 +96,8 @@ class Agent(nn.Module):
 
     # -- optimisation -----------------------------------------------------------------------------
     def networks(self) -> dict[str, nn.Module]:
-        """Trainable networks by name (one optimiser group each, for per-network clipping and logs)."""
+        """Trainable networks by name (one optimiser group each, for
+        per-network clipping and logs)."""
         raise NotImplementedError
 
     def make_optimizer(self) -> None:
@@ -109,9 +110,10 @@ class Agent(nn.Module):
     separately_clipped: tuple[str, ...] = ("latent_policy",)
 
     def clip_groups(self) -> dict[str, list[torch.nn.Parameter]]:
-        """The parameter groups whose gradient norm is clipped (and, with ``nonfinite_grads='zero'``,
-        zeroed) as one: ``global`` one group, ``per_network`` one per network, ``policy-vs-rest`` the
-        ``separately_clipped`` networks alone and all the others together."""
+        """The parameter groups whose gradient norm is clipped (and, with
+        ``nonfinite_grads='zero'``, zeroed) as one: ``global`` one group, ``per_network`` one per
+        network, ``policy-vs-rest`` the ``separately_clipped`` networks
+        alone and all the others together."""
         nets = {g["name"]: g["params"] for g in self.optimizer.param_groups}
         mode = self.cfg.grad_clip or "global"
         if mode == "global":
@@ -169,14 +171,15 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def update_targets(self) -> None:
-        """Polyak ``phi' <- phi' + tau (phi - phi')`` of the target critic (agents that have one)."""
+        """Polyak ``phi' <- phi' + tau (phi - phi')`` of the target
+        critic (agents that have one)."""
         target = getattr(self, "target_critic", None)
         if target is not None:
             torch._foreach_lerp_(
                 list(target.parameters()), list(self.critic.parameters()), self.cfg.tau
             )
 
-    # -- bookkeeping --------------------------------------------------------------------------------
+    # -- bookkeeping -------------------------------------------------------------------------------
     def policy_metadata(self) -> dict[str, Any]:
         return {
             "agent": self.name,

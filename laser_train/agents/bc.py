@@ -15,9 +15,10 @@ from .base import Agent
 def decoder_flow_matching_loss(
     policy, s: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor
 ) -> torch.Tensor:
-    """Eq. (8): ``E |v_dec(x_t, t; s) - (x1 - x0)|^2``, ``x0 ~ q_L``, ``x1 = a`` (clipped to ±(1-1e-5)),
-    ``x_t = (1-t) x0 + t x1``, ``t ~ U[0, 1]``. ``q_L`` is the policy spec's ``latent_prior``: the
-    ball ``U(B_l^d)`` (LASER, BC, ReFORM) or ``N(0, I)`` (FQL and the other Gaussian-latent baselines).
+    """Eq. (8): ``E |v_dec(x_t, t; s) - (x1 - x0)|^2``, ``x0 ~ q_L``, ``x1 = a`` (clipped to
+    ±(1-1e-5)), ``x_t = (1-t) x0 + t x1``, ``t ~ U[0, 1]``. ``q_L`` is the policy spec's
+    ``latent_prior``: the ball ``U(B_l^d)`` (LASER, BC, ReFORM) or ``N(0, I)`` (FQL and the
+    other Gaussian-latent baselines).
 
     ``actions`` is ``(B, h, A)``; squared errors of actions past an episode's end (``valid == 0``)
     are masked out, as in the action-chunking reference (Q-chunking) codebase.

@@ -25,8 +25,9 @@ def pessimistic_td_target(
 ) -> torch.Tensor:
     """Eq. 2 / eq. 48 with chunking: ``y = R^(n) + discounts * (mean_k Q'_k - rho * std_k Q'_k)``.
 
-    ``next_q`` is the target ensemble at ``(s', a')``, shape (K, B); ``rewards`` the discounted chunk
-    return ``sum_{j<n} gamma^j r_{t+j}``; ``discounts = gamma^n * mask`` (the whole bootstrap factor).
+    ``next_q`` is the target ensemble at ``(s', a')``, shape (K, B); ``rewards`` the discounted
+    chunk return ``sum_{j<n} gamma^j r_{t+j}``; ``discounts = gamma^n * mask``
+    (the whole bootstrap factor).
     """
     return rewards + discounts * (next_q.mean(0) - rho * ensemble_std(next_q, std_mode))
 

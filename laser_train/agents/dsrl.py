@@ -7,11 +7,11 @@ Pieces, trained together every step on the same batch with one Adam step (global
 1. decoder ``v_dec(x, t; s)``: the BC flow, flow matching (eq. 8) from ``q_L = N(0, I)``;
 2. action critic ``Q^A_k(s, a)``: LASER's ensemble and chunked pessimistic TD (``critic.py``), the
    next chunk from the acting path ``a' = clip(mu_dec(z'; s'))``, ``z' ~ pi_L(s')``;
-3. latent policy ``pi_L(z | s)``: a squashed Gaussian ``z = sigma_z tanh(u)``, ``u ~ N(mu(s), sigma(s)^2)``,
-   SAC's loss ``E[alpha log pi_L(z|s) - Qbar(s, z)]`` by reparameterisation, where
-   ``Qbar(s, z) = Qbar^A(s, clip(mu_dec(z; s)))`` with the decoder (10 Euler steps) and the critic
-   frozen: the actor's gradient goes through the decoder into ``Q^A`` (``dsrl_latent_critic = False``,
-   the code's);
+3. latent policy ``pi_L(z | s)``: a squashed Gaussian ``z = sigma_z tanh(u)``,
+   ``u ~ N(mu(s), sigma(s)^2)``, SAC's loss ``E[alpha log pi_L(z|s) - Qbar(s, z)]`` by
+   reparameterisation, where ``Qbar(s, z) = Qbar^A(s, clip(mu_dec(z; s)))`` with the decoder (10
+   Euler steps) and the critic frozen: the actor's gradient goes through the decoder into ``Q^A``
+   (``dsrl_latent_critic = False``, the code's);
 4. temperature ``alpha = exp(log_alpha)``: SAC's automatic tuning towards ``target_entropy``,
    ``-d/2`` in the code (``dsrl_entropy_per_dim = 0.5``; SAC's default ``-d`` is 1), its loss
    ``alpha (H - H*)`` as the code's (``sac_alpha_loss = 'alpha'``; SAC's ``log alpha (H - H*)``
@@ -134,15 +134,17 @@ class DSRLAgent(Agent):
         )
 
     def latent_critic_loss(self, s: torch.Tensor) -> torch.Tensor:
-        """Noise aliasing: ``mean_{k,b} (Q^W_k(s, z) - Qbar^A(s, clip(mu_dec(z; s))))^2``, ``z`` uniform in the box."""
+        """Noise aliasing:
+        ``mean_{k,b} (Q^W_k(s, z) - Qbar^A(s, clip(mu_dec(z; s))))^2``, ``z`` uniform in the box."""
         z = self.sigma_z * (2 * torch.rand(s.shape[0], self.spec.latent_dim, device=s.device) - 1)
         with torch.no_grad():
             target = self.critic(s, self.policy.decode(z, s).clamp(-1.0, 1.0)).mean(0)
         return (self.latent_critic(s, z) - target).pow(2).mean()
 
     def latent_q(self, s: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """The actor's ``Qbar(s, z)``, differentiable in ``z`` only: ``Qbar^A(s, clip(mu_dec(z; s)))``
-        through the frozen decoder (the code's), or the frozen latent critic ``Qbar^W(s, z)``."""
+        """The actor's ``Qbar(s, z)``, differentiable in ``z`` only:
+        ``Qbar^A(s, clip(mu_dec(z; s)))`` through the frozen decoder (the code's), or the frozen
+        latent critic ``Qbar^W(s, z)``."""
         if self.latent_critic is not None:
             return _frozen(self.latent_critic)(s, z).mean(0)
         dec = _frozen(self.policy.decoder)

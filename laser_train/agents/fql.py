@@ -9,8 +9,9 @@ Three networks, trained together every step on the same batch with one Adam step
 3. one-step policy ``mu_w(s, z)`` (eq. 51): ``-Qbar(s, clip(mu_w(s, z))) + alpha |mu_w(s, z) -
    mu_dec(z; s)|^2``, ``z ~ N(0, I)``, the flow's action ``mu_dec(z; s)`` as a fixed target.
 
-Acting (``PolicySpec.acting = 'one_step'``): ``z ~ N(0, I)`` (or ``z = 0``), ``a = clip(mu_w(s, z))``;
-the decoder is not needed to act but stays in the policy file (it is what ``mu_w`` distils).
+Acting (``PolicySpec.acting = 'one_step'``): ``z ~ N(0, I)`` (or ``z = 0``),
+``a = clip(mu_w(s, z))``; the decoder is not needed to act but stays in the policy file (it
+is what ``mu_w`` distils).
 
 Where the paper and the FQL code differ, and what is followed here:
 
@@ -18,7 +19,8 @@ Where the paper and the FQL code differ, and what is followed here:
   dimensions and batch (``jnp.mean((a_pi - a_flow) ** 2)``), which is what ``alpha = 300`` (Table 3)
   is scaled for: the code's form is used;
 * the FQL code's target of the distillation is the clipped flow action, its Q term the mean of
-  the ensemble at the clipped one-step action, not normalised (``normalize_q_loss=False``): followed;
+  the ensemble at the clipped one-step action, not normalised
+  (``normalize_q_loss=False``): followed;
 * the FQL code's critic is 2 members with a plain (min or mean) backup; the paper runs every
   baseline with Table 1's 8-member mean ensemble and Table 2's pessimistic backup: the paper's.
 """
@@ -103,7 +105,8 @@ class FQLAgent(Agent):
         }
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[dict, dict]:
-        """Decoder flow matching, chunked TD, eq. 51 (``Agent.update`` takes one step on their sum)."""
+        """Decoder flow matching, chunked TD, eq. 51 (``Agent.update``
+        takes one step on their sum)."""
         s = batch["observations"]
         critic_loss, info = self.critic_loss(batch)
         actor_loss, actor_info = self.actor_loss(s)

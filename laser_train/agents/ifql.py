@@ -6,8 +6,8 @@ Three networks, trained together every step on the same batch with one Adam step
 1. decoder ``v_dec(x, t; s)``: the BC flow, flow matching (eq. 8) from ``q_L = N(0, I)``;
 2. critic ``Q_k(s, a)`` (eq. 53): regression to ``R^(n) + gamma^n mask V(s')`` on dataset chunks
    only (no policy in the backup: IQL's in-sample learning), Table 1's 8-member ensemble;
-3. value ``V(s)`` (eq. 54): expectile regression ``|kappa - 1(u < 0)| u^2``, ``u = Q'(s, a) - V(s)``,
-   ``Q'`` from the Polyak target ensemble at the dataset chunk (below).
+3. value ``V(s)`` (eq. 54): expectile regression ``|kappa - 1(u < 0)| u^2``,
+   ``u = Q'(s, a) - V(s)``, ``Q'`` from the Polyak target ensemble at the dataset chunk (below).
 
 Acting (``PolicySpec.acting = 'rejection'``, eq. 55): ``N`` latents ``z_i ~ N(0, I)``, candidates
 ``a_i = clip(mu_dec(z_i; s))``, the action is ``argmax_i`` of the online ensemble's score at

@@ -12,9 +12,9 @@ Four networks, trained together every step on the same batch with one Adam step
    the entropy of eq. 12) or ``no-entropy`` (gradient ascent on Q, tanh-radial squashing).
 
 The decoder and the latent policy live in ``self.policy`` (a ``ChunkPolicy``): that is all a robot
-loads. Acting: ``w ~ q_B`` -> ``mu_pol(w; s)`` (10 Euler steps) -> ``proj`` onto the ball -> ``mu_dec``
-(10 Euler steps) -> clip to [-1, 1] (``ChunkPolicy.act``); the critic's next chunk ``a'`` is drawn
-exactly this way.
+loads. Acting: ``w ~ q_B`` -> ``mu_pol(w; s)`` (10 Euler steps) -> ``proj`` onto the ball ->
+``mu_dec`` (10 Euler steps) -> clip to [-1, 1] (``ChunkPolicy.act``); the critic's next chunk ``a'``
+is drawn exactly this way.
 
 Shared work in one adjoint-matching update (``LaserAgent.update``):
 
@@ -76,9 +76,9 @@ Velocity = Callable[
 ]  # (x, t) -> v; t a float or a (n, 1) tensor
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # 2. base flow q_B -> q_L
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 
 def base_flow_matching_loss(
@@ -92,25 +92,27 @@ def base_flow_matching_loss(
     return (v_base((1 - t) * x0 + t * x1, t) - (x1 - x0)).pow(2).mean()
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # 3. critic
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 # ``ensemble_std`` and ``pessimistic_td_target`` (eq. 2 / 48) live in ``critic.py``, shared with the
 # baselines; imported above.
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # 4. latent policy: adjoint matching
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 
 def am_schedule(steps: int, sigma0: float, device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Times ``t_i = i/N`` and the memoryless noise ``sigma_i = sigma0 sqrt(2 (1 - t_i + dt) / (t_i + dt))``.
+    """Times ``t_i = i/N`` and the memoryless noise
+    ``sigma_i = sigma0 sqrt(2 (1 - t_i + dt) / (t_i + dt))``.
 
     Eq. 49 has ``sigma_t = sigma0 sqrt(2 (1-t)/t)``; discretised (docs/algorithm.md): the
-    ``1/t`` is taken at ``t_i + dt`` (no singularity at ``t_0 = 0``) and ``1 - t`` at ``1 - t_i + dt``
-    (so ``sigma_{N-1} > 0`` and the loss weight ``2/sigma_i`` stays finite), as in the QAM code.
+    ``1/t`` is taken at ``t_i + dt`` (no singularity at ``t_0 = 0``) and ``1 - t`` at
+    ``1 - t_i + dt`` (so ``sigma_{N-1} > 0`` and the loss weight ``2/sigma_i`` stays
+    finite), as in the QAM code.
     """
     dt = 1.0 / steps
     t = torch.arange(steps, dtype=torch.float32, device=device) * dt
@@ -146,7 +148,8 @@ def lean_adjoint(
 ) -> torch.Tensor:
     """Eq. 19 integrated backwards by eq. 50: ``g_i = g_{i+1} + dt * VJP(b_i, g_{i+1})`` at ``w_i``,
     ``b_i(w) = 2 v_base(w, t_i + dt) - w / (t_i + dt)`` (1/t and the network's time at the right end
-    of the step, docs/algorithm.md). ``ws`` is ``(N, B, d)`` = ``w_0..w_{N-1}``; returns ``g_0..g_{N-1}``.
+    of the step, docs/algorithm.md). ``ws`` is ``(N, B, d)`` =
+    ``w_0..w_{N-1}``; returns ``g_0..g_{N-1}``.
 
     First derivatives only, no parameter gradients. The ``-w/(t+dt)`` part has the analytic VJP
     ``-g/(t+dt)``; only ``v_base`` goes through autograd. A recursion: one VJP per step is the least
@@ -173,8 +176,9 @@ def adjoint_matching_loss(
     scale: str = "mean",
 ) -> torch.Tensor:
     """Eq. 20 with eq. 18, Alg. 1 l.25: ``mean_batch (1/(2N)) sum_i |(2/sigma_i)(v_pol - v*_i)|^2``,
-    ``v*_i = v_base(w_i, t_i) - sigma_i^2 g_i / 2``, computed as ``(2/sigma_i)(v_pol - v_base) + sigma_i g_i``.
-    ``scale = 'sum'``: ``mean_batch sum_i |...|^2`` (the authors' code; ``2N`` times larger).
+    ``v*_i = v_base(w_i, t_i) - sigma_i^2 g_i / 2``, computed as
+    ``(2/sigma_i)(v_pol - v_base) + sigma_i g_i``. ``scale = 'sum'``: ``mean_batch sum_i |...|^2``
+    (the authors' code; ``2N`` times larger).
 
     All arguments are ``(N, B, d)`` (``sigmas`` is ``(N,)``); only ``v_pol_all`` carries gradients.
     """
@@ -186,19 +190,20 @@ def adjoint_matching_loss(
 
 
 def normalise_adjoint(g: torch.Tensor, inv_alpha: float) -> torch.Tensor:
-    """``adjoint_scale = 'mean-norm'`` (the authors' code): ``g / max(mean_b |g_b|, 1e-6) * (1/alpha)``,
-    so the batch-mean norm of the terminal adjoint is ``1/alpha`` whatever the critic's scale."""
+    """``adjoint_scale = 'mean-norm'`` (the authors' code):
+    ``g / max(mean_b |g_b|, 1e-6) * (1/alpha)``, so the batch-mean norm of the terminal adjoint is
+    ``1/alpha`` whatever the critic's scale."""
     return g * (inv_alpha / g.norm(dim=-1).mean().clamp_min(1e-6))
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # the `bptt` variant: entropy by the continuity equation (eq. 12)
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 
 def input_jacobian(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """``J[b, j, k] = dv_j / dx_k`` per row, differentiable (``create_graph``): ``d`` VJPs batched in
-    one backward call (``is_grads_batched``)."""
+    """``J[b, j, k] = dv_j / dx_k`` per row, differentiable (``create_graph``): ``d`` VJPs batched
+    in one backward call (``is_grads_batched``)."""
     b, d = x.shape
     eye = torch.eye(d, dtype=x.dtype, device=x.device).unsqueeze(1).expand(d, b, d)
     (jac,) = torch.autograd.grad(v, x, grad_outputs=eye, is_grads_batched=True, create_graph=True)
@@ -251,9 +256,9 @@ def _frozen(module: nn.Module) -> Callable:
     return lambda *args: torch.func.functional_call(module, params, args)
 
 
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # the agent
-# ---------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 
 class LaserAgent(Agent):
@@ -319,10 +324,11 @@ class LaserAgent(Agent):
 
     @torch.no_grad()
     def base_ode(self, w: torch.Tensor) -> torch.Tensor:
-        """``mu_base(w)``: the base flow's map (10 Euler steps), e.g. to check ``q_L = (mu_base)_# q_B``."""
+        """``mu_base(w)``: the base flow's map (10 Euler steps), e.g. to
+        check ``q_L = (mu_base)_# q_B``."""
         return euler_integrate(lambda x, t: self.base(x, t), w, self.spec.flow_steps)
 
-    # -- the rollouts -------------------------------------------------------------------------------
+    # -- the rollouts ------------------------------------------------------------------------------
     @torch.no_grad()
     def policy_paths(
         self,
@@ -332,14 +338,17 @@ class LaserAgent(Agent):
         w0_next: torch.Tensor | None = None,
         noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """The two latent rollouts of an adjoint-matching update, one ``v_pol`` call per step on 2B rows.
+        """The two latent rollouts of an adjoint-matching update, one
+        ``v_pol`` call per step on 2B rows.
 
-        * rows ``[:B]``: the memoryless SDE (eq. 16, discretised by eq. 49) at ``s`` from ``w0 ~ q_B``,
-          last step noise-free with the base: ``w_N = w_{N-1} + dt v_base(w_{N-1}, t_{N-1})``;
+        * rows ``[:B]``: the memoryless SDE (eq. 16, discretised by eq. 49) at ``s`` from
+          ``w0 ~ q_B``, last step noise-free with the base:
+          ``w_N = w_{N-1} + dt v_base(w_{N-1}, t_{N-1})``;
         * rows ``[B:]``: the latent policy's ODE ``mu_pol(w0_next; s')`` (eq. 10, 47), as in acting.
 
-        Returns ``ws`` (N, B, d) = ``w_0..w_{N-1}``, ``w_N`` (B, d), and ``mu_pol(w0_next; s')`` (B', d)
-        (``None`` without ``s_next``). ``noise`` (N-1, B, d) defaults to fresh standard normals.
+        Returns ``ws`` (N, B, d) = ``w_0..w_{N-1}``, ``w_N`` (B, d), and ``mu_pol(w0_next; s')``
+        (B', d) (``None`` without ``s_next``). ``noise`` (N-1, B, d)
+        defaults to fresh standard normals.
         """
         n, dt = self.spec.flow_steps, 1.0 / self.spec.flow_steps
         b = s.shape[0]
@@ -366,9 +375,10 @@ class LaserAgent(Agent):
     def latent_q(
         self, w: torch.Tensor, s: torch.Tensor, project: bool = True
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The latent-space Q (eq. 7): ``Qbar(s, clip(mu_dec(proj(w); s)))``, ``Qbar`` the ensemble mean
-        of the online critic (``adjoint_critic = 'online'``) or of the target critic (``'target'``);
-        and which ``w`` needed projection. ``project=False``: ``w`` is already in the ball."""
+        """The latent-space Q (eq. 7): ``Qbar(s, clip(mu_dec(proj(w); s)))``, ``Qbar`` the ensemble
+        mean of the online critic (``adjoint_critic = 'online'``) or of the target critic
+        (``'target'``); and which ``w`` needed projection. ``project=False``:
+        ``w`` is already in the ball."""
         critic = self.target_critic if self.cfg.adjoint_critic == "target" else self.critic
         z, outside = (
             self.policy.to_ball(w)
@@ -380,14 +390,15 @@ class LaserAgent(Agent):
     def terminal_adjoint(
         self, w_final: torch.Tensor, s: torch.Tensor, latent_q: Callable | None = None
     ) -> tuple[torch.Tensor, dict]:
-        """Alg. 1 l.22: ``g_N = -(1/alpha) grad_w Qbar(s, clip(mu_dec(proj(w_N); s)))`` w.r.t. ``w_N``
-        only (through the decoder's 10 steps, no parameter gradients), then reward clipping.
+        """Alg. 1 l.22: ``g_N = -(1/alpha) grad_w Qbar(s, clip(mu_dec(proj(w_N); s)))`` w.r.t.
+        ``w_N`` only (through the decoder's 10 steps, no parameter gradients), then reward clipping.
 
-        ``adjoint_at = 'projected'``: the gradient is taken at ``z = proj(w_N)`` (the authors' forward
-        path projects its last step), not through the projection, so outside the ball its radial part
-        is kept. ``adjoint_scale = 'mean-norm'``: the clipped gradient over its batch-mean norm, times
-        ``1/alpha`` (``normalise_adjoint``). Reward clipping is scale-free, so it commutes with both.
-        ``latent_q(w, s) -> (q (B,), outside (B,))`` replaces the decoder + critic (tests: analytic Q)."""
+        ``adjoint_at = 'projected'``: the gradient is taken at ``z = proj(w_N)`` (the authors'
+        forward path projects its last step), not through the projection, so outside the ball its
+        radial part is kept. ``adjoint_scale = 'mean-norm'``: the clipped gradient over its
+        batch-mean norm, times ``1/alpha`` (``normalise_adjoint``). Reward clipping is scale-free,
+        so it commutes with both. ``latent_q(w, s) -> (q (B,), outside (B,))`` replaces the
+        decoder + critic (tests: analytic Q)."""
         at_projection = self.cfg.adjoint_at == "projected"
         with torch.enable_grad():
             if at_projection:
@@ -424,7 +435,8 @@ class LaserAgent(Agent):
         w_final: torch.Tensor,
         latent_q: Callable | None = None,
     ) -> tuple[torch.Tensor, dict]:
-        """Alg. 1 l.19-25 given the forward rollout: terminal adjoint, lean adjoint, regression (eq. 18-20)."""
+        """Alg. 1 l.19-25 given the forward rollout: terminal adjoint, lean
+        adjoint, regression (eq. 18-20)."""
         n, b, d = ws.shape
         dt = 1.0 / n
         g_final, info = self.terminal_adjoint(w_final, s, latent_q)
@@ -438,12 +450,15 @@ class LaserAgent(Agent):
         return adjoint_matching_loss(v_pol, v_base, gs, self.am_sigma, self.cfg.am_loss_scale), info
 
     def reparameterised_policy_loss(self, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """``bptt``: eq. 11, ``-E[Qbar(s, clip(mu_dec(proj(mu_pol(w; s)))))] - alpha H`` with H by eq. 12;
-        ``no-entropy``: ``-E[Qbar(s, clip(mu_dec(squash(mu_pol(w; s)))))]`` (Fig. 1c).
+        """``bptt``: eq. 11, ``-E[Qbar(s, clip(mu_dec(proj(mu_pol(w; s)))))] - alpha H`` with H by
+        eq. 12; ``no-entropy``: ``-E[Qbar(s, clip(mu_dec(squash(mu_pol(w; s)))))]`` (Fig. 1c).
         Backpropagation through the latent ODE (and the frozen decoder and critic)."""
         w = self.sample_base(s.shape[0], s.device)
         v_pol = self.policy.latent_policy
-        velocity = lambda x, t: v_pol(x, t, s)
+
+        def velocity(x, t):
+            return v_pol(x, t, s)
+
         info = {}
         if self.extraction == "bptt":
             z, ent = flow_with_entropy(
@@ -485,15 +500,16 @@ class LaserAgent(Agent):
         info["projected_fraction"] = outside.float().mean()
         return loss, info
 
-    # -- one update ----------------------------------------------------------------------------------
+    # -- one update --------------------------------------------------------------------------------
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """All four losses on the same batch (in ``self.compute()``: precision, fused kernels), one Adam
-        step (global clipping), then the Polyak targets. Metrics are 0-d tensors."""
+        """All four losses on the same batch (in ``self.compute()``: precision, fused kernels), one
+        Adam step (global clipping), then the Polyak targets. Metrics are 0-d tensors."""
         s, s_next = batch["observations"], batch["next_observations"]
         b = s.shape[0]
         with self.compute():
             if self.extraction == "adjoint":
-                # one rollout pass for both: the critic's next latent at s' (ODE) and the AM paths at s (SDE)
+                # one rollout pass for both: the critic's next latent at s' (ODE) and
+                # the AM paths at s (SDE)
                 ws, w_final, w_next = self.policy_paths(
                     s, self.sample_base(b, s.device), s_next, self.sample_base(b, s.device)
                 )
@@ -517,7 +533,8 @@ class LaserAgent(Agent):
 
     @torch.no_grad()
     def update_targets(self) -> None:
-        """Polyak ``phi' <- phi' + tau (phi - phi')``; the base EMA likewise with rate ``base_ema``."""
+        """Polyak ``phi' <- phi' + tau (phi - phi')``; the base EMA
+        likewise with rate ``base_ema``."""
         super().update_targets()
         if self.base_ema is not None:
             torch._foreach_lerp_(

@@ -7,11 +7,11 @@ Three networks, trained together every step on the same batch with one Adam step
    (training only: it is the reference of the KL term);
 2. critic ``Q_k(s, a)``: LASER's ensemble and chunked pessimistic TD (``critic.py``), the next chunk
    from the acting path;
-3. fine-tuned flow ``v_theta(x, t; s)`` (the policy's ``decoder``): adjoint matching towards the tilt
-   ``pi_beta(a|s) exp(tau Q(s, a))`` (eq. 52), with LASER's discretisation (``laser.py``: memoryless
-   schedule with ``sigma0 = 1`` for the ``N(0, I)`` prior, Euler-Maruyama forward, last step
-   noise-free with the reference flow, lean adjoint through the reference, regression on all ``N``
-   times); terminal adjoint ``g_N = -tau grad_a Qbar(s, clip(x_N))``.
+3. fine-tuned flow ``v_theta(x, t; s)`` (the policy's ``decoder``): adjoint matching towards the
+   tilt ``pi_beta(a|s) exp(tau Q(s, a))`` (eq. 52), with LASER's discretisation (``laser.py``:
+   memoryless schedule with ``sigma0 = 1`` for the ``N(0, I)`` prior, Euler-Maruyama forward, last
+   step noise-free with the reference flow, lean adjoint through the reference, regression on all
+   ``N`` times); terminal adjoint ``g_N = -tau grad_a Qbar(s, clip(x_N))``.
 
 This is LASER's latent-space recipe moved to the action space: the difference the paper studies is
 the reference (``pi_beta``, a KL regulariser, eq. 52) instead of the latent prior on a bounded
@@ -85,7 +85,8 @@ class QAMAgent(Agent):
 
     @torch.no_grad()
     def update_targets(self) -> None:
-        """Polyak updates of the target critic and, with ``qam_reference = 'ema'``, the reference flow."""
+        """Polyak updates of the target critic and, with
+        ``qam_reference = 'ema'``, the reference flow."""
         super().update_targets()
         if self.behaviour_target is not None:
             torch._foreach_lerp_(
@@ -135,7 +136,8 @@ class QAMAgent(Agent):
         return torch.stack(xs), x + dt * self.reference(x, self._am_t[n - 1], s)
 
     def flow_loss(self, s: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """Adjoint matching towards ``pi_beta exp(tau Q)``: terminal adjoint, lean adjoint, regression."""
+        """Adjoint matching towards ``pi_beta exp(tau Q)``: terminal
+        adjoint, lean adjoint, regression."""
         n, b, d = self.spec.flow_steps, s.shape[0], self.spec.latent_dim
         xs, x_final = self.forward_paths(s, torch.randn(b, d, device=s.device))
         critic = self.target_critic if self.cfg.qam_adjoint_critic == "target" else self.critic

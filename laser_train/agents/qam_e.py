@@ -46,7 +46,8 @@ def edit_policy_losses(
     form: str = "alpha",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """SAC on the edit: ``E[beta log pi - Qbar]`` (beta frozen) and the temperature loss
-    ``beta (H - H*)`` (``form = 'alpha'``) or ``log beta (H - H*)`` (``'log_alpha'``), log pi frozen."""
+    ``beta (H - H*)`` (``form = 'alpha'``) or ``log beta (H - H*)``
+    (``'log_alpha'``), log pi frozen."""
     beta = log_beta.exp()
     return (beta.detach() * logp - q).mean(), temperature_loss(log_beta, logp, target_entropy, form)
 
@@ -62,7 +63,8 @@ class QAMEAgent(QAMAgent):
         self.sigma_a = float(cfg.qame_sigma_a)
         self.target_entropy = target_entropy(cfg.qame_target_entropy, cfg.qame_entropy_per_dim, d)
         self.edit_temperature = Temperature()
-        self.make_optimizer()  # again: QAM's optimiser did not know the edit policy and its temperature
+        # again: QAM's optimiser did not know the edit policy and its temperature
+        self.make_optimizer()
 
     def networks(self):
         if (

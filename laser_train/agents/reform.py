@@ -3,7 +3,8 @@ Sec. F.2, eq. 56; Appendix C.1, eq. 41-42), by default as the authors' code runs
 
 Networks, trained together every step on the same batch with one Adam step (global clip 10):
 
-1. decoder ``v_dec(x, t; s)``: exactly LASER's BC flow (flow matching from ``q_L = U(B_l^d)``, eq. 8);
+1. decoder ``v_dec(x, t; s)``: exactly LASER's BC flow (flow matching from
+   ``q_L = U(B_l^d)``, eq. 8);
 2. critic ``Q_k(s, a)``: LASER's ensemble and chunked pessimistic TD (``critic.py``), the next
    chunk from the acting path;
 3. one-step decoder ``mu_w(s, z)`` (``reform_decoder = 'one_step'``, the code's): distilled from the
@@ -111,8 +112,8 @@ class ReformAgent(Agent):
         return loss, info
 
     def distill_loss(self, s: torch.Tensor) -> torch.Tensor:
-        """The one-step decoder's loss: ``mean |mu_w(s, z) - clip(mu_dec(z; s))|^2``, ``z ~ U(B_l^d)``,
-        the 10-step flow decoder a fixed target."""
+        """The one-step decoder's loss: ``mean |mu_w(s, z) - clip(mu_dec(z; s))|^2``,
+        ``z ~ U(B_l^d)``, the 10-step flow decoder a fixed target."""
         z = sample_uniform_ball(
             s.shape[0], self.spec.latent_dim, self.spec.ball_radius, device=s.device
         )
@@ -121,8 +122,8 @@ class ReformAgent(Agent):
         return distillation_loss(self.policy.onestep(s, z), a_flow)
 
     def frozen_decoder(self, s: torch.Tensor):
-        """``z -> D(z; s)`` with the decoder's parameters detached: the one-step decoder, or 10 Euler
-        steps of the flow decoder."""
+        """``z -> D(z; s)`` with the decoder's parameters detached: the one-step decoder, or 10
+        Euler steps of the flow decoder."""
         if self.policy.onestep is not None:
             onestep = _frozen(self.policy.onestep)
             return lambda z: onestep(s, z)
@@ -156,7 +157,7 @@ class ReformAgent(Agent):
             losses["onestep"] = self.distill_loss(s)
         return losses, {**info, **policy_info}
 
-    # -- the code's guard: a non-finite gradient is zeroed, the step goes on --------------------------
+    # -- the code's guard: a non-finite gradient is zeroed, the step goes on -----------------------
     @torch.no_grad()
     def _zero_nonfinite_grads(self, optimizer, args, kwargs) -> None:
         """Adam's step pre-hook (after clipping): if any gradient has a non-finite entry, every

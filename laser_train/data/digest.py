@@ -23,7 +23,9 @@ import os
 
 import numpy as np
 
-DIGEST_HEX = 16  # 64 bits per episode: a chance collision is out of the question at 1e3-1e4 episodes
+DIGEST_HEX = (
+    16  # 64 bits per episode: a chance collision is out of the question at 1e3-1e4 episodes
+)
 
 
 class DigestError(ValueError):
@@ -114,10 +116,20 @@ def read_digests(path: str, for_file: str | None = None) -> dict:
     if isinstance(d, dict) and isinstance(d.get('episode_digests'), dict):
         name = os.path.basename(for_file or '')
         if name not in d['episode_digests']:
-            raise DigestError(f"{path}: has digests of {sorted(d['episode_digests'])}, not of {name or 'this file'}")
-        d = {'file': name, 'sha256': d.get('sha256', {}).get(name), 'episodes': d['episode_digests'][name]}
+            raise DigestError(
+                f"{path}: has digests of {sorted(d['episode_digests'])}, "
+                f"not of {name or 'this file'}"
+            )
+        d = {
+            'file': name,
+            'sha256': d.get('sha256', {}).get(name),
+            'episodes': d['episode_digests'][name],
+        }
     if not isinstance(d, dict) or not isinstance(d.get('episodes'), list):
-        raise DigestError(f"{path}: not a digest file (no 'episodes' list; write one with laser-data digest --out)")
+        raise DigestError(
+            f"{path}: not a digest file "
+            "(no 'episodes' list; write one with laser-data digest --out)"
+        )
     return d
 
 

@@ -72,7 +72,7 @@ class BagContent:
     files: list[Path]
     steps: dict[int, dict[int, dict[str, str]]] = field(default_factory=dict)
     summaries: dict[int, dict[str, str]] = field(default_factory=dict)
-    policies: set[str] = field(default_factory=set)      # weights sha256 on /diagnostics
+    policies: set[str] = field(default_factory=set)  # weights sha256 on /diagnostics
     other_step_topics: set[str] = field(default_factory=set)
     repeated_steps: int = 0
     truncated: bool = False
@@ -152,11 +152,17 @@ def env_dims(env_name: str) -> tuple[Any, Dims]:
     try:
         env = make_eval_env(env_name)
     except Exception as e:  # noqa: BLE001  (unknown name: one line)
-        raise FromBagsError(f'cannot make env {env_name!r}: {type(e).__name__}: '
-                            f'{" ".join(str(e).split())[:200]}') from None
+        raise FromBagsError(
+            f'cannot make env {env_name!r}: {type(e).__name__}: {" ".join(str(e).split())[:200]}'
+        ) from None
     data = env.unwrapped._data
-    return env, Dims(env_name, int(np.prod(env.observation_space.shape)),
-                     int(np.prod(env.action_space.shape)), int(data.qpos.size), int(data.qvel.size))
+    return env, Dims(
+        env_name,
+        int(np.prod(env.observation_space.shape)),
+        int(np.prod(env.action_space.shape)),
+        int(data.qpos.size),
+        int(data.qvel.size),
+    )
 
 
 def _values(vals: dict[str, str], key: str, n: int, where: str) -> np.ndarray:
@@ -174,14 +180,17 @@ def _values(vals: dict[str, str], key: str, n: int, where: str) -> np.ndarray:
     return a
 
 
-def episode_arrays(ep: int, steps: dict[int, dict[str, str]], summary: dict[str, str] | None,
-                   dims: Dims) -> dict[str, np.ndarray]:
+def episode_arrays(
+    ep: int, steps: dict[int, dict[str, str]], summary: dict[str, str] | None, dims: Dims
+) -> dict[str, np.ndarray]:
     """The ``L + 1`` rows of one recorded episode (module docstring), with the bridge's per-step
     ``step_rewards`` / ``step_successes`` for the reward check; :class:`Skip` if incomplete."""
     where = f'episode {ep}'
     if summary is None:
-        raise Skip(f'{where}: no /sim/episode summary (cut short: the bridge or the recorder '
-                   f'stopped mid-episode), {len(steps)} steps left out')
+        raise Skip(
+            f'{where}: no /sim/episode summary (cut short: the bridge or the recorder '
+            f'stopped mid-episode), {len(steps)} steps left out'
+        )
     length = int(summary.get('length', -1))
     if length < 1 or sorted(steps) != list(range(1, length + 1)):
         raise Skip(f'{where}: {len(steps)} of its {length} steps recorded (cut short)')
@@ -189,8 +198,10 @@ def episode_arrays(ep: int, steps: dict[int, dict[str, str]], summary: dict[str,
     if last.get('terminated') != '1' and last.get('truncated') != '1':
         raise Skip(f'{where}: its last step is neither terminated nor truncated (cut short)')
     sizes = {'observation': dims.observation, 'qpos': dims.qpos, 'qvel': dims.qvel}
-    rows = {k: [_values(steps[1], 'prev_' + s, sizes[s], where + ' step 1')]
-            for k, s in zip(ROW_KEYS, STATE_KEYS)}
+    rows = {
+        k: [_values(steps[1], 'prev_' + s, sizes[s], where + ' step 1')]
+        for k, s in zip(ROW_KEYS, STATE_KEYS)
+    }
     actions, holds, rewards, successes = [], [], [], []
     for k in range(1, length + 1):
         v, at = steps[k], f'{where} step {k}'
@@ -206,27 +217,36 @@ def episode_arrays(ep: int, steps: dict[int, dict[str, str]], summary: dict[str,
     actions.append(np.zeros(dims.action))  # the last row's: never part of a transition
     holds.append(False)
     out = {k: np.asarray(r, dtype=np.float32) for k, r in rows.items()}
-    out.update(actions=np.asarray(actions, dtype=np.float32),
-               terminals=np.arange(length + 1) == length,
-               hold_actions=np.asarray(holds, dtype=bool),
-               step_rewards=np.asarray(rewards), step_successes=np.asarray(successes))
+    out.update(
+        actions=np.asarray(actions, dtype=np.float32),
+        terminals=np.arange(length + 1) == length,
+        hold_actions=np.asarray(holds, dtype=bool),
+        step_rewards=np.asarray(rewards),
+        step_successes=np.asarray(successes),
+    )
     return out
 
 
 def check_bag(bag: BagContent, env_name: str | None) -> str:
     """The bag's env name; :class:`Skip` (one line) for a bag that cannot be converted."""
     if bag.other_step_topics:
-        raise Skip(f'{bag.path}: mixed sources: steps of several robots '
-                   f'({", ".join(sorted(bag.other_step_topics))}); '
-                   'record one robot per bag')
+        raise Skip(
+            f'{bag.path}: mixed sources: steps of several robots '
+            f'({", ".join(sorted(bag.other_step_topics))}); '
+            'record one robot per bag'
+        )
     if not bag.steps:
         raise Skip(f'{bag.path}: no {STEP_TOPIC} messages')
     if bag.repeated_steps:
-        raise Skip(f'{bag.path}: mixed sources: {bag.repeated_steps} steps or summaries recorded '
-                   'twice (two runs in one bag)')
+        raise Skip(
+            f'{bag.path}: mixed sources: {bag.repeated_steps} steps or summaries recorded '
+            'twice (two runs in one bag)'
+        )
     if len(bag.policies) > 1:
-        raise Skip(f'{bag.path}: mixed sources: the policy changed within the bag (weights sha256 '
-                   f'{", ".join(sorted(p[:12] for p in bag.policies))})')
+        raise Skip(
+            f'{bag.path}: mixed sources: the policy changed within the bag (weights sha256 '
+            f'{", ".join(sorted(p[:12] for p in bag.policies))})'
+        )
     envs = {s.get('env', '') for s in bag.summaries.values()}
     if len(envs) > 1:
         raise Skip(f'{bag.path}: mixed sources: episodes of {", ".join(sorted(envs))}')
@@ -237,16 +257,22 @@ def check_bag(bag: BagContent, env_name: str | None) -> str:
         raise Skip(f'{bag.path}: recorded in {env}, converting {env_name}')
     first = bag.steps[min(bag.steps)]
     if not any('qpos' in v for v in first.values()):
-        raise Skip(f'{bag.path}: {STEP_TOPIC} carries no state (observation, qpos, qvel): recorded '
-                   'by a bridge that does not publish it')
+        raise Skip(
+            f'{bag.path}: {STEP_TOPIC} carries no state (observation, qpos, qvel): recorded '
+            'by a bridge that does not publish it'
+        )
     return env
 
 
 def _size_check(bag: BagContent, dims: Dims) -> None:
     """Another observation/action/state size: the whole bag is refused (not each episode)."""
     v = next(iter(bag.steps[min(bag.steps)].values()))
-    for key, n in (('observation', dims.observation), ('action', dims.action),
-                   ('qpos', dims.qpos), ('qvel', dims.qvel)):
+    for key, n in (
+        ('observation', dims.observation),
+        ('action', dims.action),
+        ('qpos', dims.qpos),
+        ('qvel', dims.qvel),
+    ):
         got = len(v.get(key, '').split(',')) if v.get(key) else 0
         if got != n:
             raise Skip(f'{bag.path}: {key} of {got} values, {dims.env} has {n}')
@@ -276,10 +302,15 @@ def collect(bags: list[str], env_name: str | None, log=print) -> tuple[str, Any,
         records.append(rec)
         try:
             bag = read_bag(path)
-            rec['files'] = [{'name': f.name, 'bytes': f.stat().st_size, 'sha256': sha256_file(f)}
-                            for f in bag.files]
-            rec.update(truncated=bag.truncated, policy_weights_sha256=sorted(bag.policies),
-                       episodes_in_bag=len(set(bag.steps) | set(bag.summaries)))
+            rec['files'] = [
+                {'name': f.name, 'bytes': f.stat().st_size, 'sha256': sha256_file(f)}
+                for f in bag.files
+            ]
+            rec.update(
+                truncated=bag.truncated,
+                policy_weights_sha256=sorted(bag.policies),
+                episodes_in_bag=len(set(bag.steps) | set(bag.summaries)),
+            )
             name = check_bag(bag, env_name)
             if env is None:
                 env_name = name
@@ -316,9 +347,11 @@ def reward_check(env_name: str, env, episodes: list) -> dict[str, int]:
     relabel_dataset('-'.join(splits[: pos - 1] + splits[pos:]), env, rows)
     rewards = np.concatenate([a['step_rewards'] for _, _, a, _ in episodes])
     succ = np.concatenate([a['step_successes'] for _, _, a, _ in episodes])
-    return {'steps': int(rewards.size),
-            'reward_mismatches': int((rows['rewards'] != rewards).sum()),
-            'success_mismatches': int(((rows['masks'] == 0) != succ).sum())}
+    return {
+        'steps': int(rewards.size),
+        'reward_mismatches': int((rows['rewards'] != rewards).sum()),
+        'success_mismatches': int(((rows['masks'] == 0) != succ).sum()),
+    }
 
 
 DATASET_KEYS = ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'hold_actions')
@@ -337,13 +370,22 @@ def val_count(n: int, fraction: float) -> int:
         return 0
     k = max(1, round(fraction * n))
     if k >= n:
-        raise FromBagsError(f'--val {fraction:g} leaves no training episode of {n}: record more '
-                            'episodes or lower --val')
+        raise FromBagsError(
+            f'--val {fraction:g} leaves no training episode of {n}: record more '
+            'episodes or lower --val'
+        )
     return k
 
 
-def convert(bags: list[str], out: str, *, env_name: str | None = None, val: float = 0.0,
-            argv: list[str] | None = None, log=print) -> dict[str, Any]:
+def convert(
+    bags: list[str],
+    out: str,
+    *,
+    env_name: str | None = None,
+    val: float = 0.0,
+    argv: list[str] | None = None,
+    log=print,
+) -> dict[str, Any]:
     """Write ``out`` (and ``out``-val.npz with ``val`` > 0) and ``out``.json; return the summary.
     Nothing is written over an existing file."""
     from laser_train.data.load import val_path_for, validate_file
@@ -356,12 +398,14 @@ def convert(bags: list[str], out: str, *, env_name: str | None = None, val: floa
             raise FromBagsError(f'{p} already exists; remove it or choose another --out')
     env_name, env, episodes, records = collect(bags, env_name, log)
     n_val = val_count(len(episodes), val)
-    splits = {'train': episodes[: len(episodes) - n_val], 'val': episodes[len(episodes) - n_val:]}
+    splits = {'train': episodes[: len(episodes) - n_val], 'val': episodes[len(episodes) - n_val :]}
     check = reward_check(env_name, env, episodes)
     if check['reward_mismatches'] or check['success_mismatches']:
-        log("warning: OGBench's relabelling disagrees with /sim/step on "
+        log(
+            "warning: OGBench's relabelling disagrees with /sim/step on "
             f"{check['reward_mismatches']} rewards and {check['success_mismatches']} successes "
-            f"of {check['steps']} steps")
+            f"of {check['steps']} steps"
+        )
     from laser_train.data.generate import write_npz
 
     written = {}
@@ -378,22 +422,35 @@ def convert(bags: list[str], out: str, *, env_name: str | None = None, val: floa
 
 def _summary(env_name, paths, written, splits, records, check) -> dict[str, Any]:
     def rows(eps, split):
-        return [{'split': split, 'bag': records[i]['path'], 'episode': ep,
-                 'seed': int(s.get('seed', -1)), 'length': int(s['length']),
-                 'success': s.get('success') == '1', 'hold_actions': int(a['hold_actions'].sum())}
-                for i, ep, a, s in eps]
+        return [
+            {
+                'split': split,
+                'bag': records[i]['path'],
+                'episode': ep,
+                'seed': int(s.get('seed', -1)),
+                'length': int(s['length']),
+                'success': s.get('success') == '1',
+                'hold_actions': int(a['hold_actions'].sum()),
+            }
+            for i, ep, a, s in eps
+        ]
 
     table = rows(splits['train'], 'train') + rows(splits['val'], 'val')
     return {
-        'env': env_name, 'train_path': written.get('train'), 'val_path': written.get('val'),
-        'train_episodes': len(splits['train']), 'val_episodes': len(splits['val']),
+        'env': env_name,
+        'train_path': written.get('train'),
+        'val_path': written.get('val'),
+        'train_episodes': len(splits['train']),
+        'val_episodes': len(splits['val']),
         'transitions_train': sum(int(a['terminals'].size) - 1 for _, _, a, _ in splits['train']),
         'transitions_val': sum(int(a['terminals'].size) - 1 for _, _, a, _ in splits['val']),
         'successful_episodes': sum(e['success'] for e in table),
         'hold_actions': sum(e['hold_actions'] for e in table),
         'episodes_skipped': sum(len(r['skipped']) for r in records),
         'bags_refused': sum(r['refused'] is not None for r in records),
-        'reward_check': check, 'bags': records, 'episodes': table,
+        'reward_check': check,
+        'bags': records,
+        'episodes': table,
     }
 
 
@@ -410,11 +467,19 @@ def _write_provenance(summary: dict[str, Any], path: str, argv: list[str] | None
     for pkg in ('ogbench', 'mujoco', 'numpy', 'gymnasium'):
         with contextlib.suppress(md.PackageNotFoundError):
             versions[pkg] = md.version(pkg)
-    files = {os.path.basename(p): file_digests(p)
-             for p in (summary['train_path'], summary['val_path']) if p}
-    meta = dict(summary, command=argv, versions=versions, machine=machine_description(),
-                sha256={n: d['sha256'] for n, d in files.items()},
-                episode_digests={n: d['episodes'] for n, d in files.items()})
+    files = {
+        os.path.basename(p): file_digests(p)
+        for p in (summary['train_path'], summary['val_path'])
+        if p
+    }
+    meta = dict(
+        summary,
+        command=argv,
+        versions=versions,
+        machine=machine_description(),
+        sha256={n: d['sha256'] for n, d in files.items()},
+        episode_digests={n: d['episodes'] for n, d in files.items()},
+    )
     tmp = path + '.tmp'
     with open(tmp, 'w') as f:
         json.dump(meta, f, indent=2, sort_keys=True)

@@ -61,13 +61,14 @@ EPISODE_STEPS = 1001  # OGBench's max_episode_steps for the manipulation dataset
 
 # The same command should write the same bytes on any x86 CPU with AVX2, but NumPy and its BLAS
 # pick their kernels by the CPU they find, and an ulp in a contact-rich MuJoCo episode becomes a
-# different episode. Measured 2026-12-19 on an AVX-512 EPYC (the AVX2-only EPYCs of 2026-12-17/18
-# had written identical 1M cube-single-play files, sha256 b4d629b4...): with NumPy's AVX-512
+# different episode. Measured on an AVX-512 EPYC (AVX2-only EPYCs had written identical 1M
+# cube-single-play files, sha256 b4d629b4...): with NumPy's AVX-512
 # kernels (dispatch targets X86_V4, AVX512_ICL, AVX512_SPR in NumPy 2) switched off, the first 3
 # episodes already change (by up to 4.7e-10), so those kernels are one source; OpenBLAS's SkylakeX
 # core (OGBench's differential-IK controller calls matmul, solve and pinv every step) changed
 # nothing there. Both are pinned to their AVX2 choices (Haswell is the core OpenBLAS runs on AVX2
-# Intel and AMD CPUs alike), yet that file (fd9d290a...) still differs from the AVX2 one (b4d629b4...):
+# Intel and AMD CPUs alike), yet that file (fd9d290a...) still differed from the AVX2 one
+# (b4d629b4...), and later AVX2 EPYCs write fd9d290a... too:
 # a second source remains, not found (MuJoCo's own code paths or libm are the candidates left).
 # The pins are read when a library loads, so they take effect only in a fresh process: the spawned
 # workers, or one spawned worker for --workers 1.
@@ -97,7 +98,10 @@ def reproducible_env(simd: list[str] | None = None) -> dict:
     simd = machine_description()['simd'] if simd is None else simd
     if 'avx2' not in simd:
         return {}
-    off = sorted(set(os.environ.get('NPY_DISABLE_CPU_FEATURES', '').split()) | set(_numpy_targets_above_avx2()))
+    off = sorted(
+        set(os.environ.get('NPY_DISABLE_CPU_FEATURES', '').split())
+        | set(_numpy_targets_above_avx2())
+    )
     env = {'OPENBLAS_CORETYPE': 'Haswell', 'MKL_CBWR': 'AVX2'}
     if off:
         env['NPY_DISABLE_CPU_FEATURES'] = ' '.join(off)
@@ -108,7 +112,9 @@ def _this_process_is_pinned() -> bool:
     """Whether episodes computed in this process match a pinned worker's (an AVX2-only CPU, or a
     process started under reproducible_env())."""
     simd = machine_description()['simd']
-    return not numpy_active_targets() and ('avx512f' not in simd or os.environ.get('OPENBLAS_CORETYPE') == 'Haswell')
+    return not numpy_active_targets() and (
+        'avx512f' not in simd or os.environ.get('OPENBLAS_CORETYPE') == 'Haswell'
+    )
 
 
 PLAN_NOISE = 0.1
@@ -159,8 +165,10 @@ def parse_dataset_name(name: str) -> DatasetSpec:
     name = re.sub(r'-v\d+$', '', name)
     if 'antmaze' in name:
         raise GenerationError(
-            f'{raw}: antmaze datasets need OGBench\'s trained ant expert, which is not available here; '
-            f'use the official files only (put {name}-v0.npz and {name}-v0-val.npz in ~/.ogbench/data)'
+            f'{raw}: antmaze datasets need OGBench\'s trained ant expert, '
+            'which is not available here; '
+            f'use the official files only (put {name}-v0.npz and {name}-v0-val.npz '
+            'in ~/.ogbench/data)'
         )
     if 'singletask' in name.split('-'):
         raise GenerationError(
@@ -172,7 +180,9 @@ def parse_dataset_name(name: str) -> DatasetSpec:
             if name == f'{family}-{kind}':
                 return DatasetSpec(dataset=name, env_id=f'{family}-v0', family=family, kind=kind)
     supported = ', '.join(f'{f}-{k}' for f in _FAMILIES for k in _KINDS)
-    raise GenerationError(f'{raw}: unsupported dataset name (supported: {supported}, with or without -v0)')
+    raise GenerationError(
+        f'{raw}: unsupported dataset name (supported: {supported}, with or without -v0)'
+    )
 
 
 def episode_seed_sequence(seed: int, split: str, index: int) -> np.random.SeedSequence:
@@ -209,7 +219,9 @@ def _make_oracles(spec: DatasetSpec, env) -> dict:
         oracles = {'cube': CubePlanOracle(**kw)}
         if spec.family == 'scene':
             oracles.update(
-                button=ButtonPlanOracle(**kw), drawer=DrawerPlanOracle(**kw), window=WindowPlanOracle(**kw)
+                button=ButtonPlanOracle(**kw),
+                drawer=DrawerPlanOracle(**kw),
+                window=WindowPlanOracle(**kw),
             )
     else:
         from ogbench.manipspace.oracles.markov.button_markov import ButtonMarkovOracle
@@ -249,7 +261,8 @@ def scene_episode_ok(qpos: np.ndarray) -> bool:
 
 
 def _rollout(spec: DatasetSpec, env, oracles: dict, reset_seed: int | None) -> tuple[dict, int]:
-    """Reset ``env`` and run one episode to the time limit; returns (lists of arrays, tasks done)."""
+    """Reset ``env`` and run one episode to the time limit; returns (lists of arrays, tasks
+    done)."""
     ob, info = env.reset(seed=reset_seed)
     p_stack = _p_stack(spec)
     xi = float(np.random.uniform(0.0, MARKOV_NOISE)) if spec.kind == 'noisy' else 0.0
@@ -305,8 +318,9 @@ _DTYPES = {
 }
 
 
-def generate_episode(spec: DatasetSpec, seed: int, split: str, index: int, env=None,
-                     max_steps: int = EPISODE_STEPS) -> tuple[dict[str, np.ndarray], dict]:
+def generate_episode(
+    spec: DatasetSpec, seed: int, split: str, index: int, env=None, max_steps: int = EPISODE_STEPS
+) -> tuple[dict[str, np.ndarray], dict]:
     """Generate one episode (``max_steps`` stored steps). Returns (arrays, stats)."""
     if env is None:
         env = _make_env(spec, max_steps)
@@ -321,13 +335,18 @@ def generate_episode(spec: DatasetSpec, seed: int, split: str, index: int, env=N
         oracles = _make_oracles(spec, env)
         # The first reset seeds env.np_random (initial state, targets); a redone scene episode
         # continues from that stream, as OGBench's script does.
-        lists, tasks_done = _rollout(spec, env, oracles, reset_seed=env_seed if rejected == 0 else None)
+        lists, tasks_done = _rollout(
+            spec, env, oracles, reset_seed=env_seed if rejected == 0 else None
+        )
         qpos = np.asarray(lists['qpos'])
         if spec.family != 'scene' or scene_episode_ok(qpos):
             break
         rejected += 1
         if rejected >= SCENE_MAX_REJECTIONS:
-            raise RuntimeError(f'{spec.dataset}: {split} episode {index}: {rejected} scene episodes rejected in a row')
+            raise RuntimeError(
+                f'{spec.dataset}: {split} episode {index}: '
+                f'{rejected} scene episodes rejected in a row'
+            )
     arrays = {k: np.asarray(v, dtype=_DTYPES[k]) for k, v in lists.items()}
     stats = {'rejected': rejected, 'tasks_done': tasks_done, 'seconds': time.perf_counter() - t0}
     return arrays, stats
@@ -353,8 +372,14 @@ def _worker_block(block: tuple[str, int, int]) -> tuple[str, int, list[dict], li
     split, start, stop = block
     eps, stats = [], []
     for i in range(start, stop):
-        arrays, st = generate_episode(_WORKER['spec'], _WORKER['seed'], split, i, env=_WORKER['env'],
-                                      max_steps=_WORKER['max_steps'])
+        arrays, st = generate_episode(
+            _WORKER['spec'],
+            _WORKER['seed'],
+            split,
+            i,
+            env=_WORKER['env'],
+            max_steps=_WORKER['max_steps'],
+        )
         eps.append(arrays)
         stats.append({**st, 'numpy_targets': numpy_active_targets()})
     return split, start, eps, stats
@@ -386,7 +411,9 @@ def _blocks(split: str, n: int, block_size: int) -> list[tuple[str, int, int]]:
     return [(split, s, min(s + block_size, n)) for s in range(0, n, block_size)]
 
 
-def _iter_episodes(spec, seed, counts: dict[str, int], workers: int, max_steps: int, block_size: int):
+def _iter_episodes(
+    spec, seed, counts: dict[str, int], workers: int, max_steps: int, block_size: int
+):
     """Yield (split, index, arrays, stats) in split then episode order."""
     blocks = [b for split in ('train', 'val') for b in _blocks(split, counts[split], block_size)]
     # in this process only if it already runs the AVX2 kernels; else in one spawned worker
@@ -405,7 +432,9 @@ def _iter_episodes(spec, seed, counts: dict[str, int], workers: int, max_steps: 
     # environment; a forked child would keep this process's loaded NumPy and BLAS).
     ctx = mp.get_context('spawn')
     with _env_vars({**_SINGLE_THREAD_ENV, **reproducible_env()}):
-        pool = ctx.Pool(processes=workers, initializer=_worker_init, initargs=(spec, seed, max_steps))
+        pool = ctx.Pool(
+            processes=workers, initializer=_worker_init, initargs=(spec, seed, max_steps)
+        )
     try:
         for split, start, eps, stats in pool.imap(_worker_block, blocks, chunksize=1):
             for k, (a, s) in enumerate(zip(eps, stats)):
@@ -430,7 +459,9 @@ def write_npz(path: str, arrays: dict[str, np.ndarray]) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f'.{os.path.basename(path)}.', suffix='.tmp', dir=directory)
     try:
         with os.fdopen(fd, 'wb') as f:
-            with zipfile.ZipFile(f, mode='w', compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+            with zipfile.ZipFile(
+                f, mode='w', compression=zipfile.ZIP_DEFLATED, allowZip64=True
+            ) as zf:
                 for key, value in arrays.items():
                     info = zipfile.ZipInfo(f'{key}.npy', date_time=_ZIP_DATE_TIME)
                     info.compress_type = zipfile.ZIP_DEFLATED
@@ -452,9 +483,17 @@ def output_paths(spec: DatasetSpec, out_dir: str) -> tuple[str, str]:
     return train, os.path.join(out_dir, f'{spec.file_stem}-val.npz')
 
 
-def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers: int = 1,
-                     val_episodes: int | None = None, max_steps: int = EPISODE_STEPS,
-                     progress: bool = True, block_size: int | None = None) -> dict:
+def generate_dataset(
+    name: str,
+    episodes: int,
+    seed: int,
+    out_dir: str,
+    workers: int = 1,
+    val_episodes: int | None = None,
+    max_steps: int = EPISODE_STEPS,
+    progress: bool = True,
+    block_size: int | None = None,
+) -> dict:
     """Generate ``<out_dir>/<name>-v0.npz`` and ``<out_dir>/<name>-v0-val.npz``.
 
     Returns a summary dict (paths, transitions, timings). ``max_steps`` is for tests only
@@ -466,7 +505,10 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
     if val_episodes is None:
         val_episodes = max(1, episodes // 10)
     if val_episodes < 1:
-        raise GenerationError(f'--val-episodes must be >= 1 (got {val_episodes}); OGBench\'s loader needs the -val file')
+        raise GenerationError(
+            f'--val-episodes must be >= 1 (got {val_episodes}); '
+            'OGBench\'s loader needs the -val file'
+        )
     if max_steps < 2:
         raise GenerationError(f'max_steps must be >= 2 (got {max_steps})')
     counts = {'train': int(episodes), 'val': int(val_episodes)}
@@ -483,8 +525,12 @@ def generate_dataset(name: str, episodes: int, seed: int, out_dir: str, workers:
     collected: dict[str, list[dict]] = {'train': [], 'val': []}
     stats = {'rejected': 0, 'tasks_done': 0, 'episode_seconds': [], 'numpy_targets': set()}
     t0 = time.perf_counter()
-    with tqdm(total=total, desc=spec.file_stem, unit='ep', disable=not progress, file=sys.stderr) as bar:
-        for split, index, arrays, st in _iter_episodes(spec, seed, counts, workers, max_steps, block_size):
+    with tqdm(
+        total=total, desc=spec.file_stem, unit='ep', disable=not progress, file=sys.stderr
+    ) as bar:
+        for split, index, arrays, st in _iter_episodes(
+            spec, seed, counts, workers, max_steps, block_size
+        ):
             assert index == len(collected[split]), 'episodes out of order'
             collected[split].append(arrays)
             stats['rejected'] += st['rejected']
@@ -529,8 +575,8 @@ _SIMD_FLAGS = ('sse4_2', 'avx', 'avx2', 'fma', 'avx512f', 'avx512_bf16', 'amx_bf
 
 def machine_description(cpuinfo: str | None = None) -> dict:
     """The CPU a dataset was generated on: NumPy's and OpenBLAS's kernels follow its instruction
-    sets (pinned to AVX2 ones, see reproducible_env; the 1M cube-single-play file of 2026-12-15,
-    made on an AMX Xeon before the pinning, differs from the AVX2 EPYCs' of 2026-12-17/18)."""
+    sets (pinned to AVX2 ones, see reproducible_env; a 1M cube-single-play file made on an AMX
+    Xeon before the pinning differs from the AVX2 EPYCs')."""
     import platform
 
     if cpuinfo is None:
@@ -539,10 +585,16 @@ def machine_description(cpuinfo: str | None = None) -> dict:
                 cpuinfo = f.read()
         except OSError:
             cpuinfo = ''
-    model = next((ln.split(':', 1)[1].strip() for ln in cpuinfo.splitlines()
-                  if ln.startswith('model name')), platform.processor() or '')
+    model = next(
+        (ln.split(':', 1)[1].strip() for ln in cpuinfo.splitlines() if ln.startswith('model name')),
+        platform.processor() or '',
+    )
     flags = set(cpuinfo.split())
-    return {'arch': platform.machine(), 'cpu': model, 'simd': [f for f in _SIMD_FLAGS if f in flags]}
+    return {
+        'arch': platform.machine(),
+        'cpu': model,
+        'simd': [f for f in _SIMD_FLAGS if f in flags],
+    }
 
 
 def write_metadata(summary: dict, argv: list[str] | None = None) -> str:
@@ -557,7 +609,9 @@ def write_metadata(summary: dict, argv: list[str] | None = None) -> str:
             versions[pkg] = md.version(pkg)
     from laser_train.data.digest import file_digests
 
-    files = {os.path.basename(p): file_digests(p) for p in (summary['train_path'], summary['val_path'])}
+    files = {
+        os.path.basename(p): file_digests(p) for p in (summary['train_path'], summary['val_path'])
+    }
     meta = dict(summary)
     meta.update(
         command=argv,

@@ -48,11 +48,14 @@ def split_task_name(env_name: str) -> tuple[str, str]:
     splits = env_name.split('-')
     if 'singletask' not in splits:
         raise ValueError(
-            f'{env_name}: expected an OGBench single-task name such as cube-single-play-singletask-task2-v0'
+            f'{env_name}: expected an OGBench single-task name '
+            'such as cube-single-play-singletask-task2-v0'
         )
     pos = splits.index('singletask')
     if pos < 2 or not re.fullmatch(r'v\d+', splits[-1]):
-        raise ValueError(f'{env_name}: not an OGBench single-task name (<env>-<type>-singletask[-taskN]-v0)')
+        raise ValueError(
+            f'{env_name}: not an OGBench single-task name (<env>-<type>-singletask[-taskN]-v0)'
+        )
     dataset_file = '-'.join(splits[:pos] + splits[-1:])
     return dataset_file, '-'.join(splits[:pos])
 
@@ -61,7 +64,9 @@ def generate_command(dataset: str, out_dir: str, episodes: int = 1000) -> str:
     return f'laser-data generate {dataset} --episodes {episodes} --seed 0 --out {out_dir}'
 
 
-def resolve_dataset_path(env_name: str, dataset_path: str | None = None, dataset_dir: str | None = None) -> str:
+def resolve_dataset_path(
+    env_name: str, dataset_path: str | None = None, dataset_dir: str | None = None
+) -> str:
     """The training ``.npz`` for a single-task env name (see module docstring)."""
     dataset_file, dataset = split_task_name(env_name)
     if dataset_path is not None:
@@ -75,11 +80,13 @@ def resolve_dataset_path(env_name: str, dataset_path: str | None = None, dataset
         return path
     if 'antmaze' in dataset:
         raise DatasetError(
-            f'{path}: not found; antmaze datasets cannot be regenerated here (they need OGBench\'s ant expert): '
+            f'{path}: not found; antmaze datasets cannot be regenerated here '
+            '(they need OGBench\'s ant expert): '
             f'put the official {dataset_file}.npz and {dataset_file}-val.npz in {directory}'
         )
     raise DatasetError(
-        f'{path}: not found; put the official file there or generate it: {generate_command(dataset, directory)}'
+        f'{path}: not found; put the official file there or generate it: '
+        f'{generate_command(dataset, directory)}'
     )
 
 
@@ -147,15 +154,24 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
         keys = set(npz.files)
         missing = [k for k in required_keys(env_name) if k not in keys]
         if missing:
-            fail(f'missing key(s) {", ".join(missing)} (has {", ".join(sorted(keys)) or "nothing"})')
+            fail(
+                f'missing key(s) {", ".join(missing)} (has {", ".join(sorted(keys)) or "nothing"})'
+            )
         expected = _expected_dims(env) if env is not None else {}
         shapes: dict[str, tuple] = {}
         n = None
-        for key in [k for k in ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'button_states') if k in keys]:
+        for key in [
+            k
+            for k in ('observations', 'actions', 'terminals', 'qpos', 'qvel', 'button_states')
+            if k in keys
+        ]:
             try:
                 arr = npz[key]
             except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error, KeyError) as e:
-                fail(f'cannot read {key!r}: truncated or corrupt ({type(e).__name__}: {_one_line(e)})')
+                fail(
+                    f'cannot read {key!r}: truncated or corrupt '
+                    f'({type(e).__name__}: {_one_line(e)})'
+                )
             shapes[key] = arr.shape
             if arr.ndim == 0:
                 fail(f'{key!r} is a scalar')
@@ -163,7 +179,10 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
                 n = arr.shape[0]
             elif arr.shape[0] != n:
                 fail(f'{key!r} has {arr.shape[0]} rows but observations has {n}')
-            if key in ('observations', 'actions', 'qpos', 'qvel', 'button_states') and arr.ndim != 2:
+            if (
+                key in ('observations', 'actions', 'qpos', 'qvel', 'button_states')
+                and arr.ndim != 2
+            ):
                 fail(f'{key!r} must be 2-D, got shape {arr.shape}')
             if key == 'terminals' and arr.ndim != 1:
                 fail(f"'terminals' must be 1-D, got shape {arr.shape}")
@@ -178,7 +197,10 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
             if key == 'terminals':
                 if arr.dtype != np.bool_:
                     if not (np.issubdtype(arr.dtype, np.number) and np.isin(arr, (0, 1)).all()):
-                        fail(f"'terminals' has dtype {arr.dtype} with values other than 0/1, expected bool")
+                        fail(
+                            f"'terminals' has dtype {arr.dtype} with values other than 0/1, "
+                            "expected bool"
+                        )
                 if n == 0:
                     fail('no steps in the file')
                 if not bool(arr[-1]):
@@ -186,7 +208,10 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
                 ends = np.flatnonzero(arr.astype(bool))
                 lengths = np.diff(np.concatenate([[-1], ends]))
                 if (lengths < 2).any():
-                    fail(f'an episode has fewer than 2 steps (episode ending at step {int(ends[lengths < 2][0])})')
+                    fail(
+                        'an episode has fewer than 2 steps '
+                        f'(episode ending at step {int(ends[lengths < 2][0])})'
+                    )
             if key == 'button_states' and not np.issubdtype(arr.dtype, np.integer):
                 fail(f"'button_states' has dtype {arr.dtype}, expected int64")
             if key == 'actions' and np.issubdtype(arr.dtype, np.floating):
@@ -194,8 +219,11 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
                     fail(f"'actions' outside [-1, 1] (min {arr.min():.4g}, max {arr.max():.4g})")
             if key in expected and arr.ndim == 2 and arr.shape[1] != expected[key]:
                 what = 'observation' if key == 'observations' else key
-                fail(f'{what} dim {arr.shape[1]} does not match the environment{" " + env_name if env_name else ""} '
-                     f'({expected[key]})')
+                fail(
+                    f'{what} dim {arr.shape[1]} does not match the environment'
+                    f'{" " + env_name if env_name else ""} '
+                    f'({expected[key]})'
+                )
             del arr
     return shapes
 
@@ -222,7 +250,9 @@ def load_task(env_name: str, dataset_path: str | None = None, dataset_dir: str |
     val_path = val_path_for(train_path)
     env = ogbench.make_env_and_datasets(env_name, env_only=True)
     validate_file(train_path, env, env_name)
-    has_val = os.path.basename(val_path) != os.path.basename(train_path) and os.path.isfile(val_path)
+    has_val = os.path.basename(val_path) != os.path.basename(train_path) and os.path.isfile(
+        val_path
+    )
     if has_val:
         validate_file(val_path, env, env_name)
 
@@ -237,12 +267,17 @@ def load_task(env_name: str, dataset_path: str | None = None, dataset_dir: str |
         # OGBench always loads a validation file at dataset_path.replace('.npz', '-val.npz'). When
         # there is none (or the path has '.npz' elsewhere), point it at links in a scratch dir.
         if not has_val:
-            warnings.warn(f'{val_path}: no validation file; loading the training set only', stacklevel=2)
+            warnings.warn(
+                f'{val_path}: no validation file; loading the training set only', stacklevel=2
+            )
         tmp = tempfile.mkdtemp(prefix='laser-data-')
         try:
             link_train = os.path.join(tmp, 'dataset.npz')
             _link(os.path.abspath(train_path), link_train)
-            _link(os.path.abspath(val_path if has_val else train_path), os.path.join(tmp, 'dataset-val.npz'))
+            _link(
+                os.path.abspath(val_path if has_val else train_path),
+                os.path.join(tmp, 'dataset-val.npz'),
+            )
             train, val = load(link_train)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -250,7 +285,9 @@ def load_task(env_name: str, dataset_path: str | None = None, dataset_dir: str |
             val = None
     for name, ds in (('train', train), ('val', val)):
         if ds is not None and len(ds['observations']) == 0:
-            raise DatasetError(f'{train_path if name == "train" else val_path}: no transitions after loading')
+            raise DatasetError(
+                f'{train_path if name == "train" else val_path}: no transitions after loading'
+            )
     return env, train, val
 
 
@@ -287,4 +324,3 @@ def describe(dataset: dict) -> dict:
         out['reward_min'] = float(r.min())
         out['reward_mean'] = float(r.mean())
     return out
-

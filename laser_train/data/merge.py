@@ -50,8 +50,9 @@ def _read(path: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     return out
 
 
-def merge_arrays(parts: list[dict[str, np.ndarray]], keys: tuple[str, ...],
-                 repeats: list[int]) -> dict[str, np.ndarray]:
+def merge_arrays(
+    parts: list[dict[str, np.ndarray]], keys: tuple[str, ...], repeats: list[int]
+) -> dict[str, np.ndarray]:
     """Concatenate whole files ``repeats[i]`` times each; float keys in float32, terminals bool."""
     with_flag = any(FLAG_KEY in p for p in parts)
     out: dict[str, np.ndarray] = {}
@@ -74,8 +75,14 @@ def _counts(arrays: dict[str, np.ndarray]) -> tuple[int, int]:
     return episodes, int(len(arrays['terminals'])) - episodes
 
 
-def merge_files(inputs: list[str], out: str, *, env_name: str, repeats: list[int] | None = None,
-                argv: list[str] | None = None) -> dict[str, Any]:
+def merge_files(
+    inputs: list[str],
+    out: str,
+    *,
+    env_name: str,
+    repeats: list[int] | None = None,
+    argv: list[str] | None = None,
+) -> dict[str, Any]:
     """Write ``out`` (+ ``-val.npz``) and ``out``.json; return the summary (module docstring)."""
     from laser_train.data.generate import write_npz
     from laser_train.data.load import required_keys, val_path_for, validate_file
@@ -97,8 +104,12 @@ def merge_files(inputs: list[str], out: str, *, env_name: str, repeats: list[int
     env = make_eval_env(env_name)
     keys = required_keys(env_name)
     with_val = all(os.path.isfile(val_path_for(p)) and val_path_for(p) != p for p in inputs)
-    summary: dict[str, Any] = {'env': env_name, 'train_path': out,
-                               'val_path': targets['val'] if with_val else None, 'sources': []}
+    summary: dict[str, Any] = {
+        'env': env_name,
+        'train_path': out,
+        'val_path': targets['val'] if with_val else None,
+        'sources': [],
+    }
     for split in ('train', 'val') if with_val else ('train',):
         paths = inputs if split == 'train' else [val_path_for(p) for p in inputs]
         for p in paths:
@@ -124,8 +135,16 @@ def _proportions(paths: list[str], parts: list[dict], repeats: list[int]) -> lis
     rows = []
     for p, a, r in zip(paths, parts, repeats):
         eps, trans = _counts(a)
-        rows.append({'path': p, 'sha256': _sha256(p), 'episodes': eps, 'transitions': trans,
-                     'repeat': r, 'hold_actions': int(a[FLAG_KEY].sum()) if FLAG_KEY in a else 0})
+        rows.append(
+            {
+                'path': p,
+                'sha256': _sha256(p),
+                'episodes': eps,
+                'transitions': trans,
+                'repeat': r,
+                'hold_actions': int(a[FLAG_KEY].sum()) if FLAG_KEY in a else 0,
+            }
+        )
     total = sum(row['transitions'] * row['repeat'] for row in rows)
     for row in rows:
         row['share_of_transitions'] = row['transitions'] * row['repeat'] / total if total else 0.0

@@ -25,8 +25,9 @@ terminals``), so ``ChunkSampler`` and every agent read it as they read an OGBenc
 
 ``Q*`` (``OptimalQ``): the geodesic distance to the goal around the wall by Dijkstra on a 241 x 241
 grid (8-neighbour moves), ``T(s) = dist / 0.08`` steps, ``V*(s) = -(1 - gamma^T) / (1 - gamma)``,
-``Q*(s, a) = r + gamma V*(s')`` with ``s'`` by the rules above; bilinear in ``s'`` (``grid_sample``),
-hence differentiable in ``a``. It is the "ground-truth Q-function" of the bandit figures (3 and 7).
+``Q*(s, a) = r + gamma V*(s')`` with ``s'`` by the rules above; bilinear in ``s'``
+(``grid_sample``), hence differentiable in ``a``. It is the "ground-truth Q-function" of the
+bandit figures (3 and 7).
 """
 
 from __future__ import annotations
@@ -68,7 +69,8 @@ def at_goal(p: np.ndarray, layout: Layout = LAYOUT) -> np.ndarray:
 
 
 def step_position(p: np.ndarray, a: np.ndarray, layout: Layout = LAYOUT) -> np.ndarray:
-    """Appendix E's rule: ``s' = s + speed clip(a)``, and ``s' = s`` where that lands in an obstacle."""
+    """Appendix E's rule: ``s' = s + speed clip(a)``, and ``s' = s`` where
+    that lands in an obstacle."""
     nxt = p + layout.speed * np.clip(a, -1.0, 1.0)
     return np.where(blocked(nxt, layout)[..., None], p, nxt)
 
@@ -194,8 +196,8 @@ def save_dataset(data: dict[str, np.ndarray], path: str) -> None:
 
 # -- the ground-truth Q ---------------------------------------------------------------------------
 def optimal_value_grid(gamma: float, n: int = 241, layout: Layout = LAYOUT) -> np.ndarray:
-    """``V*`` on an ``n x n`` grid over the arena (``[i, j]`` = ``(x_j, y_i)``); blocked cells get the
-    worst value. Geodesic distance by Dijkstra from the goal cells (8-neighbour moves)."""
+    """``V*`` on an ``n x n`` grid over the arena (``[i, j]`` = ``(x_j, y_i)``); blocked cells get
+    the worst value. Geodesic distance by Dijkstra from the goal cells (8-neighbour moves)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
@@ -226,8 +228,9 @@ def optimal_value_grid(gamma: float, n: int = 241, layout: Layout = LAYOUT) -> n
 
 
 class OptimalQ(torch.nn.Module):
-    """``Q*(s, a) = r(s') + gamma V*(s') [s' not at the goal]``, ``s'`` by Appendix E's rule; differentiable
-    in ``a`` through the bilinear ``V*`` (zero gradient where the move is blocked)."""
+    """``Q*(s, a) = r(s') + gamma V*(s') [s' not at the goal]``, ``s'`` by Appendix E's rule;
+    differentiable in ``a`` through the bilinear ``V*`` (zero gradient
+    where the move is blocked)."""
 
     def __init__(self, gamma: float, layout: Layout = LAYOUT, n: int = 241):
         super().__init__()

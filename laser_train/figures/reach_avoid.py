@@ -224,9 +224,11 @@ def train_bandit(job: dict[str, Any]) -> dict[str, Any]:
     agent = _bandit_agent(kind, alpha, job)
     q_star = OptimalQ(GAMMA)
     s = torch.tensor([LAYOUT.probe], dtype=torch.float32).expand(n, 2)
-    decode = lambda z: euler_integrate(
-        lambda x, t: agent.policy.decoder(x, t, s[: len(z)]), z, agent.spec.flow_steps
-    ).clamp(-1.0, 1.0)
+
+    def decode(z):
+        return euler_integrate(
+            lambda x, t: agent.policy.decoder(x, t, s[: len(z)]), z, agent.spec.flow_steps
+        ).clamp(-1.0, 1.0)
 
     def latent_q(w, s_):
         z, outside = agent.policy.to_ball(w)
@@ -262,7 +264,8 @@ def train_bandit(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def dominated_points(points: list[dict]) -> dict[str, bool]:
-    """Per DSRL point (by its alpha): is there a LASER point with both higher entropy and higher E[Q*]?"""
+    """Per DSRL point (by its alpha): is there a LASER point with both higher
+    entropy and higher E[Q*]?"""
     laser = [p for p in points if p["kind"] == "laser"]
     return {
         f"{p['alpha']:g}": any(
@@ -312,7 +315,8 @@ def _fig1_rollouts(plt, out: Path, runs: list[dict], sub: np.ndarray) -> str:
             fontsize=9,
         )
     fig.suptitle(
-        "Figure 1: reach-avoid rollouts (grey: dataset states; green: reached the goal, red: did not)"
+        "Figure 1: reach-avoid rollouts (grey: dataset states; green: reached the goal, red: did "
+        "not)"
     )
     fig.tight_layout()
     path = str(out / "fig1_rollouts.png")
@@ -458,6 +462,56 @@ def draw_figures(
 
 
 # -- the command ----------------------------------------------------------------------------------
+def _checked_methods(out: Path, methods: list[str] | None, **counts: int) -> list[str]:
+    """The methods to train (all by default); refuses an ``out`` that already holds a finished
+    run, a count that is not positive, or a method list without LASER or with an unknown one."""
+    if (out / "results.json").exists():
+        raise FileExistsError(
+            f"{out} already holds a reach-avoid figure run (results.json); choose another --out"
+        )
+    for name, v in counts.items():
+        if v <= 0:
+            raise ValueError(f"{name} must be a positive integer, got {v}")
+    names = methods or list(METHODS)
+    unknown = [m for m in names if m not in METHODS]
+    if unknown or "LASER" not in names:
+        raise ValueError(f"methods must include LASER and come from {list(METHODS)}; got {names}")
+    return names
+
+
+def _train_methods(pool, jobs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Train the methods of ``jobs`` in ``pool``, in order, each reported when it is done."""
+    runs = []
+    for r in pool.imap(train_method, jobs):
+        runs.append(r)
+        print(
+            f"[reach-avoid] {r['name']}: success {r['summary']['success']:.0%} "
+            f"({r['summary']['train_wall_s']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+    return runs
+
+
+def _bandit_jobs(
+    laser: dict[str, Any], seed: int, bandit_iters: int, overrides: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """The Figure 3 bandits (LASER and DSRL at every alpha) and the Figure 7 one (ReFORM), all on
+    the trained LASER's decoder and base flow."""
+    shared = {
+        "seed": seed,
+        "iters": bandit_iters,
+        "overrides": overrides,
+        "decoder": laser["decoder"],
+        "base": laser["base"],
+    }
+    return (
+        [{**shared, "kind": "laser", "alpha": a} for a in FIG3_ALPHAS]
+        + [{**shared, "kind": "dsrl", "alpha": a} for a in FIG3_ALPHAS]
+        + [{**shared, "kind": "reform", "alpha": FIG7_ALPHA}]
+    )
+
+
 def run_figure(
     out: str | Path,
     *,
@@ -472,24 +526,17 @@ def run_figure(
     overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train every method, run the bandits, draw the four figures and write ``results.json``.
-    ``overrides``: config fields set for every method (e.g. ``hidden_dims``), over ``base_config``."""
+    ``overrides``: config fields set for every method (e.g.
+    ``hidden_dims``), over ``base_config``."""
     out = Path(out)
-    if (out / "results.json").exists():
-        raise FileExistsError(
-            f"{out} already holds a reach-avoid figure run (results.json); choose another --out"
-        )
-    for name, v in (
-        ("steps", steps),
-        ("rollouts", rollouts),
-        ("bandit_iters", bandit_iters),
-        ("episodes", episodes),
-    ):
-        if v <= 0:
-            raise ValueError(f"{name} must be a positive integer, got {v}")
-    names = methods or list(METHODS)
-    unknown = [m for m in names if m not in METHODS]
-    if unknown or "LASER" not in names:
-        raise ValueError(f"methods must include LASER and come from {list(METHODS)}; got {names}")
+    names = _checked_methods(
+        out,
+        methods,
+        steps=steps,
+        rollouts=rollouts,
+        bandit_iters=bandit_iters,
+        episodes=episodes,
+    )
     overrides = dict(overrides or {})
     base_config(1, seed, **overrides)  # a bad override fails here, before anything is written
     out.mkdir(parents=True, exist_ok=True)
@@ -513,29 +560,9 @@ def run_figure(
     ]  # LASER first: the bandits need its decoder
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, initializer=_init_worker) as pool:
-        runs = []
-        for r in pool.imap(train_method, jobs):
-            runs.append(r)
-            print(
-                f"[reach-avoid] {r['name']}: success {r['summary']['success']:.0%} "
-                f"({r['summary']['train_wall_s']:.0f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
+        runs = _train_methods(pool, jobs)
         laser = next(r for r in runs if r["name"] == "LASER")
-        shared = {
-            "seed": seed,
-            "iters": bandit_iters,
-            "overrides": overrides,
-            "decoder": laser["decoder"],
-            "base": laser["base"],
-        }
-        bjobs = (
-            [{**shared, "kind": "laser", "alpha": a} for a in FIG3_ALPHAS]
-            + [{**shared, "kind": "dsrl", "alpha": a} for a in FIG3_ALPHAS]
-            + [{**shared, "kind": "reform", "alpha": FIG7_ALPHA}]
-        )
-        bandits = pool.map(train_bandit, bjobs)
+        bandits = pool.map(train_bandit, _bandit_jobs(laser, seed, bandit_iters, overrides))
     runs.sort(key=lambda r: names.index(r["name"]))
     files = draw_figures(out, runs, bandits, data_obs)
     fig3 = [{k: b[k] for k in ("kind", "alpha", "entropy", "q_mean")} for b in bandits]

@@ -72,8 +72,8 @@ def _build_lock(build_dir: Path):
         stale = build_dir / "lock"
         if stale.exists():
             print(
-                f"laser_train.kernels: removing {stale}, left by a process killed while it built or "
-                "loaded the fused kernels",
+                f"laser_train.kernels: removing {stale}, left by a process killed while it built "
+                "or loaded the fused kernels",
                 file=sys.stderr,
             )
             stale.unlink(missing_ok=True)
@@ -97,7 +97,8 @@ def _load():
         src = Path(__file__).with_name("bias_gelu.cpp")
         build_dir = Path(cpp_extension._get_build_directory(_NAME, verbose=False))
         # -fopenmp: ATen's at::parallel_for is a header template that runs serially unless the
-        # extension itself is built with OpenMP; libgomp.so.1 resolves to the copy torch already loaded
+        # extension itself is built with OpenMP; libgomp.so.1 resolves to the copy
+        # torch already loaded
         with _build_lock(build_dir):
             _ext = cpp_extension.load(
                 name=_NAME,
@@ -107,7 +108,8 @@ def _load():
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
             )
-    except Exception as e:  # no compiler / ninja / headers: eager ATen path instead
+    # no compiler / ninja / headers, whatever the build raises: eager ATen path instead
+    except Exception as e:  # noqa: BLE001
         _error = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
         print(
             f"laser_train.kernels: fused kernels unavailable ({_error}); using eager ATen ops",
@@ -230,8 +232,9 @@ def _fusable(x: torch.Tensor, *params: torch.Tensor) -> bool:
 
 
 def bias_gelu(x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``gelu_tanh(x + b)`` with ``b`` of shape ``(n,)``, or ``(G, n)`` for ``x`` of shape ``(G, R, n)``
-    (one bias per ensemble member): fused when ``active()`` and on CPU, else ATen ops."""
+    """``gelu_tanh(x + b)`` with ``b`` of shape ``(n,)``, or ``(G, n)`` for ``x`` of shape
+    ``(G, R, n)`` (one bias per ensemble member): fused when ``active()``
+    and on CPU, else ATen ops."""
     if _fusable(x, b):
         return _BiasGelu.apply(x.contiguous(), b.contiguous())
     return reference_bias_gelu(x, b)

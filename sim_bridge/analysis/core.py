@@ -106,6 +106,27 @@ def _success_stats(episodes: list[dict]) -> dict[str, Any]:
     }
 
 
+def _row_from_steps(ep: int, st: list) -> dict[str, Any]:
+    """Episode ``ep``'s table row recomputed from its /sim/step records ``st`` alone."""
+    return {
+        "episode": ep,
+        "env": "",
+        "task": "",
+        "seed": None,
+        "length": st[0],
+        "return": st[1],
+        "success": 1 if st[2] is not None else 0,
+        "time_to_success": float(st[2]) if st[2] is not None else float("nan"),
+        "start_stamp_ns": st[6],
+        "end_stamp_ns": st[7],
+        "rejected_actions": None,
+        "timeouts": st[5],
+        "recomputed": None,
+        "agrees_with_steps": None,
+        "source": "steps",
+    }
+
+
 class BagAnalyzer:
     """Analyse one bag (rosbag2 directory, or a lone ``.mcap`` file).
 
@@ -126,6 +147,12 @@ class BagAnalyzer:
         self.sel_episode = episode
         self.keep_samples = keep_samples
         self.warnings: list[str] = []
+        self._init_latency_and_actions()
+        self._init_usage_and_applied()
+        self._init_episodes_and_traces()
+
+    def _init_latency_and_actions(self) -> None:
+        """The counters of observation -> chunk latency and of the chunks' actions."""
         # latency
         self._pending_obs: dict[int, int] = {}
         self._pending_chunks: dict[int, int] = {}
@@ -150,6 +177,9 @@ class BagAnalyzer:
         self.act_nonfinite = 0
         self.act_out_of_range = 0
         self.malformed_chunks = 0
+
+    def _init_usage_and_applied(self) -> None:
+        """The counters of chunk usage and of the actions the bridge applied."""
         # chunk usage
         self._chunk_h: dict[int, int] = {}
         self._usage: dict[int, int] = {}
@@ -168,17 +198,18 @@ class BagAnalyzer:
         self.applied_equal = 0  # a policy step's action == its chunk's point (float32)
         self.applied_differs = 0  # ... != : the bridge applied what the policy did not send
         self.applied_unverified = 0  # its chunk is not in the bag (or not in the window)
-        self._chunk_f32: dict[
-            int, list[list[float]]
-        ] = {}  # recent chunks' points, rounded to float32
+        # recent chunks' points, rounded to float32
+        self._chunk_f32: dict[int, list[list[float]]] = {}
         # policy steps logged before the chunk they name (DDS may deliver the bridge's step to the
         # recorder before the policy's chunk): observation stamp -> [(chunk index, action)]
         self._applied_waiting: dict[int, list[tuple[int, list[float]]]] = {}
         self._last_final_stamp = -1
-        # episodes
-        self.steps: dict[
-            int, list
-        ] = {}  # ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
+
+    def _init_episodes_and_traces(self) -> None:
+        """Per-episode records, effector and diagnostics counts, the selected episode's traces and
+        what the bag's files and topics held."""
+        # episodes: ep -> [n, ret, first_success_n, term, trunc, holds, t0, t1]
+        self.steps: dict[int, list] = {}
         self.summaries: dict[int, dict[str, Any]] = {}
         self.stale_summaries: list[int] = []
         # effector
@@ -450,8 +481,9 @@ class BagAnalyzer:
             )
         if self.applied_differs:
             self.warnings.append(
-                f"{self.applied_differs} policy step(s) in /sim/step applied an action that differs from "
-                "the point of the chunk they name: the simulation got what the policy did not send"
+                f"{self.applied_differs} policy step(s) in /sim/step applied an action that "
+                "differs from the point of the chunk they name: the simulation got what the policy "
+                "did not send"
             )
         return {
             "steps": self.applied_n,
@@ -726,80 +758,18 @@ class BagAnalyzer:
         }
 
     def _episode_table(self) -> tuple[list[dict], list[dict]]:
+        """(episodes, incomplete): each /sim/episode summary checked against its /sim/step
+        records, or without any summary the episodes /sim/step shows finished; and the episodes
+        with /sim/step records but no summary (not counted)."""
         W = self.warnings
-        episodes = []
-        have_steps = bool(self.steps)
-        for ep in sorted(self.summaries):
-            row = dict(self.summaries[ep])
-            row["source"] = "summary"
-            st = self.steps.get(ep)
-            if st is not None:
-                rec = {
-                    "length": st[0],
-                    "return": st[1],
-                    "success": 1 if st[2] is not None else 0,
-                    "time_to_success": float(st[2]) if st[2] is not None else float("nan"),
-                    "timeout_hold_steps": st[5],
-                }
-                row["recomputed"] = rec
-                diffs = []
-                if row["length"] is not None and row["length"] != rec["length"]:
-                    diffs.append(f"length {row['length']} vs {rec['length']}")
-                r0, r1 = row["return"], rec["return"]
-                if not (
-                    math.isclose(r0, r1, rel_tol=1e-6, abs_tol=1e-6)
-                    or (math.isnan(r0) and math.isnan(r1))
-                ):
-                    diffs.append(f"return {r0:.6g} vs {r1:.6g}")
-                if int(bool(row["success"])) != rec["success"]:
-                    diffs.append(f"success {row['success']} vs {rec['success']}")
-                t0, t1 = row["time_to_success"], rec["time_to_success"]
-                if not ((math.isnan(t0) and math.isnan(t1)) or (t0 == t1)):
-                    diffs.append(f"time_to_success {t0:g} vs {t1:g}")
-                row["agrees_with_steps"] = not diffs
-                if diffs:
-                    W.append(
-                        f"episode {ep}: /sim/episode summary disagrees with /sim/step "
-                        f"(summary vs recomputed): {'; '.join(diffs)}"
-                    )
-            elif have_steps:
-                # /sim/episode is transient-local: a recorder that joins late receives the
-                # summaries of episodes run before it started.  Not part of this recording.
-                self.stale_summaries.append(ep)
-                continue
-            else:
-                row["recomputed"] = None
-                row["agrees_with_steps"] = None
-            episodes.append(row)
-        if self.stale_summaries:
-            W.append(
-                f"/sim/episode summaries without any /sim/step in the bag (episodes "
-                f"{', '.join(map(str, self.stale_summaries))}): transient-local replays from "
-                f"before the recording started?  Not counted"
-            )
+        episodes = self._summarised_episodes()
         incomplete = []
         no_summaries = not self.summaries
         for ep in sorted(self.steps):
             if ep in self.summaries:
                 continue
             st = self.steps[ep]
-            row = {
-                "episode": ep,
-                "env": "",
-                "task": "",
-                "seed": None,
-                "length": st[0],
-                "return": st[1],
-                "success": 1 if st[2] is not None else 0,
-                "time_to_success": float(st[2]) if st[2] is not None else float("nan"),
-                "start_stamp_ns": st[6],
-                "end_stamp_ns": st[7],
-                "rejected_actions": None,
-                "timeouts": st[5],
-                "recomputed": None,
-                "agrees_with_steps": None,
-                "source": "steps",
-            }
+            row = _row_from_steps(ep, st)
             if no_summaries and (st[3] or st[4]):
                 episodes.append(row)  # finished (terminated/truncated) per /sim/step
             else:
@@ -816,6 +786,66 @@ class BagAnalyzer:
                 f"(bag ended mid-episode?); not counted in the success rate"
             )
         return episodes, incomplete
+
+    def _summarised_episodes(self) -> list[dict]:
+        """One row per /sim/episode summary of this recording, checked against its /sim/step
+        records where the bag has them; summaries replayed from before the recording are left
+        out (``stale_summaries``)."""
+        episodes = []
+        have_steps = bool(self.steps)
+        for ep in sorted(self.summaries):
+            row = dict(self.summaries[ep])
+            row["source"] = "summary"
+            st = self.steps.get(ep)
+            if st is not None:
+                self._check_summary(ep, row, st)
+            elif have_steps:
+                # /sim/episode is transient-local: a recorder that joins late receives the
+                # summaries of episodes run before it started.  Not part of this recording.
+                self.stale_summaries.append(ep)
+                continue
+            else:
+                row["recomputed"] = None
+                row["agrees_with_steps"] = None
+            episodes.append(row)
+        if self.stale_summaries:
+            self.warnings.append(
+                f"/sim/episode summaries without any /sim/step in the bag (episodes "
+                f"{', '.join(map(str, self.stale_summaries))}): transient-local replays from "
+                f"before the recording started?  Not counted"
+            )
+        return episodes
+
+    def _check_summary(self, ep: int, row: dict, st: list) -> None:
+        """Episode ``ep``'s summary ``row`` against what its /sim/step records ``st`` give: the
+        recomputed values and whether they agree go into ``row``, a disagreement is warned."""
+        rec = {
+            "length": st[0],
+            "return": st[1],
+            "success": 1 if st[2] is not None else 0,
+            "time_to_success": float(st[2]) if st[2] is not None else float("nan"),
+            "timeout_hold_steps": st[5],
+        }
+        row["recomputed"] = rec
+        diffs = []
+        if row["length"] is not None and row["length"] != rec["length"]:
+            diffs.append(f"length {row['length']} vs {rec['length']}")
+        r0, r1 = row["return"], rec["return"]
+        if not (
+            math.isclose(r0, r1, rel_tol=1e-6, abs_tol=1e-6) or (math.isnan(r0) and math.isnan(r1))
+        ):
+            diffs.append(f"return {r0:.6g} vs {r1:.6g}")
+        if int(bool(row["success"])) != rec["success"]:
+            diffs.append(f"success {row['success']} vs {rec['success']}")
+        t0, t1 = row["time_to_success"], rec["time_to_success"]
+        if not ((math.isnan(t0) and math.isnan(t1)) or (t0 == t1)):
+            diffs.append(f"time_to_success {t0:g} vs {t1:g}")
+        row["agrees_with_steps"] = not diffs
+        if diffs:
+            self.warnings.append(
+                f"episode {ep}: /sim/episode summary disagrees with /sim/step "
+                f"(summary vs recomputed): {'; '.join(diffs)}"
+            )
 
     def _action_stats(self) -> dict[str, Any]:
         A = self.action_dim or 0

@@ -223,8 +223,8 @@ class McapStream:
     def scan(self) -> ScanResult:
         """One pass in file order; a damaged chunk is skipped and named in ``damaged`` (see
         :func:`sim_bridge.bag.reader.iter_frames`), every intact chunk is read.  With an intact
-        summary its schemas and channels are read first: the messages of intact chunks then decode even
-        when the chunk that defined their channel is the damaged one."""
+        summary its schemas and channels are read first: the messages of intact chunks then decode
+        even when the chunk that defined their channel is the damaged one."""
         res = ScanResult(self.path)
         fs = FrameScan(self.path)
         res.bytes_total = fs.bytes_total = self.path.stat().st_size
@@ -243,7 +243,7 @@ class McapStream:
             for pos, op, body in iter_frames(f, fs):
                 try:
                     self._top(op, body, res)
-                except Exception as exc:  # CRC, decompression, a record past its chunk, ...
+                except Exception as exc:  # noqa: BLE001 - CRC, decompression, a record past its chunk, ...
                     fs.damage(pos, pos + 9 + len(body), str(exc) or type(exc).__name__)
                     continue
                 if op == OP_CHUNK:

@@ -40,7 +40,8 @@ def _print_info(info: dict[str, Any]) -> None:
         print(f"file:       {f}")
     print(f"state:      {_state(info)}")
     print(
-        f"metadata:   {'metadata.yaml present' if info['has_metadata_yaml'] else 'no metadata.yaml'}"
+        "metadata:   "
+        f"{'metadata.yaml present' if info['has_metadata_yaml'] else 'no metadata.yaml'}"
     )
     print(f"duration:   {info['duration_s']:.3f} s")
     print(f"messages:   {info['message_count']}")

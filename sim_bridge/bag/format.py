@@ -56,7 +56,7 @@ def type_hash(type_name: str) -> str:
     """The RIHS01 hash of ``type_name`` ("" for a type the typestore does not know)."""
     try:
         return typestore().hash_rihs01(type_name)
-    except Exception:  # unknown type or a rosbags without hashing: leave it empty
+    except Exception:  # noqa: BLE001 - unknown type or a rosbags without hashing: leave it empty
         return ""
 
 

@@ -663,7 +663,7 @@ class BagWriter:
                 if self._open_msgs and time.monotonic() - self._open_since >= self.flush_every_s:
                     try:
                         self._flush_locked()
-                    except Exception:  # disk full etc.: the next write() raises it
+                    except Exception:  # noqa: BLE001 - disk full etc.: the next write() raises it
                         return
 
     # ------------------------------------------------------------------ metadata

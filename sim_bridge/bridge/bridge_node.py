@@ -30,11 +30,11 @@ bridge says so in one line at start-up and exits with status 2.
 Safety. A chunk is applied only if every point has ``A`` finite values in [-1, 1] and there are
 1..``max_chunk_points`` points (exactly the policy's ``h`` once its identity is known); a bad
 chunk is rejected (one throttled log line; counted, one per rejected chunk message, in the
-episode's ``rejected_actions`` and by kind on ``/diagnostics``) and never applied. A chunk for another stamp (late, duplicate, unknown) is
-dropped and counted as stale. When no valid chunk arrives within ``action_timeout_s`` of an
-observation, the bridge applies ONE hold action (all zeros: OGBench manipulation actions are
-relative, so zero keeps the arm and gripper where they are), counts a timeout
-(``action_source`` ``timeout_hold``) and publishes a fresh observation.
+episode's ``rejected_actions`` and by kind on ``/diagnostics``) and never applied. A chunk for
+another stamp (late, duplicate, unknown) is dropped and counted as stale. When no valid chunk
+arrives within ``action_timeout_s`` of an observation, the bridge applies ONE hold action (all
+zeros: OGBench manipulation actions are relative, so zero keeps the arm and gripper where they are),
+counts a timeout (``action_source`` ``timeout_hold``) and publishes a fresh observation.
 ``max_consecutive_timeouts`` > 0 makes the bridge give up (exit status 3) after that many in a
 row.
 
@@ -262,7 +262,8 @@ class BridgeNode:
         self.last_reject_reason = ''
         self.waiting_ticks = 0
         self.observations = 0
-        # s, observation published -> its valid chunk taken: the last 100k (a bridge may run forever)
+        # s, observation published -> its valid chunk
+        # taken: the last 100k (a bridge may run forever)
         self.round_trips: deque[float] = deque(maxlen=100_000)
         self.t_first_obs: float | None = None
         self.t_last_step: float | None = None
@@ -451,7 +452,8 @@ class BridgeNode:
                 ident = {kv.key: kv.value for kv in st.values}
             elif st.name.startswith(POLICY_STATUS + '/'):
                 # a fleet node (robots:=N) also reports each robot: ours is the one publishing our
-                # chunk topic, and only its readers matter here, not those of the fleet's other robots
+                # chunk topic, and only its readers matter
+                # here, not those of the fleet's other robots
                 v = {kv.key: kv.value for kv in st.values}
                 if v.get('action_topic') == self.chunk_sub.topic_name:
                     mine = v

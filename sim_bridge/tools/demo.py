@@ -47,7 +47,8 @@ def train_on_the_spot(root: Path) -> Path:
         )
         res = train(cfg, resume=(out / "checkpoints" / "latest").exists())
         _say(
-            f"in-process evaluation: success {res['success_rate']:.2f} over {res['episodes']} episodes"
+            f"in-process evaluation: success {res['success_rate']:.2f} over "
+            f"{res['episodes']} episodes"
         )
     return out
 
@@ -126,7 +127,8 @@ def _say_successes(bag: Path) -> None:
     lo, hi = wilson_interval(k, n)
     if n:
         _say(
-            f"successes: {k}/{n} episodes ({100 * k / n:.0f}%, 95% Wilson interval {100 * lo:.0f}%..{100 * hi:.0f}%)"
+            f"successes: {k}/{n} episodes ({100 * k / n:.0f}%, "
+            f"95% Wilson interval {100 * lo:.0f}%..{100 * hi:.0f}%)"
         )
 
 

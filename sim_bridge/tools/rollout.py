@@ -407,6 +407,16 @@ class Rollout:
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
+    ap = _parser()
+    a = ap.parse_args(argv)
+    check_numbers(ap, a)
+    _check_optional_features(ap, a)
+    return a
+
+
+def _parser() -> argparse.ArgumentParser:
+    """``laser-rollout``'s command line: the rollout's settings, then camera, live view and the
+    end-of-run analysis."""
     ap = argparse.ArgumentParser(
         prog='laser-rollout',
         description=__doc__.split('\n\n')[0],
@@ -460,6 +470,12 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         metavar='S',
         help='stop everything after S seconds (0: no limit)',
     )
+    _add_recording_arguments(ap)
+    return ap
+
+
+def _add_recording_arguments(ap: argparse.ArgumentParser) -> None:
+    """The camera, Foxglove live view, analysis and verbosity options of ``ap``."""
     ap.add_argument(
         '--camera',
         action='store_true',
@@ -495,8 +511,11 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         '-v', '--verbose', action='store_true', help="also forward the nodes' INFO lines"
     )
-    a = ap.parse_args(argv)
-    check_numbers(ap, a)
+
+
+def _check_optional_features(ap: argparse.ArgumentParser, a: argparse.Namespace) -> None:
+    """Refuse (argparse error) a Foxglove port out of range or without foxglove-sdk, and camera
+    settings the bridge's camera would refuse."""
     if a.foxglove is not None:
         if not 0 <= a.foxglove <= 65535:
             ap.error(f'--foxglove: {a.foxglove} is not a TCP port (0..65535)')
@@ -511,7 +530,6 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
             CameraConfig(width=a.camera_width, height=a.camera_height, fps=a.camera_fps)
         except ValueError as e:
             ap.error(str(e))
-    return a
 
 
 def check_numbers(ap: argparse.ArgumentParser, a: argparse.Namespace) -> None:

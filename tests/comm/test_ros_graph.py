@@ -43,17 +43,26 @@ OBSERVER = textwrap.dedent('''
     out['parameters'] = sorted(lst.result.names) if lst else None
     got = call(GetParameters, 'get_parameters', GetParameters.Request(names=['rate_hz', 'text']))
     out['get'] = [got.values[0].double_value, got.values[1].string_value] if got else None
-    p = Parameter(name='text', value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value='changed'))
+    p = Parameter(
+        name='text',
+        value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value='changed'),
+    )
     res = call(SetParameters, 'set_parameters', SetParameters.Request(parameters=[p]))
     out['set_ok'] = bool(res and res.results[0].successful)
     got = call(GetParameters, 'get_parameters', GetParameters.Request(names=['text']))
     out['after_set'] = got.values[0].string_value if got else None
-    bad = Parameter(name='rate_hz', value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value='x'))
+    bad = Parameter(
+        name='rate_hz',
+        value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value='x'),
+    )
     res = call(SetParameters, 'set_parameters', SetParameters.Request(parameters=[bad]))
     out['wrong_type_refused'] = bool(res and not res.results[0].successful)
     deadline = time.time() + 10
-    # /rosout is transient-local: the node's start-up line may arrive first; wait for a published one
-    while time.time() < deadline and not any(n.endswith(name) and m.startswith('published') for n, m in logs):
+    # /rosout is transient-local: the node's start-up
+    # line may arrive first; wait for a published one
+    while time.time() < deadline and not any(
+        n.endswith(name) and m.startswith('published') for n, m in logs
+    ):
         rclpy.spin_once(node, timeout_sec=0.1)
     out['rosout'] = [m for n, m in logs if n.endswith(name)]
     print('RESULT', json.dumps(out), flush=True)
@@ -108,7 +117,8 @@ INCOMPATIBLE_SUBSCRIBER = textwrap.dedent('''
     from std_msgs.msg import String
     rclpy.init()
     node = Node('picky')
-    # the talker offers volatile: a transient-local request cannot be matched (a QoS event on both sides)
+    # the talker offers volatile: a transient-local request
+    # cannot be matched (a QoS event on both sides)
     node.create_subscription(String, sys.argv[1], lambda m: None,
                              QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     end = time.time() + float(sys.argv[2])

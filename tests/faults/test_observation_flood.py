@@ -37,9 +37,10 @@ BAD_EVERY = 100
 assert N_FLOOD % BAD_EVERY == 0
 LOCKSTEP = 20  # observations answered one at a time before and after the flood
 # Node RSS growth across the flood. Measured +0.0 to +0.3 MiB (node ~314 MiB on DDS, ~341 MiB on
-# rclpy; 2 cores): the queues are keep-last 10, so a flood cannot pile up. 16 MiB is 50x that; a node that
-# buffered the flood (5,000 x ~0.5 KiB decoded) or leaked per sample would still pass it only if it
-# kept less than ~3 KiB a sample, so the flood size is also asserted through the counters.
+# rclpy; 2 cores): the queues are keep-last 10, so a flood cannot pile up. 16 MiB is 50x that; a
+# node that buffered the flood (5,000 x ~0.5 KiB decoded) or leaked per sample would still pass it
+# only if it kept less than ~3 KiB a sample, so the flood size is also asserted through the
+# counters.
 MAX_RSS_GROWTH_MIB = 16.0
 
 

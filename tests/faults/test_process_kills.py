@@ -418,7 +418,8 @@ def test_whole_run_sigkilled_recover_keeps_every_episode_finished_before_the_las
     run, policy, tmp_path
 ):
     """Recorder, policy node and bridge SIGKILLed together (a crashed launch): `laser-bag recover`
-    rewrites a bag holding every episode that ended more than 1.1 * flush_every_s (+ slack) before."""
+    rewrites a bag holding every episode that ended more than 1.1 * flush_every_s (+ slack)
+    before."""
     bag = tmp_path / 'bag'
     flush_s = 0.25
     rec = run.start('recorder', RECORDER_MODULE, {'bag': str(bag), 'flush_every_s': flush_s})

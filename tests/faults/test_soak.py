@@ -36,9 +36,10 @@ WARMUP = 1000  # valid observations answered before the first RSS sample
 BAD_EVERY = 100  # every 100th observation has the wrong size (1%)
 ANSWER_TIMEOUT_S = 5.0  # per observation; a miss counts as lost
 MAX_LOST = 0  # lockstep over reliable loopback DDS: nothing may be lost
-# RSS growth after warm-up (1000 answers): measured +0.1 MiB at 20k and +0.2 MiB at 100k observations
-# (node RSS ~314 MiB, DDS backend, 2 CPU cores). 8 MiB (~2.5%) is 40x the noise seen, yet a steady leak
-# fails it: one of ~440 B per observation at 20k, of ~85 B at 100k (LASER_SOAK_N=100000).
+# RSS growth after warm-up (1000 answers): measured +0.1 MiB at 20k and +0.2 MiB at 100k
+# observations (node RSS ~314 MiB, DDS backend, 2 CPU cores). 8 MiB (~2.5%) is 40x the noise seen,
+# yet a steady leak fails it: one of ~440 B per observation at 20k, of ~85 B at 100k
+# (LASER_SOAK_N=100000).
 MAX_RSS_GROWTH_MIB = 8.0
 
 

@@ -185,8 +185,9 @@ def _rewrite_saved_config(ckpt: Path, edit) -> None:
 def test_checkpoint_from_before_a_config_field_existed_resumes(
     finished_run, dataset, tmp_path, capsys
 ):
-    """A run started before ``fql_alpha``/``qam_tau`` existed failed to resume ("checkpoint None, now
-    0.0"): a missing field ran with its default, so it must resume; a changed value must still not."""
+    """A run started before ``fql_alpha``/``qam_tau`` existed failed to resume ("checkpoint None,
+    now 0.0"): a missing field ran with its default, so it must resume; a changed value must still
+    not."""
     run = _copy(finished_run, tmp_path)
     ckpt = run / "checkpoints" / (run / "checkpoints" / "latest").read_text().strip()
     _rewrite_saved_config(
