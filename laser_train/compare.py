@@ -1,7 +1,7 @@
 """Evaluation curves of several runs side by side: one CSV row per evaluation, a PNG, a summary.
 
     laser-train compare authors:0=runs/laser-authors-s0 authors:1=runs/laser-authors-s1 \\
-        paper-text:0=kept_runs/laser-task2-fp32-s0 \\
+        paper-text:0=kept_runs/curves/laser-task2-fp32-s0 \\
         --csv docs/results/ab.csv --png docs/results/ab.png
 
 Each argument is ``LABEL:SEED=RUN_DIR``; a run directory needs ``eval_metrics.csv`` (a run, a

@@ -184,6 +184,7 @@ class _Layout:
     with_camera: bool
     applied: dict[int, str]
     chunks_after_first_step: bool
+    policies: list[tuple[int, dict[str, Any]]]
 
 
 @dataclass
@@ -227,6 +228,10 @@ class _SyntheticRollout:
         self.first_ep_effector: list[tuple[float, float, float]] = []
         self.effector = np.zeros(3)
         self.frames: list[dict[str, Any]] = []
+        self.generation = 0  # the policy serving (1-based index into lay.policies; 0: none)
+        self.since = ""  # stamp of the first observation it answered
+        self.since_stamps: list[int] = []
+        self.episode_policies: dict[int, list[int]] = {}  # episode -> generations, in order
 
     def put(self, topic: str, data_fn, t_log: int) -> None:
         if topic not in self.lay.omit:
@@ -279,6 +284,7 @@ class _SyntheticRollout:
         obs_stamp = self.gstep * lay.dt_ns
         frame = f"{ep.index}:{ep.step_in_ep}"
         obs = rng.normal(size=lay.obs_dim)
+        self._swap_policy(ep, obs_stamp)
         obs_log = self.log
         self.put("/laser/observation", lambda: enc.observation(obs_stamp, frame, obs), obs_log)
         actions = np.clip(rng.uniform(-1.25, 1.25, size=(lay.h, lay.action_dim)), -1.0, 1.0)
@@ -305,6 +311,22 @@ class _SyntheticRollout:
         self.all_actions.append(actions)
         used = self._apply(ep, obs_stamp, actions, put_chunk)
         self.usage_hist[used] = self.usage_hist.get(used, 0) + 1
+        if used and self.generation:
+            gens = self.episode_policies.setdefault(ep.index, [])
+            if self.generation not in gens:
+                gens.append(self.generation)
+
+    def _swap_policy(self, ep: _Episode, obs_stamp: int) -> None:
+        """A hot swap before this observation when ``lay.policies`` says so: the node reports
+        the new identity at once (no since-stamp yet), then answers this observation with it."""
+        pols = self.lay.policies
+        if self.generation < len(pols) and pols[self.generation][0] <= self.chunks:
+            self.generation += 1
+            self.since = ""
+            self._diagnostics(ep)
+        if self.generation and not self.since:
+            self.since = str(obs_stamp)
+            self.since_stamps.append(obs_stamp)
 
     def _advance(self, ep: _Episode) -> tuple[int, int]:
         """One environment step: its reward, success (0/1) and sim stamp."""
@@ -415,6 +437,10 @@ class _SyntheticRollout:
             "env": self.lay.env_name,
             "step": 100000,
         }
+        if self.generation:
+            pol.update(self.lay.policies[self.generation - 1][1])
+            pol["policy_generation"] = self.generation
+            pol["policy_since_stamp_ns"] = self.since
         bri = {
             "rejected_actions": self.rejected_total,
             "timeouts": self.timeouts_total + ep.timeouts,
@@ -469,6 +495,11 @@ class _SyntheticRollout:
     def truth(self, bag_dir: str | Path) -> dict[str, Any]:
         """What an analysis of the bag must find."""
         lay, w = self.lay, self.w
+        policies = (
+            {"episode_policies": self.episode_policies, "policy_since_stamps": self.since_stamps}
+            if lay.policies
+            else {}
+        )
         acts = (
             np.concatenate(self.all_actions) if self.all_actions else np.zeros((0, lay.action_dim))
         )
@@ -496,6 +527,7 @@ class _SyntheticRollout:
             "message_count": getattr(w, "message_count", None),
             "frames": self.frames,
             "camera_fps": (1e9 / (int(lay.cam["every"]) * lay.dt_ns) if lay.with_camera else None),
+            **policies,
         }
 
 
@@ -523,6 +555,7 @@ def write_rollout_bag(
     camera: dict[str, Any] | None = None,
     applied_actions: dict[int, str] | None = None,
     chunks_after_first_step: bool = False,
+    policies: list[tuple[int, dict[str, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Write a rollout bag; return its ground truth.
 
@@ -536,6 +569,13 @@ def write_rollout_bag(
 
     ``chunks_after_first_step``: log each chunk just after the first step that applied it, as
     DDS may deliver the bridge's step to a recorder before the policy node's chunk.
+
+    ``policies``: ``[(first chunk, status values), ...]``, the first at chunk 0: the policy
+    node serves these in turn (hot swaps before the given chunk, counted over the bag from 0),
+    its status carrying their values (``checkpoint``, ``weights_sha256``, ...),
+    ``policy_generation`` and ``policy_since_stamp_ns``; the ground truth then has
+    ``episode_policies`` ({episode: generations that answered it}) and
+    ``policy_since_stamps``.
 
     ``camera``: ``{"width", "height", "every", "format"}`` (each optional; defaults 32, 24, 2,
     "jpeg"; ``{}``: all defaults): write camera frames; the ground truth then has ``frames``
@@ -569,6 +609,7 @@ def write_rollout_bag(
         with_camera=with_camera,
         applied=applied_actions or {},
         chunks_after_first_step=chunks_after_first_step,
+        policies=list(policies or []),
     )
     run = _SyntheticRollout(w, enc, rng, lay, base_log_ns)
     for ei, spec in enumerate(episodes):

@@ -25,7 +25,16 @@ def _quiet_warnings() -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='laser-data', description=__doc__.split('\n')[0])
     sub = parser.add_subparsers(dest='command', required=True)
+    _add_generate_parser(sub)
+    _add_describe_parser(sub)
+    _add_digest_parser(sub)
+    _add_from_bags_parser(sub)
+    _add_merge_parser(sub)
+    return parser
 
+
+def _add_generate_parser(sub) -> None:
+    """``laser-data generate``: regenerate a dataset with OGBench's oracles."""
     g = sub.add_parser(
         'generate', help="regenerate an OGBench manipulation dataset with OGBench's oracles"
     )
@@ -58,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument('--max-steps', type=int, default=None, help=argparse.SUPPRESS)  # tests only
     g.add_argument('--no-progress', action='store_true', help='no progress bar')
 
+
+def _add_describe_parser(sub) -> None:
+    """``laser-data describe``: a single-task env's dataset counts."""
     d = sub.add_parser(
         'describe', help='load a single-task env through OGBench and print dataset counts'
     )
@@ -65,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument('--dataset-path', default=None)
     d.add_argument('--dataset-dir', default=None)
 
+
+def _add_digest_parser(sub) -> None:
+    """``laser-data digest``: per-episode digests of a dataset file."""
     h = sub.add_parser(
         'digest',
         help="per-episode content digests of a dataset file; where it parts from another's",
@@ -78,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="a digest .json to compare with: the first episode that differs",
     )
+
+
+def _add_from_bags_parser(sub) -> None:
+    """``laser-data from-bags``: rollout bags -> an OGBench-layout dataset."""
     b = sub.add_parser(
         'from-bags', help='complete episodes of rollout bags -> an OGBench-layout dataset'
     )
@@ -94,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
         help='the last round(FRACTION * episodes) episodes (>= 1) go to FILE-val.npz',
     )
 
+
+def _add_merge_parser(sub) -> None:
+    """``laser-data merge``: concatenate the episodes of datasets."""
     m = sub.add_parser(
         'merge', help='concatenate the episodes of datasets (proportions in FILE.json)'
     )
@@ -108,7 +130,6 @@ def build_parser() -> argparse.ArgumentParser:
         metavar='N',
         help="times each input's episodes are included (one per input; default 1 each)",
     )
-    return parser
 
 
 def _from_bags(args) -> int:

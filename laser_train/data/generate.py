@@ -483,6 +483,64 @@ def output_paths(spec: DatasetSpec, out_dir: str) -> tuple[str, str]:
     return train, os.path.join(out_dir, f'{spec.file_stem}-val.npz')
 
 
+def _checked_counts(episodes: int, val_episodes: int | None, max_steps: int) -> dict:
+    """Training and validation episode counts, after checking the sizes asked for."""
+    if episodes < 1:
+        raise GenerationError(f'--episodes must be >= 1 (got {episodes})')
+    if val_episodes is None:
+        val_episodes = max(1, episodes // 10)
+    if val_episodes < 1:
+        raise GenerationError(
+            f'--val-episodes must be >= 1 (got {val_episodes}); '
+            'OGBench\'s loader needs the -val file'
+        )
+    if max_steps < 2:
+        raise GenerationError(f'max_steps must be >= 2 (got {max_steps})')
+    return {'train': int(episodes), 'val': int(val_episodes)}
+
+
+def _collect_episodes(
+    spec: DatasetSpec,
+    seed: int,
+    counts: dict,
+    workers: int,
+    max_steps: int,
+    block_size: int,
+    progress: bool,
+) -> tuple[dict[str, list[dict]], dict, float]:
+    """Every episode's arrays per split, in order, with the summed per-episode stats and the
+    wall-clock seconds it took."""
+    from tqdm import tqdm
+
+    total = counts['train'] + counts['val']
+    collected: dict[str, list[dict]] = {'train': [], 'val': []}
+    stats = {'rejected': 0, 'tasks_done': 0, 'episode_seconds': [], 'numpy_targets': set()}
+    t0 = time.perf_counter()
+    with tqdm(
+        total=total, desc=spec.file_stem, unit='ep', disable=not progress, file=sys.stderr
+    ) as bar:
+        for split, index, arrays, st in _iter_episodes(
+            spec, seed, counts, workers, max_steps, block_size
+        ):
+            assert index == len(collected[split]), 'episodes out of order'
+            collected[split].append(arrays)
+            stats['rejected'] += st['rejected']
+            stats['tasks_done'] += st['tasks_done']
+            stats['episode_seconds'].append(st['seconds'])
+            stats['numpy_targets'].update(st['numpy_targets'])
+            bar.update(1)
+    return collected, stats, time.perf_counter() - t0
+
+
+def _write_splits(collected: dict[str, list[dict]], train_path: str, val_path: str) -> None:
+    """Concatenate each split's episodes and write its .npz, dropping the episodes as it goes."""
+    for split, path in (('train', train_path), ('val', val_path)):
+        eps = collected[split]
+        merged = {k: np.concatenate([e[k] for e in eps], axis=0) for k in eps[0]}
+        write_npz(path, merged)
+        collected[split] = []  # free memory
+
+
 def generate_dataset(
     name: str,
     episodes: int,
@@ -500,18 +558,7 @@ def generate_dataset(
     (OGBench's layout is 1001 stored steps per episode).
     """
     spec = parse_dataset_name(name)
-    if episodes < 1:
-        raise GenerationError(f'--episodes must be >= 1 (got {episodes})')
-    if val_episodes is None:
-        val_episodes = max(1, episodes // 10)
-    if val_episodes < 1:
-        raise GenerationError(
-            f'--val-episodes must be >= 1 (got {val_episodes}); '
-            'OGBench\'s loader needs the -val file'
-        )
-    if max_steps < 2:
-        raise GenerationError(f'max_steps must be >= 2 (got {max_steps})')
-    counts = {'train': int(episodes), 'val': int(val_episodes)}
+    counts = _checked_counts(episodes, val_episodes, max_steps)
     total = counts['train'] + counts['val']
     workers = max(1, min(int(workers), total))
     if block_size is None:
@@ -520,31 +567,10 @@ def generate_dataset(
         block_size = 1 if workers > 1 else total
     train_path, val_path = output_paths(spec, out_dir)
 
-    from tqdm import tqdm
-
-    collected: dict[str, list[dict]] = {'train': [], 'val': []}
-    stats = {'rejected': 0, 'tasks_done': 0, 'episode_seconds': [], 'numpy_targets': set()}
-    t0 = time.perf_counter()
-    with tqdm(
-        total=total, desc=spec.file_stem, unit='ep', disable=not progress, file=sys.stderr
-    ) as bar:
-        for split, index, arrays, st in _iter_episodes(
-            spec, seed, counts, workers, max_steps, block_size
-        ):
-            assert index == len(collected[split]), 'episodes out of order'
-            collected[split].append(arrays)
-            stats['rejected'] += st['rejected']
-            stats['tasks_done'] += st['tasks_done']
-            stats['episode_seconds'].append(st['seconds'])
-            stats['numpy_targets'].update(st['numpy_targets'])
-            bar.update(1)
-    elapsed = time.perf_counter() - t0
-
-    for split, path in (('train', train_path), ('val', val_path)):
-        eps = collected[split]
-        merged = {k: np.concatenate([e[k] for e in eps], axis=0) for k in eps[0]}
-        write_npz(path, merged)
-        collected[split] = []  # free memory
+    collected, stats, elapsed = _collect_episodes(
+        spec, seed, counts, workers, max_steps, block_size, progress
+    )
+    _write_splits(collected, train_path, val_path)
 
     steps = total * max_steps
     summary = {

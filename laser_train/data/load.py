@@ -28,6 +28,8 @@ import tempfile
 import warnings
 import zipfile
 import zlib
+from collections.abc import Callable
+from typing import NoReturn
 
 import numpy as np
 
@@ -132,24 +134,10 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
     Returns ``{key: shape}`` of the checked arrays.
     """
 
-    def fail(problem: str):
+    def fail(problem: str) -> NoReturn:
         raise DatasetError(f'{path}: {problem}')
 
-    if not os.path.isfile(path):
-        fail('dataset file not found')
-    if os.path.getsize(path) == 0:
-        fail('empty file')
-    if not zipfile.is_zipfile(path):
-        fail('not a readable .npz archive (no zip directory: truncated, or not an .npz file)')
-    try:
-        npz = np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
-        fail(f'not a readable .npz archive ({type(e).__name__}: {_one_line(e)})')
-    if not isinstance(npz, np.lib.npyio.NpzFile):
-        npz_close = getattr(npz, 'close', None)
-        if npz_close:
-            npz_close()
-        fail('not an .npz archive (a single .npy array)')
+    npz = _open_npz(path, fail)
     with contextlib.closing(npz):
         keys = set(npz.files)
         missing = [k for k in required_keys(env_name) if k not in keys]
@@ -173,50 +161,8 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
                     f'({type(e).__name__}: {_one_line(e)})'
                 )
             shapes[key] = arr.shape
-            if arr.ndim == 0:
-                fail(f'{key!r} is a scalar')
-            if n is None:
-                n = arr.shape[0]
-            elif arr.shape[0] != n:
-                fail(f'{key!r} has {arr.shape[0]} rows but observations has {n}')
-            if (
-                key in ('observations', 'actions', 'qpos', 'qvel', 'button_states')
-                and arr.ndim != 2
-            ):
-                fail(f'{key!r} must be 2-D, got shape {arr.shape}')
-            if key == 'terminals' and arr.ndim != 1:
-                fail(f"'terminals' must be 1-D, got shape {arr.shape}")
-            if key in _FLOAT_KEYS:
-                if key == 'observations' and arr.dtype == np.uint8:
-                    pass  # visual datasets
-                elif not np.issubdtype(arr.dtype, np.floating):
-                    fail(f'{key!r} has dtype {arr.dtype}, expected float32')
-                elif not np.isfinite(arr).all():
-                    bad = int((~np.isfinite(arr)).any(axis=tuple(range(1, arr.ndim))).sum())
-                    fail(f'{key!r} has non-finite values (NaN/inf) in {bad} row(s)')
-            if key == 'terminals':
-                if arr.dtype != np.bool_:
-                    if not (np.issubdtype(arr.dtype, np.number) and np.isin(arr, (0, 1)).all()):
-                        fail(
-                            f"'terminals' has dtype {arr.dtype} with values other than 0/1, "
-                            "expected bool"
-                        )
-                if n == 0:
-                    fail('no steps in the file')
-                if not bool(arr[-1]):
-                    fail("'terminals' is not True at the last step (truncated episode)")
-                ends = np.flatnonzero(arr.astype(bool))
-                lengths = np.diff(np.concatenate([[-1], ends]))
-                if (lengths < 2).any():
-                    fail(
-                        'an episode has fewer than 2 steps '
-                        f'(episode ending at step {int(ends[lengths < 2][0])})'
-                    )
-            if key == 'button_states' and not np.issubdtype(arr.dtype, np.integer):
-                fail(f"'button_states' has dtype {arr.dtype}, expected int64")
-            if key == 'actions' and np.issubdtype(arr.dtype, np.floating):
-                if arr.size and (arr.min() < -1.0 or arr.max() > 1.0):
-                    fail(f"'actions' outside [-1, 1] (min {arr.min():.4g}, max {arr.max():.4g})")
+            n = _check_layout(key, arr, n, fail)
+            _check_values(key, arr, n, fail)
             if key in expected and arr.ndim == 2 and arr.shape[1] != expected[key]:
                 what = 'observation' if key == 'observations' else key
                 fail(
@@ -226,6 +172,81 @@ def validate_file(path: str, env=None, env_name: str = '') -> dict[str, tuple]:
                 )
             del arr
     return shapes
+
+
+def _open_npz(path: str, fail: Callable[[str], NoReturn]) -> np.lib.npyio.NpzFile:
+    """The ``.npz`` archive at ``path``, opened without pickle, or ``fail`` saying why not."""
+    if not os.path.isfile(path):
+        fail('dataset file not found')
+    if os.path.getsize(path) == 0:
+        fail('empty file')
+    if not zipfile.is_zipfile(path):
+        fail('not a readable .npz archive (no zip directory: truncated, or not an .npz file)')
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        fail(f'not a readable .npz archive ({type(e).__name__}: {_one_line(e)})')
+    if not isinstance(npz, np.lib.npyio.NpzFile):
+        npz_close = getattr(npz, 'close', None)
+        if npz_close:
+            npz_close()
+        fail('not an .npz archive (a single .npy array)')
+    return npz
+
+
+def _check_layout(key: str, arr: np.ndarray, n: int | None, fail: Callable[[str], NoReturn]) -> int:
+    """Check ``arr``'s rank and that it has the ``n`` rows of the arrays before it; return the
+    row count (the first array's when ``n`` is None)."""
+    if arr.ndim == 0:
+        fail(f'{key!r} is a scalar')
+    if n is None:
+        n = arr.shape[0]
+    elif arr.shape[0] != n:
+        fail(f'{key!r} has {arr.shape[0]} rows but observations has {n}')
+    if key in ('observations', 'actions', 'qpos', 'qvel', 'button_states') and arr.ndim != 2:
+        fail(f'{key!r} must be 2-D, got shape {arr.shape}')
+    if key == 'terminals' and arr.ndim != 1:
+        fail(f"'terminals' must be 1-D, got shape {arr.shape}")
+    return n
+
+
+def _check_values(key: str, arr: np.ndarray, n: int, fail: Callable[[str], NoReturn]) -> None:
+    """Check ``arr``'s dtype and contents for its key: finite floats, 0/1 terminals ending every
+    episode of >= 2 steps, integer button states and actions in [-1, 1]."""
+    if key in _FLOAT_KEYS:
+        if key == 'observations' and arr.dtype == np.uint8:
+            pass  # visual datasets
+        elif not np.issubdtype(arr.dtype, np.floating):
+            fail(f'{key!r} has dtype {arr.dtype}, expected float32')
+        elif not np.isfinite(arr).all():
+            bad = int((~np.isfinite(arr)).any(axis=tuple(range(1, arr.ndim))).sum())
+            fail(f'{key!r} has non-finite values (NaN/inf) in {bad} row(s)')
+    if key == 'terminals':
+        _check_terminals(arr, n, fail)
+    if key == 'button_states' and not np.issubdtype(arr.dtype, np.integer):
+        fail(f"'button_states' has dtype {arr.dtype}, expected int64")
+    if key == 'actions' and np.issubdtype(arr.dtype, np.floating):
+        if arr.size and (arr.min() < -1.0 or arr.max() > 1.0):
+            fail(f"'actions' outside [-1, 1] (min {arr.min():.4g}, max {arr.max():.4g})")
+
+
+def _check_terminals(arr: np.ndarray, n: int, fail: Callable[[str], NoReturn]) -> None:
+    """Check that ``terminals`` is 0/1, that the file has steps, that the last episode ends and
+    that every episode has at least 2 steps (one transition)."""
+    if arr.dtype != np.bool_:
+        if not (np.issubdtype(arr.dtype, np.number) and np.isin(arr, (0, 1)).all()):
+            fail(f"'terminals' has dtype {arr.dtype} with values other than 0/1, expected bool")
+    if n == 0:
+        fail('no steps in the file')
+    if not bool(arr[-1]):
+        fail("'terminals' is not True at the last step (truncated episode)")
+    ends = np.flatnonzero(arr.astype(bool))
+    lengths = np.diff(np.concatenate([[-1], ends]))
+    if (lengths < 2).any():
+        fail(
+            'an episode has fewer than 2 steps '
+            f'(episode ending at step {int(ends[lengths < 2][0])})'
+        )
 
 
 def _one_line(e: BaseException) -> str:

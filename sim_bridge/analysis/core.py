@@ -21,6 +21,7 @@ from . import cdr
 from laser_ros.topics import CAMERA, OPTIONAL_TOPICS, TOPIC_TYPES
 
 from .mcapstream import ChannelInfo, McapStream, ScanResult
+from .policies import PolicyTrack
 from .sources import SourceCheck
 from .stats import summarize, wilson_interval
 
@@ -232,6 +233,7 @@ class BagAnalyzer:
         self.files: list[Path] = []
         self.meta: dict | None = None
         self.sources = SourceCheck()  # one rollout, or two bridges / policy nodes mixed?
+        self.policies = PolicyTrack()  # which policy (hot swaps) answered which episode
         self.handled_topics: set[str] = set()  # topics decoded (not only counted)
 
     # ------------------------------------------------------------------ dispatch
@@ -408,6 +410,7 @@ class BagAnalyzer:
             rec[7] = stamp
         if src == "policy":
             self.policy_steps += 1
+            self.policies.policy_step(ep, obs_stamp)
             u = self._usage
             u[obs_stamp] = u.get(obs_stamp, 0) + 1
             if len(u) > _USAGE_WINDOW:
@@ -570,6 +573,7 @@ class BagAnalyzer:
         self.n_diag += 1
         for level, name, message, hw, vals in statuses:
             self.sources.status(name, hw, vals)
+            self.policies.status(hw, vals)
             d = self.diag.get(name)
             if d is None:
                 d = self.diag[name] = {
@@ -684,6 +688,7 @@ class BagAnalyzer:
             "applied_actions": self._applied_stats(),
             "rejections": rejections,
             "diagnostics": self._diagnostics_summary(),
+            "policies": self.policies.report(self.warnings),
             "effector": {
                 "messages": self.n_effector,
                 "episodes_with_effector": len(self.eff_by_episode),

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from .core import SCHEMA_VERSION, compare
+from .policies import policy_lines
 
 EPISODE_COLUMNS = [
     "bag",
@@ -324,6 +325,7 @@ def text_report(r: dict[str, Any]) -> str:
     L = [
         *_header_lines(r),
         *_episode_lines(r),
+        *policy_lines(r.get("policies") or {}),
         *_latency_lines(r),
         *_action_lines(r),
         *_rejection_lines(r),

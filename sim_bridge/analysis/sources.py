@@ -11,7 +11,9 @@ statistics would blend two runs.  :class:`SourceCheck` sees this from the bag al
   episode (two bridges: their episode numbers collide);
 * a ``/diagnostics`` status name reported by two ``hardware_id`` (node names), or whose model
   identity (seed, checkpoint, weights, ...) alternates A, B, A (two nodes of one name: a
-  restart or a live parameter change goes A, B and stays).
+  restart or a live parameter change goes A, B and stays).  The policy node's
+  ``policy_generation`` is part of the identity: a hot swap back to an earlier checkpoint
+  (generations 1, 2, 3) goes A, B, A' and is one node.
 
 Apart from that, the README asks for unique observation stamps: zero stamps (an unfilled
 header) and repeated ones are counted and warned about.
@@ -38,6 +40,7 @@ _IDENTITY_KEYS = (
     "deterministic",
     "step",
     "mode",
+    "policy_generation",
 )
 
 

@@ -675,6 +675,11 @@ def main(argv: list[str] | None = None) -> int:
             )
         return 2
     env_name = a.env or spec.get('env') or DEFAULT_ENV
+    from laser_train.policy import env_mismatch  # noqa: PLC0415
+
+    mismatch = env_mismatch(spec.get('env', ''), env_name)
+    if mismatch:  # the bridge refuses other sizes; the same sizes run, but on another task
+        print(f'laser-rollout: warning: {mismatch}', file=sys.stderr)
     from sim_bridge.bag.recorder_node import default_bag_dir  # noqa: PLC0415
 
     bag = Path(a.out) if a.out else default_bag_dir('bags')

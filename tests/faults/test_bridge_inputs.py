@@ -155,6 +155,18 @@ def test_rollout_refuses_bad_arguments_before_starting_anything(argv, capsys):
     assert argv[0] in err and 'error' in err
 
 
+def test_rollout_of_a_policy_on_another_task_of_the_same_sizes_warns(tmp_path, capsys):
+    """A task2 policy rolled out on task1 runs (same sizes) but says its numbers are not task2's.
+    Before: no word. (An existing bag in --out stops the command right after the warning.)"""
+    (tmp_path / 'held.mcap').write_bytes(b'')
+    code = rollout.main(['--env', 'cube-single-play-singletask-task1-v0', '--out', str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2
+    warning = [ln for ln in err.splitlines() if 'warning' in ln]
+    assert len(warning) == 1, err
+    assert 'task2' in warning[0] and 'task1' in warning[0]
+
+
 # ------------------------------------------------------------------ live parameters (rclpy)
 
 
