@@ -103,6 +103,36 @@ SLOW_TESTS = {
     "test_camera::test_closed_loop_rollout_with_camera_makes_videos",
     # two generator workers over full episodes; the layout and the seeding stay
     "test_data_generate::test_workers_give_identical_bytes",
+    # bf16 on a CPU without bf16 units is emulated (~20x slower); the fp32 cases stay
+    "test_laser_distributions::test_base_flow_radial_cdf_is_uniform_ball[bf16-2]",
+    "test_laser_distributions::test_base_flow_radial_cdf_is_uniform_ball[bf16-5]",
+    "test_laser_distributions::test_decoder_reproduces_bimodal_actions[bf16]",
+    # QAM's adjoint matching trained to convergence on a toy; QAM's exact-shift and switch
+    # tests stay
+    "test_qam_agent::test_adjoint_matching_on_the_action_flow_shifts_a_gaussian_by_tau_sigma_squared",
+    # a real rollout recorded and converted; the converter's transition-by-transition tests on
+    # bags of real MuJoCo steps stay
+    "test_from_bags::test_round_trip_of_a_real_rollout_of_the_shipped_policy",
+    # laser-rollout end to end; the rollout over DDS against the in-process evaluation stays
+    "test_pipeline::test_rollout_command_runs_and_reports",
+    # floods and kills: the DDS flood and the recorder and bridge input tests stay
+    "test_observation_flood::test_flood_every_observation_is_answered_rejected_or_counted_dropped_rclpy",
+    "test_process_kills::test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rollout",
+    # full-length generated episodes; the scene keys and the seeding stay
+    "test_data_generate::test_full_episode_layout_and_ogbench_load",
+    "test_data_generate::test_episodes_run_with_kernels_pinned_to_avx2",
+    # the bridge's live parameter and reset service over rclpy; the bridge's start-up checks and
+    # the policy node's live parameters stay
+    "test_bridge_inputs::test_action_timeout_is_live_and_read_only_parameters_are_refused",
+    "test_bridge_inputs::test_reset_episode_service_ends_the_episode_and_starts_the_next",
+    # more trainer runs; test_train_writes_logs_checkpoints_and_plot and the refusals stay
+    "test_trainer::test_a_snapshot_resumes_exactly_like_its_run",
+    "test_trainer::test_resume_refuses_another_dataset_file_by_its_content",
+    "test_training_faults::test_resume_with_dangling_latest_is_an_error_and_changes_nothing",
+    # our DDS backend and real rclpy in two processes; each backend's process tests stay
+    "test_comm_processes::test_dds_backend_and_real_rclpy_interoperate",
+    # two bags compared; single-bag analysis stays
+    "test_analysis::test_compare_two_bags",
 }
 
 
@@ -119,5 +149,5 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         for kind, modules in KINDS_BY_MODULE.items():
             if module in modules:
                 item.add_marker(getattr(pytest.mark, kind))
-        if f"{module}::{name}" in SLOW_TESTS:
+        if f"{module}::{name}" in SLOW_TESTS or f"{module}::{item.name}" in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
