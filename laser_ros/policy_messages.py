@@ -48,6 +48,10 @@ def answer_values(
         # or undecodable): from the publisher's sequence numbers (rclpy backend; 'n/a' where
         # the transport has none); observations_received + this = what the publisher sent
         'dropped_observations': _count_or_na(getattr(sub, 'lost', None)),
+        # gaps in each publisher's sequence numbers: a loss at a publisher's first or last
+        # sample leaves no gap, so with several publishers the count can only be too low
+        'dropped_observations_counting': 'gaps per publisher: exact for one, a lower bound '
+        'for several',
         'rejected_inputs': str(
             sum(v for k, v in rej.items() if k != 'bad_action') + malformed + oversized
         ),

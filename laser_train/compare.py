@@ -119,9 +119,11 @@ def summary(curves: list[Curve]) -> str:
         )
         bad = sum(v for k, v in c.events.items() if k.startswith("nonfinite"))
         last = c.rows[-1]["step"] if c.rows else 0
+        sw = "n/a" if math.isnan(swing(c)) else f"{swing(c):.3f}"
+        counted = any(k.startswith("nonfinite") for k in c.events)
         lines.append(
-            f"| {c.label} s{c.seed} | {last:,} | {by10k} | {swing(c):.3f} | {clipped or 'n/a'} | "
-            f"{'n/a' if not any(k.startswith('nonfinite') for k in c.events) else f'{bad:.4f}'} |"
+            f"| {c.label} s{c.seed} | {last:,} | {by10k} | {sw} | "
+            f"{clipped or 'n/a'} | {f'{bad:.4f}' if counted else 'n/a'} |"
         )
     return "\n".join(lines)
 

@@ -133,6 +133,29 @@ SLOW_TESTS = {
     "test_comm_processes::test_dds_backend_and_real_rclpy_interoperate",
     # two bags compared; single-bag analysis stays
     "test_analysis::test_compare_two_bags",
+    # more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the
+    # two-source detection tests stay
+    "test_live_parameters::test_read_only_parameters_are_refused_and_live_ones_take_effect",
+    "test_live_parameters::test_fleet_node_changes_seed_and_deterministic_live_and_refuses_the_rest",
+    "test_lifecycle::test_stray_ros_arguments_warn_and_help_exits_0",
+    "test_recorder_inputs::test_recorder_parameters_are_read_only_and_a_set_is_refused",
+    "test_policy_node_inputs::test_unavailable_device_is_blamed_on_the_device",
+    "test_two_sources::test_one_policy_node_and_one_bridge_report_no_mixing",
+    "test_ros_graph::test_incompatible_qos_reaches_our_node_as_a_qos_event",
+    "test_nodes::test_checkpoint_that_does_not_fit_the_environment_is_refused",
+    "test_nodes::test_bridge_realtime_mode_applies_one_action_per_tick",
+    # more bag conversions; the transition-by-transition check and the merge stay
+    "test_from_bags::test_other_env_stateless_and_mixed_bags_are_refused_with_one_line",
+    "test_from_bags::test_a_reward_that_ogbench_would_not_give_is_reported",
+    # more camera rollouts; the PNG frames test stays
+    "test_camera::test_rendering_does_not_change_the_rollout",
+    "test_camera::test_bridge_with_broken_gl_fails_at_start_up_in_one_line",
+    "test_camera::test_last_state_of_an_episode_gets_a_frame",
+    # more trainer and evaluation runs
+    "test_trainer::test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes",
+    "test_trainer::test_keep_every_removes_the_resume_points_between_kept_checkpoints",
+    "test_trainer::test_resume_drops_a_log_row_cut_short_by_a_kill",
+    "test_policy_folder::test_eval_on_an_env_of_other_sizes_is_one_line",
 }
 
 

@@ -14,12 +14,14 @@ the measured figures.
 from __future__ import annotations
 
 
+import os
+
 import pytest
 import torch
 from scipy.stats import kstest
 
 from laser_train.agents.laser import LaserAgent
-from laser_train.config import make_config
+from laser_train.config import cpu_has_bf16_units, make_config
 from laser_train.flows import euler_integrate, project_to_ball, sample_uniform_ball
 
 HIDDEN = (64, 64)
@@ -30,8 +32,25 @@ HIDDEN = (64, 64)
 PRECISIONS = ("fp32", "bf16")
 
 
+# Where the CPU has no bf16 units, oneDNN emulates bf16 matmuls ~20x slower than fp32: these
+# trainings to convergence would take tens of minutes per case. There the bf16 cases are skipped
+# (LASER_TEST_EMULATED_BF16=1 runs them anyway); the same bounds run in fp32 everywhere and in
+# bf16 on every CPU that has the units.
+BF16_SKIP = (
+    not cpu_has_bf16_units() and os.environ.get("LASER_TEST_EMULATED_BF16") != "1",
+    "bf16 is emulated on this CPU (no amx_bf16/avx512_bf16): ~20x slower; "
+    "LASER_TEST_EMULATED_BF16=1 runs it",
+)
+
+
+def skip_emulated_bf16(precision_: str) -> None:
+    if precision_ == "bf16" and BF16_SKIP[0]:
+        pytest.skip(BF16_SKIP[1])
+
+
 @pytest.fixture(scope="module", params=PRECISIONS)
 def precision(request) -> str:
+    skip_emulated_bf16(request.param)
     return request.param
 
 
@@ -118,6 +137,7 @@ MODE0_WEIGHT, MODE_STD = 0.7, 0.05
 
 @pytest.mark.parametrize("precision_", PRECISIONS)
 def test_decoder_reproduces_bimodal_actions(precision_):
+    skip_emulated_bf16(precision_)
     torch.manual_seed(0)
     agent = toy_agent(2, lr=2e-3, precision=precision_)
     b = 256
