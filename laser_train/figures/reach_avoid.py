@@ -68,9 +68,12 @@ FIG7_ALPHA = 0.1  # LASER's 1/alpha = 10
 
 
 def base_config(steps: int, seed: int, **overrides):
-    from ..config import make_config
+    """The figures' config. The baselines run as they did when the figures were made (the
+    paper-text choices, ``LEGACY_VALUES``), not as the authors' code runs them for Table 5."""
+    from ..config import LEGACY_VALUES, make_config
 
     values = dict(
+        **LEGACY_VALUES,
         env="reach-avoid",
         horizon=1,
         rho=0.5,
