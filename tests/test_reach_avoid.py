@@ -195,7 +195,7 @@ def test_laser_data_generates_reach_avoid_and_never_replaces_it(tmp_path, capsys
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # six methods trained in two workers: ~8 min on 2 idle cores
+@pytest.mark.timeout(1500)  # six methods trained; past 10 min on 2 cores shared with a demo
 def test_full_figure_run_shows_the_papers_story(tmp_path):
     """The default command (minutes on 2 cores): LASER reaches the goal from both start ranges,
     the no-entropy ablation does not, the no-support variant leaves the data's support, and every
