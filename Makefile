@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all test-slow test-dds lint clean
+.PHONY: setup demo test test-all test-slow test-figures test-dds lint clean
 
 # torch first, pinned: the local CPU build (an unpinned torch pulls a multi-GB CUDA build); then
 # the project with real ROS 2 Jazzy rclpy and the message packages from the package index
@@ -31,7 +31,12 @@ test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m 'slow and not figure'
+
+# A figure of the paper reproduced end to end and its story asserted (tens of minutes on 2 cores):
+# evidence for docs/results.md, run by hand after changing what the figure trains; not in CI.
+test-figures: $(STAMP)
+	$(BIN)/python -m pytest -q -m figure
 
 # The fallback Cyclone DDS backend (hosts without the rclpy wheels): the node and pipeline tests
 # again with every node forced onto it.

@@ -194,8 +194,8 @@ def test_laser_data_generates_reach_avoid_and_never_replaces_it(tmp_path, capsys
     assert (tmp_path / "reach-avoid-v0.npz").read_bytes() == before
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(1500)  # six methods trained; past 10 min on 2 cores shared with a demo
+@pytest.mark.figure
+@pytest.mark.timeout(3600)  # six methods trained: 40 min on a loaded 2-core CI machine
 def test_full_figure_run_shows_the_papers_story(tmp_path):
     """The default command (minutes on 2 cores): LASER reaches the goal from both start ranges,
     the no-entropy ablation does not, the no-support variant leaves the data's support, and every
