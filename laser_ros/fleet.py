@@ -34,6 +34,11 @@ A batch of one always takes the single-robot node's own path (traced at batch 1)
 ``runtime:=onnx`` runs a batch as one onnxruntime session run, checked the same way (bit for bit
 with ``exact``: it was, for the exports tried here), else one run per observation.
 
+Lifecycle: the single-robot node's (``laser_ros.lifecycle``). With ``managed:=true`` the fleet
+starts unconfigured; ``configure`` loads and verifies the policy and builds (and checks) the
+batched actor, ``activate`` answers every robot, ``deactivate`` stops answering all (the status
+and each robot's say ``inactive``), ``cleanup`` frees the model, ``shutdown`` ends the node.
+
 The acting itself (``FleetServer``, ``build_fleet_actor``) is ``laser_train.acting``'s; this module
 is the node around it and imports no torch.
 """
@@ -46,6 +51,7 @@ from typing import Any, NamedTuple
 
 from laser_ros import topics
 from laser_ros.comm.names import NameError_, normalize_namespace
+from laser_ros.lifecycle import ManagedPolicy
 from laser_ros.policy_messages import (
     STATUS_NAME,
     ChunkWriter,
@@ -120,36 +126,39 @@ def robot_topic(namespace: str, topic: str) -> str:
 # ---------------------------------------------------------------------------- the node
 
 
-class FleetPolicyNode:
+class FleetPolicyNode(ManagedPolicy):
+    """The fleet node: N robots' topics, one policy, a tick's observations in one forward pass.
+
+    Its lifecycle is the single-robot node's (``laser_ros.lifecycle``): not managed it is
+    configured and active from the start; managed it starts unconfigured, ``configure`` loads and
+    verifies the policy and builds the batched actor, ``activate`` answers every robot,
+    ``deactivate`` stops answering all, ``cleanup`` frees the model. ``load_server`` is the
+    policy node's loader (``laser_ros.policy_node.load_server``).
+    """
+
     def __init__(
-        self,
-        node: Any,
-        fleet: Any,
-        meta: dict[str, Any],
-        params: dict[str, Any],
-        config: FleetConfig,
-        inference_path: str,
+        self, node: Any, params: dict[str, Any], config: FleetConfig, load_server: Any
     ) -> None:
         from laser_ros.comm import msg_type  # noqa: PLC0415
         from laser_train.acting import InputRejected  # noqa: PLC0415
 
-        self.node = node
-        self.fleet = fleet
-        self.meta = meta
-        self.p = params
+        super().__init__(node, params)
         self.cfg = config
-        self.inference_path = inference_path
-        self.log = node.get_logger()
-        self.spec = spec = fleet.spec
+        self.load_server = load_server
         self.InputRejected = InputRejected
-        self.chunks = ChunkWriter(spec)
-        self.Header = self.chunks.Header
+        self.fleet: Any = None
+        self.meta: dict[str, Any] = {}
+        self.inference_path = ''
+        self.spec: Any = None
+        self.chunks: Any = None
+        self.Header = msg_type('std_msgs/msg/Header')
         self.DiagnosticArray = msg_type('diagnostic_msgs/msg/DiagnosticArray')
         self.DiagnosticStatus = msg_type('diagnostic_msgs/msg/DiagnosticStatus')
         self.KeyValue = msg_type('diagnostic_msgs/msg/KeyValue')
         n = len(config.namespaces)
         self.received = [0] * n
         self.published = [0] * n
+        self.unanswered_inactive = [0] * n
         self._at_report = [(0, 0)] * n  # (rejected, wrong size) per robot at the last status
         self.queue: deque[tuple[int, Any, float]] = deque()
 
@@ -160,29 +169,113 @@ class FleetPolicyNode:
         for i, ns in enumerate(config.namespaces):
             self.chunk_pubs.append(
                 node.create_publisher(
-                    self.chunks.JointTrajectory,
+                    msg_type('trajectory_msgs/msg/JointTrajectory'),
                     robot_topic(ns, params['action_topic']),
                     TOPICS[topics.ACTION_CHUNK].qos,
                 )
             )
-            sub = node.create_subscription(
-                'sensor_msgs/msg/JointState',
-                robot_topic(ns, params['observation_topic']),
-                lambda msg, i=i: self.on_observation(i, msg),
-                TOPICS[topics.OBSERVATION].qos,
+            self.obs_subs.append(
+                node.create_subscription(
+                    'sensor_msgs/msg/JointState',
+                    robot_topic(ns, params['observation_topic']),
+                    lambda msg, i=i: self.on_observation(i, msg),
+                    TOPICS[topics.OBSERVATION].qos,
+                )
             )
-            if hasattr(sub, 'max_sample_bytes'):  # as the single-robot node: bounded memory
-                sub.max_sample_bytes = 64 * (4096 + 24 * spec.obs_dim)
-            self.obs_subs.append(sub)
         node.create_timer(
             max(0.05, float(params['diagnostics_period_s'])), self.publish_diagnostics
         )
         node.create_timer(
             0.1, OnNewSubscriber(self.diag_pub, self.publish_diagnostics)
         )  # identity at once
+        live_fleet_parameters(node, self)
+
+    # -- loading (configure) -----------------------------------------------------------------
+    def load(self) -> str | None:
+        """Load and verify ``checkpoint``, build the batched actor (checked against batch-1
+        acting) and serve with it; None, or the one-line reason it failed."""
+        from laser_train.acting import (  # noqa: PLC0415
+            FleetServer,
+            build_fleet_actor,
+            load_error_text,
+        )
+
+        p, cfg = self.p, self.cfg
+        try:
+            server, meta, path = self.load_server(p)
+            single = server.policy
+            actor = build_fleet_actor(
+                single,
+                cfg.batching,
+                largest=cfg.max_batch,
+                fast_path=bool(p['fast_path']),
+                onnx=(path == 'onnx'),
+            )
+            fleet = FleetServer(
+                getattr(single, 'eager', single),
+                actor,
+                seeds=cfg.seeds,
+                deterministic=bool(p['deterministic']),
+                device=p['device'],
+            )
+        except Exception as e:  # noqa: BLE001  (CheckpointError, OSError, an unknown device...)
+            return load_error_text(p['checkpoint'], e)
+        self.fleet, self.meta, self.spec = fleet, meta, fleet.spec
+        self.inference_path = f'{path} (batch 1); batching {cfg.batching}: {actor.description}'
+        self.chunks = ChunkWriter(fleet.spec)
+        self._at_report = [(0, 0)] * len(cfg.namespaces)  # the new robots' counters start at 0
+        for sub in self.obs_subs:
+            if hasattr(sub, 'max_sample_bytes'):  # as the single-robot node: bounded memory
+                sub.max_sample_bytes = 64 * (4096 + 24 * fleet.spec.obs_dim)
+        return None
+
+    def loaded(self) -> bool:
+        return self.fleet is not None
+
+    def unload(self) -> None:
+        self.fleet = self.chunks = self.spec = None
+        self.meta, self.inference_path = {}, ''
+        self.queue.clear()
+
+    def describe(self) -> str:
+        spec, meta = self.spec, self.meta
+        return (
+            f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
+            f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
+            f'sha256 {str(meta["weights_sha256"])[:12]}; {self.inference_path}; seeds '
+            f'{",".join(map(str, self.cfg.seeds))}, '
+            f'{"deterministic" if self.p["deterministic"] else "stochastic"}) from '
+            f'{meta["directory"]}'
+        )
+
+    def answering(self) -> str:
+        n, subs, pubs = len(self.cfg.namespaces), self.obs_subs, self.chunk_pubs
+        return (
+            f'a fleet of {n} robots, answering {subs[0].topic_name} on {pubs[0].topic_name}'
+            + (f' ... {subs[-1].topic_name} on {pubs[-1].topic_name}' if n > 1 else '')
+            + f'; up to {self.cfg.max_batch} observations per forward pass'
+        )
+
+    def summary(self) -> str:
+        f, n = self.fleet, len(self.cfg.namespaces)
+        text = (
+            f'answered {sum(self.published)} of {sum(self.received)} observations from {n} robots'
+        )
+        if f is None:
+            return text
+        return f'{text} in {f.batches} forward passes' + (
+            f' (mean batch {f.batched_observations / f.batches:.2f})' if f.batches else ''
+        )
 
     # -- observations -> chunks ------------------------------------------------------------
     def on_observation(self, i: int, msg: Any) -> None:
+        if self.fleet is None or not self.active:
+            self.unanswered_inactive[i] += 1
+            self.log.warning(
+                f'{self.cfg.namespaces[i]}: {self.state()}: observation not answered',
+                throttle_duration_sec=5.0,
+            )
+            return
         # only queued: the loop answers a tick's observations in one forward pass
         self.received[i] += 1
         self.queue.append((i, msg, time.perf_counter()))
@@ -204,6 +297,12 @@ class FleetPolicyNode:
 
     def flush(self) -> None:
         items = [self.queue.popleft() for _ in range(min(len(self.queue), self.cfg.max_batch))]
+        if self.fleet is None or not self.active:
+            # deactivated (or cleaned up) within the tick: taken while active, answered by none
+            for i, _, _ in items:
+                self.received[i] -= 1
+                self.unanswered_inactive[i] += 1
+            return
         if not items:
             return
         results = self.fleet.answer_batch([(i, msg.position, t) for i, msg, t in items])
@@ -220,33 +319,62 @@ class FleetPolicyNode:
 
     # -- diagnostics -------------------------------------------------------------------------
     def robot_values(self, i: int) -> dict[str, str]:
-        return {
+        v = {
             'namespace': self.cfg.namespaces[i],
             'observation_topic': self.obs_subs[i].topic_name,
             'action_topic': self.chunk_pubs[i].topic_name,
             'seed': str(self.cfg.seeds[i]),
-            **answer_values(
-                self.fleet.robots[i],
-                self.obs_subs[i],
-                self.chunk_pubs[i],
-                self.received[i],
-                self.published[i],
-            ),
         }
+        if self.fleet is not None:
+            v.update(
+                answer_values(
+                    self.fleet.robots[i],
+                    self.obs_subs[i],
+                    self.chunk_pubs[i],
+                    self.received[i],
+                    self.published[i],
+                )
+            )
+        v['lifecycle_state'] = self.state()
+        v['unanswered_inactive'] = str(self.unanswered_inactive[i])
+        return v
 
     def values(self, robots: list[dict[str, str]]) -> dict[str, str]:
-        f = self.fleet
-        total = lambda key: str(sum(int(r[key]) for r in robots))  # noqa: E731
-        lat = f.latency_stats_ms()
-        dropped = [r['dropped_observations'] for r in robots]
         v = {
-            **identity_values(self.meta, self.p, self.spec, self.inference_path),
             'robots': str(len(robots)),
             'robot_namespaces': ','.join(self.cfg.namespaces),
             'seeds': ','.join(map(str, self.cfg.seeds)),
             'batching': self.cfg.batching,
             'max_batch': str(self.cfg.max_batch),
             'batch_window_s': repr(self.cfg.batch_window_s),
+        }
+        lifecycle = {
+            'lifecycle_state': self.state(),
+            'managed': str(int(self.node.managed)),
+            'unanswered_inactive': str(sum(self.unanswered_inactive)),
+        }
+        if self.fleet is None:
+            return {
+                'checkpoint': str(self.p['checkpoint']),
+                'seed': str(self.p['seed']),
+                'deterministic': str(int(bool(self.p['deterministic']))),
+                **v,
+                **lifecycle,
+            }
+        return {
+            **identity_values(self.meta, self.p, self.spec, self.inference_path),
+            **v,
+            **self.serving_values(robots),
+            **lifecycle,
+        }
+
+    def serving_values(self, robots: list[dict[str, str]]) -> dict[str, str]:
+        """The loaded fleet's forward passes, the robots' counters summed, its latency."""
+        f = self.fleet
+        total = lambda key: str(sum(int(r[key]) for r in robots))  # noqa: E731
+        lat = f.latency_stats_ms()
+        dropped = [r['dropped_observations'] for r in robots]
+        v = {
             'batches': str(f.batches),
             'batch_size_mean': repr(f.batched_observations / f.batches) if f.batches else 'nan',
             'batch_size_max': str(f.largest_batch),
@@ -284,34 +412,37 @@ class FleetPolicyNode:
             v[f'latency_{k}'] = repr(lat[k]) if k in lat else 'nan'
         return v
 
+    def robot_status(self, i: int, v: dict[str, str]) -> tuple[int, str]:
+        """Robot ``i``'s level and message (news since its last status: rejections)."""
+        if self.fleet is None or not self.active:
+            return 0, f'{self.state()}: not answering observations'
+        rejected, wrong = int(v['rejected_inputs']), int(v['rejected_wrong_size'])
+        at_report, self._at_report[i] = self._at_report[i], (rejected, wrong)
+        if wrong > at_report[1]:
+            return 2, (
+                f'observations of the wrong size: the checkpoint expects '
+                f'{self.spec.obs_dim} values ({v["last_reject_reason"]})'
+            )
+        if rejected > at_report[0]:
+            return 1, f'rejected inputs: {v["last_reject_reason"]}'
+        return 0, f'ok: {v["chunks_published"]} chunks'
+
     def publish_diagnostics(self) -> None:
         robots = [self.robot_values(i) for i in range(len(self.cfg.namespaces))]
         statuses, levels = [], []
         for i, v in enumerate(robots):
-            rejected, wrong = int(v['rejected_inputs']), int(v['rejected_wrong_size'])
-            if wrong > self._at_report[i][1]:
-                level, message = (
-                    2,
-                    (
-                        f'observations of the wrong size: the checkpoint expects '
-                        f'{self.spec.obs_dim} values ({v["last_reject_reason"]})'
-                    ),
-                )
-            elif rejected > self._at_report[i][0]:
-                level, message = 1, f'rejected inputs: {v["last_reject_reason"]}'
-            else:
-                level, message = 0, f'ok: {v["chunks_published"]} chunks'
-            self._at_report[i] = (rejected, wrong)
+            level, message = self.robot_status(i, v)
             levels.append((level, message, v['namespace']))
             statuses.append(self._status(f'{STATUS_NAME}{v["namespace"]}', level, message, v))
         v = self.values(robots)
         level, message, ns = max(levels, key=lambda x: x[0])
-        message = (
-            f'{ns}: {message}'
-            if level
-            else f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots '
-            f'({self.inference_path})'
-        )
+        if self.fleet is not None and self.active:  # else every message is the state's
+            message = (
+                f'{ns}: {message}'
+                if level
+                else f'ok: {v["agent"]} policy for {v["env"]}, {len(robots)} robots '
+                f'({self.inference_path})'
+            )
         statuses.insert(0, self._status(STATUS_NAME, level, message, v))
         self.diag_pub.publish(
             self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()), status=statuses)
@@ -330,21 +461,23 @@ class FleetPolicyNode:
 def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
     """What changes while a fleet runs: ``deterministic``; ``seed`` (each robot reseeded with
     ``seeds[i]``, or ``seed + i`` when ``seeds`` is empty); ``~/reset`` (reseed, clear the
-    counters). A ``checkpoint`` set is refused: a hot swap serves one robot."""
-    fleet = fn.fleet
+    counters). A ``checkpoint`` set is refused once a policy is loaded (no hot swap for a
+    fleet); while unconfigured (managed) it is the folder the next ``configure`` loads."""
 
     def reseed(seed: int) -> None:
         fn.cfg = fn.cfg._replace(
             seeds=[int(s) for s in fn.p['seeds']]
-            or [int(seed) + i for i in range(len(fleet.robots))]
+            or [int(seed) + i for i in range(len(fn.cfg.namespaces))]
         )
-        for srv, s in zip(fleet.robots, fn.cfg.seeds):
-            srv.generator.manual_seed(int(s))
+        if fn.fleet is not None:
+            for srv, s in zip(fn.fleet.robots, fn.cfg.seeds):
+                srv.generator.manual_seed(int(s))
 
     def set_deterministic(value: bool) -> None:
-        fleet.deterministic = bool(value)
-        for srv in fleet.robots:
-            srv.deterministic = bool(value)
+        if fn.fleet is not None:
+            fn.fleet.deterministic = bool(value)
+            for srv in fn.fleet.robots:
+                srv.deterministic = bool(value)
         fn.p['deterministic'] = bool(value)
         fn.publish_diagnostics()
 
@@ -353,15 +486,26 @@ def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
         fn.p['seed'] = int(value)
         fn.publish_diagnostics()
 
+    def set_checkpoint(value: str) -> str | None:
+        if fn.fleet is None:
+            fn.p['checkpoint'] = value  # unconfigured: configure loads it
+            return None
+        if node.managed:
+            return 'fleet mode has no hot swap; cleanup, set checkpoint, then configure again'
+        return 'fleet mode has no hot swap; restart the node with -p checkpoint:=...'
+
     def reset(request: Any, response: Any) -> Any:
         reseed(fn.p['seed'])
-        for i, srv in enumerate(fleet.robots):
-            srv.rejected.clear()
-            srv.last_rejection, srv.answered, srv.projected = '', 0, 0.0
-            srv.latencies_s.clear()
-            fn.received[i] = fn.published[i] = 0
-        fn._at_report = [(0, 0)] * len(fleet.robots)
-        fleet.batches = fleet.batched_observations = fleet.largest_batch = 0
+        n = len(fn.cfg.namespaces)
+        if fn.fleet is not None:
+            f = fn.fleet
+            for srv in f.robots:
+                srv.rejected.clear()
+                srv.last_rejection, srv.answered, srv.projected = '', 0, 0.0
+                srv.latencies_s.clear()
+            f.batches = f.batched_observations = f.largest_batch = 0
+        fn.received[:] = fn.published[:] = fn.unanswered_inactive[:] = [0] * n
+        fn._at_report = [(0, 0)] * n
         node.get_logger().info('~/reset: robots reseeded, counters cleared')
         fn.publish_diagnostics()
         response.success, response.message = True, 'robots reseeded; counters cleared'
@@ -369,61 +513,5 @@ def live_fleet_parameters(node: Any, fn: FleetPolicyNode) -> None:
 
     node.on_parameter_change('deterministic', set_deterministic)
     node.on_parameter_change('seed', set_seed)
-    node.on_parameter_change(
-        'checkpoint',
-        lambda value: 'fleet mode has no hot swap; restart the node with -p checkpoint:=...',
-    )
+    node.on_parameter_change('checkpoint', set_checkpoint)
     node.create_service('std_srvs/srv/Trigger', '~/reset', reset)
-
-
-def run_fleet(
-    node: Any,
-    server: Any,
-    meta: dict[str, Any],
-    params: dict[str, Any],
-    config: FleetConfig,
-    path: str,
-) -> None:
-    """Serve the fleet of ``config`` with the single-robot
-    node's ``server`` actor until shutdown."""
-    from laser_train.acting import FleetServer, build_fleet_actor  # noqa: PLC0415
-
-    single = server.policy
-    actor = build_fleet_actor(
-        single,
-        config.batching,
-        largest=config.max_batch,
-        fast_path=bool(params['fast_path']),
-        onnx=(path == 'onnx'),
-    )
-    fleet = FleetServer(
-        getattr(single, 'eager', single),
-        actor,
-        seeds=config.seeds,
-        deterministic=bool(params['deterministic']),
-        device=params['device'],
-    )
-    inference = f'{path} (batch 1); batching {config.batching}: {actor.description}'
-    fn = FleetPolicyNode(node, fleet, meta, params, config, inference)
-    live_fleet_parameters(node, fn)
-    spec = fleet.spec
-    n = len(config.namespaces)
-    node.get_logger().info(
-        f'policy {meta.get("agent", spec.agent)} for {meta.get("env", spec.env) or "?"} '
-        f'(obs {spec.obs_dim}, action {spec.action_dim}, h {spec.horizon}; '
-        f'sha256 {str(meta["weights_sha256"])[:12]}; {inference}; seeds '
-        f'{",".join(map(str, config.seeds))}, '
-        f'{"deterministic" if params["deterministic"] else "stochastic"}) from '
-        f'{meta["directory"]}: a fleet of {n} robots, answering {fn.obs_subs[0].topic_name} on '
-        f'{fn.chunk_pubs[0].topic_name}'
-        + (f' ... {fn.obs_subs[-1].topic_name} on {fn.chunk_pubs[-1].topic_name}' if n > 1 else '')
-        + f'; up to {config.max_batch} observations per forward pass'
-    )
-    print('READY', flush=True)
-    fn.spin()
-    f = fleet
-    node.get_logger().info(
-        f'answered {sum(fn.published)} of {sum(fn.received)} observations from '
-        f'{n} robots in {f.batches} forward passes'
-        + (f' (mean batch {f.batched_observations / f.batches:.2f})' if f.batches else '')
-    )

@@ -35,6 +35,10 @@ robots, robot ``i`` on ``<ns_i>/laser/observation`` -> ``<ns_i>/laser/action_chu
 = ``/robot_<i>`` by default), the observations of one tick answered in one forward pass, each
 robot's noise from its own generator (``seeds``, default ``seed + i``): robot ``i`` gets the chunks
 a single-robot node with seed ``seed_i`` would send (bit for bit with ``batching:=exact``).
+
+Lifecycle (``managed:=true``, rclpy backend; ``laser_ros.lifecycle``, for one robot or a fleet):
+the node starts unconfigured; ``configure`` loads and verifies the policy, ``activate`` answers,
+``deactivate`` stops answering, ``cleanup`` frees the model, ``shutdown`` exits with status 0.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from typing import Any
 
 from laser_ros import topics
 from laser_ros.comm import create_node, msg_type
+from laser_ros.lifecycle import ManagedPolicy, serve
 from laser_ros.policy_messages import (
     STATUS_NAME,
     ChunkWriter,
@@ -111,8 +116,8 @@ PARAMETERS: dict[str, tuple[Any, ...]] = {
     'managed': (
         False,
         bool,
-        'a lifecycle node: starts unconfigured; configure loads the policy, '
-        'activate serves (lifecycle_msgs ChangeState; rclpy backend)',
+        'a lifecycle node (one robot or a fleet): starts unconfigured; configure loads the '
+        'policy, activate serves (lifecycle_msgs ChangeState; rclpy backend)',
         RO,
     ),
     # fleet mode (laser_ros.fleet): 0 robots and no namespaces = the single robot above
@@ -288,29 +293,27 @@ def check_topics(node: Any, params: dict[str, Any]) -> None:
         )
 
 
-class PolicyNode:
+class PolicyNode(ManagedPolicy):
     """The single-robot node: answers observations with the loaded policy while active.
 
     Not managed (the default) it is configured and active from the start. Managed
-    (``managed:=true``) it starts unconfigured: ``configure`` loads and verifies the policy,
-    ``activate`` answers, ``deactivate`` stops answering (the bridge holds), ``cleanup`` frees
-    the model, ``shutdown`` ends the node. Live parameters (``deterministic``, ``seed``,
-    ``checkpoint``: a hot swap) and ``~/reset`` act between two observations.
+    (``managed:=true``) it follows ``laser_ros.lifecycle``: it starts unconfigured, ``configure``
+    loads and verifies the policy, ``activate`` answers, ``deactivate`` stops answering (the
+    bridge holds), ``cleanup`` frees the model, ``shutdown`` ends the node. Live parameters
+    (``deterministic``, ``seed``, ``checkpoint``: a hot swap) and ``~/reset`` act between two
+    observations.
     """
 
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
         from laser_train.acting import InputRejected  # noqa: PLC0415
 
-        self.node = node
-        self.p = params
-        self.log = node.get_logger()
+        super().__init__(node, params)
         self.InputRejected = InputRejected
         self.server: Any = None
         self.meta: dict[str, Any] = {}
         self.inference_path = ''
         self.spec: Any = None
         self.chunks: Any = None
-        self.active = False
         self.generation = 0  # +1 per policy loaded (configure, hot swap)
         self.since_stamp = ''  # stamp of the first observation this policy answered
         self.last_change = ''  # the last live parameter change or reset
@@ -340,8 +343,6 @@ class PolicyNode:
         self._live('checkpoint', self.swap_checkpoint)
         if node.create_service('std_srvs/srv/Trigger', '~/reset', self.reset) is None:
             self.log.info('~/reset: no services on this backend')
-        for transition in node.LIFECYCLE_TRANSITIONS:
-            node.on_transition(transition, getattr(self, f'on_{transition}'))
 
     # -- loading -----------------------------------------------------------------------------
     def install(self, server: Any, meta: dict[str, Any], path: str) -> None:
@@ -373,37 +374,25 @@ class PolicyNode:
             f') from {meta["directory"]}'
         )
 
-    # -- lifecycle transitions (managed:=true) -----------------------------------------------
-    def on_configure(self) -> str | None:
-        reason = self.load()
-        if reason is None:
-            self.log.info(f'configured: {self.describe()}')
-        return reason
+    # -- what the lifecycle (laser_ros.lifecycle) runs ---------------------------------------
+    def loaded(self) -> bool:
+        return self.server is not None
 
-    def on_activate(self) -> str | None:
-        self.active = True
-        self.log.info(f'active: answering {self.obs_sub.topic_name} on {self.chunk_pub.topic_name}')
-        self.publish_diagnostics()
-        return None
-
-    def on_deactivate(self) -> str | None:
-        self.active = False
-        self.publish_diagnostics()
-        return None
-
-    def on_cleanup(self) -> str | None:
-        self.active = False
+    def unload(self) -> None:
         self.server = self.chunks = self.spec = None
         self.meta, self.inference_path = {}, ''
-        import gc  # noqa: PLC0415
 
-        gc.collect()  # the model's tensors go now, not at some later collection
-        self.publish_diagnostics()
-        return None
+    def answering(self) -> str:
+        return f'answering {self.obs_sub.topic_name} on {self.chunk_pub.topic_name}'
 
-    def on_shutdown(self) -> str | None:
-        self.active = False
-        return None
+    def spin(self) -> None:
+        self.node.spin()
+
+    def summary(self) -> str:
+        lat = self.server.latency_stats_ms() if self.server is not None else {}
+        return f'answered {self.published} of {self.received} observations' + (
+            f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms" if lat else ''
+        )
 
     # -- live parameters and ~/reset ---------------------------------------------------------
     def _live(self, name: str, apply: Any) -> None:
@@ -492,13 +481,6 @@ class PolicyNode:
             self.since_stamp = str(stamp_ns(msg.header.stamp))
 
     # -- diagnostics -------------------------------------------------------------------------
-    def state(self) -> str:
-        return (
-            'active'
-            if self.active and self.server is not None
-            else ('inactive' if self.server is not None else 'unconfigured')
-        )
-
     def values(self) -> dict[str, str]:
         v = {
             'lifecycle_state': self.state(),
@@ -621,32 +603,6 @@ def load_error_text(checkpoint: Any, e: BaseException) -> str:
     return text(checkpoint, e)
 
 
-def run_single(node: Any, params: dict[str, Any]) -> None:
-    """The single-robot node until shutdown (configured and active at once unless managed)."""
-    pn = PolicyNode(node, params)
-    if not node.managed:
-        reason = pn.load()
-        if reason is not None:
-            raise SystemExit(f'error: {reason}')
-        pn.active = True
-        node.get_logger().info(
-            f'{pn.describe()}: answering {pn.obs_sub.topic_name} on {pn.chunk_pub.topic_name}'
-        )
-    else:
-        node.get_logger().info(
-            'managed: unconfigured; configure loads '
-            f'{params["checkpoint"]} (lifecycle_msgs ChangeState on '
-            f'{node.fully_qualified_name}/change_state)'
-        )
-    print('READY', flush=True)
-    node.spin()
-    lat = pn.server.latency_stats_ms() if pn.server is not None else {}
-    node.get_logger().info(
-        f'answered {pn.published} of {pn.received} observations'
-        + (f"; latency p50 {lat['p50_ms']:.3f} ms, p99 {lat['p99_ms']:.3f} ms" if lat else '')
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     from laser_ros.comm import parameter_override  # noqa: PLC0415
 
@@ -661,22 +617,13 @@ def main(argv: list[str] | None = None) -> int:
         from laser_ros import fleet  # noqa: PLC0415
 
         if not fleet.is_fleet(params):
-            run_single(node, params)
+            serve(PolicyNode(node, params))
             return 0
-        if managed:
-            raise SystemExit(
-                'error: managed:=true serves one robot; fleet mode (robots, '
-                'robot_namespaces) is not a lifecycle node'
-            )
         try:
             config = fleet.fleet_config(params)
         except ValueError as e:
             raise SystemExit(f'error: {one_line(e)}') from None
-        try:
-            server, meta, path = load_server(params)
-        except Exception as e:  # noqa: BLE001  (one line, whatever failed)
-            raise SystemExit(f'error: {load_error_text(params["checkpoint"], e)}') from None
-        fleet.run_fleet(node, server, meta, params, config, path)
+        serve(fleet.FleetPolicyNode(node, params, config, load_server))
     finally:
         node.shutdown()
     return 0

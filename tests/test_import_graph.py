@@ -29,6 +29,7 @@ NODE_MODULES = (
     "laser_ros.policy_node",
     "laser_ros.fleet",
     "laser_ros.policy_messages",
+    "laser_ros.lifecycle",
     "laser_ros.comm",
     "laser_ros.topics",
 )
