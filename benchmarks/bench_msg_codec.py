@@ -1,13 +1,14 @@
-"""The fallback DDS backend's message codec: ``laser_ros.msgs`` against rosbags' typestore (not a
-test). Prints one JSON document.
+"""The fallback DDS backend's message layer, ``laser_ros.msgs`` (classes with defaults on rosbags'
+typestore), against rosbags' typestore used directly (not a test). Prints one JSON document.
 
 Per message of the hot path (an observation ``sensor_msgs/JointState``, an action chunk
 ``trajectory_msgs/JointTrajectory``, a ``/sim/step`` ``diagnostic_msgs/DiagnosticArray``): build
 + serialize and deserialize, microseconds per call, for ``laser_ros.msgs`` (``get_class``,
-``serialize``, ``deserialize``) and rosbags (``types[...]``, ``serialize_cdr``,
-``deserialize_cdr``). Both produce the same CDR bytes (checked first). The two codecs run
-interleaved, round by round, and each ratio is taken within a round: the machine may be loaded, so
-read the ratios (median over rounds), not the absolute times.
+``serialize``, ``deserialize``: what the DDS backend calls) and raw rosbags (``types[...]`` given
+every field, ``serialize_cdr``, ``deserialize_cdr``). Both produce the same CDR bytes (checked
+first). The difference is the layer's cost: defaults, converting numeric arrays when a field is
+set, one-line errors. The two run interleaved, round by round, and each ratio is taken within a
+round: the machine may be loaded, so read the ratios (median over rounds), not the absolute times.
 
     .venv/bin/python benchmarks/bench_msg_codec.py [--rounds 7] [--n 2000]
 """
@@ -31,7 +32,7 @@ OBS_DIM, HORIZON, ACTION_DIM, STEP_VALUES = 28, 5, 5, 12
 
 
 def ours() -> dict[str, tuple]:
-    """name -> (type, make(), serialize(msg), deserialize(bytes)) for laser_ros.msgs."""
+    """name -> (make(), serialize(msg), deserialize(bytes)) for laser_ros.msgs."""
     C = msgs.get_class
     Time, Header = C('builtin_interfaces/msg/Time'), C('std_msgs/msg/Header')
     Duration = C('builtin_interfaces/msg/Duration')
@@ -77,7 +78,7 @@ def ours() -> dict[str, tuple]:
 
 
 def rosbags_codec() -> dict[str, tuple]:
-    """The same messages with rosbags' typestore (ROS 2 Jazzy)."""
+    """The same messages with rosbags' own typestore (ROS 2 Jazzy) and classes."""
     ts = get_typestore(Stores.ROS2_JAZZY)
     T = ts.types
     Time, Header = T['builtin_interfaces/msg/Time'], T['std_msgs/msg/Header']
@@ -174,7 +175,7 @@ def main() -> int:
                 {
                     **{f'{k}_{label}': v for label, d in got.items() for k, v in d.items()},
                     **{
-                        f'{k}_rosbags_over_ours': got['rosbags'][k] / got['laser_ros.msgs'][k]
+                        f'{k}_ours_over_rosbags': got['laser_ros.msgs'][k] / got['rosbags'][k]
                         for k in got['rosbags']
                     },
                 }

@@ -194,7 +194,8 @@ def parameter_override(
 
 def msg_type(name: Any) -> type:
     """The message class for 'pkg/msg/Type' on the selected backend: rclpy's generated
-    class on rclpy, laser_ros.msgs' class on DDS. Same field names, same constructor."""
+    class on rclpy, laser_ros.msgs' class (on rosbags' typestore) on DDS. Same field names,
+    same keyword constructor and defaults."""
     if backend_name() == 'rclpy':
         from .rclpy_backend import msg_class  # noqa: PLC0415
 

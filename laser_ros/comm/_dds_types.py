@@ -1,10 +1,11 @@
 """cyclonedds type objects for our ROS message definitions (DDS backend only).
 
-The DDS backend encodes and decodes samples itself (`laser_ros.msgs` codec) and hands raw CDR
-to Cyclone; Cyclone still needs a type per topic for the DDS type name (`pkg::msg::dds_::T_`),
-for the XTypes type information it announces, and to validate incoming samples. These
-`IdlStruct` classes are that type: generated from the same `.msg` definitions, final (XCDR1),
-keyless -- the IDL that rosidl generates for the ROS type.
+The DDS backend encodes and decodes samples itself (`laser_ros.msgs`, on rosbags' typestore)
+and hands raw CDR to Cyclone; Cyclone still needs a type per topic for the DDS type name
+(`pkg::msg::dds_::T_`), for the XTypes type information it announces, and to validate incoming
+samples. These `IdlStruct` classes are that type: generated from the typestore's field
+definitions of the same types (`get_spec`), final (XCDR1), keyless -- the IDL that rosidl
+generates for the ROS type.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 What makes it ROS 2 on the wire (docs/ros.md, "Backends"):
 * topic `/a/b` is DDS topic `rt/a/b`; type `pkg/msg/T` is `pkg::msg::dds_::T_`;
 * samples are XCDR1 (DataRepresentation XCDR1 on every reader and writer), encoded and
-  decoded by `laser_ros.msgs` (bytes equal rosbags' ROS2_JAZZY serialisation);
+  decoded by `laser_ros.msgs` (rosbags' ROS2_JAZZY typestore and CDR codec);
 * reliability, durability and history are always set explicitly from the QoSProfile;
 * endpoints carry USER_DATA `typehash=RIHS01_<hash>;`, the participant `enclave=/;`;
 * each node's participant publishes `ros_discovery_info` (ParticipantEntitiesInfo, reliable,

@@ -2,10 +2,11 @@
 
 Every type is copied from ROS 2 Jazzy (common_interfaces, rcl_interfaces' builtin_interfaces
 and rosgraph_msgs, rmw_dds_common), with comments removed. Nested types are written with their
-package (`pkg/Type`). Everything else -- the Python message classes, the CDR codec, the `.msg`
-schema text recorded into MCAP, the RIHS01 type hash, the DDS type names and the cyclonedds
-type objects -- is derived from these strings; tests check each one against rosbags' ROS2_JAZZY
-type store.
+package (`pkg/Type`). These texts are parsed by rosbags (`get_types_from_msg`) into its ROS2_JAZZY
+typestore (`_store`), which refuses one that differs from Jazzy's and adds one Jazzy lacks; the
+Python message classes, the CDR codec, the `.msg` schema text recorded into MCAP, the RIHS01 type
+hash, the DDS type names and the cyclonedds type objects all come from that store. Only these
+types are offered (`known_types()`).
 
 To add a type: add its text here (and that of every type it uses), then run the tests.
 """
