@@ -151,6 +151,8 @@ SLOW_TESTS = {
     "test_camera::test_rendering_does_not_change_the_rollout",
     "test_camera::test_bridge_with_broken_gl_fails_at_start_up_in_one_line",
     "test_camera::test_last_state_of_an_episode_gets_a_frame",
+    # the fleet's lifecycle; the single-robot node's, on the same shared lifecycle code, stays
+    "test_lifecycle::test_managed_fleet_follows_the_lifecycle_transitions",
     # more trainer and evaluation runs
     "test_trainer::test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes",
     "test_trainer::test_keep_every_removes_the_resume_points_between_kept_checkpoints",
