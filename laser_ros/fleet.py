@@ -354,13 +354,7 @@ class FleetPolicyNode(ManagedPolicy):
             'unanswered_inactive': str(sum(self.unanswered_inactive)),
         }
         if self.fleet is None:
-            return {
-                'checkpoint': str(self.p['checkpoint']),
-                'seed': str(self.p['seed']),
-                'deterministic': str(int(bool(self.p['deterministic']))),
-                **v,
-                **lifecycle,
-            }
+            return {**self.unconfigured_values(), **v, **lifecycle}
         return {
             **identity_values(self.meta, self.p, self.spec, self.inference_path),
             **v,

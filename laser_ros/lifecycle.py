@@ -65,6 +65,14 @@ class ManagedPolicy:
         self.active = False
         return None
 
+    def unconfigured_values(self) -> dict[str, str]:
+        """What /diagnostics says of the policy while none is loaded: what configure will load."""
+        return {
+            'checkpoint': str(self.p['checkpoint']),
+            'seed': str(self.p['seed']),
+            'deterministic': str(int(bool(self.p['deterministic']))),
+        }
+
     # -- what a node supplies ----------------------------------------------------------------
     def loaded(self) -> bool:
         raise NotImplementedError

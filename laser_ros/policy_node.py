@@ -492,12 +492,7 @@ class PolicyNode(ManagedPolicy):
             'unanswered_inactive': str(self.unanswered_inactive),
         }
         if self.server is None:
-            return {
-                **v,
-                'checkpoint': str(self.p['checkpoint']),
-                'seed': str(self.p['seed']),
-                'deterministic': str(int(bool(self.p['deterministic']))),
-            }
+            return {**v, **self.unconfigured_values()}
         return {
             **identity_values(self.meta, self.p, self.spec, self.inference_path),
             **answer_values(
