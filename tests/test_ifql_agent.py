@@ -111,3 +111,22 @@ def test_value_target_is_mean_minus_rho_std_of_the_target_ensemble():
         losses[mode] = agent.value_loss(b)[0].item()
         assert losses[mode] == pytest.approx(expectile_loss(want, 0.9).item(), rel=1e-6)
     assert losses["pessimistic"] != pytest.approx(losses["mean"])
+
+
+def test_critic_loss_gives_a_chunk_across_an_episode_end_weight_0():
+    """The critic's squared error is weighted by the batch's ``weight`` (0 for a chunk that crosses
+    an episode end with ``whole-chunk`` targets, as the code's ``valid[..., -1]``): changing such a
+    chunk's reward leaves the loss unchanged; the value loss (unweighted in the code) sees it."""
+    torch.manual_seed(0)
+    agent = small_ifql()
+    b = batch()
+    b["weight"] = torch.ones(b["rewards"].shape[0])
+    b["weight"][3] = 0.0
+    moved = {**b, "rewards": b["rewards"].clone()}
+    moved["rewards"][3] += 100.0
+    assert agent.critic_loss(moved)[0].item() == pytest.approx(agent.critic_loss(b)[0].item())
+    moved["rewards"][4] += 100.0  # a weight-1 chunk does move it
+    assert agent.critic_loss(moved)[0].item() > agent.critic_loss(b)[0].item() + 1.0
+    moved_obs = {**b, "observations": b["observations"].clone()}
+    moved_obs["observations"][3] += 1.0
+    assert agent.value_loss(moved_obs)[0].item() != pytest.approx(agent.value_loss(b)[0].item())
