@@ -40,7 +40,7 @@ import sys
 from typing import Any
 
 from laser_ros.comm import BEST_EFFORT, VOLATILE, QoSProfile, create_node, msgdef
-from laser_ros.policy_node import declare_parameters
+from laser_ros.policy_node import declare_parameters, handle_command_line
 from laser_ros.topics import LATCHED_TOPICS, OPTIONAL_TOPICS
 from sim_bridge.bag.recorder_node import parse_topics
 
@@ -50,21 +50,35 @@ DEFAULT_PORT = 8765
 LOOPBACK_HOSTS = ('127.0.0.1', 'localhost', '::1')
 INSTALL_HINT = "pip install 'laser-ros[foxglove]' (or: pip install foxglove-sdk)"
 
-PARAMETERS: dict[str, tuple[Any, Any, str]] = {
+# every parameter takes effect at start-up only: read-only (rclpy refuses a SetParameters)
+_RO = {'read_only': True}
+PARAMETERS: dict[str, tuple[Any, ...]] = {
     'host': (
         '127.0.0.1',
         str,
         'address to bind: 127.0.0.1 (default) accepts clients on this machine '
         'only; any other (0.0.0.0...) is your decision: no authentication, no TLS',
+        _RO,
     ),
-    'port': (DEFAULT_PORT, int, 'TCP port of the WebSocket server (0: any free port)'),
+    'port': (
+        DEFAULT_PORT,
+        int,
+        'TCP port of the WebSocket server (0: any free port)',
+        {**_RO, 'min': 0, 'max': 65535},
+    ),
     'topics': (
         [],
         'string[]',
         'topics: "name" (a docs/topics.md topic) or "name:pkg/msg/Type"; empty: all of topics.md',
+        _RO,
     ),
-    'server_name': ('laser-ros', str, 'server name shown in Foxglove'),
-    'message_backlog': (1024, int, 'messages buffered per client before the oldest is dropped'),
+    'server_name': ('laser-ros', str, 'server name shown in Foxglove', _RO),
+    'message_backlog': (
+        1024,
+        int,
+        'messages buffered per client before the oldest is dropped',
+        {**_RO, 'min': 1},
+    ),
 }
 
 
@@ -166,7 +180,9 @@ class LiveView:
 
 
 def main(argv: list[str] | None = None) -> int:
-    node = create_node(NODE_NAME, argv=sys.argv if argv is None else argv)
+    argv = sys.argv if argv is None else argv
+    handle_command_line(argv, NODE_NAME, PARAMETERS)  # --help; -p outside --ros-args warns
+    node = create_node(NODE_NAME, argv=argv)
     fx = None
     try:
         params = declare_parameters(node, PARAMETERS)

@@ -264,6 +264,10 @@ def test_flood_every_observation_is_answered_rejected_or_counted_dropped_rclpy(f
     d = r['diag_flood']
     dropped = int(d['dropped_observations'])
     assert dropped > 0, 'a flood faster than the node must overflow the keep-last queue'
+    # the count's name says how far it can be trusted (several publishers: a lower bound)
+    assert d['dropped_observations_counting'] == (
+        'gaps per publisher: exact for one, a lower bound for several'
+    ), d
     # a wrong-size observation either reached the node (rejected and counted) or was dropped
     assert 1 <= int(d['rejected_wrong_size']) <= r['flood_wrong_size']
     assert r['diag_after']['dropped_observations'] == d['dropped_observations'], (
