@@ -28,6 +28,7 @@ import torch
 from torch import nn
 from safetensors.torch import load_file, save_file
 
+from .data.digest import file_sha256
 from .flows import (
     euler_integrate,
     project_to_ball,
@@ -418,11 +419,8 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    """The whole file's sha256 (the data tools' torch-free ``file_sha256``)."""
+    return file_sha256(str(path))
 
 
 def write_checksums(directory: str | Path, names: list[str] | None = None) -> None:

@@ -66,6 +66,7 @@ RESERVED = ("agent", "env", "seed", "out", "preset", "steps")
 # before a fresh start)
 _LEFTOVERS = (
     "config.json",
+    "dataset.json",
     "train_metrics.csv",
     "eval_metrics.csv",
     "tb",

@@ -261,6 +261,39 @@ def _announce(cfg: Config, threads: int) -> None:
         print(f"[{cfg.agent}] {warn}", file=sys.stderr, flush=True)
 
 
+def _record_dataset(
+    cfg: Config, run_dir: Path, data_sha: str, history: list[dict[str, Any]]
+) -> list[dict[str, Any]] | None:
+    """``dataset.json`` beside ``config.json``: the file the run trains on, its sha256 and, for a
+    ``laser-data merge`` file, each source's share of the transitions (the trainer samples
+    transitions uniformly, so these are the proportions it trains on); one stderr line says them."""
+    from .data.merge import merged_sources
+
+    path = resolve_dataset_path(cfg.env, cfg.dataset or None)
+    sources = merged_sources(path, data_sha)
+    record = {"path": path, "sha256": data_sha, "history": history, "sources": sources}
+    (run_dir / "dataset.json").write_text(json.dumps(record, indent=2))
+    if sources:
+        shares = ", ".join(
+            f"{s['path']} x{s['repeat']} {100 * s['share_of_transitions']:.1f}%" for s in sources
+        )
+        print(f"[{cfg.agent}] dataset {path}: {shares}", file=sys.stderr, flush=True)
+    return sources
+
+
+def _provenance(data_sha: str, history: list, sources: list | None) -> dict[str, Any]:
+    """What every checkpoint records of where it came from: the code this process runs (whatever
+    the checkout moves to meanwhile) and the dataset (its sha256, history, a merge's shares)."""
+    from .checkpoint import git_commit
+
+    return {
+        "git_commit": git_commit(),
+        "dataset_sha256": data_sha,
+        "dataset_history": history,
+        **({"dataset_sources": sources} if sources else {}),
+    }
+
+
 def _dataset_history(
     cfg: Config,
     ckpt: Path | None,
@@ -492,18 +525,12 @@ def _train(
         cfg, ckpt, accept_data_change
     )
     (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
+    sources = _record_dataset(cfg, run_dir, data_sha, history)
     logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
 
     show = sys.stderr.isatty() if progress is None else progress
     bar = _progress_bar(cfg, start, show)
-    from .checkpoint import git_commit
-
-    # the code this process runs, whatever the checkout moves to meanwhile
-    provenance = {
-        "git_commit": git_commit(),
-        "dataset_sha256": data_sha,
-        "dataset_history": history,
-    }
+    provenance = _provenance(data_sha, history, sources)
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on

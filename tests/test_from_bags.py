@@ -236,6 +236,26 @@ def test_other_env_stateless_and_mixed_bags_are_refused_with_one_line(two_bags, 
     )
     assert rc == 2 and 'nothing to write' in err.splitlines()[-1]
     assert not (tmp_path / 'x.npz').exists()
+    # a task whose rewards read state the bridge does not record: one line, no traceback
+    scene = 'scene-play-singletask-task1-v0'
+    rc, _, err = run_cli(
+        'from-bags',
+        str(root / 'a'),
+        '--env',
+        scene,
+        '--out',
+        str(tmp_path / 's.npz'),
+        capsys=capsys,
+    )
+    assert rc == 2 and 'Traceback' not in err, err
+    assert (
+        err.strip()
+        .splitlines()[-1]
+        .endswith(
+            'needs button_states, which the bridge does not record; from-bags converts cube tasks'
+        )
+    )
+    assert not (tmp_path / 's.npz').exists()
 
 
 def test_merge_states_proportions_and_loads(two_bags, tmp_path, capsys):
@@ -283,6 +303,26 @@ def test_merge_states_proportions_and_loads(two_bags, tmp_path, capsys):
         capsys=capsys,
     )
     assert rc == 2 and '--repeat has 2 values for 1 inputs' in err
+    _train_states_the_mix(mix, a, tmp_path, shares, capsys)
+
+
+def _train_states_the_mix(mix: Path, plain: Path, tmp_path: Path, shares, capsys) -> None:
+    """A run on a merged file states each source's share in ``dataset.json`` and in its
+    checkpoints; a run on a file that is not a merge states none."""
+    from laser_train.checkpoint import checkpoint_to_resume, read_train_spec
+    from laser_train.cli import main as train_cli
+    from trainer_support import train_args
+
+    assert train_cli(train_args(str(mix), tmp_path / 'run', 2)) == 0
+    err = capsys.readouterr().err
+    record = json.loads((tmp_path / 'run' / 'dataset.json').read_text())
+    assert [s['share_of_transitions'] for s in record['sources']] == pytest.approx(shares)
+    assert [s['repeat'] for s in record['sources']] == [1, 3]
+    assert f'dataset {mix}: ' in err and 'x3 ' in err
+    meta = read_train_spec(checkpoint_to_resume(tmp_path / 'run'))['metadata']
+    assert meta['dataset_sources'] == record['sources']
+    assert train_cli(train_args(str(plain), tmp_path / 'plain', 2)) == 0
+    assert json.loads((tmp_path / 'plain' / 'dataset.json').read_text())['sources'] is None
 
 
 def _read_bag(bag: Path) -> dict:
@@ -380,3 +420,71 @@ def test_a_reward_that_ogbench_would_not_give_is_reported(tmp_path, capsys):
     assert rc == 0, err
     assert s['reward_check']['reward_mismatches'] == 1
     assert "OGBench's relabelling disagrees with /sim/step on 1 rewards" in err
+
+
+def rewrite_bag(
+    src: Path, dst: Path, *, robots: int = 1, trim: bool = False, policies: tuple[str, ...] = ()
+) -> None:
+    """A copy of ``src`` (a sim_bag) as a robot's bag would go wrong: its /sim/step also under
+    ``/robot<i>/sim/step`` for ``robots`` > 1, its observations one value short (``trim``: a
+    bridge of another observation size), or the policy node's /diagnostics naming each of
+    ``policies``' weights in turn (a policy changed mid-bag)."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    enc, w = Encoder(), BagWriter(dst)
+    with AnyReader([src], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as r:
+        msgs = list(r.messages())
+        for c in r.connections:
+            w.add_topic(c.topic, c.msgtype)
+        steps = [f'/robot{i}/sim/step' for i in range(2, robots + 1)]
+        for t in steps + (['/diagnostics'] if policies else []):
+            w.add_topic(t, TOPIC_TYPES['/sim/step'])
+        for n, p in enumerate(policies):
+            vals = {'weights_sha256': p, 'checkpoint': f'policy-{n}'}
+            w.write('/diagnostics', enc.diag(n, [(0, 'laser_policy_node', '', vals)]), n + 1)
+        for c, t, raw in msgs:
+            if c.topic == '/sim/step' and trim:
+                st = r.deserialize(raw, c.msgtype).status[0]
+                vals = {kv.key: kv.value for kv in st.values}
+                for k in ('observation', 'prev_observation'):
+                    if k in vals:
+                        vals[k] = vals[k].rsplit(',', 1)[0]
+                raw = enc.diag(t, [(0, st.name, '', vals)])
+            w.write(c.topic, raw, t)
+            if c.topic == '/sim/step':
+                for s in steps:
+                    w.write(s, raw, t)
+    w.close()
+
+
+def test_other_sizes_several_robots_and_a_changed_policy_are_refused(two_bags, tmp_path, capsys):
+    root, _, _ = two_bags
+    rewrite_bag(root / 'a', tmp_path / 'same', policies=('ab' * 32,))  # one policy: kept
+    rewrite_bag(root / 'a', tmp_path / 'trim', trim=True)
+    rewrite_bag(root / 'a', tmp_path / 'fleet', robots=2)
+    rewrite_bag(root / 'a', tmp_path / 'swap', policies=('ab' * 32, 'cd' * 32))
+    bags = [str(tmp_path / n) for n in ('same', 'trim', 'fleet', 'swap')]
+    out = tmp_path / 'rec.npz'
+    rc, s, err = run_cli('from-bags', *bags, '--out', str(out), capsys=capsys)
+    assert rc == 0, err
+    refused = [ln for ln in err.splitlines() if 'refused' in ln]
+    assert len(refused) == 3 and len(err.strip().splitlines()) == 3, err
+    assert 'trim: observation of 27 values' in refused[0] and 'has 28' in refused[0]
+    assert 'mixed sources: steps of several robots (/robot2/sim/step)' in refused[1]
+    assert 'mixed sources: the policy changed within the bag' in refused[2]
+    assert s['bags_refused'] == 3 and s['train_episodes'] == 2
+    meta = json.loads((tmp_path / 'rec.json').read_text())
+    assert meta['bags'][0]['policy_weights_sha256'] == ['ab' * 32]
+    assert [b['refused'] is None for b in meta['bags']] == [True, False, False, False]
+    # the trimmed bag first: it is refused against its own env's sizes, not taken as the measure
+    rc, s, err = run_cli(
+        'from-bags', bags[1], bags[0], '--out', str(tmp_path / 'r2.npz'), capsys=capsys
+    )
+    assert rc == 0 and s['bags_refused'] == 1 and s['train_episodes'] == 2, err
+    # a --val that leaves no training episode: one line, nothing written
+    rc, _, err = run_cli(
+        'from-bags', bags[0], '--out', str(tmp_path / 'v.npz'), '--val', '0.9', capsys=capsys
+    )
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and 'leaves no training episode' in err
+    assert not (tmp_path / 'v.npz').exists() and not (tmp_path / 'v.json').exists()

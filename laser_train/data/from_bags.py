@@ -39,7 +39,6 @@ reward check, library versions and per-episode digests (``laser-data digest``).
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 from dataclasses import dataclass, field
@@ -47,6 +46,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from laser_train.data.digest import file_sha256
 
 STEP_TOPIC = '/sim/step'
 EPISODE_TOPIC = '/sim/episode'
@@ -145,10 +146,24 @@ class Dims:
     qvel: int
 
 
+def check_env_supported(env_name: str) -> None:
+    """:class:`FromBagsError` for an env whose dataset needs what ``/sim/step`` does not carry
+    (scene, puzzle: their rewards read the buttons)."""
+    from laser_train.data.load import required_keys
+
+    missing = [k for k in required_keys(env_name) if k not in DATASET_KEYS]
+    if missing:
+        raise FromBagsError(
+            f'{env_name}: its dataset needs {", ".join(missing)}, which the bridge does not '
+            'record; from-bags converts cube tasks'
+        )
+
+
 def env_dims(env_name: str) -> tuple[Any, Dims]:
     """The single-task env (for OGBench's relabelling) and its sizes."""
     from laser_train.evaluate import make_eval_env
 
+    check_env_supported(env_name)
     try:
         env = make_eval_env(env_name)
     except Exception as e:  # noqa: BLE001  (unknown name: one line)
@@ -283,17 +298,11 @@ def _size_check(bag: BagContent, dims: Dims) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, 'rb') as f:
-        for block in iter(lambda: f.read(1 << 20), b''):
-            h.update(block)
-    return h.hexdigest()
-
-
 def collect(bags: list[str], env_name: str | None, log=print) -> tuple[str, Any, list, list]:
     """Read and check every bag: ``(env_name, env, episodes, bag records)``; one ``log`` line per
     bag refused or episode skipped."""
+    if env_name is not None:
+        check_env_supported(env_name)
     env = dims = None
     episodes: list[tuple[int, int, dict[str, np.ndarray], dict[str, str]]] = []
     records: list[dict[str, Any]] = []
@@ -303,7 +312,7 @@ def collect(bags: list[str], env_name: str | None, log=print) -> tuple[str, Any,
         try:
             bag = read_bag(path)
             rec['files'] = [
-                {'name': f.name, 'bytes': f.stat().st_size, 'sha256': sha256_file(f)}
+                {'name': f.name, 'bytes': f.stat().st_size, 'sha256': file_sha256(str(f))}
                 for f in bag.files
             ]
             rec.update(

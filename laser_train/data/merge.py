@@ -19,12 +19,13 @@ inherits (the run records the merged file's sha256).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from typing import Any
 
 import numpy as np
+
+from laser_train.data.digest import file_sha256
 
 FLOAT32_KEYS = ('observations', 'actions', 'qpos', 'qvel')
 FLAG_KEY = 'hold_actions'
@@ -32,14 +33,6 @@ FLAG_KEY = 'hold_actions'
 
 class MergeError(ValueError):
     """A merge that cannot be done (one-line message)."""
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, 'rb') as f:
-        for block in iter(lambda: f.read(1 << 20), b''):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _read(path: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -122,7 +115,8 @@ def merge_files(
         del parts, merged
     summary['metadata_path'] = targets['json']
     written = [targets['train']] + ([targets['val']] if with_val else [])
-    meta = dict(summary, command=argv, sha256={os.path.basename(p): _sha256(p) for p in written})
+    digests = {os.path.basename(p): file_sha256(p) for p in written}
+    meta = dict(summary, command=argv, sha256=digests)
     tmp = targets['json'] + '.tmp'
     with open(tmp, 'w') as f:
         json.dump(meta, f, indent=2, sort_keys=True)
@@ -138,7 +132,7 @@ def _proportions(paths: list[str], parts: list[dict], repeats: list[int]) -> lis
         rows.append(
             {
                 'path': p,
-                'sha256': _sha256(p),
+                'sha256': file_sha256(p),
                 'episodes': eps,
                 'transitions': trans,
                 'repeat': r,
@@ -149,3 +143,23 @@ def _proportions(paths: list[str], parts: list[dict], repeats: list[int]) -> lis
     for row in rows:
         row['share_of_transitions'] = row['transitions'] * row['repeat'] / total if total else 0.0
     return rows
+
+
+def merged_sources(path: str, sha256: str) -> list[dict[str, Any]] | None:
+    """The proportions ``laser-data merge`` recorded for the dataset file ``path`` (its
+    ``FILE.json``'s ``sources``), or None for a file that is not a merge. A record whose sha256 for
+    the file is not ``sha256`` (the file was replaced after the merge) is not the file's: None."""
+    record = path[: -len('.npz')] + '.json' if path.endswith('.npz') else None
+    if record is None or not os.path.isfile(record):
+        return None
+    try:
+        with open(record) as f:
+            meta = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(meta, dict) or not isinstance(meta.get('sources'), list):
+        return None
+    if (meta.get('sha256') or {}).get(os.path.basename(path)) != sha256:
+        return None
+    keep = ('path', 'sha256', 'episodes', 'transitions', 'repeat', 'share_of_transitions')
+    return [{k: s.get(k) for k in keep} for s in meta['sources'] if isinstance(s, dict)]
