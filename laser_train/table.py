@@ -27,6 +27,7 @@ import csv
 import io
 import json
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass, field
@@ -500,8 +501,35 @@ def write_curves(sweep_dir: str | Path, results: Results | None = None) -> list[
 # ---------------------------------------------------------------------------------------------
 
 
+def curve_rows(results: Results) -> str:
+    """Every evaluation of every run, one CSV row each: ``agent,seed,step,success`` (an ``env``
+    column first when the sweep holds more than one task), in table order, seeds and steps
+    ascending. Unfinished runs give the rows they have."""
+    multi = len(results.cells) > 1
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow((["env"] if multi else []) + ["agent", "seed", "step", "success"])
+    for env, agents in results.cells.items():
+        for agent, cell in agents.items():
+            for seed, run_dir in sorted(zip(cell.seeds, cell.run_dirs)):
+                for step, rate, _ in sorted(read_eval_rows(run_dir)):
+                    w.writerow(([env] if multi else []) + [agent, seed, step, f"{rate:.4g}"])
+    return out.getvalue()
+
+
+def _write_new(path: str, text: str) -> None:
+    """Write ``path`` under a temporary name and rename it into place (never half a file)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
 def _cmd(args: argparse.Namespace) -> int:
     results = collect(args.sweep_dir)
+    if args.curves_csv:
+        _write_new(args.curves_csv, curve_rows(results))
+        print(f"[table] wrote {args.curves_csv}", file=sys.stderr)
     if not args.no_curves:
         for path in write_curves(args.sweep_dir, results):
             print(f"[table] wrote {path}", file=sys.stderr)
@@ -531,5 +559,11 @@ def add_parser(sub) -> None:
     )
     t.add_argument(
         "--no-curves", action="store_true", help="do not write SWEEP_DIR/curves_<env>.png"
+    )
+    t.add_argument(
+        "--curves-csv",
+        metavar="FILE",
+        help="also write every evaluation of every run to FILE: agent,seed,step,success "
+        "(env first when the sweep has several tasks)",
     )
     t.set_defaults(func=_cmd)

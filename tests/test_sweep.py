@@ -136,6 +136,26 @@ def test_table_cli_paper_columns_and_curves(fake_sweep, capsys):
     assert "no such directory" in capsys.readouterr().err
 
 
+def test_curves_csv_has_every_evaluation_of_every_run(fake_sweep, tmp_path, capsys):
+    out = tmp_path / "curves.csv"
+    assert cli(["table", str(fake_sweep), "--no-curves", "--curves-csv", str(out)]) == 0
+    rows = list(csv.reader(out.open()))
+    assert rows[0] == ["env", "agent", "seed", "step", "success"]  # two tasks: env first
+    assert rows[1:] == [
+        [ENV, "laser", "0", "500", "0.6"],
+        [ENV, "laser", "0", "1000", "1"],
+        [ENV, "laser", "1", "500", "0.2"],
+        [ENV, "laser", "1", "1000", "0.8"],
+        [NOISY, "laser", "0", "300", "0.2"],
+        [NOISY, "laser", "0", "600", "0.4"],
+    ]
+    one = tmp_path / "one"
+    _fake_run(one, ENV, "fql", 1, 0.5, curve_rows=[(5000, 0.1)])
+    assert cli(["table", str(one), "--no-curves", "--curves-csv", str(out)]) == 0
+    assert out.read_text() == "agent,seed,step,success\nfql,1,5000,0.1\n"
+    assert not (tmp_path / "curves.csv.tmp").exists()
+
+
 def test_paper_table5_transcription():
     assert len(PAPER_TABLE5) == 40
     assert all(set(row) == set(PAPER_AGENTS) for row in PAPER_TABLE5.values())
