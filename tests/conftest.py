@@ -43,6 +43,8 @@ KINDS_BY_MODULE = {
         "test_recorder_inputs",
         "test_two_sources",
         "test_drop_accounting",
+        "test_live_view_inputs",
+        "test_example_nodes_inputs",
     },
     "build": {"test_kernels", "test_mkl_path", "test_colcon_package"},
     "ray": {"test_sweep"},
