@@ -360,7 +360,8 @@ def test_stray_ros_arguments_warn_and_help_exits_0():
 
 
 def test_docs_parameter_table_is_the_generated_one():
-    from laser_ros.policy_node import PARAMETERS, parameter_table_markdown
+    from laser_ros.parameters import parameter_table_markdown
+    from laser_ros.policy_node import PARAMETERS
 
     text = (Path(__file__).resolve().parents[1] / 'docs' / 'ros.md').read_text()
     begin, end = '<!-- policy-node-parameters:begin -->\n', '\n<!-- policy-node-parameters:end -->'

@@ -64,9 +64,7 @@ def value_problem(d: _Declared, value: Any) -> str | None:
         if d.type.startswith('int') and not INT64_MIN <= x <= INT64_MAX:
             return f'must fit in a 64-bit signed integer, got {x}'
         if d.min is not None and x < d.min or d.max is not None and x > d.max:
-            lo = '-inf' if d.min is None else repr(d.min)
-            hi = 'inf' if d.max is None else repr(d.max)
-            return f'must be in [{lo}, {hi}], got {x!r}'
+            return f'must be in {range_text(d._replace(choices=None))}, got {x!r}'
         if d.choices is not None and x not in d.choices:
             return f'must be one of {", ".join(map(repr, d.choices))}, got {x!r}'
     return None
@@ -78,8 +76,11 @@ def range_text(d: _Declared) -> str:
         return ' | '.join(map(str, d.choices))
     if d.min is None and d.max is None:
         return 'finite' if d.type.startswith('double') else ''
-    lo = '-inf' if d.min is None else f'{d.min:g}' if isinstance(d.min, float) else str(d.min)
-    hi = 'inf' if d.max is None else f'{d.max:g}' if isinstance(d.max, float) else str(d.max)
+    # an int64's own limits are no bound a user chose: shown open
+    lo_open = d.min is None or (isinstance(d.min, int) and d.min <= INT64_MIN)
+    hi_open = d.max is None or (isinstance(d.max, int) and d.max >= INT64_MAX)
+    lo = '-inf' if lo_open else f'{d.min:g}' if isinstance(d.min, float) else str(d.min)
+    hi = 'inf' if hi_open else f'{d.max:g}' if isinstance(d.max, float) else str(d.max)
     return f'[{lo}, {hi}]'
 
 

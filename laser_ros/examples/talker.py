@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from laser_ros.comm import QOS_DEFAULT, create_node, msg_type
-from laser_ros.policy_node import declare_parameters, handle_command_line
+from laser_ros.parameters import declare_parameters, handle_command_line
 
 NODE_NAME = 'talker'
 PROG = 'laser-talker'

@@ -235,8 +235,7 @@ class Recorder:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
-    if command_line_manners('mcap_recorder', __doc__, PARAMETERS, argv):
-        return 0
+    command_line_manners('mcap_recorder', __doc__, PARAMETERS, argv)  # --help exits 0
     node = create_node('mcap_recorder', argv=argv, handle_signals=False)
     stop: dict[str, Any] = {'signal': None, 'count': 0}
 

@@ -1004,8 +1004,7 @@ def make_simulation(params: dict[str, Any]) -> Any:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
-    if command_line_manners('sim_bridge_node', __doc__, PARAMETERS, argv):
-        return 0
+    command_line_manners('sim_bridge_node', __doc__, PARAMETERS, argv)  # --help exits 0
     node = create_node('sim_bridge_node', argv=argv)
     try:
         params = declare_checked(node, PARAMETERS)

@@ -40,7 +40,7 @@ import sys
 from typing import Any
 
 from laser_ros.comm import BEST_EFFORT, VOLATILE, QoSProfile, create_node, msgdef
-from laser_ros.policy_node import declare_parameters, handle_command_line
+from laser_ros.parameters import declare_parameters, handle_command_line
 from laser_ros.topics import LATCHED_TOPICS, OPTIONAL_TOPICS
 from sim_bridge.bag.recorder_node import parse_topics
 

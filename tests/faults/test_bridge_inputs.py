@@ -110,7 +110,7 @@ def test_help_prints_every_parameter_with_type_default_and_range():
     line = next(ln for ln in out.splitlines() if ln.strip().startswith('action_timeout_s'))
     assert 'double' in line and '10.0' in line and 'live' in line, line
     line = next(ln for ln in out.splitlines() if ln.strip().startswith('seed'))
-    assert 'int' in line and '>= 0' in line and 'read-only' in line, line
+    assert 'int' in line and '[0, inf]' in line and 'read-only' in line, line
 
 
 def test_p_without_ros_args_warns():

@@ -2,7 +2,7 @@
 
 Found by probing: ``--help`` started the node and it published (or listened) until killed, and
 ``-p count:=...`` outside ``--ros-args`` was silently ignored. Now both take the other nodes'
-manners (``laser_ros.policy_node.handle_command_line``): ``--help`` prints every parameter with
+manners (``laser_ros.parameters.handle_command_line``): ``--help`` prints every parameter with
 its type, default, range and read-only/live, and exits 0 without starting ROS; a ``-p``
 outside ``--ros-args`` is a one-line warning; a negative ``count`` stops start-up in one line.
 """
