@@ -9,7 +9,7 @@ out the same way). A run's final success rate is its ``eval.json``'s ``success_r
 one (unfinished, or trained with ``eval_episodes=0``) falls back on the last row of its
 ``eval_metrics.csv``, at the step of that row (marked †; the steps column shows mixed budgets).
 A cell is the mean ± std over seeds, in percent; the std is the population std (``ddof=0``, numpy's
-default: the paper does not say). A cell is **bold** when its mean is at least 95% of the best mean
+default: the paper does not say); a cell of one seed shows its rate alone (no spread to show). A cell is **bold** when its mean is at least 95% of the best mean
 of its row (Table 5's rule, after the paper's reference [18]); ours are compared among our agents.
 
 ``--paper`` adds Table 5's numbers for the tasks and agents present: 1M gradient steps, 3 seeds x 50
@@ -296,8 +296,9 @@ def _span(values) -> str:
     return f"{lo}" if lo == hi else f"{lo}–{hi}"
 
 
-def _pct(mean: float, std: float) -> str:
-    return f"{mean:.0f}±{std:.0f}"
+def _pct(mean: float, std: float, n: int = 0) -> str:
+    """``mean±std`` in percent; one seed has no spread, so its rate stands alone."""
+    return f"{mean:.0f}" if n == 1 else f"{mean:.0f}±{std:.0f}"
 
 
 def _agents(results: Results) -> list[str]:
@@ -349,7 +350,7 @@ def _render_markdown(results: Results, paper: bool) -> str:
             if c is None:
                 text = "–"
             else:
-                text = _pct(100 * c.mean, 100 * c.std)
+                text = _pct(100 * c.mean, 100 * c.std, c.n)
                 text = f"**{text}**" if bold[a] else text
                 if c.partial:
                     text += "†"

@@ -97,8 +97,8 @@ def test_table_mean_std_bolding_and_fallback(fake_sweep):
 
     md = render(res, "markdown")
     assert "| task | seeds | steps | BC | LASER | FQL |" in md
-    assert "| cube-single-play-task2-v0 | 1–2 | 1000 | **86±0** | **90±10** | 50±0 (n=1) |" in md
-    assert "| cube-single-noisy-task1-v0 | 1 | 600–1000 | 0±0 | **40±0**† | – |" in md
+    assert "| cube-single-play-task2-v0 | 1–2 | 1000 | **86±0** | **90±10** | 50 (n=1) |" in md
+    assert "| cube-single-noisy-task1-v0 | 1 | 600–1000 | 0 | **40**† | – |" in md
     assert "1 run(s) without any evaluation yet" in md
 
     rows = list(csv.DictReader(io.StringIO(render(res, "csv", paper=True))))
@@ -129,7 +129,7 @@ def test_table_cli_paper_columns_and_curves(fake_sweep, capsys):
     assert "Ours: 600–1000 gradient steps" in out
     assert "| task | seeds | steps | BC | LASER | LASER (paper) | FQL | FQL (paper) |" in out
     # paper's cube-single-play-task2: FQL 97±1 bold, LASER 100±0 bold; BC is not in the paper
-    assert "| **90±10** | **100±0** | 50±0 (n=1) | **97±1** |" in out
+    assert "| **90±10** | **100±0** | 50 (n=1) | **97±1** |" in out
     for env in (ENV, NOISY):
         assert (fake_sweep / f"curves_{env}.png").stat().st_size > 1000
     assert cli(["table", str(fake_sweep / "nope")]) == 2
