@@ -9,8 +9,10 @@ out the same way). A run's final success rate is its ``eval.json``'s ``success_r
 one (unfinished, or trained with ``eval_episodes=0``) falls back on the last row of its
 ``eval_metrics.csv``, at the step of that row (marked †; the steps column shows mixed budgets).
 A cell is the mean ± std over seeds, in percent; the std is the population std (``ddof=0``, numpy's
-default: the paper does not say); a cell of one seed shows its rate alone (no spread to show). A cell is **bold** when its mean is at least 95% of the best mean
-of its row (Table 5's rule, after the paper's reference [18]); ours are compared among our agents.
+default: the paper does not say); a cell of one seed shows its rate alone (no spread to show).
+``--csv`` adds the 95% Wilson interval over the cell's episodes pooled (evaluation noise alone).
+A cell is **bold** when its mean is at least 95% of the best mean of its row (Table 5's rule,
+after the paper's reference [18]); ours are compared among our agents.
 
 ``--paper`` adds Table 5's numbers for the tasks and agents present: 1M gradient steps, 3 seeds x 50
 evaluation episodes, bold as printed (the printed bolding departs from the stated 95% rule in 4 of
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .config import AGENTS
+from .stats import wilson_interval
 
 PAPER_AGENTS = ("fql", "qam", "qam-e", "ifql", "dsrl", "reform", "laser")
 PAPER_STEPS, PAPER_SEEDS, PAPER_EPISODES = 1_000_000, 3, 50
@@ -180,6 +183,12 @@ class Cell:
     def std(self) -> float:
         m = self.mean
         return math.sqrt(sum((x - m) ** 2 for x in self.success) / len(self.success))
+
+    def eval_interval(self) -> tuple[float | None, float | None]:
+        """95% Wilson interval of the success rate over all the cell's evaluation episodes
+        pooled: the evaluation noise alone (the seed-to-seed spread is ``std``)."""
+        successes = sum(round(rate * n) for rate, n in zip(self.success, self.episodes))
+        return wilson_interval(successes, sum(self.episodes))
 
 
 @dataclass
@@ -395,6 +404,8 @@ def _render_csv(results: Results, paper: bool) -> str:
         "success_pct_std",
         "bold",
         "partial_seeds",
+        "eval_ci95_lo",
+        "eval_ci95_hi",
     ]
     if paper:
         cols += [
@@ -420,6 +431,7 @@ def _render_csv(results: Results, paper: bool) -> str:
                 f"{100 * c.std:.2f}",
                 int(bold[a]),
                 ";".join(map(str, c.partial)),
+                *(("" if x is None else f"{100 * x:.2f}") for x in c.eval_interval()),
             ]
             if paper:
                 p = PAPER_TABLE5.get(env, {}).get(a)

@@ -112,6 +112,15 @@ def test_table_mean_std_bolding_and_fallback(fake_sweep):
         by[(ENV, "laser")]["paper_pct_mean"] == "100.0" and by[(ENV, "bc")]["paper_pct_mean"] == ""
     )
     assert by[(NOISY, "laser")]["partial_seeds"] == "0"
+    # the evaluation-noise interval pools both seeds' episodes: 18 of 20 (Wilson), not 0.9 of 2
+    assert (by[(ENV, "laser")]["eval_ci95_lo"], by[(ENV, "laser")]["eval_ci95_hi"]) == (
+        "69.90",
+        "97.21",
+    )
+    assert (by[(ENV, "fql")]["eval_ci95_lo"], by[(ENV, "fql")]["eval_ci95_hi"]) == (
+        "23.66",
+        "76.34",
+    )
 
     steps, mean, std, n = curve(laser)
     assert (
