@@ -146,6 +146,7 @@ SLOW_TESTS = {
     "test_ros_graph::test_incompatible_qos_reaches_our_node_as_a_qos_event",
     "test_nodes::test_checkpoint_that_does_not_fit_the_environment_is_refused",
     "test_nodes::test_bridge_realtime_mode_applies_one_action_per_tick",
+    "test_nodes::test_policy_of_another_task_of_the_same_sizes_runs_with_one_warning",
     # more bag conversions; the transition-by-transition check and the merge stay
     "test_from_bags::test_other_env_stateless_and_mixed_bags_are_refused_with_one_line",
     "test_from_bags::test_a_reward_that_ogbench_would_not_give_is_reported",

@@ -46,6 +46,7 @@ def write_policy(
     horizon: int = 5,
     hidden: tuple[int, ...] = (32, 32),
     seed: int = 0,
+    env: str = ENV_NAME,
 ) -> Path:
     """A small untrained LASER policy for cube-single (obs 28, action 5, h 5) on disk: weights
     scaled up so its actions vary and saturate, like a real policy's."""
@@ -64,7 +65,7 @@ def write_policy(
         10,
         hidden,
         True,
-        env=ENV_NAME,
+        env=env,
         control_dt=0.05,
     )
     g = torch.Generator().manual_seed(seed)
@@ -75,7 +76,7 @@ def write_policy(
     write_policy_files(
         directory,
         pol,
-        {'agent': 'laser', 'env': ENV_NAME, 'step': 0, 'note': 'untrained test policy'},
+        {'agent': 'laser', 'env': env, 'step': 0, 'note': 'untrained test policy'},
     )
     return directory
 
@@ -353,6 +354,29 @@ def test_checkpoint_that_does_not_fit_the_environment_is_refused(harness, tmp_pa
     h.spin(0.3)
     assert seen == []
     assert pol.poll() is None  # the policy node itself keeps serving (and rejecting)
+    pol.signal(signal.SIGINT)
+    assert h.wait_exit(pol, 15) == 0
+
+
+def test_policy_of_another_task_of_the_same_sizes_runs_with_one_warning(harness, tmp_path):
+    """A task1 policy against a task2 bridge: the sizes fit, so it runs, but the bridge says
+    once that the success rate is not the trained task's, and its SUMMARY names the policy's
+    task."""
+    h = harness
+    task1 = 'cube-single-play-singletask-task1-v0'
+    other = write_policy(tmp_path / 'task1', env=task1)
+    pol = h.start('policy', POLICY_MODULE, {'checkpoint': str(other)})
+    bridge = h.start(
+        'bridge', BRIDGE_MODULE, {'env': ENV_NAME, 'episodes': 1, 'wait_timeout_s': 60.0}
+    )
+    assert h.wait_exit(bridge, 120) == 0, h.dump()
+    warned = [ln for ln in not_info(bridge.stderr_tail) if 'trained on' in ln]
+    assert len(warned) == 1 and '[WARN]' in warned[0], bridge.stderr_tail
+    assert task1 in warned[0] and ENV_NAME in warned[0]
+    summary = [
+        json.loads(ln.split(' ', 1)[1]) for ln in bridge.stdout_lines if ln.startswith('SUMMARY')
+    ]
+    assert len(summary) == 1 and summary[0]['episodes'] == 1 and summary[0]['policy_env'] == task1
     pol.signal(signal.SIGINT)
     assert h.wait_exit(pol, 15) == 0
 

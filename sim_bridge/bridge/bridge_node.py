@@ -43,7 +43,9 @@ matched ``/laser/observation`` (and, with ``wait_for_recorder``, every other top
 ``extra_readers`` more on each, for a live viewer such as ``laser_live_view``),
 and -- with ``policy_check`` -- once the policy node's ``/diagnostics`` identity arrived, its
 sizes match the environment (else: one-line error, exit status 2) and its action chunks reach
-as many readers. ``wait_timeout_s`` bounds the wait (exit status 2).
+as many readers. ``wait_timeout_s`` bounds the wait (exit status 2). A policy trained on another
+task of the same sizes (task2's on task1) runs, with one WARN line; ``policy_env`` in the SUMMARY
+and on /diagnostics names the task it was trained on.
 
 After ``episodes`` episodes (0: run until stopped) the bridge publishes the last summary, waits
 for the readers' acknowledgements, prints ``SUMMARY {json}`` on stdout and exits 0. Each finished
@@ -236,6 +238,7 @@ class BridgeNode:
         self.t_start = time.monotonic()
         self.t_settle = 0.0
         self.policy_identity: dict[str, str] | None = None
+        self.policy_env = ''  # the env the policy node says its policy was trained on
         self.horizon: int | None = None
         self.cur_stamp = -1  # the observation waiting for its chunk (-1: none)
         self.cur_sent = 0.0
@@ -434,12 +437,24 @@ class BridgeNode:
             )
             return
         self.horizon = h
+        self._check_policy_task(v.get('env', ''))
         if self.policy_identity is None:
             self.log.info(
                 f"policy node: {v.get('agent', '?')} policy for {v.get('env', '?')}, "
                 f"sha256 {v.get('weights_sha256', '')[:12]}, h {h}; sizes match {sim.env_name}"
             )
         self.policy_identity = v
+
+    def _check_policy_task(self, policy_env: str) -> None:
+        """A policy of another task with the same sizes (task2's on task1) runs, and nothing in
+        the chunks shows it: say so once per policy, and keep its env in the summary."""
+        if policy_env and policy_env != self.sim.env_name and policy_env != self.policy_env:
+            self.log.warning(
+                f'the policy node serves a policy trained on {policy_env}; this bridge runs '
+                f'{self.sim.env_name} (same sizes): it runs, but its success rate is not the '
+                "trained task's"
+            )
+        self.policy_env = policy_env
 
     def on_diagnostics(self, msg: Any) -> None:
         if self.state == 'done':
@@ -873,6 +888,7 @@ class BridgeNode:
             'duplicate_chunks': self.duplicates,
             'late_chunks': self.late,
             'source_problem': self.source_problem,
+            'policy_env': self.policy_env,
             'run_s': busy,
             'steps_per_s': (self.steps / busy) if busy > 0 else None,
             # the policy's share of the run: observation out -> chunk in (ROS both ways + inference)
@@ -942,6 +958,7 @@ class BridgeNode:
             'action_chunk_publishers': str(self.chunk_publishers),
             'other_bridges': ', '.join(sorted(self.other_bridges)),
             'source_problem': self.source_problem,
+            'policy_env': self.policy_env,
             'bridge_id': self.bridge_id,
             'observation_topic': self.obs_pub.topic_name,
             'action_topic': self.chunk_sub.topic_name,
