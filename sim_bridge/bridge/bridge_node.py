@@ -238,7 +238,6 @@ class BridgeNode:
         self.t_start = time.monotonic()
         self.t_settle = 0.0
         self.policy_identity: dict[str, str] | None = None
-        self.policy_env = ''  # the env the policy node says its policy was trained on
         self.horizon: int | None = None
         self.cur_stamp = -1  # the observation waiting for its chunk (-1: none)
         self.cur_sent = 0.0
@@ -447,14 +446,18 @@ class BridgeNode:
 
     def _check_policy_task(self, policy_env: str) -> None:
         """A policy of another task with the same sizes (task2's on task1) runs, and nothing in
-        the chunks shows it: say so once per policy, and keep its env in the summary."""
+        the chunks shows it: say so once per policy (its env stays in ``policy_identity``)."""
         if policy_env and policy_env != self.sim.env_name and policy_env != self.policy_env:
             self.log.warning(
                 f'the policy node serves a policy trained on {policy_env}; this bridge runs '
                 f'{self.sim.env_name} (same sizes): it runs, but its success rate is not the '
                 "trained task's"
             )
-        self.policy_env = policy_env
+
+    @property
+    def policy_env(self) -> str:
+        """The env the policy node says its policy was trained on ('' before its identity)."""
+        return (self.policy_identity or {}).get('env', '')
 
     def on_diagnostics(self, msg: Any) -> None:
         if self.state == 'done':
