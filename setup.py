@@ -34,7 +34,7 @@ _PYPROJECT = os.path.join(_SOURCE, 'pyproject.toml')
 
 
 class _Distribution(Distribution):
-    def parse_config_files(self, filenames=None, ignore_option_errors=False):  # noqa: D102
+    def parse_config_files(self, filenames=None, ignore_option_errors=False):
         if (
             filenames is None
             and not os.path.exists('pyproject.toml')

@@ -22,7 +22,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 
-from laser_train.data.generate import generate_dataset, quiet_warnings  # noqa: E402
+from laser_train.data.generate import generate_dataset, quiet_warnings
 
 
 def _digest(path: str) -> str:

@@ -34,7 +34,7 @@ def pong(count: int) -> None:
     pub = node.create_publisher(F, '/bench/pong', QoSProfile(depth=QOS_DEPTH))
     seen = [0]
 
-    def echo(msg) -> None:  # noqa: ANN001
+    def echo(msg) -> None:
         pub.publish(msg)
         seen[0] += 1
         if seen[0] >= count:

@@ -23,10 +23,10 @@ import time
 
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), '..')))
 
-import numpy as np  # noqa: E402
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
 
-from laser_ros import msgs  # noqa: E402
+from laser_ros import msgs
 
 OBS_DIM, HORIZON, ACTION_DIM, STEP_VALUES = 28, 5, 5, 12
 

@@ -50,7 +50,7 @@ from collections import deque
 from typing import Any, NamedTuple
 
 from laser_ros import topics
-from laser_ros.comm.names import NameError_, normalize_namespace
+from laser_ros.comm.names import InvalidRosName, normalize_namespace
 from laser_ros.lifecycle import ManagedPolicy
 from laser_ros.policy_messages import (
     STATUS_NAME,
@@ -87,7 +87,7 @@ def fleet_config(params: dict[str, Any]) -> FleetConfig:
             raise ValueError(f'robots:={n} but robot_namespaces names {len(names)} robots')
         try:
             namespaces = [normalize_namespace(x) for x in names]
-        except NameError_ as e:
+        except InvalidRosName as e:
             raise ValueError(f'robot_namespaces: {e}') from None
         if '/' in namespaces:
             raise ValueError(
@@ -103,6 +103,9 @@ def fleet_config(params: dict[str, Any]) -> FleetConfig:
     ]
     if len(seeds) != len(namespaces):
         raise ValueError(f'seeds names {len(seeds)} seeds for {len(namespaces)} robots')
+    bad = [s for s in seeds if s < 0]
+    if bad:  # the rule of the single-robot `seed` (min 0), one for both
+        raise ValueError(f'seeds must be >= 0, as seed is; got {bad[0]}')
     batching = str(params['batching']).strip().lower()
     if batching not in BATCHING:
         raise ValueError(
@@ -139,8 +142,8 @@ class FleetPolicyNode(ManagedPolicy):
     def __init__(
         self, node: Any, params: dict[str, Any], config: FleetConfig, load_server: Any
     ) -> None:
-        from laser_ros.comm import msg_type  # noqa: PLC0415
-        from laser_train.acting import InputRejected  # noqa: PLC0415
+        from laser_ros.comm import msg_type
+        from laser_train.acting import InputRejected
 
         super().__init__(node, params)
         self.cfg = config
@@ -194,7 +197,7 @@ class FleetPolicyNode(ManagedPolicy):
     def load(self) -> str | None:
         """Load and verify ``checkpoint``, build the batched actor (checked against batch-1
         acting) and serve with it; None, or the one-line reason it failed."""
-        from laser_train.acting import (  # noqa: PLC0415
+        from laser_train.acting import (
             FleetServer,
             build_fleet_actor,
             load_error_text,
@@ -218,6 +221,11 @@ class FleetPolicyNode(ManagedPolicy):
                 deterministic=bool(p['deterministic']),
                 device=p['device'],
             )
+            for robot in fleet.robots:  # each robot counts (or refuses) far-off observations
+                robot.set_observation_range(
+                    meta.get('observation_range'),
+                    refuse=bool(p['refuse_outside_training_range']),
+                )
         except Exception as e:  # noqa: BLE001  (CheckpointError, OSError, an unknown device...)
             return load_error_text(p['checkpoint'], e)
         self.fleet, self.meta, self.spec = fleet, meta, fleet.spec
@@ -381,9 +389,11 @@ class FleetPolicyNode(ManagedPolicy):
                     'rejected_wrong_size',
                     'rejected_non_finite',
                     'rejected_out_of_range',
+                    'rejected_outside_training_range',
                     'rejected_malformed',
                     'rejected_oversized',
                     'rejected_bad_action',
+                    'observations_outside_training_range',
                 )
             },
             'dropped_observations': str(sum(map(int, dropped)))

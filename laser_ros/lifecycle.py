@@ -55,7 +55,7 @@ class ManagedPolicy:
     def on_cleanup(self) -> str | None:
         self.active = False
         self.unload()
-        import gc  # noqa: PLC0415
+        import gc
 
         gc.collect()  # the model's tensors go now, not at some later collection
         self.publish_diagnostics()

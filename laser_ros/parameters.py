@@ -6,6 +6,7 @@ exits 0; ``-p`` outside ``--ros-args``, which ROS ignores, warns)."""
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import Any
 
@@ -22,8 +23,8 @@ def declare_parameters(node: Any, table: dict[str, tuple[Any, ...]]) -> dict[str
 
 def parameter_rows(table: dict[str, tuple[Any, ...]]) -> list[dict[str, str]]:
     """Per parameter: name, type, default, range, changes ('live' / 'read-only'), description."""
-    from laser_ros.comm import params as P  # noqa: PLC0415
-    from laser_ros.comm.node import _Declared, range_text  # noqa: PLC0415
+    from laser_ros.comm import params as P
+    from laser_ros.comm.node import _Declared, range_text
 
     rows = []
     for name, e in table.items():
@@ -91,21 +92,30 @@ def parameter_table_markdown(table: dict[str, tuple[Any, ...]]) -> str:
     return '\n'.join(out)
 
 
+def print_and_exit(text: str) -> None:
+    """Print ``text`` and exit 0, also when the reader has gone (``--help | head -1``): a closed
+    pipe is the reader's choice, not an error, and must not end in a BrokenPipeError traceback."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # stdout's buffer still holds text: point it at /dev/null so the exit's flush is quiet
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    raise SystemExit(0)
+
+
 def handle_command_line(
     argv: list[str], prog: str, table: dict[str, tuple[Any, ...]], doc: str = ''
 ) -> None:
     """Node entry-point manners: ``--help``/``-h`` (outside --ros-args) prints the parameters
     and exits 0 (``--help-markdown``: the docs table); ``-p x:=y`` or other arguments outside
     ``--ros-args`` are ignored by ROS, so each gets a one-line warning on stderr."""
-    from laser_ros.comm import parse_ros_args  # noqa: PLC0415
+    from laser_ros.comm import parse_ros_args
 
     rest = parse_ros_args(list(argv)).non_ros_args[1:]
     if '--help-markdown' in rest:
-        print(parameter_table_markdown(table))
-        raise SystemExit(0)
+        print_and_exit(parameter_table_markdown(table))
     if '--help' in rest or '-h' in rest:
-        print(parameter_help(prog, table, doc))
-        raise SystemExit(0)
+        print_and_exit(parameter_help(prog, table, doc))
     k = 0
     while k < len(rest):
         a = rest[k]

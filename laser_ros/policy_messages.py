@@ -58,6 +58,11 @@ def answer_values(
         'rejected_wrong_size': str(rej.get('wrong_size', 0)),
         'rejected_non_finite': str(rej.get('non_finite', 0)),
         'rejected_out_of_range': str(rej.get('out_of_range', 0)),
+        # far outside the training data's range (policy.json): refused with
+        # refuse_outside_training_range:=true, else answered and counted below
+        'rejected_outside_training_range': str(rej.get('outside_training_range', 0)),
+        'observations_outside_training_range': str(getattr(srv, 'outside_range', 0)),
+        'last_outside_training_range': one_line(getattr(srv, 'last_outside', '')),
         'rejected_malformed': str(malformed),
         'rejected_oversized': str(oversized),
         # the policy's own fault (never an input's): a chunk it produced and the node withheld

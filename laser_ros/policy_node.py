@@ -105,6 +105,14 @@ PARAMETERS: dict[str, tuple[Any, ...]] = {
         "runtime onnx: the laser-train export file ('' -> <policy dir>/policy.onnx)",
         RO,
     ),
+    'refuse_outside_training_range': (
+        False,
+        bool,
+        "refuse (no answer, counted) an observation far outside the training data's range "
+        "that policy.json records; false: answer it, counted in /diagnostics "
+        "(observations_outside_training_range)",
+        RO,
+    ),
     'observation_topic': ('/laser/observation', str, 'input: sensor_msgs/JointState', RO),
     'action_topic': ('/laser/action_chunk', str, 'output: trajectory_msgs/JointTrajectory', RO),
     'diagnostics_topic': ('/diagnostics', str, 'output: diagnostic_msgs/DiagnosticArray', RO),
@@ -165,14 +173,14 @@ PARAMETERS: dict[str, tuple[Any, ...]] = {
 def check_topics(node: Any, params: dict[str, Any]) -> None:
     """The three topic parameters are valid names and the observation topic is not the action
     topic; else SystemExit with one line."""
-    from laser_ros.comm.names import NameError_  # noqa: PLC0415
+    from laser_ros.comm.names import InvalidRosName
 
     resolved = {}
     for key in ('observation_topic', 'action_topic', 'diagnostics_topic'):
         try:
             node.expand_topic_name(str(params[key]))
             resolved[key] = node.resolve_topic_name(str(params[key]))
-        except (NameError_, ValueError) as e:
+        except (InvalidRosName, ValueError) as e:
             raise SystemExit(f'error: parameter {key}:={params[key]!r}: {one_line(e)}') from None
     if resolved['observation_topic'] == resolved['action_topic']:
         raise SystemExit(
@@ -193,7 +201,7 @@ class PolicyNode(ManagedPolicy):
     """
 
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
-        from laser_train.acting import InputRejected  # noqa: PLC0415
+        from laser_train.acting import InputRejected
 
         super().__init__(node, params)
         self.InputRejected = InputRejected
@@ -316,7 +324,7 @@ class PolicyNode(ManagedPolicy):
         mismatch = size_mismatch(self.spec, server.spec)
         if mismatch:
             return f'{value}: {mismatch}; the running policy keeps serving'
-        from laser_train.acting import carry_state  # noqa: PLC0415
+        from laser_train.acting import carry_state
 
         carry_state(self.server, server)
         old = str(self.meta.get('weights_sha256', ''))[:12]
@@ -363,6 +371,13 @@ class PolicyNode(ManagedPolicy):
                 throttle_duration_sec=1.0,
             )
             return
+        if self.server.last_checked_outside:
+            self.log.warning(
+                f'answered an observation far outside the training data: '
+                f'{self.server.last_checked_outside} '
+                '(refuse_outside_training_range:=true refuses them)',
+                throttle_duration_sec=5.0,
+            )
         self.chunk_pub.publish(self.chunks.message(msg.header, chunk))
         self.published += 1
         if not self.since_stamp:
@@ -443,7 +458,7 @@ def size_mismatch(old: Any, new: Any) -> str:
 def load_beside(node: Any, params: dict[str, Any]) -> tuple[Any, dict[str, Any], str] | str:
     """``load_server(params)`` in a worker thread while ``node`` keeps running its subscription
     callbacks (the running policy answers meanwhile); the result, or the one-line reason."""
-    import threading  # noqa: PLC0415
+    import threading
 
     result: dict[str, Any] = {}
 
@@ -465,7 +480,7 @@ def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
     """(PolicyServer, metadata, inference path) for the node's parameters
     (``laser_train.acting.load_policy_server``); raises CheckpointError or DeviceError (one
     line)."""
-    from laser_train.acting import load_policy_server  # noqa: PLC0415  (torch: only to act)
+    from laser_train.acting import load_policy_server  # torch: only to act
 
     return load_policy_server(
         params['checkpoint'],
@@ -476,18 +491,19 @@ def load_server(params: dict[str, Any]) -> tuple[Any, dict[str, Any], str]:
         fast_path=bool(params['fast_path']),
         deterministic=bool(params['deterministic']),
         seed=int(params['seed']),
+        refuse_outside_range=bool(params.get('refuse_outside_training_range', False)),
     )
 
 
 def load_error_text(checkpoint: Any, e: BaseException) -> str:
     """The one line a failed load of ``checkpoint`` is reported with."""
-    from laser_train.acting import load_error_text as text  # noqa: PLC0415
+    from laser_train.acting import load_error_text as text
 
     return text(checkpoint, e)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from laser_ros.comm import parameter_override  # noqa: PLC0415
+    from laser_ros.comm import parameter_override
 
     argv = sys.argv if argv is None else argv
     handle_command_line(argv, 'laser_policy_node', PARAMETERS)
@@ -497,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
         params = declare_parameters(node, PARAMETERS)
         node.check_parameters()  # a typo in -p fails now, not after loading the model
         check_topics(node, params)
-        from laser_ros import fleet  # noqa: PLC0415
+        from laser_ros import fleet
 
         if not fleet.is_fleet(params):
             serve(PolicyNode(node, params))

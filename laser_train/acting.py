@@ -27,7 +27,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .policy import ChunkPolicy, CheckpointError, load_policy, resolve_policy_dir, weights_digest
+from .policy import (
+    POLICY_SPEC,
+    ChunkPolicy,
+    CheckpointError,
+    load_policy,
+    resolve_policy_dir,
+    weights_digest,
+)
 
 FAST_ATOL = 1e-4  # as the ONNX export's parity check
 # ATen's baddbmm runs one MKL addmm per batch item (the kernel F.linear runs at batch 1) only
@@ -68,6 +75,38 @@ class PolicyServer:
         self.last_rejection = ""
         self.latencies_s: deque[float] = deque(maxlen=latency_window)
         self.projected = 0.0
+        # the training observations' range (policy.json's metadata), see set_observation_range
+        self.range_low: np.ndarray | None = None
+        self.range_high: np.ndarray | None = None
+        self.refuse_outside_range = False
+        self.outside_range = 0  # observations far outside it (answered unless refused)
+        self.last_outside = ""
+        self.last_checked_outside = ""  # the observation just validated, when it was outside
+
+    def set_observation_range(self, observation_range: Any, *, refuse: bool = False) -> None:
+        """Know the training data's per-dimension ``[low, high]`` (``{'low': [...], 'high':
+        [...]}``; None: unknown, an older policy file). An observation more than one data span
+        (at least 1.0) beyond it on any dimension is *far outside*: counted
+        (``outside_range``), and refused when ``refuse``. Raises ValueError (one line) for a
+        range of the wrong size or with non-finite or inverted bounds."""
+        self.refuse_outside_range = bool(refuse)
+        if observation_range is None:
+            self.range_low = self.range_high = None
+            return
+        try:
+            low = np.asarray(observation_range["low"], dtype=np.float64).reshape(-1)
+            high = np.asarray(observation_range["high"], dtype=np.float64).reshape(-1)
+        except (KeyError, TypeError, ValueError):
+            raise ValueError("observation_range must hold lists 'low' and 'high'") from None
+        n = self.spec.obs_dim
+        if low.shape != (n,) or high.shape != (n,):
+            raise ValueError(
+                f"observation_range has {low.size}/{high.size} bounds, the policy observes {n}"
+            )
+        if not (np.isfinite(low).all() and np.isfinite(high).all() and (low <= high).all()):
+            raise ValueError("observation_range bounds must be finite with low <= high")
+        margin = np.maximum(high - low, 1.0)
+        self.range_low, self.range_high = low - margin, high + margin
 
     def _reject(self, kind: str, reason: str) -> InputRejected:
         self.rejected[kind] += 1
@@ -93,7 +132,31 @@ class PolicyServer:
             raise self._reject(
                 "out_of_range", f"observation value {bad} is {obs[bad]:g}, beyond float32's range"
             )
+        self.last_checked_outside = self._outside(obs)
+        if self.last_checked_outside:
+            self.outside_range += 1
+            self.last_outside = self.last_checked_outside
+            if self.refuse_outside_range:
+                raise self._reject("outside_training_range", self.last_checked_outside)
         return torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+
+    def _outside(self, obs: np.ndarray) -> str:
+        """'' or one line naming the first dimension far outside the training data's range (with
+        no range known: beyond 1e6, where no OGBench state or robot state in SI units lies)."""
+        if self.range_low is None or self.range_high is None:
+            far = np.abs(obs) > 1e6
+            if not far.any():
+                return ""
+            i = int(np.flatnonzero(far)[0])
+            return f"observation value {i} is {obs[i]:g}, far beyond any state a policy observes"
+        far = (obs < self.range_low) | (obs > self.range_high)
+        if not far.any():
+            return ""
+        i = int(np.flatnonzero(far)[0])
+        return (
+            f"observation value {i} is {obs[i]:g}, far outside the training data's "
+            f"[{self.range_low[i]:g}, {self.range_high[i]:g}] (range plus one span)"
+        )
 
     def check(self, out: np.ndarray) -> np.ndarray:
         """A produced chunk ``(h, A)``, returned if finite and in [-1, 1], else InputRejected
@@ -101,6 +164,12 @@ class PolicyServer:
         # The policy clips, but a deployed node checks again: a non-finite weight path must never
         # reach the robot.
         if not np.isfinite(out).all() or np.abs(out).max() > 1.0:
+            if self.last_checked_outside:  # the input's fault, counted as the input's
+                raise self._reject(
+                    "out_of_range",
+                    f"{self.last_checked_outside}: the policy's answer to it was not finite; "
+                    "not published",
+                )
             raise self._reject(
                 "bad_action", "policy produced a non-finite or out-of-range action; not published"
             )
@@ -527,9 +596,31 @@ def load_policy_server(
     fast_path: bool = True,
     deterministic: bool = False,
     seed: int = 0,
+    refuse_outside_range: bool = False,
 ) -> tuple[PolicyServer, dict[str, Any], str]:
     """(PolicyServer, metadata, inference path: 'onnx', 'traced' or 'eager (why)') for the policy
-    at ``checkpoint``; raises CheckpointError or DeviceError (one line)."""
+    at ``checkpoint``; raises CheckpointError or DeviceError (one line). The server knows the
+    training observations' range where policy.json records it (``set_observation_range``)."""
+    server, meta, path = _load_policy_server(
+        checkpoint, device, threads, runtime, onnx_file, fast_path, deterministic, seed
+    )
+    try:
+        server.set_observation_range(meta.get("observation_range"), refuse=refuse_outside_range)
+    except ValueError as e:
+        raise CheckpointError(f"{meta['directory']}/{POLICY_SPEC}: {e}") from None
+    return server, meta, path
+
+
+def _load_policy_server(
+    checkpoint: str | Path,
+    device: str,
+    threads: int,
+    runtime: str,
+    onnx_file: str,
+    fast_path: bool,
+    deterministic: bool,
+    seed: int,
+) -> tuple[PolicyServer, dict[str, Any], str]:
     if runtime not in ("torch", "onnx"):
         raise CheckpointError(f"runtime must be 'torch' or 'onnx', got {runtime!r}")
     check_device(device)
@@ -538,7 +629,7 @@ def load_policy_server(
     directory = resolve_policy_dir(checkpoint)
     meta = {**meta, "weights_sha256": weights_digest(directory), "directory": str(directory)}
     if runtime == "onnx":
-        from .onnx_policy import OnnxChunkPolicy  # noqa: PLC0415  (onnxruntime only when asked)
+        from .onnx_policy import OnnxChunkPolicy  # onnxruntime only when asked
 
         onnx_file = onnx_file or str(directory / "policy.onnx")
         actor = OnnxChunkPolicy(

@@ -48,6 +48,8 @@ resumed run draw exactly the same batches.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -127,6 +129,15 @@ class ChunkSampler:
     @property
     def obs_dim(self) -> int:
         return int(self._obs.shape[1])
+
+    def observation_range(self) -> dict[str, Any]:
+        """The training observations' per-dimension minimum and maximum (the policy file keeps
+        them: a deployed node counts, or refuses, observations far outside what it learned on)."""
+        return {
+            "low": [float(v) for v in self._obs.min(axis=0)],
+            "high": [float(v) for v in self._obs.max(axis=0)],
+            "transitions": self.size,
+        }
 
     @property
     def action_dim(self) -> int:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 from .config import AGENTS, EXTRACTIONS, PRESETS, VARIANTS, Config, make_config, parse_override
@@ -378,6 +379,9 @@ def main(argv: list[str] | None = None) -> int:
 
         mkl_path.reexec_for_training("laser-train")
     args = build_parser().parse_args(argv)
+    # gymnasium warns that OGBench's float64 bounds become float32 at every env made: nothing a
+    # user can act on (the bounds are OGBench's), four lines before every command's output
+    warnings.filterwarnings("ignore", message=".*precision lowered by casting.*")
     from .data.load import DatasetError
     from .policy import CheckpointError
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any, get_type_hints
 
@@ -127,6 +128,77 @@ FIELD_CHOICES: dict[str, tuple[str, ...]] = {
     "nonfinite_grads": ("abort", "zero"),
     "chunk_targets": ("to-success", "whole-chunk"),
 }
+
+# The numeric fields' ranges, checked by Config.resolved() before a run creates anything:
+# (low, high, low open, high open). A sentinel that resolved() fills in (0 or -1: 'look it up')
+# is inside its range; every float must also be finite.
+INF = float("inf")
+FIELD_RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "seed": (0, 2**32 - 1, False, False),  # numpy's seed is 32 bits
+    "steps": (1, 10**9, False, False),
+    "threads": (0, 1024, False, False),
+    "lr": (0.0, 1.0, True, False),
+    "batch_size": (1, 1 << 20, False, False),
+    "gamma": (0.0, 1.0, True, False),
+    "tau": (0.0, 1.0, True, False),
+    "max_grad_norm": (0.0, INF, True, True),
+    "num_critics": (1, 1024, False, False),
+    "flow_steps": (1, 1000, False, False),
+    "horizon": (1, 1000, False, False),
+    "rho": (0.0, 1e6, False, False),
+    "inv_alpha": (0.0, 1e9, True, False),
+    "sigma0_p": (0.0, 1.0, True, True),
+    "ball_radius": (0.0, 1e6, False, False),  # 0 -> sqrt(d)
+    "reward_clip_quantile": (0.0, 1.0, True, False),
+    "base_ema": (0.0, 1.0, False, True),
+    "tps_noise": (0.0, 10.0, False, False),
+    "tps_clip": (0.0, 10.0, False, False),
+    "fql_alpha": (0.0, 1e9, False, False),
+    "iql_expectile": (0.0, 1.0, True, True),
+    "ifql_samples": (1, 4096, False, False),
+    "dsrl_sigma_z": (0.0, 1e6, False, False),
+    "qam_tau": (0.0, 1e9, False, False),
+    "qame_sigma_a": (0.0, 1e6, False, False),
+    "reform_q_coef": (0.0, 1e9, True, False),
+    "log_every": (1, 10**9, False, False),
+    "eval_every": (0, 10**9, False, False),
+    "eval_episodes": (0, 10**6, False, False),
+    "eval_seed": (-1, 2**31 - 1, False, False),  # -1 -> the trainer's default
+    "save_every": (0, 10**9, False, False),  # 0 -> steps / 10
+    "keep_every": (0, 10**9, False, False),  # 0 -> keep every checkpoint
+}
+HIDDEN_DIMS_RANGE = (1, 65536)  # units per layer; 1 to 32 layers
+
+
+def _range_text(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
+    def num(x: float) -> str:
+        return "inf" if x == INF else f"{x:g}" if isinstance(x, float) else str(x)
+
+    return f"{'(' if lo_open else '['}{num(lo)}, {num(hi)}{')' if hi_open else ']'}"
+
+
+def check_field_ranges(c: "Config") -> None:
+    """ValueError naming the first field out of its range (FIELD_RANGES), a float that is not
+    finite, or a bad hidden_dims."""
+    for f in dataclasses.fields(c):
+        v = getattr(c, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"config field {f.name!r} must be finite, got {v}")
+    for name, (lo, hi, lo_open, hi_open) in FIELD_RANGES.items():
+        v = getattr(c, name)
+        bad = v < lo or v > hi or (lo_open and v == lo) or (hi_open and v == hi)
+        if bad:
+            raise ValueError(
+                f"config field {name!r} must be in {_range_text(lo, hi, lo_open, hi_open)}, got {v}"
+            )
+    dims = tuple(c.hidden_dims)
+    lo, hi = HIDDEN_DIMS_RANGE
+    if not 1 <= len(dims) <= 32 or any(not lo <= d <= hi for d in dims):
+        raise ValueError(
+            f"config field 'hidden_dims' must be 1 to 32 layer widths, each in [{lo}, {hi}], "
+            f"got {list(dims)}"
+        )
+
 
 # The authors' training budget by task family (their README), used by the ``paper`` preset.
 PAPER_STEPS: dict[str, int] = {
@@ -459,6 +531,7 @@ class Config:
             raise ValueError(f"threads must be >= 0 (0 = every core), got {c.threads}")
         if c.save_every <= 0:
             c.save_every = max(1, c.steps // 10)
+        check_field_ranges(c)
         return c
 
     def to_json(self) -> dict[str, Any]:

@@ -8,8 +8,8 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.ticker import FuncFormatter  # noqa: E402
+import matplotlib.pyplot as plt
+from matplotlib.ticker import FuncFormatter
 
 # steps as "150k": full numbers run into each other on a 4-inch axis
 _STEPS = FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0")

@@ -547,6 +547,8 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
             f"{weights_path}: unreadable safetensors ({str(e).splitlines()[0]})"
         ) from None
     policy = ChunkPolicy(spec)
+    tensors = _as_float32(weights_path, tensors)
+    _check_tensor_names_and_shapes(weights_path, policy.state_dict(), tensors)
     try:
         policy.load_state_dict(tensors, strict=True)
     except RuntimeError as e:
@@ -561,6 +563,52 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkPolicy, dic
         warn_once(f"{directory}: no {CHECKSUMS}: the policy files are unverified")
     policy.to(device).eval()
     return policy, doc.get("metadata", {})
+
+
+def _as_float32(weights_path: Path, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The policy file's tensors in float32, as the spec says they are: float16, bfloat16 or
+    float64 ones are converted, with one warning line; any other dtype is a CheckpointError."""
+    other = {n: t.dtype for n, t in tensors.items() if t.dtype != torch.float32}
+    if not other:
+        return tensors
+    bad = {n: d for n, d in other.items() if not d.is_floating_point}
+    if bad:
+        name, dtype = next(iter(bad.items()))
+        raise CheckpointError(
+            f"{weights_path}: tensor {name} is {str(dtype).replace('torch.', '')}, "
+            "the policy format stores float32 weights"
+        )
+    kinds = sorted({str(d).replace("torch.", "") for d in other.values()})
+    warn_once(
+        f"{weights_path}: {len(other)} of {len(tensors)} tensors stored as {'/'.join(kinds)}, "
+        "the policy format says float32: converted to float32"
+    )
+    return {n: t.float() for n, t in tensors.items()}
+
+
+def _check_tensor_names_and_shapes(
+    weights_path: Path, expected: dict[str, torch.Tensor], tensors: dict[str, torch.Tensor]
+) -> None:
+    """CheckpointError naming the first tensor the spec's networks lack, have but the file does
+    not, or have in another shape (with both shapes)."""
+    missing = [n for n in expected if n not in tensors]
+    if missing:
+        raise CheckpointError(
+            f"{weights_path}: tensor {missing[0]} of the spec's networks is not in the file "
+            f"({len(missing)} missing)"
+        )
+    extra = [n for n in tensors if n not in expected]
+    if extra:
+        raise CheckpointError(
+            f"{weights_path}: tensor {extra[0]} is not part of the spec's networks "
+            f"({len(extra)} unexpected)"
+        )
+    for n, t in expected.items():
+        if tuple(tensors[n].shape) != tuple(t.shape):
+            raise CheckpointError(
+                f"{weights_path}: tensor {n} has shape {list(tensors[n].shape)}, the spec's "
+                f"networks need {list(t.shape)} (policy.json and the weights disagree)"
+            )
 
 
 def weights_digest(path: str | Path) -> str:

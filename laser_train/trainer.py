@@ -11,12 +11,14 @@ continues from it exactly. A second signal stops at once (the previous checkpoin
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -224,6 +226,7 @@ def train(
                 f"{run_dir} already holds a run ({', '.join(held)}); pass --resume to continue it "
                 f"or choose another --out"
             )
+    before = set(run_dir.iterdir()) if run_dir.is_dir() else None
     run_dir.mkdir(parents=True, exist_ok=True)
 
     threads = cfg.threads or default_threads()
@@ -232,8 +235,30 @@ def train(
     try:
         with _stop_signals(stop_on_signals, cfg.agent) as stop:
             return _train(cfg, ckpt, progress, threads, stop, accept_data_change)
+    except TrainingStopped:
+        raise
+    except BaseException:
+        if not resume:
+            _remove_unstarted_run(run_dir, before)
+        raise
     finally:
         torch.set_num_threads(prev_threads)
+
+
+def _remove_unstarted_run(run_dir: Path, before: set[Path] | None) -> None:
+    """A new run that failed before its first checkpoint leaves nothing: the files it made
+    (config.json, logs) would make the same --out 'hold a run'. What was there before stays."""
+    ckpts = run_dir / "checkpoints"
+    if ckpts.is_dir() and any(p.name.startswith("step_") for p in ckpts.iterdir()):
+        return  # a checkpoint was written: the run exists and can be resumed
+    for p in set(run_dir.iterdir()) - (before or set()):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    if before is None:
+        with contextlib.suppress(OSError):
+            run_dir.rmdir()
 
 
 def default_threads() -> int:
@@ -531,6 +556,7 @@ def _train(
     show = sys.stderr.isatty() if progress is None else progress
     bar = _progress_bar(cfg, start, show)
     provenance = _provenance(data_sha, history, sources)
+    provenance["observation_range"] = sampler.observation_range()
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on

@@ -10,8 +10,8 @@ os.environ.setdefault(
     "LASER_ROS_BACKEND_UNDER_TEST", os.environ.get("LASER_ROS_BACKEND", "") or "auto"
 )
 
-import pytest  # noqa: E402
-import torch  # noqa: E402
+import pytest
+import torch
 
 torch.set_num_threads(1)
 

@@ -25,7 +25,7 @@ harness = test_nodes.harness
 policy_dir = test_nodes.policy_dir
 
 
-def reference(policy_dir, seed: int, observations) -> list[np.ndarray]:  # noqa: ANN001
+def reference(policy_dir, seed: int, observations) -> list[np.ndarray]:
     """The chunks a single-robot node with ``seed`` sends for ``observations``, in order."""
     from laser_train.policy import load_policy
 
@@ -41,7 +41,7 @@ def reference(policy_dir, seed: int, observations) -> list[np.ndarray]:  # noqa:
 class FleetClient:
     """The robots' side: one observation publisher and one chunk subscriber per namespace."""
 
-    def __init__(self, h, namespaces: list[str]) -> None:  # noqa: ANN001
+    def __init__(self, h, namespaces: list[str]) -> None:
         self.h = h
         self.node = n = h.node()
         self.JointState = msg_type('sensor_msgs/msg/JointState')
@@ -82,7 +82,7 @@ class FleetClient:
         )
         h.spin(0.3)
 
-    def send(self, i: int, stamp_ns: int, values) -> None:  # noqa: ANN001
+    def send(self, i: int, stamp_ns: int, values) -> None:
         m = self.JointState(position=list(map(float, values)))
         m.header.stamp = time_msg(stamp_ns)
         m.header.frame_id = f'{i}:{stamp_ns}'
@@ -97,7 +97,7 @@ class FleetClient:
         raise AssertionError(f'no status {name}')
 
 
-def chunk_array(msg) -> np.ndarray:  # noqa: ANN001
+def chunk_array(msg) -> np.ndarray:
     return np.array([list(p.positions) for p in msg.points])
 
 
@@ -281,6 +281,7 @@ def test_a_bad_fleet_is_refused_at_startup_with_one_line(harness, policy_dir):
         ),
         ({'robot_namespaces': ['/a', 'a']}, '/a given twice'),
         ({'robots': 3, 'seeds': [1, 2]}, 'seeds names 2 seeds for 3 robots'),
+        ({'robots': 2, 'seeds': [-1, -2]}, 'seeds must be >= 0, as seed is; got -1'),
         (
             {'robots': 2, 'batching': 'sometimes'},
             "'batching' of node '/laser_policy_node' must be one of 'exact', 'fast', 'none'",

@@ -145,7 +145,7 @@ class Client:
                 sid, ts = struct.unpack_from('<IQ', m, 1)
                 self.frames.append((self.subs[sid], ts, bytes(m[13:])))
 
-    def until(self, cond, timeout: float, what: str) -> None:  # noqa: ANN001
+    def until(self, cond, timeout: float, what: str) -> None:
         end = time.monotonic() + timeout
         while not cond():
             assert time.monotonic() < end, f'timed out ({timeout} s) waiting for {what}'

@@ -29,7 +29,7 @@ ENV = 'cube-single-play-singletask-task2-v0'
 SHIPPED = REPO / 'laser_ros' / 'policies' / 'cube-single-play-task2'
 
 
-def step_values(rec) -> dict[str, str]:  # noqa: ANN001
+def step_values(rec) -> dict[str, str]:
     """/sim/step's values for a StepRecord, as the bridge publishes them."""
     vals = {
         'episode': str(rec.episode),
@@ -128,7 +128,7 @@ def two_bags(tmp_path_factory):
     return root, a, b
 
 
-def run_cli(*args: str, capsys) -> tuple[int, dict | None, str]:  # noqa: ANN001
+def run_cli(*args: str, capsys) -> tuple[int, dict | None, str]:
     rc = data_main(list(args))
     out, err = capsys.readouterr()
     return rc, (json.loads(out) if out.strip() else None), err

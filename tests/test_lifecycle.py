@@ -20,8 +20,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.rclpy]
 
 def lifecycle_calls(c: Client) -> tuple[Any, Any]:
     """``state()`` (GetState's label) and ``change(transition id)`` (ChangeState's success)."""
-    from lifecycle_msgs.msg import Transition  # noqa: PLC0415
-    from lifecycle_msgs.srv import ChangeState, GetState  # noqa: PLC0415
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
 
     def state() -> str:
         return c.call(GetState, f'{c.NODE}/get_state', GetState.Request()).current_state.label
@@ -34,7 +34,7 @@ def lifecycle_calls(c: Client) -> tuple[Any, Any]:
 
 
 def scenario_lifecycle(policy: str, missing: str) -> dict[str, Any]:
-    from lifecycle_msgs.msg import Transition  # noqa: PLC0415
+    from lifecycle_msgs.msg import Transition
 
     c = Client({'checkpoint': missing, 'managed': True})
     out: dict[str, Any] = {}
@@ -84,7 +84,7 @@ class FleetClient(Client):
     ROBOTS = 2
 
     def __init__(self, policy_params: dict[str, Any]) -> None:
-        from trajectory_msgs.msg import JointTrajectory  # noqa: PLC0415
+        from trajectory_msgs.msg import JointTrajectory
 
         self.statuses: dict[str, dict[str, str]] = {}
         super().__init__({**policy_params, 'robots': self.ROBOTS})
@@ -159,7 +159,7 @@ def lifecycle_states(statuses: dict[str, dict[str, str]]) -> list[str]:
 
 
 def scenario_fleet_lifecycle(policy: str, missing: str) -> dict[str, Any]:
-    from lifecycle_msgs.msg import Transition as T  # noqa: PLC0415
+    from lifecycle_msgs.msg import Transition as T
 
     c = FleetClient({'checkpoint': missing, 'managed': True, 'diagnostics_period_s': 0.2})
     out: dict[str, Any] = {}

@@ -53,11 +53,11 @@ class Client:
     NODE = '/laser_policy_node'
 
     def __init__(self, policy_params: dict[str, Any]) -> None:
-        import rclpy  # noqa: PLC0415
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: PLC0415
+        import rclpy
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-        from laser_ros.comm import rclpy_backend  # noqa: PLC0415
-        from sim_bridge.tools.rollout import (  # noqa: PLC0415
+        from laser_ros.comm import rclpy_backend
+        from sim_bridge.tools.rollout import (
             POLICY_MODULE,
             Child,
             loopback_env,
@@ -74,9 +74,9 @@ class Client:
             'policy', node_command(POLICY_MODULE, policy_params), env, self.events, cwd=str(REPO)
         )
         self.node = rclpy.create_node(f'client_{os.getpid()}')
-        from diagnostic_msgs.msg import DiagnosticArray  # noqa: PLC0415
-        from sensor_msgs.msg import JointState  # noqa: PLC0415
-        from trajectory_msgs.msg import JointTrajectory  # noqa: PLC0415
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import JointState
+        from trajectory_msgs.msg import JointTrajectory
 
         self.JointState = JointState
         self.chunks: dict[int, list[np.ndarray]] = {}
@@ -148,8 +148,8 @@ class Client:
 
     def set_async(self, **values: Any) -> Any:
         """SetParameters on the node; returns the future (results: ``[SetParametersResult]``)."""
-        from rcl_interfaces.srv import SetParameters  # noqa: PLC0415
-        from rclpy.parameter import Parameter  # noqa: PLC0415
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
 
         client = self.node.create_client(SetParameters, f'{self.NODE}/set_parameters')
         self.until(lambda: client.service_is_ready(), 60, 'set_parameters service')
@@ -164,7 +164,7 @@ class Client:
         return [(r.successful, r.reason) for r in future.result().results]
 
     def describe(self, *names: str) -> dict[str, Any]:
-        from rcl_interfaces.srv import DescribeParameters  # noqa: PLC0415
+        from rcl_interfaces.srv import DescribeParameters
 
         r = self.call(
             DescribeParameters,
@@ -174,8 +174,8 @@ class Client:
         return {d.name: d for d in r.descriptors}
 
     def get(self, name: str) -> Any:
-        from rcl_interfaces.srv import GetParameters  # noqa: PLC0415
-        from rclpy.parameter import parameter_value_to_python  # noqa: PLC0415
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
 
         r = self.call(
             GetParameters, f'{self.NODE}/get_parameters', GetParameters.Request(names=[name])
@@ -193,9 +193,9 @@ class Client:
 
 def policy_chunk(policy_dir: str, x: np.ndarray) -> np.ndarray:
     """The deterministic chunk (w = 0) of the policy in ``policy_dir`` for observation ``x``."""
-    import torch  # noqa: PLC0415
+    import torch
 
-    from laser_train.policy import load_policy  # noqa: PLC0415
+    from laser_train.policy import load_policy
 
     policy, _ = load_policy(policy_dir)
     with torch.no_grad():
@@ -211,7 +211,7 @@ def observation(k: int, obs_dim: int = 28) -> np.ndarray:
 
 
 def scenario_live_parameters(policy: str) -> dict[str, Any]:
-    from std_srvs.srv import Trigger  # noqa: PLC0415
+    from std_srvs.srv import Trigger
 
     c = Client({'checkpoint': policy, 'seed': 0})
     try:
@@ -374,7 +374,7 @@ def test_hot_swap_mid_rollout_answers_every_observation_once(small_policy, tmp_p
 
 
 def scenario_fleet_parameters(policy: str) -> dict[str, Any]:
-    from std_srvs.srv import Trigger  # noqa: PLC0415
+    from std_srvs.srv import Trigger
 
     c = Client({'checkpoint': policy, 'robots': 2, 'seed': 0})
     try:

@@ -226,7 +226,7 @@ def test_policy_node_rejects_malformed_non_finite_and_wrong_size_inputs(harness,
     )
     h.spin(0.3)
 
-    def obs(stamp_ns: int, values) -> Any:  # noqa: ANN001
+    def obs(stamp_ns: int, values) -> Any:
         m = JointState(position=list(values))
         m.header.stamp = time_msg(stamp_ns)
         m.header.frame_id = f'0:{stamp_ns}'
@@ -422,7 +422,7 @@ class FakePolicy:
             QoSProfile(depth=100),
         )
 
-    def send(self, stamp_ns: int, points, frame: str = '') -> None:  # noqa: ANN001
+    def send(self, stamp_ns: int, points, frame: str = '') -> None:
         m = self.JT(
             joint_names=[f'a{i}' for i in range(5)],
             points=[self.Pt(positions=list(map(float, p))) for p in points],

@@ -26,7 +26,7 @@ from sim_bridge.tools.rollout import RECORDER_MODULE, private_domain_id
 ROLLOUT = [sys.executable, '-m', 'sim_bridge.tools.rollout']
 
 
-def stamp(m) -> int:  # noqa: ANN001
+def stamp(m) -> int:
     return int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)
 
 
@@ -45,7 +45,7 @@ def read_bag(bag: Path) -> list[tuple[str, int, int, object]]:
 class Recording:
     """A policy stand-in for laser_train.evaluate: records what it is asked and answers."""
 
-    def __init__(self, policy) -> None:  # noqa: ANN001
+    def __init__(self, policy) -> None:
         self.policy = policy
         self.obs: list[np.ndarray] = []
         self.chunks: list[np.ndarray] = []
@@ -54,15 +54,15 @@ class Recording:
     def training(self) -> bool:
         return self.policy.training
 
-    def eval(self):  # noqa: ANN201
+    def eval(self):
         self.policy.eval()
         return self
 
-    def train(self, mode: bool = True):  # noqa: ANN201
+    def train(self, mode: bool = True):
         self.policy.train(mode)
         return self
 
-    def act(self, obs, deterministic=False, generator=None):  # noqa: ANN001, ANN201
+    def act(self, obs, deterministic=False, generator=None):
         a, info = self.policy.act(obs, deterministic, generator)
         self.obs.append(obs[0].double().numpy().copy())
         self.chunks.append(a[0].double().numpy().copy())
@@ -381,7 +381,7 @@ def _stub_launch_modules() -> dict[str, types.ModuleType]:
     """Just enough of ROS 2's `launch` API to evaluate the launch file here."""
 
     class Action:
-        def __init__(self, *args, **kw):  # noqa: ANN002, ANN003
+        def __init__(self, *args, **kw):
             self.args, self.kw = args, kw
 
     class LaunchConfiguration(Action):

@@ -136,7 +136,8 @@ def test_spec_weights_mismatch(saved):
     _edit(path, "policy.json", json.dumps(doc))
     with pytest.raises(CheckpointError) as e:
         load_policy(path)
-    assert "do not match" in _one_line(e)
+    msg = _one_line(e)  # names the tensor and both shapes
+    assert "has shape [" in msg and "the spec's networks need [" in msg and "tensor " in msg
 
 
 def test_nan_weights_rejected(tmp_path):

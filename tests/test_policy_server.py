@@ -193,3 +193,50 @@ def test_every_acting_kind_batches_exactly_or_falls_back_to_one_pass_per_observa
     for tick in _ticks(3, 5, np.random.default_rng(3), ticks=4):
         for (i, o), g in zip(tick, fleet.answer_batch([(i, o, 0.0) for i, o in tick])):
             assert np.array_equal(g, singles[i].answer(o))
+
+
+RANGE = {"low": [-1.0] * 6, "high": [1.0] * 6}
+
+
+def test_observations_far_outside_the_training_range_are_counted_and_answered():
+    srv = PolicyServer(_policy(), seed=1)
+    srv.set_observation_range(RANGE)
+    srv.answer(np.full(6, 2.9))  # within one span (2.0) beyond [-1, 1]: ordinary
+    assert srv.outside_range == 0
+    chunk = srv.answer(np.array([0, 0, 0, 1e10, 0, 0.0]))
+    assert np.isfinite(chunk).all() and np.abs(chunk).max() <= 1.0
+    assert srv.outside_range == 1 and srv.answered == 2 and not srv.rejected
+    assert "value 3 is 1e+10, far outside the training data's [-3, 3]" in srv.last_outside
+
+
+def test_refuse_outside_range_refuses_them_as_the_inputs_fault():
+    srv = PolicyServer(_policy(), seed=1)
+    srv.set_observation_range(RANGE, refuse=True)
+    with pytest.raises(InputRejected) as e:
+        srv.answer(np.array([0, 0, 0, 0, -50.0, 0]))
+    assert srv.rejected == {"outside_training_range": 1} and "value 4 is -50" in str(e.value)
+    srv.answer(np.zeros(6))
+    assert srv.answered == 1
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_a_non_finite_answer_to_an_absurd_input_is_the_inputs_fault(known):
+    """3e38 is finite in float32 but overflows the network: it used to be counted as the
+    policy's bad_action."""
+    srv = PolicyServer(_policy(), seed=1)
+    if known:
+        srv.set_observation_range(RANGE)
+    with torch.no_grad():
+        srv.policy.decoder.net.hidden[0].weight.fill_(10.0)  # an overflow for 3e38 inputs
+    with pytest.raises(InputRejected) as e:
+        srv.answer(np.full(6, 3e38))
+    assert srv.rejected == {"out_of_range": 1}, srv.rejected
+    assert "the policy's answer to it was not finite" in str(e.value)
+
+
+def test_a_range_that_does_not_fit_is_refused():
+    srv = PolicyServer(_policy())
+    with pytest.raises(ValueError, match="has 2/2 bounds, the policy observes 6"):
+        srv.set_observation_range({"low": [0, 0], "high": [1, 1]})
+    with pytest.raises(ValueError, match="low <= high"):
+        srv.set_observation_range({"low": [1.0] * 6, "high": [0.0] * 6})

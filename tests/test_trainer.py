@@ -14,7 +14,7 @@ from safetensors.torch import load_file
 
 from laser_train.cli import main as train_cli
 
-from trainer_support import ENV, make_tiny_dataset, train_args as _args  # noqa: F401
+from trainer_support import ENV, make_tiny_dataset, train_args as _args
 
 
 @pytest.fixture(scope="module")

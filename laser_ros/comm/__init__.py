@@ -103,7 +103,7 @@ def backend_name() -> str:
         if choice == 'dds':
             name, reason = 'dds', f'{ENV_BACKEND}=dds'
         else:
-            from . import rclpy_backend  # noqa: PLC0415  (imports rclpy lazily, inside probe)
+            from . import rclpy_backend  # imports rclpy lazily, inside probe
 
             ok, why = rclpy_backend.probe()
             if ok:
@@ -124,9 +124,9 @@ def backend_reason() -> str:
 
 def _backend_detail() -> str:
     if backend_name() == 'dds':
-        from importlib.metadata import version  # noqa: PLC0415
+        from importlib.metadata import version
 
-        from .dds_backend import domain_id_from_env, network_mode  # noqa: PLC0415
+        from .dds_backend import domain_id_from_env, network_mode
 
         try:
             v = version('cyclonedds')
@@ -160,9 +160,9 @@ def create_node(
             f'this process uses {name} ({backend_reason()})'
         )
     if name == 'rclpy':
-        from .rclpy_backend import RclpyNode as cls  # noqa: PLC0415
+        from .rclpy_backend import RclpyNode as cls
     else:
-        from .dds_backend import DdsNode as cls  # noqa: PLC0415
+        from .dds_backend import DdsNode as cls
     kwargs = {'managed': True} if managed else {}
     node = cls(default_name, argv, namespace=namespace, handle_signals=handle_signals, **kwargs)
     node.get_logger().info(
@@ -178,10 +178,10 @@ def parameter_override(
     """The value `-p`/`--params-file` give parameter `name` of the node that
     `create_node(default_name, argv)` would create (`default` if none): for a parameter that
     decides how the node is created (e.g. `managed`). Its type is checked at declaration."""
-    import sys  # noqa: PLC0415
+    import sys
 
-    from .args import collect_overrides  # noqa: PLC0415
-    from .names import fully_qualified_node_name, normalize_namespace  # noqa: PLC0415
+    from .args import collect_overrides
+    from .names import fully_qualified_node_name, normalize_namespace
 
     args = parse_ros_args(list(sys.argv if argv is None else argv))
     node_name = args.node_name_remap(default_name) or default_name
@@ -197,7 +197,7 @@ def msg_type(name: Any) -> type:
     class on rclpy, laser_ros.msgs' class (on rosbags' typestore) on DDS. Same field names,
     same keyword constructor and defaults."""
     if backend_name() == 'rclpy':
-        from .rclpy_backend import msg_class  # noqa: PLC0415
+        from .rclpy_backend import msg_class
 
         return msg_class(name)
     return _msgs.get_class(name)
@@ -221,7 +221,7 @@ def rihs01(name: Any) -> str:
 def serialize(msg: Any) -> bytes:
     """CDR bytes with the 4-byte header, for a message of the selected backend."""
     if backend_name() == 'rclpy':
-        from rclpy.serialization import serialize_message  # noqa: PLC0415
+        from rclpy.serialization import serialize_message
 
         return serialize_message(msg)
     return _msgs.serialize(msg)
@@ -230,7 +230,7 @@ def serialize(msg: Any) -> bytes:
 def deserialize(data: bytes, name: Any) -> Any:
     """A message of the selected backend from CDR bytes (raises on malformed input)."""
     if backend_name() == 'rclpy':
-        from rclpy.serialization import deserialize_message  # noqa: PLC0415
+        from rclpy.serialization import deserialize_message
 
         return deserialize_message(data, msg_type(name))
     return _msgs.deserialize(data, name)

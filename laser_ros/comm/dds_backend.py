@@ -493,7 +493,7 @@ class DdsNode(Node):
             self._info_writer = None
             self._topics.clear()
         if dp is not None:  # deleting the participant deletes every child entity in Cyclone
-            from cyclonedds.core import Entity  # noqa: PLC0415
+            from cyclonedds.core import Entity
 
             ref = dp._ref
             Entity._entities.pop(ref, None)

@@ -9,13 +9,13 @@ _TOKEN = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')
 _NODE_NAME = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')
 
 
-class NameError_(ValueError):
+class InvalidRosName(ValueError):
     """An invalid node name, namespace or topic name."""
 
 
 def validate_node_name(name: str) -> str:
     if not _NODE_NAME.fullmatch(name or ''):
-        raise NameError_(
+        raise InvalidRosName(
             f'invalid node name {name!r}: letters, digits and _ only, not starting with a digit'
         )
     return name
@@ -37,10 +37,10 @@ def _validate_absolute(name: str, what: str) -> None:
     if name == '/':
         return
     if not name.startswith('/') or name.endswith('/') or '//' in name:
-        raise NameError_(f'invalid {what} {name!r}')
+        raise InvalidRosName(f'invalid {what} {name!r}')
     for tok in name[1:].split('/'):
         if not _TOKEN.fullmatch(tok):
-            raise NameError_(
+            raise InvalidRosName(
                 f'invalid {what} {name!r}: token {tok!r} must be letters, digits '
                 'and _, not starting with a digit'
             )
@@ -55,7 +55,7 @@ def expand_topic_name(topic: str, node_name: str, namespace: str) -> str:
     fully qualified name, '{node}' its name, '{ns}'/'{namespace}' its namespace, and a
     relative name is put under the namespace."""
     if not topic:
-        raise NameError_('empty topic name')
+        raise InvalidRosName('empty topic name')
     fqn = fully_qualified_node_name(namespace, node_name)
     t = topic
     if t == '~':
@@ -89,7 +89,7 @@ def remap_topic(topic: str, node_name: str, namespace: str, rules: list[RemapRul
             continue
         try:
             src = expand_topic_name(rule.from_, node_name, namespace)
-        except NameError_:
+        except InvalidRosName:
             continue
         if src == expanded:
             return expand_topic_name(rule.to, node_name, namespace)

@@ -160,6 +160,11 @@ class PublisherBase:
     def get_subscription_count(self) -> int:
         raise NotImplementedError
 
+    def get_publisher_count(self) -> int | None:
+        """Publishers of this topic in the graph, this one included (None: the backend cannot
+        tell; the DDS fallback's writers see only their readers)."""
+        return None
+
     def wait_for_subscribers(self, count: int = 1, timeout_s: float = 5.0) -> bool:
         return _wait_until(self.get_subscription_count, count, timeout_s)
 

@@ -46,14 +46,14 @@ def probe() -> tuple[bool, str]:
     if _STATE['probed'] is not None:
         return _STATE['probed']
     try:
-        import rclpy  # noqa: PLC0415
+        import rclpy
     except Exception as e:  # noqa: BLE001  (ImportError, or a broken install)
         _STATE['probed'] = (False, f'import rclpy failed ({type(e).__name__}: {e})')
         return _STATE['probed']
     try:
         if not rclpy.ok():
             try:
-                from rclpy.signals import SignalHandlerOptions  # noqa: PLC0415
+                from rclpy.signals import SignalHandlerOptions
 
                 rclpy.init(args=['laser_ros'], signal_handler_options=SignalHandlerOptions.NO)
             except ImportError:
@@ -68,7 +68,7 @@ def probe() -> tuple[bool, str]:
 
 def _atexit_shutdown() -> None:
     try:
-        import rclpy  # noqa: PLC0415
+        import rclpy
 
         rclpy.try_shutdown()
     except Exception:  # noqa: BLE001
@@ -110,8 +110,8 @@ def exact_wait_missing(rnode: Any, executor: Any) -> list[str]:
     """The internals of the exact-entity wait that this rclpy, ``rnode`` (an rclpy Node) or
     ``executor`` (its SingleThreadedExecutor) lack; [] when every one is there."""
     try:
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
-        from rclpy.subscription import Subscription  # noqa: PLC0415
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.subscription import Subscription
     except ImportError as e:
         return [f'rclpy.impl.implementation_singleton ({e})']
     missing = [f'Node.{a}' for a in NODE_ENTITY_LISTS if not hasattr(rnode, a)]
@@ -147,7 +147,7 @@ def entities_missing(subscriptions: list[Any], waitables: list[Any]) -> list[str
 
 
 def to_rclpy_qos(qos: QoSProfile) -> Any:
-    from rclpy.qos import (  # noqa: PLC0415
+    from rclpy.qos import (
         DurabilityPolicy,
         HistoryPolicy,
         QoSProfile as RQoS,
@@ -167,7 +167,7 @@ def to_rclpy_qos(qos: QoSProfile) -> Any:
 
 
 def from_rclpy_qos(q: Any) -> QoSProfile:
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy  # noqa: PLC0415
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 
     reliability = BEST_EFFORT if q.reliability == ReliabilityPolicy.BEST_EFFORT else RELIABLE
     durability = TRANSIENT_LOCAL if q.durability == DurabilityPolicy.TRANSIENT_LOCAL else VOLATILE
@@ -177,7 +177,7 @@ def from_rclpy_qos(q: Any) -> QoSProfile:
 
 
 def _rcl_param_type(ptype: str) -> Any:
-    from rclpy.parameter import Parameter  # noqa: PLC0415
+    from rclpy.parameter import Parameter
 
     return {
         P.BOOL: Parameter.Type.BOOL,
@@ -193,7 +193,7 @@ def _rcl_param_type(ptype: str) -> Any:
 
 def _lifecycle_entity(node: 'RclpyNode') -> Any:
     """An rclpy ManagedEntity whose transitions run the node's `on_transition` callbacks."""
-    from rclpy.lifecycle import ManagedEntity, TransitionCallbackReturn  # noqa: PLC0415
+    from rclpy.lifecycle import ManagedEntity, TransitionCallbackReturn
 
     def run(transition: str) -> Any:
         ok = node._run_transition(transition)
@@ -219,6 +219,58 @@ def _lifecycle_entity(node: 'RclpyNode') -> Any:
             return TransitionCallbackReturn.SUCCESS  # back to unconfigured
 
     return Entity()
+
+
+def _answer_every_lifecycle_request(node: 'RclpyNode') -> None:
+    """Make rclpy's lifecycle services answer every request.
+
+    rclpy's ChangeState handler raises when a transition named by id alone (label empty) is not
+    valid from the current state; the executor then logs the error and the client never gets a
+    response. Each lifecycle service's callback (public `Service.callback`) is wrapped so that
+    such a request is answered with the response's defaults (`success: false` for ChangeState)
+    and one warning line naming the transition and the state."""
+    for srv in list(node._rnode.services):
+        if srv.srv_name.rsplit('/', 1)[-1] not in _LIFECYCLE_SERVICES:
+            continue
+        srv.callback = _answering(node, srv.srv_name, srv.callback)
+
+
+_LIFECYCLE_SERVICES = (
+    'change_state',
+    'get_state',
+    'get_available_states',
+    'get_available_transitions',
+    'get_transition_graph',
+)
+
+
+def _answering(node: 'RclpyNode', name: str, callback: Callable[[Any, Any], Any]) -> Any:
+    guard = CallbackGuard(node, f'service {name}')
+
+    def on_request(request: Any, response: Any) -> Any:
+        try:
+            return callback(request, response)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as e:  # noqa: BLE001  (rclpy's own handler raised: answer anyway)
+            transition = getattr(request, 'transition', None)
+            what = (
+                f'transition id {transition.id} (label {transition.label!r})'
+                if transition is not None
+                else 'request'
+            )
+            guard.errors += 1
+            guard.report(
+                f'{what} refused in state {node.lifecycle_state()!r}: '
+                f'{type(e).__name__}: {str(e).splitlines()[0] if str(e) else "invalid"}',
+                'warning',
+                'refused',
+            )
+            if hasattr(response, 'success'):
+                response.success = False
+            return response
+
+    return on_request
 
 
 class RclpyPublisher(PublisherBase):
@@ -247,8 +299,11 @@ class RclpyPublisher(PublisherBase):
     def get_subscription_count(self) -> int:
         return int(self._pub.get_subscription_count())
 
+    def get_publisher_count(self) -> int | None:
+        return int(self.node._rnode.count_publishers(self.topic_name))
+
     def wait_for_acks(self, timeout_s: float = 5.0) -> bool:
-        from rclpy.duration import Duration  # noqa: PLC0415
+        from rclpy.duration import Duration
 
         return bool(self._pub.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9))))
 
@@ -332,12 +387,12 @@ class RclpyNode(Node):
         ok, reason = probe()
         if not ok:
             raise RuntimeError(f'rclpy backend unavailable: {reason}')
-        from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
-        from rclpy.node import Node as RNode  # noqa: PLC0415
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node as RNode
 
         self._managed = bool(managed)
         if managed:
-            from rclpy.lifecycle import LifecycleNode as RNode  # noqa: PLC0415
+            from rclpy.lifecycle import LifecycleNode as RNode
         try:
             self._rnode = RNode(
                 default_name,
@@ -358,6 +413,7 @@ class RclpyNode(Node):
         self._rnode.add_on_set_parameters_callback(self._on_set_parameters)
         if managed:
             self._rnode.add_managed_entity(_lifecycle_entity(self))
+            _answer_every_lifecycle_request(self)
         self._pump_ws: Any = None
         self._executor = SingleThreadedExecutor(context=self._rnode.context)
         self._executor.add_node(self._rnode)
@@ -372,7 +428,7 @@ class RclpyNode(Node):
         level = self._initial_log_level()
         if level != 'info':
             try:
-                from rclpy.logging import LoggingSeverity  # noqa: PLC0415
+                from rclpy.logging import LoggingSeverity
 
                 self._rnode.get_logger().set_level(
                     getattr(LoggingSeverity, level.upper().replace('WARNING', 'WARN'))
@@ -400,7 +456,7 @@ class RclpyNode(Node):
     def pump_subscriptions(self, timeout_s: float = 0.01) -> int:
         """Wait on the subscriptions alone and run the ready ones (not the executor: this is
         called from inside one of its callbacks, e.g. a SetParameters that loads a model)."""
-        from rclpy.impl.implementation_singleton import (  # noqa: PLC0415
+        from rclpy.impl.implementation_singleton import (
             rclpy_implementation as _rclpy,
         )
 
@@ -441,7 +497,7 @@ class RclpyNode(Node):
     def _descriptor(self, name: str) -> Any:
         """The rcl_interfaces ParameterDescriptor of a declared parameter (type, description,
         read_only, range; choices in additional_constraints)."""
-        from rcl_interfaces.msg import (  # noqa: PLC0415
+        from rcl_interfaces.msg import (
             FloatingPointRange,
             IntegerRange,
             ParameterDescriptor,
@@ -493,7 +549,7 @@ class RclpyNode(Node):
             self._b_set_parameter(name, ptype, value)
 
     def _b_set_parameter(self, name: str, ptype: str, value: Any) -> None:
-        from rclpy.parameter import Parameter  # noqa: PLC0415
+        from rclpy.parameter import Parameter
 
         param = Parameter(name, _rcl_param_type(ptype), value)
         self._internal_set = True
@@ -513,7 +569,7 @@ class RclpyNode(Node):
     def _on_set_parameters(self, params: list[Any]) -> Any:
         """rclpy's on-set callback: a SetParameters from outside goes through the shared checks
         and the node's change callbacks (read-only, type and range rclpy has checked already)."""
-        from rcl_interfaces.msg import SetParametersResult  # noqa: PLC0415
+        from rcl_interfaces.msg import SetParametersResult
 
         if self._internal_set:
             return SetParametersResult(successful=True)
@@ -630,7 +686,7 @@ class RclpyNode(Node):
         ``fast`` (subscriptions, timers, clients, services, guard conditions) and ``full``
         (``fast`` plus the QoS-event waitables); None where a waitable is of a kind we do not
         model (it then goes through the stock executor)."""
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy  # noqa: PLC0415
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
         n, ex = self._rnode, self._executor
         subs, timers, clients, services = (
@@ -780,7 +836,7 @@ class RclpyNode(Node):
         )
 
     def _b_spin_once(self, timeout_s: float) -> int:
-        from rclpy.executors import ExternalShutdownException  # noqa: PLC0415
+        from rclpy.executors import ExternalShutdownException
 
         before = self._ran
         try:

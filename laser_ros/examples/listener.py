@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
         count = declare_parameters(node, PARAMETERS)['count']
         got = 0
 
-        def on_msg(msg) -> None:  # noqa: ANN001
+        def on_msg(msg) -> None:
             nonlocal got
             got += 1
             node.get_logger().info(f'heard "{msg.data}" on {sub.topic_name}')

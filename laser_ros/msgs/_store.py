@@ -174,12 +174,12 @@ def serialize(msg: Any, type_name: Any = None) -> bytes:
     if type(msg) is cls:
         try:
             return bytes(st.ts.serialize_cdr(msg, name, little_endian=True))
-        except Exception:  # noqa: BLE001, S110  (a value rosbags cannot take: adopt names it)
+        except Exception:  # noqa: BLE001  (a value rosbags cannot take: adopt names it)
             pass
     fixed = adopt(msg, name, st.specs, st.classes, name)
     try:
         return bytes(st.ts.serialize_cdr(fixed, name, little_endian=True))
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         raise SerializationError(f'{name}: {e}') from e
 
 

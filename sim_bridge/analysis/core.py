@@ -161,6 +161,7 @@ class BagAnalyzer:
         self.lat_stamp: list[int] = []
         self.unanswered = 0
         self.unmatched_chunks = 0
+        self.answered_before_asked = 0  # a chunk recorded before its observation: not a latency
         self.n_obs = 0
         # actions
         self.n_chunks = 0
@@ -284,6 +285,9 @@ class BagAnalyzer:
                 self.unanswered += 1
 
     def _latency(self, stamp: int, dt: int) -> None:
+        if dt < 0:  # the answer was recorded before the question: no latency to report
+            self.answered_before_asked += 1
+            return
         self.lat_ns.append(dt)
         if self.keep_samples:
             self.lat_stamp.append(stamp)
@@ -483,10 +487,15 @@ class BagAnalyzer:
                 "[-1, 1] or unreadable: the simulation got a bad command"
             )
         if self.applied_differs:
+            why = (
+                "the bag mixes sources (MIXED SOURCES below): another source's chunk of that "
+                "stamp was applied"
+                if self.sources.mixed()
+                else "the simulation got what the policy did not send"
+            )
             self.warnings.append(
                 f"{self.applied_differs} policy step(s) in /sim/step applied an action that "
-                "differs from the point of the chunk they name: the simulation got what the policy "
-                "did not send"
+                f"differs from the point of the chunk they name: {why}"
             )
         return {
             "steps": self.applied_n,
@@ -725,6 +734,12 @@ class BagAnalyzer:
         mixed = self.sources.mixed()
         W += [f"MIXED SOURCES: {m}" for m in mixed]
         W += self.sources.stamp_warnings()
+        if self.answered_before_asked:
+            W.append(
+                f"{self.answered_before_asked} action chunk(s) recorded before the observation "
+                "whose stamp they carry (a negative latency): a stamp reused or set ahead by "
+                "its sender; left out of the latency"
+            )
         return missing, ignored, mixed
 
     def _latency_stats(self) -> dict[str, Any]:
@@ -747,6 +762,7 @@ class BagAnalyzer:
             "matched": int(lat_ms.size),
             "unanswered_observations": self.unanswered + len(self._pending_obs),
             "unmatched_action_chunks": self.unmatched_chunks + len(self._pending_chunks),
+            "answered_before_asked": self.answered_before_asked,
             "policy_reported": policy_reported,
         }
 

@@ -6,7 +6,10 @@ numbers.  A bag that mixes them is not one rollout: its episode table, latencies
 statistics would blend two runs.  :class:`SourceCheck` sees this from the bag alone:
 
 * an observation stamp seen twice with different content (two bridges), or a chunk stamp seen
-  twice with different points (two policy nodes answering the same observation);
+  twice (two policy nodes answering the same observation: with different points, or with the
+  same points when both have the same seed -- one node publishes one chunk per observation);
+* a bridge's own ``/diagnostics`` status saying ``source_problem`` (it saw a second answer, a
+  second publisher or another bridge on its topics);
 * a ``/sim/step`` (episode, step) seen twice, or two different ``/sim/episode`` summaries of one
   episode (two bridges: their episode numbers collide);
 * a ``/diagnostics`` status name reported by two ``hardware_id`` (node names), or whose model
@@ -25,6 +28,8 @@ from __future__ import annotations
 
 import zlib
 from typing import Any
+
+BRIDGE_STATUS = "sim_bridge_node"  # sim_bridge.bridge.bridge_node.STATUS_NAME
 
 # the identity keys of the policy node's and the bridge's status (laser_ros.policy_node,
 # sim_bridge.bridge.bridge_node)
@@ -55,6 +60,8 @@ class SourceCheck:
         self._identity: dict[str, list[tuple]] = {}  # status name -> distinct identities, in order
         self._hw: dict[str, set[str]] = {}
         self.obs_zero = 0
+        self.obs_backwards = 0  # a stamp earlier than the observation recorded before it
+        self._last_obs_stamp: int | None = None
         self.obs_repeated = 0  # same stamp, same content
         self.obs_conflicting = 0  # same stamp, other content
         self.chunks_repeated = 0
@@ -62,10 +69,15 @@ class SourceCheck:
         self.steps_repeated = 0
         self.summaries_conflicting = 0
         self.identity_interleaved: set[str] = set()
+        self.bridge_problems: dict[str, str] = {}  # bridge_id -> the last source_problem it said
 
     def observation(self, stamp: int, payload) -> None:
         if stamp == 0:
             self.obs_zero += 1
+        elif self._last_obs_stamp is not None and stamp < self._last_obs_stamp:
+            self.obs_backwards += 1
+        if stamp:
+            self._last_obs_stamp = stamp
         kind = _again(self._obs, stamp, payload)
         self.obs_repeated += kind == 1
         self.obs_conflicting += kind == 2
@@ -90,6 +102,8 @@ class SourceCheck:
     def status(self, name: str, hardware_id: str, values: dict[str, str]) -> None:
         if hardware_id:
             self._hw.setdefault(name, set()).add(hardware_id)
+        if name == BRIDGE_STATUS and values.get("source_problem"):
+            self.bridge_problems[values.get("bridge_id", "")] = values["source_problem"]
         ident = tuple((k, values[k]) for k in _IDENTITY_KEYS if k in values)
         if not ident:
             return
@@ -113,6 +127,11 @@ class SourceCheck:
                 f"{self.chunks_conflicting} /laser/action_chunk stamp(s) carry two "
                 "different chunks: two policy nodes answer the same observations"
             )
+        if self.chunks_repeated:
+            out.append(
+                f"{self.chunks_repeated} observation(s) answered twice with the same chunk: two "
+                "policy nodes (of the same seed) answer the same observations"
+            )
         if self.steps_repeated:
             out.append(
                 f"{self.steps_repeated} /sim/step (episode, step) pair(s) occur twice: two "
@@ -129,6 +148,8 @@ class SourceCheck:
                     f"/diagnostics status {name!r} comes from {len(hws)} nodes "
                     f"({', '.join(sorted(hws))})"
                 )
+        for bridge, problem in sorted(self.bridge_problems.items()):
+            out.append(f"the bridge {bridge or '?'} reported mixed sources: {problem}")
         for name in sorted(
             self.identity_interleaved - {n for n, h in self._hw.items() if len(h) > 1}
         ):
@@ -145,14 +166,15 @@ class SourceCheck:
                 f"{self.obs_zero} observation(s) stamped 0 (header not filled?): stamps "
                 "must be unique per observation, the chunk that answers one names it"
             )
+        if self.obs_backwards:
+            out.append(
+                f"{self.obs_backwards} observation stamp(s) earlier than the observation before "
+                "(out of order): a sender's clock went back, or stamps are not its time"
+            )
         if self.obs_repeated:
             out.append(
                 f"{self.obs_repeated} observation stamp(s) repeated (same content): stamps "
                 "must be unique per observation"
-            )
-        if self.chunks_repeated:
-            out.append(
-                f"{self.chunks_repeated} action chunk(s) recorded twice (same stamp and points)"
             )
         return out
 
@@ -162,6 +184,7 @@ class SourceCheck:
                 "zero": self.obs_zero,
                 "repeated": self.obs_repeated,
                 "conflicting": self.obs_conflicting,
+                "backwards": self.obs_backwards,
             },
             "action_chunk_stamps": {
                 "repeated": self.chunks_repeated,

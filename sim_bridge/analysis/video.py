@@ -164,7 +164,7 @@ def frame_rate(by_episode: dict[Any, list[VideoFrame]]) -> float:
 
 
 def _font(size: int):
-    from PIL import ImageFont  # noqa: PLC0415
+    from PIL import ImageFont
 
     try:
         return ImageFont.load_default(size=size)  # scalable (Pillow >= 10.1 with FreeType)
@@ -184,7 +184,7 @@ class Captioner:
     """Frame image + a caption strip under it, at one output size (even, for yuv420p)."""
 
     def __init__(self, width: int, height: int) -> None:
-        from PIL import Image, ImageDraw  # noqa: PLC0415
+        from PIL import Image, ImageDraw
 
         self.w, self.h = width, height
         probe = ImageDraw.Draw(Image.new("RGB", (8, 8)))
@@ -200,7 +200,7 @@ class Captioner:
         self.out_h += self.out_h % 2
 
     def __call__(self, vf: VideoFrame) -> bytes:
-        from PIL import Image, ImageDraw  # noqa: PLC0415
+        from PIL import Image, ImageDraw
 
         try:
             img = Image.open(io.BytesIO(vf.data))
@@ -222,7 +222,7 @@ class Captioner:
 
 
 def _first_size(frames: list[VideoFrame]) -> tuple[int, int]:
-    from PIL import Image  # noqa: PLC0415
+    from PIL import Image
 
     for vf in frames:
         try:
@@ -239,7 +239,7 @@ def video_name(episode: int | None) -> str:
 def write_mp4(path: Path, frames: list[VideoFrame], fps: float) -> dict[str, Any]:
     """Encode ``frames`` (captioned) into ``path``: a temporary file, then linked into place;
     VideoError if ``path`` exists (never overwritten)."""
-    import imageio_ffmpeg  # noqa: PLC0415
+    import imageio_ffmpeg
 
     w, h = _first_size(frames)
     cap = Captioner(w, h)
@@ -309,7 +309,7 @@ def plan_videos(bag: str | Path, out_dir: str | Path) -> VideoPlan:
     """Read ``bag``'s frames and check the targets; VideoError (one line) when the bag has no
     camera frames or a video already exists."""
     try:
-        import imageio_ffmpeg  # noqa: F401,PLC0415
+        import imageio_ffmpeg  # noqa: F401
     except ImportError:
         raise VideoError(
             "--video needs imageio-ffmpeg (a dependency of this package): "

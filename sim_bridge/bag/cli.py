@@ -25,9 +25,13 @@ def _state(info: dict[str, Any]) -> str:
             if info["complete"]
             else "no footer"
         )
+        lost = info.get("lost_messages", 0)
+        keeps = f"`laser-bag recover` keeps their {info['message_count']} messages" + (
+            f"; {lost} more lost their channel definitions" if lost else ""
+        )
         return (
             f"DAMAGED ({len(dmg)} damaged region(s) skipped: {nums}; {tail}; every intact "
-            f"chunk read; `laser-bag recover` keeps them)"
+            f"chunk read; {keeps})"
         )
     if info["complete"]:
         return "complete"

@@ -17,7 +17,7 @@ import yaml
 from mcap.records import Channel, Footer, Header, Message, Schema
 from mcap.stream_reader import ReadDataStream
 
-from sim_bridge.bag.format import MCAP_MAGIC
+from sim_bridge.bag.format import MCAP_MAGIC, normalise_type, type_hash, typestore
 
 
 def resolve_bag_files(bag: str | os.PathLike) -> tuple[Path | None, list[Path], dict | None]:
@@ -419,6 +419,7 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
     }
     topics: dict[str, dict[str, Any]] = out["topics"]
     tmin = tmax = None
+    orphans: dict[tuple[str, int], tuple[int, bytes]] = {}  # messages whose channel is lost
     for path in files:
         schemas: dict[int, Schema] = {}
         chans: dict[int, Channel] = {}
@@ -440,6 +441,8 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
             elif isinstance(rec, Message):
                 ch = chans.get(rec.channel_id)
                 if ch is None:
+                    n, sample = orphans.get((str(path), rec.channel_id), (0, rec.data))
+                    orphans[(str(path), rec.channel_id)] = (n + 1, sample)
                     continue
                 topics[ch.topic]["count"] += 1
                 out["message_count"] += 1
@@ -454,6 +457,7 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
                 f"{path.name}: truncated at byte {scan.bytes_ok} of {scan.bytes_total} "
                 f"({scan.error or 'no footer'})"
             )
+    _count_orphans(out, orphans, meta)
     out["errors"] += [
         f"metadata.yaml lists {name}, which is not in the bag directory"
         for name in missing_bag_files(bag_dir, meta)
@@ -464,3 +468,82 @@ def bag_info(bag: str | os.PathLike) -> dict[str, Any]:
         out["metadata_message_count"] = meta.get("message_count")
         out["ros_distro"] = meta.get("ros_distro")
     return out
+
+
+def _count_orphans(
+    out: dict[str, Any], orphans: dict[tuple[str, int], tuple[int, bytes]], meta: dict | None
+) -> None:
+    """Messages whose channel record was in a damaged chunk: counted under the topic that
+    metadata.yaml defines for them (what ``laser-bag recover`` keeps), the rest named as lost."""
+    found = definitions_from_metadata(meta, orphans, set(out["topics"])) if meta else {}
+    out["rebuilt_channels"] = {}
+    out["lost_messages"] = 0
+    for (path, cid), (n, _sample) in sorted(orphans.items()):
+        d = found.get((path, cid))
+        if d is not None:
+            t = out["topics"].setdefault(
+                d["topic"], {"type": d["schema"].name, "count": 0, "qos": ""}
+            )
+            t["count"] += n
+            out["message_count"] += n
+            out["rebuilt_channels"][f"{Path(path).name}:{cid}"] = d["topic"]
+        else:
+            out["lost_messages"] += n
+            out["errors"].append(
+                f"{Path(path).name}: {n} messages on channel {cid}, whose definition is lost "
+                "with a damaged chunk and not in metadata.yaml: recover cannot keep them"
+            )
+
+
+def definitions_from_metadata(
+    meta: dict, orphans: dict[tuple[str, int], tuple[int, bytes]], seen: set[str]
+) -> dict[tuple[str, int], dict[str, Any]]:
+    """Channel definitions for messages whose channel record was lost, from ``metadata.yaml``.
+
+    ``metadata.yaml`` lists each topic with its type and offered QoS, in the order the writer
+    registered them (channel ids 1, 2, ...). For each orphan channel id the candidates are the
+    topics not defined elsewhere in the bag (``seen``) whose type a sample message decodes as
+    (rosbags' typestore of the ROS 2 definitions); the topic at the id's place in the list is
+    taken when it is one of them, else the only candidate; an ambiguous id stays lost."""
+    topics = [t.get("topic_metadata") or {} for t in meta.get("topics_with_message_count") or []]
+    out: dict[tuple[str, int], dict[str, Any]] = {}
+    taken = set(seen)
+    for (path, cid), (_n, sample) in sorted(orphans.items()):
+        fits = [
+            (i, t)
+            for i, t in enumerate(topics)
+            if t.get("name") not in taken and _decodes(sample, str(t.get("type", "")))
+        ]
+        pick = next((t for i, t in fits if i == cid - 1), None)
+        if pick is None and len(fits) == 1:
+            pick = fits[0][1]
+        if pick is None:
+            continue
+        taken.add(pick["name"])
+        out[(path, cid)] = _definition(pick, cid)
+    return out
+
+
+def _decodes(data: bytes, type_name: str) -> bool:
+    try:
+        typestore().deserialize_cdr(bytes(data), normalise_type(type_name))
+    except Exception:  # noqa: BLE001  (unknown type, bytes of another type)
+        return False
+    return True
+
+
+def _definition(topic: dict[str, Any], cid: int) -> dict[str, Any]:
+    """A schema and channel record for ``topic`` (metadata.yaml's ``topic_metadata``)."""
+    type_name = normalise_type(str(topic["type"]))
+    msgdef, _ = typestore().generate_msgdef(type_name, ros_version=2)
+    qos = topic.get("offered_qos_profiles") or []
+    qos_yaml = qos if isinstance(qos, str) else yaml.safe_dump(qos, sort_keys=False)
+    metadata = {"offered_qos_profiles": qos_yaml}
+    thash = topic.get("type_description_hash") or type_hash(type_name)
+    if thash:
+        metadata["topic_type_hash"] = thash
+    schema = Schema(id=cid, name=type_name, encoding="ros2msg", data=msgdef.encode())
+    channel = Channel(
+        id=cid, topic=str(topic["name"]), message_encoding="cdr", schema_id=cid, metadata=metadata
+    )
+    return {"topic": channel.topic, "schema": schema, "channel": channel}

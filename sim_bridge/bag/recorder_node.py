@@ -105,7 +105,7 @@ def default_bag_dir(bags_dir: str | Path = 'bags', prefix: str = 'rollout') -> P
 
 def _stamp_reader(type_name: str):
     """A function CDR bytes -> the ns of the leading header.stamp / Time, or None."""
-    from laser_ros import msgs  # noqa: PLC0415
+    from laser_ros import msgs
 
     try:
         first = msgs.get_spec(type_name).fields[0][1].base
@@ -153,7 +153,7 @@ def parse_topics(entries: list[str]) -> dict[str, tuple[str, str, str, int]]:
 
 class Recorder:
     def __init__(self, node: Any, params: dict[str, Any]) -> None:
-        from sim_bridge.bag.writer import BagWriter  # noqa: PLC0415
+        from sim_bridge.bag.writer import BagWriter
 
         self.node = node
         self.log = node.get_logger()

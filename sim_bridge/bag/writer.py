@@ -75,8 +75,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import yaml
-from mcap.writer import CompressionType, Writer
 
+from sim_bridge.bag.mcap_chunks import SelfContainedChunkWriter
 from sim_bridge.bag.format import (
     MCAP_PROFILE,
     ROS_DISTRO,
@@ -272,13 +272,7 @@ class _Topic:
     count: int = 0
 
 
-_COMPRESSION = {
-    None: CompressionType.NONE,
-    "": CompressionType.NONE,
-    "none": CompressionType.NONE,
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-}
+_COMPRESSION = (None, "", "none", "zstd", "lz4")
 
 
 class BagWriter:
@@ -318,12 +312,12 @@ class BagWriter:
 
         self._lock = threading.RLock()
         self._file = _UnbufferedFile(self.mcap_path)
-        # chunk_size is enforced here (exactly), not by mcap's Writer: it never closes a chunk
-        # on its own, so this class always knows what is still in memory.
-        self._mw = Writer(
+        # chunk_size is enforced here (exactly): the chunk writer never closes a chunk on its
+        # own, so this class always knows what is still in memory. Each chunk carries the
+        # definitions of its channels: a damaged chunk costs its own messages alone.
+        self._mw = SelfContainedChunkWriter(
             self._file,  # type: ignore[arg-type]
-            chunk_size=1 << 62,
-            compression=_COMPRESSION[compression],
+            compression=self.compression,
         )
         self._mw.start(profile=MCAP_PROFILE, library="laser-ros sim_bridge.bag")
         self._topics: dict[str, _Topic] = {}
@@ -448,9 +442,8 @@ class BagWriter:
             + len(message_encoding)
             + sum(8 + len(k) + len(v) for k, v in metadata.items())
         )
-        # the records go into the open chunk now and into the summary at close
+        # the records go into each chunk that carries the channel, and into the summary
         self._summary_bytes += n
-        self._open_meta += n
         return self._mw.register_channel(topic, message_encoding, sid, dict(metadata))
 
     def _register(self, topic: str, type_name: str, cid: int, qos: str, thash: str) -> None:
@@ -504,10 +497,11 @@ class BagWriter:
                 cid = t.channel_id
                 log_time_ns = int(log_time_ns)
                 data = bytes(cdr_bytes)
+                meta = self._mw.definition_bytes(cid)  # the channel's records, once per chunk
                 if self._file.can_reserve:
                     try:  # the disk space of this message, its chunk and a close, or refuse it
                         self._file.reserve(
-                            self._reserve_needed(31 + len(data)), slack=self.chunk_size
+                            self._reserve_needed(31 + len(data) + meta), slack=self.chunk_size
                         )
                     except OSError as e:
                         self.dropped += 1
@@ -533,6 +527,7 @@ class BagWriter:
                     self._open_since = now
                 self._open_msgs += 1
                 self._open_bytes += 31 + len(data)  # message record size in the chunk
+                self._open_meta += meta
                 if (
                     self._open_bytes >= self.chunk_size
                     or self._open_msgs >= self.flush_every_n

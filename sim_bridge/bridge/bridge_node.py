@@ -105,6 +105,7 @@ STATUS_NAME = 'sim_bridge_node'
 EXIT_STARTUP = 2
 EXIT_TIMEOUTS = 3
 EXIT_SIMULATION = 4
+EXIT_MIXED_SOURCES = 5  # a second policy node answered, or another bridge shares our topics
 # answered / timed-out observation stamps remembered to tell a duplicate answer from a late one
 STAMP_MEMORY = 256
 
@@ -209,7 +210,7 @@ def camera_config(params: dict[str, Any]) -> Any:
     """The CameraConfig of ``camera:=true`` (ValueError: one line), or None."""
     if not params['camera']:
         return None
-    from sim_bridge.bridge.camera import CameraConfig  # noqa: PLC0415
+    from sim_bridge.bridge.camera import CameraConfig
 
     return CameraConfig(
         width=int(params['camera_width']),
@@ -258,7 +259,10 @@ class BridgeNode:
         self.bridge_id = f'{node.fully_qualified_name} pid {os.getpid()} {uuid.uuid4().hex[:8]}'
         self.other_bridges: dict[str, float] = {}
         self.chunk_publishers = 0
+        self.observation_publishers = 0
         self.source_problems: dict[str, str] = {}
+        # kinds of evidence that stick: the run mixed sources, whatever the graph says later
+        self.source_evidence: dict[str, str] = {}
         self.rejected = 0
         self.rejected_kinds: dict[str, int] = {}
         self.last_reject_reason = ''
@@ -580,7 +584,7 @@ class BridgeNode:
     # ---------------------------------------------------------------- chunks
     def validate_chunk(self, msg: Any) -> list[np.ndarray]:
         """The chunk's actions, or ChunkRejected(kind, one-line reason)."""
-        from sim_bridge.bridge.simulation import ActionRejected  # noqa: PLC0415
+        from sim_bridge.bridge.simulation import ActionRejected
 
         pts = msg.points
         n = len(pts)
@@ -648,9 +652,13 @@ class BridgeNode:
             return
         if stamp in self.timed_out:
             self.late += 1
+        waiting = (
+            f'waiting for {self.cur_stamp} ns'
+            if self.cur_stamp >= 0
+            else 'no observation waiting for a chunk'
+        )
         self.log.warning(
-            f'dropped a stale action chunk (stamp {stamp} ns, frame {frame!r}; '
-            f'waiting for {self.cur_stamp} ns)',
+            f'dropped a stale action chunk (stamp {stamp} ns, frame {frame!r}; {waiting})',
             throttle_duration_sec=1.0,
         )
 
@@ -660,6 +668,8 @@ class BridgeNode:
         second answer, another bridge) sticks; the graph count's lasts while the count does."""
         text = one_line(text)
         self.source_problems[kind] = text
+        if kind in ('duplicates', 'other_bridges'):
+            self.source_evidence[kind] = text
         self.log.error(f'mixed sources: {text}', throttle_duration_sec=5.0)
 
     @property
@@ -680,6 +690,20 @@ class BridgeNode:
         elif n <= 1:
             self.source_problems.pop('graph', None)
         self.chunk_publishers = n
+        # a second bridge on our observation topic shows in the graph before its status does
+        m = self.obs_pub.get_publisher_count()
+        if m is None:
+            return
+        if m > 1 and m != self.observation_publishers:
+            self.report_source(
+                'observation_graph',
+                f'{m} publishers of {self.obs_pub.topic_name}: another node (a second '
+                'sim_bridge_node?) publishes observations on this bridge\'s topic; the policy '
+                'answers both, their stamps collide and the runs mix',
+            )
+        elif m <= 1:
+            self.source_problems.pop('observation_graph', None)
+        self.observation_publishers = m
 
     def reject(self, e: 'ChunkRejected') -> None:
         """Count and log a bad chunk (Simulation.reject: the episode's rejected_actions)."""
@@ -914,6 +938,13 @@ class BridgeNode:
     def finish(self) -> None:
         self.state = 'done'
         self.cur_stamp = -1
+        if self.source_evidence and self.exit_code == 0:
+            # the throttled ERROR lines showed the first count; this one is the run's last word
+            self.exit_code = EXIT_MIXED_SOURCES
+            self.log.error(
+                'mixed sources: the run is not one rollout (exit status '
+                f'{EXIT_MIXED_SOURCES}): ' + '; '.join(self.source_evidence.values())
+            )
         self.publish_diagnostics()
         deadline = time.monotonic() + 5.0
         cam = [self.camera_pub] if self.camera_pub is not None else []
@@ -1004,8 +1035,8 @@ def check_topics(params: dict[str, Any]) -> None:
 def make_simulation(params: dict[str, Any]) -> Any:
     """The Simulation of ``params`` (MuJoCo imported here); an env that cannot be made: exit 2
     with one line naming it (RenderError: off-screen GL does not work here)."""
-    from sim_bridge.bridge.camera import RenderError  # noqa: PLC0415
-    from sim_bridge.bridge.simulation import Simulation  # noqa: PLC0415
+    from sim_bridge.bridge.camera import RenderError
+    from sim_bridge.bridge.simulation import Simulation
 
     try:
         return Simulation(
@@ -1045,9 +1076,8 @@ def main(argv: list[str] | None = None) -> int:
         except (SystemExit, KeyboardInterrupt):
             raise
         except Exception as e:  # noqa: BLE001  (a topic name rmw refuses: one line)
-            raise SystemExit(
-                f'error: cannot set up the bridge\'s topics: {one_line(f"{type(e).__name__}: {e}")}'
-            ) from None
+            why = e if isinstance(e, ValueError) else f'{type(e).__name__}: {e}'  # a bad name
+            raise SystemExit(f"error: cannot set up the bridge's topics: {one_line(why)}") from None
         node.get_logger().info(
             f'{sim.env_name}: observations of {sim.obs_dim}, actions of '
             f'{sim.action_dim}, dt {sim.dt:g} s; publishing '

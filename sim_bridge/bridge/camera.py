@@ -95,7 +95,7 @@ class Frame:
 
 def encode(rgb: np.ndarray, fmt: str = 'jpeg', quality: int = 85) -> bytes:
     """An ``(H, W, 3)`` uint8 image as JPEG or PNG bytes (Pillow)."""
-    from PIL import Image  # noqa: PLC0415
+    from PIL import Image
 
     pil_fmt = FORMATS[fmt][0]
     buf = io.BytesIO()
@@ -112,7 +112,7 @@ def probe_gl(width: int, height: int) -> None:
     platform (``MUJOCO_GL``) cannot render off-screen here. The simulation's own model is not
     touched."""
     try:
-        import mujoco  # noqa: PLC0415
+        import mujoco
 
         xml = (
             f'<mujoco><visual><global offwidth="{int(width)}" offheight="{int(height)}"/>'
@@ -134,10 +134,10 @@ def make_camera_env(env_name: str, cfg: CameraConfig) -> Any:
     """The OGBench single-task env ``env_name`` set up to render ``cfg.width`` x
     ``cfg.height`` RGB frames (as ``laser_train.evaluate.make_eval_env``, plus the render
     arguments OGBench passes through to its MuJoCo env)."""
-    import warnings  # noqa: PLC0415
+    import warnings
 
     try:
-        import ogbench  # noqa: PLC0415  (imports mujoco, which reads MUJOCO_GL)
+        import ogbench  # imports mujoco, which reads MUJOCO_GL
     except RuntimeError as e:
         if 'MUJOCO_GL' in str(e):
             raise RenderError(render_hint(e)) from None

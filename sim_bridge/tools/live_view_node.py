@@ -85,7 +85,7 @@ PARAMETERS: dict[str, tuple[Any, ...]] = {
 def import_foxglove() -> Any:
     """The foxglove-sdk module, or SystemExit (one line) when it is not installed."""
     try:
-        import foxglove  # noqa: PLC0415
+        import foxglove
     except ImportError as e:
         raise SystemExit(
             f'error: laser_live_view needs the foxglove-sdk package '

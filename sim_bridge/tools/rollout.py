@@ -79,7 +79,7 @@ def loopback_env(
     ``CYCLONEDDS_URI`` = laser_ros.comm's loopback-only configuration (127.0.0.1, no
     multicast), ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` for rclpy nodes, unbuffered output,
     one OpenMP thread. Shared by laser-rollout, the tests and the benchmark."""
-    from laser_ros.comm.dds_backend import loopback_config_xml  # noqa: PLC0415
+    from laser_ros.comm.dds_backend import loopback_config_xml
 
     env = dict(os.environ if base is None else base)
     env['ROS_DOMAIN_ID'] = str(private_domain_id() if domain_id is None else int(domain_id))
@@ -188,7 +188,7 @@ def robot_remaps(namespace: str) -> list[str]:
     under ``namespace``: the node itself (``__ns``) and every per-robot topic of docs/topics.md
     (observation, action chunk, steps, effector, episodes, clock, camera), by remapping; only
     ``/diagnostics`` stays shared. N bridges started with these run side by side."""
-    from laser_ros import topics  # noqa: PLC0415
+    from laser_ros import topics
 
     ns = '/' + namespace.strip('/')
     args = ['-r', f'__ns:={ns}']
@@ -256,7 +256,7 @@ def bridge_params(
 
 def read_policy_spec(checkpoint: str | Path) -> dict[str, Any] | None:
     """The policy.json spec of a checkpoint (anything load_policy accepts), or None."""
-    from laser_train.policy import POLICY_SPEC, resolve_policy_dir  # noqa: PLC0415
+    from laser_train.policy import POLICY_SPEC, resolve_policy_dir
 
     try:
         return json.loads((resolve_policy_dir(checkpoint) / POLICY_SPEC).read_text()).get('spec')
@@ -519,12 +519,12 @@ def _check_optional_features(ap: argparse.ArgumentParser, a: argparse.Namespace)
     if a.foxglove is not None:
         if not 0 <= a.foxglove <= 65535:
             ap.error(f'--foxglove: {a.foxglove} is not a TCP port (0..65535)')
-        import importlib.util  # noqa: PLC0415
+        import importlib.util
 
         if importlib.util.find_spec('foxglove') is None:
             ap.error("--foxglove needs the foxglove-sdk package: pip install 'laser-ros[foxglove]'")
     if a.camera:
-        from sim_bridge.bridge.camera import CameraConfig  # noqa: PLC0415
+        from sim_bridge.bridge.camera import CameraConfig
 
         try:
             CameraConfig(width=a.camera_width, height=a.camera_height, fps=a.camera_fps)
@@ -535,7 +535,7 @@ def _check_optional_features(ap: argparse.ArgumentParser, a: argparse.Namespace)
 def check_numbers(ap: argparse.ArgumentParser, a: argparse.Namespace) -> None:
     """Refuse (argparse error, exit 2, before any process starts) what the bridge would refuse
     or what could never end: a negative seed, NaN or negative times, a zero action timeout."""
-    import math  # noqa: PLC0415
+    import math
 
     if a.episodes < 1:
         ap.error('--episodes must be >= 1')
@@ -594,6 +594,15 @@ def plan(
     return cmds
 
 
+# sim_bridge.bridge.bridge_node's exit statuses, as the failure line names them
+_BRIDGE_EXITS = {
+    2: ' (start-up failed)',
+    3: ' (too many action timeouts)',
+    4: ' (the simulation failed)',
+    5: ' (mixed sources: a second policy node or bridge on its topics, not one rollout)',
+}
+
+
 def _supervise(
     run: Rollout,
     cmds: dict[str, list[str]],
@@ -611,7 +620,7 @@ def _supervise(
     if how == 'exited':
         brc = run.children['bridge'].poll()
         if brc != 0:
-            run.report_failure('bridge', f'exited with status {brc}')
+            run.report_failure('bridge', f'exited with status {brc}{_BRIDGE_EXITS.get(brc, "")}')
             rc = 1
         rcs = run.stop(others)
         for n, r in rcs.items():
@@ -675,12 +684,12 @@ def main(argv: list[str] | None = None) -> int:
             )
         return 2
     env_name = a.env or spec.get('env') or DEFAULT_ENV
-    from laser_train.policy import env_mismatch  # noqa: PLC0415
+    from laser_train.policy import env_mismatch
 
     mismatch = env_mismatch(spec.get('env', ''), env_name)
     if mismatch:  # the bridge refuses other sizes; the same sizes run, but on another task
         print(f'laser-rollout: warning: {mismatch}', file=sys.stderr)
-    from sim_bridge.bag.recorder_node import default_bag_dir  # noqa: PLC0415
+    from sim_bridge.bag.recorder_node import default_bag_dir
 
     bag = Path(a.out) if a.out else default_bag_dir('bags')
     if bag.exists() and any(bag.glob('*.mcap')):
@@ -720,7 +729,7 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(s, h)
     _say_summary(run)
     if a.analyze and run.bag and rc == 0:
-        from sim_bridge.analysis.cli import main as analyze  # noqa: PLC0415
+        from sim_bridge.analysis.cli import main as analyze
 
         run.say('rollout', f'laser-analyze {run.bag}')
         sys.stdout.flush()

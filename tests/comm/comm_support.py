@@ -111,7 +111,7 @@ class Proc:
             target=self._pump, args=(self.p.stderr, self.err, False), daemon=True
         ).start()
 
-    def _pump(self, stream, sink: list[str], to_queue: bool) -> None:  # noqa: ANN001
+    def _pump(self, stream, sink: list[str], to_queue: bool) -> None:
         for line in stream:
             line = line.rstrip('\n')
             sink.append(line)

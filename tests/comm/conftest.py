@@ -7,7 +7,7 @@ from comm_support import PEER, Proc, require_rclpy
 
 
 @pytest.fixture(params=['dds', 'rclpy'])
-def backend(request) -> str:  # noqa: ANN001
+def backend(request) -> str:
     """Run a test on each backend; 'rclpy' is skipped (with the reason) where it cannot run."""
     if request.param == 'rclpy':
         require_rclpy()
@@ -30,7 +30,7 @@ def spawn():
 
 
 @pytest.fixture
-def peer(spawn):  # noqa: ANN001
+def peer(spawn):
     """peer(mode, *args, backend='dds') -> Proc running tests/comm/peer.py."""
 
     def make(mode: str, *args: str, backend: str = 'dds', env: dict | None = None) -> Proc:
@@ -39,7 +39,7 @@ def peer(spawn):  # noqa: ANN001
     return make
 
 
-def pytest_collection_modifyitems(config, items):  # noqa: ANN001
+def pytest_collection_modifyitems(config, items):
     """Multi-process transport tests on rclpy get one rerun: Fast DDS discovery between freshly
     started processes stalls now and then on this machine (about 1 run in 20 of one such test,
     e.g. a reader that never matched within the test's budget). A second failure fails the run; a

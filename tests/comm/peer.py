@@ -18,7 +18,7 @@ import time
 
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), '..', '..')))
 
-from laser_ros.comm import (  # noqa: E402
+from laser_ros.comm import (
     KEEP_ALL,
     QoSProfile,
     create_node,
@@ -40,7 +40,7 @@ def qos_of(a: argparse.Namespace) -> QoSProfile:
     )
 
 
-def make_msg(type_name: str, i: int, text: str | None = None):  # noqa: ANN201
+def make_msg(type_name: str, i: int, text: str | None = None):
     cls = msg_type(type_name)
     if type_name.endswith('/String'):
         return cls(data=text if text is not None else str(i))
@@ -56,7 +56,7 @@ def make_msg(type_name: str, i: int, text: str | None = None):  # noqa: ANN201
     raise ValueError(type_name)
 
 
-def value_of(msg) -> object:  # noqa: ANN001
+def value_of(msg) -> object:
     if hasattr(msg, 'position'):  # JointState: check every field made the trip
         assert list(msg.name) == ['a', 'b', 'c'] and list(msg.effort) == [2.0]
         assert msg.header.frame_id == f'0:{msg.header.stamp.sec}'
@@ -70,7 +70,7 @@ def value_of(msg) -> object:  # noqa: ANN001
         return float(d)
 
 
-def hook(node) -> None:  # noqa: ANN001
+def hook(node) -> None:
     node.on_shutdown(lambda: say('CLEANUP'))
 
 
@@ -91,7 +91,7 @@ def mode_sub(a: argparse.Namespace) -> None:
     hook(node)
     got: list[object] = []
 
-    def on_msg(msg) -> None:  # noqa: ANN001
+    def on_msg(msg) -> None:
         v = value_of(msg)
         got.append(v)
         say('MSG', json.dumps(v))
@@ -100,7 +100,7 @@ def mode_sub(a: argparse.Namespace) -> None:
         if (a.count and len(got) >= a.count) or (a.until is not None and v == a.until):
             node.request_shutdown()
 
-    def on_raw(data: bytes, info) -> None:  # noqa: ANN001
+    def on_raw(data: bytes, info) -> None:
         got.append(len(data))
         say(
             'RAW',

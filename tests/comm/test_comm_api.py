@@ -24,7 +24,7 @@ from laser_ros.comm import (
     offered_qos_profiles_yaml,
     parse_ros_args,
 )
-from laser_ros.comm.names import NameError_, RemapRule, expand_topic_name, remap_topic
+from laser_ros.comm.names import InvalidRosName, RemapRule, expand_topic_name, remap_topic
 
 # ---------------------------------------------------------------------------- names (rcl)
 
@@ -47,7 +47,7 @@ def test_expand_topic_name(topic, ns, expected):
 
 @pytest.mark.parametrize('bad', ['', '1abc', 'a//b', 'a b', '/a/', 'a-b'])
 def test_invalid_topic_names(bad):
-    with pytest.raises(NameError_):
+    with pytest.raises(InvalidRosName):
         expand_topic_name(bad, 'talker', '/')
 
 

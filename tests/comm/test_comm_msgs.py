@@ -92,7 +92,7 @@ _INT_RANGE = {
 }
 
 
-def _scalar(ft: FieldType, rng: random.Random):  # noqa: ANN202
+def _scalar(ft: FieldType, rng: random.Random):
     if ft.is_string:
         n = rng.randint(0, min(ft.string_bound or 9, 9))
         return ''.join(rng.choice('abcé_xyz09') for _ in range(n))
@@ -107,7 +107,7 @@ def _scalar(ft: FieldType, rng: random.Random):  # noqa: ANN202
     return rng.randint(lo, hi)
 
 
-def sample(type_name: str, rng: random.Random, depth: int = 0):  # noqa: ANN201
+def sample(type_name: str, rng: random.Random, depth: int = 0):
     """A populated instance of our class (sequences of varied length, incl. empty; numeric
     arrays given as lists, which the class converts)."""
     cls = get_class(type_name)
@@ -125,7 +125,7 @@ def sample(type_name: str, rng: random.Random, depth: int = 0):  # noqa: ANN201
     return cls(**kw)
 
 
-def to_rosbags(msg, type_name: str):  # noqa: ANN001, ANN201
+def to_rosbags(msg, type_name: str):
     """The same message as an object of rosbags' own (Jazzy) class."""
     cls = TS.types[type_name]
     kw = {}
@@ -142,7 +142,7 @@ def to_rosbags(msg, type_name: str):  # noqa: ANN001, ANN201
     return cls(**kw)
 
 
-def to_idl(msg, type_name: str):  # noqa: ANN001, ANN201
+def to_idl(msg, type_name: str):
     from laser_ros.comm._dds_types import idl_type
 
     kw = {}
@@ -215,7 +215,7 @@ def test_hashes_cover_every_type_and_the_schema_text_lists_dependencies():
     assert msgs.msgdef('diagnostic_msgs/msg/DiagnosticStatus').startswith('byte OK=0\n')
 
 
-def _build_with(monkeypatch, name: str, text: str):  # noqa: ANN001, ANN202
+def _build_with(monkeypatch, name: str, text: str):
     from laser_ros.msgs import _store
 
     with monkeypatch.context() as mp:

@@ -80,7 +80,7 @@ def run_on_backend(
 
 def main() -> int:
     module, function, args = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
-    import importlib  # noqa: PLC0415
+    import importlib
 
     fn = getattr(importlib.import_module(module), function)
     print('RESULT ' + json.dumps(fn(**args)), flush=True)

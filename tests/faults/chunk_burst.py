@@ -15,8 +15,8 @@ import sys
 
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), '..', '..')))
 
-from laser_ros import topics  # noqa: E402
-from laser_ros.comm import create_node, msg_type  # noqa: E402
+from laser_ros import topics
+from laser_ros.comm import create_node, msg_type
 
 
 def main() -> None:

@@ -81,7 +81,13 @@ def test_zero_and_repeated_observation_stamps_are_counted(tmp_path, enc, capsys)
     assert analyze_main([str(tmp_path / "run"), "--json"]) == 0  # one source: not an error
     cap = capsys.readouterr()
     r = json.loads(cap.out)["bags"][0]
-    assert r["sources"]["observation_stamps"] == {"zero": 1, "repeated": 1, "conflicting": 0}
+    # read in log-time order: 0, 10**15 twice, then the rollout's (later) stamps
+    assert r["sources"]["observation_stamps"] == {
+        "zero": 1,
+        "repeated": 1,
+        "conflicting": 0,
+        "backwards": 0,
+    }
     assert "1 observation(s) stamped 0" in cap.err
     assert "1 observation stamp(s) repeated" in cap.err
     assert not r["mixed_sources"]
@@ -91,8 +97,48 @@ def test_a_clean_rollout_has_no_stamp_findings(tmp_path, enc, capsys):
     write_rollout_bag(tmp_path / "run", EPISODES, encoder=enc)
     assert analyze_main([str(tmp_path / "run"), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)["bags"][0]
-    assert r["sources"]["observation_stamps"] == {"zero": 0, "repeated": 0, "conflicting": 0}
+    assert r["sources"]["observation_stamps"] == {
+        "zero": 0,
+        "repeated": 0,
+        "conflicting": 0,
+        "backwards": 0,
+    }
+    assert r["latency"]["answered_before_asked"] == 0
     assert r["sources"]["steps_repeated"] == 0 and not r["mixed_sources"]
+
+
+def test_observation_stamps_that_go_back_are_counted(tmp_path, enc, capsys):
+    w = BagWriter(tmp_path / "run")
+    write_rollout_bag(tmp_path / "run", EPISODES, encoder=enc, writer=w)
+    for k, stamp in enumerate((19 * 10**17, 18 * 10**17, 20 * 10**17, 1)):  # two go back
+        w.write("/laser/observation", enc.observation(stamp, "b", np.zeros(6)), 4 * 10**18 + k)
+    w.close()
+    assert analyze_main([str(tmp_path / "run"), "--json"]) == 0
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)["bags"][0]
+    assert r["sources"]["observation_stamps"]["backwards"] == 2
+    assert "2 observation stamp(s) earlier than the observation before" in cap.err
+
+
+def test_a_chunk_recorded_before_its_observation_is_no_latency(tmp_path, enc, capsys):
+    """A sender that stamps ahead (a stamp "from the future"): its chunk is recorded before the
+    observation it names. That was a negative latency in the report, without a word."""
+    w = BagWriter(tmp_path / "run")
+    write_rollout_bag(tmp_path / "run", EPISODES, encoder=enc, writer=w)
+    stamp = 2 * 10**18
+    w.write(
+        "/laser/action_chunk",
+        enc.action_chunk(stamp, "f", np.zeros((5, 5)), 50_000_000),
+        3 * 10**18,
+    )
+    w.write("/laser/observation", enc.observation(stamp, "f", np.zeros(6)), 3 * 10**18 + 10**6)
+    w.close()
+    assert analyze_main([str(tmp_path / "run"), "--json"]) == 0
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)["bags"][0]
+    assert r["latency"]["answered_before_asked"] == 1
+    assert r["latency"]["observation_to_action_ms"]["min"] >= 0
+    assert "1 action chunk(s) recorded before the observation" in cap.err
 
 
 def test_two_bridges_on_the_same_topics_are_refused(tmp_path, enc, capsys):
@@ -120,9 +166,10 @@ def test_two_bridges_on_the_same_topics_are_refused(tmp_path, enc, capsys):
     assert "MIXED SOURCES" in cap.err
 
 
-def _with_second_policy(src: Path, dst: Path, enc) -> int:
+def _with_second_policy(src: Path, dst: Path, enc, same_seed: bool = False) -> int:
     """A copy of ``src`` in which every action chunk is answered twice: by the policy that
-    wrote it and by a second one (negated points, same stamp): two policy nodes."""
+    wrote it and by a second one (negated points, same stamp; ``same_seed``: the same points):
+    two policy nodes."""
     ts = enc.ts
     n = 0
     with BagWriter(dst) as w, open(next(src.glob("*.mcap")), "rb") as f:
@@ -131,11 +178,42 @@ def _with_second_policy(src: Path, dst: Path, enc) -> int:
             w.write(channel.topic, msg.data, msg.log_time)
             if channel.topic == "/laser/action_chunk":
                 m = ts.deserialize_cdr(msg.data, schema.name)
-                for p in m.points:
-                    p.positions = -p.positions
+                if not same_seed:
+                    for p in m.points:
+                        p.positions = -p.positions
                 w.write(channel.topic, enc.ser(m), msg.log_time + 1)
                 n += 1
     return n
+
+
+def test_two_policy_nodes_of_one_seed_are_refused(tmp_path, enc, capsys):
+    """Their answers are equal, but two answers to one observation are two sources: the
+    analysis used to pass the bag with "action chunk(s) recorded twice"."""
+    write_rollout_bag(tmp_path / "one", EPISODES, encoder=enc)
+    n = _with_second_policy(tmp_path / "one", tmp_path / "two", enc, same_seed=True)
+    assert analyze_main([str(tmp_path / "two"), "--json"]) == 3
+    cap = capsys.readouterr()
+    r = json.loads(cap.out)["bags"][0]
+    assert r["sources"]["action_chunk_stamps"] == {"repeated": n, "conflicting": 0}
+    assert any(f"{n} observation(s) answered twice" in m for m in r["mixed_sources"])
+
+
+def test_a_bridge_that_reported_mixed_sources_fails_the_analysis(tmp_path, enc, capsys):
+    w = BagWriter(tmp_path / "run")
+    write_rollout_bag(tmp_path / "run", EPISODES, encoder=enc, writer=w)
+    problem = "another sim_bridge_node (/b pid 7) publishes observations on /laser/observation"
+    w.write(
+        "/diagnostics",
+        enc.diag(
+            10**12,
+            [(2, "sim_bridge_node", "MIXED", {"bridge_id": "/a pid 1", "source_problem": problem})],
+        ),
+        10**12,
+    )
+    w.close()
+    assert analyze_main([str(tmp_path / "run"), "--json"]) == 3
+    r = json.loads(capsys.readouterr().out)["bags"][0]
+    assert any("/a pid 1 reported mixed sources" in m and problem in m for m in r["mixed_sources"])
 
 
 def test_two_policy_nodes_on_the_same_topics_are_refused(tmp_path, enc, capsys):

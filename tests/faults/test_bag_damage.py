@@ -155,3 +155,78 @@ def test_damaged_summary_falls_back_to_scanning(pristine, tmp_path):
     info = bag_info(dst)
     assert info["message_count"] == sum(c["messages"] for c in layout)
     assert info["index"] == ["summary CRC mismatch"] and not info["damaged_chunks"]
+
+
+@pytest.mark.parametrize("where", ["content", "length"])
+def test_a_killed_bag_whose_first_chunk_is_damaged_loses_that_chunk_alone(
+    pristine, tmp_path, where
+):
+    """Cut as a SIGKILL leaves it (no summary, no index) and one byte flipped in the first
+    chunk, the one that used to carry every schema and channel record: recover kept 11 of 1,764
+    messages. Each chunk now carries the definitions of its channels."""
+    _src, layout = pristine
+    bag = _damaged_copy(pristine, tmp_path, 1, where, summary=False)
+    kept = sum(c["messages"] for c in layout) - layout[0]["messages"]
+    info = bag_info(bag)
+    rep = recover(bag, tmp_path / "fixed")
+    assert rep.total == kept == info["message_count"]  # info promises what recover does
+    assert not rep.orphans and info["lost_messages"] == 0
+    assert bag_info(tmp_path / "fixed")["message_count"] == kept
+
+
+def _old_style_copy(pristine, dst: Path) -> list[int]:
+    """The pristine bag rewritten the way bags were written before (mcap's own Writer: every
+    schema and channel record in the first chunk only), chunk for chunk, with its metadata.yaml;
+    returns the messages per chunk."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    src, _layout = pristine
+    shutil.copytree(src, dst)
+    mcap = dst / "run_0.mcap"
+    with open(src / "run_0.mcap", "rb") as f:
+        msgs = list(make_reader(f).iter_messages(log_time_order=False))
+    per_chunk = []
+    with open(mcap, "wb") as out:
+        w = Writer(out, chunk_size=1 << 40, compression=CompressionType.NONE)
+        w.start(profile="ros2", library="old")
+        ids: dict[str, int] = {}
+        for schema, channel, _m in msgs:  # all definitions first: they land in chunk 1
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(
+                    channel.topic, channel.message_encoding, sid, channel.metadata
+                )
+        for k, (_s, channel, m) in enumerate(msgs):
+            w.add_message(ids[channel.topic], m.log_time, m.data, m.publish_time, m.sequence)
+            if k % 40 == 39:
+                w.flush()
+                per_chunk.append(40)
+        w.flush()
+        if len(msgs) % 40:
+            per_chunk.append(len(msgs) % 40)
+        w.finish()
+    return per_chunk
+
+
+def test_an_old_bag_whose_definitions_are_lost_is_rebuilt_from_metadata_yaml(pristine, tmp_path):
+    """A bag written before each chunk carried its definitions: the first chunk damaged, no
+    summary. The channel ids are mapped back to topics with metadata.yaml and the ROS 2
+    message definitions: at least 90% of the intact chunks' messages come back."""
+    bag = tmp_path / "old"
+    per_chunk = _old_style_copy(pristine, bag)
+    layout = _layout(bag / "run_0.mcap")
+    assert [c["messages"] for c in layout] == per_chunk
+    data = bytearray((bag / "run_0.mcap").read_bytes())
+    data[(layout[0]["start"] + layout[0]["end"]) // 2] ^= 0xFF
+    (bag / "run_0.mcap").write_bytes(bytes(data[: layout[-1]["end"] + 100]))
+    intact = sum(per_chunk) - per_chunk[0]
+    rep = recover(bag, tmp_path / "fixed")
+    assert rep.total >= 0.9 * intact, (rep.total, intact, rep.errors)
+    assert rep.rebuilt and all(t.startswith("/") for t in rep.rebuilt.values())
+    info = bag_info(bag)
+    assert info["message_count"] == rep.total and info["rebuilt_channels"] == rep.rebuilt
+    fixed = bag_info(tmp_path / "fixed")
+    assert fixed["complete"] and fixed["message_count"] == rep.total
+    # the rebuilt channels read back with their topics' types: the analysis finds the episodes
+    assert analyze_main([str(tmp_path / "fixed"), "--json"]) == 0

@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from test_nodes import ENV_NAME, REPO, Harness, not_info  # noqa: E402
+from test_nodes import ENV_NAME, REPO, Harness, not_info
 
 from faults.backend_child import rclpy_usable, run_on_backend
 from sim_bridge.tools import rollout
@@ -258,7 +258,7 @@ def live_timeout_scenario() -> dict[str, Any]:
         100,
     )
 
-    def spin_until(cond, timeout: float) -> bool:  # noqa: ANN001
+    def spin_until(cond, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end and not cond():
             rclpy.spin_once(node, timeout_sec=0.05)
@@ -363,7 +363,7 @@ def reset_episode_scenario() -> dict[str, Any]:
     )
     cli = node.create_client(Trigger, '/sim_bridge_node/reset_episode')
 
-    def spin_until(cond, timeout: float) -> bool:  # noqa: ANN001
+    def spin_until(cond, timeout: float) -> bool:
         end = time.monotonic() + timeout
         while time.monotonic() < end and not cond():
             rclpy.spin_once(node, timeout_sec=0.05)

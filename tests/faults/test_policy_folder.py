@@ -115,3 +115,92 @@ def test_eval_on_another_task_of_the_same_sizes_warns_once(folder, capsys):
     assert rc == 0
     lines = [x for x in err if "trained on" in x]
     assert len(lines) == 1 and TASK2 in lines[0] and TASK1 in lines[0]
+
+
+def _rewrite_weights(folder, change) -> None:
+    """Rewrite policy.safetensors with ``change(tensors)`` applied, re-signed (weights_sha256
+    and SHA256SUMS updated: only the content checks can refuse it)."""
+    import hashlib
+
+    from safetensors.torch import load_file, save_file
+
+    path = folder / "policy.safetensors"
+    tensors = change(load_file(str(path)))
+    save_file(tensors, str(path))
+    doc = json.loads((folder / "policy.json").read_text())
+    doc["weights_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (folder / "policy.json").write_text(json.dumps(doc))
+    write_checksums(folder)
+
+
+@pytest.mark.parametrize("dtype", ["float16", "float64"])
+def test_weights_of_another_float_dtype_load_converted_with_one_line(folder, capsys, dtype):
+    import torch
+
+    want, _ = load_policy(folder)
+    capsys.readouterr()
+    _rewrite_weights(folder, lambda ts: {k: v.to(getattr(torch, dtype)) for k, v in ts.items()})
+    policy, _ = load_policy(folder)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"stored as {dtype}" in err[0] and "converted to float32" in err[0]
+    assert all(p.dtype == torch.float32 for p in policy.parameters())
+    a, b = dict(want.state_dict()), dict(policy.state_dict())
+    tol = 1e-2 if dtype == "float16" else 0.0
+    assert all(torch.allclose(a[k], b[k], atol=tol, rtol=tol) for k in a)
+
+
+def test_integer_weights_are_refused_in_one_line(folder):
+    import torch
+
+    _rewrite_weights(folder, lambda ts: {k: (v * 0).to(torch.int32) for k, v in ts.items()})
+    with pytest.raises(CheckpointError) as e:
+        load_policy(folder)
+    assert "\n" not in str(e.value) and "is int32, the policy format stores float32" in str(e.value)
+
+
+def test_a_tensor_of_the_wrong_shape_is_named_with_both_shapes(folder):
+    import torch
+
+    def widen(ts):
+        name = next(k for k, v in ts.items() if v.dim() == 2)
+        ts[name] = torch.zeros(ts[name].shape[0] + 1, ts[name].shape[1])
+        return ts
+
+    _rewrite_weights(folder, widen)
+    with pytest.raises(CheckpointError) as e:
+        load_policy(folder)
+    msg = str(e.value)
+    assert "\n" not in msg and "has shape [" in msg and "the spec's networks need [" in msg
+    assert "tensor " in msg and ".weight" in msg
+
+
+def test_a_missing_tensor_is_named(folder):
+    _rewrite_weights(folder, lambda ts: dict(list(ts.items())[1:]))
+    with pytest.raises(CheckpointError) as e:
+        load_policy(folder)
+    assert "of the spec's networks is not in the file (1 missing)" in str(e.value)
+
+
+def test_laser_train_prints_no_gymnasium_warnings(folder):
+    """Every laser-train command printed four gymnasium UserWarnings about OGBench's float64
+    bounds, which a user can do nothing about."""
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "laser_train.cli",
+            "eval",
+            "--checkpoint",
+            str(folder),
+            "--episodes",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "UserWarning" not in r.stderr and "precision lowered" not in r.stderr, r.stderr

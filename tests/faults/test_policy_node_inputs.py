@@ -69,3 +69,23 @@ def test_unavailable_device_is_blamed_on_the_device():
     assert r.returncode == 1 and len(lines) == 1, r.stderr[-2000:]
     assert "device 'cuda' is not available" in lines[0], lines[0]
     assert 'safetensors' not in lines[0]
+
+
+def test_help_into_a_pipe_closed_after_one_line_exits_quietly():
+    """``laser_policy_node --help | head -1`` gave a BrokenPipeError traceback about one time in
+    five: the reader closing the pipe is no error."""
+    import subprocess
+    import sys
+
+    for _ in range(5):
+        p = subprocess.Popen(
+            [sys.executable, '-m', 'laser_ros.policy_node', '--help'],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            bufsize=0,
+        )
+        if _ % 2:
+            assert p.stdout.readline()  # one line, as head -1 reads, then the pipe is closed
+        p.stdout.close()  # (even numbers: before the node has written anything)
+        err = p.stderr.read().decode()
+        assert p.wait(60) == 0 and 'Traceback' not in err and 'BrokenPipe' not in err, err

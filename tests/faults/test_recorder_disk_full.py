@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from test_nodes import REPO, Harness, time_msg  # noqa: E402
-from test_pipeline import read_bag  # noqa: E402
+from test_nodes import REPO, Harness, time_msg
+from test_pipeline import read_bag
 
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import RECORDER_MODULE, Child, node_command

@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from test_nodes import REPO, Harness, not_info  # noqa: E402
+from test_nodes import REPO, Harness, not_info
 
 from faults.backend_child import rclpy_usable, run_on_backend
 from faults.test_bridge_inputs import describe_parameters, set_parameter

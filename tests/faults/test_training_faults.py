@@ -140,6 +140,39 @@ def test_nonpositive_steps_or_batch_are_refused(dataset, tmp_path, capsys, bad):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize(
+    "bad,words",
+    [
+        (["--set", "hidden_dims=0"], "'hidden_dims' must be 1 to 32 layer widths"),
+        (["--set", "hidden_dims=-3"], "'hidden_dims' must be 1 to 32 layer widths"),
+        (["--set", "lr=nan"], "'lr' must be finite"),
+        (["--set", "lr=0"], "'lr' must be in (0, 1]"),
+        (["--set", "gamma=1.5"], "'gamma' must be in (0, 1]"),
+        (["--set", "tau=inf"], "'tau' must be finite"),
+        (["--set", "seed=-1"], "'seed' must be in [0, 4294967295]"),
+        (["--steps", "100000000000000000000"], "'steps' must be in [1, 1000000000]"),
+        (["--eval-episodes", "-1"], "'eval_episodes' must be in [0, 1000000]"),
+        (["--set", "sigma0_p=1"], "'sigma0_p' must be in (0, 1)"),
+        (["--set", "iql_expectile=0"], "'iql_expectile' must be in (0, 1)"),
+    ],
+)
+def test_every_bad_config_field_is_one_line_and_creates_nothing(
+    dataset, tmp_path, capsys, bad, words
+):
+    """``hidden_dims=0`` died of a floating-point exception and left config.json behind (the
+    same --out was then refused as holding a run), ``-3`` gave a traceback, ``lr=nan`` left an
+    empty --out, and ``--steps 1e20`` and ``--eval-episodes -1`` were accepted."""
+    args = _args(dataset, tmp_path / "r", 10)
+    if bad[0].startswith("--") and bad[0] != "--set" and bad[0] in args:
+        args[args.index(bad[0]) + 1] = bad[1]
+    else:
+        args += bad
+    assert train_cli(args) == 2
+    err = _error(capsys)
+    assert words in err and "\n" not in err.strip()
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize("victim", ["safetensors", "json"])
 def test_disk_full_while_checkpointing_leaves_the_previous_checkpoint(
     finished_run, dataset, tmp_path, capsys, monkeypatch, victim
@@ -223,3 +256,17 @@ def test_checkpoint_from_before_a_config_field_existed_resumes(
         == 2
     )
     assert "different iql_expectile (checkpoint 0.9, now 0.7)" in _error(capsys)
+
+
+def test_a_new_run_that_fails_before_its_first_checkpoint_leaves_nothing(tmp_path, capsys):
+    """A dataset that cannot be read: the run fails after creating --out; it used to leave the
+    directory (and, failing later, config.json: the same --out was then 'holding a run')."""
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file")
+    (tmp_path / "kept").mkdir()
+    (tmp_path / "kept" / "notes.txt").write_text("mine")
+    for out in (tmp_path / "r", tmp_path / "kept"):
+        assert train_cli(_args(str(bad), out, 10)) != 0
+        capsys.readouterr()
+    assert not (tmp_path / "r").exists()
+    assert [p.name for p in (tmp_path / "kept").iterdir()] == ["notes.txt"]  # not ours: kept

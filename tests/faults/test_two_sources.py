@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from test_nodes import ENV_NAME, FakePolicy, ns  # noqa: E402, F401  (harness: the fixture)
+from test_nodes import ENV_NAME, FakePolicy, ns  # the harness and its fixture
 from test_nodes import harness  # noqa: F401
 
 from sim_bridge.tools.rollout import BRIDGE_MODULE
 
 
-def _bridge(h, **extra):  # noqa: ANN001, ANN202
+def _bridge(h, **extra):
     return h.start(
         'bridge',
         BRIDGE_MODULE,
@@ -37,7 +37,7 @@ def _bridge(h, **extra):  # noqa: ANN001, ANN202
     )
 
 
-def _answer_all(fakes, answered: set, actions) -> None:  # noqa: ANN001
+def _answer_all(fakes, answered: set, actions) -> None:
     """Every fake answers every observation message it has not answered yet."""
     for fake, a in zip(fakes, actions):
         for i, o in enumerate(fake.obs):
@@ -54,7 +54,7 @@ def test_two_policy_nodes_answering_one_bridge_are_reported(harness):  # noqa: F
     answered: set = set()
     actions = (np.zeros((5, 5)), np.full((5, 5), 0.1))
 
-    def mixed():  # noqa: ANN202
+    def mixed():
         _answer_all((first, second), answered, actions)
         d = [x for x in first.diags if x]
         return d and d[-1]['source_problem'] and int(d[-1]['duplicate_chunks']) >= 1 and d[-1]
@@ -81,7 +81,7 @@ def test_two_bridges_on_the_same_topics_are_reported(harness):  # noqa: F811
     fake = FakePolicy(h)
     answered: set = set()
 
-    def both_report():  # noqa: ANN202
+    def both_report():
         _answer_all((fake,), answered, (np.zeros((5, 5)),))
         ids = {}
         for x in fake.diags:
@@ -122,3 +122,33 @@ def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
     assert d['late_chunks'] == '1' and d['stale_chunks'] == '1'
     assert d['action_chunk_publishers'] == '1'
     assert not [ln for ln in bridge.stderr_tail if '[ERROR]' in ln]
+
+
+def test_a_run_answered_twice_ends_with_the_mixed_sources_status(harness):  # noqa: F811
+    """Two policy nodes answering every observation with the same chunk (the same seed): the
+    bridge's run ends with exit status 5, its last ERROR line and SUMMARY give the run's real
+    count of second answers (the throttled lines gave the first), and the rollout names why."""
+    import json
+
+    from sim_bridge.bridge.bridge_node import EXIT_MIXED_SOURCES
+
+    h = harness
+    bridge = _bridge(h, episodes=1)
+    first, second = FakePolicy(h), FakePolicy(h)
+    first.next_obs(0, 60)
+    answered: set = set()
+    same = (np.zeros((5, 5)), np.zeros((5, 5)))
+    h.until(
+        lambda: _answer_all((first, second), answered, same) or bridge.poll() is not None,
+        120,
+        'the bridge to finish its episode',
+    )
+    assert h.wait_exit(bridge, 15) == EXIT_MIXED_SOURCES, h.dump()
+    summary = json.loads(
+        next(ln for ln in bridge.stdout_lines if ln.startswith('SUMMARY '))[len('SUMMARY ') :]
+    )
+    n = summary['duplicate_chunks']
+    assert n >= 10, summary  # 40 observations in the episode, nearly all answered twice
+    last = [ln for ln in bridge.stderr_tail if '[ERROR]' in ln][-1]
+    assert 'not one rollout (exit status 5)' in last and f'{n} observations answered twice' in last
+    assert 'answered twice' in summary['source_problem']
