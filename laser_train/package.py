@@ -306,6 +306,7 @@ def package(
     """Write the policy folder ``out`` from ``run_dir``'s latest checkpoint (or
     ``step``'s); returns ``out``."""
     from .checkpoint import checkpoint_to_resume
+    from .safe_paths import refuse_output_over_source
     from .policy import (
         POLICY_SPEC,
         POLICY_WEIGHTS,
@@ -316,6 +317,7 @@ def package(
     )
 
     run_dir, out = Path(run_dir), Path(out)
+    refuse_output_over_source(run_dir, out, "the run", inside_ok=True)
     ckpt = (
         checkpoint_to_resume(run_dir)
         if step is None

@@ -15,6 +15,7 @@ import contextlib
 import copy
 import csv
 import dataclasses
+import fcntl
 import json
 import math
 import os
@@ -206,6 +207,8 @@ def train(
     step (``dataset_history``)."""
     cfg = cfg.resolved()
     run_dir = Path(cfg.out)
+    if run_dir.is_dir():
+        _refuse_if_training(run_dir)  # before anything else: a second trainer changes nothing
     if resume:
         ckpt = checkpoint_to_resume(
             run_dir
@@ -228,6 +231,7 @@ def train(
             )
     before = set(run_dir.iterdir()) if run_dir.is_dir() else None
     run_dir.mkdir(parents=True, exist_ok=True)
+    lock = _hold_run_lock(run_dir)
 
     threads = cfg.threads or default_threads()
     prev_threads = torch.get_num_threads()
@@ -243,6 +247,37 @@ def train(
         raise
     finally:
         torch.set_num_threads(prev_threads)
+        os.close(lock)
+
+
+RUN_LOCK = ".train.lock"
+
+
+def _hold_run_lock(run_dir: Path) -> int:
+    """An exclusive lock on ``run_dir`` for as long as this process trains it (``flock``: the
+    kernel drops it when the process ends, however it ends). A second trainer of the same run
+    (a ``--resume`` started twice) would interleave its checkpoints and logs with the first's."""
+    fd = os.open(run_dir / RUN_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise FileExistsError(
+            f"{run_dir} is being trained by another process (pid {holder}); wait for it to stop "
+            "(SIGTERM checkpoints it) or choose another --out"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
+
+
+def _refuse_if_training(run_dir: Path) -> None:
+    """FileExistsError when another process holds ``run_dir``'s lock (checked before the
+    lock file is created, so a refused command leaves the directory as it was)."""
+    path = run_dir / RUN_LOCK
+    if path.is_file():
+        os.close(_hold_run_lock(run_dir))
 
 
 def _remove_unstarted_run(run_dir: Path, before: set[Path] | None) -> None:

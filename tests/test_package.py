@@ -136,3 +136,15 @@ def test_a_corrupt_checkpoint_is_refused_and_nothing_is_written(run, tmp_path):
     out = tmp_path / "policies" / "x"
     assert train_cli(["package", str(bad), "--out", str(out)]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no folder, no temporary
+
+
+@pytest.mark.parametrize("where", ["run", "parent"])
+def test_replace_never_replaces_the_run_it_packages(run, capsys, where):
+    """`laser-train package RUN --out RUN --replace` (or the folder of all runs) would have
+    swapped the run, checkpoints and all, for a policy folder."""
+    out = run if where == "run" else run.parent
+    before = sorted(str(p.relative_to(run)) for p in run.rglob("*"))
+    assert train_cli(["package", str(run), "--out", str(out), "--replace"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert len(err) == 1 and "the run it is made from" in err[0], err
+    assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == before

@@ -10,6 +10,7 @@ from typing import Any
 
 from mcap.records import Channel, Message, Schema
 
+from laser_train.safe_paths import refuse_output_over_source
 from sim_bridge.bag.format import type_hash
 from sim_bridge.bag.reader import (
     DamagedChunk,
@@ -137,6 +138,8 @@ def recover(
         base = bag_dir if bag_dir is not None else src.with_suffix("")
         out_dir = base.with_name(base.name + "_recovered")
     out = Path(out_dir)
+    # the source is never changed: not replaced (--overwrite), not written into
+    refuse_output_over_source(bag_dir if bag_dir is not None else src, out, "the bag")
     report = _copy(src, out, files, meta, overwrite, compression, {})
     orphans = report.orphans
     if orphans and meta:

@@ -230,3 +230,23 @@ def test_an_old_bag_whose_definitions_are_lost_is_rebuilt_from_metadata_yaml(pri
     assert fixed["complete"] and fixed["message_count"] == rep.total
     # the rebuilt channels read back with their topics' types: the analysis finds the episodes
     assert analyze_main([str(tmp_path / "fixed"), "--json"]) == 0
+
+
+@pytest.mark.parametrize("where", ["same", "inside", "parent", "file"])
+def test_recover_never_writes_over_or_into_its_source(pristine, tmp_path, capsys, where):
+    """`laser-bag recover run --out run --overwrite` deleted the recording it was asked to save
+    (0 messages recovered, exit 0); an --out inside the bag changed the source."""
+    src, layout = pristine
+    bag = tmp_path / "run"
+    shutil.copytree(src, bag)
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    arg, out = {
+        "same": (bag, bag),
+        "inside": (bag, bag / "fixed"),
+        "parent": (bag, tmp_path),
+        "file": (bag / "run_0.mcap", bag),
+    }[where]
+    assert bag_main(["recover", str(arg), "--out", str(out), "--overwrite"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the bag it is made from" in err[0], err
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before

@@ -270,3 +270,44 @@ def test_a_new_run_that_fails_before_its_first_checkpoint_leaves_nothing(tmp_pat
         capsys.readouterr()
     assert not (tmp_path / "r").exists()
     assert [p.name for p in (tmp_path / "kept").iterdir()] == ["notes.txt"]  # not ours: kept
+
+
+def test_a_run_being_trained_cannot_be_trained_by_a_second_process(dataset, tmp_path, capsys):
+    """`laser-train train --out X --resume` started twice (two nohup lines) trained one run in
+    two processes, their checkpoints and logs interleaved. The first holds a lock on the run for
+    as long as it trains; the second is refused in one line and changes nothing."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run = tmp_path / "r"
+    args = _args(dataset, run, 1_000_000, extra=["--set", "save_every=50"])
+    first = subprocess.Popen(
+        [sys.executable, "-m", "laser_train.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        end = time.monotonic() + 240
+        while not (run / "checkpoints" / "latest").is_file():
+            assert first.poll() is None and time.monotonic() < end, first.stderr.read().decode()
+            time.sleep(0.2)
+        for second in (args + ["--resume"], _args(dataset, run, 10)):
+            before = _snapshot(run)
+            resume = ["train", "--out", str(run), "--resume"]
+            assert train_cli(resume if "--resume" in second else second) == 2
+            err = _error(capsys)
+            assert "is being trained by another process" in err and f"pid {first.pid}" in err
+            after = _snapshot(run)
+            # the first trainer goes on writing; the second added or removed nothing of its own
+            assert set(before) <= set(after) | {k for k in before if "step_" in k}
+        assert first.poll() is None
+    finally:
+        first.send_signal(signal.SIGTERM)
+        first.wait(120)
+    # once the first has stopped, the run resumes as usual (the lock died with its process)
+    step = int((run / "checkpoints" / "latest").read_text().strip().split("_")[-1])
+    assert train_cli(["train", "--out", str(run), "--resume", "--steps", str(step + 20)]) == 0
