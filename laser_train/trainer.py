@@ -331,7 +331,12 @@ def _record_dataset(
 
     path = resolve_dataset_path(cfg.env, cfg.dataset or None)
     sources = merged_sources(path, data_sha)
-    record = {"path": path, "sha256": data_sha, "history": history, "sources": sources}
+    record = {
+        "path": portable_path(path),
+        "sha256": data_sha,
+        "history": history,
+        "sources": sources,
+    }
     (run_dir / "dataset.json").write_text(json.dumps(record, indent=2))
     if sources:
         shares = ", ".join(
@@ -339,6 +344,20 @@ def _record_dataset(
         )
         print(f"[{cfg.agent}] dataset {path}: {shares}", file=sys.stderr, flush=True)
     return sources
+
+
+def portable_path(path: str) -> str:
+    """``path`` relative to the working directory when it lies under it (the repository, for the
+    commands the docs give), else as it is: the files a run writes for people to read and commit
+    (config.json, dataset.json) then hold no machine's absolute paths. The checkpoints keep the
+    path the process used."""
+    if not path or not os.path.isabs(path):
+        return path
+    try:
+        rel = os.path.relpath(path, os.getcwd())
+    except ValueError:
+        return path
+    return path if rel.startswith("..") else rel
 
 
 def _provenance(data_sha: str, history: list, sources: list | None) -> dict[str, Any]:
@@ -584,7 +603,8 @@ def _train(
     env, sampler, agent, start, earlier_s, data_sha, history = _start_run(
         cfg, ckpt, accept_data_change
     )
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_json(), indent=2))
+    shown = {**cfg.to_json(), "dataset": portable_path(cfg.dataset), "out": portable_path(cfg.out)}
+    (run_dir / "config.json").write_text(json.dumps(shown, indent=2))
     sources = _record_dataset(cfg, run_dir, data_sha, history)
     logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
 

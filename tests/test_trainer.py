@@ -491,3 +491,22 @@ def test_critic_ranking_branches_candidates_from_the_policys_states(dataset, tmp
     if r["states_where_returns_differ"]:
         assert -1.0 <= r["spearman_q_vs_return"] <= 1.0
         assert r["miss_of_argmax_q_from_best"] >= 0.0  # the best candidate is at least argmax Q's
+
+
+def test_the_files_a_run_writes_for_people_hold_no_absolute_paths(dataset, tmp_path, monkeypatch):
+    """config.json and dataset.json get committed (kept_runs/): under the working directory they
+    record paths relative to it, not this machine's absolute ones; the checkpoint, which a
+    resume reads, keeps the path the process used."""
+    import shutil
+
+    work = tmp_path / "repo"
+    (work / "data").mkdir(parents=True)
+    shutil.copy(dataset, work / "data" / "d.npz")
+    monkeypatch.chdir(work)
+    run = work / "runs" / "r"
+    assert train_cli(_args(str(work / "data" / "d.npz"), run, 10)) == 0
+    assert json.loads((run / "dataset.json").read_text())["path"] == "data/d.npz"
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["dataset"] == "data/d.npz" and cfg["out"] == "runs/r"
+    assert str(work) not in (run / "config.json").read_text()
+    assert train_cli(["train", "--out", str(run), "--resume", "--steps", "20"]) == 0
