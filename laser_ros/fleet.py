@@ -226,6 +226,7 @@ class FleetPolicyNode(ManagedPolicy):
                     meta.get('observation_range'),
                     refuse=bool(p['refuse_outside_training_range']),
                 )
+                robot.set_action_scale(meta.get('action_scale'))
         except Exception as e:  # noqa: BLE001  (CheckpointError, OSError, an unknown device...)
             return load_error_text(p['checkpoint'], e)
         self.fleet, self.meta, self.spec = fleet, meta, fleet.spec

@@ -80,6 +80,9 @@ class PolicyServer:
         self.range_high: np.ndarray | None = None
         self.refuse_outside_range = False
         self.outside_range = 0  # observations far outside it (answered unless refused)
+        # a policy trained on a robot's own units (laser_train.no_simulator): chunk -> robot units
+        self.action_low: np.ndarray | None = None
+        self.action_high: np.ndarray | None = None
         self.last_outside = ""
         self.last_checked_outside = ""  # the observation just validated, when it was outside
 
@@ -107,6 +110,26 @@ class PolicyServer:
             raise ValueError("observation_range bounds must be finite with low <= high")
         margin = np.maximum(high - low, 1.0)
         self.range_low, self.range_high = low - margin, high + margin
+
+    def set_action_scale(self, scale: Any) -> None:
+        """Answer in the robot's units: ``a = low + (a' + 1) (high - low) / 2`` per dimension for
+        a policy file whose ``action_scale`` says its actions were mapped from the data's
+        ``[low, high]`` into [-1, 1] (None: the policy's own [-1, 1] range). ValueError (one line)
+        for bounds of the wrong size, non-finite or not increasing."""
+        if scale is None:
+            self.action_low = self.action_high = None
+            return
+        try:
+            low = np.asarray(scale["low"], dtype=np.float64).reshape(-1)
+            high = np.asarray(scale["high"], dtype=np.float64).reshape(-1)
+        except (KeyError, TypeError, ValueError):
+            raise ValueError("action_scale must hold lists 'low' and 'high'") from None
+        n = self.spec.action_dim
+        if low.shape != (n,) or high.shape != (n,):
+            raise ValueError(f"action_scale has {low.size}/{high.size} bounds, actions have {n}")
+        if not (np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()):
+            raise ValueError("action_scale bounds must be finite with low < high")
+        self.action_low, self.action_high = low, high
 
     def _reject(self, kind: str, reason: str) -> InputRejected:
         self.rejected[kind] += 1
@@ -159,8 +182,8 @@ class PolicyServer:
         )
 
     def check(self, out: np.ndarray) -> np.ndarray:
-        """A produced chunk ``(h, A)``, returned if finite and in [-1, 1], else InputRejected
-        (bad_action)."""
+        """A produced chunk ``(h, A)``, returned if finite and in [-1, 1] (then in the robot's
+        units where the policy has an ``action_scale``), else InputRejected (bad_action)."""
         # The policy clips, but a deployed node checks again: a non-finite weight path must never
         # reach the robot.
         if not np.isfinite(out).all() or np.abs(out).max() > 1.0:
@@ -173,6 +196,8 @@ class PolicyServer:
             raise self._reject(
                 "bad_action", "policy produced a non-finite or out-of-range action; not published"
             )
+        if self.action_low is not None and self.action_high is not None:  # the robot's units
+            return self.action_low + (out + 1.0) * 0.5 * (self.action_high - self.action_low)
         return out
 
     def record(self, t0: float, projected_fraction: float) -> None:
@@ -606,6 +631,7 @@ def load_policy_server(
     )
     try:
         server.set_observation_range(meta.get("observation_range"), refuse=refuse_outside_range)
+        server.set_action_scale(meta.get("action_scale"))
     except ValueError as e:
         raise CheckpointError(f"{meta['directory']}/{POLICY_SPEC}: {e}") from None
     return server, meta, path

@@ -21,11 +21,36 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
 
 from .config import AGENTS, EXTRACTIONS, PRESETS, VARIANTS, Config, make_config, parse_override
+
+
+def _no_simulator_defaults(args: argparse.Namespace, named: dict) -> None:
+    """No ``--env`` and a dataset that carries its own rewards (a robot's recordings,
+    ``laser-data from-bags`` with a mapping): train with no simulator (``env`` '', nothing to
+    evaluate in; laser_train.no_simulator). ValueError (one line) for a mismatch."""
+    from .data.load import is_simulator_free
+
+    free = bool(args.dataset) and is_simulator_free(os.path.expanduser(args.dataset))
+    if args.env is None and free:
+        named["env"] = ""
+    if named.get("env") == "":
+        if not args.dataset:
+            raise ValueError("with no simulator (--env ''), --dataset names the file to train on")
+        if args.eval_episodes:
+            raise ValueError(
+                "--eval-episodes: a dataset with no simulator has nothing to roll out in; its "
+                "held-out numbers (val_*) are in train_metrics.csv"
+            )
+        named["eval_episodes"] = 0
+    elif free:
+        raise ValueError(
+            f"{args.dataset} has no simulator state (a robot's recordings): leave out --env"
+        )
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -46,6 +71,8 @@ def _train(args: argparse.Namespace) -> int:
         "out": args.out,
     }
     named = {k: v for k, v in named.items() if v is not None}
+    if not args.resume:
+        _no_simulator_defaults(args, named)
     if (
         args.resume
     ):  # the saved config is the base, the command line may extend it; no checkpoint: error

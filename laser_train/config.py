@@ -263,9 +263,17 @@ def choice_defaults(agent: str, variant: str) -> dict[str, str]:
     return {**VARIANT_FIELDS["paper-text"], "chunk_targets": "whole-chunk"}
 
 
+# A dataset with no simulator (``env`` ''): the task-specific settings take cube-single-play's
+# values (chunks of 5, rho 0.5, its Table 3 column), a manipulation task recorded at 20 Hz;
+# ``--set horizon=... rho=...`` (and the baselines' fields) fit them to another robot.
+NO_SIMULATOR_DEFAULTS = "cube-single-play"
+
+
 def table2(env_name: str) -> tuple[int, float]:
     """``(h, rho)`` for an OGBench singletask name such as
-    ``cube-single-play-singletask-task2-v0``."""
+    ``cube-single-play-singletask-task2-v0`` ('' : a dataset with no simulator)."""
+    if env_name == "":
+        return TABLE2[NO_SIMULATOR_DEFAULTS]
     for prefix, value in TABLE2.items():
         if env_name.startswith(prefix):
             return value
@@ -274,6 +282,8 @@ def table2(env_name: str) -> tuple[int, float]:
 
 def table3(env_name: str, key: str) -> float:
     """A Table 3 value (e.g. ``fql_alpha``) for an OGBench singletask env name."""
+    if env_name == "":
+        return TABLE3[NO_SIMULATOR_DEFAULTS][key]
     for prefix, value in TABLE3.items():
         if env_name.startswith(prefix):
             return value[key]

@@ -152,7 +152,8 @@ def _summary_lines(
         else "not recorded (checkpoint older than train_seconds_total)"
     )
     lines = [
-        f"# Policy: {cfg.get('agent', meta.get('agent'))} on {meta.get('env')}",
+        f"# Policy: {cfg.get('agent', meta.get('agent'))} on "
+        f"{meta.get('env') or 'recordings with no simulator'}",
         "",
         f"Step **{step:,}** of the run `{run_dir}` (checkpoint "
         f"`{ckpt.name}`{', the one checkpoints/latest named' if is_latest else ''}), of the "
@@ -174,6 +175,20 @@ def _summary_lines(
         f"{cfg.get('horizon')}, rho = {cfg.get('rho')}, 1/alpha = {cfg.get('inv_alpha')} |",
         f"| dataset | `{cfg.get('dataset') or '(OGBench default path)'}`, sha256 "
         f"`{data_sha or 'not available here (file absent)'}` |",
+        *(
+            [
+                "| simulator | none: trained on recordings alone (no rollouts; the held-out "
+                "`val_*` numbers of train_metrics.csv say how it learned); actions "
+                + (
+                    "mapped from the data's range into [-1, 1] and back by the node "
+                    "(`action_scale` in policy.json) |"
+                    if meta.get("action_scale")
+                    else "in the data's own [-1, 1] |"
+                )
+            ]
+            if meta.get("simulator") is False
+            else []
+        ),
         f"| command (rebuilds this config) | `{train_command(cfg)}`, then `laser-train train --out "
         f"{cfg.get('out')} --resume` for each later sitting (a resume checks that the maths fields "
         "are unchanged) |",

@@ -529,7 +529,7 @@ def _finish(
 
 def _start_run(
     cfg: Config, ckpt: Path | None, accept_data_change: bool
-) -> tuple[Any, ChunkSampler, Any, int, float, str, list[dict[str, Any]]]:
+) -> tuple[Any, ChunkSampler, Any, int, float, str, list[dict[str, Any]], dict | None]:
     """The env, the sampler and the agent of a run, restored from ``ckpt`` when it resumes: returns
     ``(env, sampler, agent, start step, earlier training seconds, dataset sha256, dataset
     history)``."""
@@ -538,14 +538,44 @@ def _start_run(
     data_sha = sha256_file(resolve_dataset_path(cfg.env, cfg.dataset or None))
     spec = read_train_spec(ckpt) if ckpt is not None else None  # verified once, used twice below
     history = _dataset_history(cfg, ckpt, spec, data_sha, accept_data_change)
-    env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
+    free = None
+    if cfg.env == "":  # a robot's own recordings: no simulator (laser_train.no_simulator)
+        env, (train_ds, dt, free) = None, _simulator_free_data(cfg)
+    else:
+        env, train_ds, _ = load_task(cfg.env, dataset_path=cfg.dataset or None)
+        dt = control_dt(env)
     obs_dim, action_dim = train_ds["observations"].shape[1], train_ds["actions"].shape[1]
     sampler = ChunkSampler(
         train_ds, cfg.horizon, cfg.gamma, seed=cfg.seed, targets=cfg.chunk_targets
     )
-    agent = make_agent(cfg, obs_dim, action_dim, control_dt=control_dt(env)).to(cfg.device)
+    agent = make_agent(cfg, obs_dim, action_dim, control_dt=dt).to(cfg.device)
     start, earlier_s = _resume_state(cfg, ckpt, spec, agent, sampler)
-    return env, sampler, agent, start, earlier_s, data_sha, history
+    return env, sampler, agent, start, earlier_s, data_sha, history, free
+
+
+def _simulator_free_data(cfg: Config) -> tuple[dict, float, dict[str, Any]]:
+    """The training set of a dataset with no simulator (its actions in [-1, 1]), its control
+    period, and what the run keeps beside its sampler: the action scale and the validation."""
+    from . import no_simulator
+    from .data.load import load_simulator_free
+
+    path = resolve_dataset_path("", cfg.dataset or None)
+    train_ds, val_ds = load_simulator_free(path)
+    scale = no_simulator.action_scale(train_ds["actions"])
+    free = {
+        "action_scale": scale,
+        "validation": no_simulator.Validation(no_simulator.normalise(val_ds, scale), cfg)
+        if val_ds is not None
+        else no_simulator.Validation(None, cfg),
+    }
+    if scale is not None:
+        print(
+            f"[{cfg.agent}] actions outside [-1, 1]: mapped per dimension from the data's "
+            "range (recorded in the policy file as action_scale)",
+            file=sys.stderr,
+            flush=True,
+        )
+    return no_simulator.normalise(train_ds, scale), no_simulator.control_dt(path), free
 
 
 def _progress_bar(cfg: Config, start: int, show: bool) -> tqdm:
@@ -600,7 +630,7 @@ def _train(
     _announce(cfg, threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    env, sampler, agent, start, earlier_s, data_sha, history = _start_run(
+    env, sampler, agent, start, earlier_s, data_sha, history, free = _start_run(
         cfg, ckpt, accept_data_change
     )
     shown = {**cfg.to_json(), "dataset": portable_path(cfg.dataset), "out": portable_path(cfg.out)}
@@ -612,6 +642,9 @@ def _train(
     bar = _progress_bar(cfg, start, show)
     provenance = _provenance(data_sha, history, sources)
     provenance["observation_range"] = sampler.observation_range()
+    if free is not None:
+        provenance["simulator"] = False
+        provenance["action_scale"] = free["action_scale"]
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on
@@ -642,6 +675,7 @@ def _train(
                 "wall_s": earlier_s + time.time() - t0,
                 **metrics,
                 **fractions,
+                **(free["validation"].metrics(agent) if free is not None else {}),
             }
             losses = _log_train_row(logs, bar, row, metrics)
             if not show and time.time() - last_print > 30:
@@ -651,7 +685,12 @@ def _train(
                     flush=True,
                 )
                 last_print = time.time()
-        if cfg.eval_every and step % cfg.eval_every == 0 and step != cfg.steps:
+        if (
+            cfg.eval_every
+            and cfg.eval_episodes
+            and step % cfg.eval_every == 0
+            and step != cfg.steps
+        ):
             res = _evaluate_and_log(cfg, agent, env, logs, step)
             bar.write(
                 f"step {step}: success {res['success_rate']:.2f} return {res['return_mean']:.1f}"

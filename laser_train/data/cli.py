@@ -112,6 +112,28 @@ def _add_from_bags_parser(sub) -> None:
         metavar='FRACTION',
         help='the last round(FRACTION * episodes) episodes (>= 1) go to FILE-val.npz',
     )
+    g = b.add_argument_group(
+        "any robot's bags (standard messages on its own topics; docs/own-robot.md)"
+    )
+    g.add_argument(
+        '--observation',
+        action='append',
+        default=[],
+        metavar='TOPIC:FIELD',
+        help='an observation field (repeat: concatenated in order), e.g. /joint_states:position',
+    )
+    g.add_argument('--action', metavar='TOPIC:FIELD', help='the action field, e.g. /cmd:data')
+    g.add_argument('--episode-topic', default='', metavar='TOPIC', help='a message starts one')
+    g.add_argument(
+        '--episode-gap', type=float, default=0.0, metavar='S', help='a gap of S s starts one'
+    )
+    g.add_argument('--success', default='', metavar='TOPIC', help="std_msgs/Bool: the episode's")
+    g.add_argument('--labels', default='', metavar='FILE', help='YAML/JSON: success per episode')
+    g.add_argument('--rate', type=float, default=0.0, metavar='HZ', help='steps at HZ')
+    g.add_argument(
+        '--max-age', type=float, default=0.0, metavar='S', help='older samples count as stale'
+    )
+    g.add_argument('--mapping', default='', metavar='YAML', help='all of the above in one file')
 
 
 def _add_merge_parser(sub) -> None:
@@ -132,11 +154,65 @@ def _add_merge_parser(sub) -> None:
     )
 
 
+def _from_topics(args, log) -> int:
+    """``from-bags`` with a mapping: bags of standard messages (laser_train.data.from_topics)."""
+    from laser_train.data.from_bags import FromBagsError
+    from laser_train.data.from_topics import Mapping, TopicsError, convert_topics, parse_field
+
+    try:
+        if args.env:
+            raise TopicsError('--env is for rollout bags; a mapping needs no env')
+        if args.mapping:
+            if args.observation or args.action:
+                raise TopicsError('give the mapping by --mapping or by flags, not both')
+            mapping = Mapping.from_yaml(args.mapping)
+        else:
+            if not args.action:
+                raise TopicsError('--action TOPIC:FIELD is needed with --observation')
+            mapping = Mapping(
+                observations=[parse_field(o) for o in args.observation],
+                action=parse_field(args.action),
+                episode_topic=args.episode_topic,
+                episode_gap_s=args.episode_gap,
+                success_topic=args.success,
+                labels=args.labels,
+                rate_hz=args.rate,
+                max_age_s=args.max_age,
+            )
+        s = convert_topics(
+            args.bags,
+            mapping,
+            os.path.expanduser(args.out),
+            val=args.val,
+            argv=['laser-data', *args.argv],
+            log=log,
+        )
+    except (TopicsError, FromBagsError) as e:
+        print(f'laser-data: {e}', file=sys.stderr)
+        return 2
+    keys = (
+        'episodes',
+        'successes',
+        'train_episodes',
+        'val_episodes',
+        'steps',
+        'observation_dim',
+        'action_dim',
+        'counts',
+        'sha256',
+    )
+    print(json.dumps({k: s[k] for k in keys}, sort_keys=True))
+    return 0
+
+
 def _from_bags(args) -> int:
     from laser_train.data.from_bags import FromBagsError, convert
 
     def log(line: str) -> None:
         print(f'laser-data: {line}', file=sys.stderr, flush=True)
+
+    if args.observation or args.action or args.mapping:
+        return _from_topics(args, log)
 
     try:
         s = convert(

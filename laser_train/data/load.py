@@ -69,13 +69,16 @@ def generate_command(dataset: str, out_dir: str, episodes: int = 1000) -> str:
 def resolve_dataset_path(
     env_name: str, dataset_path: str | None = None, dataset_dir: str | None = None
 ) -> str:
-    """The training ``.npz`` for a single-task env name (see module docstring)."""
-    dataset_file, dataset = split_task_name(env_name)
+    """The training ``.npz`` for a single-task env name (see module docstring); with no env
+    (``env_name`` '': a robot's own recordings) ``dataset_path`` is the file."""
     if dataset_path is not None:
         path = os.path.expanduser(dataset_path)
         if not os.path.isfile(path):
             raise DatasetError(f'{path}: dataset file not found')
         return path
+    if not env_name:
+        raise DatasetError('with no --env, --dataset names the file to train on')
+    dataset_file, dataset = split_task_name(env_name)
     directory = os.path.expanduser(dataset_dir if dataset_dir is not None else DEFAULT_DATASET_DIR)
     path = os.path.join(directory, f'{dataset_file}.npz')
     if os.path.isfile(path):
@@ -310,6 +313,64 @@ def load_task(env_name: str, dataset_path: str | None = None, dataset_dir: str |
                 f'{train_path if name == "train" else val_path}: no transitions after loading'
             )
     return env, train, val
+
+
+SIMULATOR_FREE_KEYS = ('observations', 'actions', 'rewards', 'masks', 'terminals')
+
+
+def is_simulator_free(path: str) -> bool:
+    """Whether the dataset at ``path`` carries its own rewards and masks and no simulator state
+    (``laser-data from-bags`` with a mapping writes such files): it trains with no env."""
+    try:
+        with np.load(path) as z:
+            keys = set(z.files)
+    except (OSError, ValueError):
+        return False
+    return set(SIMULATOR_FREE_KEYS) <= keys and 'qpos' not in keys
+
+
+def load_simulator_free(path: str) -> tuple[dict, dict | None]:
+    """``(train, val or None)`` of a simulator-free dataset, in the loader's layout: each
+    episode's rows paired ``(s_k, a_k, r_k, m_k, s_{k+1})``, its last row dropped (it has no
+    next observation), ``terminals`` True on each episode's last transition. DatasetError (one
+    line) for a file that is not one."""
+
+    def load(p: str) -> dict:
+        def fail(msg: str) -> NoReturn:
+            raise DatasetError(f'{p}: {msg}')
+
+        z = _open_npz(p, fail)
+        with z:
+            missing = [k for k in SIMULATOR_FREE_KEYS if k not in z.files]
+            if missing:
+                fail(f'missing key(s) {", ".join(missing)} (not a simulator-free dataset)')
+            d = {k: np.asarray(z[k]) for k in SIMULATOR_FREE_KEYS}
+        n = len(d['observations'])
+        for k, v in d.items():
+            if len(v) != n:
+                fail(f'{k} has {len(v)} rows, observations has {n}')
+            if v.dtype.kind == 'f' and not np.isfinite(v).all():
+                fail(f'{k} holds non-finite values')
+        ends = d['terminals'].astype(bool)
+        keep = ~ends  # a row with a next observation in its episode
+        nxt = np.roll(d['observations'], -1, axis=0)
+        last = np.zeros(n, bool)
+        last[np.flatnonzero(ends) - 1] = True  # the transition into each episode's last row
+        out = {
+            'observations': d['observations'][keep].astype(np.float32),
+            'actions': d['actions'][keep].astype(np.float32),
+            'next_observations': nxt[keep].astype(np.float32),
+            'rewards': d['rewards'][keep].astype(np.float32),
+            'masks': d['masks'][keep].astype(np.float32),
+            'terminals': last[keep].astype(np.float32),
+        }
+        if not len(out['observations']):
+            fail('no transition (every episode is a single row)')
+        return out
+
+    val = val_path_for(path)
+    has_val = os.path.basename(val) != os.path.basename(path) and os.path.isfile(val)
+    return load(path), (load(val) if has_val else None)
 
 
 def _link(src: str, dst: str) -> None:
