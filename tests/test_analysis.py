@@ -248,6 +248,8 @@ def test_missing_effector_named(tmp_path, enc, capsys):
     assert _png_ok(tmp_path / "p" / "effector_ep0.png")  # says "no data", still a plot
 
 
+# slow: two bags compared; single-bag analysis stays
+@pytest.mark.slow
 def test_compare_two_bags(tmp_path, enc, capsys):
     write_rollout_bag(tmp_path / "ckpt_a", EPISODES, seed=1, encoder=enc)
     write_rollout_bag(

@@ -24,6 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 
 from sim_bridge.bag import bag_info, recover
 
+pytestmark = [pytest.mark.ros]
+
 REPO = Path(__file__).resolve().parents[1]
 TS = get_typestore(Stores.ROS2_JAZZY)
 MAXN = 400_000

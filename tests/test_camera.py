@@ -17,6 +17,8 @@ from PIL import Image
 from sim_bridge.bridge.camera import CameraConfig, RenderError
 from sim_bridge.bridge.simulation import Simulation
 
+pytestmark = [pytest.mark.sim]
+
 ENV = "cube-single-play-singletask-task2-v0"
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CAM = CameraConfig(width=64, height=48, fps=10.0)  # every 2 steps of dt 0.05 s
@@ -52,6 +54,8 @@ def both():
     return plain, _run(camera_sim, actions), camera_sim
 
 
+# slow: more camera rollouts; the PNG frames test stays
+@pytest.mark.slow
 def test_rendering_does_not_change_the_rollout(both):
     (o0, r0, s0, f0), (o1, r1, s1, f1), _ = both
     assert all(f is None for f in f0)
@@ -85,6 +89,8 @@ def test_frames_follow_sim_time_and_decode_to_the_requested_size(both):
     assert len(colours) > 1  # the arm moves
 
 
+# slow: more camera rollouts; the PNG frames test stays
+@pytest.mark.slow
 def test_last_state_of_an_episode_gets_a_frame():
     sim = Simulation(ENV, seed=0, episodes=1, camera=CameraConfig(width=32, height=24, fps=0.6))
     assert sim.camera.interval == 33
@@ -163,6 +169,8 @@ def _errors(stderr: str) -> list[str]:
     return [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("[INFO]")]
 
 
+# slow: more camera rollouts; the PNG frames test stays
+@pytest.mark.slow
 def test_bridge_with_broken_gl_fails_at_start_up_in_one_line():
     # an invalid MUJOCO_GL fails in every installation (mujoco checks the value at import)
     r = _bridge({"MUJOCO_GL": "bogus"}, "camera:=true")
@@ -283,6 +291,8 @@ def test_existing_video_is_never_overwritten(camera_bag, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["episode_001.mp4"]  # nothing else written
 
 
+@pytest.mark.slow
+# slow: more multi-process rollouts with kills; the policy-node kill and restart stays
 @pytest.mark.slow
 def test_closed_loop_rollout_with_camera_makes_videos(tmp_path):
     """laser-rollout --camera (real bridge, policy node, recorder), then laser-analyze --video."""

@@ -35,11 +35,14 @@ def _missing_colcon() -> list[str]:
     return [m for m in _COLCON_MODULES if importlib.util.find_spec(m) is None]
 
 
-pytestmark = pytest.mark.skipif(
-    bool(_missing_colcon()),
-    reason=f'colcon is not installed ({", ".join(_missing_colcon())} missing): '
-    "pip install -e '.[test]' brings colcon-core, colcon-ros, colcon-package-selection",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        bool(_missing_colcon()),
+        reason=f"colcon is not installed ({', '.join(_missing_colcon())} missing): "
+        "pip install -e '.[test]' brings colcon-core, colcon-ros, colcon-package-selection",
+    ),
+    pytest.mark.build,
+]
 
 
 def _copy_source(dst: Path) -> None:
@@ -190,6 +193,8 @@ def test_ros2_run_lookup_through_the_ament_index(build, monkeypatch):
         assert os.access(Path(get_package_prefix(PKG)) / 'lib' / PKG / exe, os.X_OK)
 
 
+# slow: a second colcon build; the first is test_colcon_build_succeeds_without_fallbacks
+@pytest.mark.slow
 def test_setup_sh_puts_the_install_tree_first_and_the_node_runs_from_it(build, tmp_path):
     """After `. install/setup.sh` the Python packages come from the install tree (not the
     checkout), and the installed laser_policy_node starts: on a missing checkpoint it stops
@@ -300,6 +305,8 @@ def test_installed_launch_file_finds_the_installed_executables_and_policy(build,
     assert ckpt.is_relative_to(prefix) and (ckpt / 'policy.json').is_file(), ckpt
 
 
+# slow: a second colcon build; the first is test_colcon_build_succeeds_without_fallbacks
+@pytest.mark.slow
 def test_symlink_install_build(colcon_base, tmp_path):
     """`colcon build --symlink-install` (setup.py develop in the build directory, which has no
     pyproject.toml: setup.py reads the configuration from the source directory): the same

@@ -11,6 +11,8 @@ from laser_train.data import cli
 from laser_train.data import generate as gen
 from laser_train.data.load import load_task
 
+pytestmark = [pytest.mark.sim]
+
 warnings.filterwarnings('ignore', message='.*precision lowered by casting.*')
 warnings.filterwarnings('ignore', message='.*DISPLAY environment variable.*')
 
@@ -40,6 +42,8 @@ def _run(tmp, name='cube-single-play', episodes=2, seed=0, workers=1, val=1, max
     )
 
 
+# slow: full-length generated episodes; the scene keys and the seeding stay
+@pytest.mark.slow
 def test_full_episode_layout_and_ogbench_load(tmp_path):
     """One full 1001-step episode (+1 val): OGBench's
     file layout, 1000 transitions after loading."""
@@ -69,6 +73,8 @@ def test_full_episode_layout_and_ogbench_load(tmp_path):
     assert env.observation_space.shape == (28,)
 
 
+# slow: two generator workers over full episodes; the layout and the seeding stay
+@pytest.mark.slow
 def test_workers_give_identical_bytes(tmp_path):
     a = tmp_path / 'w1'
     b = tmp_path / 'w2'
@@ -86,6 +92,8 @@ def test_workers_give_identical_bytes(tmp_path):
     assert not np.array_equal(obs[0], np.load(va)['observations'][:40])
 
 
+# slow: full-length generated episodes; the scene keys and the seeding stay
+@pytest.mark.slow
 def test_episodes_run_with_kernels_pinned_to_avx2(tmp_path, monkeypatch):
     """NumPy's AVX-512 kernels and OpenBLAS's SkylakeX core round an ulp differently, which changes
     MuJoCo episodes: every episode, with --workers 1 or 2, runs with NumPy's targets above AVX2 off

@@ -11,6 +11,8 @@ from laser_train.data import DatasetError, describe, load_task, validate_file
 from laser_train.data import generate as gen
 from laser_train.data.load import resolve_dataset_path
 
+pytestmark = [pytest.mark.sim]
+
 warnings.filterwarnings('ignore', message='.*precision lowered by casting.*')
 warnings.filterwarnings('ignore', message='.*DISPLAY environment variable.*')
 

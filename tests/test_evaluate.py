@@ -8,6 +8,8 @@ import torch
 
 from laser_train.evaluate import CubeProgress, evaluate, failure_mode, failure_modes, make_eval_env
 
+pytestmark = [pytest.mark.train, pytest.mark.sim]
+
 ENV_NAME = "cube-single-play-singletask-task2-v0"
 
 

@@ -18,6 +18,9 @@ from test_nodes import ENV_NAME, diag_values, ns, time_msg
 
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import BRIDGE_MODULE, POLICY_MODULE, Child, node_command, robot_remaps
+import pytest
+
+pytestmark = [pytest.mark.ros]
 
 # test_nodes' fixtures, shared: bound by assignment so the tests' parameters of the same name
 # are the fixtures, not redefinitions of an import
@@ -238,6 +241,8 @@ def test_a_bad_observation_on_one_robot_leaves_the_others_untouched(harness, pol
     assert 'rejected observation' in err and '/arm_b' in err and 'Traceback' not in err
 
 
+# slow: more multi-process rollouts with kills; the policy-node kill and restart stays
+@pytest.mark.slow
 def test_fleet_of_bridges_reproduces_each_robots_in_process_evaluation(harness, policy_dir):
     """Two sim_bridge_node processes side by side (robot_remaps) and a fleet node of three robots
     (the third never connects: each bridge waits for its own robot's readers only), lockstep, on the

@@ -32,6 +32,8 @@ from sim_bridge.tools.rollout import (
     private_domain_id,
 )
 
+pytestmark = [pytest.mark.ros]
+
 pytest.importorskip(
     'foxglove', reason="foxglove-sdk is not installed (pip install 'laser-ros[foxglove]')"
 )
@@ -409,6 +411,8 @@ def test_live_topics_reach_a_websocket_client_as_ros2_cdr():
         assert seq == sorted(set(seq)), (topic, seq)  # in order, no duplicates
 
 
+@pytest.mark.slow
+# slow: more multi-process rollouts with kills; the policy-node kill and restart stays
 @pytest.mark.slow
 def test_rollout_with_foxglove_serves_the_bag_bytes_live(tmp_path):
     """A real `laser-rollout --foxglove 0` (small policy, 1 episode, realtime 20 ms): a client

@@ -24,6 +24,8 @@ from synth_bags import Encoder
 from sim_bridge.bag import BagWriter
 from sim_bridge.bridge.bridge_node import format_action
 
+pytestmark = [pytest.mark.train]
+
 REPO = Path(__file__).resolve().parents[1]
 ENV = 'cube-single-play-singletask-task2-v0'
 SHIPPED = REPO / 'laser_ros' / 'policies' / 'cube-single-play-task2'
@@ -207,6 +209,8 @@ def test_provenance_names_bags_with_sha256_and_counts(two_bags, tmp_path, capsys
     assert out.read_bytes() == before
 
 
+# slow: more bag conversions; the transition-by-transition check and the merge stay
+@pytest.mark.slow
 def test_other_env_stateless_and_mixed_bags_are_refused_with_one_line(two_bags, tmp_path, capsys):
     root, _, _ = two_bags
     sim_bag(tmp_path / 'other', episodes=1, env='cube-single-play-singletask-task1-v0')
@@ -342,6 +346,9 @@ def _read_bag(bag: Path) -> dict:
     return {'steps': steps, 'observations': observations}
 
 
+# slow: a real rollout recorded and converted; the converter's transition-by-transition tests on
+# bags of real MuJoCo steps stay
+@pytest.mark.slow
 def test_round_trip_of_a_real_rollout_of_the_shipped_policy(tmp_path, capsys):
     """laser-rollout (bridge, policy node, recorder over rclpy, MCAP) -> from-bags -> OGBench's
     loader: each transition is the bridge's (observation before, action applied, next
@@ -412,6 +419,8 @@ def test_round_trip_of_a_real_rollout_of_the_shipped_policy(tmp_path, capsys):
     assert s['successful_episodes'] == sum(v['terminated'] == '1' for v in steps) and successes >= 1
 
 
+# slow: more bag conversions; the transition-by-transition check and the merge stay
+@pytest.mark.slow
 def test_a_reward_that_ogbench_would_not_give_is_reported(tmp_path, capsys):
     sim_bag(tmp_path / 'bag', episodes=1, bad_reward_at=7)
     rc, s, err = run_cli(

@@ -16,9 +16,12 @@ import torch
 from laser_train import kernels
 from laser_train.networks import Critic, MLP, VelocityField
 
-pytestmark = pytest.mark.skipif(
-    not kernels.available(), reason=f"fused kernels not built: {kernels.unavailable_reason()}"
-)
+pytestmark = [
+    pytest.mark.skipif(
+        not kernels.available(), reason=f'fused kernels not built: {kernels.unavailable_reason()}'
+    ),
+    pytest.mark.build,
+]
 
 
 def _grads(fn, x, params, gy):
@@ -144,6 +147,8 @@ def test_kernels_split_rows_across_threads_with_the_same_results():
         assert _rel(a, b) < 1e-5
 
 
+# slow: a fresh C++ build of the fused kernels (minutes); the kernels' maths: the other test_kernels
+@pytest.mark.slow
 def test_a_stale_torch_build_lock_does_not_hang_the_next_load(tmp_path):
     """A process killed while inside cpp_extension.load leaves torch's `lock` file behind, and torch
     waits on it forever; the next load here removes it (under an OS lock) and builds/loads."""

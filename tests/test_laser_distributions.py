@@ -24,12 +24,16 @@ from laser_train.agents.laser import LaserAgent
 from laser_train.config import cpu_has_bf16_units, make_config
 from laser_train.flows import euler_integrate, project_to_ball, sample_uniform_ball
 
+pytestmark = [pytest.mark.train]
+
 HIDDEN = (64, 64)
 
 
 # every statistical check runs in both precisions (bf16 must pass the same bounds); the
 # losses are computed inside ``agent.compute()`` (bf16 autocast + fused kernels) as in training
-PRECISIONS = ("fp32", "bf16")
+# bf16 on a CPU without bf16 units is emulated (~20x slower): its cases are left to `make
+# test-all`; the fp32 cases stay in `make test`
+PRECISIONS = ("fp32", pytest.param("bf16", marks=pytest.mark.slow))
 
 
 # Where the CPU has no bf16 units, oneDNN emulates bf16 matmuls ~20x slower than fp32: these
@@ -314,6 +318,8 @@ def am_figures(base_flows) -> dict[float, dict[str, float]]:
     return out
 
 
+# slow: adjoint matching trained to convergence on toys; the discretisation: test_laser_math
+@pytest.mark.slow
 @pytest.mark.parametrize("alpha", ALPHAS)
 def test_adjoint_matching_matches_tilt_of_learned_base(am_figures, alpha):
     f = am_figures[alpha]
@@ -322,6 +328,8 @@ def test_adjoint_matching_matches_tilt_of_learned_base(am_figures, alpha):
     assert abs(f["major_policy"] - f["major_snis"]) < 0.08
 
 
+# slow: adjoint matching trained to convergence on toys; the discretisation: test_laser_math
+@pytest.mark.slow
 @pytest.mark.parametrize("alpha", ALPHAS)
 def test_adjoint_matching_against_true_uniform_ball_tilt(am_figures, alpha):
     f = am_figures[alpha]  # off by the base flow's own error as well
@@ -329,6 +337,8 @@ def test_adjoint_matching_against_true_uniform_ball_tilt(am_figures, alpha):
     assert f["TV_grid"] < 0.3
 
 
+# slow: adjoint matching trained to convergence on toys; the discretisation: test_laser_math
+@pytest.mark.slow
 def test_tilt_sharpens_as_alpha_falls(am_figures):
     hi, lo = am_figures[0.5], am_figures[0.2]
     assert lo["EQ_snis"] > hi["EQ_snis"] + 0.2  # the references differ ...

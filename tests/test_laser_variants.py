@@ -17,6 +17,8 @@ from laser_train.batches import ChunkSampler
 from laser_train.config import VARIANT_FIELDS, Config, make_config
 from laser_train.flows import project_to_ball
 
+pytestmark = [pytest.mark.train]
+
 GAMMA = 0.995
 
 

@@ -243,6 +243,8 @@ def test_managed_node_follows_the_lifecycle_transitions(small_policy, tmp_path):
     assert not [ln for ln in r['stderr'] if 'Traceback' in ln], r['stderr']
 
 
+# slow: the fleet's lifecycle; the single-robot node's, on the same shared lifecycle code, stays
+@pytest.mark.slow
 def test_managed_fleet_follows_the_lifecycle_transitions(small_policy, tmp_path):
     r = run_scenario(
         'test_lifecycle',
@@ -321,6 +323,9 @@ def test_managed_fleet_on_the_dds_backend_is_refused_with_one_line():
     assert 'managed:=true needs the rclpy backend' in lines[0], lines
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_stray_ros_arguments_warn_and_help_exits_0():
     import subprocess
     import sys

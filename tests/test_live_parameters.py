@@ -303,6 +303,9 @@ def small_policy(tmp_path_factory) -> Path:
     return write_policy(tmp_path_factory.mktemp('live') / 'a')
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_read_only_parameters_are_refused_and_live_ones_take_effect(small_policy):
     r = run_scenario('test_live_parameters', 'scenario_live_parameters', policy=str(small_policy))
     assert r['read_only'] == {
@@ -393,6 +396,9 @@ def scenario_fleet_parameters(policy: str) -> dict[str, Any]:
         c.close()
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_fleet_node_changes_seed_and_deterministic_live_and_refuses_the_rest(small_policy):
     r = run_scenario('test_live_parameters', 'scenario_fleet_parameters', policy=str(small_policy))
     ((ok, reason),) = r['set_robots']

@@ -19,6 +19,8 @@ from laser_train import mkl_path
 
 from trainer_support import make_tiny_dataset, train_args
 
+pytestmark = [pytest.mark.build]
+
 needs_cc = pytest.mark.skipif(
     shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler"
 )
@@ -65,6 +67,8 @@ def test_built_library_answers_mkls_question_and_is_cached(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [lib.name]  # no temporary left
 
 
+# slow: subprocesses that import torch and train; the MKL switch logic: the other test_mkl_path
+@pytest.mark.slow
 @needs_cc
 def test_matmuls_with_the_library_preloaded_compute_the_same_values(tmp_path):
     """Only the kernels change: an MLP-sized fp32 matmul (and a batched one, as the critic ensemble)
@@ -97,6 +101,8 @@ def test_matmuls_with_the_library_preloaded_compute_the_same_values(tmp_path):
         assert np.allclose(got, ref, rtol=1e-5, atol=1e-4), (k, np.abs(got - ref).max())
 
 
+# slow: subprocesses that import torch and train; the MKL switch logic: the other test_mkl_path
+@pytest.mark.slow
 @needs_cc
 @on_amd
 def test_a_training_process_on_amd_runs_with_the_library_unless_opted_out(tmp_path):

@@ -28,6 +28,8 @@ from sim_bridge.tools.rollout import (
     private_domain_id,
 )
 
+pytestmark = [pytest.mark.ros]
+
 # The in-process test nodes inject raw (malformed) samples, which only the DDS backend can send:
 # pin this process to it, as tests/comm does, whichever file pytest collects first. The backend is
 # chosen once per process, so the harness gives its node processes the one actually selected.
@@ -323,6 +325,9 @@ def test_missing_or_corrupt_checkpoint_stops_startup_with_one_line(harness, poli
         assert 'READY' not in c.stdout_lines
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_checkpoint_that_does_not_fit_the_environment_is_refused(harness, tmp_path):
     """A policy for 30-value observations against cube-single (28): the bridge refuses to
     start (one line naming both sizes), no observation goes out, no action is produced."""
@@ -358,6 +363,9 @@ def test_checkpoint_that_does_not_fit_the_environment_is_refused(harness, tmp_pa
     assert h.wait_exit(pol, 15) == 0
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_policy_of_another_task_of_the_same_sizes_runs_with_one_warning(harness, tmp_path):
     """A task1 policy against a task2 bridge: the sizes fit, so it runs, but the bridge says
     once that the success rate is not the trained task's, and its SUMMARY names the policy's
@@ -515,6 +523,9 @@ def test_bridge_rejects_bad_chunks_drops_stale_ones_and_holds_on_timeout(harness
     assert 'Traceback' not in '\n'.join(lines)
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_bridge_realtime_mode_applies_one_action_per_tick(harness):
     h = harness
     period = 0.004

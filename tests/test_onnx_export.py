@@ -13,6 +13,8 @@ from laser_train.config import make_config
 from laser_train.onnx_policy import OnnxChunkPolicy, check_onnx, export_onnx
 from laser_train.policy import CheckpointError, load_policy, weights_digest, write_policy_files
 
+pytestmark = [pytest.mark.onnx]
+
 TINY = dict(
     hidden_dims=(32, 32),
     num_critics=2,
@@ -44,6 +46,8 @@ def laser_export(tmp_path_factory):
     return d, export_onnx(d, tmp / "laser.onnx")
 
 
+# slow: every agent exported; the LASER export and the ONNX node stay
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "agent,variant",
     [

@@ -13,6 +13,8 @@ from laser_train.policy import load_policy, verify_checksums
 
 from trainer_support import make_tiny_dataset, train_args
 
+pytestmark = [pytest.mark.train]
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):

@@ -23,6 +23,8 @@ from test_nodes import ENV_NAME, REPO, harness, policy_dir, time_msg  # noqa: F4
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import RECORDER_MODULE, private_domain_id
 
+pytestmark = [pytest.mark.ros]
+
 ROLLOUT = [sys.executable, '-m', 'sim_bridge.tools.rollout']
 
 
@@ -114,6 +116,8 @@ def in_process(policy_dir):  # noqa: F811
     return res, rec
 
 
+# slow: laser-rollout end to end; the rollout over DDS against the in-process evaluation stays
+@pytest.mark.slow
 def test_rollout_command_runs_and_reports(rollout):
     out = rollout['stdout']
     assert rollout['rc'] == 0, out + rollout['stderr']
@@ -285,6 +289,8 @@ def test_success_rate_in_the_bag_equals_the_bridges(rollout, in_process):
 # ------------------------------------------------------------------------------ recorder
 
 
+# slow: more multi-process rollouts with kills; the policy-node kill and restart stays
+@pytest.mark.slow
 def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, tmp_path):  # noqa: F811
     """Two recorders on one stream: A is SIGKILLed mid-run (then `laser-bag recover`), B is
     SIGTERMed at the end and finalises its bag with every message."""

@@ -60,6 +60,9 @@ def test_update_moves_every_network():
     update_moves_every_network(agent, batch)
 
 
+# slow: QAM's adjoint matching trained to convergence on a toy; QAM's exact-shift and switch tests
+# stay
+@pytest.mark.slow
 def test_adjoint_matching_on_the_action_flow_shifts_a_gaussian_by_tau_sigma_squared():
     torch.manual_seed(0)
     agent = toy_qam()

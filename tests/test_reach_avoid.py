@@ -21,6 +21,8 @@ from laser_train.envs.reach_avoid import (
 )
 from laser_train.figures.reach_avoid import METHODS, knn_entropy, run_figure
 
+pytestmark = [pytest.mark.train]
+
 
 def _env_at(x: float, y: float) -> ReachAvoidEnv:
     env = ReachAvoidEnv()
@@ -121,6 +123,8 @@ def test_knn_entropy_matches_closed_forms():
     assert abs(knn_entropy(sigma * rng.standard_normal((4000, 2))) - want) < 0.05
 
 
+# slow: the reach-avoid training of six methods; its environment and dataset tests stay
+@pytest.mark.slow
 def test_figure_command_smoke(tmp_path, capsys):
     from laser_train.cli import main
 

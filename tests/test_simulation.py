@@ -7,6 +7,8 @@ import pytest
 
 from sim_bridge.bridge.simulation import ActionRejected, Simulation
 
+pytestmark = [pytest.mark.sim]
+
 ENV = "cube-single-play-singletask-task2-v0"
 
 

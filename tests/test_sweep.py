@@ -25,6 +25,8 @@ from laser_train.table import (
 
 from trainer_support import ENV, TINY, make_tiny_dataset
 
+pytestmark = [pytest.mark.ray]
+
 NOISY = "cube-single-noisy-singletask-task1-v0"
 
 
@@ -255,6 +257,8 @@ def _mtimes(run_dir: Path) -> dict[str, int]:
     }
 
 
+# slow: a private Ray instance running real runs; the sweep's planning and tables stay fast
+@pytest.mark.slow
 def test_sweep_on_ray_resumes_records_failures_and_skips_finished_runs(tmp_path, capsys):
     pytest.importorskip("ray")  # the `test` extra installs it
     dataset = make_tiny_dataset(tmp_path / "data")

@@ -16,6 +16,8 @@ from laser_train.cli import main as train_cli
 
 from trainer_support import ENV, make_tiny_dataset, train_args as _args
 
+pytestmark = [pytest.mark.train]
+
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
@@ -58,6 +60,8 @@ def test_train_writes_logs_checkpoints_and_plot(dataset, tmp_path):
     assert train_cli(_args(dataset, out, 40)) == 2
 
 
+# slow: more trainer and evaluation runs
+@pytest.mark.slow
 def test_keep_every_removes_the_resume_points_between_kept_checkpoints(dataset, tmp_path):
     out = tmp_path / "run"
     assert (
@@ -78,6 +82,9 @@ def test_keep_every_removes_the_resume_points_between_kept_checkpoints(dataset, 
     assert not (tmp_path / "bad" / "checkpoints").exists()
 
 
+# slow: trainer runs in subprocesses, every baseline, diagnose's rollouts; test_train_writes_...,
+# test_a_snapshot_resumes_exactly_like_its_run and the resume refusals stay
+@pytest.mark.slow
 def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
     steps = 600
     ref = tmp_path / "ref"
@@ -116,6 +123,9 @@ def test_resume_after_sigkill_matches_uninterrupted_run(dataset, tmp_path):
         assert (a[k] == b[k]).all(), f"{k} differs after resume from {stopped_at}"
 
 
+# slow: trainer runs in subprocesses, every baseline, diagnose's rollouts; test_train_writes_...,
+# test_a_snapshot_resumes_exactly_like_its_run and the resume refusals stay
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_stops_at_a_step_with_a_checkpoint_and_resume_is_exact(dataset, tmp_path, signum):
     """SIGTERM/SIGINT mid-run: a checkpoint of the step under way (not the last periodic one), exit
@@ -175,6 +185,8 @@ def test_a_signal_stops_at_a_step_with_a_checkpoint_and_resume_is_exact(dataset,
     )
 
 
+# slow: more trainer and evaluation runs
+@pytest.mark.slow
 def test_resume_drops_a_log_row_cut_short_by_a_kill(dataset, tmp_path):
     """A metrics row half-written when the process died (here cut inside its step field, "3" of
     "30") is dropped on resume, not kept as step 3 with empty fields; the complete rows stay. The
@@ -202,6 +214,8 @@ def test_resume_refuses_a_changed_algorithm(dataset, tmp_path):
     )
 
 
+# slow: more trainer runs; test_train_writes_logs_checkpoints_and_plot and the refusals stay
+@pytest.mark.slow
 def test_a_snapshot_resumes_exactly_like_its_run(dataset, tmp_path):
     """``laser-train snapshot``: only the latest checkpoint and the logs up to it, and a resume of
     the snapshot ends bit for bit where a resume of the run itself does; an existing snapshot is
@@ -244,6 +258,8 @@ def test_a_snapshot_resumes_exactly_like_its_run(dataset, tmp_path):
     assert logged(kept) == logged(run) and len(logged(run)) == 1 + 5
 
 
+# slow: more trainer runs; test_train_writes_logs_checkpoints_and_plot and the refusals stay
+@pytest.mark.slow
 def test_resume_refuses_another_dataset_file_by_its_content(dataset, tmp_path, capsys):
     """A resume checks the data's sha256 against the one the checkpoint records: an identical copy
     elsewhere is accepted, a file with one action changed is refused before any step, unless
@@ -363,6 +379,9 @@ def test_resume_refuses_another_dataset_file_by_its_content(dataset, tmp_path, c
     assert (out / "checkpoints" / "latest").read_text() == "step_00000045"
 
 
+# slow: trainer runs in subprocesses, every baseline, diagnose's rollouts; test_train_writes_...,
+# test_a_snapshot_resumes_exactly_like_its_run and the resume refusals stay
+@pytest.mark.slow
 @pytest.mark.parametrize("agent", ["fql", "reform", "ifql", "dsrl", "qam", "qam-e"])
 def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent):
     """Each baseline goes through the same trainer, checkpoint, resume and evaluation as LASER."""
@@ -378,6 +397,8 @@ def test_baselines_train_checkpoint_resume_and_evaluate(dataset, tmp_path, agent
     assert train_cli(["eval", "--checkpoint", str(out), "--episodes", "1"]) == 0
 
 
+# slow: more trainer and evaluation runs
+@pytest.mark.slow
 def test_diagnose_compares_q_with_monte_carlo_and_counts_failure_modes(dataset, tmp_path):
     """``laser-train diagnose`` on a barely trained LASER run: one rollout, its chunk starts scored,
     the log summarised at the checkpoint's step, and the (failed) episode classified by where the
@@ -462,6 +483,9 @@ def test_radius_summary_measures_radii_relative_to_the_ball():
     assert r["r_over_l_quantiles"]["0.5"] == pytest.approx(1.00025)
 
 
+# slow: trainer runs in subprocesses, every baseline, diagnose's rollouts; test_train_writes_...,
+# test_a_snapshot_resumes_exactly_like_its_run and the resume refusals stay
+@pytest.mark.slow
 def test_diagnose_scores_the_very_rollouts_evaluate_runs(dataset, tmp_path):
     """Both go through ``evaluate.run_episode`` (diagnose through its hooks): with the same seeds,
     diagnose's episodes end where evaluation's do, and every chunk start of them is scored once."""
@@ -479,6 +503,9 @@ def test_diagnose_scores_the_very_rollouts_evaluate_runs(dataset, tmp_path):
     assert cm["chunk_starts"] + cm.get("truncated_rollouts", {}).get("chunk_starts", 0) == starts
 
 
+# slow: trainer runs in subprocesses, every baseline, diagnose's rollouts; test_train_writes_...,
+# test_a_snapshot_resumes_exactly_like_its_run and the resume refusals stay
+@pytest.mark.slow
 def test_critic_ranking_branches_candidates_from_the_policys_states(dataset, tmp_path):
     from laser_train.diagnose import critic_ranking, load_agent
 

@@ -196,7 +196,11 @@ def _lifecycle_entity(node: 'RclpyNode') -> Any:
     from rclpy.lifecycle import ManagedEntity, TransitionCallbackReturn
 
     def run(transition: str) -> Any:
+        # the state is tracked here from the transitions (public API only): during a callback the
+        # transition state, after it the state a success or a failure leads to
+        node._lc_state = _TRANSITION_STATES[transition]
         ok = node._run_transition(transition)
+        node._lc_state = _AFTER[transition][0 if ok else 1]
         return TransitionCallbackReturn.SUCCESS if ok else TransitionCallbackReturn.FAILURE
 
     class Entity(ManagedEntity):
@@ -216,9 +220,27 @@ def _lifecycle_entity(node: 'RclpyNode') -> Any:
             return run('shutdown')
 
         def on_error(self, state: Any) -> Any:
+            node._lc_state = 'unconfigured'
             return TransitionCallbackReturn.SUCCESS  # back to unconfigured
 
     return Entity()
+
+
+# lifecycle_msgs' labels: the transition state of each transition, and where it leads
+_TRANSITION_STATES = {
+    'configure': 'configuring',
+    'activate': 'activating',
+    'deactivate': 'deactivating',
+    'cleanup': 'cleaningup',
+    'shutdown': 'shuttingdown',
+}
+_AFTER = {  # (on success, on failure)
+    'configure': ('inactive', 'unconfigured'),
+    'activate': ('active', 'inactive'),
+    'deactivate': ('inactive', 'active'),
+    'cleanup': ('unconfigured', 'inactive'),
+    'shutdown': ('finalized', 'finalized'),
+}
 
 
 def _answer_every_lifecycle_request(node: 'RclpyNode') -> None:
@@ -391,6 +413,7 @@ class RclpyNode(Node):
         from rclpy.node import Node as RNode
 
         self._managed = bool(managed)
+        self._lc_state = 'unconfigured'  # a lifecycle node starts unconfigured
         if managed:
             from rclpy.lifecycle import LifecycleNode as RNode
         try:
@@ -451,7 +474,7 @@ class RclpyNode(Node):
     def lifecycle_state(self) -> str:
         if not self._managed:
             return 'active'
-        return str(self._rnode._state_machine.current_state[1])
+        return self._lc_state
 
     def pump_subscriptions(self, timeout_s: float = 0.01) -> int:
         """Wait on the subscriptions alone and run the ready ones (not the executor: this is

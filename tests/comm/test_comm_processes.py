@@ -8,6 +8,9 @@ import signal
 import textwrap
 
 from comm_support import unique
+import pytest
+
+pytestmark = [pytest.mark.ros]
 
 
 def test_entry_points_exchange_messages_with_remaps(spawn, backend):
@@ -385,6 +388,8 @@ def test_bad_parameters_give_one_line_errors(peer, backend, tmp_path):
 # ---------------------------------------------------------------- across backends (needs rclpy)
 
 
+# slow: our DDS backend and real rclpy in two processes; each backend's process tests stay
+@pytest.mark.slow
 def test_dds_backend_and_real_rclpy_interoperate(peer):
     """Our Cyclone DDS backend and a real ROS 2 rclpy node (Jazzy's default RMW) exchange
     messages both ways: the DDS backend speaks the ROS 2 wire format."""

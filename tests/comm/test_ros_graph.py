@@ -12,6 +12,9 @@ import subprocess
 import textwrap
 
 from comm_support import REPO, RCLPY_PYTHON, require_rclpy, unique
+import pytest
+
+pytestmark = [pytest.mark.ros]
 
 OBSERVER = textwrap.dedent('''
     import json, sys, time
@@ -127,6 +130,9 @@ INCOMPATIBLE_SUBSCRIBER = textwrap.dedent('''
 ''')
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_incompatible_qos_reaches_our_node_as_a_qos_event(spawn):
     """rclpy's default QoS-event handlers still fire on our node under the exact-entity wait
     (docs/ros.md, "Spinning on rclpy"), which waits on events every EVENT_POLL_S

@@ -30,6 +30,8 @@ from faults.backend_child import rclpy_usable, run_on_backend
 from sim_bridge.tools import rollout
 from sim_bridge.tools.rollout import BRIDGE_MODULE, Child, loopback_env, node_command
 
+pytestmark = [pytest.mark.ros]
+
 _DOMAIN = iter(range(1, 1000))
 
 BAD_BRIDGE_PARAMETERS = {
@@ -288,6 +290,9 @@ def live_timeout_scenario() -> dict[str, Any]:
         rclpy.shutdown()
 
 
+# slow: the bridge's live parameter and reset service over rclpy; the bridge's start-up checks and
+# the policy node's live parameters stay
+@pytest.mark.slow
 def test_action_timeout_is_live_and_read_only_parameters_are_refused():
     ok, why = rclpy_usable()
     if not ok:
@@ -391,6 +396,9 @@ def reset_episode_scenario() -> dict[str, Any]:
         rclpy.shutdown()
 
 
+# slow: the bridge's live parameter and reset service over rclpy; the bridge's start-up checks and
+# the policy node's live parameters stay
+@pytest.mark.slow
 def test_reset_episode_service_ends_the_episode_and_starts_the_next():
     ok, why = rclpy_usable()
     if not ok:

@@ -13,6 +13,8 @@ import pytest
 
 from laser_ros.comm.node import SequenceGaps
 
+pytestmark = [pytest.mark.ros]
+
 
 def _stream(seed: int, publishers: int, n: int = 5000, drop: float = 0.1, burst: int = 20):
     """``(received sequence numbers, samples lost)``; the first and the last sample of every

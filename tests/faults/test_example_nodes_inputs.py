@@ -20,7 +20,7 @@ from test_nodes import REPO, not_info
 
 from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros]
 
 TALKER = 'laser_ros.examples.talker'
 LISTENER = 'laser_ros.examples.listener'

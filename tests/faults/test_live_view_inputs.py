@@ -18,7 +18,7 @@ from test_nodes import REPO, not_info
 
 from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros]
 
 MODULE = 'sim_bridge.tools.live_view_node'
 

@@ -30,6 +30,8 @@ from test_nodes import Harness, diag_values, ns, time_msg, write_policy
 
 from faults.backend_child import rclpy_usable, run_on_backend
 
+pytestmark = [pytest.mark.ros]
+
 N_FLOOD = 5000
 # every 100th observation of the flood has the wrong size, the last one included: the newest ones
 # always reach the node (the keep-last queues keep them), so at least one rejection is seen
@@ -250,6 +252,8 @@ def _run(backend: str, policy: Path) -> dict[str, Any]:
     return r
 
 
+# slow: floods and kills: the DDS flood and the recorder and bridge input tests stay
+@pytest.mark.slow
 def test_flood_every_observation_is_answered_rejected_or_counted_dropped_rclpy(flood_policy):
     r = _run('rclpy', flood_policy)
     for key, total in (

@@ -104,6 +104,8 @@ def test_eval_on_an_unknown_env_is_one_line(folder, capsys):
     assert rc == 2 and len(err) == 1 and "cannot make env 'no-such-env-v0'" in err[0]
 
 
+# slow: more trainer and evaluation runs
+@pytest.mark.slow
 def test_eval_on_an_env_of_other_sizes_is_one_line(folder, capsys):
     rc, err = _eval_err(folder, capsys, "cube-double-play-singletask-task1-v0")
     assert rc == 2 and len(err) == 1

@@ -14,7 +14,7 @@ import pytest
 
 from sim_bridge.tools.rollout import loopback_env, private_domain_id
 
-pytestmark = pytest.mark.ros
+pytestmark = [pytest.mark.ros]
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -59,6 +59,9 @@ def test_bad_parameter_is_one_line(case):
     assert name in lines[0] and text in lines[0], lines[0]
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_unavailable_device_is_blamed_on_the_device():
     import torch
 

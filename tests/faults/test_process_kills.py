@@ -48,6 +48,8 @@ from sim_bridge.tools.rollout import (
     policy_params,
 )
 
+pytestmark = [pytest.mark.ros]
+
 TIMEOUT_S = 0.5  # the bridge's action_timeout_s in these runs
 
 
@@ -149,6 +151,8 @@ def _check_applied_actions(
 # ---------------------------------------------------------------------------- policy node
 
 
+# slow: floods and kills: the DDS flood and the recorder and bridge input tests stay
+@pytest.mark.slow
 def test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rollout(
     run, policy, tmp_path
 ):
@@ -239,6 +243,8 @@ def test_policy_node_sigkill_bridge_holds_and_a_restarted_node_continues_the_rol
 # ---------------------------------------------------------------------------- bridge
 
 
+# slow: more multi-process rollouts with kills; the policy-node kill and restart stays
+@pytest.mark.slow
 def test_bridge_sigkill_bag_keeps_every_finished_episode_new_bridge_is_answered_then_aborts_cleanly(
     run, policy, tmp_path
 ):
@@ -472,6 +478,8 @@ def test_whole_run_sigkilled_recover_keeps_every_episode_finished_before_the_las
 # ---------------------------------------------------------------------------- recorder discovery
 
 
+# slow: more multi-process rollouts with kills; the policy-node kill and restart stays
+@pytest.mark.slow
 def test_recorder_keeps_chunks_sent_before_it_discovered_the_publisher_not_those_before_it_started(
     run, tmp_path
 ):

@@ -27,6 +27,8 @@ from test_pipeline import read_bag
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import RECORDER_MODULE, Child, node_command
 
+pytestmark = [pytest.mark.ros]
+
 FS_BYTES = 2 * 1024 * 1024
 
 

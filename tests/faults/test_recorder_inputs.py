@@ -27,6 +27,8 @@ from faults.backend_child import rclpy_usable, run_on_backend
 from faults.test_bridge_inputs import describe_parameters, set_parameter
 from sim_bridge.tools.rollout import RECORDER_MODULE, Child, loopback_env, node_command
 
+pytestmark = [pytest.mark.ros]
+
 _DOMAIN = iter(range(1, 1000))
 
 BAD = {
@@ -133,6 +135,9 @@ def read_only_scenario(bag: str) -> dict[str, Any]:
         rclpy.shutdown()
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_recorder_parameters_are_read_only_and_a_set_is_refused(tmp_path):
     ok, why = rclpy_usable()
     if not ok:

@@ -31,6 +31,8 @@ from faults.backend_child import rclpy_usable, run_on_backend
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import POLICY_MODULE, private_domain_id
 
+pytestmark = [pytest.mark.ros]
+
 N = int(os.environ.get('LASER_SOAK_N', '20000'))
 WARMUP = 1000  # valid observations answered before the first RSS sample
 BAD_EVERY = 100  # every 100th observation has the wrong size (1%)

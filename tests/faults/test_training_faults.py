@@ -18,6 +18,8 @@ from laser_train.cli import main as train_cli
 
 from trainer_support import ENV, make_tiny_dataset, train_args as _args  # noqa: F401
 
+pytestmark = [pytest.mark.train]
+
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
@@ -57,6 +59,8 @@ def _error(capsys) -> str:
     return err[0]
 
 
+# slow: more trainer runs; test_train_writes_logs_checkpoints_and_plot and the refusals stay
+@pytest.mark.slow
 def test_resume_with_dangling_latest_is_an_error_and_changes_nothing(
     finished_run, dataset, tmp_path, capsys
 ):

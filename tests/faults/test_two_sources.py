@@ -18,6 +18,9 @@ from test_nodes import ENV_NAME, FakePolicy, ns  # the harness and its fixture
 from test_nodes import harness  # noqa: F401
 
 from sim_bridge.tools.rollout import BRIDGE_MODULE
+import pytest
+
+pytestmark = [pytest.mark.ros]
 
 
 def _bridge(h, **extra):
@@ -100,6 +103,9 @@ def test_two_bridges_on_the_same_topics_are_reported(harness):  # noqa: F811
         )
 
 
+# slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
+# source detection tests stay
+@pytest.mark.slow
 def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
     """The ordinary case stays quiet: one answer per observation, no source problem, a late
     chunk for a timed-out observation counted as late (stale), not as a second source."""
