@@ -618,6 +618,28 @@ def _write_checkpoint(
     return written
 
 
+def _run_records(
+    cfg: Config,
+    run_dir: Path,
+    data_sha: str,
+    history: list[dict[str, Any]],
+    sampler: ChunkSampler,
+    free: dict | None,
+) -> dict[str, Any]:
+    """``config.json`` and ``dataset.json`` for people (portable paths), and the provenance every
+    checkpoint records: code, dataset, the observations' range, and for a run with no simulator
+    the action scale."""
+    shown = {**cfg.to_json(), "dataset": portable_path(cfg.dataset), "out": portable_path(cfg.out)}
+    (run_dir / "config.json").write_text(json.dumps(shown, indent=2))
+    sources = _record_dataset(cfg, run_dir, data_sha, history)
+    provenance = _provenance(data_sha, history, sources)
+    provenance["observation_range"] = sampler.observation_range()
+    if free is not None:
+        provenance["simulator"] = False
+        provenance["action_scale"] = free["action_scale"]
+    return provenance
+
+
 def _train(
     cfg: Config,
     ckpt: Path | None,
@@ -633,18 +655,11 @@ def _train(
     env, sampler, agent, start, earlier_s, data_sha, history, free = _start_run(
         cfg, ckpt, accept_data_change
     )
-    shown = {**cfg.to_json(), "dataset": portable_path(cfg.dataset), "out": portable_path(cfg.out)}
-    (run_dir / "config.json").write_text(json.dumps(shown, indent=2))
-    sources = _record_dataset(cfg, run_dir, data_sha, history)
+    provenance = _run_records(cfg, run_dir, data_sha, history, sampler, free)
     logs = _RunLogs(run_dir, start, resumed=ckpt is not None)
 
     show = sys.stderr.isatty() if progress is None else progress
     bar = _progress_bar(cfg, start, show)
-    provenance = _provenance(data_sha, history, sources)
-    provenance["observation_range"] = sampler.observation_range()
-    if free is not None:
-        provenance["simulator"] = False
-        provenance["action_scale"] = free["action_scale"]
     t0, last_print = time.time(), time.time()
     metrics: dict[str, float] = {}
     # per-step 0/1 events (a clip group clipped, a group's non-finite gradient zeroed), summed on

@@ -16,7 +16,7 @@ from sim_bridge.analysis import analyze_bag, wilson_interval
 from sim_bridge.analysis.cli import main
 from sim_bridge.analysis.mcapstream import McapStream
 from sim_bridge.analysis.report import clean
-from synth_bags import Encoder, typestore, write_rollout_bag
+from support.synth_bags import typestore, write_rollout_bag
 
 EPISODES = [
     {"length": 30, "success_at": 17, "task": "task1", "seed": 11},
@@ -25,11 +25,6 @@ EPISODES = [
     {"length": 22, "success_at": None, "task": "task2", "seed": 14},
     {"length": 50, "success_at": 9, "task": "task3", "seed": 15, "rejected_actions": 1},
 ]
-
-
-@pytest.fixture(scope="module")
-def enc():
-    return Encoder()
 
 
 @pytest.fixture(scope="module")

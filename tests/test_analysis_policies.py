@@ -4,24 +4,18 @@ from __future__ import annotations
 
 import json
 
-import pytest
 
 from sim_bridge.analysis import analyze_bag
 from sim_bridge.analysis.cli import main as analyze_main
 from sim_bridge.analysis.policies import PolicyTrack
 from sim_bridge.analysis.report import text_report
 from sim_bridge.bag.writer import BagWriter
-from synth_bags import Encoder, write_rollout_bag
+from support.synth_bags import write_rollout_bag
 
 A = {"checkpoint": "runs/a/checkpoints/latest", "weights_sha256": "aa" * 32, "seed": 0}
 B = {"checkpoint": "runs/b/checkpoints/latest", "weights_sha256": "bb" * 32, "seed": 0}
 # 8 episodes of 10 steps, horizon 4: 3 chunks each (episode 4: chunks 12, 13, 14)
 EPISODES = [{"length": 10, "success_at": None} for _ in range(8)]
-
-
-@pytest.fixture(scope="module")
-def enc():
-    return Encoder()
 
 
 def _by_label(report: dict) -> dict[str, dict]:

@@ -194,7 +194,7 @@ EPISODES = [{"length": 9, "success_at": 7}, {"length": 6}, {"length": 5, "timeou
 
 @pytest.fixture(scope="module")
 def camera_bag(tmp_path_factory):
-    from synth_bags import write_rollout_bag
+    from support.synth_bags import write_rollout_bag
 
     d = tmp_path_factory.mktemp("camera_bag")
     truth = write_rollout_bag(
@@ -256,7 +256,7 @@ def test_captions_follow_the_steps(camera_bag):
 
 def test_analysis_counts_frames_and_a_camera_less_bag_misses_nothing(camera_bag, tmp_path):
     from sim_bridge.analysis import analyze_bag
-    from synth_bags import write_rollout_bag
+    from support.synth_bags import write_rollout_bag
 
     rep, _ = analyze_bag(camera_bag["bag"])
     assert rep["camera"]["frames"] == len(camera_bag["frames"]) and rep["topics_missing"] == []
@@ -267,7 +267,7 @@ def test_analysis_counts_frames_and_a_camera_less_bag_misses_nothing(camera_bag,
 
 
 def test_no_frames_is_one_line_and_exit_2(tmp_path):
-    from synth_bags import write_rollout_bag
+    from support.synth_bags import write_rollout_bag
 
     plain = write_rollout_bag(tmp_path / "plain", EPISODES[:1], h=3, diag_every=4)
     r = _analyze(plain["bag"], "--video", str(tmp_path / "v"), "-q")
@@ -296,7 +296,7 @@ def test_existing_video_is_never_overwritten(camera_bag, tmp_path):
 @pytest.mark.slow
 def test_closed_loop_rollout_with_camera_makes_videos(tmp_path):
     """laser-rollout --camera (real bridge, policy node, recorder), then laser-analyze --video."""
-    from test_nodes import write_policy
+    from support.nodes import write_policy
 
     from sim_bridge.tools.rollout import private_domain_id
 

@@ -12,7 +12,7 @@ import pytest
 from laser_train.agents.dsrl import squashed_gaussian_log_prob, temperature_loss
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
+from support.baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def small_dsrl():

@@ -13,19 +13,13 @@ import signal
 import numpy as np
 import torch
 
-import test_nodes
-from test_nodes import ENV_NAME, diag_values, ns, time_msg
+from support.nodes import ENV_NAME, diag_values, ns, time_msg
 
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import BRIDGE_MODULE, POLICY_MODULE, Child, node_command, robot_remaps
 import pytest
 
 pytestmark = [pytest.mark.ros]
-
-# test_nodes' fixtures, shared: bound by assignment so the tests' parameters of the same name
-# are the fixtures, not redefinitions of an import
-harness = test_nodes.harness
-policy_dir = test_nodes.policy_dir
 
 
 def reference(policy_dir, seed: int, observations) -> list[np.ndarray]:

@@ -419,7 +419,7 @@ def test_rollout_with_foxglove_serves_the_bag_bytes_live(tmp_path):
     that connects when the live view is announced receives observation, action chunk and step
     messages whose bytes are those the recorder wrote into the bag; the rollout ends cleanly."""
     from mcap.reader import make_reader
-    from test_nodes import write_policy
+    from support.nodes import write_policy
 
     policy = write_policy(tmp_path / 'policy')
     bag = tmp_path / 'bag'

@@ -9,7 +9,7 @@ import torch
 from laser_train.agents.fql import distillation_loss, onestep_policy_loss
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
+from support.baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def small_fql(**cfg):

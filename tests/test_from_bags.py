@@ -20,7 +20,7 @@ import pytest
 
 from laser_ros.topics import TOPIC_TYPES
 from laser_train.data.cli import main as data_main
-from synth_bags import Encoder
+from support.synth_bags import Encoder
 from sim_bridge.bag import BagWriter
 from sim_bridge.bridge.bridge_node import format_action
 
@@ -315,7 +315,7 @@ def _train_states_the_mix(mix: Path, plain: Path, tmp_path: Path, shares, capsys
     checkpoints; a run on a file that is not a merge states none."""
     from laser_train.checkpoint import checkpoint_to_resume, read_train_spec
     from laser_train.cli import main as train_cli
-    from trainer_support import train_args
+    from support.trainer_support import train_args
 
     assert train_cli(train_args(str(mix), tmp_path / 'run', 2)) == 0
     err = capsys.readouterr().err

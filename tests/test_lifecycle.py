@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from test_live_parameters import Client, observation, run_scenario
+from support.rclpy_client import Client, observation, run_scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.rclpy]
 
@@ -204,13 +204,6 @@ def scenario_fleet_lifecycle(policy: str, missing: str) -> dict[str, Any]:
         return out
     finally:
         c.close()
-
-
-@pytest.fixture(scope='module')
-def small_policy(tmp_path_factory) -> Path:
-    from test_nodes import write_policy
-
-    return write_policy(tmp_path_factory.mktemp('lifecycle') / 'a')
 
 
 def test_managed_node_follows_the_lifecycle_transitions(small_policy, tmp_path):

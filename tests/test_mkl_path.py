@@ -17,7 +17,7 @@ import pytest
 
 from laser_train import mkl_path
 
-from trainer_support import make_tiny_dataset, train_args
+from support.trainer_support import make_tiny_dataset, train_args
 
 pytestmark = [pytest.mark.build]
 

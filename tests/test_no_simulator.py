@@ -12,7 +12,6 @@ import pytest
 
 from laser_train.cli import main as train_cli
 from laser_train.data.generate import write_npz
-from test_nodes import harness  # noqa: F401  (the fixture)
 
 pytestmark = pytest.mark.train
 
@@ -144,13 +143,13 @@ def test_an_env_with_a_simulator_free_dataset_or_eval_episodes_is_one_line(
 
 
 @pytest.mark.ros
-def test_the_policy_node_serves_it_on_its_topics(trained, harness):  # noqa: F811
+def test_the_policy_node_serves_it_on_its_topics(trained, harness):
     """The node loads the simulator-free policy like any other: a 12-d observation gets a chunk of
     6-d points in the robot's units, stamped with the dataset's control period; a 28-d one is
     refused."""
     from laser_ros.comm import QoSProfile, msg_type
     from sim_bridge.tools.rollout import POLICY_MODULE
-    from test_nodes import time_msg
+    from support.nodes import time_msg
 
     _root, _run, policy = trained
     h = harness

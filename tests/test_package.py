@@ -11,7 +11,7 @@ from laser_train.config import Config, make_config
 from laser_train.package import train_command
 from laser_train.policy import load_policy, verify_checksums
 
-from trainer_support import make_tiny_dataset, train_args
+from support.trainer_support import make_tiny_dataset, train_args
 
 pytestmark = [pytest.mark.train]
 

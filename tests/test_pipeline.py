@@ -18,10 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from test_nodes import ENV_NAME, REPO, harness, policy_dir, time_msg  # noqa: F401
+from support.nodes import ENV_NAME, REPO, time_msg
 
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import RECORDER_MODULE, private_domain_id
+
+from support.bags import read_bag
 
 pytestmark = [pytest.mark.ros]
 
@@ -30,18 +32,6 @@ ROLLOUT = [sys.executable, '-m', 'sim_bridge.tools.rollout']
 
 def stamp(m) -> int:
     return int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec)
-
-
-def read_bag(bag: Path) -> list[tuple[str, int, int, object]]:
-    """(topic, log_time, message) for every message of a bag, read with rosbags."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
-
-    out = []
-    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as r:
-        for c, t, raw in r.messages():
-            out.append((c.topic, t, r.deserialize(raw, c.msgtype)))
-    return out
 
 
 class Recording:
@@ -72,7 +62,7 @@ class Recording:
 
 
 @pytest.fixture(scope='module')
-def rollout(policy_dir, tmp_path_factory):  # noqa: F811
+def rollout(policy_dir, tmp_path_factory):
     """One `laser-rollout` of 3 episodes (seed 5), shared by the checks below."""
     bag = tmp_path_factory.mktemp('rollout') / 'bag'
     # the backend a user's laser-rollout gets (rclpy where it is installed; `make test-dds`: DDS)
@@ -105,7 +95,7 @@ def rollout(policy_dir, tmp_path_factory):  # noqa: F811
 
 
 @pytest.fixture(scope='module')
-def in_process(policy_dir):  # noqa: F811
+def in_process(policy_dir):
     """laser_train.evaluate.evaluate of the same checkpoint, 3 episodes, seed 5 (eager policy)."""
     from laser_train.evaluate import evaluate
     from laser_train.policy import load_policy
@@ -291,7 +281,7 @@ def test_success_rate_in_the_bag_equals_the_bridges(rollout, in_process):
 
 # slow: more multi-process rollouts with kills; the policy-node kill and restart stays
 @pytest.mark.slow
-def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, tmp_path):  # noqa: F811
+def test_recorder_sigkill_loses_a_bounded_tail_and_recover_rewrites_it(harness, tmp_path):
     """Two recorders on one stream: A is SIGKILLed mid-run (then `laser-bag recover`), B is
     SIGTERMed at the end and finalises its bag with every message."""
     h = harness

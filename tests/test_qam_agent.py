@@ -12,7 +12,7 @@ from laser_train.config import make_config
 
 import dataclasses
 
-from baseline_support import count_calls, update_moves_every_network
+from support.baseline_support import count_calls, update_moves_every_network
 
 M, S, TAU = 0.2, 0.3, 2.0
 

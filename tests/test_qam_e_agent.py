@@ -13,7 +13,7 @@ from laser_train.agents.qam_e import edit_policy_losses
 from laser_train.config import make_config
 from laser_train.policy import CheckpointError, PolicySpec, load_policy, write_policy_files
 
-from baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
+from support.baseline_support import ACT, H, OBS, small_agent, toy_batch, update_moves_every_network
 
 
 def test_table3_tau_and_sigma_a_and_clip_1():

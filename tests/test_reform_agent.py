@@ -11,7 +11,7 @@ import torch
 from laser_train.flows import euler_integrate, reflected_euler_integrate, sample_uniform_ball
 from laser_train.policy import load_policy, write_policy_files
 
-from baseline_support import (
+from support.baseline_support import (
     ACT,
     H,
     OBS,

@@ -23,7 +23,7 @@ from laser_train.table import (
     render,
 )
 
-from trainer_support import ENV, TINY, make_tiny_dataset
+from support.trainer_support import ENV, TINY, make_tiny_dataset
 
 pytestmark = [pytest.mark.ray]
 

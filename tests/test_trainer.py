@@ -14,14 +14,9 @@ from safetensors.torch import load_file
 
 from laser_train.cli import main as train_cli
 
-from trainer_support import ENV, make_tiny_dataset, train_args as _args
+from support.trainer_support import ENV, train_args as _args
 
 pytestmark = [pytest.mark.train]
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return make_tiny_dataset(tmp_path_factory.mktemp("data"))
 
 
 def _weights(ckpt: Path) -> dict:

@@ -8,12 +8,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 import yaml
 from mcap.reader import make_reader
 
 from sim_bridge.analysis.cli import main as analyze_main
-from synth_bags import Encoder, write_rollout_bag
+from support.synth_bags import write_rollout_bag
 from sim_bridge.bag import BagWriter, bag_info
 
 EPISODES = [
@@ -21,11 +20,6 @@ EPISODES = [
     {"length": 10, "success_at": None},
     {"length": 14, "success_at": 11},
 ]
-
-
-@pytest.fixture(scope="module")
-def enc():
-    return Encoder()
 
 
 def _err_lines(capsys) -> list[str]:

@@ -14,7 +14,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from sim_bridge.analysis.cdr import decode_diagnostic_array
 from sim_bridge.analysis.cli import main as analyze_main
-from synth_bags import write_rollout_bag
+from support.synth_bags import write_rollout_bag
 from sim_bridge.bag import bag_info, recover
 from sim_bridge.bag.cli import main as bag_main
 

@@ -24,11 +24,13 @@ from typing import Any
 
 import pytest
 
-from test_nodes import ENV_NAME, REPO, Harness, not_info
+from support.nodes import ENV_NAME, REPO, Harness, not_info
 
 from faults.backend_child import rclpy_usable, run_on_backend
 from sim_bridge.tools import rollout
 from sim_bridge.tools.rollout import BRIDGE_MODULE, Child, loopback_env, node_command
+
+from support.ros_parameters import describe_parameters, rclpy_call, set_parameter
 
 pytestmark = [pytest.mark.ros]
 
@@ -170,46 +172,6 @@ def test_rollout_of_a_policy_on_another_task_of_the_same_sizes_warns(tmp_path, c
 
 
 # ------------------------------------------------------------------ live parameters (rclpy)
-
-
-def _rclpy_call(node: Any, client: Any, request: Any, timeout: float = 20.0) -> Any:
-    import rclpy
-
-    assert client.wait_for_service(timeout_sec=timeout), client.srv_name
-    fut = client.call_async(request)
-    rclpy.spin_until_future_complete(node, fut, timeout_sec=timeout)
-    assert fut.done(), client.srv_name
-    return fut.result()
-
-
-def set_parameter(node: Any, target: str, name: str, value: Any) -> tuple[bool, str]:
-    """SetParameters from a plain rclpy client: (successful, reason)."""
-    from rcl_interfaces.srv import SetParameters
-    from rclpy.parameter import Parameter
-
-    cli = node.create_client(SetParameters, f'{target}/set_parameters')
-    req = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
-    r = _rclpy_call(node, cli, req).results[0]
-    node.destroy_client(cli)
-    return bool(r.successful), r.reason
-
-
-def describe_parameters(node: Any, target: str, names: list[str]) -> dict[str, Any]:
-    from rcl_interfaces.srv import DescribeParameters
-
-    cli = node.create_client(DescribeParameters, f'{target}/describe_parameters')
-    r = _rclpy_call(node, cli, DescribeParameters.Request(names=names))
-    node.destroy_client(cli)
-    out = {}
-    for d in r.descriptors:
-        rng = list(d.floating_point_range) or list(d.integer_range)
-        out[d.name] = {
-            'read_only': bool(d.read_only),
-            'type': int(d.type),
-            'description': d.description,
-            'range': [rng[0].from_value, rng[0].to_value] if rng else None,
-        }
-    return out
 
 
 def live_timeout_scenario() -> dict[str, Any]:
@@ -376,9 +338,9 @@ def reset_episode_scenario() -> dict[str, Any]:
 
     try:
         assert spin_until(lambda: obs, 120), list(bridge.stderr_tail)
-        first = _rclpy_call(node, cli, Trigger.Request())
+        first = rclpy_call(node, cli, Trigger.Request())
         assert spin_until(lambda: len(obs) >= 2, 30)
-        second = _rclpy_call(node, cli, Trigger.Request())
+        second = rclpy_call(node, cli, Trigger.Request())
         rc = bridge.p.wait(60)
         spin_until(lambda: len(episodes) >= 2, 10)
         return {

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from test_live_parameters import Client, run_scenario
+from support.rclpy_client import Client, run_scenario
 
 pytestmark = [pytest.mark.ros, pytest.mark.rclpy]
 
@@ -61,7 +61,7 @@ def scenario_id_only_transitions(policy: str) -> dict[str, Any]:
 
 
 def test_an_invalid_transition_named_by_id_is_answered(tmp_path):
-    from test_nodes import write_policy
+    from support.nodes import write_policy
 
     policy = write_policy(tmp_path / 'p')
     r = run_scenario(

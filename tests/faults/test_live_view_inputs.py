@@ -14,7 +14,7 @@ import sys
 
 import pytest
 
-from test_nodes import REPO, not_info
+from support.nodes import REPO, not_info
 
 from sim_bridge.tools.rollout import loopback_env, private_domain_id
 

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from test_nodes import Harness, diag_values, ns, time_msg, write_policy
+from support.nodes import Harness, diag_values, ns, time_msg, write_policy
 
 from faults.backend_child import rclpy_usable, run_on_backend
 

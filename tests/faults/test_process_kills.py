@@ -36,8 +36,8 @@ from typing import Any
 
 import pytest
 
-from test_nodes import ENV_NAME, REPO, Harness, write_policy
-from test_pipeline import read_bag
+from support.nodes import ENV_NAME, REPO, Harness, write_policy
+from support.bags import read_bag
 
 from sim_bridge.tools.rollout import (
     BRIDGE_MODULE,

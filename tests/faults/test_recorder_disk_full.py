@@ -21,8 +21,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from test_nodes import REPO, Harness, time_msg
-from test_pipeline import read_bag
+from support.nodes import REPO, Harness, time_msg
+from support.bags import read_bag
 
 from laser_ros.comm import QoSProfile, msg_type
 from sim_bridge.tools.rollout import RECORDER_MODULE, Child, node_command

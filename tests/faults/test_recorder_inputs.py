@@ -21,10 +21,10 @@ from typing import Any
 
 import pytest
 
-from test_nodes import REPO, Harness, not_info
+from support.nodes import REPO, Harness, not_info
 
 from faults.backend_child import rclpy_usable, run_on_backend
-from faults.test_bridge_inputs import describe_parameters, set_parameter
+from support.ros_parameters import describe_parameters, set_parameter
 from sim_bridge.tools.rollout import RECORDER_MODULE, Child, loopback_env, node_command
 
 pytestmark = [pytest.mark.ros]
@@ -119,7 +119,7 @@ def read_only_scenario(bag: str) -> dict[str, Any]:
 
         out['describe'] = describe_parameters(node, '/mcap_recorder', list(PARAMETERS))
         cli = node.create_client(GetParameters, '/mcap_recorder/get_parameters')
-        from faults.test_bridge_inputs import _rclpy_call
+        from support.ros_parameters import _rclpy_call
 
         r = _rclpy_call(node, cli, GetParameters.Request(names=['bag', 'compression']))
         out['values'] = [r.values[0].string_value, r.values[1].string_value]

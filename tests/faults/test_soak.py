@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 # the helpers (and the DDS pin of this process, and the children's backend) of tests/test_nodes.py
-from test_nodes import Harness, diag_values, ns, time_msg, write_policy
+from support.nodes import Harness, diag_values, ns, time_msg, write_policy
 
 from faults.backend_child import rclpy_usable, run_on_backend
 from laser_ros.comm import QoSProfile, msg_type

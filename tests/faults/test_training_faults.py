@@ -16,14 +16,9 @@ import pytest
 
 from laser_train.cli import main as train_cli
 
-from trainer_support import ENV, make_tiny_dataset, train_args as _args  # noqa: F401
+from support.trainer_support import train_args as _args
 
 pytestmark = [pytest.mark.train]
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    return make_tiny_dataset(tmp_path_factory.mktemp("data"))
 
 
 def _snapshot(run: Path) -> dict[str, str]:

@@ -14,8 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from test_nodes import ENV_NAME, FakePolicy, ns  # the harness and its fixture
-from test_nodes import harness  # noqa: F401
+from support.nodes import ENV_NAME, FakePolicy, ns
 
 from sim_bridge.tools.rollout import BRIDGE_MODULE
 import pytest
@@ -49,7 +48,7 @@ def _answer_all(fakes, answered: set, actions) -> None:
                 fake.send(ns(o.header.stamp), a)
 
 
-def test_two_policy_nodes_answering_one_bridge_are_reported(harness):  # noqa: F811
+def test_two_policy_nodes_answering_one_bridge_are_reported(harness):
     h = harness
     bridge = _bridge(h)
     first, second = FakePolicy(h), FakePolicy(h)
@@ -78,7 +77,7 @@ def test_two_policy_nodes_answering_one_bridge_are_reported(harness):  # noqa: F
     assert 'Traceback' not in '\n'.join(bridge.stderr_tail)
 
 
-def test_two_bridges_on_the_same_topics_are_reported(harness):  # noqa: F811
+def test_two_bridges_on_the_same_topics_are_reported(harness):
     h = harness
     a, b = _bridge(h), _bridge(h, seed=7)
     fake = FakePolicy(h)
@@ -106,7 +105,7 @@ def test_two_bridges_on_the_same_topics_are_reported(harness):  # noqa: F811
 # slow: more node processes over rclpy: the lifecycle, the hot swap, the bad-parameter and the two-
 # source detection tests stay
 @pytest.mark.slow
-def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
+def test_one_policy_node_and_one_bridge_report_no_mixing(harness):
     """The ordinary case stays quiet: one answer per observation, no source problem, a late
     chunk for a timed-out observation counted as late (stale), not as a second source."""
     h = harness
@@ -130,7 +129,7 @@ def test_one_policy_node_and_one_bridge_report_no_mixing(harness):  # noqa: F811
     assert not [ln for ln in bridge.stderr_tail if '[ERROR]' in ln]
 
 
-def test_a_run_answered_twice_ends_with_the_mixed_sources_status(harness):  # noqa: F811
+def test_a_run_answered_twice_ends_with_the_mixed_sources_status(harness):
     """Two policy nodes answering every observation with the same chunk (the same seed): the
     bridge's run ends with exit status 5, its last ERROR line and SUMMARY give the run's real
     count of second answers (the throttled lines gave the first), and the rollout names why."""
