@@ -120,6 +120,12 @@ def _eval(args: argparse.Namespace) -> int:
     policy, meta = load_policy(args.checkpoint)
     env = args.env or policy.spec.env
     if not env:
+        if meta.get("simulator") is False:
+            raise ValueError(
+                f"{args.checkpoint} was trained with no simulator (a robot's recordings): there "
+                "is no env to evaluate it in; its held-out val_* numbers are in the run's "
+                "train_metrics.csv, and laser_policy_node serves it on the robot"
+            )
         raise ValueError(f"{args.checkpoint}: policy.json records no env: pass --env")
     res = evaluate(
         env,

@@ -179,3 +179,18 @@ def test_the_policy_node_serves_it_on_its_topics(trained, harness):
     assert pts.shape == (5, ACT) and (pts[:, 5] >= 9.5).all()  # robot units, not [-1, 1]
     t1 = c.points[1].time_from_start
     assert t1.sec + t1.nanosec * 1e-9 == pytest.approx(0.1)
+
+
+def test_eval_and_rollout_refuse_it_in_one_line_before_starting_anything(trained, tmp_path, capsys):
+    """There is no simulated task to run a policy of a robot's recordings in: `laser-train eval`
+    said "pass --env", and `laser-rollout` started three processes that failed on the sizes."""
+    from sim_bridge.tools.rollout import main as rollout_main
+
+    _root, _run, policy = trained
+    assert train_cli(["eval", "--checkpoint", str(policy), "--episodes", "1"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert len(err) == 1 and "trained with no simulator" in err[0], err
+    out = tmp_path / "bag"
+    assert rollout_main(["--checkpoint", str(policy), "--episodes", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "trained with no simulator" in err[0] and not out.exists(), err

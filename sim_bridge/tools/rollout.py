@@ -683,6 +683,14 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
         return 2
+    if not a.env and not spec.get('env'):  # a robot's recordings: no simulated task to run
+        print(
+            f'laser-rollout: error: {ckpt} was trained with no simulator (a robot\'s recordings, '
+            'env empty): serve it on the robot with laser_policy_node (docs/own-robot.md), or '
+            'name an OGBench env of its sizes with --env',
+            file=sys.stderr,
+        )
+        return 2
     env_name = a.env or spec.get('env') or DEFAULT_ENV
     from laser_train.policy import env_mismatch
 
