@@ -393,6 +393,9 @@ class PolicyNode(ManagedPolicy):
             'policy_since_stamp_ns': self.since_stamp,
             'last_parameter_change': self.last_change,
             'unanswered_inactive': str(self.unanswered_inactive),
+            # which bridge this status is for: /diagnostics is shared by every robot's nodes
+            'observation_topic': self.obs_sub.topic_name,
+            'action_topic': self.chunk_pub.topic_name,
         }
         if self.server is None:
             return {**v, **self.unconfigured_values()}

@@ -471,7 +471,10 @@ class BridgeNode:
             if st.name == STATUS_NAME:
                 self.on_bridge_status({kv.key: kv.value for kv in st.values})
             elif st.name == POLICY_STATUS:
-                ident = {kv.key: kv.value for kv in st.values}
+                v = {kv.key: kv.value for kv in st.values}
+                # another robot's policy node on the shared /diagnostics: not ours
+                if v.get('action_topic', self.chunk_sub.topic_name) == self.chunk_sub.topic_name:
+                    ident = v
             elif st.name.startswith(POLICY_STATUS + '/'):
                 # a fleet node (robots:=N) also reports each robot: ours is the one publishing our
                 # chunk topic, and only its readers matter

@@ -16,7 +16,7 @@ import numpy as np
 
 from support.nodes import ENV_NAME, FakePolicy, ns
 
-from sim_bridge.tools.rollout import BRIDGE_MODULE
+from sim_bridge.tools.rollout import BRIDGE_MODULE, POLICY_MODULE
 import pytest
 
 pytestmark = [pytest.mark.ros]
@@ -157,3 +157,32 @@ def test_a_run_answered_twice_ends_with_the_mixed_sources_status(harness):
     last = [ln for ln in bridge.stderr_tail if '[ERROR]' in ln][-1]
     assert 'not one rollout (exit status 5)' in last and f'{n} observations answered twice' in last
     assert 'answered twice' in summary['source_problem']
+
+
+def test_another_robots_policy_node_on_the_shared_diagnostics_is_not_taken_for_ours(
+    harness, tmp_path
+):
+    """Two single-robot deployments on one domain share /diagnostics: the bridge took the
+    identity of whichever `laser_policy_node` status came first, and a policy of other sizes on
+    another robot's topics stopped it at start-up. Each status now names its topics, and the
+    bridge reads only the one that answers on its chunk topic."""
+    from support.nodes import write_policy
+
+    h = harness
+    other = write_policy(tmp_path / 'other', obs_dim=30)
+    b = h.start(
+        'policy_b',
+        POLICY_MODULE,
+        {
+            'checkpoint': str(other),
+            'observation_topic': '/b/observation',
+            'action_topic': '/b/action_chunk',
+            'diagnostics_period_s': 0.1,
+        },
+    )
+    h.until(lambda: 'READY' in b.stdout_lines, 60, 'the other robot\'s policy node')
+    mine = write_policy(tmp_path / 'mine')
+    h.start('policy_a', POLICY_MODULE, {'checkpoint': str(mine)})
+    bridge = _bridge(h, episodes=1, action_timeout_s=5.0)
+    assert h.wait_exit(bridge, 180) == 0, h.dump()
+    assert not [ln for ln in bridge.stderr_tail if 'expects observations of 30' in ln]
