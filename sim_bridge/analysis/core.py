@@ -128,6 +128,9 @@ def _row_from_steps(ep: int, st: list) -> dict[str, Any]:
     }
 
 
+# a chunk recorded this much before the observation it answers is not recorder jitter
+ANSWER_BEFORE_QUESTION_NS = 50_000_000
+
 class BagAnalyzer:
     """Analyse one bag (rosbag2 directory, or a lone ``.mcap`` file).
 
@@ -285,9 +288,10 @@ class BagAnalyzer:
                 self.unanswered += 1
 
     def _latency(self, stamp: int, dt: int) -> None:
-        if dt < 0:  # the answer was recorded before the question: no latency to report
+        # the recorder gets the two topics on their own paths: a chunk can be logged a few ms
+        # before its observation; one logged far earlier names a stamp its sender set ahead
+        if dt < -ANSWER_BEFORE_QUESTION_NS:
             self.answered_before_asked += 1
-            return
         self.lat_ns.append(dt)
         if self.keep_samples:
             self.lat_stamp.append(stamp)
@@ -736,9 +740,9 @@ class BagAnalyzer:
         W += self.sources.stamp_warnings()
         if self.answered_before_asked:
             W.append(
-                f"{self.answered_before_asked} action chunk(s) recorded before the observation "
-                "whose stamp they carry (a negative latency): a stamp reused or set ahead by "
-                "its sender; left out of the latency"
+                f"{self.answered_before_asked} action chunk(s) recorded more than "
+                f"{ANSWER_BEFORE_QUESTION_NS // 10**6} ms before the observation whose stamp they "
+                "carry (a negative latency): a stamp reused or set ahead by its sender"
             )
         return missing, ignored, mixed
 

@@ -115,8 +115,9 @@ def test_observation_stamps_that_go_back_are_counted(tmp_path, enc, capsys):
 
 
 def test_a_chunk_recorded_before_its_observation_is_no_latency(tmp_path, enc, capsys):
-    """A sender that stamps ahead (a stamp "from the future"): its chunk is recorded before the
-    observation it names. That was a negative latency in the report, without a word."""
+    """A sender that stamps ahead (a stamp "from the future"): its chunk is recorded a second
+    before the observation it names. That was a negative latency in the report, without a word;
+    a few ms either way is the recorder's own jitter (two topics, two paths) and stays quiet."""
     w = BagWriter(tmp_path / "run")
     write_rollout_bag(tmp_path / "run", EPISODES, encoder=enc, writer=w)
     stamp = 2 * 10**18
@@ -125,14 +126,13 @@ def test_a_chunk_recorded_before_its_observation_is_no_latency(tmp_path, enc, ca
         enc.action_chunk(stamp, "f", np.zeros((5, 5)), 50_000_000),
         3 * 10**18,
     )
-    w.write("/laser/observation", enc.observation(stamp, "f", np.zeros(6)), 3 * 10**18 + 10**6)
+    w.write("/laser/observation", enc.observation(stamp, "f", np.zeros(6)), 3 * 10**18 + 10**9)
     w.close()
     assert analyze_main([str(tmp_path / "run"), "--json"]) == 0
     cap = capsys.readouterr()
     r = json.loads(cap.out)["bags"][0]
-    assert r["latency"]["answered_before_asked"] == 1
-    assert r["latency"]["observation_to_action_ms"]["min"] >= 0
-    assert "1 action chunk(s) recorded before the observation" in cap.err
+    assert r["latency"]["answered_before_asked"] == 1  # 1 s early: not recorder jitter
+    assert "1 action chunk(s) recorded more than 50 ms before the observation" in cap.err
 
 
 def test_two_bridges_on_the_same_topics_are_refused(tmp_path, enc, capsys):

@@ -294,15 +294,15 @@ def test_a_run_being_trained_cannot_be_trained_by_a_second_process(dataset, tmp_
         while not (run / "checkpoints" / "latest").is_file():
             assert first.poll() is None and time.monotonic() < end, first.stderr.read().decode()
             time.sleep(0.2)
+        config, lock = (run / "config.json").read_bytes(), (run / ".train.lock").read_text()
         for second in (args + ["--resume"], _args(dataset, run, 10)):
-            before = _snapshot(run)
             resume = ["train", "--out", str(run), "--resume"]
             assert train_cli(resume if "--resume" in second else second) == 2
             err = _error(capsys)
             assert "is being trained by another process" in err and f"pid {first.pid}" in err
-            after = _snapshot(run)
-            # the first trainer goes on writing; the second added or removed nothing of its own
-            assert set(before) <= set(after) | {k for k in before if "step_" in k}
+            # the refused command wrote nothing: the first trainer's records are its own
+            assert (run / "config.json").read_bytes() == config
+            assert (run / ".train.lock").read_text() == lock == f"{first.pid}\n"
         assert first.poll() is None
     finally:
         first.send_signal(signal.SIGTERM)
