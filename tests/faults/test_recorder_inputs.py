@@ -119,9 +119,9 @@ def read_only_scenario(bag: str) -> dict[str, Any]:
 
         out['describe'] = describe_parameters(node, '/mcap_recorder', list(PARAMETERS))
         cli = node.create_client(GetParameters, '/mcap_recorder/get_parameters')
-        from support.ros_parameters import _rclpy_call
+        from support.ros_parameters import rclpy_call
 
-        r = _rclpy_call(node, cli, GetParameters.Request(names=['bag', 'compression']))
+        r = rclpy_call(node, cli, GetParameters.Request(names=['bag', 'compression']))
         out['values'] = [r.values[0].string_value, r.values[1].string_value]
         rec.p.send_signal(2)
         out['rc'] = rec.p.wait(30)
