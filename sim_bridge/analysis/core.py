@@ -131,6 +131,7 @@ def _row_from_steps(ep: int, st: list) -> dict[str, Any]:
 # a chunk recorded this much before the observation it answers is not recorder jitter
 ANSWER_BEFORE_QUESTION_NS = 50_000_000
 
+
 class BagAnalyzer:
     """Analyse one bag (rosbag2 directory, or a lone ``.mcap`` file).
 
