@@ -74,6 +74,17 @@ class ReacherArm:
         self.env.close()
 
 
+def fingertip(q: np.ndarray) -> np.ndarray:
+    """The fingertip of the two-link arm at joint angles ``q`` (m)."""
+    l1, l2 = LINKS
+    return np.array(
+        [
+            l1 * math.cos(q[0]) + l2 * math.cos(q[0] + q[1]),
+            l1 * math.sin(q[0]) + l2 * math.sin(q[0] + q[1]),
+        ]
+    )
+
+
 def jacobian(q: np.ndarray) -> np.ndarray:
     """d tip / d q of the two-link arm (2 x 2)."""
     l1, l2 = LINKS
