@@ -1,12 +1,27 @@
-"""Typed training configuration, presets and the paper's per-task table.
+"""Typed training configuration: the trainer's own settings, each agent's beside its agent, the
+presets.
+
+``Config`` is one flat dataclass (``--set key=value`` and ``config.json`` name every field), put
+together from the trainer's fields below and each agent's settings class, which lives beside that
+agent with its defaults, ranges and the paper's table it comes from:
+
+====================  =====================================  =======================================
+agent                 settings                               from the paper
+====================  =====================================  =======================================
+LASER                 ``agents/laser_config.py``             Sec. F.3, the ablations, the variants
+FQL                   ``agents/fql_config.py``               eq. 51, Table 3 (alpha)
+IFQL                  ``agents/ifql_config.py``              eqs. 54-55
+DSRL (+ SAC alpha)    ``agents/dsrl_config.py``              Table 3 (sigma_z)
+ReFORM                ``agents/reform_config.py``            eq. 56
+QAM                   ``agents/qam_config.py``               eq. 52, Table 3 (tau)
+QAM-E                 ``agents/qam_e_config.py``             Table 3 (tau, sigma_a)
+====================  =====================================  =======================================
 
 * ``paper`` preset = Table 1 (fixed common hyperparameters) + LASER's fixed ``1/alpha = 10``,
   ``p(sigma0) = 0.999`` + the authors' gradient-step budget for the task family (``PAPER_STEPS``).
 * ``cpu`` preset = the same algorithm sized for a 2-core CPU (smaller MLPs, fewer steps).
 * ``horizon`` (action chunk length ``h``) and ``rho`` (pessimism) come from Table 2 by task
-  unless set explicitly.
-
-Every field can be overridden from the command line (``laser-train train --set key=value``).
+  (``laser_train/tables.py``) unless set explicitly; a baseline's Table 3 field likewise.
 """
 
 from __future__ import annotations
@@ -17,116 +32,63 @@ import math
 from dataclasses import dataclass
 from typing import Any, get_type_hints
 
-# Table 2: dataset prefix -> (action chunk length h, pessimistic backup weight rho)
-TABLE2: dict[str, tuple[int, float]] = {
-    "antmaze-large-navigate": (1, 0.5),
-    "antmaze-large-explore": (1, 0.5),
-    "cube-single-play": (5, 0.5),
-    "cube-single-noisy": (1, 0.0),
-    "cube-double-play": (5, 0.5),
-    "cube-double-noisy": (1, 0.0),
-    "scene-play": (5, 0.5),
-    "scene-noisy": (5, 0.5),
-}
+from .agents import (
+    dsrl_config,
+    fql_config,
+    ifql_config,
+    laser_config,
+    qam_config,
+    qam_e_config,
+    reform_config,
+)
+from .agents.dsrl_config import DSRLConfig
+from .agents.fql_config import FQLConfig
+from .agents.ifql_config import IFQLConfig
+from .agents.laser_config import (
+    DEFAULT_VARIANT,
+    EXTRACTIONS,
+    VARIANT_FIELDS,
+    VARIANTS,
+    LaserConfig,
+)
+from .agents.qam_config import QAMConfig
+from .agents.qam_e_config import QAMEConfig
+from .agents.reform_config import ReformConfig
+from .tables import NO_SIMULATOR_DEFAULTS, TABLE2, by_task
 
-# Table 3 (unique hyperparameters of the baselines), by dataset prefix; QAM-E's
-# column is (tau, sigma_a)
-TABLE3: dict[str, dict[str, float]] = {
-    "antmaze-large-navigate": {
-        "fql_alpha": 3.0,
-        "dsrl_sigma_z": 1.25,
-        "qam_tau": 10.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.1,
-    },
-    "antmaze-large-explore": {
-        "fql_alpha": 0.3,
-        "dsrl_sigma_z": 1.25,
-        "qam_tau": 10.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.1,
-    },
-    "cube-single-play": {
-        "fql_alpha": 300.0,
-        "dsrl_sigma_z": 0.5,
-        "qam_tau": 1.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.01,
-    },
-    "cube-single-noisy": {
-        "fql_alpha": 30.0,
-        "dsrl_sigma_z": 0.5,
-        "qam_tau": 1.0,
-        "qame_tau": 3.0,
-        "qame_sigma_a": 0.5,
-    },
-    "cube-double-play": {
-        "fql_alpha": 300.0,
-        "dsrl_sigma_z": 1.5,
-        "qam_tau": 1.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.01,
-    },
-    "cube-double-noisy": {
-        "fql_alpha": 30.0,
-        "dsrl_sigma_z": 1.5,
-        "qam_tau": 1.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.01,
-    },
-    "scene-play": {
-        "fql_alpha": 300.0,
-        "dsrl_sigma_z": 0.75,
-        "qam_tau": 1.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.01,
-    },
-    "scene-noisy": {
-        "fql_alpha": 30.0,
-        "dsrl_sigma_z": 0.75,
-        "qam_tau": 1.0,
-        "qame_tau": 1.0,
-        "qame_sigma_a": 0.01,
-    },
-}
+__all__ = [
+    "AGENTS",
+    "Config",
+    "DEFAULT_VARIANT",
+    "EXTRACTIONS",
+    "NO_SIMULATOR_DEFAULTS",
+    "PRESETS",
+    "TABLE2",
+    "VARIANTS",
+    "VARIANT_FIELDS",
+    "make_config",
+    "parse_override",
+]
 
 AGENTS = ("bc", "laser", "fql", "reform", "ifql", "dsrl", "qam", "qam-e")
-EXTRACTIONS = ("adjoint", "bptt", "no-entropy")  # LASER's policy extraction (the paper's ablations)
+# each agent's settings module: its dataclass, RANGES, CHOICES, LEGACY and resolve()
+AGENT_SETTINGS = (
+    laser_config,
+    fql_config,
+    ifql_config,
+    dsrl_config,
+    reform_config,
+    qam_config,
+    qam_e_config,
+)
 
-# The two LASERs. ``paper-text`` computes what the paper's text and Algorithm 1 say; ``authors``
-# computes what the authors' released code (the one that produced the paper's tables) computes.
-# Each point where they differ is a field of its own (docs/algorithm.md, "Paper text and the
-# authors' code"); a variant sets them all, ``--set field=value`` ablates one.
-VARIANT_FIELDS: dict[str, dict[str, str]] = {
-    "paper-text": {
-        "adjoint_scale": "alpha",
-        "adjoint_critic": "online",
-        "adjoint_at": "through-projection",
-        "am_loss_scale": "mean",
-        "grad_clip": "global",
-        "nonfinite_grads": "abort",
-        "chunk_targets": "to-success",
-    },
-    "authors": {
-        "adjoint_scale": "mean-norm",
-        "adjoint_critic": "target",
-        "adjoint_at": "projected",
-        "am_loss_scale": "sum",
-        "grad_clip": "policy-vs-rest",
-        "nonfinite_grads": "zero",
-        "chunk_targets": "whole-chunk",
-    },
-}
-VARIANTS = tuple(VARIANT_FIELDS)
-DEFAULT_VARIANT = "paper-text"
+# the trainer's choices that every agent has (LASER's variants set them; choice_defaults)
 FIELD_CHOICES: dict[str, tuple[str, ...]] = {
-    "adjoint_scale": ("alpha", "mean-norm"),
-    "adjoint_critic": ("online", "target"),
-    "adjoint_at": ("through-projection", "projected"),
-    "am_loss_scale": ("mean", "sum"),
     "grad_clip": ("global", "per_network", "policy-vs-rest"),
     "nonfinite_grads": ("abort", "zero"),
     "chunk_targets": ("to-success", "whole-chunk"),
+    "std_mode": ("population", "sum"),
+    **{k: v for m in AGENT_SETTINGS for k, v in m.CHOICES.items()},
 }
 
 # The numeric fields' ranges, checked by Config.resolved() before a run creates anything:
@@ -146,26 +108,13 @@ FIELD_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "flow_steps": (1, 1000, False, False),
     "horizon": (1, 1000, False, False),
     "rho": (0.0, 1e6, False, False),
-    "inv_alpha": (0.0, 1e9, True, False),
-    "sigma0_p": (0.0, 1.0, True, True),
-    "ball_radius": (0.0, 1e6, False, False),  # 0 -> sqrt(d)
-    "reward_clip_quantile": (0.0, 1.0, True, False),
-    "base_ema": (0.0, 1.0, False, True),
-    "tps_noise": (0.0, 10.0, False, False),
-    "tps_clip": (0.0, 10.0, False, False),
-    "fql_alpha": (0.0, 1e9, False, False),
-    "iql_expectile": (0.0, 1.0, True, True),
-    "ifql_samples": (1, 4096, False, False),
-    "dsrl_sigma_z": (0.0, 1e6, False, False),
-    "qam_tau": (0.0, 1e9, False, False),
-    "qame_sigma_a": (0.0, 1e6, False, False),
-    "reform_q_coef": (0.0, 1e9, True, False),
     "log_every": (1, 10**9, False, False),
     "eval_every": (0, 10**9, False, False),
     "eval_episodes": (0, 10**6, False, False),
     "eval_seed": (-1, 2**31 - 1, False, False),  # -1 -> the trainer's default
     "save_every": (0, 10**9, False, False),  # 0 -> steps / 10
     "keep_every": (0, 10**9, False, False),  # 0 -> keep every checkpoint
+    **{k: v for m in AGENT_SETTINGS for k, v in m.RANGES.items()},
 }
 HIDDEN_DIMS_RANGE = (1, 65536)  # units per layer; 1 to 32 layers
 
@@ -223,20 +172,7 @@ def paper_steps(env_name: str) -> int:
 # code then did what this value does (today's default is the authors' code for the baselines).
 LEGACY_VALUES: dict[str, Any] = {
     "chunk_targets": "to-success",
-    "reform_base": "gaussian",
-    "reform_decoder": "flow",
-    "reform_q_coef": 1.0,
-    "reform_nonfinite": "keep",
-    "dsrl_latent_critic": True,
-    "dsrl_entropy_per_dim": 1.0,
-    "ifql_value_target": "mean",
-    "ifql_select": "mean",
-    "qam_reference": "current",
-    "qam_adjoint_critic": "online",
-    "qam_loss_scale": "mean",
-    "qam_adjoint_clip": "off",
-    "qame_entropy_per_dim": 1.0,
-    "sac_alpha_loss": "log_alpha",
+    **{k: v for m in AGENT_SETTINGS for k, v in m.LEGACY.items()},
 }
 
 
@@ -263,31 +199,10 @@ def choice_defaults(agent: str, variant: str) -> dict[str, str]:
     return {**VARIANT_FIELDS["paper-text"], "chunk_targets": "whole-chunk"}
 
 
-# A dataset with no simulator (``env`` ''): the task-specific settings take cube-single-play's
-# values (chunks of 5, rho 0.5, its Table 3 column), a manipulation task recorded at 20 Hz;
-# ``--set horizon=... rho=...`` (and the baselines' fields) fit them to another robot.
-NO_SIMULATOR_DEFAULTS = "cube-single-play"
-
-
 def table2(env_name: str) -> tuple[int, float]:
     """``(h, rho)`` for an OGBench singletask name such as
     ``cube-single-play-singletask-task2-v0`` ('' : a dataset with no simulator)."""
-    if env_name == "":
-        return TABLE2[NO_SIMULATOR_DEFAULTS]
-    for prefix, value in TABLE2.items():
-        if env_name.startswith(prefix):
-            return value
-    raise ValueError(f"no Table 2 entry for env {env_name!r}; set horizon and rho explicitly")
-
-
-def table3(env_name: str, key: str) -> float:
-    """A Table 3 value (e.g. ``fql_alpha``) for an OGBench singletask env name."""
-    if env_name == "":
-        return TABLE3[NO_SIMULATOR_DEFAULTS][key]
-    for prefix, value in TABLE3.items():
-        if env_name.startswith(prefix):
-            return value[key]
-    raise ValueError(f"no Table 3 entry for env {env_name!r}; set {key} explicitly")
+    return by_task(TABLE2, env_name, "horizon and rho", "Table 2")
 
 
 def dataset_name(env_name: str) -> str:
@@ -338,11 +253,13 @@ def precision_warning(
 
 
 @dataclass
-class Config:
+class Config(QAMEConfig, QAMConfig, ReformConfig, DSRLConfig, IFQLConfig, FQLConfig, LaserConfig):
+    """The trainer's own settings here; each agent's come from its settings class (the bases,
+    module doc). One flat namespace: every field is ``--set NAME=VALUE``."""
+
     # what to train
     agent: str = "laser"  # 'bc' | 'laser' | a baseline (AGENTS)
-    variant: str = DEFAULT_VARIANT  # 'paper-text' | 'authors': sets the VARIANT_FIELDS below
-    extraction: str = "adjoint"  # LASER policy extraction: 'adjoint' | 'bptt' | 'no-entropy'
+    variant: str = DEFAULT_VARIANT  # 'paper-text' | 'authors': sets laser_config.VARIANT_FIELDS
     env: str = "cube-single-play-singletask-task2-v0"
     dataset: str = ""  # path to the .npz; '' -> ~/.ogbench/data/<dataset>.npz
     preset: str = "cpu"
@@ -366,96 +283,12 @@ class Config:
     # Table 2 (0 / negative -> looked up by task)
     horizon: int = 0
     rho: float = -1.0
-    # LASER's two fixed hyperparameters (Sec. F.3)
-    inv_alpha: float = 10.0  # 1/alpha
-    sigma0_p: float = 0.999  # P(|w| <= l) under q_B
-    ball_radius: float = 0.0  # l; 0 -> sqrt(d)
-    # choices docs/algorithm.md marks configurable
+    # the critic every agent shares
     std_mode: str = "population"  # ensemble std in eq. 48: 'population' (1/K) | 'sum' (as printed)
-    reward_clip: str = (
-        "norm"  # terminal adjoint clipping: 'norm' (per-sample L2, p90) | 'element' | 'off'
-    )
-    reward_clip_quantile: float = 0.9
-    base_ema: float = 0.0  # EMA rate of the base flow used in adjoint matching; 0 -> current net
-    # where the paper's text and the authors' code differ ('' -> set by
-    # `variant`; docs/algorithm.md)
-    adjoint_scale: str = (
-        ""  # terminal adjoint: 'alpha' (-grad/alpha) | 'mean-norm' (batch-mean norm 1/alpha)
-    )
-    adjoint_critic: str = ""  # critic differentiated for the terminal adjoint: 'online' | 'target'
-    adjoint_at: str = (
-        ""  # 'through-projection' (grad of Q(dec(proj(w_N)))) | 'projected' (at proj(w_N))
-    )
-    am_loss_scale: str = ""  # adjoint-matching loss over the N steps: 'mean' (1/(2N) sum) | 'sum'
     nonfinite_grads: str = (
         ""  # a non-finite gradient: 'abort' the run | 'zero' that clip group's step
     )
     chunk_targets: str = ""  # 'to-success' (return stops at a success) | 'whole-chunk' (batches.py)
-    # target policy smoothing (TD3; the paper's Fig. 2b on `no-entropy`): noise
-    # on a' in the TD target
-    tps_noise: float = 0.0  # std of the Gaussian added to each action of a'; 0 -> off
-    tps_clip: float = 0.5  # the noise is clipped to [-tps_clip, tps_clip] (TD3's 0.5)
-    # baselines (Table 3; 0 -> looked up by task)
-    fql_alpha: float = 0.0  # FQL: weight of the distillation term (eq. 51)
-    iql_expectile: float = (
-        0.9  # IFQL: expectile kappa of the value loss (eq. 54; the FQL code's 0.9)
-    )
-    ifql_samples: int = 32  # IFQL: decoder samples per state for rejection sampling (eq. 55)
-    dsrl_sigma_z: float = 0.0  # DSRL: bound of the squashed Gaussian latent policy (Table 3)
-    dsrl_target_entropy: float = (
-        0.0  # DSRL: SAC entropy target of pi_L; 0 -> -dsrl_entropy_per_dim * d
-    )
-    qam_tau: float = (
-        0.0  # QAM: inverse temperature of the tilt pi_beta exp(tau Q) (eq. 52, Table 3)
-    )
-    qame_sigma_a: float = 0.0  # QAM-E: bound of the edit policy's change to each action (Table 3)
-    qame_target_entropy: float = (
-        0.0  # QAM-E: edit policy's entropy target; 0 -> -qame_entropy_per_dim * d
-    )
-    # the baselines as the authors' code runs them for Table 5 (defaults) or as the paper's text
-    # reads (the alternatives); one field per point where the two differ (docs/baselines.md)
-    reform_base: str = (
-        "ball"  # ReFORM latent-flow base: 'ball' U(B_l^d) (code) | 'gaussian' q_B (eq. 56)
-    )
-    reform_decoder: str = (
-        "one_step"  # ReFORM Q loss and acting: 'one_step' distilled decoder (code) | 'flow'
-    )
-    reform_q_coef: float = (
-        0.1  # ReFORM: weight of -Q in the latent policy's loss (code 0.1; eq. 56: 1)
-    )
-    reform_nonfinite: str = (
-        "zero"  # ReFORM: non-finite gradients 'zero' (step goes on, code) | 'keep'
-    )
-    dsrl_latent_critic: bool = (
-        False  # DSRL: noise-aliasing Q^W(s, z) | False: actor through the decoder into Q^A
-    )
-    dsrl_entropy_per_dim: float = (
-        0.5  # DSRL: dsrl_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
-    )
-    ifql_value_target: str = (
-        "pessimistic"  # IFQL: V's target 'pessimistic' mean - rho std (code) | 'mean'
-    )
-    ifql_select: str = (
-        "min"  # IFQL: rejection sampling's argmax of the ensemble 'min' (code) | 'mean'
-    )
-    qam_reference: str = (
-        "ema"  # QAM(-E) reference flow: 'ema' Polyak copy at tau (code) | 'current'
-    )
-    qam_adjoint_critic: str = (
-        "target"  # QAM(-E) terminal gradient: 'target' critic (code) | 'online'
-    )
-    qam_loss_scale: str = (
-        "sum"  # QAM(-E) adjoint loss over the N steps: 'sum' (code) | 'mean' (1/(2N))
-    )
-    qam_adjoint_clip: str = (
-        "norm"  # QAM(-E) terminal gradient: 'norm' p90 per-sample cap (code) | 'off'
-    )
-    qame_entropy_per_dim: float = (
-        0.5  # QAM-E: qame_target_entropy 0 -> -this * d (code 0.5; SAC's default 1)
-    )
-    sac_alpha_loss: str = (
-        "alpha"  # DSRL, QAM-E temperature loss: 'alpha' alpha (H - H*) (code) | 'log_alpha'
-    )
     # bookkeeping
     log_every: int = 100
     eval_every: int = 0  # 0 -> only at the end
@@ -475,19 +308,10 @@ class Config:
                 c.horizon = h
             if c.rho < 0:
                 c.rho = rho
-        if c.agent == "dsrl" and c.dsrl_sigma_z <= 0:
-            c.dsrl_sigma_z = table3(c.env, "dsrl_sigma_z")
         if c.max_grad_norm <= 0:
             c.max_grad_norm = 1.0 if c.agent in ("qam", "qam-e") else 10.0
-        if c.agent == "qam" and c.qam_tau <= 0:
-            c.qam_tau = table3(c.env, "qam_tau")
-        if c.agent == "qam-e":  # Table 3's QAM-E column: its own (tau, sigma_a)
-            if c.qam_tau <= 0:
-                c.qam_tau = table3(c.env, "qame_tau")
-            if c.qame_sigma_a <= 0:
-                c.qame_sigma_a = table3(c.env, "qame_sigma_a")
-        if c.agent == "fql" and c.fql_alpha <= 0:
-            c.fql_alpha = table3(c.env, "fql_alpha")
+        for settings in AGENT_SETTINGS:  # each agent's Table 3 lookups
+            settings.resolve(c)
         if c.agent not in AGENTS:
             raise ValueError(f"unknown agent {c.agent!r}; choose from {', '.join(AGENTS)}")
         if c.variant not in VARIANTS:
@@ -501,28 +325,8 @@ class Config:
                 setattr(c, name, value)
         if c.steps <= 0 and c.preset == "paper":
             c.steps = paper_steps(c.env)
-        for name, allowed in (
-            *FIELD_CHOICES.items(),
-            ("std_mode", ("population", "sum")),
-            ("reward_clip", ("norm", "element", "off")),
-        ):
+        for name, allowed in FIELD_CHOICES.items():
             if getattr(c, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
-        for name, allowed in (
-            ("reform_base", ("ball", "gaussian")),
-            ("reform_decoder", ("one_step", "flow")),
-            ("reform_nonfinite", ("zero", "keep")),
-            ("ifql_select", ("min", "mean")),
-            ("ifql_value_target", ("pessimistic", "mean")),
-            ("qam_reference", ("ema", "current")),
-            ("qam_adjoint_critic", ("target", "online")),
-            ("qam_loss_scale", ("sum", "mean")),
-            ("qam_adjoint_clip", ("norm", "off")),
-            ("sac_alpha_loss", ("alpha", "log_alpha")),
-        ):
-            if (
-                getattr(c, name) not in allowed
-            ):  # the baselines' Table 5 switches (docs/baselines.md)
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(c, name)!r}")
         if not c.reform_q_coef > 0:
             raise ValueError(f"reform_q_coef must be > 0, got {c.reform_q_coef}")

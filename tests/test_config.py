@@ -73,3 +73,96 @@ def test_bf16_default_and_warning_follow_the_cpus_matrix_units():
     assert w and w.startswith("warning: precision bf16") and "\n" not in w and "precision=auto" in w
     assert precision_warning("fp32", "cpu", AVX2_CPU) is None
     assert precision_warning("bf16", "cuda", AVX2_CPU) is None  # the GPU's own bf16 path
+
+
+# ------------------------------------------------------------------ each agent's settings beside it
+def _settings_modules():
+    from laser_train.config import AGENT_SETTINGS
+
+    return AGENT_SETTINGS
+
+
+def test_each_agents_settings_are_its_own_and_reach_the_flat_config():
+    """An agent's settings class (agents/<agent>_config.py) declares its fields once: no field in
+    two classes or in the trainer's own (a dataclass would silently merge them), each is a
+    Config field with the same default, and its ranges and choices name only its own fields."""
+    import dataclasses
+
+    from laser_train.config import Config
+
+    seen: dict[str, str] = {}
+    trainer_own = set(Config.__dataclass_fields__) - {
+        f.name for m in _settings_modules() for cls in _classes(m) for f in dataclasses.fields(cls)
+    }
+    for m in _settings_modules():
+        (cls,) = _classes(m)
+        names = {f.name for f in dataclasses.fields(cls)}
+        for n in names:
+            assert n not in seen, f"{n} in {m.__name__} and {seen[n]}"
+            assert n not in trainer_own
+            seen[n] = m.__name__
+        assert set(m.RANGES) <= names and set(m.CHOICES) <= names and set(m.LEGACY) <= names
+        assert m.get_config() == {n: getattr(Config(), n) for n in names}
+    assert {"inv_alpha", "fql_alpha", "qam_tau", "reform_base"} <= set(seen)
+    assert {"steps", "batch_size", "horizon", "rho"} <= trainer_own
+
+
+def _classes(m):
+    import dataclasses
+
+    return [
+        v for v in vars(m).values() if dataclasses.is_dataclass(v) and v.__module__ == m.__name__
+    ]
+
+
+def test_an_agent_module_shows_its_settings():
+    """A reader of agents/laser.py finds LASER's hyperparameters: its get_config()."""
+    from laser_train.agents import fql, laser, qam_e
+
+    assert laser.get_config()["inv_alpha"] == 10.0 and laser.get_config()["sigma0_p"] == 0.999
+    assert fql.get_config() == {"fql_alpha": 0.0}
+    assert set(qam_e.get_config()) == {
+        "qame_sigma_a",
+        "qame_target_entropy",
+        "qame_entropy_per_dim",
+    }
+
+
+@pytest.mark.parametrize(
+    "agent, env, field, value",
+    [
+        ("fql", "cube-single-play-singletask-task2-v0", "fql_alpha", 300.0),
+        ("fql", "antmaze-large-explore-navigate-v0", "fql_alpha", 0.3),
+        ("dsrl", "scene-play-singletask-task2-v0", "dsrl_sigma_z", 0.75),
+        ("qam", "antmaze-large-navigate-v0", "qam_tau", 10.0),
+        ("qam-e", "cube-single-noisy-singletask-task1-v0", "qam_tau", 3.0),
+        ("qam-e", "cube-single-noisy-singletask-task1-v0", "qame_sigma_a", 0.5),
+        ("qam-e", "", "qame_sigma_a", 0.01),  # no simulator: cube-single-play's column
+    ],
+)
+def test_table3_columns_beside_their_agents_resolve_by_task(agent, env, field, value):
+    c = make_config("cpu", agent=agent, env=env, precision="fp32").resolved()
+    assert getattr(c, field) == value
+
+
+def test_a_shipped_policy_and_kept_runs_configs_still_load():
+    """Configs written before the settings moved beside their agents (the shipped policy's,
+    the kept runs' config.json) load and resolve to what they recorded."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    shipped = json.loads(
+        (root / "laser_ros/policies/cube-single-play-task2/policy.json").read_text()
+    )
+    docs = [shipped["metadata"]["config"]]
+    docs += [json.loads(p.read_text()) for p in sorted(root.glob("kept_runs/*/config.json"))]
+    assert len(docs) >= 3
+    from laser_train.config import upgrade_config_dict
+
+    for d in map(upgrade_config_dict, docs):  # a legacy variant name means the same run
+        c = Config.from_json(d).resolved()
+        for k in ("agent", "inv_alpha", "horizon", "rho", "hidden_dims", "variant"):
+            if k in d:
+                got = list(getattr(c, k)) if k == "hidden_dims" else getattr(c, k)
+                assert got == d[k], k

@@ -1,12 +1,15 @@
-"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``; one module per
-agent, imported on use."""
+"""Agent registry: ``make_agent(cfg, obs_dim, action_dim)``; one module per agent, imported on
+use, its settings beside it in ``<agent>_config.py`` (``get_config()``; laser_train.config puts
+them together)."""
 
 from __future__ import annotations
 
 import importlib
+from typing import TYPE_CHECKING
 
-from ..config import Config
-from .base import Agent
+if TYPE_CHECKING:  # at run time this package stays light: the settings modules are torch-free
+    from ..config import Config
+    from .base import Agent
 
 # agent name -> (module, class): the agents of the paper's comparison (Sec. F.2) and LASER
 REGISTRY = {

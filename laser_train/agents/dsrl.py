@@ -40,6 +40,9 @@ from .base import Agent
 from .bc import decoder_flow_matching_loss
 from .critic import chunked_td_loss
 from .laser import _frozen
+from .dsrl_config import DSRLConfig, get_config  # its settings and their defaults
+
+__all__ = ["DSRLAgent", "DSRLConfig", "get_config"]
 
 
 def squashed_gaussian_log_prob(

@@ -36,6 +36,9 @@ from .base import Agent
 from .bc import decoder_flow_matching_loss
 from .critic import chunked_td_loss
 from .laser import _frozen
+from .fql_config import FQLConfig, get_config  # its settings and their defaults
+
+__all__ = ["FQLAgent", "FQLConfig", "get_config"]
 
 
 def distillation_loss(a_onestep: torch.Tensor, a_flow: torch.Tensor) -> torch.Tensor:

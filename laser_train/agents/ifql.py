@@ -36,6 +36,9 @@ from ..policy import ChunkPolicy
 from .base import Agent
 from .bc import decoder_flow_matching_loss
 from .critic import ensemble_std
+from .ifql_config import IFQLConfig, get_config  # its settings and their defaults
+
+__all__ = ["IFQLAgent", "IFQLConfig", "get_config"]
 
 
 def expectile_loss(u: torch.Tensor, kappa: float) -> torch.Tensor:

@@ -70,6 +70,9 @@ from ..networks import Critic, VelocityField
 from .base import Agent
 from .bc import decoder_flow_matching_loss
 from .critic import chunked_td_loss, ensemble_std, pessimistic_td_target  # noqa: F401  (eq. 2 / 48)
+from .laser_config import LaserConfig, get_config  # its settings and their defaults
+
+__all__ = ["LaserAgent", "LaserConfig", "get_config"]
 
 Velocity = Callable[
     [torch.Tensor, torch.Tensor], torch.Tensor

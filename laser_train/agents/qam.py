@@ -47,6 +47,9 @@ from .laser import (
     lean_adjoint,
     memoryless_sde_step,
 )
+from .qam_config import QAMConfig, get_config  # its settings and their defaults
+
+__all__ = ["QAMAgent", "QAMConfig", "get_config"]
 
 
 class QAMAgent(Agent):

@@ -36,6 +36,9 @@ import torch
 from .dsrl import Temperature, squashed_gaussian_log_prob, target_entropy, temperature_loss
 from .laser import _frozen
 from .qam import QAMAgent
+from .qam_e_config import QAMEConfig, get_config  # its settings and their defaults
+
+__all__ = ["QAMEAgent", "QAMEConfig", "get_config"]
 
 
 def edit_policy_losses(

@@ -47,6 +47,9 @@ from .bc import decoder_flow_matching_loss
 from .critic import chunked_td_loss
 from .fql import distillation_loss
 from .laser import _frozen
+from .reform_config import ReformConfig, get_config  # its settings and their defaults
+
+__all__ = ["ReformAgent", "ReformConfig", "get_config"]
 
 
 def reform_policy_loss(q: torch.Tensor, q_coef: float = 1.0) -> torch.Tensor:
