@@ -22,7 +22,7 @@ from laser_ros.topics import TOPIC_TYPES
 from laser_train.data.cli import main as data_main
 from support.synth_bags import Encoder
 from sim_bridge.bag import BagWriter
-from sim_bridge.bridge.bridge_node import format_action
+from sim_bridge.bridge.reports import format_action
 
 pytestmark = [pytest.mark.train]
 

@@ -72,9 +72,7 @@ summary has ``reset`` 1, not a success) and starts the next (or finishes after `
 
 from __future__ import annotations
 
-import array
 import json
-import math
 import os
 import sys
 import time
@@ -86,9 +84,9 @@ from typing import Any
 import numpy as np
 
 from laser_ros import topics
-from laser_ros.comm import ParameterError, create_node, msg_type
+from laser_ros.comm import ParameterError, create_node
 from laser_ros.topics import TOPICS
-from laser_ros.policy_node import STATUS_NAME as POLICY_STATUS, one_line, stamp_ns
+from laser_ros.policy_node import one_line, stamp_ns
 from sim_bridge.node_params import (
     INT64_MAX,
     MAX_SECONDS,
@@ -96,6 +94,11 @@ from sim_bridge.node_params import (
     command_line_manners,
     declare_checked,
 )
+from sim_bridge.bridge import policy_watch, reports
+from sim_bridge.bridge.outputs import BridgeOutputs
+from sim_bridge.bridge.chunks import ChunkRejected, validate_chunk
+from sim_bridge.bridge.policy_watch import PolicyWatch, wiring_missing
+from sim_bridge.bridge.sources import SourceWatch
 
 # gymnasium's passive env checker warns about OGBench's float64 bounds at the first reset
 warnings.filterwarnings('ignore', message='.*precision lowered by casting.*')
@@ -187,25 +190,6 @@ PARAMETERS: dict[str, Param] = {
 TOPIC_PARAMETERS = tuple(k for k in PARAMETERS if k.endswith('_topic'))
 
 
-def format_action(a: np.ndarray) -> str:
-    """``/sim/step``'s ``action`` value: comma-separated, each value's shortest round-trip repr
-    (float32 values, exact in float64): ``[float(x) for x in text.split(',')]`` gives back the
-    applied action bit for bit."""
-    return ','.join([repr(float(x)) for x in a])
-
-
-class ChunkRejected(ValueError):
-    """A chunk the bridge refuses (``kind``: wrong_size, non_finite, out_of_range, points)."""
-
-    def __init__(self, kind: str, reason: str) -> None:
-        super().__init__(reason)
-        self.kind = kind
-
-
-def _time_fields(ns: int) -> tuple[int, int]:
-    return ns // 1_000_000_000, ns % 1_000_000_000
-
-
 def camera_config(params: dict[str, Any]) -> Any:
     """The CameraConfig of ``camera:=true`` (ValueError: one line), or None."""
     if not params['camera']:
@@ -221,13 +205,27 @@ def camera_config(params: dict[str, Any]) -> Any:
     )
 
 
+def offer_reset_service(node: Any, log: Any, callback: Any) -> Any:
+    """``~/reset_episode`` (std_srvs/srv/Trigger), where the backend has services."""
+    try:
+        srv = node.create_service('std_srvs/srv/Trigger', '~/reset_episode', callback)
+    except ImportError as e:  # the message package is not installed: say what is missing
+        log.warning(f'~/reset_episode not offered: {one_line(e)}')
+        return None
+    if srv is None:
+        log.info('~/reset_episode not offered: this backend has no services')
+    return srv
+
+
 class BridgeNode:
+    """The node's control loop over its parts: ``BridgeOutputs`` (what it publishes),
+    ``PolicyWatch`` (the policy's identity, start-up wiring), ``SourceWatch`` (other sources on
+    its topics), ``validate_chunk`` (the safety rule) and ``reports`` (records, summaries,
+    diagnostics)."""
+
     def __init__(self, node: Any, params: dict[str, Any], sim: Any) -> None:
         """``params``: declared and checked (declare_checked); ``sim``: make_simulation's."""
-        self.node = node
-        self.p = params
-        self.log = node.get_logger()
-        self.sim = sim
+        self.node, self.p, self.log, self.sim = node, params, node.get_logger(), sim
         self.lockstep = float(params['control_period_s']) <= 0
         self.timeout_s = float(params['action_timeout_s'])  # live: on_timeout_change
         self.exit_code = 0
@@ -238,13 +236,10 @@ class BridgeNode:
         self.state = 'starting'  # -> 'settling' -> 'running' -> 'done'
         self.t_start = time.monotonic()
         self.t_settle = 0.0
-        self.policy_identity: dict[str, str] | None = None
-        self.horizon: int | None = None
-        self.cur_stamp = -1  # the observation waiting for its chunk (-1: none)
-        self.cur_sent = 0.0
+        self.policy = PolicyWatch(sim, self.chunk_sub.topic_name, self.log)
+        self.cur_stamp, self.cur_sent = -1, 0.0  # the observation waiting for its chunk (-1: none)
         self.queue: list[np.ndarray] = []
-        self.qi = 0
-        self.chunk_stamp = -1
+        self.qi, self.chunk_stamp = 0, -1
         # counters (whole run)
         self.steps = 0
         self.policy_steps = 0
@@ -255,21 +250,19 @@ class BridgeNode:
         self.late = 0  # ... for one that timed out
         self.answered: deque[int] = deque(maxlen=STAMP_MEMORY)
         self.timed_out: deque[int] = deque(maxlen=STAMP_MEMORY)
-        # other sources on our topics (a second policy node, a second bridge): see sources_check
-        self.bridge_id = f'{node.fully_qualified_name} pid {os.getpid()} {uuid.uuid4().hex[:8]}'
-        self.other_bridges: dict[str, float] = {}
-        self.chunk_publishers = 0
-        self.observation_publishers = 0
-        self.source_problems: dict[str, str] = {}
-        # kinds of evidence that stick: the run mixed sources, whatever the graph says later
-        self.source_evidence: dict[str, str] = {}
+        # other sources on our topics (a second policy node, a second bridge)
+        self.sources = SourceWatch(
+            self.log,
+            self.out.obs,
+            self.chunk_sub,
+            f'{node.fully_qualified_name} pid {os.getpid()} {uuid.uuid4().hex[:8]}',
+        )
         self.rejected = 0
         self.rejected_kinds: dict[str, int] = {}
         self.last_reject_reason = ''
         self.waiting_ticks = 0
         self.observations = 0
-        # s, observation published -> its valid chunk
-        # taken: the last 100k (a bridge may run forever)
+        # s, observation published -> its valid chunk, the last 100k (a bridge may run forever)
         self.round_trips: deque[float] = deque(maxlen=100_000)
         self.t_first_obs: float | None = None
         self.t_last_step: float | None = None
@@ -279,49 +272,13 @@ class BridgeNode:
             node.create_timer(float(params['control_period_s']), self.on_tick)
         node.create_timer(float(params['diagnostics_period_s']), self.publish_diagnostics)
         node.on_parameter_change('action_timeout_s', self.on_timeout_change)
-        self.reset_service = self._offer_reset_service()
+        self.reset_service = offer_reset_service(node, self.log, self.on_reset_episode)
 
     def _open_topics(self) -> None:
-        """The message types, publishers and subscriptions of docs/topics.md, each with its
-        contract QoS (the camera topic only with a camera)."""
+        """The publishers (``BridgeOutputs``) and subscriptions of docs/topics.md, each with its
+        contract QoS."""
         node, params = self.node, self.p
-        T = msg_type
-        self.Time, self.Header = T('builtin_interfaces/msg/Time'), T('std_msgs/msg/Header')
-        self.JointState = T('sensor_msgs/msg/JointState')
-        self.DiagnosticArray = T('diagnostic_msgs/msg/DiagnosticArray')
-        self.DiagnosticStatus = T('diagnostic_msgs/msg/DiagnosticStatus')
-        self.KeyValue = T('diagnostic_msgs/msg/KeyValue')
-        self.PointStamped, self.Point = (
-            T('geometry_msgs/msg/PointStamped'),
-            T('geometry_msgs/msg/Point'),
-        )
-        self.Clock = T('rosgraph_msgs/msg/Clock')
-        self.CompressedImage = T('sensor_msgs/msg/CompressedImage')
-
-        q = {name: t.qos for name, t in TOPICS.items()}  # docs/topics.md
-        self.obs_pub = node.create_publisher(
-            self.JointState, params['observation_topic'], q[topics.OBSERVATION]
-        )
-        self.step_pub = node.create_publisher(
-            self.DiagnosticArray, params['step_topic'], q[topics.STEP]
-        )
-        self.eff_pub = node.create_publisher(
-            self.PointStamped, params['effector_topic'], q[topics.EFFECTOR]
-        )
-        self.episode_pub = node.create_publisher(
-            self.DiagnosticArray, params['episode_topic'], q[topics.EPISODE]
-        )
-        self.clock_pub = node.create_publisher(self.Clock, params['clock_topic'], q[topics.CLOCK])
-        self.diag_pub = node.create_publisher(
-            self.DiagnosticArray, params['diagnostics_topic'], q[topics.DIAGNOSTICS]
-        )
-        # no camera, no camera topic: a recording without it has no camera channel at all
-        self.camera_pub = (
-            node.create_publisher(self.CompressedImage, params['camera_topic'], q[topics.CAMERA])
-            if self.sim.camera is not None
-            else None
-        )
-        self.frames = 0
+        self.out = BridgeOutputs(node, params, camera=self.sim.camera is not None)
         self.chunk_sub = node.create_subscription(
             'trajectory_msgs/msg/JointTrajectory',
             params['action_topic'],
@@ -332,7 +289,7 @@ class BridgeNode:
             'diagnostic_msgs/msg/DiagnosticArray',
             params['diagnostics_topic'],
             self.on_diagnostics,
-            q[topics.DIAGNOSTICS],
+            TOPICS[topics.DIAGNOSTICS].qos,
         )
 
     # ---------------------------------------------------------------- live control
@@ -343,19 +300,6 @@ class BridgeNode:
         self.timeout_s = float(value)
         self.publish_diagnostics()
         return None
-
-    def _offer_reset_service(self) -> Any:
-        """``~/reset_episode`` (std_srvs/srv/Trigger), where the backend has services."""
-        try:
-            srv = self.node.create_service(
-                'std_srvs/srv/Trigger', '~/reset_episode', self.on_reset_episode
-            )
-        except ImportError as e:  # the message package is not installed: say what is missing
-            self.log.warning(f'~/reset_episode not offered: {one_line(e)}')
-            return None
-        if srv is None:
-            self.log.info('~/reset_episode not offered: this backend has no services')
-        return srv
 
     def on_reset_episode(self, request: Any, response: Any) -> Any:
         """End the running episode now (its summary says ``reset`` 1, not a success) and start
@@ -384,131 +328,40 @@ class BridgeNode:
         print(
             'SUMMARY',
             json.dumps(
-                {**self.run_summary(), 'aborted': True, 'exit_code': code, 'error': one_line(text)}
+                {
+                    **reports.run_summary(self),
+                    'aborted': True,
+                    'exit_code': code,
+                    'error': one_line(text),
+                }
             ),
             flush=True,
         )
         self.node.request_shutdown()
 
     # ---------------------------------------------------------------- start-up
-    def _matched(self) -> tuple[bool, str]:
-        p = self.p
-        need = int(p['wait_for_subscribers'])
-        missing = []
-        n_obs = self.obs_pub.get_subscription_count()
-        if n_obs < need:
-            missing.append(f'{n_obs}/{need} readers of {self.obs_pub.topic_name}')
-        if need > 0 and self.chunk_sub.get_publisher_count() < 1:
-            missing.append(f'no publisher of {self.chunk_sub.topic_name}')
-        # every reader must have matched: with more of them counted than the recorder alone
-        # (extra_readers), a viewer cannot stand in for a recorder that has not matched yet
-        extra = max(0, int(p['extra_readers']))
-        per_topic = (1 if p['wait_for_recorder'] else 0) + extra
-        if per_topic:
-            for pub in self._output_pubs():
-                n = pub.get_subscription_count()
-                if n < per_topic:
-                    missing.append(f'{n}/{per_topic} readers of {pub.topic_name}')
-        if p['policy_check']:
-            ident = self.policy_identity
-            if ident is None:
-                missing.append(f'no {POLICY_STATUS} identity on {self.diag_sub.topic_name}')
-            else:
-                want = 1 + (1 if p['wait_for_recorder'] else 0) + extra
-                got = int(ident.get('action_chunk_subscribers', '0') or 0)
-                if got < want:
-                    missing.append(f'policy chunks reach {got}/{want} readers')
-        return not missing, '; '.join(missing)
-
-    def _output_pubs(self) -> list[Any]:
-        """The publishers a recorder reads, besides the observation topic."""
-        pubs = [self.step_pub, self.eff_pub, self.episode_pub, self.clock_pub, self.diag_pub]
-        return pubs + ([self.camera_pub] if self.camera_pub is not None else [])
-
-    def _check_identity(self, v: dict[str, str]) -> None:
-        try:
-            od, ad, h = int(v['obs_dim']), int(v['action_dim']), int(v['horizon'])
-        except (KeyError, ValueError):
-            return
-        sim = self.sim
-        if od != sim.obs_dim or ad != sim.action_dim:
-            self.fail(
-                EXIT_STARTUP,
-                f"policy checkpoint {v.get('checkpoint', '?')} (trained for {v.get('env') or '?'}) "
-                f'expects observations of {od} and actions of {ad} values; {sim.env_name} has '
-                f'observations of {sim.obs_dim} and actions of {sim.action_dim}: not starting',
-            )
-            return
-        self.horizon = h
-        self._check_policy_task(v.get('env', ''))
-        if self.policy_identity is None:
-            self.log.info(
-                f"policy node: {v.get('agent', '?')} policy for {v.get('env', '?')}, "
-                f"sha256 {v.get('weights_sha256', '')[:12]}, h {h}; sizes match {sim.env_name}"
-            )
-        self.policy_identity = v
-
-    def _check_policy_task(self, policy_env: str) -> None:
-        """A policy of another task with the same sizes (task2's on task1) runs, and nothing in
-        the chunks shows it: say so once per policy (its env stays in ``policy_identity``)."""
-        if policy_env and policy_env != self.sim.env_name and policy_env != self.policy_env:
-            self.log.warning(
-                f'the policy node serves a policy trained on {policy_env}; this bridge runs '
-                f'{self.sim.env_name} (same sizes): it runs, but its success rate is not the '
-                "trained task's"
-            )
-
     @property
     def policy_env(self) -> str:
         """The env the policy node says its policy was trained on ('' before its identity)."""
-        return (self.policy_identity or {}).get('env', '')
+        return self.policy.env
 
     def on_diagnostics(self, msg: Any) -> None:
         if self.state == 'done':
             return
-        ident, mine = None, None
-        for st in msg.status:
-            if st.name == STATUS_NAME:
-                self.on_bridge_status({kv.key: kv.value for kv in st.values})
-            elif st.name == POLICY_STATUS:
-                v = {kv.key: kv.value for kv in st.values}
-                # another robot's policy node on the shared /diagnostics: not ours
-                if v.get('action_topic', self.chunk_sub.topic_name) == self.chunk_sub.topic_name:
-                    ident = v
-            elif st.name.startswith(POLICY_STATUS + '/'):
-                # a fleet node (robots:=N) also reports each robot: ours is the one publishing our
-                # chunk topic, and only its readers matter
-                # here, not those of the fleet's other robots
-                v = {kv.key: kv.value for kv in st.values}
-                if v.get('action_topic') == self.chunk_sub.topic_name:
-                    mine = v
+        by_name = policy_watch.statuses(msg)
+        for v in by_name.get(STATUS_NAME, []):
+            self.sources.on_bridge_status(v)
+        ident = self.policy.ours(by_name)
         if ident is not None:
-            if mine is not None:
-                ident['action_chunk_subscribers'] = mine.get('action_chunk_subscribers', '0')
-            self._check_identity(ident)
-
-    def on_bridge_status(self, v: dict[str, str]) -> None:
-        """Another bridge's status: one on our observation topic means two simulations whose
-        observations the policy answers alike -- their stamps collide, the runs mix."""
-        other = v.get('bridge_id', '')
-        if not other or other == self.bridge_id:
-            return
-        if v.get('observation_topic') != self.obs_pub.topic_name:
-            return  # another robot of a fleet, on its own topics
-        if other not in self.other_bridges:
-            self.report_source(
-                'other_bridges',
-                f'another sim_bridge_node ({other}) publishes observations on '
-                f'{self.obs_pub.topic_name}: the policy answers both, their '
-                'stamps collide and the runs mix; give each bridge its own '
-                'topics (a namespace: laser_ros.fleet)',
-            )
-        self.other_bridges[other] = time.monotonic()
+            problem = self.policy.update(ident)
+            if problem:
+                self.fail(EXIT_STARTUP, problem)
 
     def on_control(self) -> None:
         now = time.monotonic()
         if self.state == 'starting':
-            ok, why = self._matched()
+            missing = wiring_missing(self)
+            ok, why = not missing, '; '.join(missing)
             if ok:
                 self.state, self.t_settle = 'settling', now
                 self.log.info('subscribers matched; starting in 0.3 s')
@@ -555,73 +408,27 @@ class BridgeNode:
 
     def publish_frame(self) -> None:
         """The camera frame of the last reset or step, if one was rendered."""
-        f = self.sim.take_frame()
-        if f is None or self.camera_pub is None:
-            return
-        sec, nsec = _time_fields(f.stamp_ns)
-        self.frames += 1
-        self.camera_pub.publish(
-            self.CompressedImage(
-                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='camera'),
-                format=f.format,
-                data=array.array('B', f.data),
-            )
-        )
+        self.out.frame(self.sim.take_frame())
 
     def publish_observation(self) -> None:
         sim = self.sim
-        ns = sim.stamp_ns
-        sec, nsec = _time_fields(ns)
-        m = self.JointState(
-            header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id=sim.frame_id),
-            # array('d') is taken as is (a list is type-checked per element)
-            position=array.array('d', np.asarray(sim.obs, dtype=np.float64).tobytes()),
-        )
-        self.cur_stamp, self.cur_sent = ns, time.monotonic()
+        self.cur_stamp, self.cur_sent = sim.stamp_ns, time.monotonic()
         self.queue, self.qi = [], 0
         self.observations += 1
         if self.t_first_obs is None:
             self.t_first_obs = self.cur_sent
-        self.obs_pub.publish(m)
+        self.out.observation(sim.stamp_ns, sim.frame_id, sim.obs)
 
     # ---------------------------------------------------------------- chunks
-    def validate_chunk(self, msg: Any) -> list[np.ndarray]:
-        """The chunk's actions, or ChunkRejected(kind, one-line reason)."""
-        from sim_bridge.bridge.simulation import ActionRejected
-
-        pts = msg.points
-        n = len(pts)
-        if self.horizon is not None and n != self.horizon:
-            raise ChunkRejected(
-                'points', f'chunk has {n} points, the policy node announced h = {self.horizon}'
-            )
-        if not 1 <= n <= int(self.p['max_chunk_points']):
-            raise ChunkRejected(
-                'points', f'chunk has {n} points (accepted: 1..{self.p["max_chunk_points"]})'
-            )
-        out = []
-        for j, pt in enumerate(pts):
-            a = np.asarray(pt.positions, dtype=np.float64)
-            try:
-                out.append(self.sim.validate_action(a))
-            except ActionRejected as e:
-                kind = (
-                    'wrong_size'
-                    if a.size != self.sim.action_dim
-                    else 'non_finite'
-                    if not np.isfinite(a).all()
-                    else 'out_of_range'
-                )
-                raise ChunkRejected(kind, f'point {j}: {e}') from None
-        return out
-
     def on_chunk(self, msg: Any) -> None:
         stamp = stamp_ns(msg.header.stamp)
         if self.state != 'running' or stamp != self.cur_stamp:
             self.drop_stale(stamp, msg.header.frame_id)
             return
         try:
-            actions = self.validate_chunk(msg)
+            actions = validate_chunk(
+                msg, self.policy.horizon, int(self.p['max_chunk_points']), self.sim
+            )
         except ChunkRejected as e:
             self.reject(e)
             return
@@ -643,15 +450,7 @@ class BridgeNode:
         self.stale += 1
         if stamp in self.answered:
             self.duplicates += 1
-            self.report_source(
-                'duplicates',
-                f'{self.duplicates} observations answered twice (the last: '
-                f'{stamp} ns, frame {frame!r}): a second publisher of '
-                f'{self.chunk_sub.topic_name} answers them '
-                f'({self.chunk_sub.get_publisher_count()} matched), or a '
-                f'second bridge publishes on {self.obs_pub.topic_name}; the '
-                'bridge applies whichever chunk arrives first',
-            )
+            self.sources.second_answer(self.duplicates, stamp, frame)
             return
         if stamp in self.timed_out:
             self.late += 1
@@ -664,49 +463,6 @@ class BridgeNode:
             f'dropped a stale action chunk (stamp {stamp} ns, frame {frame!r}; {waiting})',
             throttle_duration_sec=1.0,
         )
-
-    def report_source(self, kind: str, text: str) -> None:
-        """A problem with who publishes on our topics (``kind``: duplicates, other_bridges,
-        graph): ERROR (throttled), /diagnostics level 2 with ``source_problem``. Evidence (a
-        second answer, another bridge) sticks; the graph count's lasts while the count does."""
-        text = one_line(text)
-        self.source_problems[kind] = text
-        if kind in ('duplicates', 'other_bridges'):
-            self.source_evidence[kind] = text
-        self.log.error(f'mixed sources: {text}', throttle_duration_sec=5.0)
-
-    @property
-    def source_problem(self) -> str:
-        return one_line('; '.join(self.source_problems.values()), 900)
-
-    def sources_check(self) -> None:
-        """Graph query, at each diagnostics period: more than one publisher of our chunk topic
-        is an error (unless it is one node restarting: then the duplicates say so)."""
-        n = self.chunk_sub.get_publisher_count()
-        if n > 1 and n != self.chunk_publishers:
-            self.report_source(
-                'graph',
-                f'{n} publishers of {self.chunk_sub.topic_name}: more than one '
-                'policy node answers this bridge (a restarted node\'s '
-                'predecessor can linger in the graph for a few seconds)',
-            )
-        elif n <= 1:
-            self.source_problems.pop('graph', None)
-        self.chunk_publishers = n
-        # a second bridge on our observation topic shows in the graph before its status does
-        m = self.obs_pub.get_publisher_count()
-        if m is None:
-            return
-        if m > 1 and m != self.observation_publishers:
-            self.report_source(
-                'observation_graph',
-                f'{m} publishers of {self.obs_pub.topic_name}: another node (a second '
-                'sim_bridge_node?) publishes observations on this bridge\'s topic; the policy '
-                'answers both, their stamps collide and the runs mix',
-            )
-        elif m <= 1:
-            self.source_problems.pop('observation_graph', None)
-        self.observation_publishers = m
 
     def reject(self, e: 'ChunkRejected') -> None:
         """Count and log a bad chunk (Simulation.reject: the episode's rejected_actions)."""
@@ -790,7 +546,7 @@ class BridgeNode:
                 EXIT_TIMEOUTS,
                 f'{self.consecutive_timeouts} consecutive action timeouts '
                 f'({self.timeout_s:g} s each): is the policy node running and '
-                f'answering {self.obs_pub.topic_name}?',
+                f'answering {self.out.obs.topic_name}?',
             )
             return
         if rec.done:
@@ -800,167 +556,40 @@ class BridgeNode:
 
     # ---------------------------------------------------------------- per step / episode
     def publish_step(self, rec: Any) -> None:
-        """/sim/step, /sim/effector, /clock (and the camera frame) of one step. A message nobody
-        reads is not built: a subscriber that joins later gets every step from then on, as a
-        volatile topic would give it anyway, and a lockstep step without readers costs the
-        bridge ~50 us less (a third of its ROS overhead per step: benchmarks/bench_pipeline.py)."""
+        """The messages of one step (``BridgeOutputs.step_messages``) and its camera frame."""
         self.steps += 1
         self.t_last_step = time.monotonic()
-        sec, nsec = _time_fields(rec.stamp_ns)
-        if self.step_pub.get_subscription_count():
-            self._publish_step_record(rec, sec, nsec)
-        if self.eff_pub.get_subscription_count():
-            e = rec.effector
-            self.eff_pub.publish(
-                self.PointStamped(
-                    header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec), frame_id='world'),
-                    point=self.Point(x=float(e[0]), y=float(e[1]), z=float(e[2])),
-                )
-            )
-        if self.clock_pub.get_subscription_count():
-            self.clock_pub.publish(self.Clock(clock=self.Time(sec=sec, nanosec=nsec)))
+        self.out.step_messages(rec)
         self.publish_frame()
-
-    def _publish_step_record(self, rec: Any, sec: int, nsec: int) -> None:
-        KV = self.KeyValue
-        vals = [
-            KV(key='episode', value=str(rec.episode)),
-            KV(key='step', value=str(rec.step)),
-            KV(key='reward', value=repr(float(rec.reward))),
-            KV(key='success', value=str(int(rec.success))),
-            KV(key='terminated', value=str(int(rec.terminated))),
-            KV(key='truncated', value=str(int(rec.truncated))),
-            KV(key='obs_stamp_ns', value=str(rec.obs_stamp_ns)),
-            KV(key='chunk_index', value=str(rec.chunk_index)),
-            KV(key='action_source', value=rec.action_source),
-            # the action applied, in the same message as the step: the bag holds every command
-            # the simulation got even where the chunk that carried it was not recorded (a policy
-            # node killed mid-publish reaches the bridge but not the recorder; a recorder that
-            # matched the policy node late) -- sim_bridge.analysis checks it
-            KV(key='action', value=format_action(rec.action)),
-        ]
-        # the state after the step (and the reset state at step 1): laser-data from-bags
-        vals += [KV(key=k, value=format_action(v)) for k, v in rec.state.items()]
-        self.step_pub.publish(
-            self.DiagnosticArray(
-                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
-                status=[self.DiagnosticStatus(level=b'\x00', name='sim_bridge/step', values=vals)],
-            )
-        )
-
-    @staticmethod
-    def summary_json(s: Any) -> dict[str, Any]:
-        tts = None if math.isnan(s.time_to_success) else int(s.time_to_success)
-        return {
-            'episode': s.episode,
-            'seed': s.seed,
-            'success': bool(s.success),
-            'return': float(s.episode_return),
-            'length': s.length,
-            'time_to_success': tts,
-            'rejected_actions': s.rejected_actions,
-            'timeouts': s.timeouts,
-        }
 
     def end_episode(self) -> None:
         s = self.sim.summaries[-1]
-        sec, nsec = _time_fields(s.end_stamp_ns)
-        vals = [self.KeyValue(key=k, value=v) for k, v in s.as_strings().items()]
-        self.episode_pub.publish(
-            self.DiagnosticArray(
-                header=self.Header(stamp=self.Time(sec=sec, nanosec=nsec)),
-                status=[
-                    self.DiagnosticStatus(
-                        level=b'\x00',
-                        name='sim_bridge/episode',
-                        message='success' if s.success else 'failure',
-                        values=vals,
-                    )
-                ],
-            )
-        )
+        self.out.episode_summary(s)
         total = self.sim.max_episodes or '-'
         self.log.info(
             f'episode {s.episode + 1}/{total} (seed {s.seed}): '
             f'{"success" if s.success else "failure"}, return {s.episode_return:g}, '
             f'length {s.length}, rejected {s.rejected_actions}, timeouts {s.timeouts}'
         )
-        print('EPISODE', json.dumps(self.summary_json(s)), flush=True)
+        print('EPISODE', json.dumps(reports.episode_json(s)), flush=True)
         if self.sim.finished:
             self.finish()
         else:
             self.start_episode()
 
-    def run_summary(self) -> dict[str, Any]:
-        eps = [self.summary_json(s) for s in self.sim.summaries]
-        n = len(eps)
-        busy = (
-            (self.t_last_step - self.t_first_obs)
-            if (self.t_first_obs and self.t_last_step)
-            else 0.0
-        )
-        return {
-            'env': self.sim.env_name,
-            'seed': self.sim.seed,
-            'mode': 'lockstep' if self.lockstep else 'realtime',
-            'episodes': n,
-            'successes': sum(e['success'] for e in eps),
-            'success_rate': (sum(e['success'] for e in eps) / n) if n else None,
-            'return_mean': (sum(e['return'] for e in eps) / n) if n else None,
-            'length_mean': (sum(e['length'] for e in eps) / n) if n else None,
-            'steps': self.steps,
-            'policy_steps': self.policy_steps,
-            **({'camera_frames': self.frames} if self.camera_pub is not None else {}),
-            'observations': self.observations,
-            'timeouts': self.timeouts,
-            'rejected_chunks': self.rejected,
-            'stale_chunks': self.stale,
-            'duplicate_chunks': self.duplicates,
-            'late_chunks': self.late,
-            'source_problem': self.source_problem,
-            'policy_env': self.policy_env,
-            'run_s': busy,
-            'steps_per_s': (self.steps / busy) if busy > 0 else None,
-            # the policy's share of the run: observation out -> chunk in (ROS both ways + inference)
-            'round_trip_ms': self._percentiles(self.round_trips),
-            'per_episode': eps,
-        }
-
-    @staticmethod
-    def _percentiles(xs: 'deque[float]') -> dict[str, float] | None:
-        if not xs:
-            return None
-        a = np.asarray(xs) * 1e3
-        return {
-            'p50': round(float(np.percentile(a, 50)), 3),
-            'p99': round(float(np.percentile(a, 99)), 3),
-            'mean': round(float(a.mean()), 3),
-            'n': int(a.size),
-        }
-
     def finish(self) -> None:
         self.state = 'done'
         self.cur_stamp = -1
-        if self.source_evidence and self.exit_code == 0:
+        if self.sources.evidence and self.exit_code == 0:
             # the throttled ERROR lines showed the first count; this one is the run's last word
             self.exit_code = EXIT_MIXED_SOURCES
             self.log.error(
                 'mixed sources: the run is not one rollout (exit status '
-                f'{EXIT_MIXED_SOURCES}): ' + '; '.join(self.source_evidence.values())
+                f'{EXIT_MIXED_SOURCES}): ' + '; '.join(self.sources.evidence.values())
             )
         self.publish_diagnostics()
-        deadline = time.monotonic() + 5.0
-        cam = [self.camera_pub] if self.camera_pub is not None else []
-        for pub in (
-            self.episode_pub,
-            self.step_pub,
-            self.eff_pub,
-            self.obs_pub,
-            self.diag_pub,
-            *cam,
-        ):
-            pub.wait_for_acks(max(0.1, deadline - time.monotonic()))
-        s = self.run_summary()
+        self.out.wait_for_acks(time.monotonic() + 5.0)
+        s = reports.run_summary(self)
         self.log.info(
             f'{s["episodes"]} episodes done: success rate {s["success_rate"]:.3f}, '
             f'{s["steps"]} steps in {s["run_s"]:.2f} s'
@@ -970,57 +599,11 @@ class BridgeNode:
 
     # ---------------------------------------------------------------- diagnostics
     def publish_diagnostics(self) -> None:
-        self.sources_check()
-        sim = self.sim
-        v = {
-            'env': sim.env_name,
-            'seed': str(sim.seed),
-            'mode': 'lockstep' if self.lockstep else 'realtime',
-            'control_period_s': repr(float(self.p['control_period_s'])),
-            'action_timeout_s': repr(self.timeout_s),
-            'state': self.state,
-            'episodes_done': str(len(sim.summaries)),
-            'steps': str(self.steps),
-            'observations': str(self.observations),
-            'success_rate': repr(sum(s.success for s in sim.summaries) / len(sim.summaries))
-            if sim.summaries
-            else 'nan',
-            'rejected_actions': str(self.rejected),
-            **{f'rejected_{k}': str(n) for k, n in sorted(self.rejected_kinds.items())},
-            'last_reject_reason': self.last_reject_reason,
-            'timeouts': str(self.timeouts),
-            'stale_chunks': str(self.stale),
-            'duplicate_chunks': str(self.duplicates),
-            'late_chunks': str(self.late),
-            'action_chunk_publishers': str(self.chunk_publishers),
-            'other_bridges': ', '.join(sorted(self.other_bridges)),
-            'source_problem': self.source_problem,
-            'policy_env': self.policy_env,
-            'bridge_id': self.bridge_id,
-            'observation_topic': self.obs_pub.topic_name,
-            'action_topic': self.chunk_sub.topic_name,
-            'waiting_ticks': str(self.waiting_ticks),
-        }
-        if self.camera_pub is not None:
-            v['camera_frames'] = str(self.frames)
-        level = 1 if (self.rejected or self.timeouts) else 0
-        if self.exit_code or self.source_problem:
-            level = 2
-        msg = (
-            f'{len(sim.summaries)} episodes, {self.steps} steps'
-            + (f'; MIXED SOURCES: {self.source_problem}' if self.source_problem else '')
-            + (f', {self.rejected} rejected chunks' if self.rejected else '')
-            + (f', {self.timeouts} timeouts' if self.timeouts else '')
-        )
-        st = self.DiagnosticStatus(
-            level=bytes([level]),
-            name=STATUS_NAME,
-            message=msg,
-            hardware_id=self.node.fully_qualified_name,
-            values=[self.KeyValue(key=k, value=x) for k, x in v.items()],
-        )
-        self.diag_pub.publish(
-            self.DiagnosticArray(header=self.Header(stamp=self.node.now_msg()), status=[st])
+        self.sources.check_graph()
+        level, msg = reports.diagnostics_level_and_message(self)
+        values = reports.diagnostics_values(self)
+        self.out.status(
+            STATUS_NAME, level, msg, self.node.fully_qualified_name, values, self.node.now_msg()
         )
 
 
@@ -1084,13 +667,13 @@ def main(argv: list[str] | None = None) -> int:
         node.get_logger().info(
             f'{sim.env_name}: observations of {sim.obs_dim}, actions of '
             f'{sim.action_dim}, dt {sim.dt:g} s; publishing '
-            f'{bridge.obs_pub.topic_name}, waiting for the policy node'
+            f'{bridge.out.obs.topic_name}, waiting for the policy node'
         )
         print('READY', flush=True)
         node.spin()
         if bridge.state != 'done' and bridge.exit_code == 0:  # stopped by a signal
             node.get_logger().info(f'stopped after {len(sim.summaries)} episodes')
-            print('SUMMARY', json.dumps(bridge.run_summary()), flush=True)
+            print('SUMMARY', json.dumps(reports.run_summary(bridge)), flush=True)
         return bridge.exit_code
     finally:
         node.shutdown()
