@@ -54,13 +54,45 @@ def normalise(dataset: dict, scale: dict[str, list[float]] | None) -> dict:
     return out
 
 
+def _sidecar(dataset_path: str) -> dict[str, Any]:
+    """The ``X.json`` that ``laser-data from-bags`` wrote beside ``X.npz`` ({} where none)."""
+    path = dataset_path[: -len(".npz")] + ".json" if dataset_path.endswith(".npz") else ""
+    try:
+        doc = json.loads(open(path).read()) if path and os.path.isfile(path) else {}
+    except (OSError, ValueError):
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def recording(dataset_path: str) -> dict[str, Any] | None:
+    """What a served policy needs to meet the robot where its data came from: the mapping's
+    observation fields (in order), its action field, how episodes were told apart, and the
+    message type of each of those topics (from the sidecar). The policy file records it, and
+    ``laser_robot_adapter`` assembles observations and fills commands by it. None: the dataset
+    has no such sidecar (a file written some other way)."""
+    doc = _sidecar(dataset_path)
+    mapping = doc.get("mapping")
+    if not isinstance(mapping, dict) or not mapping.get("observations"):
+        return None
+    types: dict[str, str] = {}
+    for bag in doc.get("bags") or []:
+        types.update((bag or {}).get("types") or {})
+    fields = [*mapping["observations"], mapping.get("action", "")]
+    wanted = {f.partition(":")[0] for f in fields} | {mapping.get("episode_topic") or ""}
+    return {
+        "observations": list(mapping["observations"]),
+        "action": mapping.get("action", ""),
+        "episode_topic": mapping.get("episode_topic") or "",
+        "episode_gap_s": float(mapping.get("episode_gap_s") or 0.0),
+        "types": {t: types[t] for t in sorted(wanted) if t in types},
+    }
+
+
 def control_dt(dataset_path: str) -> float:
     """Seconds per action: the sidecar ``X.json``'s ``control_dt`` where it records one."""
-    sidecar = dataset_path[: -len(".npz")] + ".json" if dataset_path.endswith(".npz") else ""
     try:
-        doc = json.loads(open(sidecar).read()) if sidecar and os.path.isfile(sidecar) else {}
-        dt = float(doc.get("control_dt", 0.05))
-    except (OSError, ValueError, TypeError):
+        dt = float(_sidecar(dataset_path).get("control_dt", 0.05))
+    except (ValueError, TypeError):
         dt = 0.05
     return dt if 0 < dt <= 3600 else 0.05
 

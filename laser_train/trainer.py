@@ -564,6 +564,7 @@ def _simulator_free_data(cfg: Config) -> tuple[dict, float, dict[str, Any]]:
     scale = no_simulator.action_scale(train_ds["actions"])
     free = {
         "action_scale": scale,
+        "recording": no_simulator.recording(path),
         "validation": no_simulator.Validation(no_simulator.normalise(val_ds, scale), cfg)
         if val_ds is not None
         else no_simulator.Validation(None, cfg),
@@ -628,7 +629,7 @@ def _run_records(
 ) -> dict[str, Any]:
     """``config.json`` and ``dataset.json`` for people (portable paths), and the provenance every
     checkpoint records: code, dataset, the observations' range, and for a run with no simulator
-    the action scale."""
+    the action scale and the recording mapping."""
     shown = {**cfg.to_json(), "dataset": portable_path(cfg.dataset), "out": portable_path(cfg.out)}
     (run_dir / "config.json").write_text(json.dumps(shown, indent=2))
     sources = _record_dataset(cfg, run_dir, data_sha, history)
@@ -637,6 +638,8 @@ def _run_records(
     if free is not None:
         provenance["simulator"] = False
         provenance["action_scale"] = free["action_scale"]
+        if free["recording"] is not None:  # the robot's topics: laser_robot_adapter reads them
+            provenance["recording"] = free["recording"]
     return provenance
 
 

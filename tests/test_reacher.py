@@ -4,6 +4,8 @@ improve on."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -69,35 +71,39 @@ def test_the_teleoperator_succeeds_in_a_third_to_a_half_of_its_episodes(arm):
     assert 0.25 <= ok / 100 <= 0.55, ok
 
 
-@pytest.mark.ros
-def test_teleoperated_episodes_over_ros_become_a_dataset(harness, tmp_path):
-    """The driver and the teleoperator as two node processes speaking standard messages, the
-    recorder writing their topics to MCAP, and `laser-data from-bags` with a mapping turning the
-    bag into a dataset whose episodes and successes are the driver's."""
-    import json
-
+@pytest.fixture(scope="module")
+def teleop_bag(tmp_path_factory):
+    """Six teleoperated episodes over ROS 2: the driver and the teleoperator as two node
+    processes speaking standard messages, the recorder writing their topics to MCAP; returns the
+    bag, the converted dataset's summary and the driver's own summary."""
     from laser_train.data.from_topics import Mapping, convert_topics, parse_field
+    from sim_bridge.robots import ROBOTS
+    from support.nodes import Harness
 
-    h = harness
-    bag = tmp_path / "teleop"
-    topics = [
-        "/reacher/joint_states:sensor_msgs/msg/JointState",
-        "/reacher/target:geometry_msgs/msg/PointStamped",
-        "/reacher/command:std_msgs/msg/Float64MultiArray",
-        "/reacher/episode:std_msgs/msg/String",
-        "/reacher/success:std_msgs/msg/Bool",
-    ]
-    rec = h.start("recorder", "sim_bridge.bag.recorder_node", {"bag": str(bag), "topics": topics})
-    h.until(lambda: any(ln.startswith("RECORDING") for ln in rec.stdout_lines), 60, "the recorder")
-    h.start("teleop", "sim_bridge.robots.reacher_teleop", {"seed": 0})
-    drv = h.start("driver", "sim_bridge.robots.reacher_driver", {"episodes": 6, "seed": 1000})
-    assert h.wait_exit(drv, 180) == 0, h.dump()
-    summary = json.loads(
-        next(ln for ln in drv.stdout_lines if ln.startswith("SUMMARY "))[len("SUMMARY ") :]
-    )
-    assert summary["episodes"] == 6 and summary["refused_commands"] == 0
-    h.spin(1.0)  # the last messages reach the recorder
-    assert rec.stop() == 0, h.dump()
+    root = tmp_path_factory.mktemp("reacher")
+    bag = root / "teleop"
+    h = Harness()
+    try:
+        rec = h.start(
+            "recorder",
+            "sim_bridge.bag.recorder_node",
+            {"bag": str(bag), "topics": list(ROBOTS["reacher"].topics)},
+        )
+        h.until(lambda: any(ln.startswith("RECORDING") for ln in rec.stdout_lines), 60, "recorder")
+        h.start("teleop", "sim_bridge.robots.reacher_teleop", {"seed": 0})
+        drv = h.start(
+            "driver",
+            "sim_bridge.robots.reacher_driver",
+            {"episodes": 6, "seed": 1000, "wait_for_subscribers": 2},
+        )
+        assert h.wait_exit(drv, 180) == 0, h.dump()
+        summary = json.loads(
+            next(ln for ln in drv.stdout_lines if ln.startswith("SUMMARY "))[len("SUMMARY ") :]
+        )
+        h.spin(1.0)  # the last messages reach the recorder
+        assert rec.stop() == 0, h.dump()
+    finally:
+        h.close()
     m = Mapping(
         observations=[
             parse_field("/reacher/joint_states:position"),
@@ -108,7 +114,50 @@ def test_teleoperated_episodes_over_ros_become_a_dataset(harness, tmp_path):
         episode_gap_s=0.15,  # the driver pauses 0.3 s between episodes
         success_topic="/reacher/success",
     )
-    s = convert_topics([str(bag)], m, str(tmp_path / "reacher.npz"), log=lambda *_: None)
+    data = root / "reacher.npz"
+    s = convert_topics([str(bag)], m, str(data), val=0.2, log=lambda *_: None)
+    return root, data, s, summary
+
+
+@pytest.mark.ros
+def test_teleoperated_episodes_over_ros_become_a_dataset(teleop_bag):
+    """`laser-data from-bags` with a mapping turns the bag into a dataset whose episodes and
+    successes are the driver's."""
+    _root, _data, s, summary = teleop_bag
+    assert summary["episodes"] == 6 and summary["refused_commands"] == 0
     assert s["episodes"] == 6 and s["successes"] == summary["successes"]
     assert s["observation_dim"] == 2 + 2 + 3 and s["action_dim"] == 2
     assert s["steps"] == 6 * 50 and s["counts"]["missing"] == 0
+
+
+@pytest.mark.ros
+@pytest.mark.train
+def test_a_policy_of_the_recordings_runs_on_the_robot_with_laser_rollout(teleop_bag, capsys):
+    """Trained with no --env on those bags and packaged, the policy file carries the mapping
+    (topics, fields, types); `laser-rollout --robot reacher` runs it over ROS 2 through
+    laser_robot_adapter: every step of every episode gets a command (none refused), the driver's
+    success count is printed, and the bag holds the robot's topics and the policy's."""
+    from laser_train.cli import main as train_cli
+    from rosbags.highlevel import AnyReader
+    from sim_bridge.tools.rollout import main as rollout
+
+    root, data, _s, _summary = teleop_bag
+    run, policy = root / "run", root / "policy"
+    tiny = ["--set", "hidden_dims=16,16", "--set", "batch_size=32", "--set", "num_critics=2"]
+    assert (
+        train_cli(["train", "--dataset", str(data), "--steps", "20", "--out", str(run), *tiny]) == 0
+    )
+    assert train_cli(["package", str(run), "--out", str(policy)]) == 0
+    rec = json.loads((policy / "policy.json").read_text())["metadata"]["recording"]
+    assert rec["action"] == "/reacher/command:data" and len(rec["observations"]) == 3
+    assert rec["types"]["/reacher/target"] == "geometry_msgs/msg/PointStamped"
+    capsys.readouterr()
+    out = root / "eval"
+    args = ["--robot", "reacher", "--checkpoint", str(policy), "--episodes", "2", "--seed", "9000"]
+    assert rollout([*args, "--out", str(out), "--timeout", "240"]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if "success rate" in ln)
+    assert "2 episodes, seed 9000" in line and "0 refused commands" in line, text
+    with AnyReader([out]) as reader:
+        topics = {c.topic for c in reader.connections}
+    assert {"/reacher/command", "/laser/observation", "/laser/action_chunk"} <= topics

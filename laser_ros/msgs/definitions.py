@@ -97,6 +97,16 @@ float64 z
 std_msgs/Header header
 geometry_msgs/Point point
 """,
+    # a robot's velocity command (laser_robot_adapter on the fallback backend)
+    'geometry_msgs/msg/Vector3': """
+float64 x
+float64 y
+float64 z
+""",
+    'geometry_msgs/msg/Twist': """
+geometry_msgs/Vector3 linear
+geometry_msgs/Vector3 angular
+""",
     # diagnostic_msgs
     'diagnostic_msgs/msg/KeyValue': """
 string key

@@ -133,6 +133,13 @@ def _add_from_bags_parser(sub) -> None:
     g.add_argument(
         '--max-age', type=float, default=0.0, metavar='S', help='older samples count as stale'
     )
+    g.add_argument(
+        '--control-dt',
+        type=float,
+        default=0.0,
+        metavar='S',
+        help="the robot's control period (default: the median step period of the bags)",
+    )
     g.add_argument('--mapping', default='', metavar='YAML', help='all of the above in one file')
 
 
@@ -163,7 +170,7 @@ def _from_topics(args, log) -> int:
         if args.env:
             raise TopicsError('--env is for rollout bags; a mapping needs no env')
         if args.mapping:
-            if args.observation or args.action:
+            if args.observation or args.action or args.control_dt:
                 raise TopicsError('give the mapping by --mapping or by flags, not both')
             mapping = Mapping.from_yaml(args.mapping)
         else:
@@ -178,6 +185,7 @@ def _from_topics(args, log) -> int:
                 labels=args.labels,
                 rate_hz=args.rate,
                 max_age_s=args.max_age,
+                control_dt_s=args.control_dt,
             )
         s = convert_topics(
             args.bags,

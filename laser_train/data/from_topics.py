@@ -18,7 +18,8 @@ shares.
 Steps: one per action message, or with ``--rate HZ`` one every ``1/HZ`` s from the first action
 to the last, each taking the latest action at or before it. Each step's observation is, per
 field, the latest sample at or before the step's time: a step with no sample yet of some field
-is dropped (``missing``); one whose sample is older than ``max_age_s`` (default: two step periods)
+is dropped (``missing``); one whose sample is older than ``max_age_s`` (default: two step periods,
+or two ``control_dt_s`` where that is longer)
 is kept and counted (``stale``).
 
 Episodes: a gap of more than ``--episode-gap`` seconds between two steps starts a new one;
@@ -38,7 +39,8 @@ Refused with one line, nothing written: an unknown topic (the bag's topics are l
 the message type lacks (its fields are listed), a non-numeric field, a field whose length changes,
 an episode without a label, no step at all. Beside ``FILE.npz`` (and ``FILE-val.npz`` with
 ``--val``), ``FILE.json`` records the mapping, each bag's files with their sha256, the counts and
-``control_dt`` (the median step period, which the trainer gives the policy's chunks).
+``control_dt`` (``--control-dt``, else the median step period: what the trainer gives the policy's
+chunks).
 """
 
 from __future__ import annotations
@@ -111,6 +113,9 @@ class Mapping:
     labels: str = ''
     rate_hz: float = 0.0
     max_age_s: float = 0.0  # 0 -> two step periods
+    # the robot's control period; 0 -> the median step period of the bags (a lockstep
+    # simulation steps faster than its own clock: give its period here)
+    control_dt_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.observations:
@@ -119,7 +124,7 @@ class Mapping:
             raise TopicsError('--episode-topic and --episode-gap exclude each other')
         if bool(self.success_topic) == bool(self.labels):
             raise TopicsError('give the episodes\' success by one of --success TOPIC or --labels')
-        for name in ('episode_gap_s', 'rate_hz', 'max_age_s'):
+        for name in ('episode_gap_s', 'rate_hz', 'max_age_s', 'control_dt_s'):
             v = getattr(self, name)
             if not (np.isfinite(v) and 0 <= v <= 1e6):
                 raise TopicsError(f'{name} must be a finite number of seconds or Hz >= 0, got {v}')
@@ -134,6 +139,7 @@ class Mapping:
             'labels': self.labels,
             'rate_hz': self.rate_hz,
             'max_age_s': self.max_age_s,
+            'control_dt_s': self.control_dt_s,
         }
 
     @classmethod
@@ -155,6 +161,7 @@ class Mapping:
             'labels',
             'rate_hz',
             'max_age_s',
+            'control_dt_s',
         }
         unknown = sorted(set(doc) - known) if isinstance(doc, dict) else ['(not a mapping)']
         if unknown:
@@ -305,6 +312,7 @@ def bag_steps(bag: dict[str, Any], mapping: Mapping, counts: dict[str, int]) -> 
         times = list(range(act.times[0], act.times[-1] + 1, period))
     else:
         times, period = list(act.times), act_period
+    period = max(period, int(mapping.control_dt_s * 1e9))  # the robot's own, where given
     max_age = int(mapping.max_age_s * 1e9) if mapping.max_age_s > 0 else 2 * max(period, act_period)
     obs_keys = [k for k in streams if k.startswith('obs')]
     rows_t, rows_o, rows_a = [], [], []
@@ -518,7 +526,7 @@ def convert_topics(
         'action_dim': int(episodes[0]['act'].shape[1]),
         'counts': counts,
         # seconds per step (the median within episodes): a served chunk's time_from_start
-        'control_dt': _median_period(episodes),
+        'control_dt': mapping.control_dt_s or _median_period(episodes),
         'rewards': 'r = -1, mask 1; the last transition of a successful episode: r = 0, mask 0',
         'sha256': {k: file_sha256(paths[k]) for k in ('train', 'val') if os.path.exists(paths[k])},
     }

@@ -43,6 +43,13 @@ PARAMETERS: dict[str, tuple[Any, ...]] = {
         '`laser-data from-bags --episode-gap` splits the recording at',
         {'read_only': True, 'min': 0.0, 'max': 60.0},
     ),
+    'wait_for_subscribers': (
+        1,
+        int,
+        'readers of the joint states and the target (a commander, a recorder) to wait for '
+        'before the first episode',
+        {'read_only': True, 'min': 0, 'max': 100},
+    ),
     'wait_for_commander_s': (
         60.0,
         float,
@@ -170,13 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         end = time.monotonic() + float(params['wait_for_commander_s'])
         # the first state goes out once someone listens for it and can answer
         while node.ok() and time.monotonic() < end:
-            if (
-                min(
-                    driver.js_pub.get_subscription_count(),
-                    driver.target_pub.get_subscription_count(),
-                )
-                > 0
-            ):
+            if min(
+                driver.js_pub.get_subscription_count(),
+                driver.target_pub.get_subscription_count(),
+            ) >= int(params['wait_for_subscribers']):
                 break
             node.spin_once(0.05)
         driver.start_episode()

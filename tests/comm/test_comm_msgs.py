@@ -44,7 +44,8 @@ NEEDED = [  # what the project's topic contract and ros_discovery_info use
     'rmw_dds_common/msg/NodeEntitiesInfo',
 ]
 # the RIHS01 hashes the hand-written runtime computed (what bags and DDS USER_DATA carry), the
-# first 48 hex digits: they must not change with the runtime underneath
+# first 48 hex digits: they must not change with the runtime underneath (Twist and Vector3,
+# added later for a robot's velocity commands, from rosbags' Jazzy typestore)
 RIHS01 = {
     t.replace('/', '/msg/'): h
     for t, h in (
@@ -57,6 +58,8 @@ diagnostic_msgs/DiagnosticStatus b0e3e692ea2d54a8af2f4ef1930e81556a2db55216b771f
 diagnostic_msgs/KeyValue d68081eaa540288c5440753baecef0c4e16e81a5f78ad689
 geometry_msgs/Point 6963084842a9b04494d6b2941d11444708d892da2f4b0984
 geometry_msgs/PointStamped 4c0296af86e01e562e9e0405d138a01537247580076c58ea
+geometry_msgs/Twist 9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e
+geometry_msgs/Vector3 cc12fe83e4c02719f1ce8070bfd14aecd40f75a96696a67a
 rmw_dds_common/Gid a8e2f2bd4b156011c7ed7618c1db625ac341c2dc3ff09b8d
 rmw_dds_common/NodeEntitiesInfo 8ecbfcad87fa92b9c1458f525b5faf5bf7cab9427a92524d
 rmw_dds_common/ParticipantEntitiesInfo e725f4a506958c79f95dd693b965722c57b19cd18e7eff98
