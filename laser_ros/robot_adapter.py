@@ -21,15 +21,19 @@ other:
   in the robot's units (the policy node maps chunks back); a point that is not finite, of
   another size, or outside the policy's action range (``action_scale`` where it has one, else
   [-1, 1]) is never sent: the chunk is dropped and counted, and a new one asked for;
-* a new episode (a message on the mapping's ``episode_topic``, or a pause of the steps longer
-  than its ``episode_gap_s``) drops what is left of the chunk, as the recorded episodes began
-  with a fresh one;
+* a new episode (a message on the mapping's ``episode_topic``, or a pause of the commands longer
+  than its ``episode_gap_s``, as ``--episode-gap`` split the recordings) drops what is left of
+  the chunk, as the recorded episodes began with a fresh one;
 * an observation unanswered for ``answer_timeout_s`` (a policy node that started late, a lost
   message) is sent again with a new stamp (counted); a late answer to the old one is ignored.
 
-A step that comes before some observation field was ever received waits for it (counted, one
-throttled warning): the robot's state and its other topics travel on their own paths, and a
-lockstep driver sends nothing more until it gets its command. With ``rate_hz`` the step is skipped.
+The robot's state and its other topics travel on their own paths: a target published just
+before the state can arrive just after it. So a question waits until every field has a sample,
+and (``sync_stamps``, message_filters' rule) until every field whose message has a
+``header.stamp`` has one stamped at least as late as the state's, for up to ``sync_timeout_s``
+(then it asks with the latest, counted and warned); unstamped fields give their latest sample.
+A lockstep driver sends nothing more until it gets its command, so waiting is safe; with
+``rate_hz`` a step that has no sample yet of some field is skipped.
 The counters are published on ``/diagnostics`` (status ``laser_robot_adapter``) every second
 and printed as ``COUNTS {json}`` when the node stops. No torch: the policy folder is read as
 JSON, the numbers go through the policy node.
@@ -68,6 +72,20 @@ PARAMETERS: dict[str, tuple[Any, ...]] = {
         float,
         'steps on a timer at this rate (0: one step per message on the first observation topic)',
         {'read_only': True, 'min': 0.0, 'max': 10_000.0},
+    ),
+    'sync_stamps': (
+        True,
+        bool,
+        "a question waits until every stamped field has a sample stamped at least as late as "
+        "the state's (message_filters' rule: a target sent beside the state can arrive after it)",
+        RO,
+    ),
+    'sync_timeout_s': (
+        0.1,
+        float,
+        'how long a question waits for a lagging stamped field before it uses the latest one '
+        '(counted, warned)',
+        {'read_only': True, 'min': 0.0, 'max': 3600.0},
     ),
     'answer_timeout_s': (
         0.5,
@@ -164,6 +182,15 @@ def numbers(value: Any, where: str) -> list[float]:
     return [x for v in items for x in numbers(v, where)]
 
 
+def header_stamp(msg: Any) -> int | None:
+    """``msg.header.stamp`` in ns (None: the message has no header, or a zero stamp)."""
+    st = getattr(getattr(msg, 'header', None), 'stamp', None)
+    if st is None:
+        return None
+    ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
+    return ns or None
+
+
 def read_field(msg: Any, spec: Any) -> list[float]:
     """The numbers of ``spec`` (a from-bags FieldSpec) in ``msg``."""
     value = msg
@@ -229,11 +256,14 @@ class RobotAdapter:
         except TopicsError as e:
             raise AdapterError(str(e)) from None
         self.latest: list[list[float] | None] = [None] * len(self.fields)
+        self.stamps: list[int | None] = [None] * len(self.fields)  # each sample's header stamp
+        self.trigger_stamp: int | None = None  # the state's (the first observation topic's)
+        self.waiting_since = 0.0
         self.points: list[list[float]] = []
         self.pending: int | None = None  # stamp (ns) of the observation awaiting its chunk
         self.pending_obs: list[float] = []
         self.asked_at = 0.0
-        self.last_step = -math.inf
+        self.last_command = -math.inf  # monotonic time of the last command sent
         self.waiting_for_fields = False
         self.episode = 0
         self.step_in_episode = 0
@@ -247,6 +277,8 @@ class RobotAdapter:
                 'late_answers',
                 'rejected_chunks',
                 'waited_for_field',
+                'waited_for_sync',
+                'asked_with_older_fields',
                 'episodes',
             ),
             0,
@@ -290,14 +322,15 @@ class RobotAdapter:
         trigger = self.p['rate_hz'] <= 0 and topic == self.fields[0].topic
 
         def on_sample(msg: Any) -> None:
+            stamp = header_stamp(msg)
             for i, f in enumerate(self.fields):
                 if f.topic == topic:
-                    self.latest[i] = read_field(msg, f)
+                    self.latest[i], self.stamps[i] = read_field(msg, f), stamp
             if trigger:
+                self.trigger_stamp = stamp
                 self.step()
-            elif self.waiting_for_fields and all(v is not None for v in self.latest):
-                self.waiting_for_fields = False  # the step that came before its fields
-                self.act()
+            elif self.waiting_for_fields:
+                self.act()  # the step that came before its fields: ask if they are all here
 
         return on_sample
 
@@ -314,27 +347,54 @@ class RobotAdapter:
     def step(self) -> None:
         now = time.monotonic()
         gap = self.rec['episode_gap_s']
-        if gap > 0 and now - self.last_step > gap and self.last_step > -math.inf:
+        # a pause of the robot's commands is an episode's end (as --episode-gap split the
+        # recordings): measured from the last command, so that a slow answer to this episode's
+        # question is not taken for one
+        if gap > 0 and self.last_command > -math.inf and now - self.last_command > gap:
             self.new_episode()
-        self.last_step = now
         self.counts['steps'] += 1
         self.act()
 
-    def act(self) -> None:
+    def act(self, force: bool = False) -> None:
         if self.points:
             self.send(self.points.pop(0))
             return
         if self.pending is not None:
             return  # still waiting for the answer (rate mode: this tick holds)
-        if any(v is None for v in self.latest):
+        missing = [f.text for f, v in zip(self.fields, self.latest) if v is None]
+        if missing:
             # answered when the last field arrives (a lockstep robot waits for this command);
             # a timer-driven one moves on with the next tick
+            if not self.waiting_for_fields:
+                self.counts['waited_for_field'] += 1
+                self.log.warning(
+                    f'no sample yet of {", ".join(missing)}', throttle_duration_sec=2.0
+                )
             self.waiting_for_fields = self.p['rate_hz'] <= 0
-            self.counts['waited_for_field'] += 1
-            missing = [f.text for f, v in zip(self.fields, self.latest) if v is None]
-            self.log.warning(f'no sample yet of {", ".join(missing)}', throttle_duration_sec=2.0)
             return
+        behind = self.lagging_fields()
+        if behind and not force:
+            if not self.waiting_for_fields:
+                self.waiting_for_fields, self.waiting_since = True, time.monotonic()
+                self.counts['waited_for_sync'] += 1
+            return
+        if behind:
+            self.counts['asked_with_older_fields'] += 1
+            self.log.warning(
+                f'{", ".join(behind)}: no sample stamped as late as the state after '
+                f'{self.p["sync_timeout_s"]:g} s; asked with the latest (sync_stamps:=false if '
+                'it is published less often than the state)',
+                throttle_duration_sec=5.0,
+            )
+        self.waiting_for_fields = False
         self.ask([x for v in self.latest for x in v])
+
+    def lagging_fields(self) -> list[str]:
+        """Stamped fields whose sample is older than the state's stamp (sync_stamps)."""
+        t = self.trigger_stamp
+        if not self.p['sync_stamps'] or t is None:
+            return []
+        return [f.text for f, st in zip(self.fields, self.stamps) if st is not None and st < t]
 
     def ask(self, obs: list[float]) -> None:
         msg = self.JointState(position=[float(x) for x in obs])
@@ -346,6 +406,9 @@ class RobotAdapter:
         self.counts['observations_sent'] += 1
 
     def check_timeout(self) -> None:
+        waited = time.monotonic() - self.waiting_since
+        if self.waiting_for_fields and self.lagging_fields() and waited > self.p['sync_timeout_s']:
+            self.act(force=True)
         if (
             self.pending is not None
             and time.monotonic() - self.asked_at > self.p['answer_timeout_s']
@@ -386,6 +449,7 @@ class RobotAdapter:
 
     def send(self, point: list[float]) -> None:
         self.cmd_pub.publish(fill_field(self.Command(), self.action, point))
+        self.last_command = time.monotonic()
         self.counts['commands'] += 1
         self.step_in_episode += 1
 

@@ -130,12 +130,9 @@ class _FakeNode:
 
 def _adapter(tmp_path, scale=None):
     rec = load_recording(_policy(tmp_path, RECORDING, scale), '')
-    params = {
-        'observation_topic': '/laser/observation',
-        'action_topic': '/laser/action_chunk',
-        'rate_hz': 0.0,
-        'answer_timeout_s': 0.5,
-    }
+    from laser_ros.robot_adapter import PARAMETERS
+
+    params = {k: v[0] for k, v in PARAMETERS.items()}
     node = _FakeNode()
     return RobotAdapter(node, params, rec), node
 
@@ -226,3 +223,61 @@ def test_a_state_before_its_other_fields_is_answered_when_they_arrive(tmp_path):
     a._on_sample('/r/target')(t)
     ((topic, obs),) = node.published
     assert topic == '/laser/observation' and list(obs.position)[:3] == [0.5, -0.5, 0.1]
+
+
+def test_a_slow_answer_is_not_taken_for_an_episode_end(tmp_path):
+    """The pause that ends an episode is one of the robot's commands. An answer that takes
+    longer than episode_gap_s (a policy node that started late, a loaded machine) delays the
+    first command, not the next state after it: the chunk's remaining points must still be used
+    (once, dropping them made every ROS rollout re-plan after its first step and differ from
+    the in-process one)."""
+    import time
+
+    a, node = _adapter(tmp_path)
+    _state(a, [0.5, -0.5])
+    time.sleep(0.2)  # > episode_gap_s (0.15): the answer is late
+    pts = [[0.1 * j, 0.0] for j in range(5)]
+    a.on_chunk(_chunk(node.published[-1][1].header.stamp, pts))
+    _state(a, [0.0, 0.0])  # the next state comes right after the first command
+    cmds = [list(m.data) for t, m in node.published if t == '/r/command']
+    assert cmds == pts[:2] and a.counts['episodes'] == 0
+
+
+def _stamped(msg, ns):
+    msg.header.stamp = msg_type('builtin_interfaces/msg/Time')(sec=ns // 10**9, nanosec=ns % 10**9)
+    return msg
+
+
+def test_a_question_waits_for_the_target_sent_with_the_state(tmp_path):
+    """A new episode's target is published just before its first state but can arrive just
+    after it: the question must use the new target (stamped like the state), not the last
+    episode's. Once the old one made every ROS rollout start each episode towards the previous
+    target."""
+    a, node = _adapter(tmp_path)
+    JointState = msg_type('sensor_msgs/msg/JointState')
+    Point = msg_type('geometry_msgs/msg/PointStamped')
+    old = Point()
+    old.point.x = 0.9
+    a._on_sample('/r/target')(_stamped(old, 1_000))
+    a._on_sample('/r/joint_states')(_stamped(JointState(position=[0.5, -0.5]), 2_000))
+    assert node.published == [] and a.counts['waited_for_sync'] == 1
+    new = Point()
+    new.point.x = -0.1
+    a._on_sample('/r/target')(_stamped(new, 2_000))
+    ((topic, obs),) = node.published
+    assert list(obs.position)[2] == pytest.approx(-0.1)
+
+
+def test_a_lagging_field_is_used_after_the_sync_timeout_and_counted(tmp_path):
+    import time
+
+    a, node = _adapter(tmp_path)
+    JointState = msg_type('sensor_msgs/msg/JointState')
+    Point = msg_type('geometry_msgs/msg/PointStamped')
+    a._on_sample('/r/target')(_stamped(Point(), 1_000))  # published once, long ago
+    a._on_sample('/r/joint_states')(_stamped(JointState(position=[0.5, -0.5]), 9_000))
+    assert node.published == []
+    time.sleep(a.p['sync_timeout_s'] + 0.05)
+    a.check_timeout()
+    assert node.published[-1][0] == '/laser/observation'
+    assert a.counts['asked_with_older_fields'] == 1

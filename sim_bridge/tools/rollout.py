@@ -396,22 +396,28 @@ def _robot_main(a: argparse.Namespace, ckpt: str, spec: dict[str, Any]) -> int:
     return run_on_robot(a, ckpt, spec, bag)
 
 
+def _policy_spec(a: argparse.Namespace, ckpt: str | Path) -> dict[str, Any] | None:
+    """The policy's spec, or None after one error line (no shipped policy, not a policy)."""
+    spec = read_policy_spec(ckpt)
+    if spec is None and a.checkpoint is None:
+        print(
+            f'laser-rollout: error: no policy at {DEFAULT_CHECKPOINT} (none shipped in this '
+            f'checkout); train one: {TRAIN_HINT}',
+            file=sys.stderr,
+        )
+    elif spec is None:
+        print(
+            f'laser-rollout: error: {ckpt}: not a policy checkpoint (no readable policy.json)',
+            file=sys.stderr,
+        )
+    return spec
+
+
 def main(argv: list[str] | None = None) -> int:
     a = _parse(argv)
     ckpt = a.checkpoint or DEFAULT_CHECKPOINT
-    spec = read_policy_spec(ckpt)
+    spec = _policy_spec(a, ckpt)
     if spec is None:
-        if a.checkpoint is None:
-            print(
-                f'laser-rollout: error: no policy at {DEFAULT_CHECKPOINT} (none shipped in this '
-                f'checkout); train one: {TRAIN_HINT}',
-                file=sys.stderr,
-            )
-        else:
-            print(
-                f'laser-rollout: error: {ckpt}: not a policy checkpoint (no readable policy.json)',
-                file=sys.stderr,
-            )
         return 2
     if a.robot:
         return _robot_main(a, str(ckpt), spec)
