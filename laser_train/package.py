@@ -377,7 +377,8 @@ def package(
             curves,
             tmp / "learning_curve.png",
             until_step={name: steps},
-            title=f"{meta.get('env')}: step {steps:,} of {run_dir.name}",
+            title=f"{meta.get('env') or 'recordings, no simulator'}: step {steps:,} of "
+            f"{run_dir.name}",
         )
         (tmp / "PROVENANCE.md").write_text(provenance(run_dir, ckpt, meta, data_sha, compare))
         write_checksums(tmp)

@@ -71,7 +71,8 @@ def plot_learning_curves(
     until_step: dict[str, int] | None = None,
 ) -> Path:
     """One figure for several runs (label -> run directory): evaluation success vs steps (with the
-    95% Wilson interval of each evaluation), the critic's mean Q and the projected fraction of
+    95% Wilson interval of each evaluation; a run with no simulator: the held-out Q of the
+    policy's chunks against the data's), the critic's mean Q and the projected fraction of
     acting latents vs steps (where logged); ``until_step[label]`` cuts that run's curves there."""
     from .stats import wilson_interval
 
@@ -97,12 +98,20 @@ def plot_learning_curves(
                 alpha=0.15,
                 color=line.get_color(),
             )
+        elif tr.get("val_q_policy"):  # no simulator, no rollouts: held-out Q instead
+            (line,) = axes[0].plot(tr["step"], tr["val_q_policy"], label=f"{label}: policy's")
+            axes[0].plot(
+                tr["step"], tr["val_q_data"], "--", color=line.get_color(), label=f"{label}: data's"
+            )
         if tr.get("q_mean"):
             axes[1].plot(tr["step"], tr["q_mean"], label=label)
         if tr.get("projected_fraction"):
             axes[2].plot(tr["step"], tr["projected_fraction"], label=label)
-    axes[0].set_ylim(-0.05, 1.05)
-    axes[0].set_title("success (50 episodes, 95% Wilson band)")
+    if any(line.get_label().endswith("policy's") for line in axes[0].get_lines()):
+        axes[0].set_title("held-out Q of the policy's chunks and the data's")
+    else:
+        axes[0].set_ylim(-0.05, 1.05)
+        axes[0].set_title("success (50 episodes, 95% Wilson band)")
     axes[1].set_title("critic mean Q (training batch)")
     axes[2].set_title("acting latents projected onto the ball")
     for ax in axes:
