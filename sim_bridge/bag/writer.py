@@ -78,9 +78,9 @@ import yaml
 
 from sim_bridge.bag.mcap_chunks import SelfContainedChunkWriter
 from sim_bridge.bag.format import (
+    rosbag2_metadata,
     MCAP_PROFILE,
     ROS_DISTRO,
-    ROSBAG2_VERSION,
     default_qos_yaml,
     normalise_type,
     type_hash,
@@ -663,49 +663,17 @@ class BagWriter:
 
     # ------------------------------------------------------------------ metadata
     def _metadata_dict(self) -> dict[str, Any]:
-        start = self._t_min or 0
-        duration = (self._t_max - self._t_min) if self._t_min is not None else 0
-        topics = []
-        for t in self._by_channel.values():
-            try:
-                qos = yaml.safe_load(t.qos_yaml) if t.qos_yaml else []
-            except yaml.YAMLError:
-                qos = t.qos_yaml
-            topics.append(
-                {
-                    "topic_metadata": {
-                        "name": t.topic,
-                        "type": t.type_name,
-                        "serialization_format": "cdr",
-                        "offered_qos_profiles": qos if qos is not None else [],
-                        "type_description_hash": t.type_hash,
-                    },
-                    "message_count": t.count,
-                }
-            )
-        return {
-            "rosbag2_bagfile_information": {
-                "version": ROSBAG2_VERSION,
-                "storage_identifier": "mcap",
-                "relative_file_paths": [self.mcap_name],
-                "duration": {"nanoseconds": int(duration)},
-                "starting_time": {"nanoseconds_since_epoch": int(start)},
-                "message_count": int(self.message_count),
-                "topics_with_message_count": topics,
-                "compression_format": "",
-                "compression_mode": "",
-                "files": [
-                    {
-                        "path": self.mcap_name,
-                        "starting_time": {"nanoseconds_since_epoch": int(start)},
-                        "duration": {"nanoseconds": int(duration)},
-                        "message_count": int(self.message_count),
-                    }
-                ],
-                "custom_data": dict(self.custom_data) or None,
-                "ros_distro": ROS_DISTRO,
-            }
-        }
+        return rosbag2_metadata(
+            self.mcap_name,
+            [
+                (t.topic, t.type_name, t.qos_yaml, t.type_hash, t.count)
+                for t in self._by_channel.values()
+            ],
+            self.message_count,
+            self._t_min,
+            self._t_max,
+            self.custom_data,
+        )
 
     def _write_metadata(self, *, fsync: bool) -> None:
         text = yaml.safe_dump(self._metadata_dict(), sort_keys=False, default_flow_style=False)
