@@ -51,6 +51,7 @@ from typing import Any
 from laser_ros import topics
 from laser_ros.comm import QOS_DEFAULT, create_node, msg_type
 from laser_ros.parameters import declare_parameters, handle_command_line
+from laser_ros.policy_messages import stamp_ns
 from laser_ros.topics import BRIDGE_CHUNK_QOS, TOPICS
 
 NODE_NAME = 'laser_robot_adapter'
@@ -187,8 +188,7 @@ def header_stamp(msg: Any) -> int | None:
     st = getattr(getattr(msg, 'header', None), 'stamp', None)
     if st is None:
         return None
-    ns = int(st.sec) * 1_000_000_000 + int(st.nanosec)
-    return ns or None
+    return stamp_ns(st) or None
 
 
 def read_field(msg: Any, spec: Any) -> list[float]:
@@ -400,7 +400,7 @@ class RobotAdapter:
         msg = self.JointState(position=[float(x) for x in obs])
         msg.header.stamp = self.node.now_msg()
         msg.header.frame_id = f'{self.episode}:{self.step_in_episode}'
-        self.pending = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        self.pending = stamp_ns(msg.header.stamp)
         self.pending_obs, self.asked_at = list(obs), time.monotonic()
         self.obs_pub.publish(msg)
         self.counts['observations_sent'] += 1
@@ -417,7 +417,7 @@ class RobotAdapter:
             self.ask(self.pending_obs)
 
     def on_chunk(self, msg: Any) -> None:
-        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        stamp = stamp_ns(msg.header.stamp)
         if stamp != self.pending:
             self.counts['late_answers'] += 1
             return

@@ -16,8 +16,7 @@ import sys
 
 def main(argv: list[str] | None = None) -> int:
     from sim_bridge.robots import ROBOTS
-    from sim_bridge.tools.processes import Rollout, loopback_env, node_command
-    from sim_bridge.tools.robot_rollout import RECORDER_MODULE
+    from sim_bridge.tools.processes import RECORDER_MODULE, Rollout, loopback_env, node_command
 
     ap = argparse.ArgumentParser(prog='record_teleop', description=__doc__.split('\n\n')[0])
     ap.add_argument('--episodes', type=int, default=500)

@@ -19,6 +19,13 @@ import time
 from collections import deque
 from typing import Any, Iterable
 
+# the node processes a run starts (``python -m MODULE``)
+POLICY_MODULE = 'laser_ros.policy_node'
+BRIDGE_MODULE = 'sim_bridge.bridge.bridge_node'
+RECORDER_MODULE = 'sim_bridge.bag.recorder_node'
+LIVE_VIEW_MODULE = 'sim_bridge.tools.live_view_node'
+ADAPTER_MODULE = 'laser_ros.robot_adapter'
+
 # ---------------------------------------------------------------------------- DDS environment
 
 

@@ -21,12 +21,16 @@ from typing import Any
 
 from laser_ros import topics
 from sim_bridge.robots import ROBOTS
-from sim_bridge.tools.processes import Rollout, loopback_env, node_command, supervise
+from sim_bridge.tools.processes import (
+    ADAPTER_MODULE,
+    POLICY_MODULE,
+    RECORDER_MODULE,
+    Rollout,
+    loopback_env,
+    node_command,
+    supervise,
+)
 
-POLICY_MODULE = 'laser_ros.policy_node'
-RECORDER_MODULE = 'sim_bridge.bag.recorder_node'
-
-ADAPTER_MODULE = 'laser_ros.robot_adapter'
 RECORDED_RUN_TOPICS = (
     f'{topics.OBSERVATION}:{topics.TOPIC_TYPES[topics.OBSERVATION]}',
     f'{topics.ACTION_CHUNK}:{topics.TOPIC_TYPES[topics.ACTION_CHUNK]}',

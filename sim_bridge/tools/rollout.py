@@ -51,6 +51,10 @@ from typing import Any
 
 from laser_ros.policy_node import DEFAULT_CHECKPOINT
 from sim_bridge.tools.processes import (  # noqa: F401  (the run's machinery, re-exported)
+    BRIDGE_MODULE,
+    LIVE_VIEW_MODULE,
+    POLICY_MODULE,
+    RECORDER_MODULE,
     Child,
     Rollout,
     loopback_env,
@@ -60,10 +64,6 @@ from sim_bridge.tools.processes import (  # noqa: F401  (the run's machinery, re
     supervise,
 )
 
-POLICY_MODULE = 'laser_ros.policy_node'
-BRIDGE_MODULE = 'sim_bridge.bridge.bridge_node'
-RECORDER_MODULE = 'sim_bridge.bag.recorder_node'
-LIVE_VIEW_MODULE = 'sim_bridge.tools.live_view_node'
 FOXGLOVE_PORT = 8765
 DEFAULT_ENV = 'cube-single-play-singletask-task2-v0'
 TRAIN_HINT = (
@@ -376,7 +376,6 @@ def _say_summary(run: Rollout) -> None:
 
 def _robot_main(a: argparse.Namespace, ckpt: str, spec: dict[str, Any]) -> int:
     """``--robot``: the robot's driver in the bridge's place (sim_bridge/tools/robot_rollout.py)."""
-    from sim_bridge.bag.recorder_node import default_bag_dir
     from sim_bridge.tools.robot_rollout import run_on_robot
 
     if a.env or spec.get('env'):
@@ -386,14 +385,25 @@ def _robot_main(a: argparse.Namespace, ckpt: str, spec: dict[str, Any]) -> int:
             file=sys.stderr,
         )
         return 2
+    bag = _new_bag_dir(a)
+    if bag is None:
+        return 2
+    return run_on_robot(a, ckpt, spec, bag)
+
+
+def _new_bag_dir(a: argparse.Namespace) -> Path | None:
+    """The bag directory a run creates (``--out``, else bags/rollout_<date-time>), or None after
+    one error line when it already holds a bag (a run never writes over a recording)."""
+    from sim_bridge.bag.recorder_node import default_bag_dir
+
     bag = Path(a.out) if a.out else default_bag_dir('bags')
     if bag.exists() and any(bag.glob('*.mcap')):
         print(
             f'laser-rollout: error: {bag} already holds a bag; choose another --out',
             file=sys.stderr,
         )
-        return 2
-    return run_on_robot(a, ckpt, spec, bag)
+        return None
+    return bag
 
 
 def _policy_spec(a: argparse.Namespace, ckpt: str | Path) -> dict[str, Any] | None:
@@ -435,14 +445,9 @@ def main(argv: list[str] | None = None) -> int:
     mismatch = env_mismatch(spec.get('env', ''), env_name)
     if mismatch:  # the bridge refuses other sizes; the same sizes run, but on another task
         print(f'laser-rollout: warning: {mismatch}', file=sys.stderr)
-    from sim_bridge.bag.recorder_node import default_bag_dir
 
-    bag = Path(a.out) if a.out else default_bag_dir('bags')
-    if bag.exists() and any(bag.glob('*.mcap')):
-        print(
-            f'laser-rollout: error: {bag} already holds a bag; choose another --out',
-            file=sys.stderr,
-        )
+    bag = _new_bag_dir(a)
+    if bag is None:
         return 2
     env = loopback_env(a.domain_id)
     run = Rollout(env=env, verbose=a.verbose)
